@@ -1,0 +1,41 @@
+"""tail-bench: measured speed, memory and size figures, one subcommand per part.
+
+Each subcommand lives in its own module (bench/<name>.py) exposing main(argv) -> int,
+and prints one JSON object as its last stdout line with --json.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+SUBCOMMANDS = {
+    "params": "parameter counts and adapter file sizes (paper table 4)",
+    "render": "stock vs fast rendering frames/s and pixel difference",
+    "serve": "tail-serve latency, throughput, batching and hot-swap figures",
+    "train": "training samples/s and peak memory per method",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: tail-bench {" + ",".join(SUBCOMMANDS) + "} [options]\n")
+        for name, what in SUBCOMMANDS.items():
+            print(f"  {name:<8} {what}")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in SUBCOMMANDS:
+        print(f"tail-bench: unknown benchmark {name!r}; choose one of {', '.join(SUBCOMMANDS)}", file=sys.stderr)
+        return 2
+    try:
+        module = importlib.import_module(f"bench.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name == f"bench.{name}":
+            print(f"tail-bench {name}: not yet implemented", file=sys.stderr)
+            return 3
+        raise
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

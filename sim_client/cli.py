@@ -1,0 +1,11 @@
+"""tail-sim (placeholder until its issue lands)."""
+import sys
+
+
+def main(argv=None) -> int:
+    print("tail-sim: not yet implemented", file=sys.stderr)
+    return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())
