@@ -1,0 +1,217 @@
+"""TaskEnv: the one LIBERO environment wrapper used by everything that runs the simulation.
+
+Demo generation, the trainer's evaluation and `tail-sim` all build their envs here, so
+every part sees the same observation layout:
+
+  images  uint8 (2, H, W, 3): (agentview, eye_in_hand), right side up (robosuite renders in
+          the OpenGL convention, bottom row first; we flip rows once, here)
+  state   float32 (9,): joint positions (7) + gripper finger positions (2)
+
+Reset practice: `reset(i)` resets the MuJoCo data (which also clears the solver's warm
+start, so a reset is deterministic), loads fixed init state `i`, then takes
+SETTLE_STEPS zero-motion steps with the gripper open, as LIBERO's own evaluation does
+(5 zero-action steps after `set_init_state`) so objects settle before anyone acts. The
+settle steps are part of the reset: they are not returned as episode steps, and a replay
+of recorded actions from `reset(i)` sees exactly the state the recorder saw.
+
+Init-state split: TRAIN_INIT (the first 40 of a task's 50 fixed states) for
+demonstrations, EVAL_INIT (the last 10) held out for evaluation only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_client.suites import TaskSpec
+
+TRAIN_INIT = range(0, 40)
+EVAL_INIT = range(40, 50)
+SETTLE_STEPS = 5
+CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
+SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
+
+
+class EnvError(ValueError):
+    """Bad use of TaskEnv (message is one line, meant for the user)."""
+
+
+@dataclass
+class Observation:
+    images: np.ndarray | None  # uint8 (2, H, W, 3), or None for a camera-less env
+    state: np.ndarray          # float32 (9,)
+    raw: dict = field(repr=False, default_factory=dict)  # robosuite's observation dict
+
+
+class TaskEnv:
+    """A LIBERO task env with or without cameras (camera-less runs ~20x faster)."""
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        cameras: bool = True,
+        camera_size: int = 128,
+        fast_render: bool = False,
+    ):
+        if camera_size < 8:
+            raise EnvError(f"camera_size must be >= 8, got {camera_size}")
+        if cameras:
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        self.task = task
+        self.cameras = cameras
+        self.camera_size = camera_size
+        self.fast_render = fast_render and cameras
+        self._init_states = task.init_states()
+        self._env = self._make_libero_env(with_renderer=cameras and not self.fast_render)
+        self._renderer = None
+        if self.fast_render:
+            self._renderer = self._attach_fast_renderer()
+        self.steps = 0
+
+    # -- construction -------------------------------------------------------------------
+    def _make_libero_env(self, with_renderer: bool):
+        from libero.libero.envs import OffScreenRenderEnv  # noqa: F401 (registers tasks)
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        # Camera images come from render_views() (one render path for reset, step and
+        # replay), so robosuite's own camera observables stay off.
+        with contextlib.redirect_stdout(io.StringIO()):
+            return ControlEnv(
+                bddl_file_name=self.task.bddl_file,
+                use_camera_obs=False,
+                has_renderer=False,
+                has_offscreen_renderer=with_renderer,
+                camera_heights=self.camera_size,
+                camera_widths=self.camera_size,
+                ignore_done=True,     # episode limits are the caller's business
+                horizon=100_000,
+                hard_reset=False,     # keep one MjSim: resets cost ms, not a model rebuild
+            )
+
+    def _attach_fast_renderer(self):
+        try:
+            from sim_client import fast_render
+        except ImportError:
+            raise EnvError("fast_render requested but sim_client.fast_render is not available") from None
+        return fast_render.attach(self)
+
+    # -- privileged access (expert, renderers) ---------------------------------------------
+    @property
+    def libero_env(self):
+        """The underlying LIBERO/robosuite task environment (privileged state)."""
+        return self._env.env
+
+    @property
+    def sim(self):
+        return self._env.env.sim
+
+    @property
+    def n_init_states(self) -> int:
+        return len(self._init_states)
+
+    # -- episode API ------------------------------------------------------------------------
+    def reset(self, init_index: int) -> Observation:
+        if not 0 <= init_index < len(self._init_states):
+            raise EnvError(
+                f"init_index must be in 0-{len(self._init_states) - 1}, got {init_index}"
+            )
+        return self.reset_to_state(self._init_states[init_index])
+
+    def reset_to_state(self, flat_state: np.ndarray) -> Observation:
+        """Reset to any flattened MuJoCo state (e.g. a randomised extra start), then settle."""
+        with contextlib.redirect_stdout(io.StringIO()):
+            self._env.reset()
+        # robosuite keeps the Panda gripper's rate-limited command across soft resets; a
+        # fresh model starts it at zero, so do the same or replays would diverge.
+        for robot in self.libero_env.robots:
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+        self._env.set_init_state(np.asarray(flat_state, dtype=np.float64))
+        for _ in range(SETTLE_STEPS):
+            raw, _, _, _ = self._env.step(SETTLE_ACTION)
+        self.steps = 0
+        return self._observation(raw)
+
+    def step(self, action) -> tuple[Observation, bool]:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,):
+            raise EnvError(f"action must have 7 values, got {a.shape[0]}")
+        if not np.all(np.isfinite(a)):
+            raise EnvError("action contains NaN or inf")
+        raw, _, done, _ = self._env.step(np.clip(a, -1.0, 1.0))
+        self.steps += 1
+        return self._observation(raw), bool(done)
+
+    def check_success(self) -> bool:
+        """Whether the task's BDDL goal holds in the current state."""
+        return bool(self.libero_env._check_success())
+
+    # -- states and rendering -----------------------------------------------------------------
+    def get_sim_state(self) -> np.ndarray:
+        return np.asarray(self.sim.get_state().flatten(), dtype=np.float64)
+
+    def set_sim_state(self, flat: np.ndarray) -> None:
+        """Set the full MuJoCo state (used to render recorded demonstrations)."""
+        flat = np.asarray(flat, dtype=np.float64)
+        expected = self.get_sim_state().shape[0]
+        if flat.shape != (expected,):
+            raise EnvError(f"sim state must have {expected} values, got {flat.shape}")
+        self._env.regenerate_obs_from_state(flat)
+
+    def render_views(self) -> np.ndarray:
+        """(agentview, eye_in_hand) of the current state, uint8 (2, H, W, 3), right side up."""
+        if not self.cameras:
+            raise EnvError("this TaskEnv was built without cameras (cameras=False)")
+        if self._renderer is not None:
+            return self._renderer.render_views()
+        s = self.camera_size
+        views = [self.sim.render(width=s, height=s, camera_name=c)[::-1] for c in CAMERA_NAMES]
+        return np.ascontiguousarray(np.stack(views)).astype(np.uint8, copy=False)
+
+    def low_dim(self) -> dict[str, np.ndarray]:
+        """LIBERO's low-dimensional observations of the current state."""
+        from robosuite.utils.transform_utils import quat2axisangle
+
+        robot = self.libero_env.robots[0]
+        sim = self.sim
+        joints = np.array([sim.data.qpos[i] for i in robot._ref_joint_pos_indexes])
+        grip = np.array([sim.data.qpos[i] for i in robot._ref_gripper_joint_pos_indexes])
+        eef_site = robot.eef_site_id
+        pos = np.array(sim.data.site_xpos[eef_site])
+        # Same as robosuite's robot0_eef_quat observable: the hand body's orientation.
+        quat = np.array(sim.data.body_xquat[sim.model.body_name2id(robot.robot_model.eef_name)])
+        quat = quat[[1, 2, 3, 0]]  # MuJoCo wxyz -> robosuite xyzw
+        ee = np.concatenate([pos, quat2axisangle(quat)])
+        return {
+            "joint_states": joints.astype(np.float64),
+            "gripper_states": grip.astype(np.float64),
+            "ee_states": ee.astype(np.float64),
+        }
+
+    def _observation(self, raw: dict) -> Observation:
+        # From the current MuJoCo data (robosuite's observables may lag by a substep), so
+        # obs.state always equals low_dim()'s joint_states + gripper_states.
+        ld = self.low_dim()
+        state = np.concatenate([ld["joint_states"], ld["gripper_states"]])
+        images = self.render_views() if self.cameras else None
+        return Observation(images=images, state=state.astype(np.float32), raw=raw)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            close = getattr(self._renderer, "close", None)
+            if close:
+                close()
+            self._renderer = None
+        if getattr(self, "_env", None) is not None:
+            self._env.close()
+            self._env = None
+
+    def __enter__(self) -> "TaskEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
