@@ -1,0 +1,256 @@
+"""Demonstrations in the LIBERO hdf5 layout, as training windows.
+
+One hdf5 file per task (LIBERO names them `<task_name>_demo.hdf5`):
+  data.attrs["problem_info"]   JSON with "language_instruction"
+  data.attrs["macros_image_convention"]  "opengl" (upside down, LIBERO's default) or "opencv"
+  data/demo_i/obs/{agentview_rgb, eye_in_hand_rgb}  uint8 (T, H, W, 3)
+  data/demo_i/obs/{joint_states (T, 7), gripper_states (T, 2)}
+  data/demo_i/actions (T, 7)
+  mask/{train, valid}   optional robomimic-style split (arrays of demo names)
+
+Low-dimensional arrays live in memory; images are read by slices from a file handle
+opened once per process, with a bounded per-demo uint8 cache in front of it.
+"""
+from __future__ import annotations
+
+import json
+import os
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+VIEWS = ("agentview_rgb", "eye_in_hand_rgb")
+
+
+class DataError(ValueError):
+    """A demonstration folder or file that cannot be used (one-line message)."""
+
+
+@dataclass
+class DataConfig:
+    window: int = 8               # time steps per sample (the decoder's context)
+    train_demos: int = 40         # per task
+    val_demos: int = 10           # per task
+    image_cache_bytes: int = 1 << 30  # per process, per dataset
+    max_tasks: int | None = None  # keep only the first N tasks (small experiments)
+    max_demos: int | None = None  # keep only the first N training demos per task
+
+
+@dataclass
+class TaskDemos:
+    """One task's demonstrations: metadata and low-dimensional arrays in memory."""
+    path: str
+    name: str
+    instruction: str
+    flip: bool                    # stored upside down (opengl convention)
+    demo_keys: list[str]
+    states: list[np.ndarray]      # (T, 9) float32 each
+    actions: list[np.ndarray]     # (T, 7) float32 each
+    split: dict[str, list[int]] = field(default_factory=dict)  # "train"/"val" -> demo positions
+
+
+def _demo_number(key: str) -> int:
+    try:
+        return int(key.split("_", 1)[1])
+    except (IndexError, ValueError):
+        return 1 << 30
+
+
+def _instruction(data: h5py.Group, path: str) -> str:
+    raw = data.attrs.get("problem_info")
+    if raw is None:
+        raise DataError(f"{path}: data.attrs['problem_info'] is missing (needs language_instruction)")
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    try:
+        text = json.loads(raw)["language_instruction"]
+    except (ValueError, KeyError, TypeError):
+        raise DataError(f"{path}: data.attrs['problem_info'] is not JSON with language_instruction") from None
+    if isinstance(text, list):  # some LIBERO files store the instruction as a token list
+        text = " ".join(text)
+    return str(text).strip().strip('"')
+
+
+def _stored_upside_down(data: h5py.Group) -> bool:
+    conv = data.attrs.get("macros_image_convention", "opengl")
+    if isinstance(conv, bytes):
+        conv = conv.decode()
+    return str(conv) != "opencv"
+
+
+def _split(f: h5py.File, keys: list[str], cfg: DataConfig) -> dict[str, list[int]]:
+    pos = {k: i for i, k in enumerate(keys)}
+    if "mask" in f and "train" in f["mask"]:
+        def names(ds) -> list[int]:
+            out = []
+            for n in ds[()]:
+                n = n.decode() if isinstance(n, bytes) else str(n)
+                if n in pos:
+                    out.append(pos[n])
+            return sorted(out, key=lambda i: _demo_number(keys[i]))
+        train = names(f["mask/train"])
+        val_key = next((k for k in ("valid", "val", "validation") if k in f["mask"]), None)
+        val = names(f["mask"][val_key]) if val_key else []
+        return {"train": train[: cfg.train_demos], "val": val[: cfg.val_demos]}
+    n = len(keys)
+    n_val = min(cfg.val_demos, n // 5) if n < cfg.train_demos + cfg.val_demos else cfg.val_demos
+    n_train = min(cfg.train_demos, n - n_val)
+    return {"train": list(range(n_train)), "val": list(range(n - n_val, n))}
+
+
+def load_task(path: str | os.PathLike, cfg: DataConfig) -> TaskDemos:
+    path = str(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DataError(f"{path}: cannot open as hdf5 ({exc})") from None
+    with f:
+        if "data" not in f:
+            raise DataError(f"{path}: no 'data' group (not a LIBERO-layout file)")
+        data = f["data"]
+        keys = sorted((k for k in data if k.startswith("demo")), key=_demo_number)
+        if not keys:
+            raise DataError(f"{path}: no demonstrations under data/")
+        states, actions = [], []
+        for k in keys:
+            g = data[k]
+            for need in ("obs/joint_states", "obs/gripper_states", "actions", *(f"obs/{v}" for v in VIEWS)):
+                if need not in g:
+                    raise DataError(f"{path}: data/{k}/{need} is missing")
+            s = np.concatenate([g["obs/joint_states"][()], g["obs/gripper_states"][()]], axis=1)
+            if s.shape[1] != 9:
+                raise DataError(f"{path}: data/{k} state is {s.shape[1]}-D, expected joint 7 + gripper 2")
+            states.append(s.astype(np.float32))
+            actions.append(g["actions"][()].astype(np.float32))
+        name = Path(path).stem
+        name = name[: -len("_demo")] if name.endswith("_demo") else name
+        task = TaskDemos(path, name, _instruction(data, path), _stored_upside_down(data), keys, states, actions)
+        task.split = _split(f, keys, cfg)
+    if cfg.max_demos is not None:
+        task.split["train"] = task.split["train"][: cfg.max_demos]
+    return task
+
+
+def task_files(data_dir: str | os.PathLike, suite: str | None = None) -> list[Path]:
+    """The suite's hdf5 files: DIR/<suite>/*.hdf5 if that folder exists, else DIR/*.hdf5."""
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise DataError(f"data folder {root} does not exist")
+    folder = root / suite if suite and (root / suite).is_dir() else root
+    files = sorted(p for p in folder.glob("*.hdf5") if p.is_file())
+    if not files:
+        where = f"{root}/{suite}/ or {root}/" if suite else f"{root}/"
+        raise DataError(f"no .hdf5 demonstration files in {where}")
+    return files
+
+
+def load_suite(data_dir: str | os.PathLike, suite: str | None, cfg: DataConfig) -> list[TaskDemos]:
+    files = task_files(data_dir, suite)
+    if cfg.max_tasks is not None:
+        files = files[: cfg.max_tasks]
+    return [load_task(p, cfg) for p in files]
+
+
+class _ImageReader:
+    """Per-process hdf5 handles and a bounded LRU cache of whole-demo image arrays."""
+
+    def __init__(self, budget_bytes: int):
+        self.budget = budget_bytes
+        self.used = 0
+        self.cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self.files: dict[int, h5py.File] = {}
+        self.pid = os.getpid()
+
+    def _file(self, task_idx: int, path: str) -> h5py.File:
+        if self.pid != os.getpid():  # forked into a DataLoader worker: handles are not shareable
+            self.files, self.cache, self.used, self.pid = {}, OrderedDict(), 0, os.getpid()
+        if task_idx not in self.files:
+            self.files[task_idx] = h5py.File(path, "r")
+        return self.files[task_idx]
+
+    def window(self, task_idx: int, task: TaskDemos, demo: int, start: int, stop: int) -> np.ndarray:
+        """uint8 (stop-start, 2, H, W, 3), right side up."""
+        key = (task_idx, demo)
+        whole = self.cache.get(key)
+        if whole is not None:
+            self.cache.move_to_end(key)
+            return whole[start:stop]
+        obs = self._file(task_idx, task.path)[f"data/{task.demo_keys[demo]}/obs"]
+        n = len(task.actions[demo])
+        size = n * sum(int(np.prod(obs[v].shape[1:])) for v in VIEWS)
+        if size <= self.budget:
+            whole = self._stack([obs[v][()] for v in VIEWS], task.flip)
+            while self.used + size > self.budget and self.cache:
+                _, old = self.cache.popitem(last=False)
+                self.used -= old.nbytes
+            self.cache[key] = whole
+            self.used += whole.nbytes
+            return whole[start:stop]
+        return self._stack([obs[v][start:stop] for v in VIEWS], task.flip)
+
+    @staticmethod
+    def _stack(views: list[np.ndarray], flip: bool) -> np.ndarray:
+        out = np.stack(views, axis=1)  # (T, 2, H, W, 3)
+        return np.ascontiguousarray(out[:, :, ::-1]) if flip else out
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+        self.files.clear()
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Every (demo, start step) of a split as a window of up to cfg.window steps.
+
+    Windows start at each step and are padded at the end (causal decoder: padding after
+    the valid steps cannot influence them); `mask` marks the valid steps.
+    Items: images uint8 (T, 2, H, W, 3), state (T, 9), actions (T, 7), mask bool (T,),
+    task (index into `tasks`).
+    """
+
+    def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, task_offset: int = 0):
+        self.tasks, self.cfg, self.split, self.task_offset = tasks, cfg, split, task_offset
+        index = []
+        for ti, t in enumerate(tasks):
+            for d in t.split[split]:
+                for s in range(len(t.actions[d])):
+                    index.append((ti, d, s))
+        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
+        self.reader = _ImageReader(cfg.image_cache_bytes)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def demos(self) -> list[tuple[int, int]]:
+        return sorted({(int(t), int(d)) for t, d, _ in self.index})
+
+    def __getitem__(self, i: int) -> dict:
+        ti, d, start = (int(x) for x in self.index[i])
+        task = self.tasks[ti]
+        n, w = len(task.actions[d]), self.cfg.window
+        stop = min(start + w, n)
+        valid = stop - start
+        imgs = self.reader.window(ti, task, d, start, stop)
+        pad = w - valid
+        state, action = task.states[d][start:stop], task.actions[d][start:stop]
+        if pad:  # repeat the last step so padded inputs stay in-distribution; masked in the loss
+            imgs = np.concatenate([imgs, np.repeat(imgs[-1:], pad, 0)])
+            state = np.concatenate([state, np.repeat(state[-1:], pad, 0)])
+            action = np.concatenate([action, np.repeat(action[-1:], pad, 0)])
+        mask = np.zeros(w, dtype=bool)
+        mask[:valid] = True
+        return {
+            "images": torch.from_numpy(np.ascontiguousarray(imgs)),
+            "state": torch.from_numpy(np.ascontiguousarray(state)),
+            "actions": torch.from_numpy(np.ascontiguousarray(action)),
+            "mask": torch.from_numpy(mask),
+            "task": torch.tensor(ti + self.task_offset),
+        }
+
+
+def collate(items: list[dict]) -> dict:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
