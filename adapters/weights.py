@@ -1,0 +1,165 @@
+"""AdapterWeights: the one mechanism by which adapters reach the model.
+
+Every model entry point takes `adapter=AdapterWeights | None`. The transformer blocks ask
+it, site by site, for a parallel delta, a sequential transform or prefix keys/values; the
+fusion module and policy head ask it for their own parameter copies.
+
+The same object serves training and serving:
+- shared: tensors have their natural shapes and apply to every row of the batch;
+- batched (`stack_adapters`): every tensor has a leading batch dimension, one slice per
+  sample, so a batch that mixes adapters (and kinds, ranks, prefix lengths) runs in one
+  forward with batched matmuls. A sample without some kind gets zeros there, which is
+  exactly the identity (zero LoRA delta, zero up-projection, masked prefix).
+
+Tensor names: `<tower>.<layer>.<point>.<kind>.<param>` for site tensors (materialised
+prefixes are `...prefix.kv`, with `...prefix.mask` when batched), `fusion.<p>` and
+`head.<p>` for the fusion module and policy head copies.
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+
+import torch
+
+from adapters.bottleneck import bottleneck_apply
+from adapters.lora import lora_delta
+from adapters.prefix import materialise
+
+MODULE_PREFIXES = ("fusion.", "head.")
+
+
+def split_name(name: str) -> tuple[str, str, str]:
+    """'vision.3.q.lora.A' -> ('vision.3.q', 'lora', 'A')."""
+    parts = name.split(".")
+    if len(parts) < 5:
+        raise ValueError(f"not an adapter site tensor name: {name!r}")
+    return ".".join(parts[:3]), parts[3], ".".join(parts[4:])
+
+
+class AdapterWeights:
+    def __init__(self, tensors: dict[str, torch.Tensor], batched: bool = False, group: int = 1):
+        self.tensors = tensors
+        self.batched = batched
+        self.group = group  # consecutive batch rows that belong to one sample (e.g. 2 camera views)
+        self.sites: dict[str, dict[str, dict[str, torch.Tensor]]] = defaultdict(dict)
+        self.modules: dict[str, dict[str, torch.Tensor]] = {"fusion": {}, "head": {}}
+        for name, t in tensors.items():
+            if name.startswith(MODULE_PREFIXES):
+                mod, _, param = name.partition(".")
+                self.modules[mod][param] = t
+                continue
+            site, kind, param = split_name(name)
+            self.sites[site].setdefault(kind, {})[param] = t
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, torch.Tensor]) -> "AdapterWeights":
+        """Trainable/stored tensors (prefix as A, B factors) -> ready-to-apply weights."""
+        out = {}
+        for name, t in tensors.items():
+            if name.endswith(".prefix.A"):
+                base = name[: -len("A")]
+                out[base + "kv"] = materialise(t, tensors[base + "B"])
+            elif not name.endswith(".prefix.B"):
+                out[name] = t
+        return cls(out)
+
+    def with_group(self, group: int) -> "AdapterWeights":
+        w = AdapterWeights.__new__(AdapterWeights)
+        w.tensors, w.batched, w.group, w.sites, w.modules = self.tensors, self.batched, group, self.sites, self.modules
+        return w
+
+    def to(self, dtype: torch.dtype) -> "AdapterWeights":
+        cast = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in self.tensors.items()}
+        return AdapterWeights(cast, self.batched, self.group)
+
+    # -- what the blocks ask for -------------------------------------------------------
+    def _grouped(self, x: torch.Tensor) -> torch.Tensor:
+        # (rows, N, d) -> (samples, group * N, d): per-token ops need no copy of the weights
+        return x.reshape(x.shape[0] // self.group, -1, x.shape[-1]) if self.batched else x
+
+    def parallel(self, site: str, x: torch.Tensor) -> torch.Tensor | None:
+        kinds = self.sites.get(site)
+        if not kinds or "lora" not in kinds:
+            return None
+        p = kinds["lora"]
+        return lora_delta(self._grouped(x), p["A"], p["B"], p["scale"]).reshape(*x.shape[:-1], -1)
+
+    def sequential(self, site: str, h: torch.Tensor) -> torch.Tensor:
+        kinds = self.sites.get(site)
+        if not kinds:
+            return h
+        for kind in ("bottleneck", "roboadapter"):
+            if kind in kinds:
+                p = kinds[kind]
+                h = bottleneck_apply(self._grouped(h), p["down_w"], p["down_b"], p["up_w"], p["up_b"]).reshape(h.shape)
+        return h
+
+    def prefix(self, site: str, rows: int) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+        """-> kv (rows, n, 2d) and a keep-mask (rows, n) when batched, or None."""
+        kinds = self.sites.get(site)
+        if not kinds or "prefix" not in kinds:
+            return None
+        p = kinds["prefix"]
+        kv, mask = p["kv"], p.get("mask")
+        if not self.batched:
+            return kv.unsqueeze(0).expand(rows, *kv.shape), None
+        if self.group > 1:
+            kv = kv.repeat_interleave(self.group, dim=0)
+            mask = mask.repeat_interleave(self.group, dim=0)
+        return kv, mask
+
+    def module(self, name: str) -> dict[str, torch.Tensor] | None:
+        return self.modules.get(name) or None
+
+
+def _pad_to(t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    if tuple(t.shape) == tuple(shape):
+        return t
+    out = t.new_zeros(shape)
+    out[tuple(slice(0, n) for n in t.shape)] = t
+    return out
+
+
+def stack_adapters(model, adapters: list[AdapterWeights | None]) -> AdapterWeights:
+    """One batched AdapterWeights for a batch whose sample i uses adapters[i] (None = base).
+
+    Ranks, bottleneck sizes and prefix lengths may differ between adapters: slices are
+    zero-padded, which changes nothing (padded LoRA/bottleneck rows are zero; padded
+    prefix positions are masked out). Fusion/head copies default to the base model's.
+    """
+    present = [a for a in adapters if a is not None]
+    if any(a.batched for a in present):
+        raise ValueError("stack_adapters takes unbatched adapters")
+    ref = next(iter(model.parameters()))
+    dtype, device = ref.dtype, ref.device
+    out: dict[str, torch.Tensor] = {}
+    names = sorted({n for a in present for n in a.tensors if not n.startswith(MODULE_PREFIXES)})
+    by_site_kind: dict[tuple[str, str], list[str]] = defaultdict(list)
+    for n in names:
+        site, kind, param = split_name(n)
+        by_site_kind[(site, kind)].append(param)
+    for (site, kind), params in by_site_kind.items():
+        key = f"{site}.{kind}"
+        slices = [None if a is None else a.sites.get(site, {}).get(kind) for a in adapters]
+        for param in params:
+            shapes = [s[param].shape for s in slices if s is not None]
+            full = tuple(max(dims) for dims in zip(*shapes)) if shapes[0] else ()
+            stacked = [(_pad_to(s[param].to(dtype), full) if s is not None else torch.zeros(full, dtype=dtype, device=device))
+                       for s in slices]
+            out[f"{key}.{param}"] = torch.stack(stacked)
+        if kind == "prefix":
+            n_max = out[f"{key}.kv"].shape[1]
+            mask = torch.zeros(len(adapters), n_max, dtype=torch.bool, device=device)
+            for i, s in enumerate(slices):
+                if s is not None:
+                    mask[i, : s["kv"].shape[0]] = True
+            out[f"{key}.mask"] = mask
+    for mod in ("fusion", "head"):
+        base = dict(getattr(model, mod).named_parameters())
+        for pname, base_t in base.items():
+            per = [(a.modules[mod].get(pname) if a is not None and a.modules[mod] else None) for a in adapters]
+            if all(p is None for p in per):
+                continue  # every sample uses the base's own module: no per-sample copy needed
+            out[f"{mod}.{pname}"] = torch.stack([(p if p is not None else base_t.detach()).to(dtype) for p in per])
+    return AdapterWeights(out, batched=True)
+

@@ -1,0 +1,89 @@
+"""The transformer block all three towers share (CLIP vision, CLIP text, GPT-2 decoder).
+
+Pre-LayerNorm attention + MLP, as both CLIP and GPT-2 are. Parameter names mirror
+Hugging Face's CLIP layers so real weights load by renaming; GPT-2's fused c_attn is split
+into q/k/v on load. Adapters reach the block only through `adapter` (AdapterWeights), at
+the sites `<site>.q`, `.v` (parallel), `.attn_out`, `.ffn_out` (sequential), `.attn` (prefix).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def quick_gelu(x: torch.Tensor) -> torch.Tensor:  # CLIP's activation
+    return x * torch.sigmoid(1.702 * x)
+
+
+def gelu_new(x: torch.Tensor) -> torch.Tensor:  # GPT-2's tanh approximation
+    return 0.5 * x * (1.0 + torch.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * torch.pow(x, 3.0))))
+
+
+ACTIVATIONS = {"quick_gelu": quick_gelu, "gelu_new": gelu_new}
+
+
+class Attention(nn.Module):
+    def __init__(self, width: int, heads: int, dropout: float, site: str):
+        super().__init__()
+        self.heads, self.site, self.dropout = heads, site, dropout
+        self.q_proj = nn.Linear(width, width)
+        self.k_proj = nn.Linear(width, width)
+        self.v_proj = nn.Linear(width, width)
+        self.out_proj = nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor, causal: bool, adapter=None) -> torch.Tensor:
+        B, N, C = x.shape
+        q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
+        mask = None
+        if adapter is not None:
+            dq, dv = adapter.parallel(f"{self.site}.q", x), adapter.parallel(f"{self.site}.v", x)
+            q = q if dq is None else q + dq
+            v = v if dv is None else v + dv
+            prefix = adapter.prefix(f"{self.site}.attn", B)
+            if prefix is not None:
+                kv, keep = prefix  # (B, P, 2C), (B, P) or None
+                pk, pv = kv.to(x.dtype).split(C, dim=-1)
+                k, v = torch.cat([pk, k], dim=1), torch.cat([pv, v], dim=1)
+                mask = self._prefix_mask(B, N, kv.shape[1], keep, causal, x.device)
+        q, k, v = (t.view(B, t.shape[1], self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))  # (B, nh, N, hs)
+        p = self.dropout if self.training else 0.0
+        if mask is None:
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=causal)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
+        return self.out_proj(y.transpose(1, 2).reshape(B, N, C))
+
+    @staticmethod
+    def _prefix_mask(B, N, P, keep, causal, device) -> torch.Tensor:
+        """(B, 1, N, P + N) bool: prefix columns visible where kept, the rest causal or full."""
+        own = torch.ones(N, N, dtype=torch.bool, device=device)
+        if causal:
+            own = own.tril()
+        pre = torch.ones(B, N, P, dtype=torch.bool, device=device) if keep is None else keep[:, None, :].expand(B, N, P)
+        return torch.cat([pre, own.expand(B, N, N)], dim=-1)[:, None]
+
+
+class Block(nn.Module):
+    def __init__(self, width: int, heads: int, mlp_width: int, act: str, dropout: float, site: str):
+        super().__init__()
+        self.site = site
+        self.layer_norm1 = nn.LayerNorm(width, eps=1e-5)
+        self.self_attn = Attention(width, heads, dropout, site)
+        self.layer_norm2 = nn.LayerNorm(width, eps=1e-5)
+        self.fc1 = nn.Linear(width, mlp_width)
+        self.fc2 = nn.Linear(mlp_width, width)
+        self.act = ACTIVATIONS[act]
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, causal: bool, adapter=None) -> torch.Tensor:
+        y = self.self_attn(self.layer_norm1(x), causal, adapter)
+        if adapter is not None:
+            y = adapter.sequential(f"{self.site}.attn_out", y)
+        x = x + self.drop(y)
+        y = self.fc2(self.act(self.fc1(self.layer_norm2(x))))
+        if adapter is not None:
+            y = adapter.sequential(f"{self.site}.ffn_out", y)
+        return x + self.drop(y)

@@ -1,0 +1,110 @@
+"""The one configuration of the base policy, and its presets.
+
+`paper` reproduces the paper's model (appendix A, table 4); `small` is the same
+architecture sized to train on two CPU cores and is the default everywhere on CPU.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+
+@dataclass
+class PolicyConfig:
+    # spatial encoder: CLIP ViT, shared by the two camera views
+    image_size: int = 128
+    patch_size: int = 16
+    vision_width: int = 768
+    vision_layers: int = 12
+    vision_heads: int = 12
+    # instruction encoder: CLIP text transformer
+    vocab_size: int = 49408
+    text_context: int = 77
+    text_width: int = 512
+    text_layers: int = 12
+    text_heads: int = 8
+    embed_dim: int = 512  # CLIP's joint image/text projection width
+    # low-dimensional state encoder (learned from scratch)
+    state_dim: int = 9  # joint states 7 + gripper states 2
+    state_width: int = 64
+    # FiLM fusion: task embedding -> (gamma, beta) for image and state features
+    film_layers: int = 2
+    film_hidden: int = 64
+    # temporal decoder: GPT-2
+    n_embd: int = 544
+    n_layer: int = 6
+    n_head: int = 8
+    context: int = 8  # time steps the decoder sees
+    dropout: float = 0.15
+    # GMM action head
+    head_hidden: int = 560
+    head_layers: int = 2
+    gmm_modes: int = 5
+    min_std: float = 1e-4
+    action_dim: int = 7
+    n_views: int = 2  # agentview, eye-in-hand
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.image_size % self.patch_size:
+            problems.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        for name, width, heads in (("vision", self.vision_width, self.vision_heads),
+                                   ("text", self.text_width, self.text_heads),
+                                   ("decoder", self.n_embd, self.n_head)):
+            if width % heads:
+                problems.append(f"{name} width {width} is not divisible by its {heads} heads")
+        if self.film_layers < 1 or self.head_layers < 1:
+            problems.append("film_layers and head_layers must be >= 1")
+        if problems:
+            raise ValueError("invalid PolicyConfig: " + "; ".join(problems))
+
+    @property
+    def n_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def step_feature_dim(self) -> int:
+        """Width of one time step's fused features before the decoder's input projection."""
+        return self.n_views * self.embed_dim + self.state_width
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown PolicyConfig fields: {', '.join(unknown)}")
+        return cls(**d)
+
+
+def paper() -> PolicyConfig:
+    # CLIP ViT-B/16 at 128 px (8x8 patches) + CLIP text tower: 149.5M.
+    # GPT-2: 6 layers, 8 heads; width 544 (8 x 68) is the width at which 6 GPT-2 blocks
+    # plus the input projection give the paper's 21.78M (the paper does not state it).
+    return PolicyConfig()
+
+
+def small() -> PolicyConfig:
+    return PolicyConfig(
+        vision_width=128, vision_layers=4, vision_heads=4,
+        vocab_size=514,  # the offline byte-level tokenizer's vocabulary (no BPE merges)
+        text_width=128, text_layers=4, text_heads=4, embed_dim=128,
+        state_width=32, film_hidden=64,
+        n_embd=128, n_layer=4, n_head=8, head_hidden=256,
+    )
+
+
+PRESETS = {"paper": paper, "small": small}
+
+
+def preset(name: str, **overrides) -> PolicyConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]()
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg

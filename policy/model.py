@@ -1,0 +1,214 @@
+"""The TAIL base policy (paper, appendix A), plain and linear.
+
+  instruction ─► CLIP text tower ─► task embedding (B, E) ─┐ (cacheable per instruction)
+  2 views ─► CLIP ViT (shared) ─► (B, 2, E) ─┐             ▼
+  9-D state ─► state MLP ─► (B, S) ──────────┴─► FiLM fusion ─► input proj ─► one token per step
+  last 8 step tokens ─► GPT-2 decoder ─► GMM head ─► 7-D action (mean of the most likely mode)
+
+Every entry point takes `adapter` (adapters.AdapterWeights or None); the fusion module and
+the policy head read their parameters from it when the adapter carries its own copies.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from adapters.bottleneck import bmm_linear
+from policy.blocks import Block
+from policy.config import PolicyConfig
+from policy.gmm import GMMParams, gmm_mode_mean, gmm_nll
+from policy.tokenizer import CLIPTokenizer
+
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+class VisionTower(nn.Module):
+    """CLIP ViT: patches + class token, pre-LN, blocks, post-LN on the class token, projection."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        w = cfg.vision_width
+        self.patch_embedding = nn.Conv2d(3, w, cfg.patch_size, cfg.patch_size, bias=False)
+        self.class_embedding = nn.Parameter(torch.randn(w) * w ** -0.5)
+        self.position_embedding = nn.Parameter(torch.randn(cfg.n_patches + 1, w) * 0.02)
+        self.pre_layrnorm = nn.LayerNorm(w, eps=1e-5)
+        self.layers = nn.ModuleList(Block(w, cfg.vision_heads, 4 * w, "quick_gelu", 0.0, f"vision.{i}")
+                                    for i in range(cfg.vision_layers))
+        self.post_layernorm = nn.LayerNorm(w, eps=1e-5)
+        self.visual_projection = nn.Linear(w, cfg.embed_dim, bias=False)
+        self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, pixels: torch.Tensor, adapter=None, normalise: bool = True) -> torch.Tensor:
+        """pixels (N, 3, H, W) in [0, 1] -> (N, embed_dim)."""
+        x = (pixels - self.mean) / self.std if normalise else pixels
+        x = self.patch_embedding(x.to(self.patch_embedding.weight.dtype)).flatten(2).transpose(1, 2)  # (N, P, w)
+        cls = self.class_embedding.expand(x.shape[0], 1, -1)
+        x = self.pre_layrnorm(torch.cat([cls, x], dim=1) + self.position_embedding)
+        for block in self.layers:
+            x = block(x, causal=False, adapter=adapter)
+        return self.visual_projection(self.post_layernorm(x[:, 0]))
+
+
+class TextTower(nn.Module):
+    """CLIP text transformer: causal blocks, final LN, pooled at the end token, projection."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        w = cfg.text_width
+        self.token_embedding = nn.Embedding(cfg.vocab_size, w)
+        self.position_embedding = nn.Parameter(torch.randn(cfg.text_context, w) * 0.01)
+        self.layers = nn.ModuleList(Block(w, cfg.text_heads, 4 * w, "quick_gelu", 0.0, f"text.{i}")
+                                    for i in range(cfg.text_layers))
+        self.final_layer_norm = nn.LayerNorm(w, eps=1e-5)
+        self.text_projection = nn.Linear(w, cfg.embed_dim, bias=False)
+        nn.init.normal_(self.token_embedding.weight, std=0.02)
+
+    def forward(self, ids: torch.Tensor, adapter=None) -> torch.Tensor:
+        """ids (B, L) -> (B, embed_dim)."""
+        L = ids.shape[1]
+        x = self.token_embedding(ids) + self.position_embedding[:L]
+        for block in self.layers:
+            x = block(x, causal=True, adapter=adapter)
+        x = self.final_layer_norm(x)
+        pooled = x[torch.arange(ids.shape[0], device=ids.device), ids.argmax(dim=-1)]  # the end token
+        return self.text_projection(pooled)
+
+
+class StateEncoder(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.fc1 = nn.Linear(cfg.state_dim, cfg.state_width)
+        self.fc2 = nn.Linear(cfg.state_width, cfg.state_width)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.relu(self.fc1(state)))
+
+
+def _params(module: nn.Module, adapter, name: str) -> tuple[dict, bool]:
+    own = adapter.module(name) if adapter is not None else None
+    if own is None:
+        return dict(module.named_parameters()), False
+    return own, adapter.batched
+
+
+class FiLMFusion(nn.Module):
+    """FiLM: an MLP on the task embedding gives (gamma, beta) for the image and state features."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        dims = [cfg.embed_dim] + [cfg.film_hidden] * (cfg.film_layers - 1) + [2 * cfg.step_feature_dim]
+        self.film = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims, dims[1:]))
+        self.norm = nn.LayerNorm(cfg.step_feature_dim)
+        nn.init.zeros_(self.film[-1].weight)  # start as plain normalisation: gamma = 1, beta = 0
+        nn.init.zeros_(self.film[-1].bias)
+
+    def forward(self, feats: torch.Tensor, task: torch.Tensor, adapter=None) -> torch.Tensor:
+        """feats (B, N, F), task (B, E) -> (B, N, F)."""
+        p, per_sample = _params(self, adapter, "fusion")
+        h = task[:, None, :]
+        n = len(self.film)
+        for i in range(n):
+            h = bmm_linear(h, p[f"film.{i}.weight"], p[f"film.{i}.bias"])
+            h = F.relu(h) if i < n - 1 else h
+        gamma, beta = h.chunk(2, dim=-1)  # (B, 1, F) each
+        w, b = p["norm.weight"], p["norm.bias"]
+        if per_sample:
+            w, b = w[:, None, :], b[:, None, :]
+        x = F.layer_norm(feats, feats.shape[-1:]) * w + b
+        return x * (1 + gamma) + beta
+
+
+class GMMHead(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        dims = [cfg.n_embd] + [cfg.head_hidden] * cfg.head_layers
+        self.mlp = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims, dims[1:]))
+        K, A = cfg.gmm_modes, cfg.action_dim
+        self.out = nn.Linear(cfg.head_hidden, K * A * 2 + K)
+
+    def forward(self, h: torch.Tensor, adapter=None) -> GMMParams:
+        """h (B, T, n_embd) -> GMM parameters per step."""
+        p, _ = _params(self, adapter, "head")
+        for i in range(len(self.mlp)):
+            h = F.relu(bmm_linear(h, p[f"mlp.{i}.weight"], p[f"mlp.{i}.bias"]))
+        o = bmm_linear(h, p["out.weight"], p["out.bias"]).float()
+        K, A = self.cfg.gmm_modes, self.cfg.action_dim
+        B, T = o.shape[:2]
+        means = torch.tanh(o[..., : K * A]).view(B, T, K, A)
+        scales = F.softplus(o[..., K * A: 2 * K * A]).view(B, T, K, A) + self.cfg.min_std
+        return GMMParams(means, scales, o[..., 2 * K * A:])
+
+
+class Decoder(nn.Module):
+    """GPT-2: input projection of the fused step features (in place of token embeddings), wpe, blocks, ln_f."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.wte = nn.Linear(cfg.step_feature_dim, cfg.n_embd)
+        self.wpe = nn.Parameter(torch.randn(cfg.context, cfg.n_embd) * 0.01)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.h = nn.ModuleList(Block(cfg.n_embd, cfg.n_head, 4 * cfg.n_embd, "gelu_new", cfg.dropout, f"decoder.{i}")
+                               for i in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(cfg.n_embd, eps=1e-5)
+
+    def forward(self, tokens: torch.Tensor, adapter=None, embedded: bool = False) -> torch.Tensor:
+        """tokens (B, T, n_embd) already projected by `wte` -> hidden (B, T, n_embd)."""
+        T = tokens.shape[1]
+        x = self.drop(tokens + self.wpe[:T])
+        for block in self.h:
+            x = block(x, causal=True, adapter=adapter)
+        return self.ln_f(x)
+
+
+class TAILPolicy(nn.Module):
+    def __init__(self, cfg: PolicyConfig, tokenizer: CLIPTokenizer | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.tokenizer = tokenizer or CLIPTokenizer.byte_level(cfg.text_context)
+        self.vision = VisionTower(cfg)
+        self.text = TextTower(cfg)
+        self.state_encoder = StateEncoder(cfg)
+        self.fusion = FiLMFusion(cfg)
+        self.decoder = Decoder(cfg)
+        self.head = GMMHead(cfg)
+
+    def tokenize(self, instructions: list[str]) -> torch.Tensor:
+        return self.tokenizer(instructions)
+
+    def encode_task(self, token_ids: torch.Tensor, adapter=None) -> torch.Tensor:
+        """(B, L) ids -> (B, embed_dim); a function of the instruction (and adapter) only."""
+        return self.text(token_ids, adapter)
+
+    def encode_step(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter=None) -> torch.Tensor:
+        """images (B, V, 3, H, W) in [0, 1], state (B, 9), task (B, E) -> one step token (B, n_embd)."""
+        return self.encode_steps(images[:, None], state[:, None], task, adapter)[:, 0]
+
+    def encode_steps(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter=None) -> torch.Tensor:
+        """images (B, T, V, 3, H, W), state (B, T, 9), task (B, E) -> step tokens (B, T, n_embd)."""
+        B, T, V = images.shape[:3]
+        vision_adapter = adapter.with_group(T * V) if adapter is not None else None
+        img = self.vision(images.reshape(B * T * V, *images.shape[3:]), vision_adapter)  # (B*T*V, E)
+        feats = torch.cat([img.view(B, T, V * img.shape[-1]),
+                           self.state_encoder(state.to(img.dtype))], dim=-1)  # (B, T, F)
+        return self.decoder.wte(self.fusion(feats, task.to(img.dtype), adapter))
+
+    def decode(self, tokens: torch.Tensor, adapter=None) -> GMMParams:
+        """tokens (B, T, n_embd), T <= context -> GMM parameters for every step."""
+        return self.head(self.decoder(tokens, adapter), adapter)
+
+    def forward(self, batch: dict, adapter=None) -> GMMParams:
+        task = self.encode_task(batch["token_ids"], adapter)
+        return self.decode(self.encode_steps(batch["images"], batch["state"], task, adapter), adapter)
+
+    @staticmethod
+    def act_from(dist: GMMParams) -> torch.Tensor:
+        """(B, 7): the mean of the most probable mode at the last step (deterministic)."""
+        return gmm_mode_mean(dist)[:, -1]
+
+    @staticmethod
+    def loss(dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        return gmm_nll(dist, actions, mask)
