@@ -1,0 +1,402 @@
+"""LIBERO-layout demonstration files: an atomic writer, a reader and a summariser.
+
+Layout (the one LIBERO's own datasets use, read by LIBERO and robomimic loaders):
+
+    data                          attrs: problem_info, env_args, env_name, bddl_file_name,
+                                         bddl_file_content, macros_image_convention,
+                                         num_demos, total (+ tail_* attrs, see below)
+    data/demo_i                   attrs: num_samples, init_state (+ init_index, expert_seed, split)
+    data/demo_i/obs/{agentview_rgb, eye_in_hand_rgb}   uint8 (T, H, W, 3)
+    data/demo_i/obs/{joint_states (T,7), gripper_states (T,2), ee_states (T,6),
+                     ee_pos (T,3), ee_ori (T,3)}
+    data/demo_i/{actions (T,7), states (T,S), robot_states (T,9), rewards (T,), dones (T,)}
+    mask/{train, valid}           robomimic-style filter keys: byte strings "demo_i"
+
+Images are stored right side up (`macros_image_convention = "opencv"`). LIBERO's
+official datasets were recorded upside down (`"opengl"`); readers flip those.
+A file is written to `NAME.tmp` and renamed when complete, so a file with the final
+name is always whole.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT_VERSION = 1
+IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
+LOW_DIM_KEYS = ("joint_states", "gripper_states", "ee_states")
+OBS_KEYS = IMAGE_KEYS + LOW_DIM_KEYS
+SPLITS = ("train", "valid")
+
+
+class DemoFileError(Exception):
+    """A file is not a readable LIBERO demonstration file (message is one line)."""
+
+
+@dataclass
+class TaskFileInfo:
+    """What the file says about its task (data-group attributes)."""
+
+    suite: str
+    task_index: int
+    task_name: str
+    language: str
+    bddl_file: str
+    libero_suite: str = ""
+    libero_index: int = -1
+    problem_name: str = ""
+    env_args: dict = field(default_factory=dict)
+
+
+@dataclass
+class DemoData:
+    """One demonstration. obs holds OBS_KEYS (images optional when reading low-dim)."""
+
+    actions: np.ndarray  # (T, 7) float
+    states: np.ndarray  # (T, S) float64, simulator state before each action
+    obs: dict[str, np.ndarray]
+    rewards: np.ndarray  # (T,)
+    dones: np.ndarray  # (T,)
+    init_index: int = -1  # index into the task's 50 fixed init states, -1 if unknown
+    expert_seed: int = -1
+    split: str = "train"
+
+    @property
+    def length(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def tmp_path(path: Path) -> Path:
+    return path.with_name(path.name + ".tmp")
+
+
+def _axisangle_to_quat(axis_angle: np.ndarray) -> np.ndarray:
+    """(T, 3) axis-angle -> (T, 4) quaternions (x, y, z, w), robosuite's convention."""
+    angle = np.linalg.norm(axis_angle, axis=-1, keepdims=True)
+    axis = np.divide(axis_angle, angle, out=np.zeros_like(axis_angle), where=angle > 1e-12)
+    return np.concatenate([axis * np.sin(angle / 2), np.cos(angle / 2)], axis=-1)
+
+
+class DemoFileWriter:
+    """Writes one task's demonstrations to `path.tmp`; `finish()` renames it to `path`.
+
+    Demos are appended one at a time so a file of 50 rendered demos never has to sit
+    in memory. Anything left as `.tmp` (a killed run) is replaced by the next writer.
+    """
+
+    def __init__(self, path: Path, info: TaskFileInfo, image_compression: str | None = "lzf"):
+        self.path = Path(path)
+        self.tmp = tmp_path(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.tmp.exists():
+            self.tmp.unlink()
+        self.image_compression = image_compression
+        self.file = h5py.File(self.tmp, "w")
+        self.data = self.file.create_group("data")
+        self.splits: dict[str, list[str]] = {s: [] for s in SPLITS}
+        self.total = 0
+        self._write_task_attrs(info)
+
+    def _write_task_attrs(self, info: TaskFileInfo) -> None:
+        attrs = self.data.attrs
+        problem_info = {
+            "problem_name": info.problem_name,
+            "domain_name": "robosuite",
+            "language_instruction": info.language,
+        }
+        attrs["problem_info"] = json.dumps(problem_info)
+        attrs["env_name"] = info.problem_name
+        attrs["env_args"] = json.dumps(
+            {"type": 1, "env_name": info.problem_name, "problem_name": info.problem_name,
+             "bddl_file": info.bddl_file, "env_kwargs": info.env_args}
+        )
+        attrs["bddl_file_name"] = info.bddl_file
+        bddl = Path(info.bddl_file)
+        attrs["bddl_file_content"] = bddl.read_text() if bddl.is_file() else ""
+        attrs["macros_image_convention"] = "opencv"
+        attrs["tag"] = "tail-demos"
+        attrs["tail_format_version"] = FORMAT_VERSION
+        attrs["tail_suite"] = info.suite
+        attrs["tail_task_index"] = info.task_index
+        attrs["tail_task_name"] = info.task_name
+        attrs["tail_libero_suite"] = info.libero_suite
+        attrs["tail_libero_index"] = info.libero_index
+        attrs["tail_complete"] = False
+
+    def add_demo(self, demo: DemoData) -> str:
+        if demo.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {demo.split!r}")
+        length = demo.length
+        for key in OBS_KEYS:
+            if key not in demo.obs:
+                raise ValueError(f"demo is missing obs/{key}")
+            if demo.obs[key].shape[0] != length:
+                raise ValueError(f"obs/{key} has {demo.obs[key].shape[0]} steps, actions {length}")
+        key = f"demo_{len(self.data)}"
+        grp = self.data.create_group(key)
+        obs = grp.create_group("obs")
+        for name in IMAGE_KEYS:
+            frames = np.ascontiguousarray(demo.obs[name], dtype=np.uint8)
+            chunk = (min(length, 16),) + frames.shape[1:]
+            obs.create_dataset(name, data=frames, chunks=chunk, compression=self.image_compression)
+        for name in LOW_DIM_KEYS:
+            obs.create_dataset(name, data=np.asarray(demo.obs[name], dtype=np.float64))
+        ee = np.asarray(demo.obs["ee_states"], dtype=np.float64)
+        obs.create_dataset("ee_pos", data=ee[:, :3])
+        obs.create_dataset("ee_ori", data=ee[:, 3:])
+        grp.create_dataset("actions", data=np.asarray(demo.actions, dtype=np.float64))
+        grp.create_dataset("states", data=np.asarray(demo.states, dtype=np.float64))
+        # LIBERO's robot_states: gripper qpos (2) + eef pos (3) + eef quat (4).
+        robot = np.concatenate([demo.obs["gripper_states"], ee[:, :3], _axisangle_to_quat(ee[:, 3:])], 1)
+        grp.create_dataset("robot_states", data=robot)
+        grp.create_dataset("rewards", data=np.asarray(demo.rewards, dtype=np.uint8))
+        grp.create_dataset("dones", data=np.asarray(demo.dones, dtype=np.uint8))
+        grp.attrs["num_samples"] = length
+        grp.attrs["init_state"] = np.asarray(demo.states[0], dtype=np.float64)
+        grp.attrs["init_index"] = int(demo.init_index)
+        grp.attrs["expert_seed"] = int(demo.expert_seed)
+        grp.attrs["split"] = demo.split
+        self.splits[demo.split].append(key)
+        self.total += length
+        return key
+
+    def finish(self, report: dict | None = None) -> Path:
+        """Write the totals and masks, close, and rename into place."""
+        attrs = self.data.attrs
+        attrs["num_demos"] = len(self.data)
+        attrs["total"] = self.total
+        init_indices = [int(self.data[k].attrs["init_index"]) for k in _demo_keys(self.data)]
+        attrs["tail_init_indices"] = np.asarray(init_indices, dtype=np.int64)
+        attrs["tail_report"] = json.dumps(report or {})
+        attrs["tail_complete"] = True
+        mask = self.file.create_group("mask")
+        for split, keys in self.splits.items():
+            mask.create_dataset(split, data=np.asarray(keys, dtype="S"))
+        self.file.flush()
+        self.file.close()
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+        if self.tmp.exists():
+            self.tmp.unlink()
+
+    def __enter__(self) -> "DemoFileWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+
+
+def _demo_keys(data: h5py.Group) -> list[str]:
+    """demo_* keys in numeric order (demo_2 before demo_10)."""
+    keys = [k for k in data.keys() if k.startswith("demo_") and k[5:].isdigit()]
+    return sorted(keys, key=lambda k: int(k[5:]))
+
+
+def _text(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _open(path: Path) -> h5py.File:
+    path = Path(path)
+    if not path.is_file():
+        raise DemoFileError(f"{path}: no such file")
+    if not h5py.is_hdf5(path):
+        raise DemoFileError(f"{path}: not an HDF5 file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise DemoFileError(f"{path}: cannot open as HDF5 ({err})") from None
+
+
+def read_language(data: h5py.Group) -> str:
+    """The instruction from problem_info (LIBERO stores it as a string or a char list)."""
+    if "problem_info" not in data.attrs:
+        return ""
+    try:
+        info = json.loads(_text(data.attrs["problem_info"]))
+    except json.JSONDecodeError:
+        return ""
+    lang = info.get("language_instruction", "")
+    return ("".join(lang) if isinstance(lang, list) else str(lang)).strip().strip('"')
+
+
+def is_finished_file(path: Path) -> bool:
+    """True when `path` is a complete file written by DemoFileWriter (or any whole LIBERO file)."""
+    try:
+        with _open(path) as f:
+            data = f["data"]
+            if "tail_complete" in data.attrs:
+                return bool(data.attrs["tail_complete"])
+            return len(_demo_keys(data)) > 0
+    except (DemoFileError, KeyError, OSError):
+        return False
+
+
+def read_report(path: Path) -> dict:
+    """The generation report stored in a finished file ({} if it has none)."""
+    with _open(path) as f:
+        raw = f["data"].attrs.get("tail_report", "{}")
+    return json.loads(_text(raw))
+
+
+def read_demo(path: Path, index: int, images: bool = True) -> DemoData:
+    """Load demo number `index` (the i of demo_i)."""
+    with _open(path) as f:
+        if "data" not in f or f"demo_{index}" not in f["data"]:
+            raise DemoFileError(f"{path}: no data/demo_{index}")
+        grp = f["data"][f"demo_{index}"]
+        keys = [k for k in grp["obs"].keys() if images or k not in IMAGE_KEYS]
+        obs = {k: grp["obs"][k][()] for k in keys}
+        n = grp["actions"].shape[0]
+        rewards = grp["rewards"][()] if "rewards" in grp else np.zeros(n)
+        dones = grp["dones"][()] if "dones" in grp else np.zeros(n)
+        states = grp["states"][()] if "states" in grp else np.zeros((n, 0))
+        return DemoData(
+            actions=grp["actions"][()], states=states, obs=obs, rewards=rewards, dones=dones,
+            init_index=int(grp.attrs.get("init_index", -1)),
+            expert_seed=int(grp.attrs.get("expert_seed", -1)),
+            split=_text(grp.attrs.get("split", "")) or _split_from_mask(f, f"demo_{index}"),
+        )
+
+
+def _split_from_mask(f: h5py.File, key: str) -> str:
+    if "mask" not in f:
+        return ""
+    for split in f["mask"]:
+        if key.encode() in set(f["mask"][split][()].tolist()):
+            return split
+    return ""
+
+
+@dataclass
+class FileSummary:
+    """What `tail-demos inspect` prints."""
+
+    path: str
+    language: str
+    problem_name: str
+    bddl_file_name: str
+    image_convention: str
+    num_demos: int
+    total_steps: int
+    length_min: int
+    length_mean: float
+    length_max: int
+    obs: dict[str, dict]  # key -> {"shape": [...per step], "dtype": str} from the first demo
+    datasets: dict[str, dict]  # actions, states, ... -> {"shape", "dtype"}
+    masks: dict[str, int]
+    action_min: float
+    action_max: float
+    tail: dict  # tail-demos attributes (suite, task, init indices, report); {} for others
+    problems: list[str]  # structural problems found; empty means well formed
+
+    def to_json(self) -> dict:
+        return self.__dict__.copy()
+
+
+def _spec(ds: h5py.Dataset) -> dict:
+    return {"shape": list(ds.shape[1:]), "dtype": str(ds.dtype)}
+
+
+def _check_demo(key: str, grp: h5py.Group) -> list[str]:
+    problems = []
+    if "actions" not in grp or not isinstance(grp["actions"], h5py.Dataset):
+        return [f"{key}: no actions dataset"]
+    n = grp["actions"].shape[0]
+    if grp["actions"].ndim != 2:
+        problems.append(f"{key}: actions has shape {grp['actions'].shape}, expected (T, A)")
+    if "obs" not in grp:
+        problems.append(f"{key}: no obs group")
+    else:
+        for name, ds in grp["obs"].items():
+            if isinstance(ds, h5py.Dataset) and ds.shape[0] != n:
+                problems.append(f"{key}: obs/{name} has {ds.shape[0]} steps, actions {n}")
+        missing = [k for k in OBS_KEYS if k not in grp["obs"]]
+        if missing:
+            problems.append(f"{key}: obs lacks {', '.join(missing)}")
+        for name in IMAGE_KEYS:
+            if name in grp["obs"]:
+                ds = grp["obs"][name]
+                if ds.ndim != 4 or ds.shape[-1] != 3 or ds.dtype != np.uint8:
+                    problems.append(f"{key}: obs/{name} is {ds.dtype} {ds.shape}, expected uint8 (T,H,W,3)")
+    for name in ("states", "rewards", "dones"):
+        if name not in grp:
+            problems.append(f"{key}: no {name} dataset")
+        elif grp[name].shape[0] != n:
+            problems.append(f"{key}: {name} has {grp[name].shape[0]} steps, actions {n}")
+    return problems
+
+
+def summarise(path: Path) -> FileSummary:
+    """Summarise and check any LIBERO-layout hdf5 (ours or LIBERO's official datasets).
+
+    Raises DemoFileError when the file is not a LIBERO demo file at all; smaller
+    structural problems are listed in `problems`.
+    """
+    with _open(path) as f:
+        if "data" not in f or not isinstance(f["data"], h5py.Group):
+            raise DemoFileError(f"{path}: not a LIBERO demo file (no 'data' group)")
+        data = f["data"]
+        keys = _demo_keys(data)
+        if not keys:
+            raise DemoFileError(f"{path}: not a LIBERO demo file (no data/demo_<i> groups)")
+        problems: list[str] = []
+        lengths, amin, amax = [], np.inf, -np.inf
+        for key in keys:
+            grp = data[key]
+            problems += _check_demo(key, grp)
+            if "actions" in grp:
+                actions = grp["actions"][()]
+                lengths.append(actions.shape[0])
+                if actions.size:
+                    amin, amax = min(amin, float(actions.min())), max(amax, float(actions.max()))
+        first = data[keys[0]]
+        obs = {k: _spec(v) for k, v in first["obs"].items()} if "obs" in first else {}
+        datasets = {k: _spec(v) for k, v in first.items() if isinstance(v, h5py.Dataset)}
+        masks = {k: int(v.shape[0]) for k, v in f["mask"].items()} if "mask" in f else {}
+        if "num_demos" in data.attrs and int(data.attrs["num_demos"]) != len(keys):
+            problems.append(f"num_demos attribute says {int(data.attrs['num_demos'])}, file has {len(keys)}")
+        if "total" in data.attrs and lengths and int(data.attrs["total"]) != sum(lengths):
+            problems.append(f"total attribute says {int(data.attrs['total'])}, demos sum to {sum(lengths)}")
+        problem_name = ""
+        if "problem_info" in data.attrs:
+            problem_name = json.loads(_text(data.attrs["problem_info"])).get("problem_name", "")
+        lengths = lengths or [0]
+        return FileSummary(
+            path=str(path), language=read_language(data), problem_name=problem_name,
+            bddl_file_name=_text(data.attrs.get("bddl_file_name", "")),
+            image_convention=_text(data.attrs.get("macros_image_convention", "unknown")),
+            num_demos=len(keys), total_steps=int(sum(lengths)), length_min=int(min(lengths)),
+            length_mean=float(np.mean(lengths)), length_max=int(max(lengths)), obs=obs,
+            datasets=datasets, masks=masks,
+            action_min=float(amin) if np.isfinite(amin) else 0.0,
+            action_max=float(amax) if np.isfinite(amax) else 0.0,
+            tail=_tail_attrs(data), problems=problems,
+        )
+
+
+def _tail_attrs(data: h5py.Group) -> dict:
+    out = {}
+    for name, value in data.attrs.items():
+        if not name.startswith("tail_"):
+            continue
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        elif isinstance(value, np.generic):
+            value = value.item()
+        elif isinstance(value, bytes):
+            value = value.decode()
+        if name == "tail_report":
+            value = json.loads(value)
+        out[name[5:]] = value
+    return out

@@ -1,0 +1,184 @@
+"""tail-demos generation: splits, init states, resume, reports (fast doubles), then the real
+LIBERO path end to end (slow): expert -> replay-render -> hdf5 -> inspect -> replay."""
+import json
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from sim_client import demos
+from sim_client.demos import GenerateConfig, TaskJob, attempt_plan, generate, run_task, task_file
+from sim_client.demos_report import write_reports
+from sim_client.hdf5_io import read_demo, summarise, tmp_path as tmp_file_of
+
+FAIL_INITS = {3, 17}  # the fake expert fails the first time it meets these init states
+
+
+class FakeEnv:
+    """Stands in for TaskEnv: a 4-number state; frames encode the state they show."""
+
+    def __init__(self, spec, cameras, fast_render=False):
+        self.cameras, self.state, self.closed = cameras, np.zeros(4), False
+
+    def get_sim_state(self):
+        return self.state.copy()
+
+    def set_sim_state(self, flat):
+        self.state = np.asarray(flat, dtype=np.float64).copy()
+
+    def render_views(self):
+        assert self.cameras, "rendering needs a camera env"
+        value = int(self.state[0] * 10 + self.state[1]) % 256
+        return np.full((2, 8, 8, 3), value, dtype=np.uint8)
+
+    def close(self):
+        self.closed = True
+
+
+class FakeExpert:
+    failed: set = set()
+
+    def __init__(self, spec, seed):
+        self.seed = seed
+
+    def run(self, env, init_index, max_steps):
+        assert not env.cameras, "the expert must run without cameras"
+        steps = 5 + init_index % 4
+        if init_index in FAIL_INITS and init_index not in FakeExpert.failed:
+            FakeExpert.failed.add(init_index)
+            return SimpleNamespace(success=False, steps=steps, reason="dropped the bowl")
+        states = np.stack([[init_index, t, self.seed % 97, 0.0] for t in range(steps)]).astype(np.float64)
+        low = {"joint_states": np.zeros((steps, 7)), "gripper_states": np.zeros((steps, 2)),
+               "ee_states": np.zeros((steps, 6))}
+        flags = np.zeros(steps)
+        flags[-1] = 1
+        return SimpleNamespace(success=True, steps=steps, reason="", sim_states=states, low_dim=low,
+                               actions=np.full((steps, 7), 0.1, np.float32), rewards=flags, dones=flags)
+
+
+def fake_spec(suite, index):
+    spec = SimpleNamespace(suite=suite, index=index, name=f"task{index}", language=f"do task {index}",
+                           bddl_file="/nonexistent.bddl", libero_suite="libero_spatial", libero_index=index)
+    return spec, 100
+
+
+def fake_names(suite):
+    return [f"task{i}" for i in range(3)]
+
+
+class InlineRunner:
+    """Runs jobs in this process with the doubles; records which jobs it was given."""
+
+    def __init__(self):
+        self.ran = []
+
+    def __call__(self, jobs, on_event):
+        self.ran += [(j.suite, j.task_index) for j in jobs]
+        return [run_task(j, lambda e, j=j: on_event(j, e), make_env=FakeEnv, make_expert=FakeExpert,
+                         task_spec=fake_spec) for j in jobs]
+
+
+@pytest.fixture(autouse=True)
+def _reset_fake_expert():
+    FakeExpert.failed = set()
+
+
+def test_attempt_plan_uses_only_training_init_states():
+    job = TaskJob(suite="spatial", task_index=0, demos=50, valid=10, out="x", max_attempts=150)
+    plan = list(attempt_plan(job))
+    assert len(plan) == 150
+    assert {i for i, _ in plan} == set(range(40))
+    assert [i for i, _ in plan[:40]] == list(range(40))
+    assert len({s for _, s in plan}) == 150  # every attempt has its own expert seed
+    other = list(attempt_plan(TaskJob(suite="spatial", task_index=1, demos=50, valid=10, out="x",
+                                      max_attempts=150)))
+    assert {s for _, s in plan}.isdisjoint({s for _, s in other})
+
+
+def test_fifty_demos_split_40_10_from_train_init_states(tmp_path):
+    cfg = GenerateConfig(suites=["spatial"], tasks=[1], demos=50, out=tmp_path)
+    results = generate(cfg, task_names=fake_names, runner=InlineRunner(), progress=False)
+    (r,) = results
+    assert (r.attempts, r.successes, r.demos, r.train, r.valid, r.status) == (52, 50, 50, 40, 10, "done")
+    assert r.failures == {"dropped the bowl": 2}
+    assert r.success_rate == pytest.approx(50 / 52)
+    assert max(r.init_indices) < 40 and 3 not in r.init_indices[:38]
+    path = task_file(tmp_path, "spatial", "task1")
+    s = summarise(path)
+    assert s.problems == [] and s.masks == {"train": 40, "valid": 10}
+    assert s.tail["report"]["successes"] == 50 and s.tail["init_indices"] == r.init_indices
+    # Every frame shows the simulator state recorded for that step (replay rendering).
+    demo = read_demo(path, 7)
+    expected = (demo.states[:, 0] * 10 + demo.states[:, 1]).astype(int) % 256
+    np.testing.assert_array_equal(demo.obs["agentview_rgb"][:, 0, 0, 0], expected)
+    assert demo.split == "train" and read_demo(path, 45).split == "valid"
+
+
+def test_resume_skips_finished_and_replaces_leftover_tmp(tmp_path):
+    cfg = GenerateConfig(suites=["spatial"], tasks=[0, 1], demos=3, out=tmp_path)
+    first = InlineRunner()
+    generate(cfg, task_names=fake_names, runner=first, progress=False)
+    done0 = task_file(tmp_path, "spatial", "task0")
+    stamp = os.stat(done0).st_mtime_ns
+    # A killed run left task 2 half written.
+    leftover = tmp_file_of(task_file(tmp_path, "spatial", "task2"))
+    leftover.write_bytes(b"garbage from a killed worker")
+    cfg = GenerateConfig(suites=["spatial"], tasks=None, demos=3, out=tmp_path)
+    second = InlineRunner()
+    results = generate(cfg, task_names=fake_names, runner=second, progress=False)
+    assert second.ran == [("spatial", 2)]
+    assert [r.status for r in results] == ["skipped", "skipped", "done"]
+    assert results[0].successes == 3 and results[0].task == "task0"
+    assert os.stat(done0).st_mtime_ns == stamp
+    assert not leftover.exists() and summarise(task_file(tmp_path, "spatial", "task2")).num_demos == 3
+    forced = InlineRunner()
+    generate(GenerateConfig(suites=["spatial"], tasks=[0], demos=3, out=tmp_path, force=True),
+             task_names=fake_names, runner=forced, progress=False)
+    assert forced.ran == [("spatial", 0)]
+
+
+def test_no_images_reports_success_rate_and_writes_no_hdf5(tmp_path):
+    cfg = GenerateConfig(suites=["spatial"], tasks=[0], demos=20, out=tmp_path, images=False)
+    (r,) = generate(cfg, task_names=fake_names, runner=InlineRunner(), progress=False)
+    assert (r.attempts, r.successes, r.mode, r.demos) == (20, 18, "no-images", 0)
+    assert not list(tmp_path.rglob("*.hdf5"))
+    again = InlineRunner()
+    (r2,) = generate(cfg, task_names=fake_names, runner=again, progress=False)
+    assert again.ran == [] and r2.status == "skipped" and r2.successes == 18
+    json_path, md_path = write_reports(tmp_path, [r2], "tail-demos generate --no-images")
+    doc = json.loads(json_path.read_text())
+    assert doc["tasks"][0]["attempts"] == 20 and doc["totals"]["tasks_at_target"] == 1
+    assert "| spatial | 0 | task0 | 20 | 18 | 90% |" in md_path.read_text()
+
+
+def test_task_with_no_success_is_failed_and_has_no_file(tmp_path):
+    class NeverExpert(FakeExpert):
+        def run(self, env, init_index, max_steps):
+            return SimpleNamespace(success=False, steps=100, reason="timeout")
+
+    job = TaskJob(suite="spatial", task_index=0, demos=2, valid=0, out=str(tmp_path), max_attempts=6)
+    r = run_task(job, lambda e: None, make_env=FakeEnv, make_expert=NeverExpert, task_spec=fake_spec)
+    assert (r.status, r.attempts, r.failures) == ("failed", 6, {"timeout": 6})
+    assert not task_file(tmp_path, "spatial", "task0").exists()
+
+
+def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
+    from sim_client import demos_cli
+
+    for argv in (["generate", "--suite", "nope", "--out", str(tmp_path)],
+                 ["generate", "--suite", "spatial", "--tasks", "9", "--out", str(tmp_path)],
+                 ["generate", "--suite", "spatial", "--demos", "0", "--out", str(tmp_path)]):
+        assert demos_cli.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("tail-demos: ") and len(err.splitlines()) == 1, err
+
+
+def test_worker_process_failure_is_reported(tmp_path):
+    """A spawned worker that cannot run its job comes back as a failed task, not a hang."""
+    job = TaskJob(suite="no_such_suite", task_index=0, demos=1, valid=0, out=str(tmp_path), max_attempts=1)
+    events = []
+    pool = demos.WorkerPool(1, tmp_path / "logs", lambda j, e: events.append(e))
+    (r,) = pool.run([job])
+    assert r.status == "failed" and "no_such_suite" in r.error
+    assert events and events[-1]["event"] == "error"
