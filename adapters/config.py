@@ -26,8 +26,8 @@ class AdapterConfig:
     train_fusion_head: bool = True  # each suite keeps its own fusion module and policy head
 
     def __post_init__(self) -> None:
-        if not self.kinds:
-            raise ValueError("an adapter needs at least one kind")
+        if not self.kinds and not self.train_fusion_head:
+            raise ValueError("an adapter needs at least one kind, or its own fusion module and head (FPF)")
         for k in self.kinds:
             if k not in TAIL_KINDS:
                 raise ValueError(f"unknown adapter kind {k!r}; choose from {', '.join(TAIL_KINDS)}")
@@ -39,13 +39,16 @@ class AdapterConfig:
 
     @classmethod
     def from_method(cls, method: str, **overrides) -> "AdapterConfig":
-        """'lora', 'prefix', 'lora+prefix+bottleneck', ... -> config with the paper's defaults."""
-        kinds = tuple(k.strip() for k in method.split("+") if k.strip())
+        """'lora', 'prefix', 'lora+prefix+bottleneck', ... -> config with the paper's defaults.
+
+        'fpf' (frozen pretrained features) is the adapter with no kinds: only its own
+        fusion module and policy head."""
+        kinds = () if method == "fpf" else tuple(k.strip() for k in method.split("+") if k.strip())
         return cls(kinds=kinds, **overrides)
 
     @property
     def method(self) -> str:
-        return "+".join(self.kinds)
+        return "+".join(self.kinds) or "fpf"
 
     def kind_config(self, kind: str, tower: str):
         cfg = getattr(self, kind)

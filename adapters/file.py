@@ -1,0 +1,96 @@
+"""The adapter file: one .safetensors holding an adapter's tensors and its JSON metadata.
+
+Metadata (under the safetensors metadata key "tail"):
+  format "tail-adapter", format_version 1, adapter_id, kinds, config (AdapterConfig),
+  targets (site names), suite, tasks [{"name", "instruction"}], base_fingerprint,
+  base_config (PolicyConfig), training, metrics, created, num_parameters.
+Writers write NAME.safetensors.tmp and rename it; readers ignore every other suffix.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+
+from adapters.adapter_set import AdapterSet, adapter_tensor_shapes
+from adapters.config import AdapterConfig
+from policy.config import PolicyConfig
+from policy.safetensors_io import FileFormatError, non_finite, read_file, save_file
+
+FORMAT = "tail-adapter"
+FORMAT_VERSION = 1
+SUFFIX = ".safetensors"
+
+
+class AdapterFileError(FileFormatError):
+    pass
+
+
+def expected_tensor_shapes(policy_cfg: PolicyConfig, cfg: AdapterConfig, model=None) -> dict[str, tuple[int, ...]]:
+    shapes = dict(adapter_tensor_shapes(policy_cfg, cfg))
+    if cfg.train_fusion_head:
+        from policy.model import FiLMFusion, GMMHead  # shapes only; tiny modules
+        for prefix, mod in (("fusion", FiLMFusion(policy_cfg)), ("head", GMMHead(policy_cfg))):
+            shapes.update({f"{prefix}.{k}": tuple(v.shape) for k, v in mod.named_parameters()})
+    return shapes
+
+
+def save_adapter(path: str | Path, adapter: AdapterSet, base_fingerprint: str, *, adapter_id: str | None = None,
+                 suite: str = "", tasks: list[dict] | None = None, training: dict | None = None,
+                 metrics: dict | None = None) -> int:
+    """Atomically write `adapter` to path (NAME.safetensors). Returns the file size in bytes."""
+    path = Path(path)
+    if not path.name.endswith(SUFFIX):
+        raise AdapterFileError(f"{path.name}: adapter files must end in {SUFFIX}")
+    tensors = {k: v.detach().float() for k, v in adapter.named_tensors().items()}
+    meta = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "adapter_id": adapter_id or path.name[: -len(SUFFIX)],
+        "kinds": list(adapter.cfg.kinds), "config": adapter.cfg.to_dict(),
+        "targets": sorted({n.rsplit(".", 2)[0] for n in adapter.names}),
+        "suite": suite, "tasks": tasks or [],
+        "base_fingerprint": base_fingerprint, "base_config": adapter.policy_cfg.to_dict(),
+        "training": training or {}, "metrics": metrics or {},
+        "num_parameters": adapter.num_trainable(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    return save_file(path, tensors, meta)
+
+
+def load_adapter(path: str | Path, base_fingerprint: str | None = None,
+                 policy_cfg: PolicyConfig | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+    """-> (tensors, metadata). Raises AdapterFileError with a one-line reason on any problem."""
+    name = Path(path).name
+    try:
+        tensors, meta = read_file(Path(path))
+    except FileFormatError as exc:
+        raise AdapterFileError(str(exc)) from None
+    if meta.get("format") != FORMAT:
+        raise AdapterFileError(f"{name}: not a TAIL adapter file (format {meta.get('format')!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise AdapterFileError(f"{name}: adapter format version {meta.get('format_version')!r} is not supported (expected {FORMAT_VERSION})")
+    if base_fingerprint is not None and meta.get("base_fingerprint") != base_fingerprint:
+        raise AdapterFileError(f"{name}: trained for base {meta.get('base_fingerprint')!r}, this base is {base_fingerprint!r}")
+    try:
+        cfg = AdapterConfig.from_dict(meta["config"])
+        pcfg = policy_cfg or PolicyConfig.from_dict(meta["base_config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise AdapterFileError(f"{name}: bad adapter config in metadata ({str(exc).splitlines()[0]})") from None
+    expected = expected_tensor_shapes(pcfg, cfg)
+    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+    if missing:
+        raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")
+    if extra:
+        raise AdapterFileError(f"{name}: {len(extra)} unexpected tensors (first: {extra[0]})")
+    for k, shape in expected.items():
+        if tuple(tensors[k].shape) != tuple(shape):
+            raise AdapterFileError(f"{name}: tensor {k} has shape {tuple(tensors[k].shape)}, expected {tuple(shape)}")
+    bad = non_finite(tensors)
+    if bad:
+        raise AdapterFileError(f"{name}: tensor {bad} holds NaN or inf")
+    return tensors, meta
+
+
+def adapter_config_of(meta: dict) -> AdapterConfig:
+    return AdapterConfig.from_dict(meta["config"])

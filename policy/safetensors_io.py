@@ -1,0 +1,108 @@
+"""Reading and writing safetensors files with checks that give one-line reasons.
+
+Shared by base checkpoints and adapter files. The header is validated by hand before
+safetensors parses it, so a truncated or foreign file says what is wrong instead of
+raising a library traceback. Nothing here executes code from a file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+from pathlib import Path
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+MAX_HEADER = 100 * 1024 * 1024
+_DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1}
+
+
+class FileFormatError(ValueError):
+    """A file that cannot be used; str(err) is one line naming the file and the reason."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write NAME.tmp, fsync, rename: readers see the old file or the new one, never half."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_file(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> int:
+    """Atomically write tensors with `meta` as JSON under the metadata key 'tail'. Returns bytes."""
+    blob = st_save({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, metadata={"tail": json.dumps(meta, sort_keys=True)})
+    atomic_write_bytes(Path(path), blob)
+    return len(blob)
+
+
+def read_file(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """-> (tensors, metadata dict); raises FileFormatError with a one-line reason."""
+    path = Path(path)
+    name = path.name
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise FileFormatError(f"{name}: no such file") from None
+    except OSError as exc:
+        raise FileFormatError(f"{name}: cannot read ({exc.strerror})") from None
+    if len(data) < 8:
+        raise FileFormatError(f"{name}: truncated ({len(data)} bytes, not a safetensors file)")
+    (n,) = struct.unpack("<Q", data[:8])
+    if n > MAX_HEADER:
+        raise FileFormatError(f"{name}: not a safetensors file (header length {n})")
+    if 8 + n > len(data):
+        raise FileFormatError(f"{name}: truncated (header needs {8 + n} bytes, file has {len(data)})")
+    try:
+        header = json.loads(data[8:8 + n])
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise FileFormatError(f"{name}: not a safetensors file (header is not JSON)") from None
+    if not isinstance(header, dict):
+        raise FileFormatError(f"{name}: not a safetensors file (header is not an object)")
+    end = 0
+    for key, info in header.items():
+        if key == "__metadata__":
+            continue
+        try:
+            start, stop = info["data_offsets"]
+            count = 1
+            for d in info["shape"]:
+                count *= d
+            width = _DTYPE_BYTES[info["dtype"]]
+        except (KeyError, TypeError, ValueError):
+            raise FileFormatError(f"{name}: malformed header entry for tensor {key!r}") from None
+        if stop - start != count * width:
+            raise FileFormatError(f"{name}: tensor {key!r} byte range does not match its shape")
+        end = max(end, stop)
+    body = len(data) - 8 - n
+    if body < end:
+        raise FileFormatError(f"{name}: truncated (tensor data needs {end} bytes, file has {body})")
+    if body > end:
+        raise FileFormatError(f"{name}: {body - end} unexpected trailing bytes after the tensor data")
+    raw_meta = (header.get("__metadata__") or {}).get("tail")
+    if raw_meta is None:
+        raise FileFormatError(f"{name}: foreign safetensors file (no TAIL metadata)")
+    try:
+        meta = json.loads(raw_meta)
+    except json.JSONDecodeError:
+        raise FileFormatError(f"{name}: TAIL metadata is not valid JSON") from None
+    try:
+        tensors = st_load(data)
+    except Exception as exc:  # safetensors' own errors, already narrowed by the checks above
+        raise FileFormatError(f"{name}: unreadable tensor data ({str(exc).splitlines()[0]})") from None
+    return tensors, meta
+
+
+def non_finite(tensors: dict[str, torch.Tensor]) -> str | None:
+    """Name of the first tensor holding NaN or inf, else None."""
+    for k in sorted(tensors):
+        t = tensors[k]
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            return k
+    return None
