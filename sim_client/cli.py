@@ -1,10 +1,181 @@
-"""tail-sim (placeholder until its issue lands)."""
+"""tail-sim: LIBERO episodes through tail-serve, recorded to MCAP; inspect and video.
+
+  tail-sim run --suite spatial --tasks 0,2 --episodes 5 --adapter spatial --workers 2
+  tail-sim inspect runs/sim/.../spatial_t0_init40_ep0.mcap
+  tail-sim video FILE.mcap --out episode.gif
+
+`run` spawns W worker processes (`tail-sim _worker`, one Zenoh session each, opened after
+the spawn). Jobs and results travel as JSON lines over the workers' stdin/stdout (no
+pickle); the parent hands each worker jobs of the task whose env it already built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
 import sys
+import time
+from pathlib import Path
+
+from sim_client.run_pool import RunConfig
+
+EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
-def main(argv=None) -> int:
-    print("tail-sim: not yet implemented", file=sys.stderr)
-    return 3
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tail-sim", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run LIBERO episodes against tail-serve")
+    r.add_argument("--suite", required=True, help="TAIL suite, e.g. spatial, goal, kitchen")
+    r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
+    r.add_argument("--episodes", type=int, default=1, help="episodes per task (held-out init states 40-49)")
+    r.add_argument("--adapter", default=None, help="adapter id to ask for (default: the suite name)")
+    r.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    r.add_argument("--mcap-dir", default=None, help="where episode MCAP files go (default runs/sim/<run>)")
+    r.add_argument("--no-mcap", action="store_true", help="record nothing")
+    r.add_argument("--max-steps", type=int, default=0, help="step limit (default: the suite's)")
+    r.add_argument("--namespace", default="tail", help="Zenoh key namespace of tail-serve")
+    r.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (routers, TLS, ...)")
+    r.add_argument("--connect", action="append", default=None,
+                   help="endpoint to dial (repeatable; default tcp/127.0.0.1:7447)")
+    r.add_argument("--seed", type=int, default=0, help="offsets which held-out init states are used")
+    r.add_argument("--json", action="store_true", help="print the summary JSON as the last stdout line")
+    r.add_argument("--summary", default=None, help="summary JSON path (default <mcap-dir>/summary.json)")
+    r.add_argument("--server-wait", type=float, default=10.0, help="seconds to wait for tail-serve at start")
+    r.add_argument("--request-timeout", type=float, default=5.0, help="seconds per action request")
+    r.add_argument("--retries", type=int, default=6, help="tries per step when the server is gone")
+    r.add_argument("--image-format", choices=("png", "jpeg"), default="png")
+    i = sub.add_parser("inspect", help="validate an episode MCAP file and print its summary")
+    i.add_argument("file")
+    v = sub.add_parser("video", help="render both camera views side by side")
+    v.add_argument("file")
+    v.add_argument("--out", required=True, help="output .gif or .mp4")
+    v.add_argument("--fps", type=float, default=None, help="frames per second (default: control rate, 20)")
+    v.add_argument("--scale", type=int, default=2, help="integer upscale factor")
+    w = sub.add_parser("_worker", help=argparse.SUPPRESS)
+    w.add_argument("--config", required=True)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="tail-sim: %(message)s")
+    if args.command == "inspect":
+        return cmd_inspect(args.file)
+    if args.command == "video":
+        return cmd_video(args)
+    if args.command == "_worker":
+        from sim_client.run_pool import worker_main
+
+        return worker_main(RunConfig(**json.loads(args.config)))
+    return cmd_run(args)
+
+
+def cmd_inspect(path: str) -> int:
+    from sim_client.mcap_inspect import format_report, inspect_mcap
+
+    if not Path(path).is_file():
+        print(f"tail-sim inspect: no such file: {path}", file=sys.stderr)
+        return EXIT_USAGE
+    report = inspect_mcap(path)
+    print(format_report(report))
+    if not report.valid:
+        print(f"tail-sim inspect: {path} is invalid: {report.errors[0]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_video(args) -> int:
+    from sim_client.video import VideoError, write_video
+
+    try:
+        n = write_video(args.file, args.out, fps=args.fps, scale=args.scale)
+    except (VideoError, FileNotFoundError) as e:
+        print(f"tail-sim video: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"wrote {args.out}: {n} frames")
+    return 0
+
+
+def _fail(msg: str, code: int = EXIT_USAGE) -> int:
+    print(f"tail-sim run: {msg}", file=sys.stderr)
+    return code
+
+
+def cmd_run(args) -> int:
+    from sim_client.run_pool import make_jobs, run_pool, summarize, format_table
+    from sim_client.suites import SuiteError, get_suite, parse_task_list
+
+    if args.episodes < 1 or args.workers < 1 or args.max_steps < 0:
+        return _fail("--episodes and --workers must be >= 1 and --max-steps >= 0")
+    try:
+        suite = get_suite(args.suite)
+        tasks = parse_task_list(args.suite, args.tasks)
+    except SuiteError as e:
+        return _fail(str(e))
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        return _fail(f"zenoh config file {args.zenoh_config} does not exist")
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    adapter = args.adapter or args.suite
+    mcap_dir = None if args.no_mcap else (args.mcap_dir or f"runs/sim/{args.suite}-{adapter}-{stamp}")
+    config = RunConfig(suite=args.suite, adapter=adapter, namespace=args.namespace,
+                       connect=args.connect, zenoh_config=args.zenoh_config,
+                       max_steps=args.max_steps or suite.max_steps, seed=args.seed,
+                       mcap_dir=mcap_dir, image_format=args.image_format,
+                       request_timeout_s=args.request_timeout, retries=max(1, args.retries),
+                       server_wait_s=args.server_wait)
+    try:
+        _check_server(config)
+    except RuntimeError as e:
+        return _fail(str(e), EXIT_NO_SERVER)
+    jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir)
+    reports, interrupted = run_pool(config, jobs, args.workers)
+    summary = summarize(config, suite, tasks, jobs, reports, interrupted)
+    print(format_table(summary))
+    summary_path = Path(args.summary or (Path(mcap_dir) / "summary.json" if mcap_dir
+                                         else f"runs/sim/summary-{stamp}.json"))
+    summary_path.parent.mkdir(parents=True, exist_ok=True)
+    summary["summary_path"] = str(summary_path)
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"summary: {summary_path}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary))
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_OK if summary["overall"]["not_evaluated"] == 0 else EXIT_INCOMPLETE
+
+
+def _check_server(config: RunConfig) -> None:
+    """Bounded wait for a live tail-serve that has the adapter; fills in version and base."""
+    from sim_client.episode import RemotePolicy, ServerAbsent
+
+    try:
+        policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
+                              timeout_s=config.request_timeout_s)
+    except ValueError as e:  # ZenohConfigError / ProtocolError (bad namespace)
+        raise RuntimeError(str(e)) from None
+    try:
+        policy.wait_for_server(config.server_wait_s)
+        entry = policy.adapter_info()
+        if entry is None:
+            listing = policy.client.adapters()
+            raise RuntimeError(f"tail-serve has no adapter {config.adapter!r} "
+                               f"(it serves: {', '.join(_adapter_names(listing)) or 'none'})")
+        config.expected_version = str(entry.get("version", entry.get("adapter_version", ""))) or None
+        config.base_fingerprint = str(entry.get("base_fingerprint", ""))
+    except ServerAbsent as e:
+        raise RuntimeError(f"no tail-serve reachable: {e}") from None
+    finally:
+        policy.close()
+
+
+def _adapter_names(listing: dict) -> list[str]:
+    entries = listing.get("adapters", listing)
+    if isinstance(entries, dict):
+        return sorted(entries)
+    return [str(e.get("adapter_id", e.get("id", "?"))) for e in entries if isinstance(e, dict)]
+
 
 
 if __name__ == "__main__":

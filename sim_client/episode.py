@@ -1,0 +1,324 @@
+"""One LIBERO episode against a policy, with two back ends.
+
+RemotePolicy asks `tail-serve` over Zenoh (server.protocol / server.client); LocalPolicy
+runs a TAILPolicy (+ optional adapter) in-process, the way the trainer's evaluation does,
+keeping the same 8-step context window the server keeps and acting with the mean of the
+most probable GMM mode.
+
+Outcomes (EpisodeReport.status), so a broken server is never counted as a bad policy:
+  success         the BDDL goal held within the step limit
+  policy_failure  the step limit was reached without success
+  server_gone     the server stopped answering and retries with backoff ran out
+  server_error    the server answered with an error (unknown adapter, bad request, ...)
+  interrupted     Ctrl-C
+  error           anything else (the reason says what)
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from sim_client.mcap_log import EpisodeRecorder
+
+log = logging.getLogger("tail-sim")
+
+# PolicyError codes worth retrying: nobody answered, or the replica is busy or draining.
+RETRYABLE_CODES = ("timeout", "no_replica", "overloaded", "shutting_down")
+
+
+class ServerAbsent(RuntimeError):
+    """No tail-serve answered at start (one-line message)."""
+
+
+class ServerGone(RuntimeError):
+    """The server stopped answering mid-episode and retries ran out."""
+
+
+class ServerRejected(RuntimeError):
+    """The server answered with an error reply."""
+
+
+class EpisodeInterrupted(KeyboardInterrupt):
+    """Ctrl-C during an episode; the file is finished and `.report` says how far it got."""
+
+    def __init__(self, report: "EpisodeReport"):
+        super().__init__(report.failure_reason)
+        self.report = report
+
+
+@dataclass
+class PolicyReply:
+    action: np.ndarray             # float (7,)
+    adapter_id: str
+    adapter_version: str | None
+    server_ms: float | None = None  # None for the local back end
+    retries: int = 0
+
+
+class Policy(Protocol):
+    backend: str
+    adapter_id: str
+
+    def start_episode(self, session_id: str, instruction: str) -> None: ...
+    def act(self, step: int, images: np.ndarray, state: np.ndarray) -> PolicyReply: ...
+    def close(self) -> None: ...
+
+
+@dataclass
+class RetryConfig:
+    attempts: int = 6          # tries per step, the first one included
+    backoff_s: float = 0.25    # wait before the first retry, doubled each time
+    max_backoff_s: float = 2.0
+
+
+class RemotePolicy:
+    """tail-serve over Zenoh. Opens its own session: create it after spawning workers."""
+
+    backend = "remote"
+
+    def __init__(self, adapter_id: str, namespace: str = "tail", connect: list[str] | None = None,
+                 zenoh_config: str | None = None, timeout_s: float = 5.0,
+                 retry: RetryConfig | None = None, expected_version: str | None = None):
+        from server.client import PolicyClient
+        from server.zenoh_config import client_settings
+
+        self.adapter_id = adapter_id
+        self.retry = retry or RetryConfig()
+        self.expected_version = expected_version
+        self.version_mismatches = 0
+        self.client = PolicyClient(namespace, client_settings(connect, zenoh_config), timeout_s)
+        self._session_id = ""
+        self._instruction = ""
+
+    def wait_for_server(self, timeout_s: float = 10.0) -> list[str]:
+        from server.client import PolicyError
+
+        try:
+            return self.client.wait_for_replicas(1, timeout_s)
+        except PolicyError as e:
+            raise ServerAbsent(e.message) from None
+
+    def adapter_info(self) -> dict[str, Any] | None:
+        """The server's entry for this adapter (version, fingerprint), or None if it has none."""
+        from server.client import PolicyError
+
+        try:
+            listing = self.client.adapters()
+        except PolicyError as e:
+            raise ServerAbsent(f"tail-serve did not list its adapters: {e}") from None
+        return find_adapter(listing, self.adapter_id)
+
+    def start_episode(self, session_id: str, instruction: str) -> None:
+        self._session_id = session_id
+        self._instruction = instruction
+        self.version_mismatches = 0
+
+    def act(self, step: int, images: np.ndarray, state: np.ndarray) -> PolicyReply:
+        from server.client import PolicyError
+        from server.protocol import ActRequest
+
+        request = ActRequest(adapter_id=self.adapter_id, session_id=self._session_id, step=step,
+                             images=np.ascontiguousarray(images, dtype=np.uint8),
+                             state=np.asarray(state, dtype=np.float32), instruction=self._instruction,
+                             reset=step == 0, client_time_ns=time.time_ns())
+        wait, last = self.retry.backoff_s, ""
+        for attempt in range(self.retry.attempts):
+            try:
+                reply = self.client.act(request)
+                break
+            except PolicyError as e:
+                if e.code not in RETRYABLE_CODES:
+                    raise ServerRejected(f"tail-serve refused step {step}: {e}") from None
+                last = str(e)
+                if attempt + 1 < self.retry.attempts:
+                    log.warning("step %d: %s; retry %d/%d in %.2f s", step, e, attempt + 1,
+                                self.retry.attempts - 1, wait)
+                    time.sleep(wait)
+                    wait = min(wait * 2, self.retry.max_backoff_s)
+        else:
+            raise ServerGone(f"tail-serve stopped answering at step {step} after "
+                             f"{self.retry.attempts} tries ({last})")
+        version = str(reply.adapter_version)
+        if reply.adapter_id != self.adapter_id:
+            raise ServerRejected(f"asked adapter {self.adapter_id!r}, reply came from {reply.adapter_id!r}")
+        if self.expected_version is None:
+            self.expected_version = version
+        elif version != self.expected_version:
+            self.version_mismatches += 1
+            log.warning("step %d: adapter %s answered with version %s, expected %s", step,
+                        self.adapter_id, version, self.expected_version)
+        return PolicyReply(action=np.asarray(reply.action, dtype=np.float64), adapter_id=reply.adapter_id,
+                           adapter_version=version, server_ms=float(reply.server_ms), retries=attempt)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def find_adapter(listing: dict[str, Any], adapter_id: str) -> dict[str, Any] | None:
+    """The entry for adapter_id in a `<ns>/adapters` reply ({"adapters": [...]} or {id: {...}})."""
+    entries = listing.get("adapters", listing)
+    if isinstance(entries, dict):
+        entry = entries.get(adapter_id)
+        return entry if isinstance(entry, dict) else None
+    for entry in entries if isinstance(entries, list) else []:
+        if isinstance(entry, dict) and adapter_id in (entry.get("adapter_id"), entry.get("id"), entry.get("name")):
+            return entry
+    return None
+
+
+class LocalPolicy:
+    """A TAILPolicy in-process. Same rolling window of `cfg.context` fused step tokens as
+    tail-serve, deterministic action: the mean of the most probable GMM mode."""
+
+    backend = "local"
+
+    def __init__(self, model: Any, adapter: Any = None, adapter_id: str = "base",
+                 adapter_version: str = "", device: str = "cpu"):
+        import torch
+
+        self.torch = torch
+        self.model = model.to(device).eval()
+        self.adapter = adapter
+        self.adapter_id = adapter_id
+        self.adapter_version = adapter_version or None
+        self.device = device
+        self.cfg = model.cfg
+        self._window: deque = deque(maxlen=self.cfg.context)
+        self._task = None
+        self._task_cache: dict[str, Any] = {}
+
+    def start_episode(self, session_id: str, instruction: str) -> None:
+        self._window.clear()
+        if instruction not in self._task_cache:
+            with self.torch.inference_mode():
+                ids = self.model.tokenize([instruction]).to(self.device)
+                self._task_cache[instruction] = self.model.encode_task(ids, adapter=self.adapter)
+        self._task = self._task_cache[instruction]
+
+    def act(self, step: int, images: np.ndarray, state: np.ndarray) -> PolicyReply:
+        torch = self.torch
+        if self._task is None:
+            raise RuntimeError("LocalPolicy.act before start_episode")
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(images)).to(self.device)
+            x = x.permute(0, 3, 1, 2).float().div_(255.0)                    # (2, 3, H, W)
+            if x.shape[-1] != self.cfg.image_size or x.shape[-2] != self.cfg.image_size:
+                x = torch.nn.functional.interpolate(x, size=(self.cfg.image_size,) * 2,
+                                                    mode="bilinear", align_corners=False)
+            s = torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device)[None]
+            token = self.model.encode_step(x[None], s, self._task, adapter=self.adapter)  # (1, n_embd)
+            self._window.append(token)
+            tokens = torch.stack(list(self._window), dim=1)                  # (1, T<=context, n_embd)
+            action = self.model.act_from(self.model.decode(tokens, adapter=self.adapter))
+        return PolicyReply(action=action[0].float().cpu().numpy().astype(np.float64),
+                           adapter_id=self.adapter_id, adapter_version=self.adapter_version)
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class EpisodeReport:
+    suite: str
+    task_index: int
+    init_index: int
+    success: bool
+    steps: int
+    seconds: float
+    status: str
+    failure_reason: str = ""
+    latency_p50_ms: float | None = None
+    latency_p99_ms: float | None = None
+    adapter_version: str | None = None
+    version_mismatches: int = 0
+    retries: int = 0
+    mcap_path: str = ""
+    latencies_ms: list[float] = field(default_factory=list, repr=False)
+
+    def to_dict(self, with_latencies: bool = False) -> dict[str, Any]:
+        d = asdict(self)
+        if not with_latencies:
+            d.pop("latencies_ms")
+        return d
+
+    def result_message(self) -> dict[str, Any]:
+        """The /episode/result message."""
+        keys = ("success", "steps", "seconds", "status", "failure_reason", "latency_p50_ms",
+                "latency_p99_ms", "adapter_version", "version_mismatches", "retries")
+        return {k: getattr(self, k) for k in keys}
+
+
+def percentiles(latencies_ms: list[float]) -> tuple[float | None, float | None]:
+    if not latencies_ms:
+        return None, None
+    p50, p99 = np.percentile(np.asarray(latencies_ms), [50, 99])
+    return round(float(p50), 3), round(float(p99), 3)
+
+
+def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
+                recorder: EpisodeRecorder | None = None, session_id: str = "",
+                should_stop: Callable[[], bool] | None = None) -> EpisodeReport:
+    """Reset `env` to init state `init_index`, act until success or `max_steps`.
+
+    `should_stop` is polled before each step (workers set it from their SIGINT handler so
+    a step and its MCAP records are never cut in half); an in-process Ctrl-C works too.
+    Either way the file is finished and EpisodeInterrupted carries the report."""
+    task = env.task
+    session_id = session_id or f"{task.suite}-{task.index}-{init_index}-{time.time_ns()}"
+    latencies: list[float] = []
+    steps, success, status, reason, version, retries = 0, False, "policy_failure", "", None, 0
+    start = time.perf_counter()
+    try:
+        obs = env.reset(init_index)
+        policy.start_episode(session_id, task.language)
+        while steps < max_steps:
+            if should_stop is not None and should_stop():
+                raise KeyboardInterrupt
+            t0 = time.perf_counter()
+            reply = policy.act(steps, obs.images, obs.state)
+            client_ms = (time.perf_counter() - t0) * 1e3
+            latencies.append(client_ms)
+            version, retries = reply.adapter_version, retries + reply.retries
+            if recorder is not None:
+                expected = getattr(policy, "expected_version", version)
+                recorder.log_step(steps, obs.images, obs.state, reply.action, {
+                    "backend": policy.backend, "client_latency_ms": round(client_ms, 3),
+                    "server_latency_ms": reply.server_ms, "adapter_id": reply.adapter_id,
+                    "adapter_version": version, "expected_adapter_version": expected,
+                    "version_mismatch": expected is not None and version != expected,
+                    "retries": reply.retries})
+            obs, success = env.step(reply.action)
+            steps += 1
+            if success:
+                status = "success"
+                break
+        if not success:
+            reason = f"goal not reached within {max_steps} steps"
+    except ServerGone as e:
+        status, reason = "server_gone", str(e)
+    except ServerRejected as e:
+        status, reason = "server_error", str(e)
+    except KeyboardInterrupt:
+        status, reason = "interrupted", f"interrupted (Ctrl-C) at step {steps}"
+    except Exception as e:  # a bug or a broken env must not lose the file or the report
+        status, reason = "error", f"{type(e).__name__}: {e}"
+    p50, p99 = percentiles(latencies)
+    report = EpisodeReport(
+        suite=task.suite, task_index=task.index, init_index=init_index, success=success,
+        steps=steps, seconds=round(time.perf_counter() - start, 3), status=status,
+        failure_reason=reason, latency_p50_ms=p50, latency_p99_ms=p99, adapter_version=version,
+        version_mismatches=getattr(policy, "version_mismatches", 0), retries=retries,
+        mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies)
+    if recorder is not None:
+        if version is not None:
+            recorder.info.adapter_version = version
+        recorder.finish(report.result_message())
+    if status == "interrupted":
+        raise EpisodeInterrupted(report)
+    return report

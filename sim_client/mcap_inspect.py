@@ -1,0 +1,304 @@
+"""Validate an episode MCAP file and summarise it (there is no `mcap doctor` in Python).
+
+Checks, in order: magic and record framing, chunk CRCs and the data-section CRC (read
+sequentially with mcap's StreamReader), the summary CRC in the footer, the summary's
+statistics against the messages actually read, the required topics with their schema
+names and encodings, one message per step on each per-step topic at log time
+step x control period, and every image message (fields, base64, PNG/JPEG magic, and the
+registered Foxglove schema through jsonschema when it is installed).
+
+A file whose writer was killed has no summary or footer: it is reported as truncated
+(invalid) but everything up to its last complete chunk is still read and summarised.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+import zlib
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema, Statistics
+from mcap.stream_reader import CRCValidationError, StreamReader
+
+from sim_client.mcap_log import (CAMERA_TOPICS, END_METADATA, IMAGE_SCHEMA_NAME, JSON_SCHEMAS,
+                                 PER_STEP_TOPICS, RESULT_TOPIC, START_METADATA)
+
+_IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
+_FOOTER_BODY = 8 + 8 + 4  # summary_start, summary_offset_start, summary_crc
+
+
+@dataclass
+class McapReport:
+    path: str
+    errors: list[str] = field(default_factory=list)
+    truncated: bool = False
+    chunks: int = 0
+    counts: dict[str, int] = field(default_factory=dict)   # topic -> messages read
+    schemas: dict[str, str] = field(default_factory=dict)  # topic -> schema name
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    result: dict[str, Any] | None = None
+    images_checked: int = 0
+    images_schema_validated: bool = False
+
+    @property
+    def valid(self) -> bool:
+        return not self.errors
+
+    @property
+    def steps(self) -> int:
+        """Complete steps read: the fewest messages on any per-step topic."""
+        return min((self.counts.get(t, 0) for t in PER_STEP_TOPICS), default=0)
+
+
+class _Reading:
+    """Accumulates what the record stream says."""
+
+    def __init__(self) -> None:
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.counts: Counter[int] = Counter()
+        self.times: dict[int, list[int]] = defaultdict(list)
+        self.messages: dict[int, list[bytes]] = defaultdict(list)
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.metadata_count = 0
+        self.statistics: Statistics | None = None
+        self.footer: Footer | None = None
+        self.saw_data_end = False
+        self.chunks = 0
+
+
+def _read_records(path: Path, report: McapReport) -> _Reading:
+    reading = _Reading()
+    with open(path, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True)
+        try:
+            for record in reader.records:
+                _take(record, reading)
+        except EndOfFile:
+            report.truncated = True
+            report.errors.append(
+                f"truncated: the file ends after {reading.chunks} complete chunk(s) with no "
+                "summary or footer (was the writer killed?)")
+        except CRCValidationError as e:
+            report.errors.append(f"CRC check failed: {e}")
+        except (McapError, ValueError, struct.error) as e:
+            report.errors.append(f"unreadable MCAP record stream: {e}")
+    return reading
+
+
+def _take(record: Any, reading: _Reading) -> None:
+    if isinstance(record, Schema):
+        reading.schemas[record.id] = record
+    elif isinstance(record, Channel):
+        reading.channels[record.id] = record
+    elif isinstance(record, Message):
+        reading.counts[record.channel_id] += 1
+        reading.times[record.channel_id].append(record.log_time)
+        reading.messages[record.channel_id].append(record.data)
+    elif isinstance(record, Metadata):
+        reading.metadata[record.name] = dict(record.metadata)
+        reading.metadata_count += 1
+    elif isinstance(record, Statistics):
+        reading.statistics = record
+    elif isinstance(record, DataEnd):
+        reading.saw_data_end = True
+    elif isinstance(record, Footer):
+        reading.footer = record
+
+
+def _check_summary_crc(path: Path, footer: Footer, report: McapReport) -> None:
+    if footer.summary_crc == 0 or footer.summary_start == 0:
+        return
+    data = path.read_bytes()
+    footer_start = len(data) - 8 - (1 + 8 + _FOOTER_BODY)
+    covered = data[footer.summary_start: footer_start + 1 + 8 + 8 + 8]
+    if zlib.crc32(covered) != footer.summary_crc:
+        report.errors.append("summary CRC in the footer does not match the summary section")
+
+
+def _count_chunks(path: Path) -> int:
+    with open(path, "rb") as f:
+        n = 0
+        try:
+            for record in StreamReader(f, emit_chunks=True).records:
+                n += isinstance(record, Chunk)
+        except (McapError, ValueError, struct.error):
+            pass
+        return n
+
+
+def _check_statistics(reading: _Reading, report: McapReport) -> None:
+    stats = reading.statistics
+    if stats is None:
+        if not report.truncated:
+            report.errors.append("no statistics record in the summary")
+        return
+    total = sum(reading.counts.values())
+    if stats.message_count != total:
+        report.errors.append(f"statistics say {stats.message_count} messages, read {total}")
+    for channel_id, n in stats.channel_message_counts.items():
+        if reading.counts.get(channel_id, 0) != n:
+            topic = reading.channels[channel_id].topic if channel_id in reading.channels else channel_id
+            report.errors.append(f"statistics say {n} messages on {topic}, "
+                                 f"read {reading.counts.get(channel_id, 0)}")
+    if stats.chunk_count != report.chunks:
+        report.errors.append(f"statistics say {stats.chunk_count} chunks, read {report.chunks}")
+    for what, expected, actual in (("channels", stats.channel_count, len(reading.channels)),
+                                   ("schemas", stats.schema_count, len(reading.schemas)),
+                                   ("metadata records", stats.metadata_count, reading.metadata_count)):
+        if expected != actual:
+            report.errors.append(f"statistics say {expected} {what}, read {actual}")
+    all_times = [t for ts in reading.times.values() for t in ts]
+    if all_times and (stats.message_start_time != min(all_times)
+                      or stats.message_end_time != max(all_times)):
+        report.errors.append("statistics message time range differs from the messages read")
+
+
+def _check_topics(reading: _Reading, report: McapReport) -> dict[str, int]:
+    by_topic = {c.topic: cid for cid, c in reading.channels.items()}
+    expected = {t: IMAGE_SCHEMA_NAME for t in CAMERA_TOPICS}
+    expected.update({t: name for t, (name, _) in JSON_SCHEMAS.items()})
+    for topic, schema_name in expected.items():
+        if topic not in by_topic:
+            report.errors.append(f"required topic {topic} is missing")
+            continue
+        channel = reading.channels[by_topic[topic]]
+        schema = reading.schemas.get(channel.schema_id)
+        name = schema.name if schema else "<none>"
+        report.schemas[topic] = name
+        if name != schema_name:
+            report.errors.append(f"{topic} has schema {name!r}, expected {schema_name!r}")
+        if schema and schema.encoding != "jsonschema":
+            report.errors.append(f"{topic} schema encoding is {schema.encoding!r}, expected 'jsonschema'")
+        if channel.message_encoding != "json":
+            report.errors.append(f"{topic} message encoding is {channel.message_encoding!r}, expected 'json'")
+    report.counts = {c.topic: reading.counts.get(cid, 0) for cid, c in reading.channels.items()}
+    return by_topic
+
+
+def _check_steps(reading: _Reading, by_topic: dict[str, int], report: McapReport) -> None:
+    meta = reading.metadata.get(END_METADATA) or reading.metadata.get(START_METADATA) or {}
+    period = int(meta.get("control_period_ns", "0") or 0)
+    if RESULT_TOPIC in by_topic:
+        results = reading.messages.get(by_topic[RESULT_TOPIC], [])
+        if len(results) == 1:
+            report.result = json.loads(results[0])
+        elif not report.truncated:
+            report.errors.append(f"{RESULT_TOPIC} has {len(results)} messages, expected 1")
+    steps = int(report.result["steps"]) if report.result else None
+    for topic in PER_STEP_TOPICS:
+        if topic not in by_topic:
+            continue
+        times = reading.times.get(by_topic[topic], [])
+        if steps is not None and len(times) != steps:
+            report.errors.append(f"{topic} has {len(times)} messages for {steps} steps")
+        if period and sorted(times) != [k * period for k in range(len(times))]:
+            report.errors.append(f"{topic} log times are not one per step at step x {period} ns")
+
+
+def _check_images(reading: _Reading, by_topic: dict[str, int], report: McapReport) -> None:
+    try:
+        import jsonschema
+    except ImportError:
+        jsonschema = None
+    for topic in CAMERA_TOPICS:
+        if topic not in by_topic:
+            continue
+        channel = reading.channels[by_topic[topic]]
+        schema = reading.schemas.get(channel.schema_id)
+        validator = None
+        if jsonschema is not None and schema is not None:
+            validator = jsonschema.Draft7Validator(json.loads(schema.data))
+            report.images_schema_validated = True
+        for i, data in enumerate(reading.messages.get(channel.id, [])):
+            problem = _image_problem(data, validator)
+            if problem:
+                report.errors.append(f"{topic} message {i}: {problem}")
+                break
+            report.images_checked += 1
+
+
+def _image_problem(data: bytes, validator: Any) -> str:
+    try:
+        msg = json.loads(data)
+    except ValueError as e:
+        return f"not JSON ({e})"
+    if validator is not None:
+        errors = sorted(validator.iter_errors(msg), key=lambda e: list(e.path))
+        if errors:
+            return f"violates {IMAGE_SCHEMA_NAME}: {errors[0].message}"
+    for key in ("timestamp", "frame_id", "data", "format"):
+        if key not in msg:
+            return f"missing field {key!r}"
+    magic = _IMAGE_MAGIC.get(msg["format"])
+    if magic is None:
+        return f"format {msg['format']!r} is not png or jpeg"
+    try:
+        raw = base64.b64decode(msg["data"], validate=True)
+    except ValueError:
+        return "data is not valid base64"
+    if not raw.startswith(magic):
+        return f"data does not start with the {msg['format']} signature"
+    return ""
+
+
+def inspect_mcap(path: str | Path) -> McapReport:
+    path = Path(path)
+    report = McapReport(path=str(path))
+    if not path.is_file():
+        report.errors.append(f"no such file: {path}")
+        return report
+    reading = _read_records(path, report)
+    if not reading.channels and report.errors:
+        return report
+    report.chunks = _count_chunks(path)
+    report.metadata = reading.metadata
+    if reading.footer is not None:
+        _check_summary_crc(path, reading.footer, report)
+    _check_statistics(reading, report)
+    by_topic = _check_topics(reading, report)
+    _check_steps(reading, by_topic, report)
+    _check_images(reading, by_topic, report)
+    if not report.truncated and END_METADATA not in reading.metadata:
+        report.errors.append(f"metadata record {END_METADATA!r} is missing")
+    return report
+
+
+def format_report(report: McapReport) -> str:
+    meta = report.metadata.get(END_METADATA) or report.metadata.get(START_METADATA) or {}
+    lines = [f"file: {report.path}"]
+    if meta:
+        lines.append(f"suite {meta.get('suite')} task {meta.get('task_index')} "
+                     f"({meta.get('task_name')}), init state {meta.get('init_index')}, "
+                     f"seed {meta.get('seed')}")
+        lines.append(f"instruction: {meta.get('instruction')}")
+        lines.append(f"adapter {meta.get('adapter_id')} version {meta.get('adapter_version') or '-'}"
+                     f", base {meta.get('base_fingerprint', '')[:16] or '-'}"
+                     f", backend {meta.get('backend')}, tail {meta.get('package_version')}")
+    r = report.result
+    if r:
+        p50, p99 = r.get("latency_p50_ms"), r.get("latency_p99_ms")
+        lat = f"{p50:.2f}/{p99:.2f} ms" if p50 is not None and p99 is not None else "-"
+        lines.append(f"result: {'SUCCESS' if r.get('success') else 'FAILED'} ({r.get('status')}) "
+                     f"after {r.get('steps')} steps, {float(r.get('seconds') or 0):.1f} s, "
+                     f"action latency p50/p99 {lat}")
+        if r.get("failure_reason"):
+            lines.append(f"failure reason: {r['failure_reason']}")
+    else:
+        lines.append(f"result: none ({report.steps} complete steps readable)")
+    lines.append(f"chunks: {report.chunks}, images checked: {report.images_checked}"
+                 f"{' (against the registered Foxglove schema)' if report.images_schema_validated else ''}")
+    for topic, n in sorted(report.counts.items()):
+        lines.append(f"  {topic:34s} {n:5d}  {report.schemas.get(topic, '')}")
+    if report.valid:
+        lines.append("valid: yes")
+    else:
+        lines.append("valid: NO")
+        lines.extend(f"  - {e}" for e in report.errors)
+    return "\n".join(lines)

@@ -1,0 +1,367 @@
+"""Parallel episode workers for `tail-sim run`, their job protocol, and the run summary.
+
+Workers are separate processes (`tail-sim _worker --config JSON`), so each opens its own
+Zenoh session after it starts. They talk to the parent in JSON lines, never pickle:
+  worker -> parent (stdout, prefixed RESULT_PREFIX): {"type": "ready"} once the server
+      answered, {"type": "result", "report": {...}} per episode, {"type": "fatal", ...}
+  parent -> worker (stdin): {"type": "job", "job": {...}} or {"type": "stop"}; EOF = stop.
+Ctrl-C: workers set a flag, finish the step and the MCAP file, report the episode as
+interrupted and exit; the parent collects what came back and prints the partial table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from sim_client.episode import EpisodeReport, percentiles
+
+RESULT_PREFIX = "@@tail-sim "  # marks a worker's protocol lines among library chatter
+
+
+@dataclass
+class RunConfig:
+    """What every worker needs; travels to workers as JSON."""
+    suite: str
+    adapter: str
+    namespace: str = "tail"
+    connect: list[str] | None = None
+    zenoh_config: str | None = None
+    max_steps: int = 0
+    seed: int = 0
+    mcap_dir: str | None = None
+    image_format: str = "png"
+    request_timeout_s: float = 5.0
+    retries: int = 6
+    server_wait_s: float = 10.0
+    expected_version: str | None = None
+    base_fingerprint: str = ""
+
+
+def run_config_json(config: RunConfig) -> str:
+    return json.dumps(asdict(config))
+
+
+EVALUATED = ("success", "policy_failure")  # every other status means "not a policy result"
+
+
+@dataclass
+class EpisodeJob:
+    task_index: int
+    episode: int
+    init_index: int
+    mcap_path: str | None
+    session_id: str
+
+
+def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str | None) -> list[EpisodeJob]:
+    from sim_client.env import EVAL_INIT
+
+    run_id = f"{os.getpid()}-{time.time_ns() % 10**9}"
+    jobs = []
+    for t in tasks:
+        for e in range(episodes):
+            init = EVAL_INIT[(seed + e) % len(EVAL_INIT)]
+            name = f"{suite.name}_t{t}_init{init}_ep{e}.mcap"
+            jobs.append(EpisodeJob(t, e, init, str(Path(mcap_dir) / name) if mcap_dir else None,
+                                   f"{suite.name}-{t}-{e}-{run_id}"))
+    return jobs
+
+
+# ------------------------------------------------------------------ worker side
+
+def worker_main(config: RunConfig) -> int:
+    from sim_client.env import TaskEnv
+    from sim_client.episode import EpisodeInterrupted, RemotePolicy, ServerAbsent, run_episode
+    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    from sim_client.suites import get_suite
+
+    stop = {"requested": False}
+
+    def on_signal(signum, frame):  # finish the step and the file, then leave
+        stop["requested"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    def emit(msg: dict[str, Any]) -> None:
+        sys.stdout.write(RESULT_PREFIX + json.dumps(msg) + "\n")
+        sys.stdout.flush()
+
+    try:
+        policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
+                              timeout_s=config.request_timeout_s, expected_version=config.expected_version)
+        policy.retry.attempts = config.retries
+        policy.wait_for_server(config.server_wait_s)
+    except (ServerAbsent, ValueError) as e:
+        emit({"type": "fatal", "reason": f"no tail-serve reachable: {e}"})
+        return 3
+    suite = get_suite(config.suite)
+    env, env_task = None, None
+    try:
+        emit({"type": "ready"})
+        for line in sys.stdin:
+            msg = json.loads(line)
+            if msg.get("type") != "job" or stop["requested"]:
+                break
+            job = EpisodeJob(**msg["job"])
+            task = suite.tasks[job.task_index]
+            try:
+                if env_task != job.task_index:
+                    if env is not None:
+                        env.close()
+                    env, env_task = None, None
+                    env, env_task = TaskEnv(task, cameras=True, camera_size=128), job.task_index
+                recorder = None
+                if job.mcap_path:
+                    info = EpisodeInfo(suite=suite.name, task_index=task.index, task_name=task.name,
+                                       instruction=task.language, adapter_id=config.adapter,
+                                       adapter_version=config.expected_version or "",
+                                       base_fingerprint=config.base_fingerprint, seed=config.seed,
+                                       init_index=job.init_index, backend="remote",
+                                       control_period_ns=int(1e9 / env.libero_env.control_freq))
+                    recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format)
+                report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
+                                     session_id=job.session_id, should_stop=lambda: stop["requested"])
+            except EpisodeInterrupted as e:
+                report = e.report
+            except Exception as e:  # env construction or file errors: report, keep serving jobs
+                report = EpisodeReport(suite=suite.name, task_index=job.task_index,
+                                       init_index=job.init_index, success=False, steps=0, seconds=0.0,
+                                       status="error", failure_reason=f"{type(e).__name__}: {e}")
+            emit({"type": "result", "job": asdict(job), "report": report.to_dict(with_latencies=True)})
+            if report.status == "interrupted":
+                break
+    finally:
+        if env is not None:
+            env.close()
+        policy.close()
+    return 130 if stop["requested"] else 0
+
+
+# ------------------------------------------------------------------ parent side
+
+class _Worker:
+    def __init__(self, index: int, config: RunConfig, events: queue.Queue):
+        self.index = index
+        cmd = [sys.executable, "-m", "sim_client.cli", "_worker", "--config", run_config_json(config)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     bufsize=1, start_new_session=False)
+        self.job: EpisodeJob | None = None
+        self.task: int | None = None
+        self.alive = True
+        threading.Thread(target=self._read, args=(events,), daemon=True).start()
+
+    def _read(self, events: queue.Queue) -> None:
+        for line in self.proc.stdout:
+            events.put((self.index, line.rstrip("\n")))
+        events.put((self.index, None))
+
+    def send(self, msg: dict[str, Any]) -> None:
+        try:
+            self.proc.stdin.write(json.dumps(msg) + "\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            pass
+
+    def close_stdin(self) -> None:
+        try:
+            self.proc.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass
+
+
+class _Scheduler:
+    """Hands a worker more episodes of the task it already has an env for."""
+
+    def __init__(self, jobs: list[EpisodeJob]):
+        self.remaining: dict[int, deque[EpisodeJob]] = defaultdict(deque)
+        for job in jobs:
+            self.remaining[job.task_index].append(job)
+
+    def next_for(self, worker: _Worker, workers: list[_Worker]) -> EpisodeJob | None:
+        if worker.task is not None and self.remaining.get(worker.task):
+            return self.remaining[worker.task].popleft()
+        busy = defaultdict(int)
+        for w in workers:
+            if w.alive and w.task is not None and w is not worker:
+                busy[w.task] += 1
+        open_tasks = [t for t, q in self.remaining.items() if q]
+        if not open_tasks:
+            return None
+        task = max(open_tasks, key=lambda t: (len(self.remaining[t]) / (1 + busy[t]), -t))
+        return self.remaining[task].popleft()
+
+    def drain(self) -> list[EpisodeJob]:
+        left = [j for q in self.remaining.values() for j in q]
+        self.remaining.clear()
+        return left
+
+
+def _missing_report(job: EpisodeJob, suite: str, status: str, reason: str) -> EpisodeReport:
+    return EpisodeReport(suite=suite, task_index=job.task_index, init_index=job.init_index,
+                         success=False, steps=0, seconds=0.0, status=status, failure_reason=reason,
+                         mcap_path=job.mcap_path or "")
+
+
+def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple[list[EpisodeReport], bool]:
+    """Run every job; returns (reports in job order, interrupted)."""
+    from tqdm import tqdm
+
+    events: queue.Queue = queue.Queue()
+    workers = [_Worker(i, config, events) for i in range(min(n_workers, len(jobs)))]
+    scheduler = _Scheduler(jobs)
+    reports: dict[str, EpisodeReport] = {}
+    last_fatal = ""
+    interrupted = False
+    bar = tqdm(total=len(jobs), desc=f"{config.suite}/{config.adapter}", unit="ep", file=sys.stderr)
+
+    def assign(worker: _Worker) -> None:
+        job = None if interrupted else scheduler.next_for(worker, workers)
+        worker.job = job
+        if job is None:
+            worker.close_stdin()
+        else:
+            worker.task = job.task_index
+            worker.send({"type": "job", "job": asdict(job)})
+
+    def handle(index: int, line: str | None) -> None:
+        nonlocal last_fatal
+        worker = workers[index]
+        if line is None:  # the worker's stdout closed: it exited
+            worker.alive = False
+            worker.proc.wait()
+            if worker.job is not None and worker.job.session_id not in reports:
+                reports[worker.job.session_id] = _missing_report(
+                    worker.job, config.suite, "error",
+                    f"worker exited with code {worker.proc.returncode} during the episode")
+                bar.update(1)
+            return
+        if not line.startswith(RESULT_PREFIX):
+            bar.write(line, file=sys.stderr)  # library chatter from the worker
+            return
+        msg = json.loads(line[len(RESULT_PREFIX):])
+        if msg["type"] == "ready":
+            assign(worker)
+        elif msg["type"] == "fatal":
+            last_fatal = msg["reason"]
+            bar.write(f"tail-sim: worker {index}: {last_fatal}", file=sys.stderr)
+        elif msg["type"] == "result":
+            report = EpisodeReport(**msg["report"])
+            reports[msg["job"]["session_id"]] = report
+            bar.update(1)
+            bar.set_postfix(success=sum(r.success for r in reports.values()))
+            if report.status not in EVALUATED:
+                bar.write(f"tail-sim: task {report.task_index} init {report.init_index}: "
+                          f"{report.status}: {report.failure_reason}", file=sys.stderr)
+            worker.job = None
+            assign(worker)
+
+    try:
+        while any(w.alive for w in workers):
+            try:
+                handle(*events.get(timeout=0.5))
+            except queue.Empty:
+                pass
+    except KeyboardInterrupt:
+        interrupted = True
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the workers finish their files
+        bar.write("tail-sim: interrupted; finishing the episodes in progress", file=sys.stderr)
+        for w in workers:
+            if w.alive:
+                try:
+                    os.kill(w.proc.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+                w.close_stdin()
+        deadline = time.monotonic() + 60
+        while any(w.alive for w in workers) and time.monotonic() < deadline:
+            try:
+                handle(*events.get(timeout=0.5))
+            except queue.Empty:
+                pass
+        for w in workers:
+            if w.alive:
+                w.proc.kill()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    bar.close()
+    reason = ("interrupted before it started" if interrupted
+              else f"no worker left to run it ({last_fatal or 'workers exited'})")
+    status = "interrupted" if interrupted else "server_gone" if last_fatal else "error"
+    for job in scheduler.drain():
+        reports[job.session_id] = _missing_report(job, config.suite, status, reason)
+    return [reports.get(j.session_id) or _missing_report(j, config.suite, status, reason)
+            for j in jobs], interrupted
+
+
+# ------------------------------------------------------------------ summary
+
+def _aggregate(reports: list[EpisodeReport]) -> dict[str, Any]:
+    evaluated = [r for r in reports if r.status in EVALUATED]
+    latencies = [x for r in reports for x in r.latencies_ms]
+    p50, p99 = percentiles(latencies)
+    n = len(evaluated)
+    return {
+        "episodes": len(reports),
+        "evaluated": n,
+        "successes": sum(r.success for r in evaluated),
+        "success_rate": round(sum(r.success for r in evaluated) / n, 4) if n else None,
+        "mean_steps": round(sum(r.steps for r in evaluated) / n, 1) if n else None,
+        "latency_p50_ms": p50,
+        "latency_p99_ms": p99,
+        "not_evaluated": len(reports) - n,
+        "statuses": dict(sorted({s: sum(r.status == s for r in reports)
+                                 for s in {r.status for r in reports}}.items())),
+    }
+
+
+def summarize(config: RunConfig, suite, tasks: list[int], jobs: list[EpisodeJob],
+              reports: list[EpisodeReport], interrupted: bool) -> dict[str, Any]:
+    per_task = []
+    for t in tasks:
+        row = _aggregate([r for r in reports if r.task_index == t])
+        per_task.append({"task_index": t, "name": suite.tasks[t].name, **row})
+    versions = sorted({r.adapter_version for r in reports if r.adapter_version})
+    return {
+        "suite": config.suite, "adapter_id": config.adapter,
+        "expected_adapter_version": config.expected_version, "adapter_versions_seen": versions,
+        "base_fingerprint": config.base_fingerprint, "namespace": config.namespace,
+        "max_steps": config.max_steps, "seed": config.seed, "mcap_dir": config.mcap_dir,
+        "interrupted": interrupted, "tasks": per_task, "overall": _aggregate(reports),
+        "episodes": [dict(r.to_dict(), episode=j.episode) for j, r in zip(jobs, reports)],
+    }
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    def pct(x):
+        return "-" if x is None else f"{100 * x:5.1f}%"
+
+    def num(x, fmt):
+        return "-" if x is None else format(x, fmt)
+
+    head = (f"{'task':>4}  {'name':<44} {'episodes':>8} {'success':>8} {'mean steps':>10} "
+            f"{'p50 ms':>8} {'p99 ms':>8} {'not eval':>8}")
+    lines = [f"suite {summary['suite']}, adapter {summary['adapter_id']} "
+             f"(version {summary['expected_adapter_version'] or '-'}), max {summary['max_steps']} steps",
+             head, "-" * len(head)]
+    rows = [(str(t["task_index"]), t["name"][:44], t) for t in summary["tasks"]]
+    rows.append(("all", "", summary["overall"]))
+    for key, name, r in rows:
+        lines.append(f"{key:>4}  {name:<44} {r['episodes']:>8} {pct(r['success_rate']):>8} "
+                     f"{num(r['mean_steps'], '.1f'):>10} {num(r['latency_p50_ms'], '.2f'):>8} "
+                     f"{num(r['latency_p99_ms'], '.2f'):>8} {r['not_evaluated']:>8}")
+    other = {s: n for s, n in summary["overall"]["statuses"].items() if s not in EVALUATED}
+    if other:
+        lines.append("not evaluated: " + ", ".join(f"{n} {s}" for s, n in other.items())
+                     + " (server or run problems, not policy failures)")
+    return "\n".join(lines)
