@@ -89,7 +89,9 @@ class DemoFileWriter:
     in memory. Anything left as `.tmp` (a killed run) is replaced by the next writer.
     """
 
-    def __init__(self, path: Path, info: TaskFileInfo, image_compression: str | None = "lzf"):
+    # gzip level 1: half the bytes for ~1.5 ms per frame (rendering one costs ~80 ms), and
+    # unlike lzf every HDF5 reader can decode it.
+    def __init__(self, path: Path, info: TaskFileInfo, image_compression: str | None = "gzip"):
         self.path = Path(path)
         self.tmp = tmp_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,7 +145,9 @@ class DemoFileWriter:
         for name in IMAGE_KEYS:
             frames = np.ascontiguousarray(demo.obs[name], dtype=np.uint8)
             chunk = (min(length, 16),) + frames.shape[1:]
-            obs.create_dataset(name, data=frames, chunks=chunk, compression=self.image_compression)
+            opts = 1 if self.image_compression == "gzip" else None
+            obs.create_dataset(name, data=frames, chunks=chunk, compression=self.image_compression,
+                               compression_opts=opts)
         for name in LOW_DIM_KEYS:
             obs.create_dataset(name, data=np.asarray(demo.obs[name], dtype=np.float64))
         ee = np.asarray(demo.obs["ee_states"], dtype=np.float64)

@@ -1,0 +1,233 @@
+"""One task's demonstration work (runs inside a tail-demos worker process).
+
+(1) Build a camera-less TaskEnv and run the ScriptedExpert from training init states until
+enough episodes succeed (failed ones are dropped). (2) Build a camera env, replay each
+kept episode's simulator states with `set_sim_state` + `render_views`, and stream the
+frames into one LIBERO-layout hdf5 (`hdf5_io.DemoFileWriter`: NAME.tmp, renamed when whole).
+
+Init states and seeds: attempt j starts from init state TRAIN_INIT[j % 40] with its own
+expert seed (from --seed, suite, task and j). The first 40 attempts use each training init
+state once; later attempts ("extra randomised starts") reuse init states 0-39 with a
+different expert seed, so the noisy expert takes a different path. The held-out
+evaluation init states 40-49 are never used. The first `demos - valid` kept episodes (in
+attempt order) are the training split, the rest validation (`mask/train`, `mask/valid`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+import zlib
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo
+
+Emit = Callable[[dict], None]
+N_TRAIN_INIT = 40  # TRAIN_INIT = range(0, 40) in sim_client.env
+
+
+@dataclass
+class TaskJob:
+    """One task's work, sent to a worker as JSON."""
+
+    suite: str
+    task_index: int
+    demos: int  # kept demonstrations wanted (images) or attempts to run (no images)
+    valid: int  # how many of the kept demos are validation
+    out: str
+    images: bool = True
+    seed: int = 0
+    fast_render: bool = False
+    max_attempts: int = 0  # images mode: give up after this many attempts
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> "TaskJob":
+        return cls(**json.loads(text))
+
+
+@dataclass
+class TaskResult:
+    """One row of the report."""
+
+    suite: str
+    task: str
+    index: int
+    language: str
+    mode: str  # "images" or "no-images"
+    attempts: int = 0
+    successes: int = 0
+    success_rate: float = 0.0
+    mean_length: float = 0.0
+    seconds: float = 0.0
+    expert_seconds: float = 0.0
+    render_seconds: float = 0.0
+    demos: int = 0  # written to the file
+    train: int = 0
+    valid: int = 0
+    init_indices: list[int] = field(default_factory=list)
+    failures: dict[str, int] = field(default_factory=dict)
+    file: str = ""
+    status: str = "done"  # done | short | skipped | failed
+    error: str = ""
+
+
+def task_file(out: Path, suite: str, task_name: str) -> Path:
+    """Where a task's demonstrations live: OUT/<suite>/<task name>_demo.hdf5 (LIBERO naming)."""
+    return Path(out) / suite / f"{task_name}_demo.hdf5"
+
+
+def expert_report_file(out: Path, suite: str, task_name: str) -> Path:
+    """--no-images results, kept so that a re-run skips finished tasks."""
+    return Path(out) / suite / f"{task_name}_expert.json"
+
+
+def expert_seed(seed: int, suite: str, task_index: int, attempt: int) -> int:
+    seq = np.random.SeedSequence([seed, zlib.crc32(suite.encode()), task_index, attempt])
+    return int(seq.generate_state(1)[0])
+
+
+def attempt_plan(job: TaskJob) -> Iterator[tuple[int, int]]:
+    """(init_index, expert_seed) per attempt; only training init states 0-39."""
+    limit = job.demos if not job.images else job.max_attempts
+    for attempt in range(limit):
+        yield attempt % N_TRAIN_INIT, expert_seed(job.seed, job.suite, job.task_index, attempt)
+
+
+def _make_env(spec, cameras: bool, fast_render: bool = False):
+    from sim_client.env import TaskEnv
+
+    return TaskEnv(spec, cameras=cameras, camera_size=128, fast_render=fast_render)
+
+
+def _make_expert(spec, seed: int):
+    from sim_client.expert import ScriptedExpert
+
+    return ScriptedExpert(spec, seed=seed)
+
+
+def _task_spec(suite: str, index: int):
+    from sim_client.suites import get_suite
+
+    s = get_suite(suite)
+    return s.tasks[index], s.max_steps
+
+
+def render_episode(env, sim_states: np.ndarray) -> np.ndarray:
+    """Replay simulator states and render both views: (T, 2, H, W, 3) uint8."""
+    frames = []
+    for state in sim_states:
+        env.set_sim_state(state)
+        frames.append(env.render_views())
+    return np.stack(frames)
+
+
+def _file_info(spec) -> TaskFileInfo:
+    return TaskFileInfo(
+        suite=spec.suite, task_index=spec.index, task_name=spec.name, language=spec.language,
+        bddl_file=str(spec.bddl_file), libero_suite=spec.libero_suite,
+        libero_index=spec.libero_index, problem_name=_problem_name(spec.bddl_file),
+        env_args={"robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
+                  "camera_names": ["agentview", "robot0_eye_in_hand"],
+                  "camera_heights": 128, "camera_widths": 128, "wrapper": "sim_client.env.TaskEnv"},
+    )
+
+
+def _problem_name(bddl_file) -> str:
+    """The (:problem NAME) of a BDDL file, which LIBERO's TASK_MAPPING keys on."""
+    try:
+        text = Path(bddl_file).read_text()
+    except OSError:
+        return ""
+    start = text.find("(problem")
+    if start < 0:
+        return ""
+    return text[start + len("(problem"):].split(")")[0].strip()
+
+
+def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_expert,
+             task_spec=_task_spec) -> TaskResult:
+    """Expert phase, then (images mode) render phase and the hdf5. Runs in a worker."""
+    t0 = time.monotonic()
+    spec, max_steps = task_spec(job.suite, job.task_index)
+    result = TaskResult(suite=job.suite, task=spec.name, index=job.task_index,
+                        language=spec.language, mode="images" if job.images else "no-images")
+    kept, lengths, failures = [], [], Counter()
+    env = make_env(spec, cameras=False)
+    try:
+        for init_index, seed in attempt_plan(job):
+            if job.images and len(kept) >= job.demos:
+                break
+            episode = make_expert(spec, seed).run(env, init_index, max_steps)
+            result.attempts += 1
+            if episode.success:
+                lengths.append(int(episode.steps))
+                if job.images:
+                    kept.append((init_index, seed, episode))
+            else:
+                failures[episode.reason or "no success"] += 1
+            emit({"event": "attempt", "success": bool(episode.success), "steps": int(episode.steps)})
+    finally:
+        env.close()
+    result.successes = len(lengths)
+    result.success_rate = result.successes / max(result.attempts, 1)
+    result.mean_length = float(np.mean(lengths)) if lengths else 0.0
+    result.failures = dict(failures.most_common())
+    result.expert_seconds = time.monotonic() - t0
+    if job.images:
+        _render_and_write(job, spec, kept, result, emit, make_env)
+    result.seconds = time.monotonic() - t0
+    if job.images and kept:
+        result.status = "done" if len(kept) >= job.demos else "short"
+    elif job.images:
+        result.status, result.error = "failed", "the expert succeeded in no attempt"
+    else:
+        save_expert_result(job, result)
+    return result
+
+
+def _render_and_write(job: TaskJob, spec, kept: list, result: TaskResult, emit: Emit, make_env) -> None:
+    if not kept:
+        return
+    t0 = time.monotonic()
+    path = task_file(Path(job.out), job.suite, spec.name)
+    n_train = len(kept) - min(job.valid, max(len(kept) - 1, 0))
+    env = make_env(spec, cameras=True, fast_render=job.fast_render)
+    writer = DemoFileWriter(path, _file_info(spec))
+    try:
+        for i, (init_index, seed, ep) in enumerate(kept):
+            frames = render_episode(env, ep.sim_states)
+            obs = {"agentview_rgb": frames[:, 0], "eye_in_hand_rgb": frames[:, 1]}
+            obs.update({k: np.asarray(ep.low_dim[k]) for k in ("joint_states", "gripper_states", "ee_states")})
+            writer.add_demo(DemoData(
+                actions=ep.actions, states=ep.sim_states, obs=obs, rewards=ep.rewards,
+                dones=ep.dones, init_index=init_index, expert_seed=seed,
+                split="train" if i < n_train else "valid"))
+            emit({"event": "rendered", "steps": int(ep.steps)})
+        result.demos, result.train, result.valid = len(kept), n_train, len(kept) - n_train
+        result.init_indices = [k[0] for k in kept]
+        result.file = str(path)
+        result.render_seconds = time.monotonic() - t0
+        result.seconds = time.monotonic() - t0 + result.expert_seconds
+        result.status = "done" if len(kept) >= job.demos else "short"
+        writer.finish(asdict(result))
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        env.close()
+
+
+def save_expert_result(job: TaskJob, result: TaskResult) -> None:
+    path = expert_report_file(Path(job.out), job.suite, result.task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({**asdict(result), "seed": job.seed}, indent=1))
+    os.replace(tmp, path)
