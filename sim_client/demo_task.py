@@ -152,6 +152,25 @@ def _problem_name(bddl_file) -> str:
     return text[start + len("(problem"):].split(")")[0].strip()
 
 
+@dataclass
+class _FailedAttempt:
+    reason: str
+    steps: int = 0
+    success: bool = False
+
+
+def _attempt(make_expert, spec, seed: int, env, init_index: int, max_steps: int):
+    """One expert episode; an exception inside the expert counts as a failed attempt (the
+    next attempt resets the env), so one bad start cannot sink a whole task."""
+    try:
+        return make_expert(spec, seed).run(env, init_index, max_steps)
+    except Exception as err:  # noqa: BLE001 (reported in the task's failure reasons)
+        import traceback
+
+        traceback.print_exc()  # into the worker's log
+        return _FailedAttempt(reason=f"expert raised {type(err).__name__}: {str(err)[:120]}")
+
+
 def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_expert,
              task_spec=_task_spec) -> TaskResult:
     """Expert phase, then (images mode) render phase and the hdf5. Runs in a worker."""
@@ -165,7 +184,7 @@ def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_exp
         for init_index, seed in attempt_plan(job):
             if job.images and len(kept) >= job.demos:
                 break
-            episode = make_expert(spec, seed).run(env, init_index, max_steps)
+            episode = _attempt(make_expert, spec, seed, env, init_index, max_steps)
             result.attempts += 1
             if episode.success:
                 lengths.append(int(episode.steps))

@@ -163,6 +163,19 @@ def test_task_with_no_success_is_failed_and_has_no_file(tmp_path):
     assert not task_file(tmp_path, "spatial", "task0").exists()
 
 
+def test_expert_exception_counts_as_failed_attempt(tmp_path):
+    class FlakyExpert(FakeExpert):
+        def run(self, env, init_index, max_steps):
+            if init_index == 1:
+                raise RuntimeError("no grasp found for the bowl")
+            return super().run(env, init_index, max_steps)
+
+    job = TaskJob(suite="spatial", task_index=0, demos=3, valid=0, out=str(tmp_path), max_attempts=9)
+    r = run_task(job, lambda e: None, make_env=FakeEnv, make_expert=FlakyExpert, task_spec=fake_spec)
+    assert (r.status, r.attempts, r.successes, r.init_indices) == ("done", 4, 3, [0, 2, 3])
+    assert r.failures == {"expert raised RuntimeError: no grasp found for the bowl": 1}
+
+
 def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
     from sim_client import demos_cli
 
@@ -182,3 +195,45 @@ def test_worker_process_failure_is_reported(tmp_path):
     (r,) = pool.run([job])
     assert r.status == "failed" and "no_such_suite" in r.error
     assert events and events[-1]["event"] == "error"
+
+
+@pytest.mark.slow
+def test_real_libero_generate_inspect_replay(tmp_path, capsys):
+    """Real path: ScriptedExpert without cameras on spatial task 0, replay-rendered into an
+    hdf5 by a spawned worker, read back by inspect, its actions replayed to success."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from sim_client import demos_cli
+    from sim_client.suites import get_task
+
+    out = tmp_path / "demos"
+    argv = ["generate", "--suite", "spatial", "--tasks", "0", "--demos", "2", "--valid", "1",
+            "--out", str(out), "--json"]
+    assert demos_cli.main(argv) == 0
+    (row,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tasks"]
+    assert (row["suite"], row["index"], row["status"], row["successes"]) == ("spatial", 0, "done", 2)
+    assert row["attempts"] >= 2 and row["mean_length"] > 0 and row["seconds"] > 0
+    assert max(row["init_indices"]) < 40
+    path = task_file(out, "spatial", get_task("spatial", 0).name)
+    assert (out / "report.json").exists() and "| spatial | 0 |" in (out / "report.md").read_text()
+
+    assert demos_cli.main(["inspect", str(path), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["problems"] == [] and s["num_demos"] == 2 and s["masks"] == {"train": 1, "valid": 1}
+    assert s["language"] == get_task("spatial", 0).language
+    assert s["obs"]["agentview_rgb"] == {"shape": [128, 128, 3], "dtype": "uint8"}
+    assert s["obs"]["joint_states"]["shape"] == [7] and s["obs"]["ee_states"]["shape"] == [6]
+    demo = read_demo(path, 0)
+    assert demo.length > 10 and demo.split == "train"
+    for key in ("agentview_rgb", "eye_in_hand_rgb"):  # real pictures that change over time
+        frames = demo.obs[key].astype(np.float32)
+        assert frames.std() > 10 and np.abs(frames[-1] - frames[0]).mean() > 1
+
+    assert demos_cli.main(["replay", str(path), "--demo", "1", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rep["success"] and rep["first_success_step"] <= rep["steps"]
+    assert rep["init_state_max_abs_diff"] < 1e-9 and rep["state_max_abs_diff"] < 1e-6
+
+    # A re-run finds the finished file and skips the task.
+    assert demos_cli.main(argv) == 0
+    (again,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tasks"]
+    assert again["status"] == "skipped" and again["successes"] == 2
