@@ -172,8 +172,8 @@ def test_expert_exception_counts_as_failed_attempt(tmp_path):
 
     job = TaskJob(suite="spatial", task_index=0, demos=3, valid=0, out=str(tmp_path), max_attempts=9)
     r = run_task(job, lambda e: None, make_env=FakeEnv, make_expert=FlakyExpert, task_spec=fake_spec)
-    assert (r.status, r.attempts, r.successes, r.init_indices) == ("done", 4, 3, [0, 2, 3])
-    assert r.failures == {"expert raised RuntimeError: no grasp found for the bowl": 1}
+    assert (r.status, r.attempts, r.successes, r.init_indices) == ("done", 5, 3, [0, 2, 4])
+    assert r.failures == {"expert raised RuntimeError: no grasp found for the bowl": 1, "dropped the bowl": 1}
 
 
 def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
