@@ -1,0 +1,208 @@
+"""tail-bench render: stock vs fast rendering of LIBERO's two camera views.
+
+Builds one real LIBERO task env, drives the arm through a few seeded motions from
+several fixed init states, and renders every recorded simulator state with both paths
+in the same process: stock (robosuite's `sim.render`, what LIBERO observations use) and
+fast (`sim_client.fast_render.FastRenderer`, simplified render meshes). A frame is one
+camera image; frames/s counts rendering plus read-back, not physics. The mean absolute
+pixel difference (0-255) is over every pixel of every frame. With --json the last
+stdout line is {"stock_fps": F, "fast_fps": F, "mean_abs_diff": F}.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+STEPS_PER_START = 8   # recorded states per init state: the arm moves between them
+
+
+@dataclass
+class Measurement:
+    frames: int
+    stock_s: float
+    fast_s: float
+    mean_abs_diff: float
+    per_view_diff: list[float]
+    update_scene_ms: float   # fast path: building the scene per view
+    draw_read_ms: float      # fast path: mjr_render + read-back per view
+    build_s: float           # fast path: simplification (or cache load) + GL context
+    stats_line: str
+    sample: tuple[np.ndarray, np.ndarray]  # (stock, fast) images of one state
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="tail-bench render", description=__doc__.splitlines()[0])
+    p.add_argument("--suite", default="spatial", help="TAIL suite (default spatial)")
+    p.add_argument("--task", type=int, default=0, help="task index inside the suite (default 0)")
+    p.add_argument("--frames", type=int, default=48, help="camera images per path, rounded up to whole states (default 48)")
+    p.add_argument("--edge-mm", type=float, default=None,
+                   help="fast path: target triangle side in mm (default: FastRenderConfig's)")
+    p.add_argument("--png", default=None, help="write a side-by-side PNG (stock | fast | difference)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="last stdout line is the result JSON")
+    args = p.parse_args(argv)
+    if args.frames < 2:
+        p.error("--frames must be >= 2")
+    if args.edge_mm is not None and not args.edge_mm > 0:
+        p.error("--edge-mm must be > 0")
+    return args
+
+
+def record_states(env, n_states: int, seed: int) -> list[np.ndarray]:
+    """Flat sim states: from init states 0, 1, ..., STEPS_PER_START smooth random moves each."""
+    rng = np.random.default_rng(seed)
+    states: list[np.ndarray] = []
+    start = 0
+    while len(states) < n_states:
+        env.reset(start % env.n_init_states)
+        direction = rng.uniform(-1, 1, 3)
+        for _ in range(STEPS_PER_START):
+            if len(states) == n_states:
+                break
+            action = np.zeros(7)
+            action[:3] = 0.8 * direction + 0.2 * rng.uniform(-1, 1, 3)
+            action[3:6] = 0.1 * rng.uniform(-1, 1, 3)
+            action[6] = 1.0 if rng.random() < 0.3 else -1.0
+            env.step(action)
+            states.append(env.get_sim_state())
+        start += 1
+    return states
+
+
+def measure(env, renderer, states: list[np.ndarray]) -> Measurement:
+    n_views = len(renderer.camera_names)
+    env.set_sim_state(states[0])
+    env.render_views(), renderer.render()  # warm-up: first draws upload buffers
+    stock_s = fast_s = 0.0
+    abs_sum = np.zeros(n_views)
+    done = 0
+    sample = None
+    for i, state in enumerate(states):
+        env.set_sim_state(state)
+        # Alternate the order so neither path always runs on a warm cache.
+        order = ("stock", "fast") if i % 2 == 0 else ("fast", "stock")
+        for path in order:
+            t = time.perf_counter()
+            if path == "stock":
+                stock = env.render_views()
+                stock_s += time.perf_counter() - t
+            else:
+                fast = renderer.render()
+                fast_s += time.perf_counter() - t
+        abs_sum += np.abs(stock.astype(np.int16) - fast.astype(np.int16)).mean(axis=(1, 2, 3))
+        done += n_views
+        if sample is None or i == len(states) // 2:
+            sample = (stock.copy(), fast.copy())
+    update_ms, draw_ms = fast_breakdown(renderer)
+    per_view = (abs_sum / len(states)).tolist()
+    return Measurement(done, stock_s, fast_s, float(np.mean(per_view)), per_view,
+                       update_ms, draw_ms, renderer.stats.seconds, renderer.stats_line, sample)
+
+
+def fast_breakdown(renderer, repeats: int = 10) -> tuple[float, float]:
+    """ms per view of the fast path's two halves: scene update, draw + read-back."""
+    r = renderer._renderer
+    upd = draw = 0.0
+    for _ in range(repeats):
+        for cam in renderer.camera_names:
+            t0 = time.perf_counter()
+            r.update_scene(renderer.data, camera=cam, scene_option=renderer._option)
+            t1 = time.perf_counter()
+            r.render()
+            draw += time.perf_counter() - t1
+            upd += t1 - t0
+    renderer._restore_stock_context()
+    n = repeats * len(renderer.camera_names)
+    return 1000 * upd / n, 1000 * draw / n
+
+
+def write_png(path: str, m: Measurement, camera_names) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stock, fast = m.sample
+    fig, axes = plt.subplots(len(camera_names), 3, figsize=(7.5, 2.6 * len(camera_names)), squeeze=False)
+    for row, cam in enumerate(camera_names):
+        diff = np.abs(stock[row].astype(np.int16) - fast[row].astype(np.int16)).mean(axis=2)
+        panels = [(stock[row], f"stock {cam}"), (fast[row], f"fast {cam}"),
+                  (diff, f"|diff| mean {diff.mean():.2f}")]
+        for ax, (img, title) in zip(axes[row], panels):
+            ax.imshow(img, cmap="magma", vmin=0, vmax=64) if img.ndim == 2 else ax.imshow(img)
+            ax.set_title(title, fontsize=8)
+            ax.axis("off")
+    fig.suptitle(f"stock {m.frames / m.stock_s:.1f} fps, fast {m.frames / m.fast_s:.1f} fps "
+                 f"({m.stock_s / m.fast_s:.1f}x), mean |diff| {m.mean_abs_diff:.2f} / 255", fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args) -> Measurement:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from sim_client.env import CAMERA_NAMES, TaskEnv
+    from sim_client.fast_render import FastRenderConfig, FastRenderer
+    from sim_client.mesh_simplify import SimplifyConfig
+    from sim_client.suites import get_task
+
+    task = get_task(args.suite, args.task)
+    config = FastRenderConfig()
+    if args.edge_mm is not None:
+        config = FastRenderConfig(simplify=SimplifyConfig(edge_m=args.edge_mm / 1000))
+    n_states = -(-args.frames // len(CAMERA_NAMES))
+    with TaskEnv(task, cameras=True, camera_size=128) as env:
+        states = record_states(env, n_states, args.seed)
+        renderer = FastRenderer(env.libero_env, CAMERA_NAMES, env.camera_size, config)
+        try:
+            return measure(env, renderer, states)
+        finally:
+            renderer.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from sim_client.suites import SuiteError
+
+    try:
+        # LIBERO and robosuite print banners on stdout; keep it for our table / JSON.
+        with contextlib.redirect_stdout(sys.stderr):
+            m = run(args)
+    except SuiteError as exc:
+        print(f"tail-bench render: {exc}", file=sys.stderr)
+        return 2
+    stock_fps, fast_fps = m.frames / m.stock_s, m.frames / m.fast_s
+    from sim_client.env import CAMERA_NAMES
+
+    if args.png:
+        write_png(args.png, m, CAMERA_NAMES)
+    lines = [
+        f"task {args.suite}/{args.task}, {m.frames} frames (128x128 views) per path",
+        f"{'path':<6} {'frames/s':>9} {'ms/frame':>9}",
+        f"{'stock':<6} {stock_fps:9.1f} {1000 * m.stock_s / m.frames:9.1f}",
+        f"{'fast':<6} {fast_fps:9.1f} {1000 * m.fast_s / m.frames:9.1f}",
+        f"speed-up {stock_fps and fast_fps / stock_fps:.2f}x, mean |diff| {m.mean_abs_diff:.2f} / 255 "
+        f"(per view {', '.join(f'{c} {d:.2f}' for c, d in zip(CAMERA_NAMES, m.per_view_diff))})",
+        f"fast path per view: update_scene {m.update_scene_ms:.2f} ms, draw + read-back {m.draw_read_ms:.2f} ms",
+        f"fast path build: {m.stats_line}",
+    ]
+    if args.png:
+        lines.append(f"wrote {args.png}")
+    print("\n".join(lines), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"stock_fps": round(stock_fps, 2), "fast_fps": round(fast_fps, 2),
+                          "mean_abs_diff": round(m.mean_abs_diff, 3)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
