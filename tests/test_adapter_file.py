@@ -1,0 +1,124 @@
+import json
+import struct
+
+import pytest
+import torch
+from safetensors.torch import save_file as raw_save
+
+from adapters import AdapterConfig, AdapterSet, AdapterWeights
+from adapters.file import AdapterFileError, load_adapter, save_adapter
+from policy.checkpoint import fingerprint
+from policy.safetensors_io import save_file
+from tests.policy_fixtures import tiny_batch, tiny_model
+
+
+@pytest.fixture()
+def saved(tmp_path):
+    m = tiny_model()
+    fp = fingerprint(m)
+    torch.manual_seed(0)
+    aset = AdapterSet(m, AdapterConfig.from_method("lora+prefix+bottleneck"))
+    with torch.no_grad():
+        for p in aset.trainable_parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    path = tmp_path / "spatial.safetensors"
+    save_adapter(path, aset, fp, suite="spatial", tasks=[{"name": "t0", "instruction": "put the bowl on the plate"}],
+                 training={"epochs": 1}, metrics={"val_loss": 1.0})
+    return m, fp, aset, path
+
+
+def _rewrite(path, out, tensors=None, meta=None):
+    t, m = load_adapter(path)
+    save_file(out, tensors(t) if tensors else t, meta(m) if meta else m)
+    return out
+
+
+def test_save_load_same_outputs(saved):
+    m, fp, aset, path = saved
+    tensors, meta = load_adapter(path, base_fingerprint=fp)
+    assert meta["suite"] == "spatial" and meta["kinds"] == ["lora", "prefix", "bottleneck"]
+    assert meta["base_fingerprint"] == fp and meta["tasks"][0]["instruction"]
+    assert set(meta) >= {"format", "format_version", "config", "targets", "training", "metrics", "created"}
+    b = tiny_batch(m)
+    with torch.no_grad():
+        assert torch.equal(m(b, adapter=aset.weights()).means, m(b, adapter=AdapterWeights.from_tensors(tensors)).means)
+    assert not list(path.parent.glob("*.tmp"))
+
+
+def test_rejects_truncated(saved, tmp_path):
+    *_, path = saved
+    data = path.read_bytes()
+    for cut in (4, 100, len(data) - 10):
+        bad = tmp_path / f"cut{cut}.safetensors"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(AdapterFileError, match="truncated"):
+            load_adapter(bad)
+
+
+def test_rejects_garbage_and_foreign_files(saved, tmp_path):
+    *_, path = saved
+    (tmp_path / "junk.safetensors").write_bytes(struct.pack("<Q", 12) + b"not json at all")
+    with pytest.raises(AdapterFileError, match="not a safetensors file|truncated"):
+        load_adapter(tmp_path / "junk.safetensors")
+    raw_save({"w": torch.zeros(3)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(AdapterFileError, match="foreign"):
+        load_adapter(tmp_path / "foreign.safetensors")
+
+
+def test_rejects_wrong_format_version(saved, tmp_path):
+    *_, path = saved
+    bad = _rewrite(path, tmp_path / "v9.safetensors", meta=lambda m: {**m, "format_version": 9})
+    with pytest.raises(AdapterFileError, match="format version 9"):
+        load_adapter(bad)
+    base = _rewrite(path, tmp_path / "base.safetensors", meta=lambda m: {**m, "format": "tail-base"})
+    with pytest.raises(AdapterFileError, match="not a TAIL adapter"):
+        load_adapter(base)
+
+
+def test_rejects_foreign_fingerprint(saved):
+    *_, path = saved
+    with pytest.raises(AdapterFileError, match="trained for base"):
+        load_adapter(path, base_fingerprint="0123456789abcdef")
+
+
+def test_rejects_missing_extra_and_misshapen_tensors(saved, tmp_path):
+    *_, path = saved
+    first = sorted(load_adapter(path)[0])[0]
+    missing = _rewrite(path, tmp_path / "missing.safetensors", tensors=lambda t: {k: v for k, v in t.items() if k != first})
+    with pytest.raises(AdapterFileError, match="missing"):
+        load_adapter(missing)
+    extra = _rewrite(path, tmp_path / "extra.safetensors", tensors=lambda t: {**t, "vision.0.q.lora.C": torch.zeros(2)})
+    with pytest.raises(AdapterFileError, match="unexpected"):
+        load_adapter(extra)
+    shaped = _rewrite(path, tmp_path / "shape.safetensors",
+                      tensors=lambda t: {**t, "vision.0.q.lora.A": torch.zeros(5, 5)})
+    with pytest.raises(AdapterFileError, match="shape"):
+        load_adapter(shaped)
+
+
+def test_rejects_non_finite(saved, tmp_path):
+    *_, path = saved
+
+    def poison(t):
+        t = dict(t)
+        t["head.out.bias"] = t["head.out.bias"].clone()
+        t["head.out.bias"][0] = float("nan")
+        return t
+
+    with pytest.raises(AdapterFileError, match="NaN or inf"):
+        load_adapter(_rewrite(path, tmp_path / "nan.safetensors", tensors=poison))
+
+
+def test_errors_are_one_line(saved, tmp_path):
+    *_, path = saved
+    (tmp_path / "x.safetensors").write_bytes(path.read_bytes()[:50])
+    with pytest.raises(AdapterFileError) as info:
+        load_adapter(tmp_path / "x.safetensors")
+    assert "\n" not in str(info.value) and "x.safetensors" in str(info.value)
+
+
+def test_metadata_is_plain_json(saved):
+    *_, path = saved
+    n = struct.unpack("<Q", path.read_bytes()[:8])[0]
+    header = json.loads(path.read_bytes()[8:8 + n])
+    json.loads(header["__metadata__"]["tail"])  # no pickle, no code: JSON all the way down

@@ -1,0 +1,138 @@
+import pytest
+import torch
+
+from adapters import AdapterConfig, AdapterSet, AdapterWeights, stack_adapters
+from adapters.merge import merge_lora
+from adapters.views import adapter_parameters
+from tests.policy_fixtures import tiny_batch, tiny_model
+
+METHODS = ["lora", "prefix", "bottleneck", "roboadapter", "lora+prefix+bottleneck", "fpf"]
+
+
+def _perturbed(model, method, seed):
+    torch.manual_seed(seed)
+    aset = AdapterSet(model, AdapterConfig.from_method(method))
+    with torch.no_grad():
+        for p in aset.trainable_parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return aset
+
+
+def test_zero_initialised_lora_is_bit_identical():
+    m = tiny_model()
+    b = tiny_batch(m)
+    aset = AdapterSet(m, AdapterConfig.from_method("lora"))
+    with torch.no_grad():
+        base, adapted = m(b), m(b, adapter=aset.weights())
+    assert torch.equal(base.means, adapted.means)
+    assert torch.equal(base.scales, adapted.scales)
+    assert torch.equal(base.logits, adapted.logits)
+
+
+@pytest.mark.parametrize("method", ["bottleneck", "roboadapter"])
+def test_fresh_sequential_adapters_start_as_identity(method):
+    m = tiny_model()
+    b = tiny_batch(m)
+    with torch.no_grad():
+        assert torch.equal(m(b).means, m(b, adapter=AdapterSet(m, AdapterConfig.from_method(method)).weights()).means)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_one_step_changes_only_adapter_fusion_and_head(method):
+    m = tiny_model()
+    b = tiny_batch(m)
+    base_before = {k: v.clone() for k, v in m.state_dict().items()}
+    aset = _perturbed(m, method, 0)
+    params = adapter_parameters(m, aset)
+    before = {k: v.detach().clone() for k, v in aset.named_tensors().items()}
+    opt = torch.optim.AdamW(params, lr=1e-2)
+    m.train()
+    loss = m.loss(m(b, adapter=aset.weights()), b["actions"])
+    loss.backward()
+    opt.step()
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, base_before[k]), f"base tensor {k} changed"
+    changed = {k for k, v in aset.named_tensors().items() if not torch.equal(v.detach(), before[k])}
+    assert any(k.startswith("head.") for k in changed) and any(k.startswith("fusion.") for k in changed)
+    if method != "fpf":
+        assert any(not k.startswith(("head.", "fusion.")) for k in changed)
+    assert all(not k.endswith("lora.scale") for k in changed)
+
+
+def test_decoder_gets_twice_the_rank_and_roboadapter_layers():
+    m = tiny_model(vision_layers=12, text_layers=2, n_layer=6)
+    names = AdapterSet(m, AdapterConfig.from_method("lora+roboadapter")).named_tensors()
+    assert names["vision.0.q.lora.A"].shape[1] == 8
+    assert names["decoder.0.q.lora.A"].shape[1] == 16
+    robo_vision = sorted({int(k.split(".")[1]) for k in names if k.startswith("vision.") and ".roboadapter." in k})
+    robo_decoder = sorted({int(k.split(".")[1]) for k in names if k.startswith("decoder.") and ".roboadapter." in k})
+    assert robo_vision == [0, 1, 5, 6, 10, 11] and robo_decoder == [0, 1, 5]
+    assert names["decoder.0.ffn_out.roboadapter.down_w"].shape[0] == 128
+
+
+def test_mixed_batch_equals_one_by_one():
+    """Different adapters (and kinds, and the base) in one forward == each alone, <= 1e-5."""
+    m = tiny_model()
+    sets = [_perturbed(m, meth, i) for i, meth in enumerate(METHODS)]
+    weights = [s.weights() for s in sets] + [None]
+    B = len(weights)
+    b = tiny_batch(m, B=B, T=3)
+    with torch.no_grad():
+        mixed = m(b, adapter=stack_adapters(m, weights))
+        for i, w in enumerate(weights):
+            one = m({k: v[i:i + 1] for k, v in b.items()}, adapter=w)
+            for field in ("means", "scales", "logits"):
+                assert (getattr(mixed, field)[i:i + 1] - getattr(one, field)).abs().max() <= 1e-5, (METHODS + ["base"])[i]
+
+
+def test_mixed_ranks_and_prefix_lengths_pad_exactly():
+    from adapters.lora import LoRAConfig
+    from adapters.prefix import PrefixConfig
+    m = tiny_model()
+    a = _perturbed(m, "lora+prefix", 0)
+    torch.manual_seed(5)
+    c = AdapterSet(m, AdapterConfig(kinds=("lora", "prefix"), lora=LoRAConfig(r=2, alpha=4), prefix=PrefixConfig(n_tokens=5, rank=3)))
+    with torch.no_grad():
+        for p in c.trainable_parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    b = tiny_batch(m, B=2, T=2)
+    with torch.no_grad():
+        mixed = m(b, adapter=stack_adapters(m, [a.weights(), c.weights()]))
+        for i, s in enumerate((a, c)):
+            one = m({k: v[i:i + 1] for k, v in b.items()}, adapter=s.weights())
+            assert (mixed.means[i:i + 1] - one.means).abs().max() <= 1e-5
+
+
+def test_step_encoding_with_batched_adapters():
+    m = tiny_model()
+    ws = [_perturbed(m, "lora+bottleneck", 1).weights(), None]
+    b = tiny_batch(m, B=2, T=1)
+    with torch.no_grad():
+        stacked = stack_adapters(m, ws)
+        task = m.encode_task(b["token_ids"], stacked)
+        tok = m.encode_step(b["images"][:, 0], b["state"][:, 0], task, stacked)
+        for i, w in enumerate(ws):
+            t1 = m.encode_task(b["token_ids"][i:i + 1], w)
+            one = m.encode_step(b["images"][i:i + 1, 0], b["state"][i:i + 1, 0], t1, w)
+            assert (tok[i:i + 1] - one).abs().max() <= 1e-5
+
+
+def test_merged_lora_equals_applied_lora():
+    m = tiny_model()
+    aset = _perturbed(m, "lora", 3)
+    b = tiny_batch(m)
+    w = AdapterWeights.from_tensors({k: v for k, v in aset.named_tensors().items() if not k.startswith(("fusion.", "head."))})
+    with torch.no_grad():
+        applied = m(b, adapter=w).means
+        assert merge_lora(m, w) == 2 * (2 + 2 + 2)
+        merged = m(b).means
+    assert (applied - merged).abs().max() < 1e-5
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="unknown adapter kind"):
+        AdapterConfig.from_method("lora+dora")
+    with pytest.raises(ValueError, match="repeat"):
+        AdapterConfig.from_method("lora+lora")
+    cfg = AdapterConfig.from_method("prefix+bottleneck")
+    assert AdapterConfig.from_dict(cfg.to_dict()) == cfg
