@@ -25,7 +25,7 @@ EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tail-sim", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,video}")
     r = sub.add_parser("run", help="run LIBERO episodes against tail-serve")
     r.add_argument("--suite", required=True, help="TAIL suite, e.g. spatial, goal, kitchen")
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", required=True, help="output .gif or .mp4")
     v.add_argument("--fps", type=float, default=None, help="frames per second (default: control rate, 20)")
     v.add_argument("--scale", type=int, default=2, help="integer upscale factor")
-    w = sub.add_parser("_worker", help=argparse.SUPPRESS)
+    w = sub.add_parser("_worker")  # internal: one worker process of `run`
     w.add_argument("--config", required=True)
     return p
 

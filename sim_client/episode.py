@@ -30,6 +30,7 @@ log = logging.getLogger("tail-sim")
 
 # PolicyError codes worth retrying: nobody answered, or the replica is busy or draining.
 RETRYABLE_CODES = ("timeout", "no_replica", "overloaded", "shutting_down")
+SERVER_CONTEXT = 8  # steps of context tail-serve keeps per session (PolicyConfig.context)
 
 
 class ServerAbsent(RuntimeError):
@@ -93,6 +94,8 @@ class RemotePolicy:
         self.expected_version = expected_version
         self.version_mismatches = 0
         self.client = PolicyClient(namespace, client_settings(connect, zenoh_config), timeout_s)
+        # the frames behind the server's window (it keeps CONTEXT steps, the new one included)
+        self._history: deque = deque(maxlen=SERVER_CONTEXT - 1)
         self._session_id = ""
         self._instruction = ""
 
@@ -118,32 +121,13 @@ class RemotePolicy:
         self._session_id = session_id
         self._instruction = instruction
         self.version_mismatches = 0
+        self._history.clear()
 
     def act(self, step: int, images: np.ndarray, state: np.ndarray) -> PolicyReply:
-        from server.client import PolicyError
-        from server.protocol import ActRequest
-
-        request = ActRequest(adapter_id=self.adapter_id, session_id=self._session_id, step=step,
-                             images=np.ascontiguousarray(images, dtype=np.uint8),
-                             state=np.asarray(state, dtype=np.float32), instruction=self._instruction,
-                             reset=step == 0, client_time_ns=time.time_ns())
-        wait, last = self.retry.backoff_s, ""
-        for attempt in range(self.retry.attempts):
-            try:
-                reply = self.client.act(request)
-                break
-            except PolicyError as e:
-                if e.code not in RETRYABLE_CODES:
-                    raise ServerRejected(f"tail-serve refused step {step}: {e}") from None
-                last = str(e)
-                if attempt + 1 < self.retry.attempts:
-                    log.warning("step %d: %s; retry %d/%d in %.2f s", step, e, attempt + 1,
-                                self.retry.attempts - 1, wait)
-                    time.sleep(wait)
-                    wait = min(wait * 2, self.retry.max_backoff_s)
-        else:
-            raise ServerGone(f"tail-serve stopped answering at step {step} after "
-                             f"{self.retry.attempts} tries ({last})")
+        images = np.ascontiguousarray(images, dtype=np.uint8)
+        state = np.asarray(state, dtype=np.float32)
+        reply, retries = self._send_with_retries(self._request(step, images, state, step == 0))
+        self._history.append((step, images, state))
         version = str(reply.adapter_version)
         if reply.adapter_id != self.adapter_id:
             raise ServerRejected(f"asked adapter {self.adapter_id!r}, reply came from {reply.adapter_id!r}")
@@ -154,7 +138,48 @@ class RemotePolicy:
             log.warning("step %d: adapter %s answered with version %s, expected %s", step,
                         self.adapter_id, version, self.expected_version)
         return PolicyReply(action=np.asarray(reply.action, dtype=np.float64), adapter_id=reply.adapter_id,
-                           adapter_version=version, server_ms=float(reply.server_ms), retries=attempt)
+                           adapter_version=version, server_ms=float(reply.server_ms), retries=retries)
+
+    def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool):
+        from server.protocol import ActRequest
+
+        return ActRequest(adapter_id=self.adapter_id, session_id=self._session_id, step=step,
+                          images=images, state=state, instruction=self._instruction, reset=reset,
+                          client_time_ns=time.time_ns())
+
+    def _send_with_retries(self, request) -> tuple[Any, int]:
+        """Backoff on silence or overload. A server that came back (restarted, or the reply
+        to a served step was lost) refuses the step with bad_step: then the session's window
+        is rebuilt by replaying the kept frames, so the next action sees the same context."""
+        from server.client import PolicyError
+
+        wait, last, rebuild, rebuilt = self.retry.backoff_s, "", False, False
+        for attempt in range(self.retry.attempts):
+            try:
+                if rebuild:
+                    self._replay_history()
+                    rebuild, rebuilt = False, True
+                return self.client.act(request), attempt
+            except PolicyError as e:
+                last = str(e)
+                if e.code == "bad_step" and self._history and not rebuilt:
+                    rebuild = True  # once per step: a second refusal is a real error
+                    continue
+                if e.code not in RETRYABLE_CODES:
+                    raise ServerRejected(f"tail-serve refused step {request.step}: {e}") from None
+                if attempt + 1 < self.retry.attempts:
+                    log.warning("step %d: %s; retry %d/%d in %.2f s", request.step, e, attempt + 1,
+                                self.retry.attempts - 1, wait)
+                    time.sleep(wait)
+                    wait = min(wait * 2, self.retry.max_backoff_s)
+        raise ServerGone(f"tail-serve stopped answering at step {request.step} after "
+                         f"{self.retry.attempts} tries ({last})")
+
+    def _replay_history(self) -> None:
+        for i, (step, images, state) in enumerate(self._history):
+            self.client.act(self._request(step, images, state, reset=i == 0))
+        log.warning("rebuilt session %s on the server from its last %d frames",
+                    self._session_id, len(self._history))
 
     def close(self) -> None:
         self.client.close()
@@ -192,6 +217,27 @@ class LocalPolicy:
         self._window: deque = deque(maxlen=self.cfg.context)
         self._task = None
         self._task_cache: dict[str, Any] = {}
+        self.base_fingerprint = ""
+
+    @classmethod
+    def from_files(cls, base_path: str, adapter_path: str | None = None, device: str = "cpu") -> "LocalPolicy":
+        """Load base.safetensors (+ an adapter file checked against the base's fingerprint).
+        Raises CheckpointError / AdapterFileError with a one-line reason."""
+        from policy.checkpoint import load_base
+
+        model, fingerprint = load_base(base_path)
+        if adapter_path is None:
+            policy = cls(model, None, adapter_id="base", device=device)
+        else:
+            from adapters.file import load_adapter
+            from adapters.weights import AdapterWeights
+
+            tensors, meta = load_adapter(adapter_path, base_fingerprint=fingerprint)
+            weights = AdapterWeights.from_tensors({k: v.to(device) for k, v in tensors.items()})
+            policy = cls(model, weights, adapter_id=meta.get("adapter_id", "adapter"),
+                         adapter_version=str(meta.get("created", "")), device=device)
+        policy.base_fingerprint = fingerprint
+        return policy
 
     def start_episode(self, session_id: str, instruction: str) -> None:
         self._window.clear()
