@@ -127,8 +127,10 @@ def cmd_run(args) -> int:
                        server_wait_s=args.server_wait)
     try:
         _check_server(config)
-    except RuntimeError as e:
+    except _NoServer as e:
         return _fail(str(e), EXIT_NO_SERVER)
+    except RuntimeError as e:  # reachable, but it cannot serve this run
+        return _fail(str(e))
     jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir)
     reports, interrupted = run_pool(config, jobs, args.workers)
     summary = summarize(config, suite, tasks, jobs, reports, interrupted)
@@ -144,6 +146,10 @@ def cmd_run(args) -> int:
     if interrupted:
         return EXIT_INTERRUPTED
     return EXIT_OK if summary["overall"]["not_evaluated"] == 0 else EXIT_INCOMPLETE
+
+
+class _NoServer(RuntimeError):
+    pass
 
 
 def _check_server(config: RunConfig) -> None:
@@ -162,12 +168,24 @@ def _check_server(config: RunConfig) -> None:
             listing = policy.client.adapters()
             raise RuntimeError(f"tail-serve has no adapter {config.adapter!r} "
                                f"(it serves: {', '.join(_adapter_names(listing)) or 'none'})")
-        config.expected_version = str(entry.get("version", entry.get("adapter_version", ""))) or None
-        config.base_fingerprint = str(entry.get("base_fingerprint", ""))
+        if entry.get("rejected"):
+            raise RuntimeError(f"tail-serve rejected adapter {config.adapter!r}: {entry['rejected']}")
+        # a file present at server start loads on first use: its version is learnt from the first reply
+        version = entry.get("version", entry.get("adapter_version"))
+        config.expected_version = None if version is None else str(version)
+        config.base_fingerprint = str(entry.get("base_fingerprint") or _server_base(policy) or "")
     except ServerAbsent as e:
-        raise RuntimeError(f"no tail-serve reachable: {e}") from None
+        raise _NoServer(f"no tail-serve reachable: {e}") from None
     finally:
         policy.close()
+
+
+def _server_base(policy) -> str:
+    try:
+        health = policy.client.health()
+    except Exception:  # health is only a nicety here; the adapter check already passed
+        return ""
+    return str(health.get("base_fingerprint") or health.get("fingerprint") or "")
 
 
 def _adapter_names(listing: dict) -> list[str]:

@@ -179,3 +179,16 @@ def test_gif_side_by_side(tmp_path):
 
 def test_required_topics_constant_matches_recorder():
     assert set(REQUIRED_TOPICS) == set(PER_STEP_TOPICS) | {RESULT_TOPIC}
+
+
+def test_mp4_when_a_writer_is_installed(tmp_path):
+    pytest.importorskip("imageio_ffmpeg", reason="mp4 needs imageio-ffmpeg (optional)")
+    path = tmp_path / "ep.mcap"
+    write_episode(path, 6)
+    out = tmp_path / "ep.mp4"
+    assert cli.main(["video", str(path), "--out", str(out)]) == 0
+    import imageio.v2 as iio2
+
+    with iio2.get_reader(out) as reader:
+        frames = [f for f in reader]
+    assert len(frames) == 6 and frames[0].shape == (256, 512, 3)
