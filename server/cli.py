@@ -1,10 +1,88 @@
-"""tail-serve (placeholder until its issue lands)."""
+"""tail-serve: serve one frozen base and a folder of hot-swapped adapters over Zenoh.
+
+    tail-serve --base base.safetensors --adapters adapters/ [--preset small] [--dtype bfloat16]
+
+Drop `NAME.safetensors` into the adapter folder (write NAME.safetensors.tmp, then rename)
+and requests for adapter id NAME are served by it; replace it to publish a new version.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
 import sys
+from pathlib import Path
+
+from server.app import JsonFormatter, ServeConfig, Server, StartupError, TextFormatter, log
 
 
-def main(argv=None) -> int:
-    print("tail-serve: not yet implemented", file=sys.stderr)
-    return 3
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tail-serve", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--base", required=True, type=Path, help="base checkpoint (base.safetensors)")
+    p.add_argument("--adapters", required=True, type=Path, help="folder of NAME.safetensors adapter files, watched")
+    p.add_argument("--preset", choices=["small", "paper"], help="refuse a base not built with this preset")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
+    p.add_argument("--namespace", default="tail", help="Zenoh key prefix")
+    p.add_argument("--port", type=int, default=7447, help="loopback TCP port to listen on (default config)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="also dial this Zenoh endpoint, e.g. tcp/127.0.0.1:7446 (repeatable)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="json5 Zenoh config (routers, TLS, access control); "
+                                                          "replaces --port/--connect")
+    p.add_argument("--replica-id", default="", help="this replica's key chunk (default: host-pid-random)")
+    p.add_argument("--max-adapters", type=int, default=64, help="resident adapters before LRU unloading")
+    p.add_argument("--max-adapter-mb", type=float, default=2048, help="resident adapter bytes before LRU unloading")
+    p.add_argument("--max-batch", type=int, default=16, help="requests per forward pass")
+    p.add_argument("--max-wait-ms", type=float, default=2.0, help="wait this long for a batch to fill when busy")
+    p.add_argument("--session-ttl", type=float, default=300.0, help="seconds before an idle session is dropped")
+    p.add_argument("--poll-ms", type=float, default=150.0, help="adapter folder scan interval")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
+    p.add_argument("--preload", action="store_true", help="load every adapter at start instead of on first request")
+    p.add_argument("--naive", action="store_true",
+                   help="baseline: one request at a time, its adapter copied into the model per request")
+    p.add_argument("--summary-s", type=float, default=10.0, help="seconds between summary log lines")
+    p.add_argument("--log-json", action="store_true", help="one JSON object per log line")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def setup_logging(as_json: bool, verbose: bool) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter() if as_json else TextFormatter())
+    log.handlers[:] = [handler]
+    log.setLevel(logging.DEBUG if verbose else logging.INFO)
+    log.propagate = False
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_json, args.verbose)
+    try:
+        cfg = ServeConfig(base=args.base, adapters=args.adapters, preset=args.preset, dtype=args.dtype,
+                          namespace=args.namespace, port=args.port, connect=args.connect,
+                          zenoh_config=args.zenoh_config, replica_id=args.replica_id,
+                          max_adapters=args.max_adapters, max_adapter_mb=args.max_adapter_mb,
+                          max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, session_ttl_s=args.session_ttl,
+                          poll_ms=args.poll_ms, threads=args.threads, naive=args.naive, preload=args.preload,
+                          summary_s=args.summary_s)
+    except ValueError as exc:
+        print(f"tail-serve: {exc}", file=sys.stderr)
+        return 2
+    server = Server(cfg)
+    signal.signal(signal.SIGTERM, lambda *_: server.request_stop())
+    signal.signal(signal.SIGINT, lambda *_: server.request_stop())
+    try:
+        server.load()
+        server.open()
+    except StartupError as exc:
+        print(f"tail-serve: {exc}", file=sys.stderr)
+        server.close()
+        return 1
+    try:
+        server.serve_forever()
+    finally:
+        server.close()
+    return 0
 
 
 if __name__ == "__main__":

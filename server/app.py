@@ -1,0 +1,244 @@
+"""tail-serve's process: one resident base, the adapter store, the batcher, the Zenoh endpoints.
+
+Endpoints (namespace `tail` by default; see server.protocol for the schema):
+  <ns>/replica/<id>/act       queryable: ActRequest -> ActReply | ErrorReply (what PolicyClient uses)
+  <ns>/act                    the same, declared complete: a plain get reaches one replica
+  <ns>/replica/<id>/adapters, <ns>/adapters    queryable: the adapter listing (info)
+  <ns>/replica/<id>/health,   <ns>/health      queryable: status, counters, latency (info)
+  <ns>/events                 publisher: adapter loaded / replaced / rejected / removed / evicted
+  <ns>/alive/<id>             liveliness token while the replica serves
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from server.protocol import ErrorReply, Keys, encode, encode_info
+
+log = logging.getLogger("tail-serve")
+
+
+@dataclass
+class ServeConfig:
+    base: Path
+    adapters: Path
+    preset: str | None = None            # when given, the base's config must match this preset
+    dtype: str = "float32"               # "float32" | "bfloat16"
+    namespace: str = "tail"
+    port: int = 7447
+    connect: list[str] = field(default_factory=list)
+    zenoh_config: str | None = None
+    replica_id: str = ""
+    max_adapters: int = 64
+    max_adapter_mb: float = 2048.0
+    max_batch: int = 16
+    max_wait_ms: float = 2.0
+    session_ttl_s: float = 300.0
+    poll_ms: float = 150.0
+    threads: int = 0                     # 0: all cores
+    naive: bool = False
+    preload: bool = False
+    summary_s: float = 10.0
+
+    def __post_init__(self):
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"--dtype must be float32 or bfloat16, got {self.dtype!r}")
+        if self.max_batch < 1 or self.max_adapters < 1:
+            raise ValueError("--max-batch and --max-adapters must be >= 1")
+        if not self.replica_id:
+            self.replica_id = f"{os.uname().nodename.split('.')[0]}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
+        if any(c in self.replica_id for c in "/*$?# "):
+            raise ValueError(f"--replica-id {self.replica_id!r} must be one plain key chunk (no / * $ ? # or spaces)")
+
+
+class StartupError(RuntimeError):
+    """The server cannot start; str(err) is one line saying why and what to do."""
+
+
+class Server:
+    def __init__(self, cfg: ServeConfig):
+        self.cfg = cfg
+        self.keys = Keys(cfg.namespace)
+        self.session = None
+        self._declared = []
+        self._events_pub = None
+        self._token = None
+        self._stopped = threading.Event()
+        self.started_at = time.time()
+
+    # ---------------------------------------------------------------- start-up
+    def load(self) -> None:
+        """Everything that can fail before the network is touched."""
+        import torch
+
+        from policy.checkpoint import CheckpointError, load_base
+        from server.engine import Engine, NaiveEngine
+        from server.sessions import SessionTable
+        from server.store import AdapterStore, safetensors_loader
+
+        cfg = self.cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        if not cfg.adapters.is_dir():
+            raise StartupError(f"adapter folder {cfg.adapters} does not exist (create it, or pass --adapters DIR)")
+        if not cfg.base.is_file():
+            raise StartupError(f"base checkpoint {cfg.base} does not exist (make one with `tail-train init`)")
+        try:
+            model, fingerprint = load_base(cfg.base)
+        except CheckpointError as exc:
+            raise StartupError(f"base checkpoint {cfg.base} cannot be served: {exc}") from None
+        if cfg.preset:
+            from policy.config import preset
+
+            if model.cfg != preset(cfg.preset):
+                raise StartupError(f"base {cfg.base} was not built with --preset {cfg.preset} "
+                                   f"(its config differs); drop --preset or pass the matching one")
+        self.dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
+        model = model.to(self.dtype).eval()
+        model.requires_grad_(False)
+        self.model, self.fingerprint = model, fingerprint
+        self.store = AdapterStore(cfg.adapters, safetensors_loader(fingerprint, self.dtype), fingerprint,
+                                  on_event=self._on_event, max_adapters=cfg.max_adapters,
+                                  max_bytes=int(cfg.max_adapter_mb * 2**20), poll_s=cfg.poll_ms / 1000)
+        found = self.store.initial_scan()
+        if cfg.preload:
+            for adapter_id in found:
+                try:
+                    self.store.resolve(adapter_id)
+                except Exception:
+                    pass  # already reported as a rejection event
+        self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s)
+        engine_cls = NaiveEngine if cfg.naive else Engine
+        self.engine = engine_cls(model, self.dtype)
+        from server.batcher import Batcher
+
+        self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
+                               max_batch=1 if cfg.naive else cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
+        log.info("base %s fingerprint %s preset-config image %d, %s; %d adapter file(s) in %s%s",
+                 cfg.base, fingerprint[:16], model.cfg.image_size, cfg.dtype, len(found), cfg.adapters,
+                 " (naive mode: one request at a time, weights swapped per request)" if cfg.naive else "")
+
+    def open(self) -> None:
+        from server.zenoh_config import ZenohConfigError, open_session, port_is_free, server_settings
+
+        cfg = self.cfg
+        if not cfg.zenoh_config and not port_is_free(cfg.port):
+            raise StartupError(f"port {cfg.port} on 127.0.0.1 is already in use (another tail-serve?); "
+                               f"pass --port N or stop the other process")
+        try:
+            self.session = open_session(server_settings(cfg.port, cfg.connect, cfg.zenoh_config))
+        except ZenohConfigError as exc:
+            raise StartupError(str(exc)) from None
+        rid, keys, s = cfg.replica_id, self.keys, self.session
+        self._events_pub = s.declare_publisher(keys.events)
+        self.batcher.start()
+        for key, handler, complete in ((keys.replica(rid, "act"), self.batcher.submit, False),
+                                       (keys.act, self.batcher.submit, True),
+                                       (keys.replica(rid, "health"), self._on_health, False),
+                                       (keys.health, self._on_health, False),
+                                       (keys.replica(rid, "adapters"), self._on_adapters, False),
+                                       (keys.adapters, self._on_adapters, False)):
+            self._declared.append(s.declare_queryable(key, handler, complete=complete))
+        self.store.start()
+        self._token = s.liveliness().declare_token(keys.alive(rid))
+        where = cfg.zenoh_config or f"tcp/127.0.0.1:{cfg.port}"
+        log.info("serving replica %s on %s, namespace %s", rid, where, keys.ns)
+
+    # ---------------------------------------------------------------- handlers (Zenoh threads: no blocking)
+    def _reply_info(self, query, data: dict) -> None:
+        try:
+            query.reply(query.key_expr, encode_info(data))
+        except Exception as exc:
+            try:
+                query.reply(query.key_expr, encode(ErrorReply("internal", f"cannot encode reply: {exc}")))
+            except Exception:
+                pass
+        finally:
+            query.drop()
+
+    def health(self) -> dict:
+        return {"status": "draining" if self._stopped.is_set() else "ok", "replica_id": self.cfg.replica_id,
+                "base_fingerprint": self.fingerprint, "dtype": self.cfg.dtype, "naive": self.cfg.naive,
+                "image_size": self.model.cfg.image_size, "context": self.model.cfg.context,
+                "uptime_s": round(time.time() - self.started_at, 1), "queue": self.batcher.queue.qsize(),
+                "sessions": len(self.sessions), "adapters_resident": self.store.resident_count(),
+                "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
+
+    def _on_health(self, query) -> None:
+        self._reply_info(query, self.health())
+
+    def _on_adapters(self, query) -> None:
+        self._reply_info(query, {"replica_id": self.cfg.replica_id, "base_fingerprint": self.fingerprint,
+                                 "adapters": self.store.listing()})
+
+    def _on_event(self, event: dict) -> None:
+        event = {"time": round(time.time(), 3), "replica_id": self.cfg.replica_id, **event}
+        level = logging.WARNING if event["event"] in ("rejected", "watcher_error") else logging.INFO
+        log.log(level, "adapter %s %s", event.get("adapter_id", ""), event["event"],
+                extra={"fields": {k: v for k, v in event.items() if k not in ("time",)}})
+        if self._events_pub is not None:
+            try:
+                self._events_pub.put(encode_info(event))
+            except Exception as exc:
+                log.debug("event publish failed: %s", exc)
+
+    # ---------------------------------------------------------------- running and stopping
+    def serve_forever(self) -> None:
+        last = time.monotonic()
+        last_served = 0
+        while not self._stopped.wait(0.2):
+            if time.monotonic() - last >= self.cfg.summary_s:
+                snap = self.batcher.stats.snapshot()
+                rate = (snap["served"] - last_served) / (time.monotonic() - last)
+                last, last_served = time.monotonic(), snap["served"]
+                log.info("summary %.1f req/s, p50 %s ms, p99 %s ms, mean batch %s, %d adapters resident, %d sessions",
+                         rate, snap["p50_ms"], snap["p99_ms"], snap["mean_batch"], self.store.resident_count(),
+                         len(self.sessions), extra={"fields": {"requests_per_s": round(rate, 2), **snap,
+                                                               "adapters_resident": self.store.resident_count()}})
+
+    def request_stop(self) -> None:
+        self._stopped.set()
+
+    def close(self) -> None:
+        """Drain in-flight requests, then undeclare everything and close the Zenoh session."""
+        self._stopped.set()
+        if self._token is not None:
+            self._token.undeclare()          # clients stop choosing this replica first
+        if hasattr(self, "batcher"):
+            self.batcher.drain_and_stop()
+        if hasattr(self, "store"):
+            self.store.stop()
+        for q in self._declared:
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        log.info("stopped")
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        doc = {"time": round(record.created, 3), "level": record.levelname.lower(), "msg": record.getMessage()}
+        doc.update(getattr(record, "fields", {}))
+        return json.dumps(doc, default=str)
+
+
+class TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        line = f"{time.strftime('%H:%M:%S', time.localtime(record.created))} tail-serve {record.levelname.lower()}: " \
+               f"{record.getMessage()}"
+        fields = getattr(record, "fields", None)
+        if fields and record.getMessage().startswith("adapter "):
+            detail = fields.get("reason") or fields.get("version")
+            if detail is not None:
+                line += f" ({'version ' if 'reason' not in fields else ''}{detail})"
+        return line

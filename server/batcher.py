@@ -1,0 +1,244 @@
+"""The worker that turns queued act queries into batched forward passes and replies.
+
+Zenoh callbacks only enqueue (query, payload, arrival time) and return; this one thread
+decodes, validates, groups, computes and replies, so a slow forward never stalls Zenoh's
+delivery threads. A batch takes whatever is already queued (up to --max-batch); it waits
+up to --max-wait-ms for more only while recent batches show concurrent clients, so a
+lone client pays no batching delay.
+
+Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
+wrong. A request whose session already has a step in the current batch waits for the
+next batch (its previous step must be committed first).
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+from server.engine import Engine, Work
+from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode
+from server.sessions import Frame, SessionTable, StepError
+from server.store import AdapterRejected, AdapterStore, UnknownAdapter
+
+log = logging.getLogger("tail-serve")
+
+
+@dataclass
+class Pending:
+    query: object                # zenoh.Query (reply + drop)
+    payload: bytes | None
+    received: float              # time.perf_counter() at arrival
+
+
+@dataclass
+class _Ready:
+    pending: Pending
+    request: ActRequest
+    work: Work
+
+
+class Stats:
+    """Counters and a window of recent latencies for the summary log and health."""
+
+    def __init__(self, window: int = 4096):
+        self.lock = threading.Lock()
+        self.served = 0
+        self.errors = 0
+        self.batches = 0
+        self.latencies_ms: deque[float] = deque(maxlen=window)
+        self.batch_sizes: deque[int] = deque(maxlen=256)
+        self.started = time.time()
+
+    def record(self, latencies: list[float], errors: int, batch: int) -> None:
+        with self.lock:
+            self.served += len(latencies)
+            self.errors += errors
+            self.latencies_ms.extend(latencies)
+            if batch:
+                self.batches += 1
+                self.batch_sizes.append(batch)
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            lat = sorted(self.latencies_ms)
+            sizes = list(self.batch_sizes)
+            out = {"served": self.served, "errors": self.errors, "batches": self.batches}
+        pick = (lambda q: round(lat[min(len(lat) - 1, int(q * len(lat)))], 2)) if lat else (lambda q: None)
+        out.update(p50_ms=pick(0.5), p99_ms=pick(0.99),
+                   mean_batch=round(sum(sizes) / len(sizes), 2) if sizes else None)
+        return out
+
+
+class Batcher:
+    def __init__(self, engine: Engine, store: AdapterStore, sessions: SessionTable, replica_id: str,
+                 max_batch: int = 16, max_wait_ms: float = 2.0, queue_size: int = 1024):
+        self.engine = engine
+        self.store = store
+        self.sessions = sessions
+        self.replica_id = replica_id
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_ms / 1000.0
+        self.image_size = engine.cfg.image_size
+        self.queue: queue.Queue[Pending] = queue.Queue(maxsize=queue_size)
+        self.stats = Stats()
+        self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
+        self._recent_batch = 1.0                  # moving average of batch size
+        self._stop = threading.Event()
+        self._busy = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="batcher", daemon=True)
+
+    # ---------------------------------------------------------------- called from Zenoh threads
+    def submit(self, query) -> None:
+        """Enqueue without blocking; a full queue is answered at once with `overloaded`."""
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        pending = Pending(query, payload, time.perf_counter())
+        if self._stop.is_set():
+            self._reply_error(pending, ErrorReply("shutting_down", "tail-serve is shutting down; try another replica"))
+            return
+        try:
+            self.queue.put_nowait(pending)
+        except queue.Full:
+            self._reply_error(pending, ErrorReply("overloaded", f"request queue full ({self.queue.maxsize}); retry later"))
+
+    # ---------------------------------------------------------------- lifetime
+    def start(self) -> None:
+        self._thread.start()
+
+    def drain_and_stop(self, timeout_s: float = 10.0) -> None:
+        """Stop taking new work, finish what is queued, then stop the thread."""
+        self._stop.set()
+        deadline = time.monotonic() + timeout_s
+        while (not self.queue.empty() or self._carry or self._busy.is_set()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        self._thread.join(timeout=max(0.1, deadline - time.monotonic()))
+
+    # ---------------------------------------------------------------- the loop
+    def _loop(self) -> None:
+        last_sweep = time.monotonic()
+        while True:
+            batch = self._collect()
+            if batch:
+                self._busy.set()
+                try:
+                    self._process(batch)
+                finally:
+                    self._busy.clear()
+            elif self._stop.is_set() and self.queue.empty() and not self._carry:
+                return
+            if time.monotonic() - last_sweep > 1.0:
+                self.sessions.expire()
+                last_sweep = time.monotonic()
+
+    def _collect(self) -> list[Pending]:
+        batch = [self._carry.popleft() for _ in range(min(len(self._carry), self.max_batch))]
+        if not batch:
+            try:
+                batch.append(self.queue.get(timeout=0.1))
+            except queue.Empty:
+                return []
+        wait_until = time.perf_counter() + (self.max_wait_s if self._recent_batch > 1.5 else 0.0)
+        while len(batch) < self.max_batch:
+            try:
+                batch.append(self.queue.get_nowait())
+                continue
+            except queue.Empty:
+                pass
+            remaining = wait_until - time.perf_counter()
+            if remaining <= 0:
+                break
+            try:
+                batch.append(self.queue.get(timeout=remaining))
+            except queue.Empty:
+                break
+        self._recent_batch = 0.8 * self._recent_batch + 0.2 * len(batch)
+        return batch
+
+    def _process(self, batch: list[Pending]) -> None:
+        ready, errors, in_batch = [], 0, set()
+        for pending in batch:
+            try:
+                request = decode(pending.payload or b"", ActRequest)
+            except ProtocolError as exc:
+                self._reply_error(pending, ErrorReply("bad_request", str(exc)))
+                errors += 1
+                continue
+            if request.session_id in in_batch:
+                self._carry.append(pending)
+                continue
+            item = self._validate(pending, request)
+            if item is None:
+                errors += 1
+                continue
+            in_batch.add(request.session_id)
+            ready.append(item)
+        if ready:
+            self._compute(ready)
+        self.stats.record([], errors, 0)
+
+    def _validate(self, pending: Pending, req: ActRequest) -> _Ready | None:
+        def fail(code: str, message: str) -> None:
+            self._reply_error(pending, ErrorReply(code, message, req.session_id, req.step))
+
+        h, w = req.images.shape[1:3]
+        if (h, w) != (self.image_size, self.image_size):
+            return fail("bad_request", f"images are {h}x{w}; this server's base takes "
+                                       f"{self.image_size}x{self.image_size} (2, H, W, 3) uint8")
+        try:
+            session = self.sessions.check(req.session_id, req.step, req.reset)
+        except StepError as exc:
+            return fail("bad_step", str(exc))
+        try:
+            entry = self.store.resolve(req.adapter_id)
+        except UnknownAdapter as exc:
+            return fail("unknown_adapter", str(exc))
+        except AdapterRejected as exc:
+            return fail("adapter_invalid", str(exc))
+        key = (entry.adapter_id, entry.version, req.instruction)
+        frames, tokens = self.sessions.history(session, key)
+        frame = Frame(req.images, req.state)
+        return _Ready(pending, req, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
+
+    def _compute(self, ready: list[_Ready]) -> None:
+        start = time.perf_counter()
+        try:
+            results = self.engine.run([r.work for r in ready])
+        except Exception as exc:  # a bug must cost one batch, never the server
+            log.exception("batch of %d failed", len(ready))
+            for r in ready:
+                self._reply_error(r.pending, ErrorReply("internal", f"forward pass failed: {type(exc).__name__}: {exc}",
+                                                        r.request.session_id, r.request.step))
+            self.stats.record([], len(ready), 0)
+            return
+        compute_ms = (time.perf_counter() - start) * 1000
+        latencies = []
+        for r, result in zip(ready, results):
+            req, work = r.request, r.work
+            self.sessions.commit(req.session_id, req.step, work.key, result.tokens, result.frames)
+            done = time.perf_counter()
+            reply = ActReply(action=result.action, adapter_id=work.entry.adapter_id,
+                             adapter_version=work.entry.version, session_id=req.session_id, step=req.step,
+                             client_time_ns=req.client_time_ns, server_ms=(done - r.pending.received) * 1000,
+                             queue_ms=(start - r.pending.received) * 1000, compute_ms=compute_ms,
+                             batch_size=len(ready), replica_id=self.replica_id)
+            self._reply(r.pending, encode(reply))
+            latencies.append(reply.server_ms)
+        self.stats.record(latencies, 0, len(ready))
+
+    # ---------------------------------------------------------------- replies
+    def _reply(self, pending: Pending, data: bytes) -> None:
+        try:
+            pending.query.reply(pending.query.key_expr, data)
+        except Exception as exc:  # the querier may have gone away; nothing to do but log
+            log.debug("reply failed: %s", exc)
+        finally:
+            try:
+                pending.query.drop()
+            except Exception:
+                pass
+
+    def _reply_error(self, pending: Pending, error: ErrorReply) -> None:
+        self._reply(pending, encode(error))

@@ -1,0 +1,149 @@
+"""Per-episode state the server keeps so that a step encodes only its new frame.
+
+A session (one robot episode) keeps its last `context` (8) encoded step tokens together
+with the raw observations that produced them. Tokens are only valid for the
+(adapter id, adapter version, instruction) that encoded them: when a request arrives for
+the same session with another key (the adapter was hot-swapped mid-episode, say), the
+kept raw frames are re-encoded with the new key, never mixed across versions.
+
+Step rules: step 0 (or any step with reset=true) starts the session afresh; afterwards
+each request must carry exactly the previous step + 1. Repeated, out-of-order or skipped
+steps are refused with a message that says what was expected. Sessions idle for longer
+than the TTL are dropped. Also caches instruction embeddings per (adapter id, version,
+instruction), with an LRU bound.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+TokenKey = tuple[str, int, str]  # (adapter id, version, instruction)
+
+
+class StepError(ValueError):
+    """A request whose step index does not continue its session; str(err) is one line."""
+
+
+@dataclass
+class Frame:
+    images: np.ndarray          # uint8 (2, H, W, 3) exactly as received
+    state: np.ndarray           # float32 (9,)
+
+
+@dataclass
+class Session:
+    session_id: str
+    key: TokenKey
+    last_step: int
+    frames: deque = field(default_factory=deque)    # Frame, oldest first
+    tokens: deque = field(default_factory=deque)    # encoded tokens (n_embd,), same order as frames
+    last_used: float = 0.0
+
+
+class SessionTable:
+    def __init__(self, context: int = 8, ttl_s: float = 300.0, max_sessions: int = 10000):
+        if context < 1:
+            raise ValueError(f"context must be >= 1, got {context}")
+        self.context = context
+        self.ttl_s = ttl_s
+        self.max_sessions = max_sessions
+        self._sessions: OrderedDict[str, Session] = OrderedDict()  # least recently used first
+        self.expired = 0
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def check(self, session_id: str, step: int, reset: bool) -> Session | None:
+        """The session this step continues, None if it starts a new one; raises StepError.
+
+        Does not change anything: a request whose compute fails leaves its session as it was.
+        """
+        if reset or step == 0:
+            return None
+        session = self._sessions.get(session_id)
+        if session is None:
+            raise StepError(f"session {session_id!r} is unknown at step {step} (never started, expired after "
+                            f"{self.ttl_s:.0f} s idle, or served by another replica); send step 0 or reset=true")
+        expected = session.last_step + 1
+        if step == session.last_step:
+            raise StepError(f"session {session_id!r}: step {step} repeated; expected step {expected}")
+        if step < session.last_step:
+            raise StepError(f"session {session_id!r}: step {step} is out of order (last was "
+                            f"{session.last_step}); expected step {expected}")
+        if step != expected:
+            raise StepError(f"session {session_id!r}: step {step} skips steps; expected step {expected}")
+        return session
+
+    def history(self, session: Session | None, key: TokenKey) -> tuple[list[Frame], list[Any] | None]:
+        """The kept window before this step: (frames, tokens), at most context-1 of each.
+
+        tokens is None when the kept tokens were encoded with another key and the frames
+        must be re-encoded with `key`.
+        """
+        keep = self.context - 1
+        if session is None or keep == 0:
+            return [], []
+        frames = list(session.frames)[-keep:]
+        if session.key != key:
+            return frames, None
+        return frames, list(session.tokens)[-keep:]
+
+    def commit(self, session_id: str, step: int, key: TokenKey, tokens: list[Any], frames: list[Frame],
+               now: float | None = None) -> None:
+        """Record a served step: `tokens`/`frames` are the full window that was decoded (new one last)."""
+        now = time.monotonic() if now is None else now
+        session = Session(session_id, key, step, deque(frames[-self.context:], maxlen=self.context),
+                          deque(tokens[-self.context:], maxlen=self.context), now)
+        self._sessions[session_id] = session
+        self._sessions.move_to_end(session_id)
+        while len(self._sessions) > self.max_sessions:
+            self._sessions.popitem(last=False)
+            self.expired += 1
+
+    def drop(self, session_id: str) -> None:
+        self._sessions.pop(session_id, None)
+
+    def expire(self, now: float | None = None) -> int:
+        now = time.monotonic() if now is None else now
+        stale = [sid for sid, s in self._sessions.items() if now - s.last_used > self.ttl_s]
+        for sid in stale:
+            del self._sessions[sid]
+        self.expired += len(stale)
+        return len(stale)
+
+
+class TaskCache:
+    """Instruction embeddings per (adapter id, version, instruction), least recently used evicted."""
+
+    def __init__(self, capacity: int = 1024):
+        self.capacity = capacity
+        self._items: OrderedDict[TokenKey, Any] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: TokenKey) -> Any | None:
+        value = self._items.get(key)
+        if value is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self._items.move_to_end(key)
+        return value
+
+    def put(self, key: TokenKey, value: Any) -> None:
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+
+    def drop_adapter(self, adapter_id: str, keep_version: int | None = None) -> None:
+        """Forget embeddings of an adapter's other versions (they can never be asked for again)."""
+        for key in [k for k in self._items if k[0] == adapter_id and k[1] != keep_version]:
+            del self._items[key]
+
+    def __len__(self) -> int:
+        return len(self._items)

@@ -1,0 +1,306 @@
+"""The adapter store: a watched folder of `.safetensors` files, versioned and hot-swapped.
+
+- A scan every `poll_s` (150 ms) compares each `<id>.safetensors` file's (mtime, size,
+  inode) with the last one seen; other suffixes (`.tmp`, `.partial`, ...) and hidden files
+  are ignored, so writers drop `NAME.safetensors.tmp` and rename it. A file must look the
+  same on two consecutive scans before it is read (copies in progress are not half-read).
+- A new or replaced file is validated (the adapter file loader's own checks, the base
+  fingerprint, finite values) and published as the next version of its id by swapping
+  one dict entry under a lock. A request resolves its entry once, at the start of its
+  batch, so in-flight requests finish on the version they started with.
+- A bad file is rejected with its reason (event + log line) and the previous version,
+  if any, keeps serving. A removed file stops serving; versions never go backwards.
+- `base` is reserved: the base model with its own fusion and head, no adapter.
+- Files present at start-up load lazily on first request; resident adapters are capped
+  by count and bytes, the least recently used being unloaded (it reloads on demand).
+"""
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+BASE_ID = "base"
+SUFFIX = ".safetensors"
+
+
+class AdapterRejected(ValueError):
+    """An adapter file that cannot be served; str(err) is the one-line reason."""
+
+
+class UnknownAdapter(KeyError):
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+@dataclass
+class LoadedFile:
+    weights: Any                 # adapters.AdapterWeights (already cast to the serving dtype)
+    meta: dict
+    weight_bytes: int
+
+
+Loader = Callable[[Path], LoadedFile]  # raises AdapterRejected
+
+
+@dataclass
+class AdapterEntry:
+    adapter_id: str
+    version: int
+    fingerprint: str             # sha256 of the file's bytes (first 16 hex digits); base: its fingerprint
+    kinds: list[str]
+    size_bytes: int
+    path: Path | None = None
+    weights: Any = None          # None for `base`, and while unloaded
+    weight_bytes: int = 0
+    meta: dict = field(default_factory=dict)
+    loaded_at: float | None = None
+    load_ms: float = 0.0
+    requests: int = 0
+    last_used: float = 0.0
+
+    @property
+    def resident(self) -> bool:
+        return self.adapter_id == BASE_ID or self.weights is not None
+
+    def describe(self) -> dict:
+        return {"id": self.adapter_id, "version": self.version, "fingerprint": self.fingerprint,
+                "kinds": self.kinds, "size_bytes": self.size_bytes, "weight_bytes": self.weight_bytes,
+                "resident": self.resident, "loaded_at": self.loaded_at, "load_ms": round(self.load_ms, 2),
+                "requests": self.requests, "suite": self.meta.get("suite"),
+                "base_fingerprint": self.meta.get("base_fingerprint")}
+
+
+@dataclass
+class _FileSeen:
+    stat_key: tuple
+    stable: bool = False         # seen identical on two scans
+    handled: bool = False        # validated (published or rejected) for this stat_key
+    reason: str = ""
+
+
+def file_fingerprint(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()[:16]
+
+
+class AdapterStore:
+    def __init__(self, folder: Path, loader: Loader, base_fingerprint: str,
+                 on_event: Callable[[dict], None] = lambda e: None, max_adapters: int = 64,
+                 max_bytes: int = 2 << 30, poll_s: float = 0.15):
+        self.folder = Path(folder)
+        self.loader = loader
+        self.base_fingerprint = base_fingerprint
+        self.on_event = on_event
+        self.max_adapters = max_adapters
+        self.max_bytes = max_bytes
+        self.poll_s = poll_s
+        self._lock = threading.RLock()          # guards _entries, _pending, counters
+        self._load_lock = threading.Lock()      # one file load at a time (watcher vs lazy loads)
+        self._entries: dict[str, AdapterEntry] = {
+            BASE_ID: AdapterEntry(BASE_ID, 1, base_fingerprint[:16], [], 0, loaded_at=time.time())}
+        self._pending: dict[str, Path] = {}     # present at start-up, not loaded yet
+        self._broken: dict[str, str] = {}       # id -> why its file (with no good version) was rejected
+        self._last_version: dict[str, int] = {}
+        self._seen: dict[str, _FileSeen] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.rejections = 0
+        self.evictions = 0
+
+    # ---------------------------------------------------------------- folder scanning
+    def _scan_files(self) -> dict[str, tuple[Path, tuple]]:
+        found = {}
+        try:
+            for path in self.folder.iterdir():
+                if path.name.startswith(".") or not path.name.endswith(SUFFIX):
+                    continue
+                try:
+                    st = path.stat()
+                except FileNotFoundError:
+                    continue  # renamed away between listing and stat
+                found[path.name[: -len(SUFFIX)]] = (path, (st.st_mtime_ns, st.st_size, st.st_ino))
+        except FileNotFoundError:
+            pass
+        return found
+
+    def initial_scan(self) -> list[str]:
+        """Register the files already there, without loading them (they load on first request)."""
+        found = self._scan_files()
+        with self._lock:
+            for adapter_id, (path, key) in found.items():
+                self._seen[adapter_id] = _FileSeen(key, stable=True, handled=True)
+                if adapter_id != BASE_ID:
+                    self._pending[adapter_id] = path
+        if BASE_ID in found:
+            self._reject(BASE_ID, found[BASE_ID][0], "the adapter id 'base' is reserved for the bare base model")
+        return sorted(self._pending)
+
+    def poll_once(self) -> None:
+        found = self._scan_files()
+        for adapter_id, (path, key) in found.items():
+            seen = self._seen.get(adapter_id)
+            if seen is None or seen.stat_key != key:
+                self._seen[adapter_id] = _FileSeen(key)   # changed: wait one scan for it to settle
+                continue
+            if seen.handled:
+                continue
+            seen.stable = seen.handled = True
+            if adapter_id == BASE_ID:
+                self._reject(BASE_ID, path, "the adapter id 'base' is reserved for the bare base model")
+                continue
+            try:
+                self._load_and_publish(adapter_id, path)
+            except AdapterRejected as exc:
+                seen.reason = str(exc)
+        for adapter_id in [a for a in self._seen if a not in found]:
+            del self._seen[adapter_id]
+            self._remove(adapter_id)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._watch, name="adapter-watcher", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            try:
+                self.poll_once()
+            except Exception as exc:  # the watcher must outlive any one bad file system moment
+                self.on_event({"event": "watcher_error", "reason": " ".join(str(exc).split())[:300]})
+
+    # ---------------------------------------------------------------- loading and publishing
+    def _load_and_publish(self, adapter_id: str, path: Path) -> AdapterEntry:
+        with self._load_lock:
+            start = time.perf_counter()
+            try:
+                size = path.stat().st_size
+                fingerprint = file_fingerprint(path)
+                loaded = self.loader(path)
+            except FileNotFoundError:
+                raise self._reject(adapter_id, path, "file disappeared while loading") from None
+            except AdapterRejected as exc:
+                raise self._reject(adapter_id, path, str(exc)) from None
+            load_ms = (time.perf_counter() - start) * 1000
+            with self._lock:
+                old = self._entries.get(adapter_id)
+                self._pending.pop(adapter_id, None)
+                self._broken.pop(adapter_id, None)
+                if old is not None and old.fingerprint == fingerprint:
+                    entry = replace(old, weights=loaded.weights, path=path, loaded_at=time.time(), load_ms=load_ms)
+                    event = None  # same bytes reloaded after eviction, or touched: same version
+                else:
+                    version = self._last_version.get(adapter_id, 0) + 1
+                    self._last_version[adapter_id] = version
+                    entry = AdapterEntry(adapter_id, version, fingerprint, list(loaded.meta.get("kinds", [])),
+                                         size, path, loaded.weights, loaded.weight_bytes, loaded.meta,
+                                         time.time(), load_ms, old.requests if old else 0, time.monotonic())
+                    event = "replaced" if old is not None else "loaded"
+                self._entries[adapter_id] = entry
+                self._evict(keep=adapter_id)
+        if event:
+            self.on_event({"event": event, "adapter_id": adapter_id, "version": entry.version,
+                           "fingerprint": fingerprint, "kinds": entry.kinds, "load_ms": round(load_ms, 1),
+                           "previous_version": old.version if old else None})
+        return entry
+
+    def _reject(self, adapter_id: str, path: Path, reason: str) -> AdapterRejected:
+        with self._lock:
+            self.rejections += 1
+            serving = self._entries.get(adapter_id)
+            if serving is None:
+                self._pending.pop(adapter_id, None)
+                self._broken[adapter_id] = reason
+        self.on_event({"event": "rejected", "adapter_id": adapter_id, "file": path.name, "reason": reason,
+                       "serving_version": serving.version if serving else None})
+        return AdapterRejected(f"adapter {adapter_id!r} ({path.name}) rejected: {reason}")
+
+    def _remove(self, adapter_id: str) -> None:
+        with self._lock:
+            self._pending.pop(adapter_id, None)
+            self._broken.pop(adapter_id, None)
+            old = self._entries.pop(adapter_id, None) if adapter_id != BASE_ID else None
+        if old is not None:
+            self.on_event({"event": "removed", "adapter_id": adapter_id, "version": old.version})
+
+    def _evict(self, keep: str) -> None:
+        """Unload least recently used adapters beyond the count and byte caps (lock held)."""
+        while True:
+            resident = [e for e in self._entries.values() if e.weights is not None]
+            used = sum(e.weight_bytes for e in resident)
+            if len(resident) <= self.max_adapters and used <= self.max_bytes:
+                return
+            victims = sorted((e for e in resident if e.adapter_id != keep), key=lambda e: e.last_used)
+            if not victims:
+                return
+            victim = victims[0]
+            self._entries[victim.adapter_id] = replace(victim, weights=None)
+            self.evictions += 1
+            self.on_event({"event": "evicted", "adapter_id": victim.adapter_id, "version": victim.version})
+
+    # ---------------------------------------------------------------- serving
+    def resolve(self, adapter_id: str) -> AdapterEntry:
+        """The current version of an adapter, loaded; raises UnknownAdapter or AdapterRejected."""
+        with self._lock:
+            entry = self._entries.get(adapter_id)
+            pending = self._pending.get(adapter_id)
+            broken = self._broken.get(adapter_id)
+        if entry is None and broken is not None:
+            raise AdapterRejected(f"adapter {adapter_id!r} has no valid file: {broken}")
+        if entry is None and pending is None:
+            known = ", ".join(self.ids()[:20])
+            raise UnknownAdapter(f"unknown adapter {adapter_id!r}; serving: {known}")
+        if entry is None or not entry.resident:
+            entry = self._load_and_publish(adapter_id, entry.path if entry else pending)
+        with self._lock:
+            current = self._entries.get(adapter_id, entry)
+            current.requests += 1
+            current.last_used = time.monotonic()
+            # requests counted on the entry that will answer, which may already be newer
+            return current if current.resident else entry
+
+    def ids(self) -> list[str]:
+        with self._lock:
+            return sorted(set(self._entries) | set(self._pending))
+
+    def listing(self) -> list[dict]:
+        with self._lock:
+            rows = [e.describe() for e in self._entries.values()]
+            rows += [{"id": a, "version": None, "resident": False, "pending": True, "file": p.name}
+                     for a, p in self._pending.items()]
+            rows += [{"id": a, "version": None, "resident": False, "rejected": reason}
+                     for a, reason in self._broken.items()]
+        return sorted(rows, key=lambda r: r["id"])
+
+    def resident_count(self) -> int:
+        with self._lock:
+            return sum(1 for e in self._entries.values() if e.resident)
+
+
+def safetensors_loader(base_fingerprint: str, dtype) -> Loader:
+    """The real loader: adapters.file's checks (format, shapes, base fingerprint, finite values)."""
+    from adapters import AdapterWeights
+    from adapters.file import AdapterFileError, load_adapter
+
+    def load(path: Path) -> LoadedFile:
+        try:
+            tensors, meta = load_adapter(path, base_fingerprint=base_fingerprint)
+        except AdapterFileError as exc:
+            raise AdapterRejected(str(exc)) from None
+        except Exception as exc:  # whatever else a hostile file makes the reader raise
+            raise AdapterRejected(f"unreadable adapter file: {' '.join(str(exc).split())[:200]}") from None
+        weights = AdapterWeights.from_tensors(tensors).to(dtype)
+        nbytes = sum(t.numel() * t.element_size() for t in weights.tensors.values())
+        return LoadedFile(weights, meta, nbytes)
+
+    return load

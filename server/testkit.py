@@ -1,0 +1,103 @@
+"""Make a base checkpoint and adapter files, and run a `tail-serve` process: for tests and the bench.
+
+Real files through the real writers (policy.checkpoint.save_base, adapters.file.save_adapter)
+and a real server process on a free loopback port; nothing here is a stand-in.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from server.protocol import ActRequest
+
+
+def make_base(path: Path, preset_name: str = "small", seed: int = 0):
+    """Write a randomly initialised base (the paper's "Random" start); -> (model, fingerprint)."""
+    import torch
+
+    from policy.checkpoint import save_base
+    from policy.config import preset
+    from policy.model import TAILPolicy
+
+    torch.manual_seed(seed)
+    model = TAILPolicy(preset(preset_name)).eval()
+    return model, save_base(path, model)
+
+
+def make_adapter(path: Path, model, base_fingerprint: str, method: str = "lora", seed: int = 1,
+                 scale: float = 0.05) -> Path:
+    """Write an adapter whose tensors are random (non-zero, so it changes the actions)."""
+    import torch
+
+    from adapters import AdapterConfig, AdapterSet
+    from adapters.file import save_adapter
+
+    torch.manual_seed(seed)
+    aset = AdapterSet(model, AdapterConfig.from_method(method))
+    with torch.no_grad():
+        for name, t in aset.named_tensors().items():
+            if t.requires_grad:
+                t.add_(torch.randn_like(t) * scale)
+    save_adapter(path, aset, base_fingerprint, suite="bench", tasks=[{"name": "t0", "instruction": "pick up the bowl"}])
+    return path
+
+
+def atomic_copy(src: Path, dst: Path) -> None:
+    """Drop a file the way writers must: NAME.safetensors.tmp, then rename."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    tmp.write_bytes(Path(src).read_bytes())
+    os.replace(tmp, dst)
+
+
+def observation(rng: np.random.Generator, image_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    images = rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8)
+    return images, rng.standard_normal(9).astype(np.float32)
+
+
+def request(adapter_id: str, session_id: str, step: int, rng: np.random.Generator, image_size: int = 128,
+            instruction: str = "pick up the bowl") -> ActRequest:
+    images, state = observation(rng, image_size)
+    return ActRequest(adapter_id, session_id, step, images, state, instruction, client_time_ns=time.time_ns())
+
+
+class ServerProcess:
+    """`tail-serve` as a child process; stop() sends SIGTERM and waits (the real shutdown path)."""
+
+    def __init__(self, base: Path, adapters: Path, port: int, log_path: Path, extra: list[str] | None = None,
+                 namespace: str = "tail", replica_id: str = ""):
+        self.args = [sys.executable, "-m", "server.cli", "--base", str(base), "--adapters", str(adapters),
+                     "--port", str(port), "--namespace", namespace, "--summary-s", "5", *(extra or [])]
+        if replica_id:
+            self.args += ["--replica-id", replica_id]
+        self.log_path = Path(log_path)
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> "ServerProcess":
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        root = Path(__file__).resolve().parent.parent
+        env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(self.args, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=root)
+        return self
+
+    def log(self) -> str:
+        return self.log_path.read_text() if self.log_path.exists() else ""
+
+    def stop(self, timeout_s: float = 20.0) -> int:
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
