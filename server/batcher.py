@@ -111,6 +111,8 @@ class Batcher:
     def drain_and_stop(self, timeout_s: float = 10.0) -> None:
         """Stop taking new work, finish what is queued, then stop the thread."""
         self._stop.set()
+        if not self._thread.is_alive():
+            return
         deadline = time.monotonic() + timeout_s
         while (not self.queue.empty() or self._carry or self._busy.is_set()) and time.monotonic() < deadline:
             time.sleep(0.01)

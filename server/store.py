@@ -223,7 +223,7 @@ class AdapterStore:
                 self._broken[adapter_id] = reason
         self.on_event({"event": "rejected", "adapter_id": adapter_id, "file": path.name, "reason": reason,
                        "serving_version": serving.version if serving else None})
-        return AdapterRejected(f"adapter {adapter_id!r} ({path.name}) rejected: {reason}")
+        return AdapterRejected(f"adapter {adapter_id!r} rejected: {reason}")
 
     def _remove(self, adapter_id: str) -> None:
         with self._lock:

@@ -1,0 +1,47 @@
+"""A minimal Zenoh router for machines without `zenohd`: `python -m server.router --listen ENDPOINT`.
+
+Replicas and clients run in client mode and dial it (see README_SECTION.md); the router
+forwards each query to the replica key it names. `zenohd` from the Zenoh project does the
+same job with more features (admin space, plugins, TLS) and is the choice for production.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+
+def router_json5(listen: list[str], connect: list[str]) -> str:
+    return json.dumps({"mode": "router", "listen": {"endpoints": listen}, "connect": {"endpoints": connect},
+                       "scouting": {"multicast": {"enabled": False}}})
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m server.router", description=__doc__.split("\n\n")[0])
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7446 (repeatable; default tcp/127.0.0.1:7446)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to dial")
+    args = p.parse_args(argv)
+    import zenoh
+
+    from server.zenoh_config import _one_line
+
+    listen = args.listen or ["tcp/127.0.0.1:7446"]
+    try:
+        session = zenoh.open(zenoh.Config.from_json5(router_json5(listen, args.connect)))
+    except Exception as exc:
+        print(f"server.router: cannot start on {', '.join(listen)}: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    print(f"zenoh router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+    stop.wait()
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
