@@ -1,0 +1,65 @@
+"""Two tail-serve replicas behind one Zenoh router share the load instead of duplicating it."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from server.client import PolicyClient
+from server.testkit import ServerProcess, make_adapter, make_base, request
+from server.zenoh_config import client_settings, free_port, loopback
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    root = tmp_path_factory.mktemp("replicas")
+    folder = root / "adapters"
+    folder.mkdir()
+    model, fp = make_base(root / "base.safetensors")
+    make_adapter(folder / "a.safetensors", model, fp, "lora", seed=1)
+    router_port = free_port()
+    router = subprocess.Popen([sys.executable, "-m", "server.router", "--listen", loopback(router_port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    config = root / "replica.json5"
+    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [loopback(router_port)]},
+                                  "scouting": {"multicast": {"enabled": False}}}))
+    replicas = [ServerProcess(root / "base.safetensors", folder, 0, root / f"{rid}.log", replica_id=rid,
+                              extra=["--zenoh-config", str(config), "--threads", "1"]).start()
+                for rid in ("r1", "r2")]
+    client = PolicyClient("tail", client_settings([loopback(router_port)]), timeout_s=20)
+    try:
+        client.wait_for_replicas(2, timeout_s=90)
+        yield {"client": client, "replicas": replicas}
+    finally:
+        client.close()
+        for r in replicas:
+            r.stop()
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def test_replicas_share_the_load_and_survive_one_leaving(cluster):
+    client, rng = cluster["client"], np.random.default_rng(0)
+    served_by: dict[str, set[str]] = {}
+    for i in range(16):
+        for step in range(2):
+            reply = client.act(request("a", f"ep{i}", step, rng))
+            served_by.setdefault(f"ep{i}", set()).add(reply.replica_id)
+    assert all(len(r) == 1 for r in served_by.values()), "a session must stay on one replica"
+    counts = {rid: client.health(rid)["served"] for rid in ("r1", "r2")}
+    assert counts["r1"] > 0 and counts["r2"] > 0, counts
+    assert counts["r1"] + counts["r2"] == 32, f"replicas duplicated work: {counts}"
+
+    # one replica leaves (SIGTERM): its liveliness token goes, new episodes go to the other
+    assert cluster["replicas"][0].stop() == 0
+    deadline = time.monotonic() + 10
+    while client.replicas() != ["r2"] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert client.replicas() == ["r2"]
+    assert {client.act(request("a", f"late{i}", 0, rng)).replica_id for i in range(4)} == {"r2"}
