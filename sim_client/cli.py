@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="tail-sim: %(message)s")
+    _setup_logging()
     if args.command == "inspect":
         return cmd_inspect(args.file)
     if args.command == "video":
@@ -69,7 +69,22 @@ def main(argv: list[str] | None = None) -> int:
         from sim_client.run_pool import worker_main
 
         return worker_main(RunConfig(**json.loads(args.config)))
-    return cmd_run(args)
+    try:
+        return cmd_run(args)
+    except KeyboardInterrupt:  # before the workers started: nothing to finish
+        print("tail-sim run: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _setup_logging() -> None:
+    # only our logger: the root logger is left alone so library messages are not doubled
+    logger = logging.getLogger("tail-sim")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("tail-sim: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
 
 
 def cmd_inspect(path: str) -> int:

@@ -351,8 +351,9 @@ def format_table(summary: dict[str, Any]) -> str:
 
     head = (f"{'task':>4}  {'name':<44} {'episodes':>8} {'success':>8} {'mean steps':>10} "
             f"{'p50 ms':>8} {'p99 ms':>8} {'not eval':>8}")
+    versions = summary["adapter_versions_seen"] or [summary["expected_adapter_version"] or "-"]
     lines = [f"suite {summary['suite']}, adapter {summary['adapter_id']} "
-             f"(version {summary['expected_adapter_version'] or '-'}), max {summary['max_steps']} steps",
+             f"(version {', '.join(map(str, versions))}), max {summary['max_steps']} steps",
              head, "-" * len(head)]
     rows = [(str(t["task_index"]), t["name"][:44], t) for t in summary["tasks"]]
     rows.append(("all", "", summary["overall"]))

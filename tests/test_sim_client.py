@@ -8,13 +8,18 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from server.testkit import ServerProcess
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -91,3 +96,228 @@ def test_run_rejects_bad_input_in_one_line(argv, message, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+# ---------------------------------------------------------------- through a real tail-serve
+
+@dataclass
+class Served:
+    base: Path
+    adapters: Path
+    fingerprint: str
+    root: Path
+
+    def server(self, tag: str) -> tuple[ServerProcess, str, str]:
+        """A fresh tail-serve on a free loopback port; -> (process, namespace, endpoint)."""
+        from server.zenoh_config import free_port
+
+        port = free_port()
+        namespace = f"tsim{os.getpid()}{tag}"
+        proc = ServerProcess(self.base, self.adapters, port, self.root / f"serve-{tag}.log",
+                             namespace=namespace).start()
+        return proc, namespace, f"tcp/127.0.0.1:{port}"
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory) -> Served:
+    from server.testkit import make_adapter, make_base
+
+    root = tmp_path_factory.mktemp("served")
+    model, fingerprint = make_base(root / "base.safetensors")
+    (root / "adapters").mkdir()
+    make_adapter(root / "adapters" / "spatial.safetensors", model, fingerprint)
+    return Served(root / "base.safetensors", root / "adapters", fingerprint, root)
+
+
+@pytest.fixture(scope="module")
+def cli_server(served):
+    proc, namespace, endpoint = served.server("cli")
+    yield namespace, endpoint
+    proc.stop()
+
+
+@pytest.fixture(scope="module")
+def env():
+    from sim_client.env import TaskEnv
+    from sim_client.suites import get_task
+
+    task_env = TaskEnv(get_task("spatial", 0))
+    yield task_env
+    task_env.close()
+
+
+def _run_args(namespace: str, endpoint: str, mcap_dir: Path, max_steps: int) -> list[str]:
+    return TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "1", "--adapter", "spatial",
+                       "--max-steps", str(max_steps), "--namespace", namespace, "--connect", endpoint,
+                       "--mcap-dir", str(mcap_dir), "--server-wait", "60", "--json"]
+
+
+def _wait_for_steps(path: Path, steps: int, timeout_s: float = 180.0) -> None:
+    from sim_client.mcap_inspect import inspect_mcap
+
+    deadline = time.monotonic() + timeout_s
+    while not (path.is_file() and inspect_mcap(path).steps >= steps):
+        assert time.monotonic() < deadline, f"{path} never reached {steps} steps"
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, tmp_path):
+    from mcap.reader import make_reader
+
+    from sim_client.mcap_inspect import inspect_mcap
+    from sim_client.mcap_log import PER_STEP_TOPICS, RESULT_TOPIC
+
+    namespace, endpoint = cli_server
+    proc = subprocess.run(_run_args(namespace, endpoint, tmp_path, 20), cwd=REPO,
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["overall"]["episodes"] == 1 and summary["overall"]["not_evaluated"] == 0
+    assert summary["base_fingerprint"] == served.fingerprint
+    assert "task" in proc.stdout and "p99 ms" in proc.stdout
+    (episode,) = summary["episodes"]
+    assert episode["status"] in ("success", "policy_failure") and episode["adapter_version"] == "1"
+    steps = episode["steps"]
+    assert steps == 20 or episode["success"]
+    path = Path(episode["mcap_path"])
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for _, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/policy/timing":
+                timing = json.loads(message.data)
+                assert timing["backend"] == "remote" and timing["adapter_version"] == "1"
+                assert timing["server_latency_ms"] > 0 and timing["client_latency_ms"] >= timing["server_latency_ms"]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}["tail.episode"]
+    assert counts == {**{t: steps for t in PER_STEP_TOPICS}, RESULT_TOPIC: 1}
+    assert meta["base_fingerprint"] == served.fingerprint and meta["adapter_version"] == "1"
+    assert meta["init_index"] == "40" and meta["suite"] == "spatial"
+    assert inspect_mcap(path).valid
+    assert json.loads((tmp_path / "summary.json").read_text())["overall"] == summary["overall"]
+
+
+@pytest.mark.slow
+def test_ctrl_c_finishes_the_episode_file(cli_server, tmp_path):
+    from sim_client.mcap_inspect import inspect_mcap
+
+    namespace, endpoint = cli_server
+    proc = subprocess.Popen(_run_args(namespace, endpoint, tmp_path, 200), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_steps(tmp_path / "spatial_t0_init40_ep0.mcap", 3)
+        os.kill(proc.pid, signal.SIGINT)  # the parent forwards it to its worker
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["interrupted"] and summary["episodes"][0]["status"] == "interrupted"
+    report = inspect_mcap(tmp_path / "spatial_t0_init40_ep0.mcap")
+    assert report.valid, report.errors
+    assert report.result["status"] == "interrupted" and report.result["steps"] >= 3
+
+
+def _recorder(path: Path, env) -> "EpisodeRecorder":
+    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+
+    task = env.task
+    return EpisodeRecorder(path, EpisodeInfo(suite=task.suite, task_index=task.index, task_name=task.name,
+                                             instruction=task.language, adapter_id="spatial", init_index=40))
+
+
+def _after_steps(recorder, steps: int, action) -> threading.Thread:
+    def watch():
+        while recorder.steps_logged < steps:
+            time.sleep(0.02)
+        action()
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.slow
+def test_server_gone_mid_episode_is_recorded_as_server_gone(served, env, tmp_path):
+    from sim_client.episode import RemotePolicy, RetryConfig, run_episode
+    from sim_client.mcap_inspect import inspect_mcap
+
+    server, namespace, endpoint = served.server("gone")
+    policy = RemotePolicy("spatial", namespace, [endpoint], timeout_s=1.0,
+                          retry=RetryConfig(attempts=3, backoff_s=0.2))
+    try:
+        policy.wait_for_server(60)
+        recorder = _recorder(tmp_path / "gone.mcap", env)
+        _after_steps(recorder, 3, server.proc.kill)  # SIGKILL: no goodbye from the server
+        start = time.monotonic()
+        report = run_episode(env, policy, 40, 200, recorder)
+    finally:
+        policy.close()
+        server.stop()
+    assert report.status == "server_gone" and not report.success
+    assert "stopped answering" in report.failure_reason and report.steps >= 3
+    assert time.monotonic() - start < 120
+    inspected = inspect_mcap(tmp_path / "gone.mcap")
+    assert inspected.valid, inspected.errors
+    assert inspected.result["status"] == "server_gone" and inspected.steps == report.steps
+
+
+@pytest.mark.slow
+def test_restarted_server_resumes_the_episode_with_the_same_window(served, env, tmp_path):
+    """Kill the server after 4 steps and start a new one on the same port: the client
+    retries, rebuilds the session by replaying its last frames, and every action equals
+    what the local back end computes from the same observations (same 8-step window)."""
+    from mcap.reader import make_reader
+
+    from sim_client.episode import LocalPolicy, RemotePolicy, RetryConfig, run_episode
+
+    server, namespace, endpoint = served.server("restart")
+    policy = RemotePolicy("spatial", namespace, [endpoint], timeout_s=2.0,
+                          retry=RetryConfig(attempts=30, backoff_s=0.25, max_backoff_s=1.0))
+    holder = {"server": server}
+
+    def restart():
+        server.proc.kill()
+        server.proc.wait()
+        holder["server"] = ServerProcess(served.base, served.adapters, int(endpoint.rsplit(":", 1)[1]),
+                                         served.root / "serve-restart2.log", namespace=namespace).start()
+    try:
+        policy.wait_for_server(60)
+        recorder = _recorder(tmp_path / "restart.mcap", env)
+        _after_steps(recorder, 4, restart)
+        report = run_episode(env, policy, 40, 12, recorder)
+    finally:
+        policy.close()
+        holder["server"].stop()
+        server.stop()
+    assert report.status == "policy_failure" and report.steps == 12, report.failure_reason
+    assert report.retries >= 1
+    frames, actions = _episode_frames(make_reader, tmp_path / "restart.mcap")
+    local = LocalPolicy.from_files(str(served.base), str(served.adapters / "spatial.safetensors"))
+    local.start_episode("check", env.task.language)
+    expected = [local.act(i, im, st).action for i, (im, st) in enumerate(frames)]
+    np.testing.assert_allclose(np.stack(actions), np.stack(expected), atol=1e-4)
+
+
+def _episode_frames(make_reader, path: Path):
+    import base64
+    import io
+
+    from PIL import Image
+
+    images: dict[int, list] = {}
+    states, actions = [], []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            msg = json.loads(message.data)
+            if channel.topic.startswith("/observation/images/"):
+                img = np.asarray(Image.open(io.BytesIO(base64.b64decode(msg["data"]))).convert("RGB"))
+                images.setdefault(message.log_time, []).append((channel.topic, img))
+            elif channel.topic == "/observation/state":
+                states.append(np.array(msg["joint_states"] + msg["gripper_states"], dtype=np.float32))
+            elif channel.topic == "/action":
+                actions.append(np.array(msg["action"]))
+    views = [np.stack([img for _, img in sorted(v, key=lambda x: "eye_in_hand" in x[0])])
+             for _, v in sorted(images.items())]
+    return list(zip(views, states)), actions
