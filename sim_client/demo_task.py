@@ -159,6 +159,46 @@ class _FailedAttempt:
     success: bool = False
 
 
+@dataclass
+class ReplayedEpisode:
+    """A kept episode as its stored actions reproduce it from reset(init_index)."""
+
+    actions: np.ndarray
+    sim_states: np.ndarray
+    low_dim: dict
+    rewards: np.ndarray
+    dones: np.ndarray
+    steps: int
+    success: bool = True
+    reason: str = ""
+
+
+def verify_by_replay(env, init_index: int, episode) -> ReplayedEpisode | _FailedAttempt:
+    """Re-run the recorded actions from the same reset and keep what they reproduce.
+
+    The file then holds states and low-dim observations that the stored actions produce
+    exactly, cut at the first success; an episode whose replay misses the goal is dropped.
+    This costs one camera-less pass (~1-2 s) and protects against recorders that store
+    rounded actions or states that drift from what the actions do."""
+    env.reset(init_index)
+    states, low = [], {"joint_states": [], "gripper_states": [], "ee_states": []}
+    actions = np.asarray(episode.actions)
+    for t, action in enumerate(actions):
+        states.append(env.get_sim_state())
+        for key, value in env.low_dim().items():
+            if key in low:
+                low[key].append(value)
+        _, success = env.step(action)
+        if success:
+            n = t + 1
+            flags = np.zeros(n, dtype=np.uint8)
+            flags[-1] = 1
+            return ReplayedEpisode(actions=actions[:n], sim_states=np.stack(states),
+                                   low_dim={k: np.stack(v) for k, v in low.items()},
+                                   rewards=flags, dones=flags.copy(), steps=n)
+    return _FailedAttempt(reason="replaying the recorded actions did not reach the goal", steps=len(actions))
+
+
 def _attempt(make_expert, spec, seed: int, env, init_index: int, max_steps: int):
     """One expert episode; an exception inside the expert counts as a failed attempt (the
     next attempt resets the env), so one bad start cannot sink a whole task."""
@@ -186,6 +226,8 @@ def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_exp
                 break
             episode = _attempt(make_expert, spec, seed, env, init_index, max_steps)
             result.attempts += 1
+            if episode.success and job.images:
+                episode = verify_by_replay(env, init_index, episode)
             if episode.success:
                 lengths.append(int(episode.steps))
                 if job.images:

@@ -13,6 +13,7 @@ import os
 import selectors
 import subprocess
 import sys
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -155,20 +156,20 @@ class WorkerPool:
 
 
 class Progress:
-    """Two tqdm bars on stderr: expert episodes kept (or attempted) and demos rendered."""
+    """Progress on stderr: two tqdm bars on a terminal (expert episodes kept, or attempted
+    with --no-images; demos rendered), plain lines every 30 s in a log file."""
 
     def __init__(self, jobs: list[TaskJob], images: bool, enabled: bool = True):
         from tqdm import tqdm
 
-        tty = sys.stderr.isatty()
-        opts = dict(file=sys.stderr, disable=not enabled or not jobs, mininterval=0.5 if tty else 30,
-                    dynamic_ncols=True)
-        total = sum(j.demos for j in jobs)
-        self.tqdm = tqdm
-        self.images = images
-        self.attempts = self.successes = 0
-        self.expert = tqdm(total=total, desc="expert", unit="ep", position=0, **opts)
-        self.render = tqdm(total=total, desc="render", unit="demo", position=1, **opts) if images else None
+        self.tqdm, self.images, self.enabled = tqdm, images, enabled and bool(jobs)
+        self.tty = sys.stderr.isatty()
+        self.total, self.tasks = sum(j.demos for j in jobs), len(jobs)
+        self.attempts = self.successes = self.kept = self.rendered = self.finished = 0
+        self.started = self.last_line = time.monotonic()
+        bars = dict(file=sys.stderr, disable=not (self.enabled and self.tty), dynamic_ncols=True)
+        self.expert = tqdm(total=self.total, desc="expert", unit="ep", position=0, **bars)
+        self.render = tqdm(total=self.total, desc="render", unit="demo", position=1, **bars) if images else None
 
     def __call__(self, job: TaskJob, event: dict) -> None:
         kind = event.get("event")
@@ -176,16 +177,33 @@ class Progress:
             self.attempts += 1
             self.successes += bool(event["success"])
             if event["success"] or not self.images:
+                self.kept += 1
                 self.expert.update(1)
             self.expert.set_postfix(attempts=self.attempts, ok=self.successes, refresh=False)
         elif kind == "rendered" and self.render is not None:
+            self.rendered += 1
             self.render.update(1)
         elif kind == "result":
+            self.finished += 1
             r = event["result"]
-            self.tqdm.write(f"{r['suite']} {r['index']:02d} {r['task']}: {r['successes']}/{r['attempts']} "
-                            f"succeeded, {r['seconds']:.0f} s, {r['status']}", file=sys.stderr)
+            self._say(f"{r['suite']} {r['index']:02d} {r['task']}: {r['successes']}/{r['attempts']} "
+                      f"succeeded, {r['demos']} demos, {r['seconds']:.0f} s, {r['status']}")
         elif kind == "error":
-            self.tqdm.write(f"{job.suite} {job.task_index:02d}: failed: {event.get('error')}", file=sys.stderr)
+            self.finished += 1
+            self._say(f"{job.suite} {job.task_index:02d}: failed: {event.get('error')}")
+        if not self.tty and time.monotonic() - self.last_line >= 30:
+            self._say(self.status_line())
+
+    def status_line(self) -> str:
+        minutes = (time.monotonic() - self.started) / 60
+        render = f", rendered {self.rendered}/{self.total}" if self.images else ""
+        return (f"progress: expert {self.kept}/{self.total} ({self.successes}/{self.attempts} attempts "
+                f"succeeded){render}, {self.finished}/{self.tasks} tasks, {minutes:.1f} min")
+
+    def _say(self, line: str) -> None:
+        if self.enabled:
+            self.tqdm.write(f"tail-demos: {line}", file=sys.stderr)
+            self.last_line = time.monotonic()
 
     def close(self) -> None:
         self.expert.close()

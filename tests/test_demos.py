@@ -16,10 +16,23 @@ FAIL_INITS = {3, 17}  # the fake expert fails the first time it meets these init
 
 
 class FakeEnv:
-    """Stands in for TaskEnv: a 4-number state; frames encode the state they show."""
+    """Stands in for TaskEnv: state [init, t, sum of a[0], 0]; the goal holds once t reaches
+    5 + init % 4; frames encode the state they show, so replay rendering can be checked."""
 
     def __init__(self, spec, cameras, fast_render=False):
         self.cameras, self.state, self.closed = cameras, np.zeros(4), False
+
+    def reset(self, init_index):
+        self.state = np.array([init_index, 0.0, 0.0, 0.0])
+
+    def step(self, action):
+        self.state[1] += 1
+        self.state[2] += float(action[0])
+        return None, bool(self.state[1] >= 5 + int(self.state[0]) % 4)
+
+    def low_dim(self):
+        return {"joint_states": np.full(7, self.state[1]), "gripper_states": np.zeros(2),
+                "ee_states": np.full(6, self.state[2])}
 
     def get_sim_state(self):
         return self.state.copy()
@@ -37,24 +50,34 @@ class FakeEnv:
 
 
 class FakeExpert:
+    """Steps the fake env with small noisy actions until the goal holds."""
+
     failed: set = set()
+    drop_last_action = False  # a buggy recorder: the stored actions miss the final one
 
     def __init__(self, spec, seed):
-        self.seed = seed
+        self.rng = np.random.default_rng(seed)
 
     def run(self, env, init_index, max_steps):
         assert not env.cameras, "the expert must run without cameras"
-        steps = 5 + init_index % 4
         if init_index in FAIL_INITS and init_index not in FakeExpert.failed:
             FakeExpert.failed.add(init_index)
-            return SimpleNamespace(success=False, steps=steps, reason="dropped the bowl")
-        states = np.stack([[init_index, t, self.seed % 97, 0.0] for t in range(steps)]).astype(np.float64)
-        low = {"joint_states": np.zeros((steps, 7)), "gripper_states": np.zeros((steps, 2)),
-               "ee_states": np.zeros((steps, 6))}
+            return SimpleNamespace(success=False, steps=3, reason="dropped the bowl")
+        env.reset(init_index)
+        states, actions, low, success = [], [], [], False
+        while not success:
+            states.append(env.get_sim_state())
+            low.append(env.low_dim())
+            actions.append(np.r_[self.rng.normal(0, 0.1), np.zeros(6)].astype(np.float32))
+            _, success = env.step(actions[-1])
+        if self.drop_last_action:
+            actions = actions[:-1]
+        steps = len(states)
         flags = np.zeros(steps)
         flags[-1] = 1
-        return SimpleNamespace(success=True, steps=steps, reason="", sim_states=states, low_dim=low,
-                               actions=np.full((steps, 7), 0.1, np.float32), rewards=flags, dones=flags)
+        low_dim = {k: np.stack([x[k] for x in low]) for k in low[0]}
+        return SimpleNamespace(success=True, steps=steps, reason="", sim_states=np.stack(states),
+                               low_dim=low_dim, actions=np.stack(actions), rewards=flags, dones=flags)
 
 
 def fake_spec(suite, index):
@@ -176,6 +199,16 @@ def test_expert_exception_counts_as_failed_attempt(tmp_path):
     assert r.failures == {"expert raised RuntimeError: no grasp found for the bowl": 1, "dropped the bowl": 1}
 
 
+def test_episode_whose_actions_do_not_replay_is_dropped(tmp_path):
+    class BuggyRecorder(FakeExpert):
+        drop_last_action = True
+
+    job = TaskJob(suite="spatial", task_index=0, demos=2, valid=0, out=str(tmp_path), max_attempts=3)
+    r = run_task(job, lambda e: None, make_env=FakeEnv, make_expert=BuggyRecorder, task_spec=fake_spec)
+    assert (r.status, r.successes, r.attempts) == ("failed", 0, 3)
+    assert r.failures == {"replaying the recorded actions did not reach the goal": 3}
+
+
 def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
     from sim_client import demos_cli
 
@@ -206,8 +239,10 @@ def test_real_libero_generate_inspect_replay(tmp_path, capsys):
     from sim_client.suites import get_task
 
     out = tmp_path / "demos"
+    # --fast-render keeps this test short (simplified meshes, ~7x cheaper frames); without
+    # sim_client.fast_render the CLI falls back to the stock renderer.
     argv = ["generate", "--suite", "spatial", "--tasks", "0", "--demos", "2", "--valid", "1",
-            "--out", str(out), "--json"]
+            "--fast-render", "--out", str(out), "--json"]
     assert demos_cli.main(argv) == 0
     (row,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tasks"]
     assert (row["suite"], row["index"], row["status"], row["successes"]) == ("spatial", 0, "done", 2)
