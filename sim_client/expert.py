@@ -1,0 +1,142 @@
+"""ScriptedExpert: demonstrations from privileged simulator state and the task's BDDL goal.
+
+The goal's predicates (`on`, `in`, `open`, `close`, `turnon`, `turnoff`) become an ordered
+plan of skills (sim_client/expert_skills.py): fixtures are switched and drawers opened
+before objects go in, drawers are closed after. Each step of the plan is skipped if its
+predicate already holds and retried (budget permitting) if it does not hold afterwards.
+The episode ends at the first step where the whole BDDL goal holds, like LIBERO's demos.
+
+Per-object grasp parameters live in sim_client/grasp_params.json; motion style and
+noise are drawn from a generator seeded by (seed, init_index), so runs are repeatable
+and different demonstrations of one task differ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_client.env import TaskEnv
+from sim_client.expert_geometry import Scene
+from sim_client.expert_motion import EpisodeOver, Motion
+from sim_client import expert_skills as skills
+from sim_client.suites import TaskSpec
+
+MAX_ATTEMPTS_PER_PREDICATE = 3
+
+
+@dataclass
+class ExpertEpisode:
+    actions: np.ndarray            # (T, 7) float32
+    sim_states: np.ndarray         # (T, S) float64, state before each action
+    low_dim: dict = field(default_factory=dict)  # joint_states (T,7), gripper_states (T,2), ee_states (T,6)
+    rewards: np.ndarray = None     # (T,) float32
+    dones: np.ndarray = None       # (T,) uint8, 1 at the last step of a successful episode
+    success: bool = False
+    steps: int = 0
+    reason: str = ""               # '' on success, else why it failed
+    init_index: int = -1
+
+
+def plan_goal(goal_state: list[list[str]]) -> list[list[str]]:
+    """Order the goal's predicates into an executable sequence.
+
+    Switches first (turnon/turnoff), then openings, then closing drawers that nothing is
+    put into, then placements, then the remaining closings.
+    """
+    filled = {p[2] for p in goal_state if p[0] == "in" and len(p) == 3}
+
+    def rank(p: list[str]) -> int:
+        kind = p[0]
+        if kind in ("turnon", "turnoff"):
+            return 0
+        if kind == "open":
+            return 1
+        if kind == "close" and p[1] not in filled:
+            return 2
+        if kind in ("on", "in"):
+            return 3
+        return 4
+
+    return sorted(goal_state, key=rank)  # stable: keeps BDDL order within a rank
+
+
+def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
+    kind = pred[0]
+    if kind in ("on", "in"):
+        obj, target = pred[1], pred[2]
+        if kind == "on" and skills.grasp_params(obj).get("push"):
+            skills.push(scene, motion, obj, target)
+        else:
+            skills.pick_place(scene, motion, obj, target, kind)
+    elif kind in ("open", "close"):
+        fixture, joints = skills._fixture_of(scene, pred[1])
+        slide = scene.m.jnt_type[scene.m.joint(joints[0]).id] == 2
+        if slide:
+            skills.drawer(scene, motion, pred[1], want_open=kind == "open")
+        else:
+            skills.hinge_door(scene, motion, pred[1], want_open=kind == "open")
+    elif kind in ("turnon", "turnoff"):
+        skills.knob(scene, motion, pred[1], want_on=kind == "turnon")
+    else:
+        raise skills.SkillFailed(f"no skill for predicate {pred}")
+
+
+class ScriptedExpert:
+    def __init__(self, task_spec: TaskSpec, seed: int = 0):
+        self.task = task_spec
+        self.seed = int(seed)
+
+    def run(self, env: TaskEnv, init_index: int, max_steps: int) -> ExpertEpisode:
+        env.reset(init_index)
+        rng = np.random.default_rng([self.seed, int(init_index)])
+        motion = Motion(env, rng, max_steps)
+        scene = Scene(env.libero_env)
+        plan = plan_goal(env.libero_env.parsed_problem["goal_state"])
+        reason = ""
+        try:
+            motion.wait_until_still()
+            for pred in plan:
+                for attempt in range(MAX_ATTEMPTS_PER_PREDICATE):
+                    if scene.holds(pred):
+                        break
+                    try:
+                        _run_predicate(scene, motion, pred)
+                        motion.hold(3)  # let released objects settle before checking
+                    except skills.SkillFailed as e:
+                        reason = str(e)
+                        motion.open_gripper(4)
+                        motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=15)
+                if not scene.holds(pred):
+                    raise EpisodeOver(reason or f"{' '.join(pred)} does not hold")
+            # every predicate held on its own; wait briefly for the whole goal to hold
+            motion.hold(10)
+            reason = "goal predicates held one by one but not together"
+        except EpisodeOver as e:
+            if not motion.success:
+                reason = reason or str(e)
+        return self._episode(motion, init_index, reason)
+
+    @staticmethod
+    def _episode(motion: Motion, init_index: int, reason: str) -> ExpertEpisode:
+        rec = motion.rec
+        t = len(rec.actions)
+        dones = np.zeros(t, dtype=np.uint8)
+        if motion.success and t:
+            dones[-1] = 1
+        return ExpertEpisode(
+            actions=np.asarray(rec.actions, dtype=np.float32).reshape(t, 7),
+            sim_states=np.asarray(rec.sim_states, dtype=np.float64),
+            low_dim={
+                "joint_states": np.asarray(rec.joint_states, dtype=np.float64).reshape(t, 7),
+                "gripper_states": np.asarray(rec.gripper_states, dtype=np.float64).reshape(t, 2),
+                "ee_states": np.asarray(rec.ee_states, dtype=np.float64).reshape(t, 6),
+            },
+            rewards=np.asarray(rec.rewards, dtype=np.float32),
+            dones=dones,
+            success=motion.success,
+            steps=t,
+            reason="" if motion.success else (reason or "unknown"),
+            init_index=int(init_index),
+        )

@@ -1,0 +1,164 @@
+"""Privileged geometry for the scripted expert: object boxes, sites, joints, from MuJoCo."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+
+
+@dataclass
+class Box:
+    lo: np.ndarray  # world-frame axis-aligned bounds
+    hi: np.ndarray
+
+    @property
+    def center(self) -> np.ndarray:
+        return (self.lo + self.hi) / 2
+
+    @property
+    def half(self) -> np.ndarray:
+        return (self.hi - self.lo) / 2
+
+
+class Scene:
+    """Read-only queries on the live MuJoCo model of a LIBERO task."""
+
+    def __init__(self, libero_env):
+        self.le = libero_env
+        self.sim = libero_env.sim
+        self.m = self.sim.model._model
+        self.d = self.sim.data._data
+        self._children: dict[int, list[int]] = {}
+        for b in range(1, self.m.nbody):
+            self._children.setdefault(int(self.m.body_parentid[b]), []).append(b)
+
+    # -- bodies and geoms -----------------------------------------------------------------
+    def subtree(self, body_id: int) -> list[int]:
+        out, todo = [], [body_id]
+        while todo:
+            b = todo.pop()
+            out.append(b)
+            todo.extend(self._children.get(b, []))
+        return out
+
+    def collision_geoms(self, body_ids) -> list[int]:
+        body_ids = set(body_ids)
+        return [
+            g for g in range(self.m.ngeom)
+            if self.m.geom_bodyid[g] in body_ids and self.m.geom_contype[g] != 0
+        ]
+
+    def geom_box(self, geoms) -> Box:
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for g in geoms:
+            c, h = self.m.geom_aabb[g][:3], self.m.geom_aabb[g][3:]
+            rot = self.d.geom_xmat[g].reshape(3, 3)
+            pts = (_CORNERS * h + c) @ rot.T + self.d.geom_xpos[g]
+            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+        return Box(lo, hi)
+
+    def object_body(self, name: str) -> int:
+        return int(self.le.obj_body_id[name])
+
+    def object_pos(self, name: str) -> np.ndarray:
+        return np.array(self.d.xpos[self.object_body(name)])
+
+    def object_rot(self, name: str) -> np.ndarray:
+        return np.array(self.d.xmat[self.object_body(name)]).reshape(3, 3)
+
+    def object_box(self, name: str) -> Box:
+        return self.geom_box(self.collision_geoms(self.subtree(self.object_body(name))))
+
+    def local_extents(self, name: str) -> np.ndarray:
+        """Half extents of the object along its own x, y, z axes."""
+        rot = self.object_rot(name)
+        pos = self.object_pos(name)
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for g in self.collision_geoms(self.subtree(self.object_body(name))):
+            c, h = self.m.geom_aabb[g][:3], self.m.geom_aabb[g][3:]
+            grot = self.d.geom_xmat[g].reshape(3, 3)
+            pts = ((_CORNERS * h + c) @ grot.T + self.d.geom_xpos[g] - pos) @ rot
+            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+        return (hi - lo) / 2, (hi + lo) / 2
+
+    # -- sites and joints ------------------------------------------------------------------
+    def site_pos(self, name: str) -> np.ndarray:
+        return np.array(self.sim.data.get_site_xpos(name))
+
+    def site_mat(self, name: str) -> np.ndarray:
+        return np.array(self.sim.data.get_site_xmat(name)).reshape(3, 3)
+
+    def site_size(self, name: str) -> np.ndarray:
+        return np.asarray(self.le.object_sites_dict[name].size, dtype=float)
+
+    def is_site(self, name: str) -> bool:
+        return name in self.le.object_sites_dict
+
+    def joint_qpos(self, joint: str) -> float:
+        return float(self.sim.data.qpos[self.sim.model.get_joint_qpos_addr(joint)])
+
+    def joint_axis_world(self, joint: str) -> np.ndarray:
+        j = self.m.joint(joint).id
+        b = self.m.jnt_bodyid[j]
+        return self.d.xmat[b].reshape(3, 3) @ self.m.jnt_axis[j]
+
+    def joint_anchor(self, joint: str) -> np.ndarray:
+        return np.array(self.d.xanchor[self.m.joint(joint).id])
+
+    def joint_range(self, joint: str) -> np.ndarray:
+        return np.array(self.m.jnt_range[self.m.joint(joint).id])
+
+    def joint_body(self, joint: str) -> int:
+        return int(self.m.jnt_bodyid[self.m.joint(joint).id])
+
+    def holds(self, predicate: list[str]) -> bool:
+        return bool(self.le._eval_predicate(predicate))
+
+
+def category(object_name: str) -> str:
+    """'akita_black_bowl_1' -> 'akita_black_bowl'."""
+    head, _, tail = object_name.rpartition("_")
+    return head if tail.isdigit() else object_name
+
+
+class Clearance:
+    """How much free space the open hand has around a candidate grasp.
+
+    Obstacles are the collision geoms of everything except the robot and the object being
+    grasped, treated as oriented boxes; geoms lying wholly below the fingertips (table,
+    drawer floor, the plate under a bowl) do not count.
+    """
+
+    def __init__(self, scene: Scene, ignore_bodies: set[int]):
+        self.scene = scene
+        m = scene.m
+        robot_root = {b for b in range(m.nbody) if m.body(b).name.startswith(("robot0", "gripper0"))}
+        skip = set(ignore_bodies) | robot_root
+        self.geoms = [g for g in range(m.ngeom) if m.geom_contype[g] != 0 and m.geom_bodyid[g] not in skip]
+
+    def score(self, point: np.ndarray, axis: np.ndarray, opening: float = 0.045) -> float:
+        s, m, d = self.scene, self.scene.m, self.scene.d
+        across = np.array([-axis[1], axis[0], 0.0])
+        samples = []
+        for side in (-1.0, 1.0):
+            for dz in (0.0, 0.03, 0.06):
+                for da in (-0.01, 0.01):
+                    samples.append(point + side * opening * axis + da * across + [0, 0, dz])
+        for t in np.linspace(-0.08, 0.08, 5):
+            for dz in (0.09, 0.13):
+                samples.append(point + t * axis + [0, 0, dz])
+        pts = np.array(samples)
+        best = np.full(len(pts), 0.05)
+        for g in self.geoms:
+            c, h = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
+            rot = d.geom_xmat[g].reshape(3, 3)
+            local = (pts - d.geom_xpos[g]) @ rot - c
+            top = (d.geom_xpos[g] + rot @ c)[2] + np.abs(rot @ h)[2]
+            if top < point[2] - 0.002:
+                continue
+            out = np.maximum(np.abs(local) - h, 0.0)
+            best = np.minimum(best, np.linalg.norm(out, axis=1))
+        return float(best.sum())

@@ -1,0 +1,200 @@
+"""Low-level motion for the scripted expert: smooth OSC_POSE delta actions with a little noise.
+
+The arm is driven toward Cartesian waypoints with a saturated proportional law whose
+output is low-pass filtered (a demonstrator does not jerk), plus an Ornstein-Uhlenbeck
+wobble that fades as the hand nears its waypoint, so demonstrations differ but precise
+phases (grasp, place) stay precise. Every executed step is recorded for the episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_client.env import TaskEnv
+
+POS_SCALE = 0.05   # metres per unit action (robosuite OSC_POSE default output_max)
+ROT_SCALE = 0.5    # radians per unit action
+OPEN, CLOSE = -1.0, 1.0
+
+
+class EpisodeOver(Exception):
+    """Raised inside a skill when the step budget is spent or the goal already holds."""
+
+
+@dataclass
+class MotionStyle:
+    """Per-episode demonstrator style, drawn from the expert's seeded RNG."""
+
+    gain: float = 10.0          # action per metre of error
+    vmax: float = 0.9           # max translation action (fraction of 5 cm/step)
+    smooth: float = 0.35        # low-pass weight on the previous action (0 = none)
+    noise: float = 0.12         # OU noise amplitude (action units) far from a waypoint
+    noise_theta: float = 0.25   # OU mean reversion per step
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> "MotionStyle":
+        return cls(
+            gain=float(rng.uniform(8.0, 12.0)),
+            vmax=float(rng.uniform(0.7, 1.0)),
+            smooth=float(rng.uniform(0.2, 0.45)),
+            noise=float(rng.uniform(0.06, 0.16)),
+        )
+
+
+@dataclass
+class Recorder:
+    actions: list = field(default_factory=list)
+    sim_states: list = field(default_factory=list)
+    joint_states: list = field(default_factory=list)
+    gripper_states: list = field(default_factory=list)
+    ee_states: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+
+
+def yaw_rotation(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (world frame) rotating `current` onto `target`."""
+    from robosuite.utils.transform_utils import mat2quat, quat2axisangle
+
+    return quat2axisangle(mat2quat(target @ current.T))
+
+
+class Motion:
+    """Drives the arm of one TaskEnv episode and records what it did."""
+
+    def __init__(self, env: TaskEnv, rng: np.random.Generator, max_steps: int):
+        self.env = env
+        self.rng = rng
+        self.max_steps = max_steps
+        self.style = MotionStyle.sample(rng)
+        self.rec = Recorder()
+        self.success = False
+        self.grip = OPEN
+        self._prev = np.zeros(6)
+        self._ou = np.zeros(3)
+        robot = env.libero_env.robots[0]
+        self._eef_site = robot.eef_site_id
+        self.down = self.eef_rot().copy()  # pointing down at the reset yaw
+        self.target_rot = self.down.copy()
+
+    # -- state ----------------------------------------------------------------------------
+    def eef_pos(self) -> np.ndarray:
+        return np.array(self.env.sim.data.site_xpos[self._eef_site])
+
+    def eef_rot(self) -> np.ndarray:
+        return np.array(self.env.sim.data.site_xmat[self._eef_site]).reshape(3, 3)
+
+    def closing_axis(self) -> np.ndarray:
+        """World direction the fingers close along (unit, horizontal)."""
+        sim = self.env.sim
+        left = sim.data.body_xpos[sim.model.body_name2id("gripper0_leftfinger")]
+        right = sim.data.body_xpos[sim.model.body_name2id("gripper0_rightfinger")]
+        v = np.array(left - right)
+        v[2] = 0.0
+        return v / max(np.linalg.norm(v), 1e-9)
+
+    def finger_gap(self) -> float:
+        g = self.env.low_dim()["gripper_states"]
+        return float(g[0] - g[1])
+
+    def set_yaw_for_axis(self, axis_xy: np.ndarray) -> None:
+        """Choose the hand yaw whose closing axis is along `axis_xy` (smallest turn)."""
+        base = self._closing_axis_at(self.down)
+        a = np.arctan2(axis_xy[1], axis_xy[0]) - np.arctan2(base[1], base[0])
+        a = (a + np.pi / 2) % np.pi - np.pi / 2  # closing axis is sign-free
+        if a < -1.1:
+            a += np.pi  # turning the hand the other way keeps joint 7 off its upper limit
+        self.target_rot = yaw_rotation(a) @ self.down
+
+    def _closing_axis_at(self, rot: np.ndarray) -> np.ndarray:
+        # The closing axis is fixed in the hand frame; express it via the current hand pose.
+        local = self.eef_rot().T @ self.closing_axis()
+        v = rot @ local
+        v[2] = 0.0
+        return v / max(np.linalg.norm(v), 1e-9)
+
+    # -- stepping ---------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> None:
+        if len(self.rec.actions) >= self.max_steps:
+            raise EpisodeOver("step budget spent")
+        env = self.env
+        ld = env.low_dim()
+        self.rec.sim_states.append(env.get_sim_state())
+        self.rec.joint_states.append(ld["joint_states"])
+        self.rec.gripper_states.append(ld["gripper_states"])
+        self.rec.ee_states.append(ld["ee_states"])
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.rec.actions.append(a.astype(np.float32))
+        _, success = env.step(a)
+        self.rec.rewards.append(1.0 if success else 0.0)
+        if success:
+            self.success = True
+            raise EpisodeOver("goal reached")
+
+    def _arm_action(self, target: np.ndarray, precise: bool) -> np.ndarray:
+        st = self.style
+        err = target - self.eef_pos()
+        dist = float(np.linalg.norm(err))
+        v = st.gain * err
+        n = np.linalg.norm(v)
+        if n > st.vmax:
+            v *= st.vmax / n
+        elif 1e-6 < n < 0.12 and dist > 0.004:
+            v *= 0.12 / n  # the OSC lags small commands; keep closing the last centimetre
+        # OU wobble, fading within ~8 cm of the waypoint and off in precise phases.
+        self._ou += -st.noise_theta * self._ou + st.noise * self.rng.normal(size=3)
+        fade = 0.0 if precise else min(1.0, dist / 0.08)
+        v = v + fade * self._ou * 0.5
+        rot = rotation_error(self.target_rot, self.eef_rot()) / ROT_SCALE * 1.5
+        rot = np.clip(rot, -0.6, 0.6)
+        cmd = np.concatenate([v, rot])
+        k = 0.0 if precise else st.smooth
+        cmd = k * self._prev + (1 - k) * cmd
+        self._prev = cmd
+        return cmd
+
+    def move_to(self, target, tol: float = 0.01, max_steps: int = 80, precise: bool = False):
+        """Move the hand to `target` (world xyz) keeping the gripper command."""
+        target = np.asarray(target, dtype=np.float64)
+        for _ in range(max_steps):
+            if np.linalg.norm(target - self.eef_pos()) < tol and self._rot_ok():
+                return True
+            self.step(np.concatenate([self._arm_action(target, precise), [self.grip]]))
+        return False
+
+    def _rot_ok(self) -> bool:
+        return np.linalg.norm(rotation_error(self.target_rot, self.eef_rot())) < 0.08
+
+    def wait_until_still(self, max_steps: int = 20, speed: float = 0.02) -> None:
+        """Pause (gripper unchanged) until free objects stop moving, e.g. after a reset."""
+        qvel = self.env.sim.data.qvel
+        free = self._free_dofs()
+        for _ in range(max_steps):
+            if len(free) == 0 or np.max(np.abs(qvel[free])) < speed:
+                return
+            self.hold(1)
+
+    def _free_dofs(self) -> np.ndarray:
+        m = self.env.sim.model._model
+        dofs = [m.jnt_dofadr[j] + k for j in range(m.njnt) if m.jnt_type[j] == 0 for k in range(3)]
+        return np.asarray(dofs, dtype=int)
+
+    def hold(self, steps: int, grip: float | None = None) -> None:
+        """Stay put for `steps` steps while commanding the gripper."""
+        if grip is not None:
+            self.grip = grip
+        target = self.eef_pos()
+        for _ in range(steps):
+            self.step(np.concatenate([self._arm_action(target, precise=True), [self.grip]]))
+
+    def close_gripper(self, steps: int = 10) -> None:
+        self.hold(steps, CLOSE)
+
+    def open_gripper(self, steps: int = 8) -> None:
+        self.hold(steps, OPEN)

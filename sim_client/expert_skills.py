@@ -1,0 +1,263 @@
+"""Skills of the scripted expert, one per BDDL goal predicate family.
+
+pick_place: `on` / `in` / stacking (lift the object, carry, set it down or drop it in)
+push:       `on` for objects marked `push` in grasp_params.json (e.g. a plate)
+drawer:     `open` / `close` of a sliding drawer region (pull its handle / push its front)
+hinge_door: `close` (and `open`) of a microwave door (push the door round its hinge)
+knob:       `turnon` / `turnoff` of a stove (pinch the knob and turn the wrist)
+Each skill reads privileged state through Scene and acts through Motion.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from sim_client.expert_geometry import Clearance, Scene, category
+from sim_client.expert_motion import CLOSE, OPEN, Motion, yaw_rotation
+
+GRASP_PARAMS_FILE = Path(__file__).with_name("grasp_params.json")
+MAX_OPENING_HALF = 0.036  # the Panda hand opens to ~8 cm
+
+
+class SkillFailed(Exception):
+    """A skill could not complete (the message says why)."""
+
+
+@lru_cache(maxsize=1)
+def _all_params() -> dict:
+    return json.loads(GRASP_PARAMS_FILE.read_text())
+
+
+def grasp_params(object_name: str) -> dict:
+    table = _all_params()
+    return {**table["default"], **table.get(category(object_name), {})}
+
+
+# -- pick and place ------------------------------------------------------------------------
+def _grasp_pose(scene: Scene, motion: Motion, obj: str, p: dict):
+    """World grasp point and the closing axis for `obj` given its parameters."""
+    box = scene.object_box(obj)
+    rot = scene.object_rot(obj)
+    ext, mid = scene.local_extents(obj)
+    center = scene.object_pos(obj) + rot @ mid
+    clear = Clearance(scene, set(scene.subtree(scene.object_body(obj))))
+    z = max(box.hi[2] - p["depth"], box.lo[2] + 0.008)
+    if p["mode"] == "rim":
+        # Pinch the wall with a radial closing axis, on the side with most free space.
+        radius = float(np.mean(box.half[:2]))
+        best = None
+        for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+            u = np.array([np.cos(ang), np.sin(ang), 0.0])
+            cand = center + u * (radius - p["rim_inset"])
+            cand[2] = z
+            reach = -0.2 * np.linalg.norm(cand[:2] - motion.eef_pos()[:2])
+            score = clear.score(cand, u, opening=0.042) + reach
+            if best is None or score > best[0]:
+                best = (score, cand, u)
+        _, point, axis = best
+    elif p["mode"] == "handle":
+        point = scene.object_pos(obj) + rot @ np.asarray(p["handle_offset"])
+        axis = rot @ np.asarray(p.get("handle_axis", [0.0, 1.0, 0.0]))
+    else:
+        # Close across the narrower horizontal side of the object's own frame.
+        horiz = [i for i in range(3) if abs(rot[2, i]) < 0.7]
+        horiz = horiz if len(horiz) >= 2 else [0, 1]
+        narrow = min(horiz, key=lambda i: ext[i])
+        axis = rot[:, narrow].copy()
+        point = center.copy()
+    axis = np.array([axis[0], axis[1], 0.0])
+    axis /= max(np.linalg.norm(axis), 1e-9)
+    point = np.array([point[0], point[1], z])
+    return point, axis, box
+
+
+def _place_target(scene: Scene, obj: str, target: str, relation: str):
+    """Where the object's body origin should end up (xy) and the support height (z)."""
+    if scene.is_site(target):
+        pos = scene.site_pos(target)
+        size = scene.site_size(target)
+        parent = scene.le.object_sites_dict[target].parent_name
+        top = pos[2] + abs(scene.site_mat(target) @ size)[2]
+        if relation == "in" and parent in scene.le.objects_dict:
+            # a container (basket, tray, caddy): clear its walls, drop inside
+            top = max(top, scene.object_box(parent).hi[2])
+        elif relation == "in":
+            top = pos[2] - abs(scene.site_mat(target) @ size)[2] * 0.5
+        elif relation == "on":
+            top = pos[2] + size[2]
+        return pos[:2], top, relation == "in"
+    box = scene.object_box(target)
+    return scene.object_pos(target)[:2], box.hi[2], False
+
+
+def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: str) -> None:
+    p = grasp_params(obj)
+    rng = motion.rng
+    point, axis, box = _grasp_pose(scene, motion, obj, p)
+    motion.set_yaw_for_axis(axis)
+    above = point + np.array([0, 0, rng.uniform(0.08, 0.12)])
+    motion.grip = OPEN
+    motion.move_to(above, tol=0.015, max_steps=70)
+    # re-aim from above: the object may have moved (settling, nudged by the approach)
+    point, axis, box = _grasp_pose(scene, motion, obj, p)
+    motion.set_yaw_for_axis(axis)
+    motion.move_to(point + [0, 0, 0.02], tol=0.01, max_steps=30, precise=True)
+    motion.move_to(point, tol=0.006, max_steps=25, precise=True)
+    motion.close_gripper(int(rng.integers(9, 13)))
+    if motion.finger_gap() < 0.004:
+        raise SkillFailed(f"grasp of {obj} closed on nothing")
+    # lift clear, then measure how the object hangs below the hand
+    lift_z = max(motion.eef_pos()[2] + 0.10, box.hi[2] + 0.10)
+    motion.move_to([point[0], point[1], lift_z], tol=0.02, max_steps=40)
+    obj_box = scene.object_box(obj)
+    if obj_box.lo[2] < box.lo[2] + 0.02:
+        raise SkillFailed(f"{obj} slipped out of the grasp")
+    hang = motion.eef_pos() - scene.object_pos(obj)       # hand relative to body origin
+    below = motion.eef_pos()[2] - obj_box.lo[2]            # hand above object bottom
+    xy, support_z, drop = _place_target(scene, obj, target, relation)
+    goal_xy = np.asarray(xy) + hang[:2]
+    carry_z = max(lift_z, support_z + below + 0.06)
+    motion.move_to([goal_xy[0], goal_xy[1], carry_z], tol=0.02, max_steps=90)
+    release_z = support_z + below + (0.03 if drop else p["place_clearance"])
+    motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=0.008, max_steps=40, precise=True)
+    motion.open_gripper(int(rng.integers(7, 10)))
+    motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
+
+
+def push(scene: Scene, motion: Motion, obj: str, target: str) -> None:
+    """Slide `obj` across the table until its body is over `target`'s xy."""
+    xy, _, _ = _place_target(scene, obj, target, "on")
+    box = scene.object_box(obj)
+    for _ in range(3):
+        pos = scene.object_pos(obj)
+        d = np.asarray(xy) - pos[:2]
+        dist = float(np.linalg.norm(d))
+        if dist < 0.01:
+            return
+        u = d / dist
+        radius = float(np.mean(box.half[:2]))
+        start = pos[:2] - u * (radius + 0.03)
+        z = box.lo[2] + 0.012
+        motion.grip = CLOSE
+        motion.set_yaw_for_axis(np.array([-u[1], u[0]]))
+        motion.move_to([start[0], start[1], box.hi[2] + 0.06], tol=0.015, max_steps=70)
+        motion.move_to([start[0], start[1], z], tol=0.008, max_steps=30, precise=True)
+        end = start + u * dist
+        motion.move_to([end[0], end[1], z], tol=0.006, max_steps=60, precise=True)
+        motion.move_to(motion.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=20)
+        box = scene.object_box(obj)
+
+
+# -- articulated fixtures --------------------------------------------------------------------
+def _fixture_of(scene: Scene, region_or_fixture: str):
+    sites = scene.le.object_sites_dict
+    if region_or_fixture in sites:
+        site = sites[region_or_fixture]
+        return scene.le.get_object(site.parent_name), list(site.joints or [])
+    obj = scene.le.get_object(region_or_fixture)
+    return obj, list(obj.joints)
+
+
+def _open_sign(fixture) -> float:
+    art = fixture.object_properties["articulation"]
+    opened = np.mean(art.get("default_open_ranges") or art.get("default_turnon_ranges"))
+    closed = np.mean(art.get("default_close_ranges") or art.get("default_turnoff_ranges"))
+    return 1.0 if opened > closed else -1.0
+
+
+def _front_geom_point(scene: Scene, joint: str, direction: np.ndarray) -> np.ndarray:
+    """Centre of the moving part's collision geom farthest along `direction` (the handle)."""
+    geoms = scene.collision_geoms([scene.joint_body(joint)])
+    centers = np.array([scene.d.geom_xpos[g] for g in geoms])
+    return centers[int(np.argmax(centers @ direction))]
+
+
+def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
+    fixture, joints = _fixture_of(scene, region)
+    joint = joints[0]
+    sign = _open_sign(fixture)
+    pull = sign * scene.joint_axis_world(joint)       # direction the drawer opens
+    pull[2] = 0
+    pull /= np.linalg.norm(pull)
+    handle = _front_geom_point(scene, joint, pull)
+    lo, hi = scene.joint_range(joint)
+    if want_open:
+        target_q = lo + 0.01 if sign < 0 else hi - 0.01
+        motion.set_yaw_for_axis(pull)
+        motion.grip = OPEN
+        grasp = handle + pull * 0.005
+        motion.move_to(grasp + pull * 0.06 + [0, 0, 0.08], tol=0.015, max_steps=70)
+        motion.move_to(grasp + [0, 0, 0.06], tol=0.01, max_steps=30, precise=True)
+        motion.move_to(grasp, tol=0.006, max_steps=30, precise=True)
+        motion.close_gripper(10)
+        travel = abs(target_q - scene.joint_qpos(joint))
+        motion.move_to(motion.eef_pos() + pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
+        motion.open_gripper(6)
+        motion.move_to(motion.eef_pos() + pull * 0.05 + [0, 0, 0.06], tol=0.02, max_steps=25)
+    else:
+        travel = abs(scene.joint_qpos(joint) - (hi if sign < 0 else lo))
+        motion.set_yaw_for_axis(np.array([-pull[1], pull[0]]))
+        motion.grip = CLOSE
+        start = handle + pull * 0.035
+        motion.move_to(start + [0, 0, 0.08], tol=0.015, max_steps=70)
+        motion.move_to(start, tol=0.008, max_steps=30, precise=True)
+        motion.move_to(start - pull * (travel + 0.05), tol=0.008, max_steps=60, precise=True)
+        motion.move_to(motion.eef_pos() + pull * 0.06 + [0, 0, 0.04], tol=0.02, max_steps=25)
+
+
+def hinge_door(scene: Scene, motion: Motion, fixture_name: str, want_open: bool) -> None:
+    """Push a hinged door round its axis (closing); opening pulls its free edge."""
+    fixture, joints = _fixture_of(scene, fixture_name)
+    joint = joints[0]
+    sign = _open_sign(fixture)
+    axis = scene.joint_axis_world(joint)
+    anchor = scene.joint_anchor(joint)
+    turn = sign if want_open else -sign            # direction of qpos change we want
+    motion.grip = CLOSE
+    for k in range(60):
+        geoms = scene.collision_geoms([scene.joint_body(joint)])
+        centers = np.array([scene.d.geom_xpos[g] for g in geoms])
+        radial = centers - anchor
+        radial -= np.outer(radial @ axis, axis)
+        edge = centers[int(np.argmax(np.linalg.norm(radial, axis=1)))]
+        r = edge - anchor
+        r -= (r @ axis) * axis
+        tangent = turn * np.cross(axis, r)
+        tangent /= max(np.linalg.norm(tangent), 1e-9)
+        contact = anchor + r * 0.85 + axis * ((edge - anchor) @ axis)
+        if k == 0:
+            motion.move_to(contact - tangent * 0.06 + [0, 0, 0.08], tol=0.02, max_steps=70)
+            motion.move_to(contact - tangent * 0.06, tol=0.01, max_steps=40, precise=True)
+        motion.move_to(contact + tangent * 0.03, tol=0.01, max_steps=3, precise=True)
+    motion.move_to(motion.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=20)
+
+
+def knob(scene: Scene, motion: Motion, fixture_name: str, want_on: bool) -> None:
+    """Pinch the stove knob over its axis and turn the wrist."""
+    fixture, joints = _fixture_of(scene, fixture_name)
+    joint = joints[0]
+    sign = _open_sign(fixture)
+    axis = scene.joint_axis_world(joint)
+    anchor = scene.joint_anchor(joint)
+    box = scene.geom_box(scene.collision_geoms([scene.joint_body(joint)]))
+    ext = box.half
+    across = np.array([1.0, 0.0, 0.0]) if ext[0] < ext[1] else np.array([0.0, 1.0, 0.0])
+    motion.set_yaw_for_axis(across)
+    motion.grip = OPEN
+    point = np.array([anchor[0], anchor[1], box.hi[2] - 0.012])
+    motion.move_to(point + [0, 0, 0.08], tol=0.015, max_steps=70)
+    motion.move_to(point, tol=0.006, max_steps=30, precise=True)
+    motion.close_gripper(10)
+    direction = (sign if want_on else -sign) * np.sign(axis[2] or 1.0)
+    goal = ["turnon" if want_on else "turnoff", fixture_name]
+    for _ in range(40):
+        if scene.holds(goal):
+            break
+        motion.target_rot = yaw_rotation(0.12 * direction) @ motion.eef_rot()
+        motion.hold(1)
+    motion.open_gripper(6)
+    motion.move_to(motion.eef_pos() + [0, 0, 0.07], tol=0.02, max_steps=20)
