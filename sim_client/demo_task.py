@@ -129,14 +129,15 @@ def render_episode(env, sim_states: np.ndarray) -> np.ndarray:
     return np.stack(frames)
 
 
-def _file_info(spec) -> TaskFileInfo:
+def _file_info(spec, fast_render: bool) -> TaskFileInfo:
     return TaskFileInfo(
         suite=spec.suite, task_index=spec.index, task_name=spec.name, language=spec.language,
         bddl_file=str(spec.bddl_file), libero_suite=spec.libero_suite,
         libero_index=spec.libero_index, problem_name=_problem_name(spec.bddl_file),
         env_args={"robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
                   "camera_names": ["agentview", "robot0_eye_in_hand"],
-                  "camera_heights": 128, "camera_widths": 128, "wrapper": "sim_client.env.TaskEnv"},
+                  "camera_heights": 128, "camera_widths": 128, "wrapper": "sim_client.env.TaskEnv",
+                  "fast_render": bool(fast_render)},
     )
 
 
@@ -261,7 +262,10 @@ def _render_and_write(job: TaskJob, spec, kept: list, result: TaskResult, emit: 
     path = task_file(Path(job.out), job.suite, spec.name)
     n_train = len(kept) - min(job.valid, max(len(kept) - 1, 0))
     env = make_env(spec, cameras=True, fast_render=job.fast_render)
-    writer = DemoFileWriter(path, _file_info(spec))
+    # A reset turns robosuite's visualisation sites (the green grip cylinder) off; a fresh
+    # env shows them until its first reset.
+    env.reset(kept[0][0])
+    writer = DemoFileWriter(path, _file_info(spec, job.fast_render))
     try:
         for i, (init_index, seed, ep) in enumerate(kept):
             frames = render_episode(env, ep.sim_states)
