@@ -48,7 +48,7 @@ def test_local_policy_keeps_the_server_window_and_acts_with_the_top_mode():
     policy.start_episode("s", instruction)
     rng = np.random.default_rng(0)
     frames = [(rng.integers(0, 255, (2, 128, 128, 3), dtype=np.uint8),
-               rng.normal(size=9).astype(np.float32)) for _ in range(11)]
+               rng.normal(size=9).astype(np.float32)) for _ in range(9)]
     actions = [policy.act(i, im, st).action for i, (im, st) in enumerate(frames)]
     assert len(policy._window) == model.cfg.context == 8
     # the same action from one batched forward over the last 8 frames
@@ -107,13 +107,13 @@ class Served:
     fingerprint: str
     root: Path
 
-    def server(self, tag: str) -> tuple[ServerProcess, str, str]:
+    def server(self, tag: str, adapters: Path | None = None) -> tuple[ServerProcess, str, str]:
         """A fresh tail-serve on a free loopback port; -> (process, namespace, endpoint)."""
         from server.zenoh_config import free_port
 
         port = free_port()
         namespace = f"tsim{os.getpid()}{tag}"
-        proc = ServerProcess(self.base, self.adapters, port, self.root / f"serve-{tag}.log",
+        proc = ServerProcess(self.base, adapters or self.adapters, port, self.root / f"serve-{tag}.log",
                              namespace=namespace).start()
         return proc, namespace, f"tcp/127.0.0.1:{port}"
 
@@ -298,6 +298,40 @@ def test_restarted_server_resumes_the_episode_with_the_same_window(served, env, 
     local.start_episode("check", env.task.language)
     expected = [local.act(i, im, st).action for i, (im, st) in enumerate(frames)]
     np.testing.assert_allclose(np.stack(actions), np.stack(expected), atol=1e-4)
+
+
+@pytest.mark.slow
+def test_hot_swapped_adapter_version_is_logged_and_recorded(served, env, tmp_path, caplog):
+    from mcap.reader import make_reader
+
+    from policy.checkpoint import load_base
+    from server.testkit import atomic_copy, make_adapter
+    from sim_client.episode import RemotePolicy, run_episode
+
+    folder = tmp_path / "adapters"
+    folder.mkdir()
+    atomic_copy(served.adapters / "spatial.safetensors", folder / "spatial.safetensors")
+    model, _ = load_base(served.base)
+    make_adapter(tmp_path / "v2.safetensors", model, served.fingerprint, seed=7)
+    server, namespace, endpoint = served.server("swap", adapters=folder)
+    policy = RemotePolicy("spatial", namespace, [endpoint])
+    try:
+        policy.wait_for_server(60)
+        recorder = _recorder(tmp_path / "swap.mcap", env)
+        _after_steps(recorder, 3, lambda: atomic_copy(tmp_path / "v2.safetensors", folder / "spatial.safetensors"))
+        with caplog.at_level("WARNING", logger="tail-sim"):
+            report = run_episode(env, policy, 40, 14, recorder)
+    finally:
+        policy.close()
+        server.stop()
+    assert report.status == "policy_failure" and report.adapter_version == "2", report.failure_reason
+    assert report.version_mismatches >= 1
+    assert any("answered with version 2, expected 1" in r.message for r in caplog.records)
+    with open(tmp_path / "swap.mcap", "rb") as f:
+        timing = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/policy/timing"])]
+    assert timing[0]["adapter_version"] == "1" and not timing[0]["version_mismatch"]
+    assert timing[-1]["adapter_version"] == "2" and timing[-1]["version_mismatch"]
+    assert timing[-1]["expected_adapter_version"] == "1"
 
 
 def _episode_frames(make_reader, path: Path):
