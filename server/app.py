@@ -41,7 +41,7 @@ class ServeConfig:
     max_wait_ms: float = 2.0
     session_ttl_s: float = 300.0
     poll_ms: float = 150.0
-    threads: int = 0                     # 0: all cores
+    threads: int = 0                     # 0: one less than the cores, at least 1
     naive: bool = False
     preload: bool = False
     summary_s: float = 10.0
@@ -83,8 +83,10 @@ class Server:
         from server.store import AdapterStore, safetensors_loader
 
         cfg = self.cfg
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+        # Leave one core to Zenoh, the decode/encode of messages and co-located clients: on a
+        # 2-core machine two compute threads stall each other whenever anything else runs.
+        self.threads = cfg.threads or max(1, (os.cpu_count() or 2) - 1)
+        torch.set_num_threads(self.threads)
         if not cfg.adapters.is_dir():
             raise StartupError(f"adapter folder {cfg.adapters} does not exist (create it, or pass --adapters DIR)")
         if not cfg.base.is_file():
@@ -120,8 +122,8 @@ class Server:
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
                                max_batch=1 if cfg.naive else cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
-        log.info("base %s fingerprint %s preset-config image %d, %s; %d adapter file(s) in %s%s",
-                 cfg.base, fingerprint[:16], model.cfg.image_size, cfg.dtype, len(found), cfg.adapters,
+        log.info("base %s fingerprint %s, image %d, %s, %d torch thread(s); %d adapter file(s) in %s%s",
+                 cfg.base, fingerprint[:16], model.cfg.image_size, cfg.dtype, self.threads, len(found), cfg.adapters,
                  " (naive mode: one request at a time, weights swapped per request)" if cfg.naive else "")
 
     def open(self) -> None:
@@ -164,7 +166,7 @@ class Server:
 
     def health(self) -> dict:
         return {"status": "draining" if self._stopped.is_set() else "ok", "replica_id": self.cfg.replica_id,
-                "base_fingerprint": self.fingerprint, "dtype": self.cfg.dtype, "naive": self.cfg.naive,
+                "base_fingerprint": self.fingerprint, "dtype": self.cfg.dtype, "naive": self.cfg.naive, "threads": self.threads,
                 "image_size": self.model.cfg.image_size, "context": self.model.cfg.context,
                 "uptime_s": round(time.time() - self.started_at, 1), "queue": self.batcher.queue.qsize(),
                 "sessions": len(self.sessions), "adapters_resident": self.store.resident_count(),

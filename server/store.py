@@ -2,8 +2,9 @@
 
 - A scan every `poll_s` (150 ms) compares each `<id>.safetensors` file's (mtime, size,
   inode) with the last one seen; other suffixes (`.tmp`, `.partial`, ...) and hidden files
-  are ignored, so writers drop `NAME.safetensors.tmp` and rename it. A file must look the
-  same on two consecutive scans before it is read (copies in progress are not half-read).
+  are ignored, so writers drop `NAME.safetensors.tmp` and rename it. A changed file is
+  loaded at once; if that fails it is only rejected once it looks the same on the next
+  scan (a copy in progress is not reported as broken).
 - A new or replaced file is validated (the adapter file loader's own checks, the base
   fingerprint, finite values) and published as the next version of its id by swapping
   one dict entry under a lock. A request resolves its entry once, at the start of its
@@ -77,7 +78,6 @@ class AdapterEntry:
 @dataclass
 class _FileSeen:
     stat_key: tuple
-    stable: bool = False         # seen identical on two scans
     handled: bool = False        # validated (published or rejected) for this stat_key
     reason: str = ""
 
@@ -135,7 +135,7 @@ class AdapterStore:
         found = self._scan_files()
         with self._lock:
             for adapter_id, (path, key) in found.items():
-                self._seen[adapter_id] = _FileSeen(key, stable=True, handled=True)
+                self._seen[adapter_id] = _FileSeen(key, handled=True)
                 if adapter_id != BASE_ID:
                     self._pending[adapter_id] = path
         if BASE_ID in found:
@@ -146,19 +146,25 @@ class AdapterStore:
         found = self._scan_files()
         for adapter_id, (path, key) in found.items():
             seen = self._seen.get(adapter_id)
-            if seen is None or seen.stat_key != key:
-                self._seen[adapter_id] = _FileSeen(key)   # changed: wait one scan for it to settle
+            fresh = seen is None or seen.stat_key != key
+            if fresh:
+                seen = self._seen[adapter_id] = _FileSeen(key)
+            elif seen.handled:
                 continue
-            if seen.handled:
-                continue
-            seen.stable = seen.handled = True
             if adapter_id == BASE_ID:
-                self._reject(BASE_ID, path, "the adapter id 'base' is reserved for the bare base model")
+                if not fresh:
+                    seen.handled = True
+                    self._reject(BASE_ID, path, "the adapter id 'base' is reserved for the bare base model")
                 continue
+            # A renamed-in file is complete: load it at once. A failure on first sight may be
+            # a copy still in progress, so it is only reported once the file looks the same
+            # on the next scan.
             try:
-                self._load_and_publish(adapter_id, path)
+                self._load_and_publish(adapter_id, path, quiet=fresh)
+                seen.handled = True
             except AdapterRejected as exc:
-                seen.reason = str(exc)
+                if not fresh:
+                    seen.handled, seen.reason = True, str(exc)
         for adapter_id in [a for a in self._seen if a not in found]:
             del self._seen[adapter_id]
             self._remove(adapter_id)
@@ -180,17 +186,19 @@ class AdapterStore:
                 self.on_event({"event": "watcher_error", "reason": " ".join(str(exc).split())[:300]})
 
     # ---------------------------------------------------------------- loading and publishing
-    def _load_and_publish(self, adapter_id: str, path: Path) -> AdapterEntry:
+    def _load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False) -> AdapterEntry:
+        """Validate, load and publish; quiet: a failure raises without a rejection event."""
         with self._load_lock:
             start = time.perf_counter()
             try:
                 size = path.stat().st_size
                 fingerprint = file_fingerprint(path)
                 loaded = self.loader(path)
-            except FileNotFoundError:
-                raise self._reject(adapter_id, path, "file disappeared while loading") from None
-            except AdapterRejected as exc:
-                raise self._reject(adapter_id, path, str(exc)) from None
+            except (FileNotFoundError, AdapterRejected) as exc:
+                reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
+                if quiet:
+                    raise AdapterRejected(reason) from None
+                raise self._reject(adapter_id, path, reason) from None
             load_ms = (time.perf_counter() - start) * 1000
             with self._lock:
                 old = self._entries.get(adapter_id)

@@ -1,0 +1,306 @@
+"""tail-bench serve: latency, throughput, cross-adapter batching and hot-swap figures of tail-serve.
+
+Everything is measured in one run against real `tail-serve` processes over Zenoh on
+loopback: a batched server and a `--naive` one (adapter weights copied into the model per
+request, one request at a time), both on the same base and the same 8 LoRA adapters.
+Clients are threads in this process stepping their own episodes (the server keeps each
+session's last 8 step tokens, so a step encodes one new frame). Throughput figures are
+medians over --runs runs of --seconds each.
+
+    tail-bench serve --preset small --json
+    tail-bench serve --preset paper --dtype bfloat16 --only latency --json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from server.client import PolicyClient, PolicyError
+from server.protocol import ActRequest
+from server.testkit import ServerProcess, make_adapter, make_base
+from server.zenoh_config import client_settings, free_port, loopback
+
+N_ADAPTERS = 8
+TARGETS = {"p50_ms": "<= 5", "hetero_over_homo": ">= 0.8", "speedup_vs_naive": ">= 3",
+           "swap_visible_ms": "<= 1000", "swap_failed": "== 0"}
+
+
+def say(msg: str) -> None:
+    print(f"[serve bench] {msg}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Load:
+    """Result of one load phase."""
+    seconds: float
+    replies: int = 0
+    failures: int = 0
+    latencies_ms: list[float] = field(default_factory=list)
+    batch_sizes: list[int] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+    @property
+    def throughput(self) -> float:
+        return self.replies / self.seconds
+
+
+class Bench:
+    def __init__(self, client: PolicyClient, image_size: int, seed: int = 0):
+        self.client = client
+        rng = np.random.default_rng(seed)
+        self.obs = [(rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8),
+                     rng.standard_normal(9).astype(np.float32)) for _ in range(16)]
+        self.version_seen: dict[tuple[str, int], float] = {}   # (adapter, version) -> first reply time
+        self._lock = threading.Lock()
+
+    def _client_loop(self, adapter: str, deadline: float, out: Load, count: int | None,
+                     stop: threading.Event | None = None) -> None:
+        session, step, done = uuid.uuid4().hex[:12], 0, 0
+        while (time.perf_counter() < deadline and (count is None or done < count)
+               and not (stop is not None and stop.is_set())):
+            images, state = self.obs[(step + hash(session)) % len(self.obs)]
+            req = ActRequest(adapter, session, step, images, state, "put the bowl on the plate",
+                             reset=step == 0, client_time_ns=time.time_ns())
+            start = time.perf_counter()
+            try:
+                reply = self.client.act(req, timeout_s=5.0)
+            except PolicyError as exc:
+                with self._lock:
+                    out.failures += 1
+                    out.errors.append(str(exc)[:200])
+                step = 0  # start a fresh episode after a failure
+                continue
+            now = time.perf_counter()
+            with self._lock:
+                out.replies += 1
+                out.latencies_ms.append((now - start) * 1000)
+                out.batch_sizes.append(reply.batch_size)
+                self.version_seen.setdefault((reply.adapter_id, reply.adapter_version), now)
+            step += 1
+            done += 1
+
+    def load(self, adapters: list[str], seconds: float, count: int | None = None) -> Load:
+        """len(adapters) concurrent clients, client i on adapters[i], for `seconds` (or `count` each)."""
+        out = Load(seconds)
+        deadline = time.perf_counter() + seconds
+        threads = [threading.Thread(target=self._client_loop, args=(a, deadline, out, count), daemon=True)
+                   for a in adapters]
+        start = time.perf_counter()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        out.seconds = time.perf_counter() - start
+        return out
+
+
+def pct(values: list[float], q: float) -> float:
+    values = sorted(values)
+    return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
+
+
+def median_throughput(bench: Bench, adapters: list[str], seconds: float, runs: int) -> tuple[float, list[Load]]:
+    bench.load(adapters, min(1.0, seconds))  # warm-up: sessions, task cache, stacked weights
+    loads = [bench.load(adapters, seconds) for _ in range(runs)]
+    return statistics.median(l.throughput for l in loads), loads
+
+
+def bf16_matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
+    import torch
+
+    a, b = torch.randn(n, n, dtype=torch.bfloat16), torch.randn(n, n, dtype=torch.bfloat16)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+def flops_per_action(base: Path) -> float:
+    """FLOPs of one served step: encode the new frame, decode a full 8-step window (task cached)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from policy.checkpoint import load_base
+
+    model, _ = load_base(base)
+    cfg = model.cfg
+    with torch.inference_mode():
+        task = model.encode_task(model.tokenize(["put the bowl on the plate"]))
+        images = torch.rand(1, cfg.n_views, 3, cfg.image_size, cfg.image_size)
+        with FlopCounterMode(display=False) as counter:
+            token = model.encode_step(images, torch.zeros(1, 9), task)
+            model.decode(token[:, None].expand(1, cfg.context, -1).contiguous())
+    return float(counter.get_total_flops())
+
+
+def make_files(root: Path, preset: str) -> dict:
+    say(f"writing a {preset} base and {N_ADAPTERS} LoRA adapters under {root}")
+    folder, spare = root / "adapters", root / "spare"
+    folder.mkdir()
+    spare.mkdir()
+    model, fp = make_base(root / "base.safetensors", preset)
+    for i in range(N_ADAPTERS):
+        make_adapter(folder / f"ad{i}.safetensors", model, fp, "lora", seed=100 + i)
+    for v in range(2):
+        make_adapter(spare / f"swap{v}.safetensors", model, fp, "lora", seed=200 + v)
+    return {"base": root / "base.safetensors", "folder": folder, "spare": spare}
+
+
+def start_server(files: dict, root: Path, name: str, args: argparse.Namespace, extra: list[str]) -> tuple:
+    port = free_port()
+    server_args = ["--dtype", args.dtype, "--preload", *extra]
+    if args.threads:
+        server_args += ["--threads", str(args.threads)]
+    proc = ServerProcess(files["base"], files["folder"], port, root / f"{name}.log", extra=server_args,
+                         namespace=f"bench{name}").start()
+    client = PolicyClient(f"bench{name}", client_settings([loopback(port)]), timeout_s=30)
+    try:
+        client.wait_for_replicas(timeout_s=180)
+    except PolicyError:
+        client.close()
+        proc.stop()
+        raise RuntimeError(f"{name} server did not start: {proc.log()[-500:]}") from None
+    return proc, client
+
+
+def swap_phase(bench: Bench, files: dict, adapters: list[str], swaps: int) -> tuple[list[float], Load]:
+    """Replace ad0 `swaps` times under load; -> (visible ms per swap, the load's result)."""
+    target = files["folder"] / "ad0.safetensors"
+    version = bench.client.adapters()["adapters"]
+    version = next(row["version"] for row in version if row["id"] == "ad0")
+    out, stop = Load(0.0), threading.Event()
+    threads = [threading.Thread(target=bench._client_loop, args=(a, float("inf"), out, None, stop), daemon=True)
+               for a in adapters]
+    for t in threads:
+        t.start()
+    visible = []
+    start = time.perf_counter()
+    for i in range(swaps):
+        src = files["spare"] / f"swap{i % 2}.safetensors"
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_bytes(src.read_bytes())
+        t0 = time.perf_counter()
+        os.replace(tmp, target)
+        version += 1
+        while ("ad0", version) not in bench.version_seen and time.perf_counter() - t0 < 5.0:
+            time.sleep(0.002)
+        seen = bench.version_seen.get(("ad0", version))
+        visible.append((seen - t0) * 1000 if seen is not None else float("inf"))
+        time.sleep(0.05)
+    out.seconds = time.perf_counter() - start
+    stop.set()
+    for t in threads:
+        t.join(timeout=30)
+    return visible, out
+
+
+def run(args: argparse.Namespace) -> dict:
+    root = Path(args.workdir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
+    root.mkdir(parents=True, exist_ok=True)
+    files = make_files(root, args.preset)
+    result: dict = {"preset": args.preset, "dtype": args.dtype, "runs": args.runs, "seconds_per_run": args.seconds,
+                    "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2)}
+    proc, client = start_server(files, root, "batched", args, [])
+    try:
+        image_size = client.health()["image_size"]
+        bench = Bench(client, image_size)
+        adapters16 = [f"ad{i % N_ADAPTERS}" for i in range(16)]
+        say("latency, 1 client")
+        bench.load(["ad0"], 1.0)
+        lat = bench.load(["ad0"], 3600, count=args.latency_requests)
+        result.update(p50_ms=round(pct(lat.latencies_ms, 0.5), 2), p99_ms=round(pct(lat.latencies_ms, 0.99), 2))
+        say(f"p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms")
+        if args.only == "latency":
+            result["server_health"] = {k: v for k, v in client.health().items() if k in ("p50_ms", "p99_ms")}
+            client.close()
+            proc.stop()
+            client = None
+            flops, peak = flops_per_action(files["base"]), bf16_matmul_peak_gflops()
+            achieved = flops / (result["p50_ms"] / 1000) / 1e9
+            result.update(gflop_per_action=round(flops / 1e9, 3), achieved_gflops=round(achieved, 1),
+                          bf16_matmul_peak_gflops=round(peak, 1), fraction_of_bf16_peak=round(achieved / peak, 4))
+            return result
+        throughput = {}
+        for n in (1, 4, 16):
+            throughput[str(n)], loads = median_throughput(bench, adapters16[:n], args.seconds, args.runs)
+            say(f"{n} clients over {min(n, N_ADAPTERS)} adapters: {throughput[str(n)]:.1f} req/s "
+                f"(mean batch {np.mean([b for l in loads for b in l.batch_sizes]):.1f})")
+        homo, _ = median_throughput(bench, ["ad0"] * 16, args.seconds, args.runs)
+        say(f"16 clients on one adapter: {homo:.1f} req/s")
+        result["throughput"] = {k: round(v, 1) for k, v in throughput.items()}
+        result["throughput_homo_16"] = round(homo, 1)
+        result["hetero_over_homo"] = round(throughput["16"] / homo, 3)
+        say(f"replacing ad0 {args.swaps} times under 16-client load")
+        visible, swap_load = swap_phase(bench, files, adapters16, args.swaps)
+        result["swap_visible_ms"] = round(statistics.median(visible), 1)
+        result["swap_visible_max_ms"] = round(max(visible), 1)
+        result["swap_failed"] = swap_load.failures + sum(1 for v in visible if v == float("inf"))
+        result["swap_requests"] = swap_load.replies
+        if swap_load.errors:
+            result["swap_errors"] = swap_load.errors[:3]
+        result["server_health"] = {k: v for k, v in client.health().items() if k in ("served", "errors", "p50_ms",
+                                                                                     "p99_ms", "mean_batch")}
+    finally:
+        if client is not None:
+            client.close()
+        proc.stop()
+    nproc, nclient = start_server(files, root, "naive", args, ["--naive"])
+    try:
+        naive, _ = median_throughput(Bench(nclient, image_size), adapters16, args.seconds, args.runs)
+    finally:
+        nclient.close()
+        nproc.stop()
+    say(f"naive server, 16 clients over 8 adapters: {naive:.1f} req/s")
+    result["throughput_naive_16"] = round(naive, 1)
+    result["speedup_vs_naive"] = round(throughput["16"] / naive, 2)
+    result["load_avg_after"] = round(os.getloadavg()[0], 2)
+    result["targets"] = TARGETS
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tail-bench serve", description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", choices=["small", "paper"], default="small")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
+    p.add_argument("--runs", type=int, default=3, help="runs per throughput figure (median)")
+    p.add_argument("--seconds", type=float, default=3.0, help="seconds per throughput run")
+    p.add_argument("--latency-requests", type=int, default=300, help="requests for p50/p99 (1 client)")
+    p.add_argument("--swaps", type=int, default=20, help="adapter replacements under load")
+    p.add_argument("--threads", type=int, default=0, help="server torch threads (0: all cores)")
+    p.add_argument("--only", choices=["all", "latency"], default="all",
+                   help="latency: p50/p99 per action only (with FLOPs and the bf16 matmul peak)")
+    p.add_argument("--workdir", help="keep the base, adapters and server logs here")
+    args = p.parse_args(argv)
+    if args.runs < 1 or args.seconds <= 0 or args.swaps < 1:
+        print("tail-bench serve: --runs, --seconds and --swaps must be positive", file=sys.stderr)
+        return 2
+    try:
+        result = run(args)
+    except (RuntimeError, OSError) as exc:
+        print(f"tail-bench serve: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>22}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
