@@ -221,8 +221,12 @@ Runner = Callable[[list[TaskJob], Callable[[TaskJob, dict], None]], list[TaskRes
 
 
 def generate(cfg: GenerateConfig, task_names: Callable[[str], list[str]] = suite_task_names,
-             runner: Runner | None = None, progress: bool = True) -> list[TaskResult]:
-    """Run every job not finished by an earlier run; return results in suite/task order."""
+             runner: Runner | None = None, progress: bool = True,
+             on_update: Callable[[list[TaskResult]], None] | None = None) -> list[TaskResult]:
+    """Run every job not finished by an earlier run; return results in suite/task order.
+
+    `on_update(results so far)` is called after each task a worker finishes (the CLI
+    rewrites its reports then, so a killed run still leaves a report of what it did)."""
     names = {suite: task_names(suite) for suite in cfg.suites}
     jobs = cfg.jobs({suite: len(n) for suite, n in names.items()})
     done: dict[tuple[str, int], TaskResult] = {}
@@ -236,19 +240,28 @@ def generate(cfg: GenerateConfig, task_names: Callable[[str], list[str]] = suite
     if done and progress:
         print(f"tail-demos: {len(done)} task(s) already finished in {cfg.out}, skipping them "
               f"({len(todo)} to run)", file=sys.stderr)
+
+    def record(job: TaskJob, result: TaskResult) -> None:
+        result.task = result.task or names[job.suite][job.task_index]
+        done[(job.suite, job.task_index)] = result
+
     bars = Progress(todo, cfg.images, enabled=progress)
+
+    def on_event(job: TaskJob, event: dict) -> None:
+        bars(job, event)
+        if event.get("event") == "result" and on_update is not None:
+            record(job, TaskResult(**event["result"]))
+            on_update([done[(j.suite, j.task_index)] for j in jobs if (j.suite, j.task_index) in done])
+
     try:
         if runner is None:
-            runner = WorkerPool(cfg.workers, Path(cfg.out) / "logs", bars).run
-            fresh = runner(todo)
+            fresh = WorkerPool(cfg.workers, Path(cfg.out) / "logs", on_event).run(todo)
         else:
-            fresh = runner(todo, bars)
+            fresh = runner(todo, on_event)
     finally:
         bars.close()
     for job, result in zip(sorted(todo, key=_job_key), sorted(fresh, key=_result_key)):
-        if not result.task:
-            result.task = names[job.suite][job.task_index]
-        done[(job.suite, job.task_index)] = result
+        record(job, result)
     return [done[(j.suite, j.task_index)] for j in jobs]
 
 

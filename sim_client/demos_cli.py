@@ -82,11 +82,12 @@ def cmd_generate(args, argv: list[str]) -> int:
                              force=args.force)
     except (SuiteError, ValueError) as err:
         return _fail(str(err))
+    command = "tail-demos " + shlex.join(argv)
     try:
-        results = generate(cfg)
+        results = generate(cfg, on_update=lambda so_far: write_reports(cfg.out, so_far, command))
     except KeyboardInterrupt:
         return _fail("interrupted; finished tasks are kept, a re-run resumes the rest", 130)
-    json_path, md_path = write_reports(cfg.out, results, "tail-demos " + shlex.join(argv))
+    _, md_path = write_reports(cfg.out, results, command)
     t = totals(results)
     print(f"tail-demos: {t['successes']}/{t['attempts']} expert attempts succeeded over {t['tasks']} tasks; "
           f"{t['demos_written']} demos; report: {md_path}", file=sys.stderr)

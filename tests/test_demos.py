@@ -2,6 +2,7 @@
 LIBERO path end to end (slow): expert -> replay-render -> hdf5 -> inspect -> replay."""
 import json
 import os
+from dataclasses import asdict
 from types import SimpleNamespace
 
 import numpy as np
@@ -97,9 +98,13 @@ class InlineRunner:
         self.ran = []
 
     def __call__(self, jobs, on_event):
-        self.ran += [(j.suite, j.task_index) for j in jobs]
-        return [run_task(j, lambda e, j=j: on_event(j, e), make_env=FakeEnv, make_expert=FakeExpert,
-                         task_spec=fake_spec) for j in jobs]
+        results = []
+        for j in jobs:
+            self.ran.append((j.suite, j.task_index))
+            results.append(run_task(j, lambda e, j=j: on_event(j, e), make_env=FakeEnv,
+                                    make_expert=FakeExpert, task_spec=fake_spec))
+            on_event(j, {"event": "result", "result": asdict(results[-1])})  # as a worker does
+        return results
 
 
 @pytest.fixture(autouse=True)
@@ -148,9 +153,11 @@ def test_resume_skips_finished_and_replaces_leftover_tmp(tmp_path):
     leftover = tmp_file_of(task_file(tmp_path, "spatial", "task2"))
     leftover.write_bytes(b"garbage from a killed worker")
     cfg = GenerateConfig(suites=["spatial"], tasks=None, demos=3, out=tmp_path)
-    second = InlineRunner()
-    results = generate(cfg, task_names=fake_names, runner=second, progress=False)
+    second, updates = InlineRunner(), []
+    results = generate(cfg, task_names=fake_names, runner=second, progress=False,
+                       on_update=lambda rs: updates.append([(r.index, r.status) for r in rs]))
     assert second.ran == [("spatial", 2)]
+    assert updates == [[(0, "skipped"), (1, "skipped"), (2, "done")]]
     assert [r.status for r in results] == ["skipped", "skipped", "done"]
     assert results[0].successes == 3 and results[0].task == "task0"
     assert os.stat(done0).st_mtime_ns == stamp
