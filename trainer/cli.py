@@ -1,10 +1,177 @@
-"""tail-train (placeholder until its issue lands)."""
+"""tail-train: base models, per-suite adapters, baselines, and the continual curriculum.
+
+  tail-train init      --preset small --out base.safetensors
+  tail-train pretrain  --suite kitchen --data DEMOS --preset small --out runs/base
+  tail-train adapt     --base runs/base/base.safetensors --suite spatial --method lora --data DEMOS --out adapters/
+  tail-train continual --suites spatial,goal --methods lora,fft --data DEMOS --out runs/cl --base runs/base/base.safetensors
+
+Data parallel: torchrun --nproc_per_node=2 -m trainer <subcommand> ... (gloo on CPU, NCCL on GPU).
+"""
+from __future__ import annotations
+
+import argparse
 import sys
+from pathlib import Path
+
+EXIT_USAGE = 2
 
 
-def main(argv=None) -> int:
-    print("tail-train: not yet implemented", file=sys.stderr)
-    return 3
+def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
+    g = p.add_argument_group("training (paper appendix B.3 defaults)")
+    g.add_argument("--epochs", type=int, default=epochs, help=f"epochs per stage (default {epochs})")
+    g.add_argument("--batch-size", type=int, default=16, help="global batch size, split across ranks (default 16)")
+    g.add_argument("--lr", type=float, default=1e-4)
+    g.add_argument("--weight-decay", type=float, default=0.1)
+    g.add_argument("--warmup-steps", type=int, default=500,
+                   help="linear warm-up steps (capped at a fifth of a shorter run); then linear decay")
+    g.add_argument("--grad-clip", type=float, default=1.0)
+    g.add_argument("--max-steps", type=int, default=None, help="stop a stage after N optimizer steps (smoke runs)")
+    g.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
+    g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    g.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
+    d = p.add_argument_group("data")
+    d.add_argument("--max-tasks", type=int, default=None, help="use only the first N tasks of each suite")
+    d.add_argument("--max-demos", type=int, default=None, help="use only the first N training demos per task")
+    d.add_argument("--cache-mb", type=int, default=1024, help="in-memory image cache per dataset (default 1024 MiB)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="tail-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("init", help="write a randomly initialised base (tests, smoke runs)")
+    p.add_argument("--preset", default="small", help="small | paper (default small)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a PolicyConfig field")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output file, e.g. base.safetensors")
+
+    p = sub.add_parser("pretrain", help="pretrain a base on a suite (paper: kitchen)")
+    p.add_argument("--suite", default="kitchen")
+    p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5 (or DIR/*.hdf5)")
+    p.add_argument("--preset", default="small", help="small | paper (default small)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a PolicyConfig field")
+    p.add_argument("--init-base", default=None, help="start from this base instead of a random one")
+    p.add_argument("--out", required=True, help="output folder; writes base.safetensors and pretrain.json")
+    _train_args(p, epochs=100)
+
+    p = sub.add_parser("adapt", help="train one suite's adapter (or a baseline's checkpoint)")
+    p.add_argument("--base", required=True)
+    p.add_argument("--suite", required=True)
+    p.add_argument("--method", required=True, help="lora, prefix, bottleneck, roboadapter, a+b+..., fft, fpf, er, ewc, packnet")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="adapter folder; writes <suite>.safetensors atomically")
+    p.add_argument("--name", default=None, help="file name stem / adapter id (default: the suite)")
+    p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
+    p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs")
+    p.add_argument("--replay-suites", default="", help="ER: earlier suites whose demos fill the replay buffer")
+    _train_args(p, epochs=100)
+
+    p = sub.add_parser("continual", help="the curriculum: sequential suites, evaluation, FWT/BWT, report")
+    p.add_argument("--suites", required=True, help="comma-separated, in curriculum order")
+    p.add_argument("--methods", required=True, help="comma-separated methods")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--base", default=None, help="base checkpoint (default OUT/base.safetensors)")
+    p.add_argument("--eval-every", type=int, default=5, help="evaluate in simulation every K epochs (default 5)")
+    p.add_argument("--eval-episodes", type=int, default=8,
+                   help="episodes per task on held-out init states 40..; 0 = no simulation (default 8)")
+    p.add_argument("--eval-max-steps", type=int, default=None, help="cap episode length (default: the suite's)")
+    p.add_argument("--workers", type=int, default=1, help="parallel simulation workers (default 1)")
+    p.add_argument("--fast-render", action="store_true", help="simplified render meshes in evaluation")
+    p.add_argument("--packnet-finetune-epochs", type=int, default=None)
+    _train_args(p, epochs=100)
+    return ap
+
+
+def _train_config(args):
+    from trainer.loop import TrainConfig
+    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                       warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, max_steps=args.max_steps,
+                       bf16=not args.no_bf16, seed=args.seed, num_workers=args.num_workers,
+                       augment=not args.no_augment, progress=not args.no_progress)
+
+
+def _data_config(args):
+    from trainer.data import DataConfig
+    return DataConfig(max_tasks=args.max_tasks, max_demos=args.max_demos, image_cache_bytes=args.cache_mb << 20)
+
+
+def _check(args) -> None:
+    for name in ("epochs", "batch_size"):
+        if getattr(args, name, 1) is not None and getattr(args, name, 1) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+    if getattr(args, "eval_every", 1) < 1:
+        raise ValueError("--eval-every must be >= 1")
+
+
+def _run(args) -> int:
+    from trainer import commands
+    from trainer.distributed import init_from_env, shutdown
+
+    if args.cmd == "init":
+        fp = commands.run_init(args.preset, commands.parse_overrides(args.set), Path(args.out), args.seed)
+        print(f"wrote {args.out} (fingerprint {fp})")
+        return 0
+    _check(args)
+    info = init_from_env()
+    try:
+        if args.cmd == "pretrain":
+            res = commands.run_pretrain(info, args.suite, args.data, args.preset, commands.parse_overrides(args.set),
+                                        Path(args.out), _train_config(args), _data_config(args),
+                                        Path(args.init_base) if args.init_base else None)
+            if info.is_main:
+                print(f"wrote {Path(args.out) / 'base.safetensors'} (fingerprint {res.get('fingerprint')})")
+        elif args.cmd == "adapt":
+            path = commands.run_adapt(info, Path(args.base), args.suite, args.method, args.data, Path(args.out),
+                                      _train_config(args), _data_config(args),
+                                      Path(args.init_from) if args.init_from else None, args.save_every,
+                                      [s for s in args.replay_suites.split(",") if s.strip()], args.name)
+            if info.is_main:
+                print(f"wrote {path}")
+        elif args.cmd == "continual":
+            from trainer.continual import ContinualConfig, run_continual
+            from trainer.methods import parse_methods
+            out = Path(args.out)
+            base = Path(args.base) if args.base else out / "base.safetensors"
+            if not base.exists():
+                raise FileNotFoundError(f"no base model at {base}: pass --base F or run tail-train pretrain --out {out}")
+            suites = [s.strip() for s in args.suites.split(",") if s.strip()]
+            if len(set(suites)) != len(suites) or not suites:
+                raise ValueError(f"--suites must name distinct suites, got {args.suites!r}")
+            cc = ContinualConfig(suites=suites, methods=parse_methods(args.methods), data=args.data, out=out, base=base,
+                                 train=_train_config(args), data_cfg=_data_config(args), eval_every=args.eval_every,
+                                 eval_episodes=args.eval_episodes, packnet_finetune_epochs=args.packnet_finetune_epochs)
+            log = (lambda m: print(m, file=sys.stderr, flush=True)) if info.is_main else (lambda m: None)
+            results = run_continual(cc, info, args.workers, args.eval_max_steps, args.fast_render, log)
+            if info.is_main:
+                print((out / "table.md").read_text())
+                print(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}, {out / 'loss.png'}")
+                del results
+    finally:
+        shutdown(info)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from adapters.file import AdapterFileError
+    from policy.checkpoint import CheckpointError
+    from trainer.artefacts import StateError
+    from trainer.data import DataError
+    from trainer.evaluate import EvalError
+    from trainer.methods import MethodError
+
+    try:
+        return _run(args)
+    except (DataError, MethodError, CheckpointError, AdapterFileError, StateError, EvalError,
+            FileNotFoundError, ValueError) as exc:
+        print(f"tail-train {args.cmd}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"tail-train {args.cmd}: interrupted; a re-run resumes from the last finished evaluation", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ class TaskDemos:
     states: list[np.ndarray]      # (T, 9) float32 each
     actions: list[np.ndarray]     # (T, 7) float32 each
     split: dict[str, list[int]] = field(default_factory=dict)  # "train"/"val" -> demo positions
+    task_index: int = -1          # position in its suite when the file says so (tail-demos)
 
 
 def _demo_number(key: str) -> int:
@@ -130,6 +131,9 @@ def load_task(path: str | os.PathLike, cfg: DataConfig) -> TaskDemos:
         name = name[: -len("_demo")] if name.endswith("_demo") else name
         task = TaskDemos(path, name, _instruction(data, path), _stored_upside_down(data), keys, states, actions)
         task.split = _split(f, keys, cfg)
+        task.task_index = int(data.attrs.get("tail_task_index", -1))
+        if not bool(data.attrs.get("tail_complete", True)):
+            raise DataError(f"{path}: file is incomplete (its writer did not finish)")
     if cfg.max_demos is not None:
         task.split["train"] = task.split["train"][: cfg.max_demos]
     return task
@@ -149,10 +153,12 @@ def task_files(data_dir: str | os.PathLike, suite: str | None = None) -> list[Pa
 
 
 def load_suite(data_dir: str | os.PathLike, suite: str | None, cfg: DataConfig) -> list[TaskDemos]:
-    files = task_files(data_dir, suite)
+    tasks = [load_task(p, cfg) for p in task_files(data_dir, suite)]
+    # suite order when the files carry it (tail-demos does), else file-name order
+    tasks.sort(key=lambda t: (t.task_index if t.task_index >= 0 else 1 << 30, t.name))
     if cfg.max_tasks is not None:
-        files = files[: cfg.max_tasks]
-    return [load_task(p, cfg) for p in files]
+        tasks = tasks[: cfg.max_tasks]
+    return tasks
 
 
 class _ImageReader:

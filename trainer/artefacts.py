@@ -1,0 +1,76 @@
+"""Writing and reading what training produces: adapter files, whole-model checkpoints,
+method state (EWC Fisher/anchor, PackNet owners) and resume state. safetensors + JSON only.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+from adapters.file import save_adapter
+from policy.checkpoint import save_base
+from policy.safetensors_io import FileFormatError, read_file, save_file
+from trainer.data import TaskDemos
+
+
+class StateError(RuntimeError):
+    """A state file that cannot be used to resume (one-line message)."""
+
+
+def task_list(tasks: list[TaskDemos]) -> list[dict]:
+    return [{"name": t.name, "instruction": t.instruction} for t in tasks]
+
+
+def write_artefact(path: Path, model: nn.Module, learner, base_fingerprint: str, suite: str,
+                   tasks: list[TaskDemos], training: dict, metrics: dict) -> Path:
+    """Adapter methods: an adapter file; whole-model baselines: a base-format checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if learner.aset is not None:
+        save_adapter(path, learner.aset, base_fingerprint, adapter_id=path.name[: -len(".safetensors")],
+                     suite=suite, tasks=task_list(tasks), training=training, metrics=metrics)
+    else:
+        save_base(path, model, extra_meta={"method": learner.method, "suite": suite, "tasks": task_list(tasks),
+                                           "trained_from": base_fingerprint, "training": training,
+                                           "metrics": metrics})
+    return path
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomic JSON write (tmp + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_json(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as exc:
+        raise StateError(f"{path}: cannot read ({exc})") from None
+
+
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    save_file(Path(path), {k: v.detach().cpu().contiguous() for k, v in tensors.items()}, meta)
+
+
+def load_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    try:
+        return read_file(Path(path))
+    except FileFormatError as exc:
+        raise StateError(str(exc)) from None
+
+
+def method_state_path(artefact: Path) -> Path:
+    """EWC/PackNet state beside a checkpoint; the suffix keeps adapter-folder watchers away."""
+    artefact = Path(artefact)
+    return artefact.with_name(artefact.name[: -len(".safetensors")] + ".method-state")

@@ -1,0 +1,304 @@
+"""`tail-train continual`: the paper's curriculum of suites, for each method.
+
+Per method and stage k: train on suite k, evaluating in simulation every `eval_every`
+epochs (and after the last); keep the best model; then evaluate that kept model on every
+earlier suite. TAIL and FPF evaluate suite i with suite i's own, untouched adapter file,
+so their backward evaluations re-run earlier evaluations on the same files.
+
+Resumable: after every evaluation the trained weights, the optimizer and the progress
+(JSON) are saved; a re-run picks up after the last finished evaluation. Data order,
+augmentations and dropout are seeded from (seed, epoch, step), so the resumed run is the
+run that would have happened.
+
+Layout of OUT/<method>/: progress.json; adapters/<suite>.safetensors (adapter methods) or
+models/<suite>.safetensors (whole-model baselines) = the kept model of each stage;
+eval/ (the weights under evaluation); state/ (resume state, method state per stage).
+"""
+from __future__ import annotations
+
+import math
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from policy.checkpoint import load_base
+from trainer import artefacts as art
+from trainer.baselines.ewc import OnlineEWC
+from trainer.baselines.packnet import PackNet
+from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite
+from trainer.distributed import DistInfo, barrier
+from trainer.evaluate import Evaluator, PolicySpec
+from trainer.loop import Engine, TrainConfig, consolidate_ewc
+from trainer.methods import MethodSpec, stage_learner
+
+
+@dataclass
+class ContinualConfig:
+    suites: list[str]
+    methods: list[MethodSpec]
+    data: str
+    out: Path
+    base: Path
+    train: TrainConfig
+    data_cfg: DataConfig = field(default_factory=DataConfig)
+    eval_every: int = 5
+    eval_episodes: int = 8          # 0: no simulation; keep the lowest validation loss instead
+    packnet_finetune_epochs: int | None = None
+
+
+@dataclass
+class SuiteData:
+    tasks: list[TaskDemos]
+    sim_tasks: list[int]            # suite task index of each file (for simulation)
+    train: WindowDataset
+    val: WindowDataset
+
+
+def load_suites(cc: ContinualConfig, need_sim: bool) -> dict[str, SuiteData]:
+    out = {}
+    for suite in cc.suites:
+        tasks = load_suite(cc.data, suite, cc.data_cfg)
+        sim = list(range(len(tasks)))
+        if need_sim:
+            from trainer.evaluate import match_tasks
+            sim = match_tasks(suite, [t.instruction for t in tasks], [t.task_index for t in tasks])
+        out[suite] = SuiteData(tasks, sim, WindowDataset(tasks, "train", cc.data_cfg),
+                               WindowDataset(tasks, "val", cc.data_cfg))
+    return out
+
+
+class MethodRun:
+    def __init__(self, cc: ContinualConfig, spec: MethodSpec, info: DistInfo, data: dict[str, SuiteData],
+                 evaluator: Evaluator | None):
+        self.cc, self.spec, self.info, self.data, self.evaluator = cc, spec, info, data, evaluator
+        self.dir = Path(cc.out) / spec.name
+        self.progress_path = self.dir / "progress.json"
+        self.kept_dir = self.dir / ("adapters" if spec.uses_adapter else "models")
+
+    # -- bookkeeping -------------------------------------------------------------------
+    def load_progress(self) -> dict:
+        if self.progress_path.exists():
+            prog = art.read_json(self.progress_path)
+            if prog.get("suites") != self.cc.suites[: len(prog.get("suites", []))] and prog.get("history"):
+                raise art.StateError(f"{self.progress_path}: was run with suites {prog.get('suites')}; "
+                                     "use a new --out or the same --suites order")
+            return prog
+        return {"method": self.spec.name, "suites": self.cc.suites, "history": [], "stage": None}
+
+    def save_progress(self, prog: dict) -> None:
+        if self.info.is_main:
+            prog["suites"] = self.cc.suites
+            art.write_json(self.progress_path, prog)
+
+    def kept_path(self, suite: str) -> Path:
+        return self.kept_dir / f"{suite}.safetensors"
+
+    def policy_for(self, kept_stage: int, eval_suite_stage: int) -> PolicySpec:
+        """The policy that stage `kept_stage`'s model uses on suite `eval_suite_stage`."""
+        suites = self.cc.suites
+        if self.spec.uses_adapter:  # each suite with its own adapter file
+            return PolicySpec(str(self.cc.base), str(self.kept_path(suites[eval_suite_stage])), "adapter",
+                              label=f"{self.spec.name}/{suites[eval_suite_stage]}")
+        spec = PolicySpec(str(self.cc.base), str(self.kept_path(suites[kept_stage])), "model",
+                          label=f"{self.spec.name}/{suites[kept_stage]}")
+        if self.spec.name == "packnet":
+            spec.packnet_state = str(self.dir / "state" / f"method_{kept_stage}.safetensors")
+            spec.packnet_stage = eval_suite_stage
+        return spec
+
+    def evaluate(self, policy: PolicySpec, suite: str) -> float | None:
+        """Success rate in simulation (rank 0 runs it; the others wait)."""
+        result = None
+        if self.info.is_main and self.evaluator is not None and self.cc.eval_episodes > 0:
+            res = self.evaluator.evaluate(policy, suite, self.data[suite].sim_tasks, self.cc.eval_episodes)
+            result = res.success
+        barrier(self.info)
+        return result
+
+    # -- one method through the curriculum ----------------------------------------------
+    def run(self) -> dict:
+        prog = self.load_progress()
+        model, self.base_fp = load_base(self.cc.base)
+        ewc = OnlineEWC() if self.spec.name == "ewc" else None
+        packnet = PackNet(model) if self.spec.name == "packnet" else None
+        for k, suite in enumerate(self.cc.suites):
+            if k < len(prog["history"]):
+                continue
+            self._start_of_stage(k, model, ewc, packnet)
+            self._run_stage(k, suite, model, prog, ewc, packnet)
+        return prog
+
+    def _start_of_stage(self, k: int, model, ewc, packnet) -> None:
+        """Whole-model methods continue from the previous stage's kept model and method state."""
+        if k == 0:
+            return
+        if not self.spec.uses_adapter:
+            tensors, _ = art.load_tensors(self.kept_path(self.cc.suites[k - 1]))
+            model.load_state_dict(tensors)
+        state_file = self.dir / "state" / f"method_{k - 1}.safetensors"
+        if ewc is not None:
+            ewc.load_state_tensors(art.load_tensors(state_file)[0])
+        if packnet is not None:
+            packnet.load_state_tensors(art.load_tensors(state_file)[0])
+
+    def _prev_adapter(self, k: int) -> dict | None:
+        if k == 0 or not self.spec.uses_adapter:
+            return None
+        return art.load_tensors(self.kept_path(self.cc.suites[k - 1]))[0]
+
+    def _replay(self, k: int) -> tuple[WindowDataset | None, list[str]]:
+        if self.spec.name != "er" or k == 0:
+            return None, []
+        tasks = [t for s in self.cc.suites[:k] for t in self.data[s].tasks]
+        offset = len(self.data[self.cc.suites[k]].tasks)
+        return WindowDataset(tasks, "train", self.cc.data_cfg, task_offset=offset), [t.instruction for t in tasks]
+
+    def _training_meta(self, suite: str, stage: int) -> dict:
+        t = self.cc.train
+        return {"method": self.spec.name, "suite": suite, "stage": stage, "epochs": t.epochs,
+                "batch_size": t.batch_size, "lr": t.lr, "weight_decay": t.weight_decay,
+                "warmup_steps": t.warmup_steps, "seed": t.seed, "curriculum": self.cc.suites}
+
+    def _run_stage(self, k: int, suite: str, model, prog: dict, ewc, packnet) -> None:
+        cc, sd = self.cc, self.data[suite]
+        gen = torch.Generator().manual_seed(cc.train.seed * 1009 + k)
+        learner = stage_learner(self.spec, model, k, self._prev_adapter(k), gen, ewc, packnet)
+        replay, replay_instr = self._replay(k)
+        engine = Engine(model, learner, sd.train, cc.train, self.info,
+                        [t.instruction for t in sd.tasks] + replay_instr, replay)
+        st = prog["stage"]
+        state_file = self.dir / "state" / "train.safetensors"
+        if st is not None and st["index"] == k and state_file.exists():
+            tensors, meta = art.load_tensors(state_file)
+            learner.load_trainable_state(model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
+            engine.load_optimizer_state({k2: v for k2, v in tensors.items() if k2.startswith("opt.")}, meta["optimizer"])
+        else:
+            st = {"index": k, "suite": suite, "epoch": 0, "curve": [], "eval_epochs": [], "train_loss": [],
+                  "val_loss": [], "best": None, "best_score": None, "phase": "train", "backward": []}
+            prog["stage"] = st
+        meta = self._training_meta(suite, k)
+        eval_file = self.dir / "eval" / f"current-{suite}.safetensors"
+        if st["phase"] == "train":
+            for epoch in range(st["epoch"], cc.train.epochs):
+                st["train_loss"].append(engine.train_epoch(epoch))
+                st["val_loss"].append(engine.validate(sd.val))
+                if (epoch + 1) % cc.eval_every and epoch + 1 != cc.train.epochs:
+                    continue
+                self._evaluate_and_keep(k, suite, model, learner, st, epoch + 1, eval_file, meta)
+                st["epoch"] = epoch + 1
+                self._save_train_state(state_file, learner, engine, model)
+                self.save_progress(prog)
+            st["phase"] = "finetune" if packnet is not None else "backward"
+            self.save_progress(prog)
+        if st["phase"] == "finetune":
+            self._packnet_finetune(k, suite, model, learner, engine, st, eval_file, meta, packnet)
+            self._end_of_stage(k, model, engine, ewc, packnet)  # owners, before the backward evals use them
+            st["method_state_saved"] = True
+            st["phase"] = "backward"
+            self.save_progress(prog)
+        if st["phase"] == "backward":
+            if not st.get("method_state_saved"):
+                self._end_of_stage(k, model, engine, ewc, packnet)
+                st["method_state_saved"] = True
+                self.save_progress(prog)
+            for i in range(len(st["backward"]), k):
+                st["backward"].append(self.evaluate(self.policy_for(k, i), cc.suites[i]))
+                self.save_progress(prog)
+            prog["history"].append(st)
+            prog["stage"] = None
+            self.save_progress(prog)
+
+    def _score(self, success: float | None, val_loss: float | None) -> float:
+        if success is not None:
+            return success
+        return -val_loss if val_loss is not None else -math.inf
+
+    def _evaluate_and_keep(self, k, suite, model, learner, st, epoch, eval_file, meta) -> None:
+        if self.info.is_main:
+            art.write_artefact(eval_file, model, learner, self.base_fp, suite, self.data[suite].tasks, meta,
+                               {"epoch": epoch})
+        barrier(self.info)
+        spec = PolicySpec(str(self.cc.base), str(eval_file), "adapter" if self.spec.uses_adapter else "model",
+                          label=f"{self.spec.name}/{suite}")
+        success = self.evaluate(spec, suite)
+        st["curve"].append(success)
+        st["eval_epochs"].append(epoch)
+        score = self._score(success, st["val_loss"][-1])
+        if st["best_score"] is None or score > st["best_score"] or self.spec.name == "packnet":
+            st["best_score"], st["best"], st["best_epoch"] = score, success, epoch
+            if self.info.is_main:
+                self._keep(eval_file, suite)
+
+    def _keep(self, eval_file: Path, suite: str) -> None:
+        dst = self.kept_path(suite)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(dst.name + ".tmp")
+        shutil.copyfile(eval_file, tmp)
+        tmp.replace(dst)  # atomic: a watching tail-serve sees the old file or the new one
+
+    def _save_train_state(self, path: Path, learner, engine, model) -> None:
+        if not self.info.is_main:
+            return
+        opt_t, opt_meta = engine.optimizer_state()
+        tensors = {f"trn.{k}": v for k, v in learner.trainable_state(model).items()}
+        tensors.update(opt_t)
+        art.save_tensors(path, tensors, {"optimizer": opt_meta})
+
+    def _packnet_finetune(self, k, suite, model, learner, engine, st, eval_file, meta, packnet) -> None:
+        """Prune the stage's free weights to 25%, fine-tune what was kept, keep that model."""
+        state_file = self.dir / "state" / "train.safetensors"
+        tensors, _ = art.load_tensors(state_file)  # the end of the training phase (also after a resume)
+        learner.load_trainable_state(model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
+        packnet.prune(model)
+        epochs = self.cc.packnet_finetune_epochs or max(1, self.cc.train.epochs // 5)
+        ft_learner = type(learner)(learner.method, packnet.begin(model, k, phase="finetune"), packnet=packnet)
+        ft = Engine(model, ft_learner, engine.train, self.cc.train, self.info, [t.instruction for t in self.data[suite].tasks],
+                    epochs=epochs)
+        for e in range(epochs):
+            st["train_loss"].append(ft.train_epoch(self.cc.train.epochs + e))
+            st["val_loss"].append(ft.validate(self.data[suite].val))
+        self._evaluate_and_keep(k, suite, model, ft_learner, st, self.cc.train.epochs + epochs, eval_file, meta)
+
+    def _end_of_stage(self, k, model, engine, ewc, packnet) -> None:
+        """Method state after stage k (EWC: Fisher at the kept model; PackNet: owners)."""
+        state_file = self.dir / "state" / f"method_{k}.safetensors"
+        if ewc is not None:
+            kept, _ = art.load_tensors(self.kept_path(self.cc.suites[k]))
+            model.load_state_dict(kept)
+            consolidate_ewc(ewc, model, self.data[self.cc.suites[k]].train, engine, self.cc.train, self.info, k)
+            if self.info.is_main:
+                art.save_tensors(state_file, ewc.state_tensors(), {"stage": k})
+        if packnet is not None and self.info.is_main:
+            art.save_tensors(state_file, packnet.state_tensors(), {"stage": k})
+        barrier(self.info)
+
+
+def run_continual(cc: ContinualConfig, info: DistInfo, workers: int = 1, eval_max_steps: int | None = None,
+                  fast_render: bool = False, log=print) -> dict:
+    """Every method through the curriculum, then results.json, table.md and the plots."""
+    from trainer.report import write_reports
+
+    need_sim = cc.eval_episodes > 0
+    data = load_suites(cc, need_sim)
+    evaluator = Evaluator(workers, eval_max_steps, fast_render) if (need_sim and info.is_main) else None
+    config = {"suites": cc.suites, "methods": [m.name for m in cc.methods], "epochs": cc.train.epochs,
+              "batch_size": cc.train.batch_size, "eval_every": cc.eval_every, "eval_episodes": cc.eval_episodes,
+              "eval_max_steps": eval_max_steps, "seed": cc.train.seed, "base": str(cc.base),
+              "tasks_per_suite": {s: [t.name for t in d.tasks] for s, d in data.items()},
+              "train_demos_per_task": cc.data_cfg.max_demos or cc.data_cfg.train_demos, "world_size": info.world}
+    progress: dict[str, dict] = {}
+    try:
+        for spec in cc.methods:
+            run = MethodRun(cc, spec, info, data, evaluator)
+            log(f"method {spec.name}: {len(cc.suites)} stages -> {run.dir}")
+            progress[spec.name] = run.run()
+            if info.is_main:
+                write_reports(cc.out, cc.suites, progress, config)
+    finally:
+        if evaluator is not None:
+            evaluator.close()
+    results = write_reports(cc.out, cc.suites, progress, config) if info.is_main else {}
+    barrier(info)
+    return results

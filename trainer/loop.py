@@ -1,0 +1,244 @@
+"""The training engine shared by pretraining, adaptation and the curriculum.
+
+AdamW (lr 1e-4, weight decay 0.1), linear warm-up then linear decay, gradient clipping,
+bf16 autocast (on CPU the bf16 matmuls run ~5x faster, AMX), GMM NLL over the valid
+steps of each window. Batches are planned globally from (seed, epoch) and sliced per
+rank, so one process and N data-parallel processes see the same samples, the same
+augmentations and, after the gradient all-reduce, the same update.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from trainer.augment import AugmentConfig, augment
+from trainer.data import WindowDataset, collate
+from trainer.distributed import DistInfo, all_reduce_grads, all_reduce_sum, broadcast_params
+from trainer.methods import Learner
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 100
+    batch_size: int = 16          # global: split across data-parallel ranks
+    lr: float = 1e-4
+    weight_decay: float = 0.1
+    warmup_steps: int = 500
+    grad_clip: float = 1.0
+    max_steps: int | None = None  # stop a stage after this many optimizer steps (smoke runs)
+    bf16: bool = True
+    seed: int = 0
+    num_workers: int = 0
+    augment: bool = True
+    progress: bool = True
+
+
+def plan_epoch(n_new: int, batch_size: int, seed: int, epoch: int, n_replay: int = 0) -> list[list[int]]:
+    """Global batches of dataset indices for one epoch.
+
+    Without replay: a permutation of the new data in batches of `batch_size`. With replay
+    (ER): each batch is half new data (the permutation, walked once per epoch) and half
+    drawn uniformly from the replay items, which are indexed after the new ones.
+    """
+    g = torch.Generator().manual_seed(seed * 100_003 + epoch)
+    perm = torch.randperm(n_new, generator=g).tolist()
+    per = batch_size if n_replay == 0 else max(1, batch_size // 2)
+    batches = [perm[i: i + per] for i in range(0, n_new, per)]
+    if n_replay:
+        for b in batches:
+            b += (n_new + torch.randint(0, n_replay, (batch_size - len(b) if len(b) == per else len(b),),
+                                        generator=g)).tolist()
+    return batches
+
+
+def rank_slice(batch: list[int], info: DistInfo) -> tuple[list[int], int]:
+    """This rank's contiguous share of a global batch, and its offset in it."""
+    per = math.ceil(len(batch) / info.world)
+    start = min(info.rank * per, len(batch))
+    return batch[start: start + per], start
+
+
+class TokenTable:
+    """Instruction token ids per task index, tokenized once."""
+
+    def __init__(self, model, instructions: list[str], device: torch.device):
+        self.ids = model.tokenize(instructions).to(device) if instructions else None
+
+    def __call__(self, task: torch.Tensor) -> torch.Tensor:
+        return self.ids[task.to(self.ids.device)]
+
+
+def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, aug: AugmentConfig | None,
+                   generator: torch.Generator | None, global_batch: int | None = None, offset: int = 0) -> dict:
+    """uint8 (B, T, V, H, W, 3) windows -> the model's batch dict (float images in [0, 1])."""
+    imgs = raw["images"].to(device).permute(0, 1, 2, 5, 3, 4).float().div_(255.0)  # (B, T, V, 3, H, W)
+    size = model.cfg.image_size
+    if imgs.shape[-1] != size or imgs.shape[-2] != size:
+        b, t, v = imgs.shape[:3]
+        imgs = F.interpolate(imgs.flatten(0, 2), size=(size, size), mode="bilinear",
+                             align_corners=False).view(b, t, v, 3, size, size)
+    if aug is not None:
+        imgs = augment(imgs, aug, generator, global_batch=global_batch, offset=offset)
+    return {"images": imgs, "state": raw["state"].to(device), "actions": raw["actions"].to(device),
+            "mask": raw["mask"].to(device), "token_ids": tokens(raw["task"])}
+
+
+def linear_schedule(warmup: int, total: int):
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return max(0.0, (total - step) / max(1, total - warmup))
+    return factor
+
+
+class Engine:
+    """Trains one learner on one dataset (optionally with an ER replay dataset)."""
+
+    def __init__(self, model: nn.Module, learner: Learner, train: WindowDataset, cfg: TrainConfig,
+                 info: DistInfo, instructions: list[str], replay: WindowDataset | None = None,
+                 epochs: int | None = None):
+        self.model, self.learner, self.cfg, self.info = model, learner, cfg, info
+        self.train, self.replay = train, replay
+        self.data = torch.utils.data.ConcatDataset([train, replay]) if replay is not None else train
+        self.tokens = TokenTable(model, instructions, info.device)
+        self.aug = AugmentConfig() if cfg.augment else None
+        self.epochs = cfg.epochs if epochs is None else epochs
+        self.steps_per_epoch = len(plan_epoch(len(train), cfg.batch_size, cfg.seed, 0, len(replay) if replay else 0))
+        total = self.steps_per_epoch * self.epochs
+        if cfg.max_steps is not None:
+            total = min(total, cfg.max_steps)
+        self.total_steps = max(1, total)
+        # the paper's 500 warm-up steps, capped at a fifth of a (short) run so it still decays
+        self.warmup = max(1, min(cfg.warmup_steps, self.total_steps // 5))
+        decay = [p for p in learner.params if p.ndim >= 2]
+        no_decay = [p for p in learner.params if p.ndim < 2]
+        self.optimizer = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=cfg.lr, betas=(0.9, 0.999))
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, linear_schedule(self.warmup, self.total_steps))
+        self.step = 0
+        broadcast_params(info, learner.params)
+
+    # -- one epoch ---------------------------------------------------------------------
+    def _loader(self, batches: list[list[int]], dataset) -> torch.utils.data.DataLoader:
+        mine = [rank_slice(b, self.info)[0] for b in batches]
+        return torch.utils.data.DataLoader(dataset, batch_sampler=mine, collate_fn=collate,
+                                           num_workers=self.cfg.num_workers,
+                                           persistent_workers=False)
+
+    def _autocast(self):
+        kind = "cuda" if self.info.device.type == "cuda" else "cpu"
+        return torch.autocast(kind, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+    def _loss_terms(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(sum of NLL over valid steps, number of valid steps) for this rank's slice."""
+        with self._autocast():
+            dist = self.model(batch, adapter=self.learner.adapter())
+        dist = type(dist)(*(t.float() for t in dist))
+        n = batch["mask"].sum().float()
+        return self.model.loss(dist, batch["actions"], batch["mask"]) * n, n
+
+    def train_epoch(self, epoch: int) -> float:
+        """One pass over the training data; returns the mean training loss (global)."""
+        cfg, info = self.cfg, self.info
+        self.model.train()
+        torch.manual_seed(cfg.seed * 7919 + epoch * 31 + info.rank)  # dropout: a resume replays it exactly
+        batches = plan_epoch(len(self.train), cfg.batch_size, cfg.seed, epoch,
+                             len(self.replay) if self.replay is not None else 0)
+        batches = [b for b in batches if len(b) >= info.world]
+        loss_sum, count = torch.zeros(()), torch.zeros(())
+        bar = tqdm(total=len(batches), desc=f"epoch {epoch + 1}/{self.epochs}", leave=False, file=sys.stderr,
+                   disable=not (cfg.progress and info.is_main), dynamic_ncols=True)
+        for i, raw in enumerate(self._loader(batches, self.data)):
+            if cfg.max_steps is not None and self.step >= cfg.max_steps:
+                break
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch * 10_007 + i)
+            _, offset = rank_slice(batches[i], info)
+            batch = to_model_batch(raw, self.model, self.tokens, info.device, self.aug, gen,
+                                   global_batch=len(batches[i]), offset=offset)
+            nll_sum, n = self._loss_terms(batch)
+            n_global = all_reduce_sum(info, n.detach())
+            loss = nll_sum / n_global.clamp_min(1.0)  # summed over ranks -> the global mean
+            pen = self.learner.penalty(self.model)
+            if pen is not None:
+                loss = loss + pen / info.world
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            all_reduce_grads(info, self.learner.params)
+            self.learner.after_backward(self.model)
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.learner.params, cfg.grad_clip)
+            self.optimizer.step()
+            self.learner.after_step(self.model)
+            self.scheduler.step()
+            self.step += 1
+            loss_sum += nll_sum.detach()
+            count += n.detach()
+            bar.set_postfix(loss=f"{float(nll_sum / n.clamp_min(1)):.3f}")
+            bar.update(1)
+        bar.close()
+        loss_sum, count = all_reduce_sum(info, loss_sum), all_reduce_sum(info, count)
+        return float(loss_sum / count.clamp_min(1.0))
+
+    @torch.no_grad()
+    def validate(self, val: WindowDataset, instructions_offset: int = 0) -> float | None:
+        """Mean NLL over the validation windows (no augmentation, eval mode)."""
+        if len(val) == 0:
+            return None
+        self.model.eval()
+        batches = [list(range(i, min(i + self.cfg.batch_size, len(val)))) for i in range(0, len(val), self.cfg.batch_size)]
+        batches = [b for b in batches if len(b) >= self.info.world]
+        loss_sum, count = torch.zeros(()), torch.zeros(())
+        for raw in self._loader(batches, val):
+            batch = to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
+            s, n = self._loss_terms(batch)
+            loss_sum += s
+            count += n
+        loss_sum, count = all_reduce_sum(self.info, loss_sum), all_reduce_sum(self.info, count)
+        self.model.train()
+        return float(loss_sum / count.clamp_min(1.0))
+
+    # -- resume --------------------------------------------------------------------------
+    def optimizer_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        tensors, meta = {}, {"step": self.step, "scheduler": self.scheduler.state_dict()}
+        index = {id(p): i for i, p in enumerate(self.learner.params)}
+        for p, st in self.optimizer.state.items():
+            i = index[id(p)]
+            for k, v in st.items():
+                tensors[f"opt.{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+        return tensors, meta
+
+    def load_optimizer_state(self, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+        self.step = int(meta["step"])
+        for i, p in enumerate(self.learner.params):
+            st = {k.split(".", 2)[2]: v.to(p.device) for k, v in tensors.items() if k.startswith(f"opt.{i}.")}
+            if st:
+                self.optimizer.state[p] = st
+        self.scheduler.load_state_dict(meta["scheduler"])
+
+
+def consolidate_ewc(ewc, model: nn.Module, train: WindowDataset, engine: Engine, cfg: TrainConfig,
+                    info: DistInfo, stage: int, n_batches: int = 20) -> int:
+    """Fold this stage's Fisher (squared BC-loss gradients of up to n_batches batches) into EWC."""
+    gen = torch.Generator().manual_seed(cfg.seed + 17 * stage)
+    batches = []
+    for b in plan_epoch(len(train), cfg.batch_size, cfg.seed + 1, stage)[:n_batches]:
+        if len(b) < info.world:
+            continue
+        mine, _ = rank_slice(b, info)
+        batches.append(to_model_batch(collate([train[i] for i in mine]), model, engine.tokens, info.device, None, gen))
+
+    def loss_fn(batch: dict) -> torch.Tensor:
+        dist = model(batch)
+        return model.loss(dist, batch["actions"], batch["mask"]) / info.world
+
+    model.eval()
+    used = ewc.consolidate(model, batches, loss_fn, lambda ps: all_reduce_grads(info, ps))
+    model.train()
+    return used
