@@ -222,15 +222,18 @@ def _open(path: Path) -> h5py.File:
         raise DemoFileError(f"{path}: cannot open as HDF5 ({err})") from None
 
 
+def _json_attr(data: h5py.Group, name: str) -> dict:
+    """A JSON-document attribute as a dict ({} when absent or not JSON)."""
+    try:
+        value = json.loads(_text(data.attrs[name]))
+    except (KeyError, json.JSONDecodeError, TypeError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
 def read_language(data: h5py.Group) -> str:
     """The instruction from problem_info (LIBERO stores it as a string or a char list)."""
-    if "problem_info" not in data.attrs:
-        return ""
-    try:
-        info = json.loads(_text(data.attrs["problem_info"]))
-    except json.JSONDecodeError:
-        return ""
-    lang = info.get("language_instruction", "")
+    lang = _json_attr(data, "problem_info").get("language_instruction", "")
     return ("".join(lang) if isinstance(lang, list) else str(lang)).strip().strip('"')
 
 
@@ -347,6 +350,13 @@ def summarise(path: Path) -> FileSummary:
     Raises DemoFileError when the file is not a LIBERO demo file at all; smaller
     structural problems are listed in `problems`.
     """
+    try:
+        return _summarise(path)
+    except (KeyError, AttributeError, TypeError, ValueError, OSError) as err:
+        raise DemoFileError(f"{path}: not a readable LIBERO demo file ({type(err).__name__}: {err})") from None
+
+
+def _summarise(path: Path) -> FileSummary:
     with _open(path) as f:
         if "data" not in f or not isinstance(f["data"], h5py.Group):
             raise DemoFileError(f"{path}: not a LIBERO demo file (no 'data' group)")
@@ -372,9 +382,7 @@ def summarise(path: Path) -> FileSummary:
             problems.append(f"num_demos attribute says {int(data.attrs['num_demos'])}, file has {len(keys)}")
         if "total" in data.attrs and lengths and int(data.attrs["total"]) != sum(lengths):
             problems.append(f"total attribute says {int(data.attrs['total'])}, demos sum to {sum(lengths)}")
-        problem_name = ""
-        if "problem_info" in data.attrs:
-            problem_name = json.loads(_text(data.attrs["problem_info"])).get("problem_name", "")
+        problem_name = str(_json_attr(data, "problem_info").get("problem_name", ""))
         lengths = lengths or [0]
         return FileSummary(
             path=str(path), language=read_language(data), problem_name=problem_name,
@@ -401,6 +409,6 @@ def _tail_attrs(data: h5py.Group) -> dict:
         elif isinstance(value, bytes):
             value = value.decode()
         if name == "tail_report":
-            value = json.loads(value)
+            value = _json_attr(data, name)
         out[name[5:]] = value
     return out

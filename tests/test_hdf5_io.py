@@ -134,7 +134,7 @@ def test_structure_problems_are_reported(tmp_path, capsys):
     assert "problem" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("make", ["text", "other_hdf5", "empty_data"])
+@pytest.mark.parametrize("make", ["text", "other_hdf5", "empty_data", "obs_not_a_group"])
 def test_non_libero_files_fail_with_one_line(tmp_path, capsys, make):
     path = tmp_path / "file.hdf5"
     if make == "text":
@@ -142,9 +142,13 @@ def test_non_libero_files_fail_with_one_line(tmp_path, capsys, make):
     elif make == "other_hdf5":
         with h5py.File(path, "w") as f:
             f["images"] = np.zeros((2, 3))
-    else:
+    elif make == "empty_data":
         with h5py.File(path, "w") as f:
             f.create_group("data")
+    else:
+        with h5py.File(path, "w") as f:
+            f["data/demo_0/actions"] = np.zeros((4, 7))
+            f["data/demo_0/obs"] = np.zeros(4)
     with pytest.raises(DemoFileError):
         summarise(path)
     assert demos_cli.main(["inspect", str(path)]) == 2
