@@ -60,6 +60,7 @@ class PolicyReply:
     adapter_version: str | None
     server_ms: float | None = None  # None for the local back end
     retries: int = 0
+    server: dict[str, Any] = field(default_factory=dict)  # replica, queue/compute ms, batch size
 
 
 class Policy(Protocol):
@@ -103,9 +104,13 @@ class RemotePolicy:
         from server.client import PolicyError
 
         try:
-            return self.client.wait_for_replicas(1, timeout_s)
+            replicas = self.client.wait_for_replicas(1, timeout_s)
+            context = int(self.client.health().get("context", SERVER_CONTEXT))
         except PolicyError as e:
             raise ServerAbsent(e.message) from None
+        if context != SERVER_CONTEXT:  # keep exactly the frames behind the server's window
+            self._history = deque(self._history, maxlen=max(0, context - 1))
+        return replicas
 
     def adapter_info(self) -> dict[str, Any] | None:
         """The server's entry for this adapter (version, fingerprint), or None if it has none."""
@@ -138,7 +143,9 @@ class RemotePolicy:
             log.warning("step %d: adapter %s answered with version %s, expected %s", step,
                         self.adapter_id, version, self.expected_version)
         return PolicyReply(action=np.asarray(reply.action, dtype=np.float64), adapter_id=reply.adapter_id,
-                           adapter_version=version, server_ms=float(reply.server_ms), retries=retries)
+                           adapter_version=version, server_ms=float(reply.server_ms), retries=retries,
+                           server={"replica_id": reply.replica_id, "queue_ms": reply.queue_ms,
+                                   "compute_ms": reply.compute_ms, "batch_size": reply.batch_size})
 
     def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool):
         from server.protocol import ActRequest
@@ -338,7 +345,7 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                     "server_latency_ms": reply.server_ms, "adapter_id": reply.adapter_id,
                     "adapter_version": version, "expected_adapter_version": expected,
                     "version_mismatch": expected is not None and version != expected,
-                    "retries": reply.retries})
+                    "retries": reply.retries, **{f"server_{k}": v for k, v in reply.server.items()}})
             obs, success = env.step(reply.action)
             steps += 1
             if success:

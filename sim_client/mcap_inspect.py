@@ -44,7 +44,7 @@ class McapReport:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     result: dict[str, Any] | None = None
     images_checked: int = 0
-    images_schema_validated: bool = False
+    schema_validated: bool = False  # messages checked against their registered JSON schemas
 
     @property
     def valid(self) -> bool:
@@ -202,29 +202,30 @@ def _check_steps(reading: _Reading, by_topic: dict[str, int], report: McapReport
             report.errors.append(f"{topic} log times are not one per step at step x {period} ns")
 
 
-def _check_images(reading: _Reading, by_topic: dict[str, int], report: McapReport) -> None:
+def _check_messages(reading: _Reading, by_topic: dict[str, int], report: McapReport) -> None:
+    """Every message against its channel's registered JSON schema (when jsonschema is
+    installed); images also for base64 data with a PNG/JPEG signature."""
     try:
         import jsonschema
     except ImportError:
         jsonschema = None
-    for topic in CAMERA_TOPICS:
-        if topic not in by_topic:
-            continue
-        channel = reading.channels[by_topic[topic]]
+    for topic, channel_id in sorted(by_topic.items()):
+        channel = reading.channels[channel_id]
         schema = reading.schemas.get(channel.schema_id)
         validator = None
-        if jsonschema is not None and schema is not None:
+        if jsonschema is not None and schema is not None and schema.encoding == "jsonschema":
             validator = jsonschema.Draft7Validator(json.loads(schema.data))
-            report.images_schema_validated = True
-        for i, data in enumerate(reading.messages.get(channel.id, [])):
-            problem = _image_problem(data, validator)
+            report.schema_validated = True
+        is_image = topic in CAMERA_TOPICS
+        for i, data in enumerate(reading.messages.get(channel_id, [])):
+            problem = _message_problem(data, validator, schema.name if schema else "", is_image)
             if problem:
                 report.errors.append(f"{topic} message {i}: {problem}")
                 break
-            report.images_checked += 1
+            report.images_checked += is_image
 
 
-def _image_problem(data: bytes, validator: Any) -> str:
+def _message_problem(data: bytes, validator: Any, schema_name: str, is_image: bool) -> str:
     try:
         msg = json.loads(data)
     except ValueError as e:
@@ -232,7 +233,9 @@ def _image_problem(data: bytes, validator: Any) -> str:
     if validator is not None:
         errors = sorted(validator.iter_errors(msg), key=lambda e: list(e.path))
         if errors:
-            return f"violates {IMAGE_SCHEMA_NAME}: {errors[0].message}"
+            return f"violates {schema_name}: {errors[0].message}"
+    if not is_image:
+        return ""
     for key in ("timestamp", "frame_id", "data", "format"):
         if key not in msg:
             return f"missing field {key!r}"
@@ -264,7 +267,7 @@ def inspect_mcap(path: str | Path) -> McapReport:
     _check_statistics(reading, report)
     by_topic = _check_topics(reading, report)
     _check_steps(reading, by_topic, report)
-    _check_images(reading, by_topic, report)
+    _check_messages(reading, by_topic, report)
     if not report.truncated and END_METADATA not in reading.metadata:
         report.errors.append(f"metadata record {END_METADATA!r} is missing")
     return report
@@ -293,7 +296,7 @@ def format_report(report: McapReport) -> str:
     else:
         lines.append(f"result: none ({report.steps} complete steps readable)")
     lines.append(f"chunks: {report.chunks}, images checked: {report.images_checked}"
-                 f"{' (against the registered Foxglove schema)' if report.images_schema_validated else ''}")
+                 f"{', every message validated against its registered JSON schema' if report.schema_validated else ''}")
     for topic, n in sorted(report.counts.items()):
         lines.append(f"  {topic:34s} {n:5d}  {report.schemas.get(topic, '')}")
     if report.valid:

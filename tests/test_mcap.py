@@ -87,7 +87,7 @@ def test_recorded_episode_reads_back_with_topics_counts_and_schema(tmp_path, ima
     assert meta["success"] == "true" and meta["init_index"] == "41"
     report = inspect_mcap(path)
     assert report.valid, report.errors
-    assert report.images_checked == 40 and report.images_schema_validated
+    assert report.images_checked == 40 and report.schema_validated
 
 
 def test_inspect_cli_reports_valid_and_detects_corruption(tmp_path, capsys):
@@ -192,3 +192,14 @@ def test_mp4_when_a_writer_is_installed(tmp_path):
     with iio2.get_reader(out) as reader:
         frames = [f for f in reader]
     assert len(frames) == 6 and frames[0].shape == (256, 512, 3)
+
+
+def test_inspect_flags_a_message_that_violates_its_schema(tmp_path):
+    path = tmp_path / "bad_timing.mcap"
+    info = EpisodeInfo(suite="spatial", task_index=0, task_name="t", instruction="i", adapter_id="a")
+    with EpisodeRecorder(path, info) as rec:
+        rec.log_step(0, np.zeros((2, 8, 8, 3), np.uint8), np.zeros(9), np.zeros(7),
+                     {**_timing(0), "client_latency_ms": "fast"})
+        rec.finish({"success": False, "steps": 1, "status": "policy_failure", "failure_reason": "x"})
+    report = inspect_mcap(path)
+    assert any(e.startswith("/policy/timing message 0: violates tail.PolicyTiming") for e in report.errors)
