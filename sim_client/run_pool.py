@@ -242,9 +242,12 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
             worker.alive = False
             worker.proc.wait()
             if worker.job is not None and worker.job.session_id not in reports:
-                reports[worker.job.session_id] = _missing_report(
-                    worker.job, config.suite, "error",
-                    f"worker exited with code {worker.proc.returncode} during the episode")
+                if worker.proc.returncode == 130:  # it was told to stop before it took this job
+                    status, reason = "interrupted", "interrupted before it started"
+                else:
+                    status = "error"
+                    reason = f"worker exited with code {worker.proc.returncode} during the episode"
+                reports[worker.job.session_id] = _missing_report(worker.job, config.suite, status, reason)
                 bar.update(1)
             return
         if not line.startswith(RESULT_PREFIX):
