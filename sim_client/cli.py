@@ -190,7 +190,9 @@ def _check_server(config: RunConfig) -> None:
         config.expected_version = None if version is None else str(version)
         config.base_fingerprint = str(entry.get("base_fingerprint") or _server_base(policy) or "")
     except ServerAbsent as e:
-        raise _NoServer(f"no tail-serve reachable: {e}") from None
+        where = config.zenoh_config or ", ".join(config.connect or ["tcp/127.0.0.1:7447"])
+        raise _NoServer(f"no tail-serve reachable (namespace {config.namespace!r}, {where}, waited "
+                        f"{config.server_wait_s:g} s): {e}") from None
     finally:
         policy.close()
 

@@ -103,6 +103,10 @@ def test_inspect_cli_reports_valid_and_detects_corruption(tmp_path, capsys):
     assert cli.main(["inspect", str(bad)]) != 0
     err = capsys.readouterr()
     assert "valid: NO" in err.out or "invalid" in err.err
+    data = bytearray(path.read_bytes())
+    data[-80] ^= 0x01  # inside the summary section (statistics / indexes)
+    bad.write_bytes(bytes(data))
+    assert "summary CRC in the footer does not match" in " ".join(inspect_mcap(bad).errors)
     assert cli.main(["inspect", str(tmp_path / "missing.mcap")]) == 2
 
 

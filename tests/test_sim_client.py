@@ -78,7 +78,7 @@ def test_run_without_server_fails_fast_with_a_clear_message(tmp_path):
     elapsed = time.monotonic() - start
     assert proc.returncode == 3, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
-    assert last.startswith("tail-sim run: no tail-serve reachable") and "is tail-serve running?" in last
+    assert last.startswith("tail-sim run: no tail-serve reachable") and f"127.0.0.1:{port}" in last
     assert "Traceback" not in proc.stderr
     assert elapsed < 60
     assert not list(tmp_path.glob("*.mcap"))
