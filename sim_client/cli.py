@@ -119,7 +119,8 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> int:
 
 
 def cmd_run(args) -> int:
-    from sim_client.run_pool import make_jobs, run_pool, summarize, format_table
+    from sim_client.env import EVAL_INIT
+    from sim_client.run_pool import format_table, make_jobs, run_pool, summarize
     from sim_client.suites import SuiteError, get_suite, parse_task_list
 
     if args.episodes < 1 or args.workers < 1 or args.max_steps < 0:
@@ -146,6 +147,9 @@ def cmd_run(args) -> int:
         return _fail(str(e), EXIT_NO_SERVER)
     except RuntimeError as e:  # reachable, but it cannot serve this run
         return _fail(str(e))
+    if args.episodes > len(EVAL_INIT):
+        print(f"tail-sim run: only {len(EVAL_INIT)} held-out init states per task; episodes beyond "
+              f"{len(EVAL_INIT)} repeat them (the policy is deterministic)", file=sys.stderr)
     jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir)
     reports, interrupted = run_pool(config, jobs, args.workers)
     summary = summarize(config, suite, tasks, jobs, reports, interrupted)

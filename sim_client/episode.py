@@ -143,9 +143,10 @@ class RemotePolicy:
             log.warning("step %d: adapter %s answered with version %s, expected %s", step,
                         self.adapter_id, version, self.expected_version)
         return PolicyReply(action=np.asarray(reply.action, dtype=np.float64), adapter_id=reply.adapter_id,
-                           adapter_version=version, server_ms=float(reply.server_ms), retries=retries,
-                           server={"replica_id": reply.replica_id, "queue_ms": reply.queue_ms,
-                                   "compute_ms": reply.compute_ms, "batch_size": reply.batch_size})
+                           adapter_version=version, server_ms=round(float(reply.server_ms), 3),
+                           retries=retries,
+                           server={"replica_id": reply.replica_id, "queue_ms": round(reply.queue_ms, 3),
+                                   "compute_ms": round(reply.compute_ms, 3), "batch_size": reply.batch_size})
 
     def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool):
         from server.protocol import ActRequest

@@ -129,6 +129,7 @@ class EpisodeInfo:
     seed: int = 0
     init_index: int = 0
     backend: str = "remote"
+    session_id: str = ""
     control_period_ns: int = DEFAULT_CONTROL_PERIOD_NS
     package_version: str = field(default_factory=package_version)
 

@@ -129,6 +129,7 @@ def worker_main(config: RunConfig) -> int:
                                        adapter_version=config.expected_version or "",
                                        base_fingerprint=config.base_fingerprint, seed=config.seed,
                                        init_index=job.init_index, backend="remote",
+                                       session_id=job.session_id,
                                        control_period_ns=int(1e9 / env.libero_env.control_freq))
                     recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format)
                 report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
