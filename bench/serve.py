@@ -48,6 +48,8 @@ class Load:
     failures: int = 0
     latencies_ms: list[float] = field(default_factory=list)
     batch_sizes: list[int] = field(default_factory=list)
+    server_ms: list[float] = field(default_factory=list)
+    compute_ms: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
 
     @property
@@ -86,6 +88,8 @@ class Bench:
                 out.replies += 1
                 out.latencies_ms.append((now - start) * 1000)
                 out.batch_sizes.append(reply.batch_size)
+                out.server_ms.append(reply.server_ms)
+                out.compute_ms.append(reply.compute_ms)
                 self.version_seen.setdefault((reply.adapter_id, reply.adapter_version), now)
             step += 1
             done += 1
@@ -147,15 +151,15 @@ def flops_per_action(base: Path) -> float:
     return float(counter.get_total_flops())
 
 
-def make_files(root: Path, preset: str) -> dict:
-    say(f"writing a {preset} base and {N_ADAPTERS} LoRA adapters under {root}")
+def make_files(root: Path, preset: str, n_adapters: int = N_ADAPTERS) -> dict:
+    say(f"writing a {preset} base and {n_adapters} LoRA adapters under {root}")
     folder, spare = root / "adapters", root / "spare"
     folder.mkdir()
     spare.mkdir()
     model, fp = make_base(root / "base.safetensors", preset)
-    for i in range(N_ADAPTERS):
+    for i in range(n_adapters):
         make_adapter(folder / f"ad{i}.safetensors", model, fp, "lora", seed=100 + i)
-    for v in range(2):
+    for v in range(2 if n_adapters == N_ADAPTERS else 0):
         make_adapter(spare / f"swap{v}.safetensors", model, fp, "lora", seed=200 + v)
     return {"base": root / "base.safetensors", "folder": folder, "spare": spare}
 
@@ -211,7 +215,7 @@ def swap_phase(bench: Bench, files: dict, adapters: list[str], swaps: int) -> tu
 def run(args: argparse.Namespace) -> dict:
     root = Path(args.workdir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
     root.mkdir(parents=True, exist_ok=True)
-    files = make_files(root, args.preset)
+    files = make_files(root, args.preset, 1 if args.only == "latency" else N_ADAPTERS)
     result: dict = {"preset": args.preset, "dtype": args.dtype, "runs": args.runs, "seconds_per_run": args.seconds,
                     "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2)}
     proc, client = start_server(files, root, "batched", args, [])
@@ -222,10 +226,11 @@ def run(args: argparse.Namespace) -> dict:
         say("latency, 1 client")
         bench.load(["ad0"], 1.0)
         lat = bench.load(["ad0"], 3600, count=args.latency_requests)
-        result.update(p50_ms=round(pct(lat.latencies_ms, 0.5), 2), p99_ms=round(pct(lat.latencies_ms, 0.99), 2))
-        say(f"p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms")
+        result.update(p50_ms=round(pct(lat.latencies_ms, 0.5), 2), p99_ms=round(pct(lat.latencies_ms, 0.99), 2),
+                      server_p50_ms=round(pct(lat.server_ms, 0.5), 2), compute_p50_ms=round(pct(lat.compute_ms, 0.5), 2))
+        say(f"p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms (in the server {result['server_p50_ms']} ms, "
+            f"forward {result['compute_p50_ms']} ms)")
         if args.only == "latency":
-            result["server_health"] = {k: v for k, v in client.health().items() if k in ("p50_ms", "p99_ms")}
             client.close()
             proc.stop()
             client = None
@@ -268,6 +273,11 @@ def run(args: argparse.Namespace) -> dict:
     result["throughput_naive_16"] = round(naive, 1)
     result["speedup_vs_naive"] = round(throughput["16"] / naive, 2)
     result["load_avg_after"] = round(os.getloadavg()[0], 2)
+    # FLOPs of one action, to read the figures against the machine's compute
+    flops = flops_per_action(files["base"])
+    result["gflop_per_action"] = round(flops / 1e9, 3)
+    result["gflops_at_1_client"] = round(throughput["1"] * flops / 1e9, 1)
+    result["gflops_at_16_clients"] = round(throughput["16"] * flops / 1e9, 1)
     result["targets"] = TARGETS
     return result
 

@@ -41,7 +41,7 @@ class ServeConfig:
     max_wait_ms: float = 2.0
     session_ttl_s: float = 300.0
     poll_ms: float = 150.0
-    threads: int = 0                     # 0: one less than the cores, at least 1
+    threads: int = 0                     # 0: all cores for a large base, cores - 1 for a small one
     naive: bool = False
     preload: bool = False
     summary_s: float = 10.0
@@ -83,10 +83,6 @@ class Server:
         from server.store import AdapterStore, safetensors_loader
 
         cfg = self.cfg
-        # Leave one core to Zenoh, the decode/encode of messages and co-located clients: on a
-        # 2-core machine two compute threads stall each other whenever anything else runs.
-        self.threads = cfg.threads or max(1, (os.cpu_count() or 2) - 1)
-        torch.set_num_threads(self.threads)
         if not cfg.adapters.is_dir():
             raise StartupError(f"adapter folder {cfg.adapters} does not exist (create it, or pass --adapters DIR)")
         if not cfg.base.is_file():
@@ -95,6 +91,13 @@ class Server:
             model, fingerprint = load_base(cfg.base)
         except CheckpointError as exc:
             raise StartupError(f"base checkpoint {cfg.base} cannot be served: {exc}") from None
+        # Small bases are overhead-bound: leave one core to Zenoh, message coding and co-located
+        # clients (on 2 cores, two compute threads stall each other whenever anything else
+        # runs). A base as large as the paper's is compute-bound and gets every core.
+        cores = os.cpu_count() or 2
+        n_params = sum(p.numel() for p in model.parameters())
+        self.threads = cfg.threads or (cores if n_params > 20e6 else max(1, cores - 1))
+        torch.set_num_threads(self.threads)
         if cfg.preset:
             from policy.config import preset
 

@@ -205,6 +205,9 @@ class Batcher:
         return _Ready(pending, req, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
 
     def _compute(self, ready: list[_Ready]) -> None:
+        # rows grouped by adapter: the same mix then has the same row layout, so the
+        # engine's stacked per-row weights are reused from batch to batch
+        ready.sort(key=lambda r: (r.work.entry.adapter_id, r.work.entry.version))
         start = time.perf_counter()
         try:
             results = self.engine.run([r.work for r in ready])

@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="wait this long for a batch to fill when busy")
     p.add_argument("--session-ttl", type=float, default=300.0, help="seconds before an idle session is dropped")
     p.add_argument("--poll-ms", type=float, default=150.0, help="adapter folder scan interval")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: cores - 1, at least 1)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores for a base over 20M parameters, else cores - 1)")
     p.add_argument("--preload", action="store_true", help="load every adapter at start instead of on first request")
     p.add_argument("--naive", action="store_true",
                    help="baseline: one request at a time, its adapter copied into the model per request")
