@@ -50,6 +50,7 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     else:
         model = build_model(preset_name, overrides, cfg.seed)
     model.to(info.device)
+    torch.manual_seed(cfg.seed)
     learner = pretrain_learner(model)
     learner.aset.to(info.device)
     train, val = WindowDataset(tasks, "train", data_cfg), WindowDataset(tasks, "val", data_cfg)
@@ -106,6 +107,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
                 (ewc or packnet).load_state_tensors(tensors)
                 stage = int(meta.get("stage", 0)) + 1
     gen = torch.Generator().manual_seed(cfg.seed * 1009 + stage)
+    torch.manual_seed(cfg.seed * 1009 + stage)  # adapter initialisation: the same on every rank and run
     learner = stage_learner(spec, model, stage, prev_adapter, gen, ewc, packnet)
     replay, replay_instr = None, []
     if spec.name == "er" and replay_suites:
@@ -148,7 +150,6 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
                             **{k: (v[-1] if v else None) for k, v in history.items()}})
         if ewc is not None or packnet is not None:
             art.save_tensors(art.method_state_path(target), (ewc or packnet).state_tensors(), {"stage": stage})
-        log(info, f"wrote {target}")
     barrier(info)
     return target
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -108,12 +109,20 @@ class MethodRun:
             spec.packnet_stage = eval_suite_stage
         return spec
 
-    def evaluate(self, policy: PolicySpec, suite: str) -> float | None:
+    def evaluate(self, policy: PolicySpec, suite: str, record: list | None = None) -> float | None:
         """Success rate in simulation (rank 0 runs it; the others wait)."""
         result = None
         if self.info.is_main and self.evaluator is not None and self.cc.eval_episodes > 0:
             res = self.evaluator.evaluate(policy, suite, self.data[suite].sim_tasks, self.cc.eval_episodes)
             result = res.success
+            wins = sum(e["success"] for e in res.episodes)
+            print(f"  {self.spec.name}: {policy.label} on {suite}: {wins}/{len(res.episodes)} episodes succeeded",
+                  file=sys.stderr, flush=True)
+            if record is not None:
+                record.append({"suite": suite, "policy": policy.label, "artefact": Path(policy.artefact).name
+                               if policy.artefact else None, "successes": wins, "episodes": len(res.episodes),
+                               "per_task": res.to_json()["per_task"],
+                               "steps": [e["steps"] for e in res.episodes]})
         barrier(self.info)
         return result
 
@@ -164,6 +173,7 @@ class MethodRun:
     def _run_stage(self, k: int, suite: str, model, prog: dict, ewc, packnet) -> None:
         cc, sd = self.cc, self.data[suite]
         gen = torch.Generator().manual_seed(cc.train.seed * 1009 + k)
+        torch.manual_seed(cc.train.seed * 1009 + k)  # adapter initialisation: reproducible on resume
         learner = stage_learner(self.spec, model, k, self._prev_adapter(k), gen, ewc, packnet)
         replay, replay_instr = self._replay(k)
         engine = Engine(model, learner, sd.train, cc.train, self.info,
@@ -204,7 +214,7 @@ class MethodRun:
                 st["method_state_saved"] = True
                 self.save_progress(prog)
             for i in range(len(st["backward"]), k):
-                st["backward"].append(self.evaluate(self.policy_for(k, i), cc.suites[i]))
+                st["backward"].append(self.evaluate(self.policy_for(k, i), cc.suites[i], st.setdefault("evals", [])))
                 self.save_progress(prog)
             prog["history"].append(st)
             prog["stage"] = None
@@ -222,7 +232,7 @@ class MethodRun:
         barrier(self.info)
         spec = PolicySpec(str(self.cc.base), str(eval_file), "adapter" if self.spec.uses_adapter else "model",
                           label=f"{self.spec.name}/{suite}")
-        success = self.evaluate(spec, suite)
+        success = self.evaluate(spec, suite, st.setdefault("evals", []))
         st["curve"].append(success)
         st["eval_epochs"].append(epoch)
         score = self._score(success, st["val_loss"][-1])

@@ -98,7 +98,8 @@ def _split(f: h5py.File, keys: list[str], cfg: DataConfig) -> dict[str, list[int
         val = names(f["mask"][val_key]) if val_key else []
         return {"train": train[: cfg.train_demos], "val": val[: cfg.val_demos]}
     n = len(keys)
-    n_val = min(cfg.val_demos, n // 5) if n < cfg.train_demos + cfg.val_demos else cfg.val_demos
+    # fewer demos than the paper's 40 + 10: keep a fifth (at least one) for validation
+    n_val = cfg.val_demos if n >= cfg.train_demos + cfg.val_demos else min(cfg.val_demos, max(1, n // 5) if n > 1 else 0)
     n_train = min(cfg.train_demos, n - n_val)
     return {"train": list(range(n_train)), "val": list(range(n - n_val, n))}
 

@@ -180,7 +180,7 @@ class Engine:
             self.step += 1
             loss_sum += nll_sum.detach()
             count += n.detach()
-            bar.set_postfix(loss=f"{float(nll_sum / n.clamp_min(1)):.3f}")
+            bar.set_postfix(loss=f"{float(nll_sum.detach() / n.clamp_min(1)):.3f}")
             bar.update(1)
         bar.close()
         loss_sum, count = all_reduce_sum(info, loss_sum), all_reduce_sum(info, count)
@@ -221,6 +221,8 @@ class Engine:
             if st:
                 self.optimizer.state[p] = st
         self.scheduler.load_state_dict(meta["scheduler"])
+        for group, lr in zip(self.optimizer.param_groups, self.scheduler.get_last_lr()):
+            group["lr"] = lr  # the scheduler's state does not carry the groups' current lr
 
 
 def consolidate_ewc(ewc, model: nn.Module, train: WindowDataset, engine: Engine, cfg: TrainConfig,

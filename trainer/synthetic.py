@@ -46,10 +46,15 @@ def write_task_file(path: Path, instruction: str, n_demos: int, steps: int, imag
 
 
 def write_suite(root: Path, suite: str, n_tasks: int = 2, n_demos: int = 5, steps: int = 12,
-                image_size: int = 32, seed: int = 0) -> list[Path]:
-    """root/<suite>/task_<i>_demo.hdf5 for i < n_tasks."""
-    return [
-        write_task_file(Path(root) / suite / f"{suite}_task_{i}_demo.hdf5",
-                        f"{suite} synthetic task {i}", n_demos, steps, image_size, seed * 1000 + i)
-        for i in range(n_tasks)
-    ]
+                image_size: int = 32, seed: int = 0, instructions: list[str] | None = None) -> list[Path]:
+    """root/<suite>/<suite>_task_<i>_demo.hdf5 for i < n_tasks (instructions: real ones to
+    evaluate the result in simulation; default made-up ones)."""
+    paths = []
+    for i in range(n_tasks):
+        text = instructions[i] if instructions else f"{suite} synthetic task {i}"
+        path = write_task_file(Path(root) / suite / f"{suite}_task_{i}_demo.hdf5", text, n_demos, steps,
+                               image_size, seed * 1000 + i)
+        with h5py.File(path, "a") as f:
+            f["data"].attrs["tail_task_index"] = i
+        paths.append(path)
+    return paths

@@ -1,0 +1,210 @@
+"""Trainer: data windows, augmentations, FWT/BWT, and one epoch of every method."""
+from __future__ import annotations
+
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from trainer import commands
+from trainer.augment import AugmentConfig, augment
+from trainer.data import DataConfig, DataError, WindowDataset, load_suite
+from trainer.distributed import DistInfo
+from trainer.loop import TrainConfig, plan_epoch
+from trainer.methods import MethodError, parse_method
+from trainer.metrics import bwt, fwt, markdown_table, summary
+from trainer.synthetic import write_suite, write_task_file
+
+TINY = dict(image_size=32, patch_size=16, vision_width=32, vision_layers=1, vision_heads=2, text_width=32,
+            text_layers=1, text_heads=2, embed_dim=32, state_width=16, film_hidden=16, n_embd=32, n_layer=2,
+            n_head=2, head_hidden=32, dropout=0.0)
+ALL_METHODS = ["lora", "prefix", "bottleneck", "roboadapter", "lora+prefix+bottleneck", "fpf", "fft", "er", "ewc", "packnet"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)  # 2 shared cores: one thread is several times faster for tiny models
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    for suite in ("kitchen", "spatial", "goal"):
+        write_suite(root, suite, n_tasks=2, n_demos=4, steps=8, image_size=32, seed=hash(suite) % 100)
+    return root
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    path = tmp_path_factory.mktemp("base") / "base.safetensors"
+    commands.run_init("small", TINY, path, seed=0)
+    return path
+
+
+# -- data ----------------------------------------------------------------------------------
+def test_windows_split_flip_and_padding(tmp_path):
+    path = write_task_file(tmp_path / "s" / "t_demo.hdf5", "put the bowl on the plate", n_demos=6, steps=10,
+                           image_size=16, seed=1)
+    with h5py.File(path, "r") as f:
+        first = f["data/demo_0/obs/agentview_rgb"][0]
+        n0 = f["data/demo_0/actions"].shape[0]
+        act0 = f["data/demo_0/actions"][()]
+    tasks = load_suite(tmp_path, "s", DataConfig(train_demos=4, val_demos=2))
+    t = tasks[0]
+    assert t.instruction == "put the bowl on the plate" and t.flip  # opengl: stored upside down
+    assert t.split == {"train": [0, 1, 2, 3], "val": [4, 5]}
+    ds = WindowDataset(tasks, "train", DataConfig(window=8))
+    item = ds[0]
+    assert item["images"].shape == (8, 2, 16, 16, 3) and item["state"].shape == (8, 9)
+    assert np.array_equal(item["images"][0, 0].numpy(), first[::-1])  # flipped right side up
+    last = ds[n0 - 1]  # the window starting at the demo's last step: 1 valid step, padded
+    assert last["mask"].tolist() == [True] + [False] * 7
+    assert np.allclose(last["actions"][0].numpy(), act0[-1])
+    assert len(ds) == sum(len(t.actions[d]) for d in t.split["train"])
+
+
+def test_mask_split_and_opencv(tmp_path):
+    write_task_file(tmp_path / "t_demo.hdf5", "x", n_demos=5, steps=6, image_size=8, seed=2, opencv=True,
+                    with_mask=True)
+    t = load_suite(tmp_path, None, DataConfig())[0]
+    assert not t.flip and t.split == {"train": [0, 1, 2, 3], "val": [4]}
+
+
+def test_bad_data_says_why(tmp_path):
+    with pytest.raises(DataError, match="no .hdf5"):
+        load_suite(tmp_path, "spatial", DataConfig())
+    (tmp_path / "bad_demo.hdf5").write_bytes(b"not hdf5")
+    with pytest.raises(DataError, match="cannot open"):
+        load_suite(tmp_path, None, DataConfig())
+
+
+def test_bounded_image_cache(tmp_path):
+    write_task_file(tmp_path / "t_demo.hdf5", "x", n_demos=4, steps=10, image_size=16, seed=3)
+    tasks = load_suite(tmp_path, None, DataConfig())
+    per_demo = 2 * 16 * 16 * 3 * 12  # at most 12 steps per synthetic demo
+    ds = WindowDataset(tasks, "train", DataConfig(image_cache_bytes=per_demo))
+    for i in range(len(ds)):
+        ds[i]
+    assert ds.reader.used <= per_demo and len(ds.reader.files) == 1  # one handle, opened once
+
+
+# -- augmentations ---------------------------------------------------------------------------
+def test_augment_shapes_identity_and_rank_slices():
+    x = torch.rand(4, 3, 2, 3, 24, 24)
+    off = AugmentConfig(color_p=0, affine_p=0, erase_p=0)
+    assert torch.allclose(augment(x, off, torch.Generator().manual_seed(0)), x, atol=1e-5)
+    y = augment(x, AugmentConfig(), torch.Generator().manual_seed(1))
+    assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1 and not torch.allclose(y, x)
+    # a rank holding samples 2..3 of the global batch gets exactly those samples' augmentations
+    half = augment(x[2:], AugmentConfig(), torch.Generator().manual_seed(1), global_batch=4, offset=2)
+    assert torch.allclose(half, y[2:])
+    # the same parameters across a window's time steps
+    same = x[:, :1].expand(4, 3, 2, 3, 24, 24).contiguous()
+    z = augment(same, AugmentConfig(), torch.Generator().manual_seed(2))
+    assert torch.allclose(z[:, 0], z[:, 2])
+
+
+def test_augment_probabilities():
+    x = torch.rand(400, 1, 1, 3, 8, 8)
+    only_erase = AugmentConfig(color_p=0, affine_p=0, erase_p=0.1)
+    y = augment(x, only_erase, torch.Generator().manual_seed(3))
+    changed = (y != x).flatten(1).any(1).float().mean().item()
+    assert 0.05 < changed < 0.16
+    only_color = AugmentConfig(color_p=0.9, affine_p=0, erase_p=0)
+    y = augment(x, only_color, torch.Generator().manual_seed(4))
+    changed = ((y - x).abs().flatten(1).max(1).values > 1e-4).float().mean().item()
+    assert 0.84 < changed < 0.96
+
+
+# -- metrics ---------------------------------------------------------------------------------
+def test_fwt_bwt_hand_made_matrix():
+    curves = [[0.2, 0.6, 0.5], [0.1, 0.4], [0.3, 0.8, 0.7]]
+    # row k: the kept model of stage k on suites 0..k
+    success = [[0.6], [0.5, 0.4], [0.3, 0.2, 0.8]]
+    assert fwt(curves) == [0.6, 0.4, 0.8]
+    b = bwt(success, fwt(curves))
+    assert b[0] is None
+    assert math.isclose(b[1], 0.5 - 0.6)
+    assert math.isclose(b[2], ((0.3 - 0.6) + (0.2 - 0.4)) / 2)
+    s = summary(curves, success)
+    assert math.isclose(s["fwt_mean"], 0.6) and math.isclose(s["bwt_mean"], (-0.1 - 0.25) / 2)
+    no_forgetting = [[0.6], [0.6, 0.4], [0.6, 0.4, 0.8]]
+    assert bwt(no_forgetting, fwt(curves))[1:] == [0.0, 0.0]
+    table = markdown_table(["a", "b", "c"], {"lora": s})
+    assert "| lora | 0.60 | - | 0.40 | -0.10 | 0.80 | -0.25 | 0.60 | -0.17 |" in table
+
+
+# -- methods -----------------------------------------------------------------------------------
+def test_method_names():
+    assert parse_method("LoRA+prefix").name == "lora+prefix" and parse_method("lora").is_tail
+    assert parse_method("fpf").uses_adapter and not parse_method("fft").uses_adapter
+    for bad in ("lora+lora", "dora", ""):
+        with pytest.raises(MethodError):
+            parse_method(bad)
+
+
+def test_er_batches_are_half_replay():
+    batches = plan_epoch(10, 4, seed=0, epoch=0, n_replay=30)
+    assert sum(len(b) for b in batches) == 20
+    for b in batches:
+        new = [i for i in b if i < 10]
+        assert len(new) == len(b) // 2 and all(10 <= i < 40 for i in b if i >= 10)
+    assert sorted(i for b in batches for i in b if i < 10) == list(range(10))
+
+
+@pytest.mark.parametrize("method", ALL_METHODS)
+def test_one_epoch_each_method_writes_a_loadable_artefact(method, demos, base, tmp_path):
+    from adapters import AdapterWeights
+    from adapters.file import load_adapter
+    from policy.checkpoint import load_base
+
+    cfg = TrainConfig(epochs=1, batch_size=16, bf16=False, progress=False, seed=0)
+    out = commands.run_adapt(DistInfo(), base, "spatial", method, str(demos), tmp_path, cfg, DataConfig(),
+                             None, None, ["kitchen"] if method == "er" else [])
+    assert out == tmp_path / "spatial.safetensors" and out.exists()
+    model, fp = load_base(base)
+    if parse_method(method).uses_adapter:
+        tensors, meta = load_adapter(out, base_fingerprint=fp)
+        assert meta["suite"] == "spatial" and [t["instruction"] for t in meta["tasks"]] == \
+            ["spatial synthetic task 0", "spatial synthetic task 1"]
+        adapter = AdapterWeights.from_tensors(tensors)
+    else:
+        model, _ = load_base(out)
+        adapter = None
+    batch = {"images": torch.rand(1, 2, 2, 3, 32, 32), "state": torch.zeros(1, 2, 9),
+             "token_ids": model.tokenize(["spatial synthetic task 0"])}
+    action = model.act_from(model(batch, adapter=adapter))
+    assert action.shape == (1, 7) and torch.isfinite(action).all()
+    if method in ("ewc", "packnet"):
+        assert (tmp_path / "spatial.method-state").exists()
+
+
+def test_pretrain_writes_base_with_merged_encoder_lora(demos, tmp_path):
+    from policy.checkpoint import load_base
+
+    cfg = TrainConfig(epochs=1, batch_size=16, bf16=False, progress=False, max_steps=2)
+    res = commands.run_pretrain(DistInfo(), "kitchen", str(demos), "small", TINY, tmp_path, cfg, DataConfig())
+    model, fp = load_base(tmp_path / "base.safetensors")
+    assert fp == res["fingerprint"] and res["merged_lora_sites"] == 2 * 2  # q, v in 1 vision + 1 text layer
+    meta = json.loads((tmp_path / "pretrain.json").read_text())
+    assert meta["steps"] == 2 and len(meta["train_loss"]) == 1
+
+
+def test_cli_errors_are_one_line(demos, base, tmp_path, capsys):
+    from trainer.cli import main
+
+    assert main(["adapt", "--base", str(base), "--suite", "spatial", "--method", "dora", "--data", str(demos),
+                 "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tail-train adapt: unknown method 'dora'") and "\n" not in err
+    assert main(["adapt", "--base", str(tmp_path / "nope.safetensors"), "--suite", "spatial", "--method", "lora",
+                 "--data", str(demos), "--out", str(tmp_path)]) == 2
+    assert main(["continual", "--suites", "spatial", "--methods", "lora", "--data", str(demos),
+                 "--out", str(tmp_path / "cl")]) == 2
+    assert "no base model" in capsys.readouterr().err

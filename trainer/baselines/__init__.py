@@ -1,0 +1,1 @@
+"""Continual-learning baselines that need their own state: EWC and PackNet."""
