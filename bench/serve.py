@@ -120,10 +120,12 @@ def median_throughput(bench: Bench, adapters: list[str], seconds: float, runs: i
     return statistics.median(l.throughput for l in loads), loads
 
 
-def bf16_matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
+def matmul_gflops(dtype: str = "bfloat16", n: int = 2048, repeats: int = 5) -> float:
+    """Best-of-`repeats` n x n matmul rate now: the machine's peak, or what others leave of it."""
     import torch
 
-    a, b = torch.randn(n, n, dtype=torch.bfloat16), torch.randn(n, n, dtype=torch.bfloat16)
+    dt = getattr(torch, dtype)
+    a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
     a @ b
     best = float("inf")
     for _ in range(repeats):
@@ -217,7 +219,8 @@ def run(args: argparse.Namespace) -> dict:
     root.mkdir(parents=True, exist_ok=True)
     files = make_files(root, args.preset, 1 if args.only == "latency" else N_ADAPTERS)
     result: dict = {"preset": args.preset, "dtype": args.dtype, "runs": args.runs, "seconds_per_run": args.seconds,
-                    "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2)}
+                    "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2),
+                    f"{args.dtype}_matmul_gflops_before": round(matmul_gflops(args.dtype), 1)}
     proc, client = start_server(files, root, "batched", args, [])
     try:
         image_size = client.health()["image_size"]
@@ -234,10 +237,11 @@ def run(args: argparse.Namespace) -> dict:
             client.close()
             proc.stop()
             client = None
-            flops, peak = flops_per_action(files["base"]), bf16_matmul_peak_gflops()
+            flops, peak = flops_per_action(files["base"]), matmul_gflops(args.dtype)
             achieved = flops / (result["p50_ms"] / 1000) / 1e9
             result.update(gflop_per_action=round(flops / 1e9, 3), achieved_gflops=round(achieved, 1),
-                          bf16_matmul_peak_gflops=round(peak, 1), fraction_of_bf16_peak=round(achieved / peak, 4))
+                          **{f"{args.dtype}_matmul_peak_gflops": round(peak, 1)},
+                          **{f"fraction_of_{args.dtype}_peak": round(achieved / peak, 4)})
             return result
         throughput = {}
         for n in (1, 4, 16):
@@ -273,6 +277,7 @@ def run(args: argparse.Namespace) -> dict:
     result["throughput_naive_16"] = round(naive, 1)
     result["speedup_vs_naive"] = round(throughput["16"] / naive, 2)
     result["load_avg_after"] = round(os.getloadavg()[0], 2)
+    result[f"{args.dtype}_matmul_gflops_after"] = round(matmul_gflops(args.dtype), 1)
     # FLOPs of one action, to read the figures against the machine's compute
     flops = flops_per_action(files["base"])
     result["gflop_per_action"] = round(flops / 1e9, 3)

@@ -40,6 +40,7 @@ class ServeConfig:
     max_batch: int = 16
     max_wait_ms: float = 2.0
     session_ttl_s: float = 300.0
+    max_sessions: int = 1024             # each keeps up to 8 raw frames (~0.8 MB at 128 px)
     poll_ms: float = 150.0
     threads: int = 0                     # 0: all cores for a large base, cores - 1 for a small one
     naive: bool = False
@@ -118,7 +119,8 @@ class Server:
                     self.store.resolve(adapter_id)
                 except Exception:
                     pass  # already reported as a rejection event
-        self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s)
+        self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s,
+                                     max_sessions=cfg.max_sessions)
         engine_cls = NaiveEngine if cfg.naive else Engine
         self.engine = engine_cls(model, self.dtype)
         from server.batcher import Batcher
