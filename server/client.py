@@ -81,11 +81,16 @@ class PolicyClient:
     # -------------------------------------------------------------- calls
     def _get(self, key: str, payload: bytes | None, timeout_s: float | None) -> bytes:
         timeout = self.timeout_s if timeout_s is None else timeout_s
+        start = time.monotonic()
         replies = self.session.get(key, payload=payload, timeout=timeout)
         for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             return reply.err.payload.to_bytes()
+        waited = time.monotonic() - start
+        if waited < 0.9 * timeout:  # code stays "timeout" (retryable); the text says what happened
+            raise PolicyError("timeout", f"no reply on {key} after {waited:.2f} s: nothing serves that key now "
+                                         f"(replica stopped?)")
         raise PolicyError("timeout", f"no reply on {key} within {timeout:.1f} s")
 
     def act(self, request: ActRequest, replica: str | None = None, timeout_s: float | None = None) -> ActReply:

@@ -235,3 +235,35 @@ def test_refuses_to_start_on_missing_or_corrupt_base_and_taken_port(files, serve
     assert out.returncode == 1 and "truncated" in out.stderr and "Traceback" not in out.stderr
     out = start("--base", str(files["base"]), "--adapters", str(files["folder"]), "--port", str(server["port"]))
     assert out.returncode == 1 and "already in use" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_sigterm_drains_in_flight_requests(server):
+    """Runs last: SIGTERM while 8 clients step; every request gets an answer, none times out."""
+    client, proc = server["client"], server["proc"]
+    outcomes: list[str] = []
+    stop = threading.Event()
+
+    def episode(i: int) -> None:
+        rng, step = np.random.default_rng(100 + i), 0
+        while not stop.is_set():
+            try:
+                client.act(request("abc"[i % 3], f"drain{i}", step, rng), timeout_s=10)
+                outcomes.append("ok")
+                step += 1
+            except PolicyError as exc:
+                outcomes.append(exc.code)
+                if exc.code in ("no_replica", "timeout"):
+                    return
+
+    threads = [threading.Thread(target=episode, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    time.sleep(1.0)
+    assert proc.stop() == 0
+    stop.set()
+    for t in threads:
+        t.join(timeout=30)
+    assert outcomes.count("ok") >= 8
+    assert "timeout" not in outcomes, outcomes[-20:]
+    assert set(outcomes) <= {"ok", "shutting_down", "no_replica"}, set(outcomes)
+    assert "stopped" in proc.log()
