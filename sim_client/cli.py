@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--request-timeout", type=float, default=5.0, help="seconds per action request")
     r.add_argument("--retries", type=int, default=6, help="tries per step when the server is gone")
     r.add_argument("--image-format", choices=("png", "jpeg"), default="png")
+    r.add_argument("--local-base", default=None, metavar="FILE",
+                   help="no server: run this base.safetensors in each worker (local back end)")
+    r.add_argument("--local-adapter", default=None, metavar="FILE",
+                   help="with --local-base: the adapter file to apply")
     i = sub.add_parser("inspect", help="validate an episode MCAP file and print its summary")
     i.add_argument("file")
     v = sub.add_parser("video", help="render both camera views side by side")
@@ -140,9 +144,13 @@ def cmd_run(args) -> int:
                        max_steps=args.max_steps or suite.max_steps, seed=args.seed,
                        mcap_dir=mcap_dir, image_format=args.image_format,
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
-                       server_wait_s=args.server_wait)
+                       server_wait_s=args.server_wait, local_base=args.local_base,
+                       local_adapter=args.local_adapter, workers=args.workers)
     try:
-        _check_server(config)
+        if args.local_base or args.local_adapter:
+            _check_local(config, args.adapter)
+        else:
+            _check_server(config)
     except _NoServer as e:
         return _fail(str(e), EXIT_NO_SERVER)
     except RuntimeError as e:  # reachable, but it cannot serve this run
@@ -169,6 +177,25 @@ def cmd_run(args) -> int:
 
 class _NoServer(RuntimeError):
     pass
+
+
+def _check_local(config: RunConfig, adapter_arg: str | None) -> None:
+    """Load the files once here so a bad file fails the run in one line, before any worker."""
+    from sim_client.episode import LocalPolicy
+
+    if config.local_adapter and not config.local_base:
+        raise RuntimeError("--local-adapter needs --local-base")
+    for path in (config.local_base, config.local_adapter):
+        if path and not Path(path).is_file():
+            raise RuntimeError(f"no such file: {path}")
+    try:
+        policy = LocalPolicy.from_files(config.local_base, config.local_adapter)
+    except ValueError as e:  # CheckpointError / AdapterFileError: one line
+        raise RuntimeError(str(e)) from None
+    if adapter_arg is None:
+        config.adapter = policy.adapter_id
+    config.expected_version = policy.adapter_version
+    config.base_fingerprint = policy.base_fingerprint
 
 
 def _check_server(config: RunConfig) -> None:

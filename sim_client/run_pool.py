@@ -46,6 +46,9 @@ class RunConfig:
     server_wait_s: float = 10.0
     expected_version: str | None = None
     base_fingerprint: str = ""
+    local_base: str | None = None      # run the policy in each worker instead of asking tail-serve
+    local_adapter: str | None = None
+    workers: int = 1
 
 
 def run_config_json(config: RunConfig) -> str:
@@ -80,9 +83,30 @@ def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str |
 
 # ------------------------------------------------------------------ worker side
 
+def _open_policy(config: RunConfig):
+    from sim_client.episode import LocalPolicy, RemotePolicy, ServerAbsent
+
+    if config.local_base:
+        import torch
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, config.workers)))
+        policy = LocalPolicy.from_files(config.local_base, config.local_adapter)
+        policy.adapter_id = config.adapter
+        return policy
+    policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
+                          timeout_s=config.request_timeout_s, expected_version=config.expected_version)
+    policy.retry.attempts = config.retries
+    try:
+        policy.wait_for_server(config.server_wait_s)
+    except ServerAbsent as e:
+        policy.close()
+        raise ServerAbsent(f"no tail-serve reachable: {e}") from None
+    return policy
+
+
 def worker_main(config: RunConfig) -> int:
     from sim_client.env import TaskEnv
-    from sim_client.episode import EpisodeInterrupted, RemotePolicy, ServerAbsent, run_episode
+    from sim_client.episode import EpisodeInterrupted, ServerAbsent, run_episode
     from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
     from sim_client.suites import get_suite
 
@@ -99,12 +123,9 @@ def worker_main(config: RunConfig) -> int:
         sys.stdout.flush()
 
     try:
-        policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
-                              timeout_s=config.request_timeout_s, expected_version=config.expected_version)
-        policy.retry.attempts = config.retries
-        policy.wait_for_server(config.server_wait_s)
-    except (ServerAbsent, ValueError) as e:
-        emit({"type": "fatal", "reason": f"no tail-serve reachable: {e}"})
+        policy = _open_policy(config)
+    except (ServerAbsent, ValueError) as e:  # ValueError: bad Zenoh config, unreadable model file
+        emit({"type": "fatal", "reason": str(e)})
         return 3
     suite = get_suite(config.suite)
     env, env_task = None, None
@@ -128,7 +149,7 @@ def worker_main(config: RunConfig) -> int:
                                        instruction=task.language, adapter_id=config.adapter,
                                        adapter_version=config.expected_version or "",
                                        base_fingerprint=config.base_fingerprint, seed=config.seed,
-                                       init_index=job.init_index, backend="remote",
+                                       init_index=job.init_index, backend=policy.backend,
                                        session_id=job.session_id,
                                        control_period_ns=int(1e9 / env.libero_env.control_freq))
                     recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format)

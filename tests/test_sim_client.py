@@ -199,12 +199,14 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
 
 
 @pytest.mark.slow
-def test_ctrl_c_finishes_the_episode_file(cli_server, tmp_path):
+def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
+    """`tail-sim run` with the in-process back end (no server), interrupted mid-episode."""
     from sim_client.mcap_inspect import inspect_mcap
 
-    namespace, endpoint = cli_server
-    proc = subprocess.Popen(_run_args(namespace, endpoint, tmp_path, 200), cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "2", "--max-steps", "200",
+                       "--local-base", str(served.base), "--local-adapter",
+                       str(served.adapters / "spatial.safetensors"), "--mcap-dir", str(tmp_path), "--json"]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_steps(tmp_path / "spatial_t0_init40_ep0.mcap", 3)
         os.kill(proc.pid, signal.SIGINT)  # the parent forwards it to its worker
@@ -214,10 +216,14 @@ def test_ctrl_c_finishes_the_episode_file(cli_server, tmp_path):
             proc.kill()
     assert proc.returncode == 130, err[-2000:]
     summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["interrupted"] and summary["episodes"][0]["status"] == "interrupted"
+    assert summary["interrupted"] and summary["base_fingerprint"] == served.fingerprint
+    assert [e["status"] for e in summary["episodes"]] == ["interrupted", "interrupted"]
+    assert summary["episodes"][1]["failure_reason"] == "interrupted before it started"
     report = inspect_mcap(tmp_path / "spatial_t0_init40_ep0.mcap")
     assert report.valid, report.errors
     assert report.result["status"] == "interrupted" and report.result["steps"] >= 3
+    assert report.metadata["tail.episode"]["backend"] == "local"
+    assert not (tmp_path / "spatial_t0_init41_ep1.mcap").exists()
 
 
 def _recorder(path: Path, env) -> "EpisodeRecorder":
