@@ -26,7 +26,9 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
                    help="linear warm-up steps (capped at a fifth of a shorter run); then linear decay")
     g.add_argument("--grad-clip", type=float, default=1.0)
     g.add_argument("--max-steps", type=int, default=None, help="stop a stage after N optimizer steps (smoke runs)")
-    g.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
+    g.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                   help="bf16 autocast or fp32; auto = bf16 for wide models (paper preset, GPU), fp32 for small")
+    g.add_argument("--no-bf16", action="store_true", help="same as --precision fp32")
     g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
@@ -34,6 +36,8 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
     d = p.add_argument_group("data")
     d.add_argument("--max-tasks", type=int, default=None, help="use only the first N tasks of each suite")
     d.add_argument("--max-demos", type=int, default=None, help="use only the first N training demos per task")
+    d.add_argument("--window-stride", type=int, default=1,
+                   help="start a training window every K steps (default 1 = every step; K > 1 for short runs)")
     d.add_argument("--cache-mb", type=int, default=1024, help="in-memory image cache per dataset (default 1024 MiB)")
 
 
@@ -89,13 +93,17 @@ def _train_config(args):
     from trainer.loop import TrainConfig
     return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
                        warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, max_steps=args.max_steps,
-                       bf16=not args.no_bf16, seed=args.seed, num_workers=args.num_workers,
+                       bf16=False if args.no_bf16 else {"auto": None, "bf16": True, "fp32": False}[args.precision],
+                       seed=args.seed, num_workers=args.num_workers,
                        augment=not args.no_augment, progress=not args.no_progress)
 
 
 def _data_config(args):
     from trainer.data import DataConfig
-    return DataConfig(max_tasks=args.max_tasks, max_demos=args.max_demos, image_cache_bytes=args.cache_mb << 20)
+    if args.window_stride < 1:
+        raise ValueError("--window-stride must be >= 1")
+    return DataConfig(max_tasks=args.max_tasks, max_demos=args.max_demos, image_cache_bytes=args.cache_mb << 20,
+                      stride=args.window_stride)
 
 
 def _check(args) -> None:

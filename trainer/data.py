@@ -38,6 +38,7 @@ class DataConfig:
     image_cache_bytes: int = 1 << 30  # per process, per dataset
     max_tasks: int | None = None  # keep only the first N tasks (small experiments)
     max_demos: int | None = None  # keep only the first N training demos per task
+    stride: int = 1               # start a window every `stride` steps (1: every step, the default)
 
 
 @dataclass
@@ -224,7 +225,7 @@ class WindowDataset(torch.utils.data.Dataset):
         index = []
         for ti, t in enumerate(tasks):
             for d in t.split[split]:
-                for s in range(len(t.actions[d])):
+                for s in range(0, len(t.actions[d]), max(1, cfg.stride)):
                     index.append((ti, d, s))
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
         self.reader = _ImageReader(cfg.image_cache_bytes)

@@ -32,7 +32,7 @@ class TrainConfig:
     warmup_steps: int = 500
     grad_clip: float = 1.0
     max_steps: int | None = None  # stop a stage after this many optimizer steps (smoke runs)
-    bf16: bool = True
+    bf16: bool | None = None      # None: bf16 autocast where it helps (wide models), else fp32
     seed: int = 0
     num_workers: int = 0
     augment: bool = True
@@ -89,6 +89,12 @@ def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, a
             "mask": raw["mask"].to(device), "token_ids": tokens(raw["task"])}
 
 
+def bf16_helps(model_cfg, device: torch.device) -> bool:
+    """bf16 autocast pays off for wide matmuls (AMX / tensor cores); on the 128-wide small
+    preset the casts cost more than they save on CPU (measured: fp32 steps ~1.3x faster)."""
+    return device.type == "cuda" or min(model_cfg.vision_width, model_cfg.n_embd) >= 512
+
+
 def linear_schedule(warmup: int, total: int):
     def factor(step: int) -> float:
         if step < warmup:
@@ -123,6 +129,7 @@ class Engine:
             lr=cfg.lr, betas=(0.9, 0.999))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, linear_schedule(self.warmup, self.total_steps))
         self.step = 0
+        self.bf16 = cfg.bf16 if cfg.bf16 is not None else bf16_helps(model.cfg, info.device)
         broadcast_params(info, learner.params)
 
     # -- one epoch ---------------------------------------------------------------------
@@ -134,7 +141,7 @@ class Engine:
 
     def _autocast(self):
         kind = "cuda" if self.info.device.type == "cuda" else "cpu"
-        return torch.autocast(kind, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+        return torch.autocast(kind, dtype=torch.bfloat16, enabled=self.bf16)
 
     def _loss_terms(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(sum of NLL over valid steps, number of valid steps) for this rank's slice."""
@@ -158,33 +165,39 @@ class Engine:
         for i, raw in enumerate(self._loader(batches, self.data)):
             if cfg.max_steps is not None and self.step >= cfg.max_steps:
                 break
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch * 10_007 + i)
             _, offset = rank_slice(batches[i], info)
-            batch = to_model_batch(raw, self.model, self.tokens, info.device, self.aug, gen,
-                                   global_batch=len(batches[i]), offset=offset)
-            nll_sum, n = self._loss_terms(batch)
-            n_global = all_reduce_sum(info, n.detach())
-            loss = nll_sum / n_global.clamp_min(1.0)  # summed over ranks -> the global mean
-            pen = self.learner.penalty(self.model)
-            if pen is not None:
-                loss = loss + pen / info.world
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            all_reduce_grads(info, self.learner.params)
-            self.learner.after_backward(self.model)
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.learner.params, cfg.grad_clip)
-            self.optimizer.step()
-            self.learner.after_step(self.model)
-            self.scheduler.step()
-            self.step += 1
-            loss_sum += nll_sum.detach()
-            count += n.detach()
-            bar.set_postfix(loss=f"{float(nll_sum.detach() / n.clamp_min(1)):.3f}")
+            nll_sum, n = self.train_step(raw, epoch, i, len(batches[i]), offset)
+            loss_sum += nll_sum
+            count += n
+            bar.set_postfix(loss=f"{float(nll_sum / n.clamp_min(1)):.3f}")
             bar.update(1)
         bar.close()
         loss_sum, count = all_reduce_sum(info, loss_sum), all_reduce_sum(info, count)
         return float(loss_sum / count.clamp_min(1.0))
+
+    def train_step(self, raw: dict, epoch: int, index: int, global_batch: int, offset: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """One optimizer step on this rank's slice of global batch `index` of `epoch`."""
+        cfg, info = self.cfg, self.info
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch * 10_007 + index)
+        batch = to_model_batch(raw, self.model, self.tokens, info.device, self.aug, gen,
+                               global_batch=global_batch, offset=offset)
+        nll_sum, n = self._loss_terms(batch)
+        n_global = all_reduce_sum(info, n.detach())
+        loss = nll_sum / n_global.clamp_min(1.0)  # summed over ranks -> the global mean
+        pen = self.learner.penalty(self.model)
+        if pen is not None:
+            loss = loss + pen / info.world
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        all_reduce_grads(info, self.learner.params)
+        self.learner.after_backward(self.model)
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.learner.params, cfg.grad_clip)
+        self.optimizer.step()
+        self.learner.after_step(self.model)
+        self.scheduler.step()
+        self.step += 1
+        return nll_sum.detach(), n.detach()
 
     @torch.no_grad()
     def validate(self, val: WindowDataset, instructions_offset: int = 0) -> float | None:

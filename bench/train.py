@@ -1,0 +1,155 @@
+"""tail-bench train: training throughput and peak memory per method at one batch size.
+
+Each method runs in its own fresh process (so its peak resident memory is its own), on
+the same synthetic LIBERO-layout windows (128 x 128 views, 8-step windows), with the
+same optimizer, augmentations and autocast setting as `tail-train`. Reported: samples/s
+over the timed steps (after warm-up steps), peak RSS of the process, trainable
+parameters, and each method's ratios to FFT (the paper: LoRA needs 23% less memory).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DEFAULT_METHODS = "fft,lora,prefix,bottleneck,roboadapter,lora+prefix+bottleneck,fpf,er,ewc,packnet"
+
+
+def _child(args) -> dict:
+    import torch
+
+    from policy.config import preset
+    from policy.model import TAILPolicy
+    from trainer.baselines.ewc import OnlineEWC
+    from trainer.baselines.packnet import PackNet
+    from trainer.data import DataConfig, WindowDataset, collate, load_suite
+    from trainer.distributed import DistInfo
+    from trainer.loop import Engine, TrainConfig, consolidate_ewc, plan_epoch
+    from trainer.methods import parse_method, stage_learner
+    from trainer.synthetic import write_suite
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    spec = parse_method(args.child)
+    model = TAILPolicy(preset(args.preset))
+    info, dcfg = DistInfo(), DataConfig()
+    with tempfile.TemporaryDirectory() as tmp:
+        write_suite(Path(tmp), "bench", n_tasks=2, n_demos=3, steps=24, image_size=model.cfg.image_size)
+        write_suite(Path(tmp), "old", n_tasks=2, n_demos=3, steps=24, image_size=model.cfg.image_size, seed=1)
+        tasks, old = load_suite(tmp, "bench", dcfg), load_suite(tmp, "old", dcfg)
+        train = WindowDataset(tasks, "train", dcfg)
+        replay = WindowDataset(old, "train", dcfg, task_offset=len(tasks)) if spec.name == "er" else None
+        instr = [t.instruction for t in tasks] + ([t.instruction for t in old] if replay else [])
+        cfg = TrainConfig(batch_size=args.batch_size, bf16=False if args.no_bf16 else (True if args.bf16 else None),
+                          progress=False, warmup_steps=1)
+        ewc = OnlineEWC() if spec.name == "ewc" else None
+        packnet = PackNet(model) if spec.name == "packnet" else None
+        stage = 1 if spec.name in ("ewc", "packnet") else 0  # measure the steady state: a later stage
+        gen = torch.Generator().manual_seed(0)
+        if ewc is not None:  # an earlier stage's Fisher and anchor are in memory, as in stage >= 1
+            learner0 = stage_learner(spec, model, 0, None, gen, ewc, packnet)
+            consolidate_ewc(ewc, model, train, Engine(model, learner0, train, cfg, info, instr), cfg, info, 0, n_batches=1)
+        if packnet is not None:
+            packnet.begin(model, 0)
+            packnet.prune(model)
+        learner = stage_learner(spec, model, stage, None, gen, ewc, packnet)
+        engine = Engine(model, learner, train, cfg, info, instr, replay)
+        data = torch.utils.data.ConcatDataset([train, replay]) if replay is not None else train
+        batches = plan_epoch(len(train), cfg.batch_size, 0, 0, len(replay) if replay else 0)
+        batches = [b for b in batches if len(b) == cfg.batch_size]
+        raws = [collate([data[i] for i in batches[j % len(batches)]]) for j in range(args.warmup + args.steps)]
+        model.train()
+        for j in range(args.warmup):
+            engine.train_step(raws[j], 0, j, cfg.batch_size, 0)
+        t0 = time.perf_counter()
+        for j in range(args.warmup, args.warmup + args.steps):
+            engine.train_step(raws[j], 0, j, cfg.batch_size, 0)
+        seconds = time.perf_counter() - t0
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"method": spec.name, "samples_per_s": round(args.batch_size * args.steps / seconds, 3),
+            "step_s": round(seconds / args.steps, 4), "peak_rss_mib": round(peak_kib / 1024, 1),
+            "trainable_params": sum(p.numel() for p in learner.params),
+            "total_params": sum(p.numel() for p in model.parameters()) + (
+                sum(p.numel() for p in learner.aset.parameters()) if learner.aset is not None else 0)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="tail-bench train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="small", help="small | paper (default small)")
+    ap.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated (default {DEFAULT_METHODS})")
+    ap.add_argument("--batch-size", type=int, default=None, help="windows per step (default 16 small, 2 paper)")
+    ap.add_argument("--steps", type=int, default=5, help="timed steps per method (default 5)")
+    ap.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads per run (default: all cores)")
+    ap.add_argument("--no-bf16", action="store_true", help="fp32 (default: tail-train's auto choice)")
+    ap.add_argument("--bf16", action="store_true", help="force bf16 autocast")
+    ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.threads = args.threads or os.cpu_count() or 1
+    if args.batch_size is None:
+        args.batch_size = 2 if args.preset == "paper" else 16
+    if args.preset not in ("small", "paper"):
+        print(f"tail-bench train: unknown preset {args.preset!r}; choose small or paper", file=sys.stderr)
+        return 2
+    if args.batch_size < 1 or args.steps < 1 or args.warmup < 0:
+        print("tail-bench train: --batch-size and --steps must be >= 1, --warmup >= 0", file=sys.stderr)
+        return 2
+    if args.child:
+        print(json.dumps(_child(args)))
+        return 0
+    from trainer.methods import MethodError, parse_methods
+
+    try:
+        methods = [m.name for m in parse_methods(args.methods)]
+    except MethodError as exc:
+        print(f"tail-bench train: {exc}", file=sys.stderr)
+        return 2
+    if "fft" not in methods:
+        methods.insert(0, "fft")  # the baseline every ratio is relative to
+    rows = []
+    for m in methods:
+        cmd = [sys.executable, "-m", "bench.train", "--child", m, "--preset", args.preset, "--batch-size",
+               str(args.batch_size), "--steps", str(args.steps), "--warmup", str(args.warmup),
+               "--threads", str(args.threads)] + (["--no-bf16"] if args.no_bf16 else []) + (["--bf16"] if args.bf16 else [])
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=str(Path(__file__).resolve().parent.parent))
+        if res.returncode != 0:
+            reason = (res.stderr.strip().splitlines() or ["no output"])[-1]
+            print(f"tail-bench train: {m} failed: {reason}", file=sys.stderr)
+            return 1
+        row = json.loads(res.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(f"{m:>24}: {row['samples_per_s']:8.2f} samples/s  peak RSS {row['peak_rss_mib']:8.1f} MiB  "
+              f"trainable {row['trainable_params'] / 1e6:8.3f}M", file=sys.stderr, flush=True)
+    fft = next(r for r in rows if r["method"] == "fft")
+    for r in rows:
+        r["throughput_vs_fft"] = round(r["samples_per_s"] / fft["samples_per_s"], 3)
+        r["memory_vs_fft"] = round(r["peak_rss_mib"] / fft["peak_rss_mib"], 3)
+        r["memory_saving_vs_fft_pct"] = round(100 * (1 - r["memory_vs_fft"]), 1)
+    out = {"benchmark": "train", "preset": args.preset, "batch_size": args.batch_size, "window": 8,
+           "steps": args.steps, "warmup": args.warmup, "threads": args.threads,
+           "precision": "fp32" if args.no_bf16 else ("bf16" if args.bf16 else "auto"),
+           "baseline": "fft", "methods": rows}
+    if not args.json:
+        print(f"{'method':>24} {'samples/s':>10} {'x FFT':>7} {'peak MiB':>9} {'x FFT':>7}")
+        for r in rows:
+            print(f"{r['method']:>24} {r['samples_per_s']:10.2f} {r['throughput_vs_fft']:7.2f} "
+                  f"{r['peak_rss_mib']:9.1f} {r['memory_vs_fft']:7.2f}")
+    else:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
