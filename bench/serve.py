@@ -214,76 +214,90 @@ def swap_phase(bench: Bench, files: dict, adapters: list[str], swaps: int) -> tu
     return visible, out
 
 
+def latency(bench: Bench, requests: int) -> dict:
+    bench.load(["ad0"], 1.0)
+    lat = bench.load(["ad0"], 3600, count=requests)
+    out = {"p50_ms": round(pct(lat.latencies_ms, 0.5), 2), "p99_ms": round(pct(lat.latencies_ms, 0.99), 2),
+           "server_p50_ms": round(pct(lat.server_ms, 0.5), 2), "compute_p50_ms": round(pct(lat.compute_ms, 0.5), 2)}
+    say(f"1 client: p50 {out['p50_ms']} ms, p99 {out['p99_ms']} ms (in the server {out['server_p50_ms']} ms, "
+        f"forward {out['compute_p50_ms']} ms)")
+    return out
+
+
+def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float) -> dict:
+    """16 clients: 8 adapters vs one adapter vs the naive server, interleaved run by run so
+    that the ratios compare loads that saw the same machine (others share its cores)."""
+    hetero_clients = [f"ad{i % N_ADAPTERS}" for i in range(16)]
+    phases = {"hetero": (bench, hetero_clients), "homo": (bench, ["ad0"] * 16), "naive": (naive, hetero_clients)}
+    for b, clients in phases.values():
+        b.load(clients, min(1.0, seconds))  # warm-up: sessions, task cache, stacked weights
+    rates: dict[str, list[float]] = {k: [] for k in phases}
+    batches: list[int] = []
+    for r in range(runs):
+        for name, (b, clients) in phases.items():
+            load = b.load(clients, seconds)
+            rates[name].append(load.throughput)
+            if name == "hetero":
+                batches += load.batch_sizes
+        say(f"run {r + 1}/{runs}: 16 clients over 8 adapters {rates['hetero'][-1]:.1f} req/s, on one adapter "
+            f"{rates['homo'][-1]:.1f}, naive server {rates['naive'][-1]:.1f}")
+    ratio = lambda a, b: statistics.median(x / y for x, y in zip(rates[a], rates[b]))  # noqa: E731
+    return {"throughput_16": round(statistics.median(rates["hetero"]), 1),
+            "throughput_homo_16": round(statistics.median(rates["homo"]), 1),
+            "throughput_naive_16": round(statistics.median(rates["naive"]), 1),
+            "mean_batch_16": round(float(np.mean(batches)), 2),
+            "hetero_over_homo": round(ratio("hetero", "homo"), 3),
+            "speedup_vs_naive": round(ratio("hetero", "naive"), 2)}
+
+
 def run(args: argparse.Namespace) -> dict:
     root = Path(args.workdir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
     root.mkdir(parents=True, exist_ok=True)
-    files = make_files(root, args.preset, 1 if args.only == "latency" else N_ADAPTERS)
+    latency_only = args.only == "latency"
+    files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS)
     result: dict = {"preset": args.preset, "dtype": args.dtype, "runs": args.runs, "seconds_per_run": args.seconds,
                     "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2),
                     f"{args.dtype}_matmul_gflops_before": round(matmul_gflops(args.dtype), 1)}
-    proc, client = start_server(files, root, "batched", args, [])
+    servers = [start_server(files, root, "batched", args, [])]
     try:
+        if not latency_only:
+            servers.append(start_server(files, root, "naive", args, ["--naive"]))
+        client = servers[0][1]
         image_size = client.health()["image_size"]
         bench = Bench(client, image_size)
-        adapters16 = [f"ad{i % N_ADAPTERS}" for i in range(16)]
-        say("latency, 1 client")
-        bench.load(["ad0"], 1.0)
-        lat = bench.load(["ad0"], 3600, count=args.latency_requests)
-        result.update(p50_ms=round(pct(lat.latencies_ms, 0.5), 2), p99_ms=round(pct(lat.latencies_ms, 0.99), 2),
-                      server_p50_ms=round(pct(lat.server_ms, 0.5), 2), compute_p50_ms=round(pct(lat.compute_ms, 0.5), 2))
-        say(f"p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms (in the server {result['server_p50_ms']} ms, "
-            f"forward {result['compute_p50_ms']} ms)")
-        if args.only == "latency":
+        result.update(latency(bench, args.latency_requests))
+        if not latency_only:
+            result["throughput"] = {}
+            for n in (1, 4):
+                rate, _ = median_throughput(bench, [f"ad{i}" for i in range(n)], args.seconds, args.runs)
+                result["throughput"][str(n)] = round(rate, 1)
+                say(f"{n} client(s) over {n} adapter(s): {rate:.1f} req/s")
+            paired = paired_runs(bench, Bench(servers[1][1], image_size), args.runs, args.seconds)
+            result["throughput"]["16"] = paired.pop("throughput_16")
+            result.update(paired)
+            say(f"replacing ad0 {args.swaps} times under 16-client load")
+            visible, swap_load = swap_phase(bench, files, [f"ad{i % N_ADAPTERS}" for i in range(16)], args.swaps)
+            result["swap_visible_ms"] = round(statistics.median(visible), 1)
+            result["swap_visible_max_ms"] = round(max(visible), 1)
+            result["swap_failed"] = swap_load.failures + sum(1 for v in visible if v == float("inf"))
+            result["swap_requests"] = swap_load.replies
+            if swap_load.errors:
+                result["swap_errors"] = swap_load.errors[:3]
+    finally:
+        for proc, client in servers:
             client.close()
             proc.stop()
-            client = None
-            flops, peak = flops_per_action(files["base"]), matmul_gflops(args.dtype)
-            achieved = flops / (result["p50_ms"] / 1000) / 1e9
-            result.update(gflop_per_action=round(flops / 1e9, 3), achieved_gflops=round(achieved, 1),
-                          **{f"{args.dtype}_matmul_peak_gflops": round(peak, 1)},
-                          **{f"fraction_of_{args.dtype}_peak": round(achieved / peak, 4)})
-            return result
-        throughput = {}
-        for n in (1, 4, 16):
-            throughput[str(n)], loads = median_throughput(bench, adapters16[:n], args.seconds, args.runs)
-            say(f"{n} clients over {min(n, N_ADAPTERS)} adapters: {throughput[str(n)]:.1f} req/s "
-                f"(mean batch {np.mean([b for l in loads for b in l.batch_sizes]):.1f})")
-        homo, _ = median_throughput(bench, ["ad0"] * 16, args.seconds, args.runs)
-        say(f"16 clients on one adapter: {homo:.1f} req/s")
-        result["throughput"] = {k: round(v, 1) for k, v in throughput.items()}
-        result["throughput_homo_16"] = round(homo, 1)
-        result["hetero_over_homo"] = round(throughput["16"] / homo, 3)
-        say(f"replacing ad0 {args.swaps} times under 16-client load")
-        visible, swap_load = swap_phase(bench, files, adapters16, args.swaps)
-        result["swap_visible_ms"] = round(statistics.median(visible), 1)
-        result["swap_visible_max_ms"] = round(max(visible), 1)
-        result["swap_failed"] = swap_load.failures + sum(1 for v in visible if v == float("inf"))
-        result["swap_requests"] = swap_load.replies
-        if swap_load.errors:
-            result["swap_errors"] = swap_load.errors[:3]
-        result["server_health"] = {k: v for k, v in client.health().items() if k in ("served", "errors", "p50_ms",
-                                                                                     "p99_ms", "mean_batch")}
-    finally:
-        if client is not None:
-            client.close()
-        proc.stop()
-    nproc, nclient = start_server(files, root, "naive", args, ["--naive"])
-    try:
-        naive, _ = median_throughput(Bench(nclient, image_size), adapters16, args.seconds, args.runs)
-    finally:
-        nclient.close()
-        nproc.stop()
-    say(f"naive server, 16 clients over 8 adapters: {naive:.1f} req/s")
-    result["throughput_naive_16"] = round(naive, 1)
-    result["speedup_vs_naive"] = round(throughput["16"] / naive, 2)
     result["load_avg_after"] = round(os.getloadavg()[0], 2)
-    result[f"{args.dtype}_matmul_gflops_after"] = round(matmul_gflops(args.dtype), 1)
-    # FLOPs of one action, to read the figures against the machine's compute
-    flops = flops_per_action(files["base"])
+    peak = matmul_gflops(args.dtype)
+    result[f"{args.dtype}_matmul_gflops_after"] = round(peak, 1)
+    flops = flops_per_action(files["base"])  # to read the figures against the machine's compute
     result["gflop_per_action"] = round(flops / 1e9, 3)
-    result["gflops_at_1_client"] = round(throughput["1"] * flops / 1e9, 1)
-    result["gflops_at_16_clients"] = round(throughput["16"] * flops / 1e9, 1)
-    result["targets"] = TARGETS
+    achieved = flops / (result["p50_ms"] / 1000) / 1e9
+    result["gflops_at_p50_1_client"] = round(achieved, 1)
+    result[f"fraction_of_{args.dtype}_matmul_rate"] = round(achieved / peak, 4)
+    if not latency_only:
+        result["gflops_at_16_clients"] = round(result["throughput"]["16"] * flops / 1e9, 1)
+        result["targets"] = TARGETS
     return result
 
 
