@@ -1,10 +1,256 @@
-"""tail quickstart (placeholder until its issue lands)."""
+"""tail quickstart: the whole system on the embedded default, from demonstrations to a
+served, hot-swapped, recorded policy, in one command.
+
+  1. demos     tail-demos generates demonstrations for a few kitchen tasks and one suite
+  2. pretrain  tail-train pretrains the small base on the kitchen tasks
+  3. serve     tail-serve starts with an empty adapter folder (peer-to-peer Zenoh on loopback)
+  4. live      tail-sim runs episodes against it while a separate tail-train process trains
+               the suite's LoRA adapter and drops its file into the folder twice (part-way
+               and final): the client's steps are answered by `base`, then version 1, then 2
+  5. report    success per task, served versions, latency, and where everything is
+
+Every finished stage is cached under --work; a second run skips to serving and replays the
+hot swap with the cached adapter versions. Each tool runs as its own process, exactly as
+an operator would run it; this module only orchestrates them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
 import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from trainer.quickstart_report import episode_timeline, format_report
+
+BIN = Path(sys.executable).parent
 
 
-def main(argv=None) -> int:
-    print("tail quickstart: not yet implemented", file=sys.stderr)
-    return 3
+@dataclass
+class Plan:
+    work: Path
+    kitchen_tasks: str = "0,1,2"
+    suite: str = "spatial"
+    suite_tasks: str = "0,1"
+    demos: int = 12
+    workers: int = 2
+    pretrain_epochs: int = 20
+    adapt_epochs: int = 12
+    episodes: int = 6
+    max_steps: int = 160
+    port: int = 7447
+    namespace: str = "tail"
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def adapters(self) -> Path:
+        return self.work / "adapters"
+
+    @property
+    def versions(self) -> Path:
+        return self.work / "adapter_versions"
+
+    @property
+    def base(self) -> Path:
+        return self.work / "base" / "base.safetensors"
+
+    @property
+    def stamp(self) -> Path:
+        return self.work / "stages.json"
+
+
+def _tool(name: str) -> str:
+    path = BIN / name
+    return str(path) if path.exists() else name
+
+
+def _say(msg: str) -> None:
+    print(f"[tail] {msg}", flush=True)
+
+
+def _stream(proc: subprocess.Popen, label: str, sink: list[str] | None = None) -> threading.Thread:
+    def pump():
+        for line in proc.stdout:
+            line = line.rstrip("\n")
+            if sink is not None:
+                sink.append(line)
+            print(f"[{label}] {line}", flush=True)
+    t = threading.Thread(target=pump, daemon=True)
+    t.start()
+    return t
+
+
+def _run(cmd: list[str], label: str) -> list[str]:
+    out: list[str] = []
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    _stream(proc, label, out).join()
+    if proc.wait() != 0:
+        raise SystemExit(f"tail quickstart: {label} failed (exit {proc.returncode}): {' '.join(cmd)}")
+    return out
+
+
+def _stages(plan: Plan) -> dict:
+    return json.loads(plan.stamp.read_text()) if plan.stamp.exists() else {}
+
+
+def _mark(plan: Plan, stage: str, seconds: float, **info) -> None:
+    done = _stages(plan)
+    done[stage] = {"seconds": round(seconds, 1), **info}
+    tmp = plan.stamp.with_name(plan.stamp.name + ".tmp")
+    tmp.write_text(json.dumps(done, indent=2))
+    os.replace(tmp, plan.stamp)
+
+
+def _stage(plan: Plan, name: str, fn) -> None:
+    if name in _stages(plan):
+        plan.timings[name] = 0.0
+        _say(f"stage {name}: cached ({_stages(plan)[name]['seconds']} s when it ran)")
+        return
+    _say(f"stage {name} ...")
+    t0 = time.monotonic()
+    fn()
+    plan.timings[name] = time.monotonic() - t0
+    _mark(plan, name, plan.timings[name])
+    _say(f"stage {name}: done in {plan.timings[name]:.0f} s")
+
+
+def stage_demos(plan: Plan) -> None:
+    for suite, tasks in (("kitchen", plan.kitchen_tasks), (plan.suite, plan.suite_tasks)):
+        _run([_tool("tail-demos"), "generate", "--suite", suite, "--tasks", tasks, "--demos", str(plan.demos),
+              "--out", str(plan.work / "demos"), "--workers", str(plan.workers), "--fast-render"], "demos")
+
+
+def stage_pretrain(plan: Plan) -> None:
+    _run([_tool("tail-train"), "pretrain", "--suite", "kitchen", "--data", str(plan.work / "demos"),
+          "--preset", "small", "--out", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs)], "pretrain")
+
+
+class VersionKeeper(threading.Thread):
+    """Copies each new version of the suite's adapter file aside, for the cached replay."""
+
+    def __init__(self, plan: Plan):
+        super().__init__(daemon=True)
+        self.plan, self.stop, self.kept = plan, threading.Event(), 0
+        self.path = plan.adapters / f"{plan.suite}.safetensors"
+
+    def run(self) -> None:
+        seen = None
+        while not self.stop.wait(0.2):
+            try:
+                st = self.path.stat()
+            except FileNotFoundError:
+                continue
+            if (st.st_mtime_ns, st.st_size) != seen:
+                seen = (st.st_mtime_ns, st.st_size)
+                self.kept += 1
+                shutil.copy2(self.path, self.plan.versions / f"{self.plan.suite}.v{self.kept}.safetensors")
+
+
+def _drop(src: Path, dst: Path) -> None:
+    """What an operator does: copy next to the folder's file, then rename over it atomically."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def stage_live(plan: Plan, cached: bool) -> dict:
+    if plan.adapters.exists():
+        shutil.rmtree(plan.adapters)
+    plan.adapters.mkdir(parents=True)
+    plan.versions.mkdir(parents=True, exist_ok=True)
+    mcap_dir = plan.work / "episodes" / time.strftime("%Y%m%d-%H%M%S")
+    summary_path = mcap_dir / "summary.json"
+    serve = subprocess.Popen([_tool("tail-serve"), "--base", str(plan.base), "--adapters", str(plan.adapters),
+                              "--namespace", plan.namespace, "--port", str(plan.port), "--summary-s", "20"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    serve_log: list[str] = []
+    _stream(serve, "serve", serve_log)
+    sim = None
+    try:
+        sim = subprocess.Popen([_tool("tail-sim"), "run", "--suite", plan.suite, "--tasks", plan.suite_tasks,
+                                "--episodes", str(plan.episodes), "--adapter", plan.suite, "--fallback", "base",
+                                "--workers", "1", "--max-steps", str(plan.max_steps), "--mcap-dir", str(mcap_dir),
+                                "--namespace", plan.namespace, "--connect", f"tcp/127.0.0.1:{plan.port}",
+                                "--server-wait", "60", "--summary", str(summary_path)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        _stream(sim, "sim", [])
+        if cached:
+            versions = sorted(plan.versions.glob(f"{plan.suite}.v*.safetensors"), key=lambda p: int(p.stem.split(".v")[-1]))
+            gap = 25.0
+            for v in versions:
+                time.sleep(gap)
+                _say(f"dropping cached {v.name} into {plan.adapters}")
+                _drop(v, plan.adapters / f"{plan.suite}.safetensors")
+        else:
+            for old in plan.versions.glob(f"{plan.suite}.v*.safetensors"):
+                old.unlink()
+            keeper = VersionKeeper(plan)
+            keeper.start()
+            half = max(1, plan.adapt_epochs // 2)
+            _run([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite, "--method", "lora",
+                  "--data", str(plan.work / "demos"), "--out", str(plan.adapters), "--epochs", str(plan.adapt_epochs),
+                  "--save-every", str(half)], "adapt")
+            time.sleep(0.5)
+            keeper.stop.set()
+            keeper.join()
+        if sim.wait() not in (0, 1):  # 1 = some episodes failed, which is a result, not an error
+            raise SystemExit(f"tail quickstart: tail-sim failed (exit {sim.returncode})")
+    finally:
+        if sim is not None and sim.poll() is None:
+            sim.send_signal(signal.SIGINT)
+            sim.wait(timeout=30)
+        serve.send_signal(signal.SIGTERM)
+        try:
+            serve.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            serve.kill()
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    return {"summary": summary, "mcap_dir": mcap_dir, "timeline": episode_timeline(mcap_dir),
+            "serve_events": [l for l in serve_log if " adapter " in l]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tail", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    q = sub.add_parser("quickstart", help="demos -> base -> tail-serve + tail-sim with a hot-swapped adapter")
+    q.add_argument("--work", default="work/quickstart", help="working folder; finished stages are cached here")
+    q.add_argument("--kitchen-tasks", default=Plan.kitchen_tasks)
+    q.add_argument("--suite", default=Plan.suite)
+    q.add_argument("--suite-tasks", default=Plan.suite_tasks)
+    q.add_argument("--demos", type=int, default=Plan.demos, help="demonstrations per task")
+    q.add_argument("--workers", type=int, default=Plan.workers)
+    q.add_argument("--pretrain-epochs", type=int, default=Plan.pretrain_epochs)
+    q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs)
+    q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task while the adapter trains")
+    q.add_argument("--max-steps", type=int, default=Plan.max_steps)
+    q.add_argument("--port", type=int, default=Plan.port)
+    q.add_argument("--fresh", action="store_true", help="forget every cached stage first")
+    args = ap.parse_args(argv)
+    plan = Plan(work=Path(args.work), kitchen_tasks=args.kitchen_tasks, suite=args.suite, suite_tasks=args.suite_tasks,
+                demos=args.demos, workers=args.workers, pretrain_epochs=args.pretrain_epochs,
+                adapt_epochs=args.adapt_epochs, episodes=args.episodes, max_steps=args.max_steps, port=args.port)
+    if args.fresh and plan.work.exists():
+        shutil.rmtree(plan.work)
+    plan.work.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    _stage(plan, "demos", lambda: stage_demos(plan))
+    _stage(plan, "pretrain", lambda: stage_pretrain(plan))
+    cached = "adapt" in _stages(plan) and any(plan.versions.glob(f"{plan.suite}.v*.safetensors"))
+    _say("stage live: tail-serve + tail-sim" + (" (replaying cached adapter versions)" if cached else " + tail-train adapt"))
+    t1 = time.monotonic()
+    live = stage_live(plan, cached)
+    plan.timings["live"] = time.monotonic() - t1
+    if not cached:
+        _mark(plan, "adapt", plan.timings["live"])
+    plan.timings["total"] = time.monotonic() - t0
+    print(format_report(plan, live), flush=True)
+    return 0
 
 
 if __name__ == "__main__":
