@@ -25,7 +25,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo
+from sim_client.demo_work import AttemptRecord, SavedEpisode, TaskWork
+from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo, is_finished_file
 
 Emit = Callable[[dict], None]
 N_TRAIN_INIT = 40  # TRAIN_INIT = range(0, 40) in sim_client.env
@@ -44,6 +45,7 @@ class TaskJob:
     seed: int = 0
     fast_render: bool = False
     max_attempts: int = 0  # images mode: give up after this many attempts
+    fresh: bool = False  # discard saved progress of a killed run (--force)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -160,21 +162,7 @@ class _FailedAttempt:
     success: bool = False
 
 
-@dataclass
-class ReplayedEpisode:
-    """A kept episode as its stored actions reproduce it from reset(init_index)."""
-
-    actions: np.ndarray
-    sim_states: np.ndarray
-    low_dim: dict
-    rewards: np.ndarray
-    dones: np.ndarray
-    steps: int
-    success: bool = True
-    reason: str = ""
-
-
-def verify_by_replay(env, init_index: int, episode) -> ReplayedEpisode | _FailedAttempt:
+def verify_by_replay(env, init_index: int, episode) -> SavedEpisode | _FailedAttempt:
     """Re-run the recorded actions from the same reset and keep what they reproduce.
 
     The file then holds states and low-dim observations that the stored actions produce
@@ -194,7 +182,7 @@ def verify_by_replay(env, init_index: int, episode) -> ReplayedEpisode | _Failed
             n = t + 1
             flags = np.zeros(n, dtype=np.uint8)
             flags[-1] = 1
-            return ReplayedEpisode(actions=actions[:n], sim_states=np.stack(states),
+            return SavedEpisode(actions=actions[:n], sim_states=np.stack(states),
                                    low_dim={k: np.stack(v) for k, v in low.items()},
                                    rewards=flags, dones=flags.copy(), steps=n)
     return _FailedAttempt(reason="replaying the recorded actions did not reach the goal", steps=len(actions))
@@ -214,80 +202,128 @@ def _attempt(make_expert, spec, seed: int, env, init_index: int, max_steps: int)
 
 def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_expert,
              task_spec=_task_spec) -> TaskResult:
-    """Expert phase, then (images mode) render phase and the hdf5. Runs in a worker."""
-    t0 = time.monotonic()
+    """Expert phase, then (images mode) render phase and the hdf5. Runs in a worker.
+
+    In images mode every finished attempt, kept episode and rendered demo is saved under
+    OUT/<suite>/.work/<task>/ first (sim_client.demo_work), so a killed run resumes there."""
     spec, max_steps = task_spec(job.suite, job.task_index)
     result = TaskResult(suite=job.suite, task=spec.name, index=job.task_index,
                         language=spec.language, mode="images" if job.images else "no-images")
-    kept, lengths, failures = [], [], Counter()
-    env = make_env(spec, cameras=False)
-    try:
-        for init_index, seed in attempt_plan(job):
-            if job.images and len(kept) >= job.demos:
-                break
-            episode = _attempt(make_expert, spec, seed, env, init_index, max_steps)
-            result.attempts += 1
-            if episode.success and job.images:
-                episode = verify_by_replay(env, init_index, episode)
-            if episode.success:
-                lengths.append(int(episode.steps))
-                if job.images:
-                    kept.append((init_index, seed, episode))
-            else:
-                failures[episode.reason or "no success"] += 1
-            emit({"event": "attempt", "success": bool(episode.success), "steps": int(episode.steps)})
-    finally:
-        env.close()
-    result.successes = len(lengths)
-    result.success_rate = result.successes / max(result.attempts, 1)
-    result.mean_length = float(np.mean(lengths)) if lengths else 0.0
-    result.failures = dict(failures.most_common())
-    result.expert_seconds = time.monotonic() - t0
+    work = None
     if job.images:
-        _render_and_write(job, spec, kept, result, emit, make_env)
-    result.seconds = time.monotonic() - t0
-    if job.images and kept:
-        result.status = "done" if len(kept) >= job.demos else "short"
-    elif job.images:
-        result.status, result.error = "failed", "the expert succeeded in no attempt"
-    else:
+        work = TaskWork(Path(job.out), job.suite, spec.name,
+                        {"seed": job.seed, "fast_render": job.fast_render, "version": 1})
+        if job.fresh:
+            work.clear()
+            work = TaskWork(Path(job.out), job.suite, spec.name, work.params)
+    records = work.attempts() if work else []
+    for rec in records:  # progress of a killed run
+        emit({"event": "attempt", "success": rec.success, "steps": rec.steps, "resumed": True})
+    records += _expert_phase(job, spec, max_steps, records, work, emit, make_env, make_expert)
+    kept = [r for r in records if r.success]
+    result.attempts, result.successes = len(records), len(kept)
+    result.success_rate = result.successes / max(result.attempts, 1)
+    result.mean_length = float(np.mean([r.steps for r in kept])) if kept else 0.0
+    result.failures = dict(Counter(r.reason or "no success" for r in records if not r.success).most_common())
+    result.expert_seconds = sum(r.seconds for r in records)
+    result.seconds = result.expert_seconds
+    if not job.images:
         save_expert_result(job, result)
+    elif kept:
+        _render_and_write(job, spec, kept, work, result, emit, make_env)
+        result.status = "done" if len(kept) >= job.demos else "short"
+    else:
+        result.status, result.error = "failed", "the expert succeeded in no attempt"
     return result
 
 
-def _render_and_write(job: TaskJob, spec, kept: list, result: TaskResult, emit: Emit, make_env) -> None:
-    if not kept:
-        return
-    t0 = time.monotonic()
-    path = task_file(Path(job.out), job.suite, spec.name)
-    n_train = len(kept) - min(job.valid, max(len(kept) - 1, 0))
-    env = make_env(spec, cameras=True, fast_render=job.fast_render)
-    # A reset turns robosuite's visualisation sites (the green grip cylinder) off; a fresh
-    # env shows them until its first reset.
-    env.reset(kept[0][0])
-    writer = DemoFileWriter(path, _file_info(spec, job.fast_render))
+def _expert_phase(job: TaskJob, spec, max_steps: int, previous: list[AttemptRecord],
+                  work: TaskWork | None, emit: Emit, make_env, make_expert) -> list[AttemptRecord]:
+    """Attempts after `previous` until enough succeed (images) or all ran (no images)."""
+    start = len(previous)
+    plan = list(attempt_plan(job))[start:]
+    n_kept = sum(r.success for r in previous)
+    records: list[AttemptRecord] = []
+    if not plan or (job.images and n_kept >= job.demos):
+        return records
+    env = make_env(spec, cameras=False)
     try:
-        for i, (init_index, seed, ep) in enumerate(kept):
-            frames = render_episode(env, ep.sim_states)
-            obs = {"agentview_rgb": frames[:, 0], "eye_in_hand_rgb": frames[:, 1]}
-            obs.update({k: np.asarray(ep.low_dim[k]) for k in ("joint_states", "gripper_states", "ee_states")})
-            writer.add_demo(DemoData(
-                actions=ep.actions, states=ep.sim_states, obs=obs, rewards=ep.rewards,
-                dones=ep.dones, init_index=init_index, expert_seed=seed,
-                split="train" if i < n_train else "valid"))
-            emit({"event": "rendered", "steps": int(ep.steps)})
-        result.demos, result.train, result.valid = len(kept), n_train, len(kept) - n_train
-        result.init_indices = [k[0] for k in kept]
-        result.file = str(path)
-        result.render_seconds = time.monotonic() - t0
-        result.seconds = time.monotonic() - t0 + result.expert_seconds
-        result.status = "done" if len(kept) >= job.demos else "short"
-        writer.finish(asdict(result))
-    except BaseException:
-        writer.abort()
-        raise
+        for offset, (init_index, seed) in enumerate(plan):
+            if job.images and n_kept >= job.demos:
+                break
+            t0 = time.monotonic()
+            episode = _attempt(make_expert, spec, seed, env, init_index, max_steps)
+            if episode.success and job.images:
+                episode = verify_by_replay(env, init_index, episode)
+            rec = AttemptRecord(attempt=start + offset, init_index=init_index, seed=seed,
+                                success=bool(episode.success), steps=int(episode.steps),
+                                reason="" if episode.success else (episode.reason or "no success"),
+                                seconds=round(time.monotonic() - t0, 3))
+            if work is not None:
+                if rec.success:
+                    work.save_episode(n_kept, episode)
+                work.log_attempt(rec)
+            n_kept += rec.success
+            records.append(rec)
+            emit({"event": "attempt", "success": rec.success, "steps": rec.steps})
     finally:
         env.close()
+    return records
+
+
+def _render_and_write(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskWork,
+                      result: TaskResult, emit: Emit, make_env) -> None:
+    """Render every kept episode into its own part file, then assemble the task file."""
+    render_seconds, env = 0.0, None
+    try:
+        for k, rec in enumerate(kept):
+            part = work.part_path(k)
+            if is_finished_file(part):
+                emit({"event": "rendered", "steps": rec.steps, "resumed": True})
+                continue
+            if env is None:
+                env = make_env(spec, cameras=True, fast_render=job.fast_render)
+                # A reset turns robosuite's visualisation sites (the green grip cylinder)
+                # off; a fresh env shows them until its first reset.
+                env.reset(rec.init_index)
+            t0 = time.monotonic()
+            ep = work.load_episode(k)
+            frames = render_episode(env, ep.sim_states)
+            obs = {"agentview_rgb": frames[:, 0], "eye_in_hand_rgb": frames[:, 1], **ep.low_dim}
+            writer = DemoFileWriter(part, _file_info(spec, job.fast_render))
+            with writer:
+                writer.add_demo(DemoData(actions=ep.actions, states=ep.sim_states, obs=obs,
+                                         rewards=ep.rewards, dones=ep.dones, init_index=rec.init_index,
+                                         expert_seed=rec.seed))
+                seconds = time.monotonic() - t0
+                writer.finish({"seconds": seconds})
+            render_seconds += seconds
+            emit({"event": "rendered", "steps": rec.steps})
+    finally:
+        if env is not None:
+            env.close()
+    _assemble(job, spec, kept, work, result, render_seconds)
+
+
+def _assemble(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskWork, result: TaskResult,
+              render_seconds: float) -> None:
+    from sim_client.hdf5_io import read_report
+
+    n_train = len(kept) - min(job.valid, max(len(kept) - 1, 0))
+    path = task_file(Path(job.out), job.suite, spec.name)
+    result.demos, result.train, result.valid = len(kept), n_train, len(kept) - n_train
+    result.init_indices = [r.init_index for r in kept]
+    result.file = str(path)
+    # Render time of parts made by an earlier (killed) run counts too.
+    result.render_seconds = sum(float(read_report(work.part_path(k)).get("seconds", 0)) for k in range(len(kept)))
+    result.render_seconds = max(result.render_seconds, render_seconds)
+    result.seconds = result.expert_seconds + result.render_seconds
+    result.status = "done" if len(kept) >= job.demos else "short"
+    with DemoFileWriter(path, _file_info(spec, job.fast_render)) as writer:
+        for k in range(len(kept)):
+            writer.copy_demo(work.part_path(k), "train" if k < n_train else "valid")
+        writer.finish(asdict(result))
+    work.clear()
 
 
 def save_expert_result(job: TaskJob, result: TaskResult) -> None:

@@ -62,7 +62,8 @@ class GenerateConfig:
                                      f"(0..{suite_sizes[suite] - 1})")
                 jobs.append(TaskJob(suite=suite, task_index=i, demos=self.demos, valid=self.valid,
                                     out=str(self.out), images=self.images, seed=self.seed,
-                                    fast_render=self.fast_render, max_attempts=self.max_attempts))
+                                    fast_render=self.fast_render, max_attempts=self.max_attempts,
+                                    fresh=self.force))
         return jobs
 
 

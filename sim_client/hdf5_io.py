@@ -169,6 +169,20 @@ class DemoFileWriter:
         self.total += length
         return key
 
+    def copy_demo(self, part: Path, split: str, index: int = 0) -> str:
+        """Append data/demo_<index> of another file written by this class (a rendered part),
+        copying its compressed chunks as they are."""
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        key = f"demo_{len(self.data)}"
+        with _open(part) as src:
+            src.copy(src["data"][f"demo_{index}"], self.data, name=key)
+        grp = self.data[key]
+        grp.attrs["split"] = split
+        self.splits[split].append(key)
+        self.total += int(grp["actions"].shape[0])
+        return key
+
     def finish(self, report: dict | None = None) -> Path:
         """Write the totals and masks, close, and rename into place."""
         attrs = self.data.attrs

@@ -168,6 +168,56 @@ def test_resume_skips_finished_and_replaces_leftover_tmp(tmp_path):
     assert forced.ran == [("spatial", 0)]
 
 
+def test_killed_task_resumes_from_saved_attempts_and_parts(tmp_path):
+    """Kill once in the expert phase and once while rendering; the third run redoes nothing
+    that was saved and writes the same file as an uninterrupted run."""
+    calls = {"expert": 0, "render": 0}
+    limits = {"expert": 3, "render": 5 + 6 + 2}  # 3 attempts; then 2 whole demos + a bit
+
+    class CountingExpert(FakeExpert):
+        def run(self, env, init_index, max_steps):
+            calls["expert"] += 1
+            if calls["expert"] > limits["expert"]:
+                raise KeyboardInterrupt  # like a kill: not caught as a failed attempt
+            return super().run(env, init_index, max_steps)
+
+    class CountingEnv(FakeEnv):
+        def render_views(self):
+            calls["render"] += 1
+            if calls["render"] > limits["render"]:
+                raise KeyboardInterrupt
+            return super().render_views()
+
+    job = TaskJob(suite="spatial", task_index=0, demos=4, valid=1, out=str(tmp_path / "a"), max_attempts=12)
+    run = lambda: run_task(job, lambda e: None, make_env=CountingEnv, make_expert=CountingExpert,
+                           task_spec=fake_spec)
+    with pytest.raises(KeyboardInterrupt):
+        run()  # dies at the 4th attempt
+    limits["expert"] = 99
+    with pytest.raises(KeyboardInterrupt):
+        run()  # finishes the attempts, dies while rendering the third demo
+    work = tmp_path / "a" / "spatial" / ".work" / "task0"
+    assert sorted(p.name for p in work.glob("part_*.hdf5")) == ["part_000.hdf5", "part_001.hdf5"]
+    with open(work / "attempts.jsonl", "a") as f:
+        f.write('{"attempt": 5, "init')  # a line torn by the kill
+    calls.update(expert=0, render=0)
+    limits["render"] = 99
+    r = run()
+    assert calls == {"expert": 0, "render": 7 + 5}  # only the two missing demos are rendered
+    assert (r.status, r.attempts, r.successes, r.init_indices) == ("done", 5, 4, [0, 1, 2, 4])
+    assert r.failures == {"dropped the bowl": 1} and not work.exists()
+    FakeExpert.failed = set()
+    whole = run_task(TaskJob(suite="spatial", task_index=0, demos=4, valid=1, out=str(tmp_path / "b"),
+                             max_attempts=12), lambda e: None, make_env=FakeEnv, make_expert=FakeExpert,
+                     task_spec=fake_spec)
+    for i in range(4):
+        a, b = read_demo(r.file, i), read_demo(whole.file, i)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.obs["agentview_rgb"], b.obs["agentview_rgb"])
+        assert a.split == b.split == ("train" if i < 3 else "valid")
+    assert summarise(r.file).problems == []
+
+
 def test_no_images_reports_success_rate_and_writes_no_hdf5(tmp_path):
     cfg = GenerateConfig(suites=["spatial"], tasks=[0], demos=20, out=tmp_path, images=False)
     (r,) = generate(cfg, task_names=fake_names, runner=InlineRunner(), progress=False)
