@@ -16,7 +16,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,9 +31,7 @@ class Measurement:
     fast_s: float
     mean_abs_diff: float
     per_view_diff: list[float]
-    update_scene_ms: float   # fast path: building the scene per view
-    draw_read_ms: float      # fast path: mjr_render + read-back per view
-    build_s: float           # fast path: simplification (or cache load) + GL context
+    profile: dict            # fast path per camera: scene_ms, draw_read_ms, scene_geoms
     stats_line: str
     sample: tuple[np.ndarray, np.ndarray]  # (stock, fast) images of one state
 
@@ -43,16 +41,27 @@ def parse_args(argv):
     p.add_argument("--suite", default="spatial", help="TAIL suite (default spatial)")
     p.add_argument("--task", type=int, default=0, help="task index inside the suite (default 0)")
     p.add_argument("--frames", type=int, default=48, help="camera images per path, rounded up to whole states (default 48)")
-    p.add_argument("--edge-mm", type=float, default=None,
-                   help="fast path: target triangle side in mm (default: FastRenderConfig's)")
+    p.add_argument("--edge-mm", default=None, metavar="AGENT,WRIST",
+                   help="fast path: target triangle side in mm per camera, e.g. 20,8 (default: FastRenderConfig's)")
+    p.add_argument("--no-cull", action="store_true", help="fast path: draw geoms outside the view frustum too")
+    p.add_argument("--msaa", type=int, default=None, metavar="N",
+                   help="fast path: multisample count (default: FastRenderConfig's, 0 = off; stock uses 4)")
     p.add_argument("--png", default=None, help="write a side-by-side PNG (stock | fast | difference)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="last stdout line is the result JSON")
     args = p.parse_args(argv)
     if args.frames < 2:
         p.error("--frames must be >= 2")
-    if args.edge_mm is not None and not args.edge_mm > 0:
-        p.error("--edge-mm must be > 0")
+    if args.msaa is not None and not 0 <= args.msaa <= 16:
+        p.error("--msaa must be in 0..16")
+    if args.edge_mm is not None:
+        try:
+            edges = tuple(float(x) for x in args.edge_mm.split(","))
+        except ValueError:
+            edges = ()
+        if len(edges) != 2 or min(edges) <= 0:
+            p.error(f"--edge-mm wants two positive numbers AGENT,WRIST (mm), got {args.edge_mm!r}")
+        args.edge_mm = edges
     return args
 
 
@@ -101,27 +110,10 @@ def measure(env, renderer, states: list[np.ndarray]) -> Measurement:
         done += n_views
         if sample is None or i == len(states) // 2:
             sample = (stock.copy(), fast.copy())
-    update_ms, draw_ms = fast_breakdown(renderer)
+    profile = renderer.profile()
     per_view = (abs_sum / len(states)).tolist()
     return Measurement(done, stock_s, fast_s, float(np.mean(per_view)), per_view,
-                       update_ms, draw_ms, renderer.stats.seconds, renderer.stats_line, sample)
-
-
-def fast_breakdown(renderer, repeats: int = 10) -> tuple[float, float]:
-    """ms per view of the fast path's two halves: scene update, draw + read-back."""
-    r = renderer._renderer
-    upd = draw = 0.0
-    for _ in range(repeats):
-        for cam in renderer.camera_names:
-            t0 = time.perf_counter()
-            r.update_scene(renderer.data, camera=cam, scene_option=renderer._option)
-            t1 = time.perf_counter()
-            r.render()
-            draw += time.perf_counter() - t1
-            upd += t1 - t0
-    renderer._restore_stock_context()
-    n = repeats * len(renderer.camera_names)
-    return 1000 * upd / n, 1000 * draw / n
+                       profile, renderer.stats_line, sample)
 
 
 def write_png(path: str, m: Measurement, camera_names) -> None:
@@ -152,13 +144,14 @@ def run(args) -> Measurement:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sim_client.env import CAMERA_NAMES, TaskEnv
     from sim_client.fast_render import FastRenderConfig, FastRenderer
-    from sim_client.mesh_simplify import SimplifyConfig
     from sim_client.suites import get_task
 
     task = get_task(args.suite, args.task)
-    config = FastRenderConfig()
+    config = FastRenderConfig(cull=not args.no_cull)
+    if args.msaa is not None:
+        config = replace(config, msaa_samples=args.msaa)
     if args.edge_mm is not None:
-        config = FastRenderConfig(simplify=SimplifyConfig(edge_m=args.edge_mm / 1000))
+        config = replace(config, camera_edge_m=tuple((c, e / 1000) for c, e in zip(CAMERA_NAMES, args.edge_mm)))
     n_states = -(-args.frames // len(CAMERA_NAMES))
     with TaskEnv(task, cameras=True, camera_size=128) as env:
         states = record_states(env, n_states, args.seed)
@@ -192,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{'fast':<6} {fast_fps:9.1f} {1000 * m.fast_s / m.frames:9.1f}",
         f"speed-up {stock_fps and fast_fps / stock_fps:.2f}x, mean |diff| {m.mean_abs_diff:.2f} / 255 "
         f"(per view {', '.join(f'{c} {d:.2f}' for c, d in zip(CAMERA_NAMES, m.per_view_diff))})",
-        f"fast path per view: update_scene {m.update_scene_ms:.2f} ms, draw + read-back {m.draw_read_ms:.2f} ms",
+        *(f"fast {cam}: cull + scene {p['scene_ms']:.2f} ms, draw + read-back {p['draw_read_ms']:.2f} ms, "
+          f"{p['scene_geoms']} geoms drawn" for cam, p in m.profile.items()),
         f"fast path build: {m.stats_line}",
     ]
     if args.png:

@@ -6,10 +6,12 @@ every mesh that a renderer shows with quadric edge collapse (fast-simplification
 writes the result into a *copy* of the compiled model, which is then only used for
 drawing: geometry comes from the physics model's MjData, so physics never sees it.
 
-A mesh is read from the compiled model (`mesh_vert`, `mesh_face`), so `.stl`, `.obj`
-and `.msh` sources are treated alike. Each kept triangle keeps the normal and texture
-coordinate indices of the original triangle it came from: shading stays smooth and
-textures stay put even where the geometry is coarse. Results are cached on disk
+A mesh is read from the compiled model (`mesh_vert`, `mesh_face`, texture coordinates),
+so `.stl`, `.obj` and `.msh` sources are treated alike. Corners are welded where their
+positions (and, for meshes drawn with a texture, texture coordinates) agree, so UV seams
+become borders that the decimation keeps; every new vertex takes the texture coordinate
+of the nearest original vertex merged into it, and normals are recomputed with a crease
+angle (smooth across gentle bends, sharp at real edges). Results are cached on disk
 (`.npz`, no pickle) keyed by a hash of the source mesh and the settings.
 """
 from __future__ import annotations
@@ -29,7 +31,7 @@ except ImportError:  # reported when a simplified model is asked for
     fast_simplification = None
 
 # Bump when the algorithm changes so stale cache entries are never reused.
-ALGORITHM_VERSION = 1
+ALGORITHM_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -38,18 +40,23 @@ class SimplifyConfig:
 
     edge_m: target triangle side in metres; a mesh keeps about area / edge_m**2
         triangles (quadric collapse then spends them where the shape needs them).
+    min_fraction: ...but at least this fraction of its triangles: curved silhouettes
+        (a 12 cm bowl) need more than their area alone asks for.
     min_faces: no mesh goes below this many triangles (small knobs and handles).
     weld_tol_m: vertices closer than this are merged before decimation (many .obj
         meshes store three private vertices per triangle).
     """
 
     edge_m: float = 0.012
+    min_fraction: float = 0.05
     min_faces: int = 48
     weld_tol_m: float = 1e-6
 
     def __post_init__(self) -> None:
         if not self.edge_m > 0:
             raise ValueError(f"edge_m must be > 0, got {self.edge_m}")
+        if not 0 <= self.min_fraction <= 1:
+            raise ValueError(f"min_fraction must be in [0, 1], got {self.min_fraction}")
         if self.min_faces < 4:
             raise ValueError(f"min_faces must be >= 4, got {self.min_faces}")
         if not self.weld_tol_m > 0:
@@ -57,15 +64,57 @@ class SimplifyConfig:
 
 
 @dataclass(frozen=True)
+class MeshData:
+    """One triangle mesh as MuJoCo compiles it: positions, normals and texture
+    coordinates each with their own per-corner index (texcoord arrays may be empty)."""
+
+    vert: np.ndarray         # (V, 3) float32, in the mesh's own frame
+    face: np.ndarray         # (F, 3) int32 into vert
+    normal: np.ndarray       # (N, 3) float32
+    facenormal: np.ndarray   # (F, 3) int32 into normal
+    texcoord: np.ndarray     # (T, 2) float32, T may be 0
+    facetexcoord: np.ndarray  # (F, 3) int32 into texcoord, or (0, 3)
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, mesh_id: int) -> "MeshData":
+        va, vn = int(model.mesh_vertadr[mesh_id]), int(model.mesh_vertnum[mesh_id])
+        fa, fn = int(model.mesh_faceadr[mesh_id]), int(model.mesh_facenum[mesh_id])
+        na, nn = int(model.mesh_normaladr[mesh_id]), int(model.mesh_normalnum[mesh_id])
+        ta, tn = int(model.mesh_texcoordadr[mesh_id]), int(model.mesh_texcoordnum[mesh_id])
+        has_tex = ta >= 0 and tn > 0
+        return cls(
+            vert=model.mesh_vert[va:va + vn], face=model.mesh_face[fa:fa + fn],
+            normal=model.mesh_normal[na:na + nn], facenormal=model.mesh_facenormal[fa:fa + fn],
+            texcoord=model.mesh_texcoord[ta:ta + tn] if has_tex else np.zeros((0, 2), np.float32),
+            facetexcoord=model.mesh_facetexcoord[fa:fa + fn] if has_tex else np.zeros((0, 3), np.int32))
+
+    @property
+    def textured(self) -> bool:
+        return len(self.texcoord) > 0
+
+    def digest(self) -> bytes:
+        h = hashlib.sha256()
+        for a in (self.vert, self.face, self.normal, self.facenormal, self.texcoord, self.facetexcoord):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.digest()
+
+
+@dataclass(frozen=True)
 class SimplifiedMesh:
-    vert: np.ndarray        # (V', 3) float32, in the mesh's own frame
-    face: np.ndarray        # (F', 3) int32 indices into vert
-    source_face: np.ndarray  # (F',) int32: which original triangle each one came from
+    """Positions and texture coordinates share vertex indices (`face`); normals are per
+    corner (`facenormal`), so creases stay sharp and curved parts stay smooth."""
+
+    vert: np.ndarray        # (V', 3) float32
+    texcoord: np.ndarray    # (V', 2) float32, or (0, 2) when the mesh is drawn untextured
+    face: np.ndarray        # (F', 3) int32 into vert and texcoord
+    normal: np.ndarray      # (N', 3) float32
+    facenormal: np.ndarray  # (F', 3) int32 into normal
 
 
 @dataclass(frozen=True)
 class SimplifyStats:
-    meshes: int          # meshes simplified (shown by a visible geom)
+    meshes: int          # meshes shown by a visible geom
+    kept: int            # of those, left as they were (too small, or no gain)
     faces_before: int    # triangles drawn per frame before (counting mesh reuse)
     faces_after: int
     cache_hits: int
@@ -79,118 +128,193 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tail" / "render_meshes"
 
 
-def target_faces(vert: np.ndarray, face: np.ndarray, cfg: SimplifyConfig) -> int:
-    """About area / edge**2 triangles, clamped to [min_faces, original count]."""
-    a = vert[face[:, 1]] - vert[face[:, 0]]
-    b = vert[face[:, 2]] - vert[face[:, 0]]
-    area = 0.5 * float(np.linalg.norm(np.cross(a, b), axis=1).sum())
-    return int(np.clip(round(area / cfg.edge_m**2), cfg.min_faces, len(face)))
+def target_faces(mesh: MeshData, cfg: SimplifyConfig) -> int:
+    """max(area / edge**2, min_fraction * faces) triangles, clamped to [min_faces, faces]."""
+    v, f = mesh.vert, mesh.face
+    area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    wanted = max(area / cfg.edge_m**2, cfg.min_fraction * len(f))
+    return int(np.clip(round(wanted), cfg.min_faces, len(f)))
 
 
-def simplify_mesh(vert: np.ndarray, face: np.ndarray, target: int, weld_tol_m: float) -> SimplifiedMesh:
-    """Decimate one triangle mesh to about `target` triangles."""
+def _weld_corners(mesh: MeshData, textured: bool, weld_tol_m: float):
+    """Merge triangle corners at the same position (and, when textured, the same texture
+    coordinate, so UV seams become borders that the decimation keeps intact).
+
+    Normals are ignored here: many LIBERO meshes store one normal per triangle, which
+    would leave nothing to merge; they are recomputed after decimation instead."""
+    pos = mesh.vert[mesh.face].reshape(-1, 3).astype(np.float64)
+    parts = [np.round(pos / weld_tol_m)]
+    uv = np.zeros((0, 2))
+    if textured:
+        uv = mesh.texcoord[mesh.facetexcoord].reshape(-1, 2).astype(np.float64)
+        parts.append(np.round(uv * 1e5))
+    key = np.concatenate(parts, axis=1).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    tris = inverse.reshape(-1, 3).astype(np.int32)
+    good = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
+    return pos[first], (uv[first] if textured else uv), tris[good]
+
+
+def crease_normals(vert: np.ndarray, face: np.ndarray, crease_deg: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-corner normals: the area-weighted mean of the normals of the triangles around
+    the corner's vertex that bend less than `crease_deg` from the corner's own triangle.
+    Returns (normals (N, 3), facenormal (F, 3) indices), equal normals shared."""
+    v = vert.astype(np.float64)
+    cross = np.cross(v[face[:, 1]] - v[face[:, 0]], v[face[:, 2]] - v[face[:, 0]])  # |cross| = 2 * area
+    unit = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-20)
+    corner_vertex = face.reshape(-1)
+    corner_face = np.repeat(np.arange(len(face)), 3)
+    # Pair every corner with every corner at the same vertex (groups are small).
+    order = np.argsort(corner_vertex, kind="stable")
+    counts = np.bincount(corner_vertex, minlength=len(vert))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    group_size = counts[corner_vertex[order]]
+    left = np.repeat(order, group_size)
+    within = np.arange(len(left)) - np.repeat(np.cumsum(group_size) - group_size, group_size)
+    right = order[starts[corner_vertex[left]] + within]
+    fl, fr = corner_face[left], corner_face[right]
+    smooth = (unit[fl] * unit[fr]).sum(axis=1) >= np.cos(np.deg2rad(crease_deg))
+    normal = np.zeros((len(corner_vertex), 3))
+    np.add.at(normal, left[smooth], cross[fr[smooth]])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-20)
+    normal = normal.astype(np.float32)
+    _, first, index = np.unique(np.round(normal * 1e4).astype(np.int32), axis=0,
+                                return_index=True, return_inverse=True)
+    return normal[first], index.reshape(-1, 3).astype(np.int32)
+
+
+def simplify_mesh(mesh: MeshData, target: int, textured: bool, weld_tol_m: float) -> SimplifiedMesh:
+    """Decimate one triangle mesh to about `target` triangles (quadric edge collapse)."""
     if fast_simplification is None:
         raise RuntimeError("fast render needs the 'fast-simplification' package: pip install fast-simplification")
-    # Weld coincident vertices so edges are shared and can collapse.
-    quantised = np.round(vert.astype(np.float64) / weld_tol_m).astype(np.int64)
-    _, first, welded = np.unique(quantised, axis=0, return_index=True, return_inverse=True)
-    welded = welded.reshape(-1)
-    points = vert[first].astype(np.float64)
-    tris = welded[face].astype(np.int32)
-    if target >= len(face):
-        return SimplifiedMesh(points.astype(np.float32), tris, np.arange(len(face), dtype=np.int32))
-    _, _, collapses = fast_simplification.simplify(points, tris, target_count=target, return_collapses=True)
-    new_points, _, mapping = fast_simplification.replay_simplification(points, tris, collapses)
-    # A triangle survives when its three corners still map to distinct vertices; keep the
-    # first original triangle of each surviving corner triple (edge collapse keeps faces,
-    # it only renames their corners).
-    mapped = mapping[tris]
-    alive = (mapped >= 0).all(axis=1)
-    alive &= (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 0] != mapped[:, 2])
-    index = np.flatnonzero(alive)
-    _, unique_pos = np.unique(np.sort(mapped[index], axis=1), axis=0, return_index=True)
-    index = index[np.sort(unique_pos)]
-    return SimplifiedMesh(new_points.astype(np.float32), mapped[index].astype(np.int32), index.astype(np.int32))
+    points, uvs, tris = _weld_corners(mesh, textured, weld_tol_m)
+    if target < len(tris):
+        _, _, collapses = fast_simplification.simplify(
+            points, tris, target_count=target, return_collapses=True, preserve_border=textured)
+        new_points, new_tris, mapping = fast_simplification.replay_simplification(points, tris, collapses)
+    else:
+        new_points, new_tris, mapping = points, tris, np.arange(len(points))
+    new_tris = np.asarray(new_tris, dtype=np.int32).reshape(-1, 3)
+    new_uvs = np.zeros((0, 2))
+    if textured:
+        # Each new vertex takes the texture coordinate of the nearest original vertex that
+        # collapsed into it (seams are borders, so all of those lie in one UV chart).
+        members = np.flatnonzero(mapping >= 0)
+        dist = np.linalg.norm(points[members] - new_points[mapping[members]], axis=1)
+        order = np.lexsort((dist, mapping[members]))
+        owners, first = np.unique(mapping[members][order], return_index=True)
+        nearest = np.zeros(len(new_points), dtype=np.int64)
+        nearest[owners] = members[order][first]
+        new_uvs = uvs[nearest]
+    normal, facenormal = crease_normals(new_points, new_tris)
+    return SimplifiedMesh(new_points.astype(np.float32), new_uvs.astype(np.float32), new_tris, normal, facenormal)
 
 
-def _cache_key(vert: np.ndarray, face: np.ndarray, target: int, cfg: SimplifyConfig) -> str:
-    h = hashlib.sha256()
-    h.update(f"v{ALGORITHM_VERSION} target={target} weld={cfg.weld_tol_m!r}".encode())
-    h.update(np.ascontiguousarray(vert, dtype=np.float32).tobytes())
-    h.update(np.ascontiguousarray(face, dtype=np.int32).tobytes())
-    return h.hexdigest()[:32]
+def fits(mesh: SimplifiedMesh, source: MeshData) -> bool:
+    """Whether the result fits in the source's slots of the compiled model (and is smaller)."""
+    n = len(mesh.vert)
+    texcoords_fit = len(mesh.texcoord) == 0 or n <= len(source.texcoord)
+    return (len(mesh.face) < len(source.face) and n <= len(source.vert)
+            and len(mesh.normal) <= len(source.normal) and texcoords_fit)
 
 
-def cached_simplify(vert: np.ndarray, face: np.ndarray, cfg: SimplifyConfig,
+_FIELDS = ("vert", "texcoord", "face", "normal", "facenormal")
+
+
+def cached_simplify(source: MeshData, cfg: SimplifyConfig, textured: bool,
                     cache_dir: Path | None) -> tuple[SimplifiedMesh, bool]:
     """simplify_mesh through an on-disk cache; returns (mesh, was_cached)."""
-    target = target_faces(vert, face, cfg)
+    target = target_faces(source, cfg)
+    textured = textured and source.textured
     path = None
     if cache_dir is not None:
-        path = cache_dir / f"{_cache_key(vert, face, target, cfg)}.npz"
+        h = hashlib.sha256(f"v{ALGORITHM_VERSION} {target} {textured} {cfg.weld_tol_m!r}".encode())
+        h.update(source.digest())
+        path = cache_dir / f"{h.hexdigest()[:32]}.npz"
         if path.exists():
             try:
                 with np.load(path, allow_pickle=False) as z:
-                    return SimplifiedMesh(z["vert"], z["face"], z["source_face"]), True
+                    return SimplifiedMesh(*(z[k] for k in _FIELDS)), True
             except (OSError, ValueError, KeyError):
                 pass  # unreadable entry: recompute and overwrite
-    mesh = simplify_mesh(vert, face, target, cfg.weld_tol_m)
+    mesh = simplify_mesh(source, target, textured, cfg.weld_tol_m)
     if path is not None:
         try:
             cache_dir.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".tmp.npz")
             with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, vert=mesh.vert, face=mesh.face, source_face=mesh.source_face)
+                np.savez(fh, **{k: getattr(mesh, k) for k in _FIELDS})
             os.replace(tmp, path)  # atomic: parallel workers never read half a file
         except OSError:
             pass  # a read-only cache only costs time
     return mesh, False
 
 
-def visible_meshes(model: mujoco.MjModel, geom_groups: tuple[int, ...]) -> dict[int, int]:
-    """mesh id -> number of visible geoms drawing it (group shown and alpha > 0)."""
-    uses: dict[int, int] = {}
+def meshes_on_subtree(model: mujoco.MjModel, body_id: int) -> set[int]:
+    """Mesh ids of geoms on `body_id` or any body below it (rigidly carried along)."""
+    inside = np.zeros(model.nbody, dtype=bool)
+    inside[body_id] = True
+    for b in range(body_id + 1, model.nbody):  # parents always come before children
+        inside[b] = inside[model.body_parentid[b]]
+    geoms = np.flatnonzero(inside[model.geom_bodyid] & (model.geom_type == mujoco.mjtGeom.mjGEOM_MESH))
+    return {int(model.geom_dataid[g]) for g in geoms}
+
+
+def visible_meshes(model: mujoco.MjModel, geom_groups: tuple[int, ...]) -> dict[int, tuple[int, bool]]:
+    """mesh id -> (number of visible geoms drawing it, whether any draws it textured)."""
+    uses: dict[int, tuple[int, bool]] = {}
     for g in range(model.ngeom):
         if (model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and int(model.geom_group[g]) in geom_groups
                 and model.geom_rgba[g, 3] > 0):
-            mesh_id = int(model.geom_dataid[g])
-            uses[mesh_id] = uses.get(mesh_id, 0) + 1
+            mesh_id, mat = int(model.geom_dataid[g]), int(model.geom_matid[g])
+            textured = mat >= 0 and bool((model.mat_texid[mat] >= 0).any())
+            count, was_textured = uses.get(mesh_id, (0, False))
+            uses[mesh_id] = (count + 1, was_textured or textured)
     return uses
 
 
-def write_mesh(render_model: mujoco.MjModel, source: mujoco.MjModel, mesh_id: int, mesh: SimplifiedMesh) -> None:
-    """Overwrite mesh `mesh_id` of render_model in place (it only ever shrinks)."""
-    nv, nf = len(mesh.vert), len(mesh.face)
-    if nv > source.mesh_vertnum[mesh_id] or nf > source.mesh_facenum[mesh_id]:
-        raise ValueError(f"simplified mesh {mesh_id} is larger than its source")
-    vert_adr, face_adr = int(source.mesh_vertadr[mesh_id]), int(source.mesh_faceadr[mesh_id])
-    kept = face_adr + mesh.source_face
-    # mesh_vertnum stays as it is: the unused tail of the vertex block is never indexed.
-    render_model.mesh_vert[vert_adr:vert_adr + nv] = mesh.vert
-    render_model.mesh_face[face_adr:face_adr + nf] = mesh.face
-    # Corner normals / texture coordinates of the original triangle: smooth shading and
-    # textures survive the decimation.
-    render_model.mesh_facenormal[face_adr:face_adr + nf] = source.mesh_facenormal[kept]
-    if source.mesh_texcoordadr[mesh_id] >= 0:
-        render_model.mesh_facetexcoord[face_adr:face_adr + nf] = source.mesh_facetexcoord[kept]
+def write_mesh(render_model: mujoco.MjModel, source_model: mujoco.MjModel, mesh_id: int,
+               mesh: SimplifiedMesh) -> None:
+    """Overwrite mesh `mesh_id` of render_model in place (check `fits` first).
+
+    The counts of vertices, normals and texture coordinates stay as they are: the unused
+    tails of those blocks are simply never indexed."""
+    n, nf = len(mesh.vert), len(mesh.face)
+    va, fa = int(source_model.mesh_vertadr[mesh_id]), int(source_model.mesh_faceadr[mesh_id])
+    na, ta = int(source_model.mesh_normaladr[mesh_id]), int(source_model.mesh_texcoordadr[mesh_id])
+    render_model.mesh_vert[va:va + n] = mesh.vert
+    render_model.mesh_normal[na:na + len(mesh.normal)] = mesh.normal
+    render_model.mesh_face[fa:fa + nf] = mesh.face
+    render_model.mesh_facenormal[fa:fa + nf] = mesh.facenormal
+    if len(mesh.texcoord):
+        render_model.mesh_texcoord[ta:ta + n] = mesh.texcoord
+        render_model.mesh_facetexcoord[fa:fa + nf] = mesh.face
     render_model.mesh_facenum[mesh_id] = nf
 
 
 def simplified_render_model(model: mujoco.MjModel, cfg: SimplifyConfig, geom_groups: tuple[int, ...],
-                            cache_dir: Path | None) -> tuple[mujoco.MjModel, SimplifyStats]:
-    """A copy of `model` whose visible meshes are simplified; `model` is untouched."""
+                            cache_dir: Path | None, overrides: dict[int, SimplifyConfig] | None = None,
+                            ) -> tuple[mujoco.MjModel, SimplifyStats]:
+    """A copy of `model` whose visible meshes are simplified; `model` is untouched.
+
+    overrides: mesh id -> settings for that mesh instead of `cfg` (e.g. finer meshes for
+    the parts that ride along with a camera and are always seen from close by)."""
     import time
 
     start = time.perf_counter()
     render_model = model.__copy__()
     uses = visible_meshes(model, geom_groups)
-    before = after = hits = 0
-    for mesh_id, count in uses.items():
-        va, vn = int(model.mesh_vertadr[mesh_id]), int(model.mesh_vertnum[mesh_id])
-        fa, fn = int(model.mesh_faceadr[mesh_id]), int(model.mesh_facenum[mesh_id])
-        mesh, hit = cached_simplify(model.mesh_vert[va:va + vn], model.mesh_face[fa:fa + fn], cfg, cache_dir)
-        write_mesh(render_model, model, mesh_id, mesh)
-        before += fn * count
-        after += len(mesh.face) * count
+    overrides = overrides or {}
+    before = after = hits = kept = 0
+    for mesh_id, (count, textured) in uses.items():
+        source = MeshData.from_model(model, mesh_id)
+        mesh, hit = cached_simplify(source, overrides.get(mesh_id, cfg), textured, cache_dir)
         hits += int(hit)
-    return render_model, SimplifyStats(len(uses), before, after, hits, time.perf_counter() - start)
+        before += len(source.face) * count
+        if fits(mesh, source):
+            write_mesh(render_model, model, mesh_id, mesh)
+            after += len(mesh.face) * count
+        else:
+            kept += 1
+            after += len(source.face) * count
+    return render_model, SimplifyStats(len(uses), kept, before, after, hits, time.perf_counter() - start)
