@@ -84,6 +84,12 @@ class Server:
         from server.store import AdapterStore, safetensors_loader
 
         cfg = self.cfg
+        from server.zenoh_config import ZenohConfigError, make_config, server_settings
+
+        try:  # a bad Zenoh config file fails before the (slow) model load
+            make_config(server_settings(cfg.port, cfg.connect, cfg.zenoh_config))
+        except ZenohConfigError as exc:
+            raise StartupError(str(exc)) from None
         if not cfg.adapters.is_dir():
             raise StartupError(f"adapter folder {cfg.adapters} does not exist (create it, or pass --adapters DIR)")
         if not cfg.base.is_file():
@@ -229,7 +235,7 @@ class Server:
         if self.session is not None:
             self.session.close()
             self.session = None
-        log.info("stopped")
+            log.info("stopped")
 
 
 class JsonFormatter(logging.Formatter):

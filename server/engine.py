@@ -77,11 +77,6 @@ class Engine:
             self._stacks.move_to_end(key)
         return stacked
 
-    def forget_stacks(self, adapter_id: str) -> None:
-        """Drop stacked weights that hold an old version (called when an adapter changes)."""
-        for key in [k for k in self._stacks if any(a == adapter_id for a, _ in k)]:
-            del self._stacks[key]
-
     # ---------------------------------------------------------------- stages
     def _pixels(self, frames: list[Frame]) -> tuple[torch.Tensor, torch.Tensor]:
         images = np.stack([f.images for f in frames])                        # (R, 2, H, W, 3) uint8
