@@ -1,9 +1,14 @@
 """One task's demonstration work (runs inside a tail-demos worker process).
 
-(1) Build a camera-less TaskEnv and run the ScriptedExpert from training init states until
-enough episodes succeed (failed ones are dropped). (2) Build a camera env, replay each
-kept episode's simulator states with `set_sim_state` + `render_views`, and stream the
-frames into one LIBERO-layout hdf5 (`hdf5_io.DemoFileWriter`: NAME.tmp, renamed when whole).
+(1) Expert phase: a camera-less TaskEnv; the ScriptedExpert runs from training init states
+until enough episodes succeed. Each success is verified by replaying its recorded actions
+from the same reset (states and low-dim observations are re-recorded from that replay, so
+the file's actions reproduce the file's states exactly); failures are dropped.
+(2) Render phase: a camera env replays each kept episode's simulator states with
+`set_sim_state` + `render_views` into a one-demo part file; the parts are then copied
+into the task's LIBERO-layout hdf5 (`hdf5_io.DemoFileWriter`: NAME.tmp, renamed when
+whole). Attempts, kept episodes and parts are saved under OUT/<suite>/.work/<task>/
+(`sim_client.demo_work`), so a killed run resumes where it stopped.
 
 Init states and seeds: attempt j starts from init state TRAIN_INIT[j % 40] with its own
 expert seed (from --seed, suite, task and j). The first 40 attempts use each training init
@@ -183,8 +188,8 @@ def verify_by_replay(env, init_index: int, episode) -> SavedEpisode | _FailedAtt
             flags = np.zeros(n, dtype=np.uint8)
             flags[-1] = 1
             return SavedEpisode(actions=actions[:n], sim_states=np.stack(states),
-                                   low_dim={k: np.stack(v) for k, v in low.items()},
-                                   rewards=flags, dones=flags.copy(), steps=n)
+                                low_dim={k: np.stack(v) for k, v in low.items()},
+                                rewards=flags, dones=flags.copy(), steps=n)
     return _FailedAttempt(reason="replaying the recorded actions did not reach the goal", steps=len(actions))
 
 

@@ -4,7 +4,8 @@ The per-task work (expert phase, replay rendering, the hdf5) is in `sim_client.d
 Tasks run in spawned worker processes (`python -m sim_client.demos --worker JOB_JSON`) that
 report progress as JSON lines on a private pipe, so no pickle crosses the process boundary
 and a crashed worker comes back as a failed task. A re-run skips tasks whose final file
-exists (a file with the final name is always whole); a leftover `.tmp` is replaced.
+exists (a file with the final name is always whole), replaces a leftover `.tmp`, and
+continues an unfinished task from its saved attempts and rendered demos.
 """
 from __future__ import annotations
 
