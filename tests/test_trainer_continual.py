@@ -113,4 +113,6 @@ def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     prog = json.loads((out / "lora" / "progress.json").read_text())
     backward = [e for e in prog["history"][1]["evals"] if e["suite"] == "spatial"]
     assert backward and backward[0]["artefact"] == "spatial.safetensors"  # suite 0's own adapter file, re-run
+    first = prog["history"][0]["evals"][-1]  # the evaluation that gave F_0 (one eval in a 1-epoch stage)
+    assert backward[0]["actions_sha256"] == first["actions_sha256"]  # the re-run acted identically
     assert results["methods"]["fft"]["fwt"] is not None

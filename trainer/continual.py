@@ -122,7 +122,8 @@ class MethodRun:
                 record.append({"suite": suite, "policy": policy.label, "artefact": Path(policy.artefact).name
                                if policy.artefact else None, "successes": wins, "episodes": len(res.episodes),
                                "per_task": res.to_json()["per_task"],
-                               "steps": [e["steps"] for e in res.episodes]})
+                               "steps": [e["steps"] for e in res.episodes],
+                               "actions_sha256": [e["actions_sha256"] for e in res.episodes]})
         barrier(self.info)
         return result
 

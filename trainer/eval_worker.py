@@ -11,6 +11,7 @@ same episode.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import sys
@@ -51,6 +52,25 @@ def load_policy(spec: dict):
     return LocalPolicy(model, adapter=adapter, adapter_id=spec.get("label", "eval")), torch
 
 
+def _make_render_context_current(env) -> None:
+    """robosuite's offscreen render does not make its own GL context current, so with two
+    envs in one process the second env's context stays current and the first env renders
+    wrong images (measured: mean pixel difference 59 / 255). Bind the right one first."""
+    ctx = getattr(getattr(env, "sim", None), "_render_context_offscreen", None)
+    if ctx is not None and getattr(ctx, "gl_ctx", None) is not None:
+        ctx.gl_ctx.make_current()
+
+
+def _recording(act, digest):
+    """Wrap policy.act so every action's bytes go into `digest`: two evaluations that
+    acted identically have the same digest (how TAIL's BWT = 0 is checked, not assumed)."""
+    def wrapped(step, images, state):
+        reply = act(step, images, state)
+        digest.update(reply.action.astype("<f8").tobytes())
+        return reply
+    return wrapped
+
+
 def main() -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -81,10 +101,13 @@ def main() -> int:
                 envs[ekey] = TaskEnv(spec, cameras=True, camera_size=job.get("camera_size", 128),
                                      fast_render=job.get("fast_render", False))
             envs.move_to_end(ekey)
+            _make_render_context_current(envs[ekey])
+            digest = hashlib.sha256()
+            policy.act = _recording(type(policy).act.__get__(policy), digest)
             report = run_episode(envs[ekey], policy, job["init_index"], job["max_steps"])
             _emit({"result": {"id": job["id"], "success": bool(report.success), "steps": report.steps,
                               "status": report.status, "reason": report.failure_reason,
-                              "seconds": report.seconds}})
+                              "seconds": report.seconds, "actions_sha256": digest.hexdigest()[:16]}})
         except Exception as exc:  # reported to the parent, which decides
             _emit({"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
                    "id": job.get("id")})

@@ -144,7 +144,8 @@ class Evaluator:
                 if job["task_index"] == t:
                     r = results[job["id"]]
                     episodes_out.append({"task": t, "init": job["init_index"], "success": r["success"],
-                                         "steps": r["steps"], "status": r["status"]})
+                                         "steps": r["steps"], "status": r["status"],
+                                         "actions_sha256": r["actions_sha256"]})
             wins = [e["success"] for e in episodes_out if e["task"] == t]
             per_task[t] = sum(wins) / len(wins)
         mean = sum(e["success"] for e in episodes_out) / max(1, len(episodes_out))
