@@ -31,7 +31,7 @@ except ImportError:  # reported when a simplified model is asked for
     fast_simplification = None
 
 # Bump when the algorithm changes so stale cache entries are never reused.
-ALGORITHM_VERSION = 3
+ALGORITHM_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -155,7 +155,7 @@ def _weld_corners(mesh: MeshData, textured: bool, weld_tol_m: float):
     return pos[first], (uv[first] if textured else uv), tris[good]
 
 
-def crease_normals(vert: np.ndarray, face: np.ndarray, crease_deg: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
+def crease_normals(vert: np.ndarray, face: np.ndarray, crease_deg: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
     """Per-corner normals: the area-weighted mean of the normals of the triangles around
     the corner's vertex that bend less than `crease_deg` from the corner's own triangle.
     Returns (normals (N, 3), facenormal (F, 3) indices), equal normals shared."""
