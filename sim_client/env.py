@@ -14,6 +14,10 @@ SETTLE_STEPS zero-motion steps with the gripper open, as LIBERO's own evaluation
 settle steps are part of the reset: they are not returned as episode steps, and a replay
 of recorded actions from `reset(i)` sees exactly the state the recorder saw.
 
+Fixture layout: LIBERO also re-draws fixture positions (not part of the MuJoCo state) at
+every reset; `reset(i)` seeds that draw with `i`, so reset(i) is identical in every
+process (see reset_to_state).
+
 Init-state split: TRAIN_INIT (the first 40 of a task's 50 fixed states) for
 demonstrations, EVAL_INIT (the last 10) held out for evaluation only.
 """
@@ -32,6 +36,7 @@ from sim_client.suites import TaskSpec
 TRAIN_INIT = range(0, 40)
 EVAL_INIT = range(40, 50)
 SETTLE_STEPS = 5
+LAYOUT_SEED_BASE = 7919  # fixture-layout seed = base + init index (see reset_to_state)
 CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 
@@ -119,12 +124,24 @@ class TaskEnv:
             raise EnvError(
                 f"init_index must be in 0-{len(self._init_states) - 1}, got {init_index}"
             )
-        return self.reset_to_state(self._init_states[init_index])
+        return self.reset_to_state(self._init_states[init_index], layout_seed=init_index)
 
-    def reset_to_state(self, flat_state: np.ndarray) -> Observation:
-        """Reset to any flattened MuJoCo state (e.g. a randomised extra start), then settle."""
-        with contextlib.redirect_stdout(io.StringIO()):
-            self._env.reset()
+    def reset_to_state(self, flat_state: np.ndarray, layout_seed: int = 0) -> Observation:
+        """Reset to any flattened MuJoCo state (e.g. a randomised extra start), then settle.
+
+        LIBERO re-samples fixture placements (cabinet, stove, ... body positions in the
+        model, which are not part of the flattened state) from numpy's global RNG on every
+        reset. We seed that draw with `layout_seed` (the init index for `reset(i)`) and put
+        the caller's global RNG state back, so a reset is a pure function of its arguments
+        and replays reproduce their episodes in any process.
+        """
+        saved = np.random.get_state()
+        try:
+            np.random.seed(LAYOUT_SEED_BASE + int(layout_seed))
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._env.reset()
+        finally:
+            np.random.set_state(saved)
         # robosuite keeps the Panda gripper's rate-limited command across soft resets; a
         # fresh model starts it at zero, so do the same or replays would diverge.
         for robot in self.libero_env.robots:

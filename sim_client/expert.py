@@ -39,13 +39,21 @@ class ExpertEpisode:
     init_index: int = -1
 
 
-def plan_goal(goal_state: list[list[str]]) -> list[list[str]]:
+def plan_goal(goal_state: list[list[str]], articulated: dict[str, str] | None = None) -> list[list[str]]:
     """Order the goal's predicates into an executable sequence.
 
     Switches first (turnon/turnoff), then openings, then closing drawers that nothing is
-    put into, then placements, then the remaining closings.
+    put into, then placements, then the remaining closings. Putting something `in` an
+    articulated region (a drawer, the microwave) needs it open: an `open` step is added
+    (it is skipped at run time if the region is open already).
     """
+    goal_state = [list(p) for p in goal_state]
+    articulated = articulated or {}
     filled = {p[2] for p in goal_state if p[0] == "in" and len(p) == 3}
+    for region in sorted(filled & set(articulated)):
+        opener = ["open", articulated[region]]
+        if opener not in goal_state:
+            goal_state.append(opener)
 
     def rank(p: list[str]) -> int:
         kind = p[0]
@@ -83,6 +91,19 @@ def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
         raise skills.SkillFailed(f"no skill for predicate {pred}")
 
 
+def _articulated_regions(scene: Scene) -> dict[str, str]:
+    """Region -> what to `open` before putting something in it (drawers, the microwave)."""
+    out = {name: name for name, site in scene.le.object_sites_dict.items() if site.joints}
+    for name, fixture in scene.le.fixtures_dict.items():
+        art = getattr(fixture, "object_properties", {}).get("articulation", {})
+        if art.get("default_open_ranges") and fixture.joints:
+            # a fixture's own contain region (microwave_1_heating_region) opens with it
+            for site in scene.le.object_sites_dict:
+                if site.startswith(name + "_") and site not in out:
+                    out[site] = name
+    return out
+
+
 class ScriptedExpert:
     def __init__(self, task_spec: TaskSpec, seed: int = 0):
         self.task = task_spec
@@ -93,7 +114,7 @@ class ScriptedExpert:
         rng = np.random.default_rng([self.seed, int(init_index)])
         motion = Motion(env, rng, max_steps)
         scene = Scene(env.libero_env)
-        plan = plan_goal(env.libero_env.parsed_problem["goal_state"])
+        plan = plan_goal(env.libero_env.parsed_problem["goal_state"], _articulated_regions(scene))
         reason = ""
         try:
             motion.wait_until_still()

@@ -147,9 +147,10 @@ class Clearance:
             for dz in (0.0, 0.03, 0.06):
                 for da in (-0.01, 0.01):
                     samples.append(point + side * opening * axis + da * across + [0, 0, dz])
-        for t in np.linspace(-0.08, 0.08, 5):
-            for dz in (0.09, 0.13):
-                samples.append(point + t * axis + [0, 0, dz])
+        for t in np.linspace(-0.1, 0.1, 7):  # the hand is ~20 cm long along the axis
+            for dz in (0.04, 0.08, 0.12):
+                for da in (-0.035, 0.0, 0.035):  # the hand is ~7 cm thick across
+                    samples.append(point + t * axis + da * across + [0, 0, dz])
         pts = np.array(samples)
         best = np.full(len(pts), 0.05)
         for g in self.geoms:
@@ -162,3 +163,24 @@ class Clearance:
             out = np.maximum(np.abs(local) - h, 0.0)
             best = np.minimum(best, np.linalg.norm(out, axis=1))
         return float(best.sum())
+
+
+def path_top(scene: Scene, start_xy, end_xy, radius: float, ignore_bodies: set[int]) -> float:
+    """Highest collision surface within `radius` of the straight path start_xy -> end_xy.
+
+    Used to carry a held object over fixtures (a cabinet between the table and a drawer).
+    The robot and the held object are ignored.
+    """
+    m = scene.m
+    start, end = np.asarray(start_xy, float), np.asarray(end_xy, float)
+    pts = start + np.linspace(0, 1, 12)[:, None] * (end - start)
+    top = -np.inf
+    for g in range(m.ngeom):
+        b = m.geom_bodyid[g]
+        if m.geom_contype[g] == 0 or b in ignore_bodies or m.body(b).name.startswith(("robot0", "gripper0")):
+            continue
+        box = scene.geom_box([g])
+        gap = np.maximum(np.maximum(box.lo[:2] - pts, pts - box.hi[:2]), 0.0)
+        if np.min(np.linalg.norm(gap, axis=1)) < radius:
+            top = max(top, box.hi[2])
+    return float(top)

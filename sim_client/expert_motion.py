@@ -36,8 +36,8 @@ class MotionStyle:
     @classmethod
     def sample(cls, rng: np.random.Generator) -> "MotionStyle":
         return cls(
-            gain=float(rng.uniform(8.0, 12.0)),
-            vmax=float(rng.uniform(0.7, 1.0)),
+            gain=float(rng.uniform(12.0, 16.0)),
+            vmax=float(rng.uniform(0.85, 1.0)),
             smooth=float(rng.uniform(0.2, 0.45)),
             noise=float(rng.uniform(0.06, 0.16)),
         )
@@ -112,6 +112,33 @@ class Motion:
             a += np.pi  # turning the hand the other way keeps joint 7 off its upper limit
         self.target_rot = yaw_rotation(a) @ self.down
 
+    def facing_rotation(self, approach: np.ndarray) -> np.ndarray:
+        """Hand orientation pointing along horizontal `approach`, fingers closing vertically."""
+        local_close = self.eef_rot().T @ self._finger_axis_3d()
+        # hand frame: column 2 is the approach axis; the closing axis is fixed in the hand
+        z = np.asarray(approach, float) / np.linalg.norm(approach)
+        best = None
+        for up in (np.array([0, 0, 1.0]), np.array([0, 0, -1.0])):
+            x_close = up
+            # build a frame whose closing axis (in hand coords local_close) maps to `up`
+            # and whose approach axis (hand z) maps to z
+            y = np.cross(z, x_close)
+            frame_world = np.column_stack([x_close, y, z])
+            lc = local_close / np.linalg.norm(local_close)
+            frame_local = np.column_stack([lc, np.cross([0, 0, 1.0], lc), [0, 0, 1.0]])
+            rot = frame_world @ frame_local.T
+            turn = np.linalg.norm(rotation_error(rot, self.eef_rot()))
+            if best is None or turn < best[0]:
+                best = (turn, rot)
+        return best[1]
+
+    def _finger_axis_3d(self) -> np.ndarray:
+        sim = self.env.sim
+        left = sim.data.body_xpos[sim.model.body_name2id("gripper0_leftfinger")]
+        right = sim.data.body_xpos[sim.model.body_name2id("gripper0_rightfinger")]
+        v = np.array(left - right)
+        return v / max(np.linalg.norm(v), 1e-9)
+
     def _closing_axis_at(self, rot: np.ndarray) -> np.ndarray:
         # The closing axis is fixed in the hand frame; express it via the current hand pose.
         local = self.eef_rot().T @ self.closing_axis()
@@ -145,14 +172,14 @@ class Motion:
         n = np.linalg.norm(v)
         if n > st.vmax:
             v *= st.vmax / n
-        elif 1e-6 < n < 0.12 and dist > 0.004:
-            v *= 0.12 / n  # the OSC lags small commands; keep closing the last centimetre
+        elif 1e-6 < n < 0.15 and dist > 0.004:
+            v *= 0.15 / n  # the OSC lags small commands; keep closing the last centimetre
         # OU wobble, fading within ~8 cm of the waypoint and off in precise phases.
         self._ou += -st.noise_theta * self._ou + st.noise * self.rng.normal(size=3)
         fade = 0.0 if precise else min(1.0, dist / 0.08)
         v = v + fade * self._ou * 0.5
-        rot = rotation_error(self.target_rot, self.eef_rot()) / ROT_SCALE * 1.5
-        rot = np.clip(rot, -0.6, 0.6)
+        rot = rotation_error(self.target_rot, self.eef_rot()) / ROT_SCALE * 2.0
+        rot = np.clip(rot, -0.7, 0.7)
         cmd = np.concatenate([v, rot])
         k = 0.0 if precise else st.smooth
         cmd = k * self._prev + (1 - k) * cmd
@@ -168,8 +195,23 @@ class Motion:
             self.step(np.concatenate([self._arm_action(target, precise), [self.grip]]))
         return False
 
+    def transit(self, target, tol: float = 0.015, max_steps: int = 90, clearance: float = 0.0) -> bool:
+        """Go to `target` through free space: up first, across, then down onto it.
+
+        The hand never descends while moving sideways, so it does not sweep through a
+        drawer it just opened or an object next to the goal.
+        """
+        target = np.asarray(target, dtype=np.float64)
+        here = self.eef_pos()
+        if np.linalg.norm(target[:2] - here[:2]) > 0.05:
+            hz = max(here[2], target[2]) + clearance
+            if hz - here[2] > 0.02:
+                self.move_to([here[0], here[1], hz], tol=0.02, max_steps=30)
+            self.move_to([target[0], target[1], hz], tol=0.02, max_steps=max_steps)
+        return self.move_to(target, tol=tol, max_steps=max_steps)
+
     def _rot_ok(self) -> bool:
-        return np.linalg.norm(rotation_error(self.target_rot, self.eef_rot())) < 0.08
+        return np.linalg.norm(rotation_error(self.target_rot, self.eef_rot())) < 0.12
 
     def wait_until_still(self, max_steps: int = 20, speed: float = 0.02) -> None:
         """Pause (gripper unchanged) until free objects stop moving, e.g. after a reset."""

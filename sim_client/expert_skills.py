@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_client.expert_geometry import Clearance, Scene, category
+from sim_client.expert_geometry import Clearance, Scene, category, path_top
 from sim_client.expert_motion import CLOSE, OPEN, Motion, yaw_rotation
 
 GRASP_PARAMS_FILE = Path(__file__).with_name("grasp_params.json")
@@ -63,12 +63,24 @@ def _grasp_pose(scene: Scene, motion: Motion, obj: str, p: dict):
         point = scene.object_pos(obj) + rot @ np.asarray(p["handle_offset"])
         axis = rot @ np.asarray(p.get("handle_axis", [0.0, 1.0, 0.0]))
     else:
-        # Close across the narrower horizontal side of the object's own frame.
+        # Close across a horizontal side the hand can span (the narrower one if none),
+        # sliding the grasp along the other side to where the hand has most room.
         horiz = [i for i in range(3) if abs(rot[2, i]) < 0.7]
         horiz = horiz if len(horiz) >= 2 else [0, 1]
-        narrow = min(horiz, key=lambda i: ext[i])
-        axis = rot[:, narrow].copy()
-        point = center.copy()
+        fits = [i for i in horiz if ext[i] <= MAX_OPENING_HALF] or [min(horiz, key=lambda i: ext[i])]
+        best = None
+        for i in fits:
+            u = rot[:, i].copy()
+            along = rot[:, [j for j in horiz if j != i][0]].copy()
+            slide = min(0.4 * ext[[j for j in horiz if j != i][0]], 0.03)
+            for t in (0.0, -slide, slide):
+                cand = center + t * along
+                cand[2] = z
+                flat_u = np.array([u[0], u[1], 0.0]) / max(np.linalg.norm(u[:2]), 1e-9)
+                score = clear.score(cand, flat_u, opening=ext[i] + 0.02) - 2.0 * abs(t)
+                if best is None or score > best[0] + 1e-6:
+                    best = (score, cand, u)
+        _, point, axis = best
     axis = np.array([axis[0], axis[1], 0.0])
     axis /= max(np.linalg.norm(axis), 1e-9)
     point = np.array([point[0], point[1], z])
@@ -86,7 +98,17 @@ def _place_target(scene: Scene, obj: str, target: str, relation: str):
             # a container (basket, tray, caddy): clear its walls, drop inside
             top = max(top, scene.object_box(parent).hi[2])
         elif relation == "in":
-            top = pos[2] - abs(scene.site_mat(target) @ size)[2] * 0.5
+            # a drawer: aim at the part of the region that sticks out of the cabinet
+            half = abs(scene.site_mat(target) @ size)
+            top = pos[2] - half[2] * 0.5
+            joints = scene.le.object_sites_dict[target].joints
+            if joints:
+                fixture = scene.le.get_object(parent)
+                pull = _open_sign(fixture) * scene.joint_axis_world(joints[0])
+                pull[2] = 0.0
+                pull /= max(np.linalg.norm(pull), 1e-9)
+                reach = max(float(abs(pull[:2]) @ half[:2]) - 0.012, 0.0)
+                pos = pos + pull * reach
         elif relation == "on":
             top = pos[2] + size[2]
         return pos[:2], top, relation == "in"
@@ -101,18 +123,22 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
     motion.set_yaw_for_axis(axis)
     above = point + np.array([0, 0, rng.uniform(0.08, 0.12)])
     motion.grip = OPEN
-    motion.move_to(above, tol=0.015, max_steps=70)
+    motion.transit(above, tol=0.015, max_steps=70)
     # re-aim from above: the object may have moved (settling, nudged by the approach)
     point, axis, box = _grasp_pose(scene, motion, obj, p)
     motion.set_yaw_for_axis(axis)
     motion.move_to(point + [0, 0, 0.02], tol=0.01, max_steps=30, precise=True)
-    motion.move_to(point, tol=0.006, max_steps=25, precise=True)
-    motion.close_gripper(int(rng.integers(9, 13)))
+    motion.move_to(point, tol=0.008, max_steps=25, precise=True)
+    motion.close_gripper(int(rng.integers(8, 11)))
     if motion.finger_gap() < 0.004:
         raise SkillFailed(f"grasp of {obj} closed on nothing")
-    # lift clear, then measure how the object hangs below the hand
-    lift_z = max(motion.eef_pos()[2] + 0.10, box.hi[2] + 0.10)
-    motion.move_to([point[0], point[1], lift_z], tol=0.02, max_steps=40)
+    # lift straight up to the carrying height first (never drag the object sideways
+    # into a fixture), then measure how it hangs below the hand
+    xy, support_z, drop = _place_target(scene, obj, target, relation)
+    below_est = motion.eef_pos()[2] - box.lo[2]
+    carry_z = max(motion.eef_pos()[2] + 0.10, support_z + below_est + 0.07)
+    here = motion.eef_pos()
+    motion.move_to([here[0], here[1], carry_z], tol=0.02, max_steps=50)
     obj_box = scene.object_box(obj)
     if obj_box.lo[2] < box.lo[2] + 0.02:
         raise SkillFailed(f"{obj} slipped out of the grasp")
@@ -120,11 +146,17 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
     below = motion.eef_pos()[2] - obj_box.lo[2]            # hand above object bottom
     xy, support_z, drop = _place_target(scene, obj, target, relation)
     goal_xy = np.asarray(xy) + hang[:2]
-    carry_z = max(lift_z, support_z + below + 0.06)
+    held = set(scene.subtree(scene.object_body(obj)))
+    radius = float(np.max(obj_box.half[:2])) + 0.02
+    obstacles = path_top(scene, scene.object_pos(obj)[:2], xy, radius, held)
+    carry_z = max(carry_z, support_z + below + 0.05, obstacles + below + 0.03)
+    here = motion.eef_pos()
+    if carry_z > here[2] + 0.02:
+        motion.move_to([here[0], here[1], carry_z], tol=0.02, max_steps=30)
     motion.move_to([goal_xy[0], goal_xy[1], carry_z], tol=0.02, max_steps=90)
     release_z = support_z + below + (0.03 if drop else p["place_clearance"])
-    motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=0.008, max_steps=40, precise=True)
-    motion.open_gripper(int(rng.integers(7, 10)))
+    motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=0.01, max_steps=40, precise=True)
+    motion.open_gripper(int(rng.integers(5, 8)))
     motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
 
 
@@ -144,7 +176,7 @@ def push(scene: Scene, motion: Motion, obj: str, target: str) -> None:
         z = box.lo[2] + 0.012
         motion.grip = CLOSE
         motion.set_yaw_for_axis(np.array([-u[1], u[0]]))
-        motion.move_to([start[0], start[1], box.hi[2] + 0.06], tol=0.015, max_steps=70)
+        motion.transit([start[0], start[1], box.hi[2] + 0.06], tol=0.015, max_steps=70)
         motion.move_to([start[0], start[1], z], tol=0.008, max_steps=30, precise=True)
         end = start + u * dist
         motion.move_to([end[0], end[1], z], tol=0.006, max_steps=60, precise=True)
@@ -186,24 +218,28 @@ def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
     handle = _front_geom_point(scene, joint, pull)
     lo, hi = scene.joint_range(joint)
     if want_open:
+        # Hand pitched level, pointing into the cabinet, fingers closing vertically
+        # around the horizontal handle bar (the drawer above blocks a top-down grasp).
         target_q = lo + 0.01 if sign < 0 else hi - 0.01
-        motion.set_yaw_for_axis(pull)
+        motion.target_rot = motion.facing_rotation(-pull)
         motion.grip = OPEN
-        grasp = handle + pull * 0.005
-        motion.move_to(grasp + pull * 0.06 + [0, 0, 0.08], tol=0.015, max_steps=70)
-        motion.move_to(grasp + [0, 0, 0.06], tol=0.01, max_steps=30, precise=True)
-        motion.move_to(grasp, tol=0.006, max_steps=30, precise=True)
+        pre = handle + pull * 0.12
+        motion.transit(pre + [0, 0, 0.03], tol=0.02, max_steps=70)
+        motion.move_to(pre, tol=0.01, max_steps=30, precise=True)
+        motion.move_to(handle + pull * 0.005, tol=0.006, max_steps=40, precise=True)
         motion.close_gripper(10)
         travel = abs(target_q - scene.joint_qpos(joint))
         motion.move_to(motion.eef_pos() + pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
         motion.open_gripper(6)
-        motion.move_to(motion.eef_pos() + pull * 0.05 + [0, 0, 0.06], tol=0.02, max_steps=25)
+        motion.move_to(motion.eef_pos() + pull * 0.06, tol=0.02, max_steps=25)
+        motion.target_rot = motion.down.copy()
+        motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
     else:
         travel = abs(scene.joint_qpos(joint) - (hi if sign < 0 else lo))
         motion.set_yaw_for_axis(np.array([-pull[1], pull[0]]))
         motion.grip = CLOSE
         start = handle + pull * 0.035
-        motion.move_to(start + [0, 0, 0.08], tol=0.015, max_steps=70)
+        motion.transit(start + [0, 0, 0.08], tol=0.015, max_steps=70)
         motion.move_to(start, tol=0.008, max_steps=30, precise=True)
         motion.move_to(start - pull * (travel + 0.05), tol=0.008, max_steps=60, precise=True)
         motion.move_to(motion.eef_pos() + pull * 0.06 + [0, 0, 0.04], tol=0.02, max_steps=25)
@@ -230,7 +266,7 @@ def hinge_door(scene: Scene, motion: Motion, fixture_name: str, want_open: bool)
         tangent /= max(np.linalg.norm(tangent), 1e-9)
         contact = anchor + r * 0.85 + axis * ((edge - anchor) @ axis)
         if k == 0:
-            motion.move_to(contact - tangent * 0.06 + [0, 0, 0.08], tol=0.02, max_steps=70)
+            motion.transit(contact - tangent * 0.06 + [0, 0, 0.08], tol=0.02, max_steps=70)
             motion.move_to(contact - tangent * 0.06, tol=0.01, max_steps=40, precise=True)
         motion.move_to(contact + tangent * 0.03, tol=0.01, max_steps=3, precise=True)
     motion.move_to(motion.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=20)
@@ -249,7 +285,7 @@ def knob(scene: Scene, motion: Motion, fixture_name: str, want_on: bool) -> None
     motion.set_yaw_for_axis(across)
     motion.grip = OPEN
     point = np.array([anchor[0], anchor[1], box.hi[2] - 0.012])
-    motion.move_to(point + [0, 0, 0.08], tol=0.015, max_steps=70)
+    motion.transit(point + [0, 0, 0.08], tol=0.015, max_steps=70)
     motion.move_to(point, tol=0.006, max_steps=30, precise=True)
     motion.close_gripper(10)
     direction = (sign if want_on else -sign) * np.sign(axis[2] or 1.0)

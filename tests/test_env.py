@@ -57,6 +57,12 @@ def test_replay_is_deterministic_and_states_roundtrip(env):
             env.step(a)
         ends.append(env.get_sim_state())
     np.testing.assert_array_equal(ends[0], ends[1])
+    # fixture placements (model body_pos, outside the flattened state) are fixed per init
+    env.reset(2)
+    layout = env.sim.model._model.body_pos.copy()
+    env.reset(3)
+    env.reset(2)
+    np.testing.assert_array_equal(env.sim.model._model.body_pos, layout)
     env.reset(4)
     env.set_sim_state(ends[0])
     np.testing.assert_array_equal(env.get_sim_state(), ends[0])
