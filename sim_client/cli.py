@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
     r.add_argument("--episodes", type=int, default=1, help="episodes per task (held-out init states 40-49)")
     r.add_argument("--adapter", default=None, help="adapter id to ask for (default: the suite name)")
+    r.add_argument("--fallback", default=None, metavar="ID",
+                   help="adapter to ask while --adapter is not served yet (e.g. base); "
+                        "--adapter is tried again every step")
     r.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     r.add_argument("--mcap-dir", default=None, help="where episode MCAP files go (default runs/sim/<run>)")
     r.add_argument("--no-mcap", action="store_true", help="record nothing")
@@ -145,7 +148,7 @@ def cmd_run(args) -> int:
                        mcap_dir=mcap_dir, image_format=args.image_format,
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
                        server_wait_s=args.server_wait, local_base=args.local_base,
-                       local_adapter=args.local_adapter, workers=args.workers)
+                       local_adapter=args.local_adapter, workers=args.workers, fallback=args.fallback)
     try:
         if args.local_base or args.local_adapter:
             _check_local(config, args.adapter)
@@ -200,6 +203,7 @@ def _check_local(config: RunConfig, adapter_arg: str | None) -> None:
 
 def _check_server(config: RunConfig) -> None:
     """Bounded wait for a live tail-serve that has the adapter; fills in version and base."""
+    from server.client import PolicyError
     from sim_client.episode import RemotePolicy, ServerAbsent
 
     try:
@@ -209,23 +213,41 @@ def _check_server(config: RunConfig) -> None:
         raise RuntimeError(str(e)) from None
     try:
         policy.wait_for_server(config.server_wait_s)
-        entry = policy.adapter_info()
-        if entry is None:
-            listing = policy.client.adapters()
-            raise RuntimeError(f"tail-serve has no adapter {config.adapter!r} "
-                               f"(it serves: {', '.join(_adapter_names(listing)) or 'none'})")
-        if entry.get("rejected"):
-            raise RuntimeError(f"tail-serve rejected adapter {config.adapter!r}: {entry['rejected']}")
+        listing = policy.client.adapters()
+        entry, problem = _served_entry(listing, config.adapter)
+        if problem and config.fallback:
+            fallback, fallback_problem = _served_entry(listing, config.fallback)
+            if fallback_problem:
+                raise RuntimeError(f"{problem}; fallback: {fallback_problem}")
+            print(f"tail-sim run: {problem}; starting with {config.fallback!r}", file=sys.stderr)
+            entry = {"base_fingerprint": fallback.get("base_fingerprint")}
+        elif problem:
+            raise RuntimeError(problem)
         # a file present at server start loads on first use: its version is learnt from the first reply
         version = entry.get("version", entry.get("adapter_version"))
         config.expected_version = None if version is None else str(version)
         config.base_fingerprint = str(entry.get("base_fingerprint") or _server_base(policy) or "")
+    except PolicyError as e:
+        raise _NoServer(f"tail-serve did not list its adapters: {e}") from None
     except ServerAbsent as e:
         where = config.zenoh_config or ", ".join(config.connect or ["tcp/127.0.0.1:7447"])
         raise _NoServer(f"no tail-serve reachable (namespace {config.namespace!r}, {where}, waited "
                         f"{config.server_wait_s:g} s): {e}") from None
     finally:
         policy.close()
+
+
+def _served_entry(listing: dict, adapter_id: str) -> tuple[dict, str]:
+    """(the listing's entry for adapter_id, "" or why it cannot be served)."""
+    from sim_client.episode import find_adapter
+
+    entry = find_adapter(listing, adapter_id)
+    if entry is None:
+        served = ", ".join(_adapter_names(listing)) or "none"
+        return {}, f"tail-serve has no adapter {adapter_id!r} (it serves: {served})"
+    if entry.get("rejected"):
+        return entry, f"tail-serve rejected adapter {adapter_id!r}: {entry['rejected']}"
+    return entry, ""
 
 
 def _server_base(policy) -> str:

@@ -45,6 +45,10 @@ class ServerRejected(RuntimeError):
     """The server answered with an error reply."""
 
 
+class AdapterUnavailable(ServerRejected):
+    """The server does not serve the adapter (unknown id, or its file was rejected)."""
+
+
 class EpisodeInterrupted(KeyboardInterrupt):
     """Ctrl-C during an episode; the file is finished and `.report` says how far it got."""
 
@@ -61,6 +65,7 @@ class PolicyReply:
     server_ms: float | None = None  # None for the local back end
     retries: int = 0
     server: dict[str, Any] = field(default_factory=dict)  # replica, queue/compute ms, batch size
+    expected_version: str | None = None  # the version this adapter id was expected to answer with
 
 
 class Policy(Protocol):
@@ -86,14 +91,20 @@ class RemotePolicy:
 
     def __init__(self, adapter_id: str, namespace: str = "tail", connect: list[str] | None = None,
                  zenoh_config: str | None = None, timeout_s: float = 5.0,
-                 retry: RetryConfig | None = None, expected_version: str | None = None):
+                 retry: RetryConfig | None = None, expected_version: str | None = None,
+                 fallback_id: str | None = None):
         from server.client import PolicyClient
         from server.zenoh_config import client_settings
 
         self.adapter_id = adapter_id
+        # asked for a step while adapter_id is not served (e.g. "base" until training drops a file);
+        # adapter_id is tried again at every step, so the switch happens as soon as it is served
+        self.fallback_id = fallback_id
         self.retry = retry or RetryConfig()
-        self.expected_version = expected_version
+        self.expected_versions: dict[str, str] = {adapter_id: expected_version} if expected_version else {}
         self.version_mismatches = 0
+        self._last_versions: dict[str, str] = {}
+        self._on_fallback = False
         self.client = PolicyClient(namespace, client_settings(connect, zenoh_config), timeout_s)
         # the frames behind the server's window (it keeps CONTEXT steps, the new one included)
         self._history: deque = deque(maxlen=SERVER_CONTEXT - 1)
@@ -112,46 +123,56 @@ class RemotePolicy:
             self._history = deque(self._history, maxlen=max(0, context - 1))
         return replicas
 
-    def adapter_info(self) -> dict[str, Any] | None:
-        """The server's entry for this adapter (version, fingerprint), or None if it has none."""
-        from server.client import PolicyError
-
-        try:
-            listing = self.client.adapters()
-        except PolicyError as e:
-            raise ServerAbsent(f"tail-serve did not list its adapters: {e}") from None
-        return find_adapter(listing, self.adapter_id)
-
     def start_episode(self, session_id: str, instruction: str) -> None:
         self._session_id = session_id
         self._instruction = instruction
         self.version_mismatches = 0
+        self._last_versions: dict[str, str] = {}
         self._history.clear()
+
+    @property
+    def expected_version(self) -> str | None:
+        return self.expected_versions.get(self.adapter_id)
 
     def act(self, step: int, images: np.ndarray, state: np.ndarray) -> PolicyReply:
         images = np.ascontiguousarray(images, dtype=np.uint8)
         state = np.asarray(state, dtype=np.float32)
-        reply, retries = self._send_with_retries(self._request(step, images, state, step == 0))
+        adapter_id = self.adapter_id
+        try:
+            reply, retries = self._send_with_retries(self._request(step, images, state, step == 0, adapter_id))
+            if self._on_fallback:
+                log.warning("step %d: adapter %s is served now; leaving fallback %s", step, adapter_id,
+                            self.fallback_id)
+                self._on_fallback = False
+        except AdapterUnavailable as e:
+            if not self.fallback_id:
+                raise
+            if not self._on_fallback:
+                log.warning("step %d: %s; asking %s until it is served", step, e, self.fallback_id)
+                self._on_fallback = True
+            adapter_id = self.fallback_id
+            reply, retries = self._send_with_retries(self._request(step, images, state, step == 0, adapter_id))
         self._history.append((step, images, state))
+        if reply.adapter_id != adapter_id:
+            raise ServerRejected(f"asked adapter {adapter_id!r}, reply came from {reply.adapter_id!r}")
         version = str(reply.adapter_version)
-        if reply.adapter_id != self.adapter_id:
-            raise ServerRejected(f"asked adapter {self.adapter_id!r}, reply came from {reply.adapter_id!r}")
-        if self.expected_version is None:
-            self.expected_version = version
-        elif version != self.expected_version:
+        expected = self.expected_versions.setdefault(adapter_id, version)
+        if version != expected:
             self.version_mismatches += 1
-            log.warning("step %d: adapter %s answered with version %s, expected %s", step,
-                        self.adapter_id, version, self.expected_version)
+            if version != self._last_versions.get(adapter_id):  # log each new version once
+                log.warning("step %d: adapter %s answered with version %s, expected %s", step,
+                            adapter_id, version, expected)
+        self._last_versions[adapter_id] = version
         return PolicyReply(action=np.asarray(reply.action, dtype=np.float64), adapter_id=reply.adapter_id,
                            adapter_version=version, server_ms=round(float(reply.server_ms), 3),
-                           retries=retries,
+                           retries=retries, expected_version=expected,
                            server={"replica_id": reply.replica_id, "queue_ms": round(reply.queue_ms, 3),
                                    "compute_ms": round(reply.compute_ms, 3), "batch_size": reply.batch_size})
 
-    def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool):
+    def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool, adapter_id: str):
         from server.protocol import ActRequest
 
-        return ActRequest(adapter_id=self.adapter_id, session_id=self._session_id, step=step,
+        return ActRequest(adapter_id=adapter_id, session_id=self._session_id, step=step,
                           images=images, state=state, instruction=self._instruction, reset=reset,
                           client_time_ns=time.time_ns())
 
@@ -165,7 +186,7 @@ class RemotePolicy:
         for attempt in range(self.retry.attempts):
             try:
                 if rebuild:
-                    self._replay_history()
+                    self._replay_history(request.adapter_id)
                     rebuild, rebuilt = False, True
                 return self.client.act(request), attempt
             except PolicyError as e:
@@ -173,6 +194,8 @@ class RemotePolicy:
                 if e.code == "bad_step" and self._history and not rebuilt:
                     rebuild = True  # once per step: a second refusal is a real error
                     continue
+                if e.code in ("unknown_adapter", "adapter_invalid"):
+                    raise AdapterUnavailable(f"tail-serve refused step {request.step}: {e}") from None
                 if e.code not in RETRYABLE_CODES:
                     raise ServerRejected(f"tail-serve refused step {request.step}: {e}") from None
                 if attempt + 1 < self.retry.attempts:
@@ -183,9 +206,9 @@ class RemotePolicy:
         raise ServerGone(f"tail-serve stopped answering at step {request.step} after "
                          f"{self.retry.attempts} tries ({last})")
 
-    def _replay_history(self) -> None:
+    def _replay_history(self, adapter_id: str) -> None:
         for i, (step, images, state) in enumerate(self._history):
-            self.client.act(self._request(step, images, state, reset=i == 0))
+            self.client.act(self._request(step, images, state, i == 0, adapter_id))
         log.warning("rebuilt session %s on the server from its last %d frames",
                     self._session_id, len(self._history))
 
@@ -292,6 +315,7 @@ class EpisodeReport:
     adapter_version: str | None = None
     version_mismatches: int = 0
     retries: int = 0
+    answered_by: list[str] = field(default_factory=list)
     mcap_path: str = ""
     latencies_ms: list[float] = field(default_factory=list, repr=False)
 
@@ -304,7 +328,7 @@ class EpisodeReport:
     def result_message(self) -> dict[str, Any]:
         """The /episode/result message."""
         keys = ("success", "steps", "seconds", "status", "failure_reason", "latency_p50_ms",
-                "latency_p99_ms", "adapter_version", "version_mismatches", "retries")
+                "latency_p99_ms", "adapter_version", "version_mismatches", "retries", "answered_by")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -326,6 +350,7 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
     task = env.task
     session_id = session_id or f"{task.suite}-{task.index}-{init_index}-{time.time_ns()}"
     latencies: list[float] = []
+    answered_by: list[str] = []  # "adapter vN" in the order they first answered
     steps, success, status, reason, version, retries = 0, False, "policy_failure", "", None, 0
     start = time.perf_counter()
     try:
@@ -339,8 +364,11 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
             client_ms = (time.perf_counter() - t0) * 1e3
             latencies.append(client_ms)
             version, retries = reply.adapter_version, retries + reply.retries
+            who = f"{reply.adapter_id} v{version}" if version else reply.adapter_id
+            if who not in answered_by:
+                answered_by.append(who)
             if recorder is not None:
-                expected = getattr(policy, "expected_version", version)
+                expected = reply.expected_version or version
                 recorder.log_step(steps, obs.images, obs.state, reply.action, {
                     "backend": policy.backend, "client_latency_ms": round(client_ms, 3),
                     "server_latency_ms": reply.server_ms, "adapter_id": reply.adapter_id,
@@ -368,6 +396,7 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
         steps=steps, seconds=round(time.perf_counter() - start, 3), status=status,
         failure_reason=reason, latency_p50_ms=p50, latency_p99_ms=p99, adapter_version=version,
         version_mismatches=getattr(policy, "version_mismatches", 0), retries=retries,
+        answered_by=answered_by,
         mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies)
     if recorder is not None:
         if version is not None:

@@ -291,6 +291,8 @@ def format_report(report: McapReport) -> str:
         lines.append(f"result: {'SUCCESS' if r.get('success') else 'FAILED'} ({r.get('status')}) "
                      f"after {r.get('steps')} steps, {float(r.get('seconds') or 0):.1f} s, "
                      f"action latency p50/p99 {lat}")
+        if r.get("answered_by"):
+            lines.append(f"answered by: {', '.join(r['answered_by'])}")
         if r.get("failure_reason"):
             lines.append(f"failure reason: {r['failure_reason']}")
     else:

@@ -46,6 +46,7 @@ class RunConfig:
     server_wait_s: float = 10.0
     expected_version: str | None = None
     base_fingerprint: str = ""
+    fallback: str | None = None        # adapter to ask while `adapter` is not served (e.g. "base")
     local_base: str | None = None      # run the policy in each worker instead of asking tail-serve
     local_adapter: str | None = None
     workers: int = 1
@@ -94,7 +95,8 @@ def _open_policy(config: RunConfig):
         policy.adapter_id = config.adapter
         return policy
     policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
-                          timeout_s=config.request_timeout_s, expected_version=config.expected_version)
+                          timeout_s=config.request_timeout_s, expected_version=config.expected_version,
+                          fallback_id=config.fallback)
     policy.retry.attempts = config.retries
     try:
         policy.wait_for_server(config.server_wait_s)
@@ -357,9 +359,11 @@ def summarize(config: RunConfig, suite, tasks: list[int], jobs: list[EpisodeJob]
         row = _aggregate([r for r in reports if r.task_index == t])
         per_task.append({"task_index": t, "name": suite.tasks[t].name, **row})
     versions = sorted({r.adapter_version for r in reports if r.adapter_version})
+    answered_by = list(dict.fromkeys(who for r in reports for who in r.answered_by))
     return {
         "suite": config.suite, "adapter_id": config.adapter,
         "expected_adapter_version": config.expected_version, "adapter_versions_seen": versions,
+        "answered_by": answered_by,
         "base_fingerprint": config.base_fingerprint, "namespace": config.namespace,
         "max_steps": config.max_steps, "seed": config.seed, "mcap_dir": config.mcap_dir,
         "interrupted": interrupted, "tasks": per_task, "overall": _aggregate(reports),
@@ -376,9 +380,9 @@ def format_table(summary: dict[str, Any]) -> str:
 
     head = (f"{'task':>4}  {'name':<44} {'episodes':>8} {'success':>8} {'mean steps':>10} "
             f"{'p50 ms':>8} {'p99 ms':>8} {'not eval':>8}")
-    versions = summary["adapter_versions_seen"] or [summary["expected_adapter_version"] or "-"]
-    lines = [f"suite {summary['suite']}, adapter {summary['adapter_id']} "
-             f"(version {', '.join(map(str, versions))}), max {summary['max_steps']} steps",
+    answered = ", ".join(summary["answered_by"]) or "nobody"
+    lines = [f"suite {summary['suite']}, adapter {summary['adapter_id']} (answered by {answered}), "
+             f"max {summary['max_steps']} steps",
              head, "-" * len(head)]
     rows = [(str(t["task_index"]), t["name"][:44], t) for t in summary["tasks"]]
     rows.append(("all", "", summary["overall"]))

@@ -307,7 +307,10 @@ def test_restarted_server_resumes_the_episode_with_the_same_window(served, env, 
 
 
 @pytest.mark.slow
-def test_hot_swapped_adapter_version_is_logged_and_recorded(served, env, tmp_path, caplog):
+def test_fallback_then_hot_swapped_versions_are_logged_and_recorded(served, env, tmp_path, caplog):
+    """The adapter is not served at first (fallback "base" answers), its file lands after 3
+    steps (v1), a new file replaces it after 8 (v2): /policy/timing shows who answered each
+    step and flags the unexpected version; the client logs both changes."""
     from mcap.reader import make_reader
 
     from policy.checkpoint import load_base
@@ -316,28 +319,36 @@ def test_hot_swapped_adapter_version_is_logged_and_recorded(served, env, tmp_pat
 
     folder = tmp_path / "adapters"
     folder.mkdir()
-    atomic_copy(served.adapters / "spatial.safetensors", folder / "spatial.safetensors")
     model, _ = load_base(served.base)
     make_adapter(tmp_path / "v2.safetensors", model, served.fingerprint, seed=7)
     server, namespace, endpoint = served.server("swap", adapters=folder)
-    policy = RemotePolicy("spatial", namespace, [endpoint])
+    policy = RemotePolicy("spatial", namespace, [endpoint], fallback_id="base")
+    target = folder / "spatial.safetensors"
     try:
         policy.wait_for_server(60)
         recorder = _recorder(tmp_path / "swap.mcap", env)
-        _after_steps(recorder, 3, lambda: atomic_copy(tmp_path / "v2.safetensors", folder / "spatial.safetensors"))
+        _after_steps(recorder, 3, lambda: atomic_copy(served.adapters / "spatial.safetensors", target))
+        _after_steps(recorder, 8, lambda: atomic_copy(tmp_path / "v2.safetensors", target))
         with caplog.at_level("WARNING", logger="tail-sim"):
-            report = run_episode(env, policy, 40, 14, recorder)
+            report = run_episode(env, policy, 40, 16, recorder)
     finally:
         policy.close()
         server.stop()
     assert report.status == "policy_failure" and report.adapter_version == "2", report.failure_reason
-    assert report.version_mismatches >= 1
-    assert any("answered with version 2, expected 1" in r.message for r in caplog.records)
     with open(tmp_path / "swap.mcap", "rb") as f:
         timing = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/policy/timing"])]
-    assert timing[0]["adapter_version"] == "1" and not timing[0]["version_mismatch"]
-    assert timing[-1]["adapter_version"] == "2" and timing[-1]["version_mismatch"]
-    assert timing[-1]["expected_adapter_version"] == "1"
+    answered = [(t["adapter_id"], t["adapter_version"]) for t in timing]
+    segments = [who for i, who in enumerate(answered) if i == 0 or answered[i - 1] != who]
+    assert segments == [("base", "1"), ("spatial", "1"), ("spatial", "2")], answered
+    assert answered[:3] == [("base", "1")] * 3
+    assert not any(t["version_mismatch"] for t in timing if t["adapter_version"] == "1")
+    assert all(t["version_mismatch"] and t["expected_adapter_version"] == "1"
+               for t in timing if t["adapter_version"] == "2")
+    assert report.version_mismatches == answered.count(("spatial", "2"))
+    messages = [r.message for r in caplog.records]
+    assert any("asking base until it is served" in m for m in messages)
+    assert any("adapter spatial is served now" in m for m in messages)
+    assert sum("answered with version 2, expected 1" in m for m in messages) == 1
 
 
 def _episode_frames(make_reader, path: Path):
