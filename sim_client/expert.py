@@ -50,6 +50,7 @@ def plan_goal(goal_state: list[list[str]], articulated: dict[str, str] | None = 
     goal_state = [list(p) for p in goal_state]
     articulated = articulated or {}
     filled = {p[2] for p in goal_state if p[0] == "in" and len(p) == 3}
+    filled |= {articulated[r] for r in filled if r in articulated}
     for region in sorted(filled & set(articulated)):
         opener = ["open", articulated[region]]
         if opener not in goal_state:

@@ -156,9 +156,11 @@ class Motion:
         self.rec.joint_states.append(ld["joint_states"])
         self.rec.gripper_states.append(ld["gripper_states"])
         self.rec.ee_states.append(ld["ee_states"])
-        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        self.rec.actions.append(a.astype(np.float32))
-        _, success = env.step(a)
+        # Execute exactly what is recorded (float32), so replaying the stored actions
+        # reproduces the episode bit for bit.
+        a32 = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0).astype(np.float32)
+        self.rec.actions.append(a32)
+        _, success = env.step(a32.astype(np.float64))
         self.rec.rewards.append(1.0 if success else 0.0)
         if success:
             self.success = True
