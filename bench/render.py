@@ -173,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     except SuiteError as exc:
         print(f"tail-bench render: {exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:  # e.g. fast-simplification not installed
+        print(f"tail-bench render: {exc}", file=sys.stderr)
+        return 3
     stock_fps, fast_fps = m.frames / m.stock_s, m.frames / m.fast_s
     from sim_client.env import CAMERA_NAMES
 

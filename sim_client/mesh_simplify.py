@@ -186,7 +186,7 @@ def crease_normals(vert: np.ndarray, face: np.ndarray, crease_deg: float = 60.0)
 def simplify_mesh(mesh: MeshData, target: int, textured: bool, weld_tol_m: float) -> SimplifiedMesh:
     """Decimate one triangle mesh to about `target` triangles (quadric edge collapse)."""
     if fast_simplification is None:
-        raise RuntimeError("fast render needs the 'fast-simplification' package: pip install fast-simplification")
+        raise ImportError("fast render needs the 'fast-simplification' package: pip install fast-simplification")
     points, uvs, tris = _weld_corners(mesh, textured, weld_tol_m)
     if target < len(tris):
         _, _, collapses = fast_simplification.simplify(

@@ -116,10 +116,15 @@ def libero_env():
     env.close()
 
 
+@pytest.fixture(scope="module")
+def render_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("render_cache")
+
+
 @pytest.mark.slow
-def test_fast_views_match_stock_on_real_states(libero_env, tmp_path_factory):
+def test_fast_views_match_stock_on_real_states(libero_env, render_cache):
     env = libero_env
-    cache = tmp_path_factory.mktemp("render_cache")
+    cache = render_cache
     env.reset(0)
     states = [env.get_sim_state()]
     for _ in range(6):
@@ -150,11 +155,13 @@ def test_fast_views_match_stock_on_real_states(libero_env, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_attach_hook_for_taskenv(libero_env):
+def test_attach_hook_for_taskenv(libero_env, render_cache, monkeypatch):
     env = libero_env
+    monkeypatch.setenv("TAIL_RENDER_CACHE", str(render_cache))  # keep the test out of ~/.cache
     env.reset(1)
     renderer = attach(env)
     try:
+        assert renderer.stats["agentview"].cache_hits > 0  # meshes simplified by the test above
         views = renderer.render_views()
         assert views.shape == (2, env.camera_size, env.camera_size, 3) and views.dtype == np.uint8
         state = env.get_sim_state()
