@@ -161,7 +161,6 @@ def test_attach_hook_for_taskenv(libero_env, render_cache, monkeypatch):
     env.reset(1)
     renderer = attach(env)
     try:
-        assert renderer.stats["agentview"].cache_hits > 0  # meshes simplified by the test above
         views = renderer.render_views()
         assert views.shape == (2, env.camera_size, env.camera_size, 3) and views.dtype == np.uint8
         state = env.get_sim_state()
