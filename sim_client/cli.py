@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--request-timeout", type=float, default=5.0, help="seconds per action request")
     r.add_argument("--retries", type=int, default=6, help="tries per step when the server is gone")
     r.add_argument("--image-format", choices=("png", "jpeg"), default="png")
+    r.add_argument("--fast-render", action="store_true",
+                   help="render with simplified meshes (faster; images differ slightly from stock)")
     r.add_argument("--local-base", default=None, metavar="FILE",
                    help="no server: run this base.safetensors in each worker (local back end)")
     r.add_argument("--local-adapter", default=None, metavar="FILE",
@@ -101,7 +104,10 @@ def cmd_inspect(path: str) -> int:
         print(f"tail-sim inspect: no such file: {path}", file=sys.stderr)
         return EXIT_USAGE
     report = inspect_mcap(path)
-    print(format_report(report))
+    try:
+        print(format_report(report), flush=True)
+    except BrokenPipeError:  # e.g. piped into head
+        sys.stdout = open(os.devnull, "w")
     if not report.valid:
         print(f"tail-sim inspect: {path} is invalid: {report.errors[0]}", file=sys.stderr)
         return 1
@@ -148,7 +154,8 @@ def cmd_run(args) -> int:
                        mcap_dir=mcap_dir, image_format=args.image_format,
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
                        server_wait_s=args.server_wait, local_base=args.local_base,
-                       local_adapter=args.local_adapter, workers=args.workers, fallback=args.fallback)
+                       local_adapter=args.local_adapter, workers=args.workers, fallback=args.fallback,
+                       fast_render=args.fast_render)
     try:
         if args.local_base or args.local_adapter:
             _check_local(config, args.adapter)

@@ -364,7 +364,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
             client_ms = (time.perf_counter() - t0) * 1e3
             latencies.append(client_ms)
             version, retries = reply.adapter_version, retries + reply.retries
-            who = f"{reply.adapter_id} v{version}" if version else reply.adapter_id
+            who = (f"{reply.adapter_id} v{version}" if version and version.isdigit()  # server versions
+                   else f"{reply.adapter_id} ({version})" if version else reply.adapter_id)
             if who not in answered_by:
                 answered_by.append(who)
             if recorder is not None:

@@ -135,6 +135,7 @@ class EpisodeInfo:
     init_index: int = 0
     backend: str = "remote"
     session_id: str = ""
+    renderer: str = "stock"  # "fast" = sim_client.fast_render's simplified meshes
     control_period_ns: int = DEFAULT_CONTROL_PERIOD_NS
     package_version: str = field(default_factory=package_version)
 

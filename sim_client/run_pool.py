@@ -50,6 +50,7 @@ class RunConfig:
     local_base: str | None = None      # run the policy in each worker instead of asking tail-serve
     local_adapter: str | None = None
     workers: int = 1
+    fast_render: bool = False
 
 
 def run_config_json(config: RunConfig) -> str:
@@ -144,7 +145,8 @@ def worker_main(config: RunConfig) -> int:
                     if env is not None:
                         env.close()
                     env, env_task = None, None
-                    env, env_task = TaskEnv(task, cameras=True, camera_size=128), job.task_index
+                    env = TaskEnv(task, cameras=True, camera_size=128, fast_render=config.fast_render)
+                    env_task = job.task_index
                 recorder = None
                 if job.mcap_path:
                     info = EpisodeInfo(suite=suite.name, task_index=task.index, task_name=task.name,
@@ -153,6 +155,7 @@ def worker_main(config: RunConfig) -> int:
                                        base_fingerprint=config.base_fingerprint, seed=config.seed,
                                        init_index=job.init_index, backend=policy.backend,
                                        session_id=job.session_id,
+                                       renderer="fast" if config.fast_render else "stock",
                                        control_period_ns=int(1e9 / env.libero_env.control_freq))
                     recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format)
                 report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
