@@ -255,10 +255,10 @@ def run(args: argparse.Namespace) -> dict:
     root.mkdir(parents=True, exist_ok=True)
     latency_only = args.only == "latency"
     files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS)
-    result: dict = {"preset": args.preset, "dtype": args.dtype, "runs": args.runs, "seconds_per_run": args.seconds,
+    result: dict = {"preset": args.preset, "dtype": args.dtype, "max_batch": args.max_batch, "runs": args.runs, "seconds_per_run": args.seconds,
                     "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2),
                     f"{args.dtype}_matmul_gflops_before": round(matmul_gflops(args.dtype), 1)}
-    servers = [start_server(files, root, "batched", args, [])]
+    servers = [start_server(files, root, "batched", args, ["--max-batch", str(args.max_batch)])]
     try:
         if not latency_only:
             servers.append(start_server(files, root, "naive", args, ["--naive"]))
@@ -310,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=3.0, help="seconds per throughput run")
     p.add_argument("--latency-requests", type=int, default=300, help="requests for p50/p99 (1 client)")
     p.add_argument("--swaps", type=int, default=20, help="adapter replacements under load")
-    p.add_argument("--threads", type=int, default=0, help="server torch threads (0: all cores)")
+    p.add_argument("--threads", type=int, default=0, help="server torch threads (0: the server's default)")
+    p.add_argument("--max-batch", type=int, default=16, help="the batched server's --max-batch")
     p.add_argument("--only", choices=["all", "latency"], default="all",
                    help="latency: p50/p99 per action only (with FLOPs and the bf16 matmul peak)")
     p.add_argument("--workdir", help="keep the base, adapters and server logs here")
