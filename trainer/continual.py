@@ -82,7 +82,8 @@ class MethodRun:
     def load_progress(self) -> dict:
         if self.progress_path.exists():
             prog = art.read_json(self.progress_path)
-            if prog.get("suites") != self.cc.suites[: len(prog.get("suites", []))] and prog.get("history"):
+            done = len(prog.get("history", [])) + (1 if prog.get("stage") else 0)
+            if list(prog.get("suites", []))[:done] != self.cc.suites[:done]:
                 raise art.StateError(f"{self.progress_path}: was run with suites {prog.get('suites')}; "
                                      "use a new --out or the same --suites order")
             return prog
@@ -180,9 +181,8 @@ class MethodRun:
         engine = Engine(model, learner, sd.train, cc.train, self.info,
                         [t.instruction for t in sd.tasks] + replay_instr, replay)
         st = prog["stage"]
-        state_file = self.dir / "state" / "train.safetensors"
-        if st is not None and st["index"] == k and state_file.exists():
-            tensors, meta = art.load_tensors(state_file)
+        if st is not None and st["index"] == k and st.get("state_file"):
+            tensors, meta = art.load_tensors(self.dir / "state" / st["state_file"])
             learner.load_trainable_state(model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
             engine.load_optimizer_state({k2: v for k2, v in tensors.items() if k2.startswith("opt.")}, meta["optimizer"])
         else:
@@ -199,8 +199,12 @@ class MethodRun:
                     continue
                 self._evaluate_and_keep(k, suite, model, learner, st, epoch + 1, eval_file, meta)
                 st["epoch"] = epoch + 1
-                self._save_train_state(state_file, learner, engine, model)
+                # a new file per evaluation, named in the progress: a kill between the two
+                # writes leaves the progress pointing at the state it describes
+                st["state_file"] = f"train-{suite}-e{epoch + 1}.safetensors"
+                self._save_train_state(self.dir / "state" / st["state_file"], learner, engine, model)
                 self.save_progress(prog)
+                self._remove_old_states(st["state_file"])
             st["phase"] = "finetune" if packnet is not None else "backward"
             self.save_progress(prog)
         if st["phase"] == "finetune":
@@ -257,10 +261,15 @@ class MethodRun:
         tensors.update(opt_t)
         art.save_tensors(path, tensors, {"optimizer": opt_meta})
 
+    def _remove_old_states(self, keep: str) -> None:
+        if self.info.is_main:
+            for f in (self.dir / "state").glob("train-*.safetensors"):
+                if f.name != keep:
+                    f.unlink(missing_ok=True)
+
     def _packnet_finetune(self, k, suite, model, learner, engine, st, eval_file, meta, packnet) -> None:
         """Prune the stage's free weights to 25%, fine-tune what was kept, keep that model."""
-        state_file = self.dir / "state" / "train.safetensors"
-        tensors, _ = art.load_tensors(state_file)  # the end of the training phase (also after a resume)
+        tensors, _ = art.load_tensors(self.dir / "state" / st["state_file"])  # the end of the training phase (also after a resume)
         learner.load_trainable_state(model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
         packnet.prune(model)
         epochs = self.cc.packnet_finetune_epochs or max(1, self.cc.train.epochs // 5)
@@ -293,7 +302,8 @@ def run_continual(cc: ContinualConfig, info: DistInfo, workers: int = 1, eval_ma
 
     need_sim = cc.eval_episodes > 0
     data = load_suites(cc, need_sim)
-    evaluator = Evaluator(workers, eval_max_steps, fast_render) if (need_sim and info.is_main) else None
+    evaluator = (Evaluator(workers, eval_max_steps, fast_render, log_path=Path(cc.out) / "eval_workers.log")
+                 if (need_sim and info.is_main) else None)
     config = {"suites": cc.suites, "methods": [m.name for m in cc.methods], "epochs": cc.train.epochs,
               "batch_size": cc.train.batch_size, "eval_every": cc.eval_every, "eval_episodes": cc.eval_episodes,
               "eval_max_steps": eval_max_steps, "seed": cc.train.seed, "base": str(cc.base),

@@ -54,11 +54,14 @@ class EvalResult:
 
 
 class _Worker:
-    def __init__(self, index: int):
+    def __init__(self, index: int, log_path: Path | None = None):
         env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1")
         env.pop("RANK", None), env.pop("WORLD_SIZE", None), env.pop("LOCAL_RANK", None)
+        if log_path is not None:
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+        self.log = open(log_path, "a") if log_path is not None else subprocess.DEVNULL
         self.proc = subprocess.Popen([sys.executable, "-m", "trainer.eval_worker"], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                     stdout=subprocess.PIPE, stderr=self.log, text=True,
                                      env=env, cwd=str(Path(__file__).resolve().parent.parent))
         self.index = index
 
@@ -75,13 +78,17 @@ class _Worker:
             except (OSError, subprocess.TimeoutExpired):
                 self.proc.kill()
                 self.proc.wait()
+        if self.log is not subprocess.DEVNULL:
+            self.log.close()
 
 
 class Evaluator:
-    def __init__(self, workers: int = 1, max_steps: int | None = None, fast_render: bool = False):
+    def __init__(self, workers: int = 1, max_steps: int | None = None, fast_render: bool = False,
+                 log_path: Path | None = None):
         if workers < 1:
             raise EvalError("--workers must be >= 1")
         self.n_workers, self.max_steps, self.fast_render = workers, max_steps, fast_render
+        self.log_path = log_path
         self.workers: list[_Worker] = []
         self.streams: list = []
 
@@ -89,11 +96,12 @@ class Evaluator:
         if self.workers:
             return
         for i in range(self.n_workers):
-            w = _Worker(i)
+            w = _Worker(i, self.log_path)
             stream = w.messages()
             first = next(stream, None)
             if not first or not first.get("ready"):
-                raise EvalError("an evaluation worker failed to start (python -m trainer.eval_worker)")
+                where = f"; see {self.log_path}" if self.log_path else ""
+                raise EvalError(f"an evaluation worker failed to start (python -m trainer.eval_worker){where}")
             self.workers.append(w)
             self.streams.append(stream)
 
