@@ -159,3 +159,28 @@ def test_protocol_imports_without_torch():
     code = "import sys; import server.protocol; assert 'torch' not in sys.modules; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+def test_fuzzed_messages_only_raise_protocol_error():
+    """Random bytes, bit flips and header edits never raise anything but ProtocolError."""
+    rng = np.random.default_rng(0)
+    good = P.encode(_request(images=np.zeros((2, 8, 8, 3), np.uint8)))
+    n = struct.unpack_from("<I", good, 6)[0]
+    header = json.loads(good[10:10 + n])
+    variants = [rng.bytes(int(k)) for k in rng.integers(0, 400, 100)]
+    for _ in range(300):
+        data = bytearray(good)
+        for pos in rng.integers(0, len(data), rng.integers(1, 6)):
+            data[pos] = int(rng.integers(0, 256))
+        variants.append(bytes(data))
+    for key, value in [("shape", [2, 8, 8, -3]), ("shape", "x"), ("shape", [10**9, 10**9]), ("dtype", "<f2"),
+                       ("name", 5), ("shape", [2, 8, 8, 3, 1, 1, 1, 1, 1])]:
+        h = json.loads(json.dumps(header))
+        h["arrays"][0][key] = value
+        body = json.dumps(h).encode()
+        variants.append(struct.pack("<4sHI", b"TAIL", 1, len(body)) + body + good[10 + n:])
+    for data in variants:
+        try:
+            P.decode(data)
+        except P.ProtocolError:
+            pass
