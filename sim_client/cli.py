@@ -138,6 +138,8 @@ def cmd_run(args) -> int:
 
     if args.episodes < 1 or args.workers < 1 or args.max_steps < 0:
         return _fail("--episodes and --workers must be >= 1 and --max-steps >= 0")
+    if args.request_timeout <= 0 or args.server_wait < 0:
+        return _fail("--request-timeout must be > 0 and --server-wait >= 0")
     try:
         suite = get_suite(args.suite)
         tasks = parse_task_list(args.suite, args.tasks)

@@ -235,6 +235,42 @@ class _Scheduler:
         return left
 
 
+class _Progress:
+    """A tqdm bar on a terminal; one plain line per finished episode otherwise (logs, pipes)."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.finished, self.successes = total, 0, 0
+        self.bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=label, unit="ep", file=sys.stderr)
+
+    def write(self, line: str) -> None:
+        if self.bar is not None:
+            self.bar.write(line, file=sys.stderr)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    def done(self, report: EpisodeReport) -> None:
+        self.finished += 1
+        self.successes += report.success
+        line = (f"tail-sim: [{self.finished}/{self.total}] task {report.task_index} init "
+                f"{report.init_index}: {report.status}, {report.steps} steps, {report.seconds:.1f} s"
+                + (f" ({report.failure_reason})" if report.status not in EVALUATED else ""))
+        if self.bar is None:
+            self.write(line)
+            return
+        if report.status not in EVALUATED:
+            self.write(line)
+        self.bar.update(1)
+        self.bar.set_postfix(success=self.successes)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def _missing_report(job: EpisodeJob, suite: str, status: str, reason: str) -> EpisodeReport:
     return EpisodeReport(suite=suite, task_index=job.task_index, init_index=job.init_index,
                          success=False, steps=0, seconds=0.0, status=status, failure_reason=reason,
@@ -243,15 +279,13 @@ def _missing_report(job: EpisodeJob, suite: str, status: str, reason: str) -> Ep
 
 def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple[list[EpisodeReport], bool]:
     """Run every job; returns (reports in job order, interrupted)."""
-    from tqdm import tqdm
-
     events: queue.Queue = queue.Queue()
     workers = [_Worker(i, config, events) for i in range(min(n_workers, len(jobs)))]
     scheduler = _Scheduler(jobs)
     reports: dict[str, EpisodeReport] = {}
     last_fatal = ""
     interrupted = False
-    bar = tqdm(total=len(jobs), desc=f"{config.suite}/{config.adapter}", unit="ep", file=sys.stderr)
+    bar = _Progress(len(jobs), f"{config.suite}/{config.adapter}")
 
     def assign(worker: _Worker) -> None:
         job = None if interrupted else scheduler.next_for(worker, workers)
@@ -275,25 +309,21 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
                     status = "error"
                     reason = f"worker exited with code {worker.proc.returncode} during the episode"
                 reports[worker.job.session_id] = _missing_report(worker.job, config.suite, status, reason)
-                bar.update(1)
+                bar.done(reports[worker.job.session_id])
             return
         if not line.startswith(RESULT_PREFIX):
-            bar.write(line, file=sys.stderr)  # library chatter from the worker
+            bar.write(line)  # library chatter from the worker
             return
         msg = json.loads(line[len(RESULT_PREFIX):])
         if msg["type"] == "ready":
             assign(worker)
         elif msg["type"] == "fatal":
             last_fatal = msg["reason"]
-            bar.write(f"tail-sim: worker {index}: {last_fatal}", file=sys.stderr)
+            bar.write(f"tail-sim: worker {index}: {last_fatal}")
         elif msg["type"] == "result":
             report = EpisodeReport(**msg["report"])
             reports[msg["job"]["session_id"]] = report
-            bar.update(1)
-            bar.set_postfix(success=sum(r.success for r in reports.values()))
-            if report.status not in EVALUATED:
-                bar.write(f"tail-sim: task {report.task_index} init {report.init_index}: "
-                          f"{report.status}: {report.failure_reason}", file=sys.stderr)
+            bar.done(report)
             worker.job = None
             assign(worker)
 
@@ -306,7 +336,7 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
     except KeyboardInterrupt:
         interrupted = True
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the workers finish their files
-        bar.write("tail-sim: interrupted; finishing the episodes in progress", file=sys.stderr)
+        bar.write("tail-sim: interrupted; finishing the episodes in progress")
         for w in workers:
             if w.alive:
                 try:
