@@ -30,8 +30,8 @@ def cluster(tmp_path_factory):
     config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [loopback(router_port)]},
                                   "scouting": {"multicast": {"enabled": False}}}))
     replicas = [ServerProcess(root / "base.safetensors", folder, 0, root / f"{rid}.log", replica_id=rid,
-                              extra=["--zenoh-config", str(config), "--threads", "1"]).start()
-                for rid in ("r1", "r2")]
+                              extra=["--zenoh-config", str(config), "--threads", "1", *extra]).start()
+                for rid, extra in (("r1", []), ("r2", ["--log-json"]))]
     client = PolicyClient("tail", client_settings([loopback(router_port)]), timeout_s=20)
     try:
         client.wait_for_replicas(2, timeout_s=90)
@@ -63,3 +63,7 @@ def test_replicas_share_the_load_and_survive_one_leaving(cluster):
         time.sleep(0.05)
     assert client.replicas() == ["r2"]
     assert {client.act(request("a", f"late{i}", 0, rng)).replica_id for i in range(4)} == {"r2"}
+    log_lines = cluster["replicas"][1].log().splitlines()   # --log-json; stderr warnings may interleave
+    lines = [json.loads(line) for line in log_lines if line.startswith("{")]
+    loaded = [e for e in lines if e.get("event") == "loaded"]
+    assert loaded and loaded[0]["adapter_id"] == "a" and loaded[0]["replica_id"] == "r2"
