@@ -76,7 +76,11 @@ def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
     if kind in ("on", "in"):
         obj, target = pred[1], pred[2]
         if kind == "on" and skills.grasp_params(obj).get("push"):
-            skills.push(scene, motion, obj, target)
+            try:
+                skills.push(scene, motion, obj, target)
+            except skills.SkillFailed:
+                # no room behind it (a cabinet in the way): drag it by the rim instead
+                skills.drag(scene, motion, obj, target)
         else:
             skills.pick_place(scene, motion, obj, target, kind)
     elif kind in ("open", "close"):

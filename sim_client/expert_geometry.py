@@ -140,6 +140,14 @@ class Clearance:
         self.geoms = [g for g in range(m.ngeom) if m.geom_contype[g] != 0 and m.geom_bodyid[g] not in skip]
 
     def score(self, point: np.ndarray, axis: np.ndarray, opening: float = 0.045) -> float:
+        """Sum over hand sample points of the free distance (capped at 5 cm)."""
+        return float(self._distances(point, axis, opening).sum())
+
+    def collisions(self, point: np.ndarray, axis: np.ndarray, opening: float = 0.045) -> int:
+        """How many hand sample points lie inside (or within 5 mm of) an obstacle."""
+        return int((self._distances(point, axis, opening) < 0.005).sum())
+
+    def _distances(self, point: np.ndarray, axis: np.ndarray, opening: float) -> np.ndarray:
         s, m, d = self.scene, self.scene.m, self.scene.d
         across = np.array([-axis[1], axis[0], 0.0])
         samples = []
@@ -162,7 +170,7 @@ class Clearance:
                 continue
             out = np.maximum(np.abs(local) - h, 0.0)
             best = np.minimum(best, np.linalg.norm(out, axis=1))
-        return float(best.sum())
+        return best
 
 
 def path_top(scene: Scene, start_xy, end_xy, radius: float, ignore_bodies: set[int]) -> float:

@@ -161,27 +161,60 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
 
 
 def push(scene: Scene, motion: Motion, obj: str, target: str) -> None:
-    """Slide `obj` across the table until its body is over `target`'s xy."""
+    """Slide `obj` across the table until its body is over `target`'s xy.
+
+    The closed hand goes down just behind the object (opposite the goal), with the hand
+    turned whichever way leaves it most room, and sweeps along the line to the goal.
+    """
+    p = grasp_params(obj)
     xy, _, _ = _place_target(scene, obj, target, "on")
-    box = scene.object_box(obj)
+    clear = Clearance(scene, set(scene.subtree(scene.object_body(obj))))
     for _ in range(3):
+        box = scene.object_box(obj)
         pos = scene.object_pos(obj)
         d = np.asarray(xy) - pos[:2]
         dist = float(np.linalg.norm(d))
         if dist < 0.01:
             return
-        u = d / dist
+        u = np.array([d[0], d[1], 0.0]) / dist
         radius = float(np.mean(box.half[:2]))
-        start = pos[:2] - u * (radius + 0.03)
-        z = box.lo[2] + 0.012
+        start = pos - u * (radius + 0.03)
+        start[2] = box.lo[2] + p.get("push_height", 0.012)
+        options = [u, np.array([-u[1], u[0], 0.0])]
+        axis = max(options, key=lambda a: clear.score(start, a, opening=0.012))
+        if clear.collisions(start, axis, opening=0.012) > 0:
+            raise SkillFailed(f"no room to push {obj}: the hand is blocked behind it")
         motion.grip = CLOSE
-        motion.set_yaw_for_axis(np.array([-u[1], u[0]]))
-        motion.transit([start[0], start[1], box.hi[2] + 0.06], tol=0.015, max_steps=70)
-        motion.move_to([start[0], start[1], z], tol=0.008, max_steps=30, precise=True)
+        motion.set_yaw_for_axis(axis)
+        motion.transit(start + [0, 0, box.hi[2] - box.lo[2] + 0.06], tol=0.015, max_steps=70)
+        motion.move_to(start, tol=0.01, max_steps=30, precise=True)
+        if motion.eef_pos()[2] > start[2] + 0.02:
+            raise SkillFailed(f"no room to push {obj}: the hand is blocked behind it")
         end = start + u * dist
-        motion.move_to([end[0], end[1], z], tol=0.006, max_steps=60, precise=True)
-        motion.move_to(motion.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=20)
-        box = scene.object_box(obj)
+        motion.move_to(end, tol=0.008, max_steps=60, precise=True)
+        motion.move_to(motion.eef_pos() - u * 0.02 + [0, 0, 0.06], tol=0.02, max_steps=20)
+
+
+def drag(scene: Scene, motion: Motion, obj: str, target: str) -> None:
+    """Pinch the object's rim and slide it over the table to `target` (no lift)."""
+    p = grasp_params(obj)
+    point, axis, box = _grasp_pose(scene, motion, obj, p)
+    motion.set_yaw_for_axis(axis)
+    motion.grip = OPEN
+    motion.transit(point + [0, 0, 0.08], tol=0.015, max_steps=70)
+    motion.move_to(point, tol=0.008, max_steps=30, precise=True)
+    motion.close_gripper(int(motion.rng.integers(8, 11)))
+    if motion.finger_gap() < 0.002:
+        raise SkillFailed(f"pinch of {obj} closed on nothing")
+    xy, _, _ = _place_target(scene, obj, target, "on")
+    for _ in range(2):
+        offset = motion.eef_pos()[:2] - scene.object_pos(obj)[:2]
+        goal = np.array([*(np.asarray(xy) + offset), point[2] + 0.004])
+        motion.move_to(goal, tol=0.008, max_steps=70, precise=True)
+        if np.linalg.norm(scene.object_pos(obj)[:2] - xy) < 0.015:
+            break
+    motion.open_gripper(6)
+    motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=20)
 
 
 # -- articulated fixtures --------------------------------------------------------------------
