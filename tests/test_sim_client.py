@@ -226,7 +226,7 @@ def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
     assert not (tmp_path / "spatial_t0_init41_ep1.mcap").exists()
 
 
-def _recorder(path: Path, env) -> "EpisodeRecorder":
+def _recorder(path: Path, env):
     from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
 
     task = env.task
