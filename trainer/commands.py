@@ -90,6 +90,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     """One stage: train `method` on `suite` and write its artefact into `out` atomically."""
     spec = parse_method(method)
     model, fp = load_base(base)
+    model.to(info.device)
     tasks = load_suite(data, suite, data_cfg)
     prev_adapter, stage = None, 0
     ewc = OnlineEWC() if spec.name == "ewc" else None
@@ -100,7 +101,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             stage = int(meta.get("training", {}).get("stage", 0)) + 1
         else:
             prev_model, _ = load_base(init_from)
-            model.load_state_dict(prev_model.state_dict())
+            model.load_state_dict(prev_model.state_dict())  # copies onto the model's device
             state_path = art.method_state_path(init_from)
             if (ewc or packnet) and state_path.exists():
                 tensors, meta = art.load_tensors(state_path)
@@ -110,6 +111,8 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     torch.manual_seed(cfg.seed * 1009 + stage)  # adapter initialisation: the same on every rank and run
     learner = stage_learner(spec, model, stage, prev_adapter, gen, ewc, packnet)
     replay, replay_instr = None, []
+    if spec.name == "er" and not replay_suites:
+        log(info, "adapt er: no --replay-suites given, so the replay buffer is empty (this is plain fft)")
     if spec.name == "er" and replay_suites:
         old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)]
         replay = WindowDataset(old, "train", data_cfg, task_offset=len(tasks))
@@ -145,6 +148,9 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     if ewc is not None:
         consolidate_ewc(ewc, model, train, engine, cfg, info, stage)
     if info.is_main:
+        model.cpu()
+        if learner.aset is not None:
+            learner.aset.cpu()
         art.write_artefact(target, model, learner, fp, suite, tasks, training,
                            {"epochs_done": len(history["val_loss"]),
                             **{k: (v[-1] if v else None) for k, v in history.items()}})

@@ -132,6 +132,7 @@ class MethodRun:
     def run(self) -> dict:
         prog = self.load_progress()
         model, self.base_fp = load_base(self.cc.base)
+        model.to(self.info.device)
         ewc = OnlineEWC() if self.spec.name == "ewc" else None
         packnet = PackNet(model) if self.spec.name == "packnet" else None
         for k, suite in enumerate(self.cc.suites):

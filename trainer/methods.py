@@ -122,21 +122,22 @@ class Learner:
 
 
 def pretrain_learner(model: nn.Module) -> Learner:
-    aset = AdapterSet(model, pretrain_adapter_config())
+    aset = AdapterSet(model, pretrain_adapter_config()).to(next(model.parameters()).device)
     return Learner("pretrain", pretrain_parameters(model, aset), aset=aset)
 
 
 def stage_learner(spec: MethodSpec, model: nn.Module, stage: int, prev_adapter: dict | None,
                   generator: torch.Generator, ewc: OnlineEWC | None = None,
                   packnet: PackNet | None = None) -> Learner:
-    """The learner for `stage` of a curriculum (the model already holds the previous stage's weights)."""
+    """The learner for `stage` of a curriculum (the model already holds the previous stage's
+    weights, on its device; an adapter set is created on the same device)."""
     if spec.uses_adapter:
-        aset = AdapterSet(model, spec.adapter_config())
+        aset = AdapterSet(model, spec.adapter_config()).to(next(model.parameters()).device)
         if prev_adapter is not None:
             aset.load_tensors(prev_adapter)
             with torch.no_grad():  # seeded noise: a resumed run draws the same
                 for p in aset.trainable_parameters():
-                    p.add_(torch.randn(p.shape, generator=generator) * INIT_NOISE_STD)
+                    p.add_((torch.randn(p.shape, generator=generator) * INIT_NOISE_STD).to(p))
         return Learner(spec.name, adapter_parameters(model, aset), aset=aset)
     if spec.name == "packnet":
         if packnet is None:

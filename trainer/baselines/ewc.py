@@ -26,6 +26,8 @@ class OnlineEWC:
         total = None
         for name, p in model.named_parameters():
             if name in self.fisher and p.requires_grad:
+                if self.fisher[name].device != p.device:  # loaded from a file: move once
+                    self.fisher[name], self.anchor[name] = self.fisher[name].to(p.device), self.anchor[name].to(p.device)
                 term = (self.fisher[name] * (p - self.anchor[name]) ** 2).sum()
                 total = term if total is None else total + term
         if total is None:
