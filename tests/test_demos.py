@@ -278,13 +278,19 @@ def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
 
 
 def test_worker_process_failure_is_reported(tmp_path):
-    """A spawned worker that cannot run its job comes back as a failed task, not a hang."""
-    job = TaskJob(suite="no_such_suite", task_index=0, demos=1, valid=0, out=str(tmp_path), max_attempts=1)
+    """Spawned workers (two at a time) that cannot run their jobs come back as failed
+    tasks with their reasons, not as a hang."""
+    jobs = [TaskJob(suite=name, task_index=0, demos=1, valid=0, out=str(tmp_path), max_attempts=1)
+            for name in ("no_such_suite", "other_missing_suite", "third_missing_suite")]
     events = []
-    pool = demos.WorkerPool(1, tmp_path / "logs", lambda j, e: events.append(e))
-    (r,) = pool.run([job])
-    assert r.status == "failed" and "no_such_suite" in r.error
-    assert events and events[-1]["event"] == "error"
+    pool = demos.WorkerPool(2, tmp_path / "logs", lambda j, e: events.append((j.suite, e["event"])))
+    results = pool.run(jobs)
+    assert sorted(r.suite for r in results) == sorted(j.suite for j in jobs)
+    for r in results:
+        assert r.status == "failed" and r.suite in r.error
+    assert sorted(events) == sorted((j.suite, "error") for j in jobs)
+    assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == [
+        "no_such_suite_00.log", "other_missing_suite_00.log", "third_missing_suite_00.log"]
 
 
 @pytest.mark.slow
