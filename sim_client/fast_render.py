@@ -134,8 +134,14 @@ class _GLView:
         if self.con is not None:
             self.gl.make_current()
             self.con.free()
+            self.con = None  # the binding's destructor frees again: let it run in our context too
             self.gl.free()
-            self.con = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
 
 
 def frustum_visible(model: mujoco.MjModel, data: mujoco.MjData, camera_id: int, aspect: float = 1.0) -> np.ndarray:
@@ -164,7 +170,7 @@ class FastRenderer:
                  config: FastRenderConfig | None = None):
         self.config = config or FastRenderConfig()
         self._source = source
-        self.model, self.data, self._stock_context = physics_of(source)
+        self.model, self.data, _ = physics_of(source)
         limit = min(self.model.vis.global_.offwidth, self.model.vis.global_.offheight)
         if not 16 <= size <= limit:
             raise ValueError(f"size must be in 16..{limit}, got {size}")
@@ -266,9 +272,9 @@ class FastRenderer:
     def _follow_source(self) -> None:
         # A hard reset (robosuite's default) compiles a new model and MjSim: rebuild from it
         # (cheap once its meshes are cached) rather than draw a stale scene.
-        model, data, context = physics_of(self._source)
+        model, data, _ = physics_of(self._source)
         if model is not self.model:
-            self.model, self.data, self._stock_context = model, data, context
+            self.model, self.data = model, data
             self._build()
         self.data = data
 
@@ -294,9 +300,12 @@ class FastRenderer:
 
     def _restore_stock_context(self) -> None:
         # robosuite's sim.render does not make its own GL context current; leave it current
-        # so stock rendering in the same process keeps working after ours.
-        if self._stock_context is not None:
-            self._stock_context.gl_ctx.make_current()
+        # so stock rendering in the same process keeps working after ours. It is looked up
+        # each time, never kept: holding robosuite's render context past a hard reset would
+        # let it be freed later, while the new one is current, deleting the new one's objects.
+        context = physics_of(self._source)[2]
+        if context is not None:
+            context.gl_ctx.make_current()
 
     def _close_views(self) -> None:
         for view in self._views.values():

@@ -172,3 +172,27 @@ def test_attach_hook_for_taskenv(libero_env, render_cache, monkeypatch):
         assert np.abs(stock.astype(np.int16) - views.astype(np.int16)).mean() <= MAX_MEAN_ABS_DIFF
     finally:
         renderer.close()
+
+
+@pytest.mark.slow
+def test_follows_a_hard_reset_and_keeps_stock_rendering_intact(libero_env, render_cache):
+    """robosuite's default hard reset compiles a new model and MjSim (and GL context)."""
+    env = libero_env
+    robosuite_env = env.libero_env
+    renderer = FastRenderer(robosuite_env, config=FastRenderConfig(cache_dir=str(render_cache)))
+    try:
+        renderer.render()
+        old_model = renderer.model
+        robosuite_env.hard_reset = True
+        try:
+            robosuite_env.reset()
+        finally:
+            robosuite_env.hard_reset = False
+        assert robosuite_env.sim.model._model is not old_model
+        fast = renderer.render()
+        assert renderer.model is robosuite_env.sim.model._model
+        stock = env.render_views()
+        assert np.abs(stock.astype(np.int16) - fast.astype(np.int16)).mean() <= MAX_MEAN_ABS_DIFF
+    finally:
+        renderer.close()
+    assert np.array_equal(env.render_views(), stock)
