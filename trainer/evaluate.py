@@ -3,8 +3,8 @@
 Parallel worker processes (trainer/eval_worker.py) run the episodes through
 sim_client's environment wrapper and its local policy back end; they live for the whole
 run so the LIBERO environments they build are reused. Episode e of a task always starts
-from init state 40 + e, and a task is always given to the same worker, so re-running an
-evaluation with the same files reproduces it exactly.
+from init state 40 + e in a freshly reset env, so re-running an evaluation with the same
+files reproduces it exactly (per-episode action digests show it).
 """
 from __future__ import annotations
 
@@ -117,7 +117,9 @@ class Evaluator:
         jid = 0
         for pos, t in enumerate(tasks):
             for e in range(episodes):
-                per_worker[pos % len(self.workers)].append({
+                # fixed job -> worker assignment; every episode starts from its own init state
+                # in a freshly reset env, so the outcome does not depend on the worker anyway
+                per_worker[jid % len(self.workers)].append({
                     "id": jid, "policy": policy.to_json(), "suite": suite, "task_index": t,
                     "init_index": EVAL_INIT_START + e, "max_steps": max_steps, "fast_render": self.fast_render})
                 jid += 1
@@ -147,8 +149,9 @@ class Evaluator:
         if errors:
             raise EvalError(f"evaluation failed: {errors[0]}")
         episodes_out, per_task = [], {}
-        for pos, t in enumerate(tasks):
-            for job in per_worker[pos % len(self.workers)]:
+        jobs = sorted((j for w in per_worker for j in w), key=lambda j: j["id"])
+        for t in tasks:
+            for job in jobs:
                 if job["task_index"] == t:
                     r = results[job["id"]]
                     episodes_out.append({"task": t, "init": job["init_index"], "success": r["success"],
