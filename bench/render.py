@@ -29,6 +29,8 @@ class Measurement:
     frames: int
     stock_s: float
     fast_s: float
+    stock_cpu_s: float       # process CPU time (all threads, llvmpipe's included): less load-sensitive
+    fast_cpu_s: float
     mean_abs_diff: float
     per_view_diff: list[float]
     profile: dict            # fast path per camera: scene_ms, draw_read_ms, scene_geoms
@@ -90,7 +92,7 @@ def measure(env, renderer, states: list[np.ndarray]) -> Measurement:
     n_views = len(renderer.camera_names)
     env.set_sim_state(states[0])
     env.render_views(), renderer.render()  # warm-up: first draws upload buffers
-    stock_s = fast_s = 0.0
+    stock_s = fast_s = stock_cpu = fast_cpu = 0.0
     abs_sum = np.zeros(n_views)
     done = 0
     sample = None
@@ -99,20 +101,22 @@ def measure(env, renderer, states: list[np.ndarray]) -> Measurement:
         # Alternate the order so neither path always runs on a warm cache.
         order = ("stock", "fast") if i % 2 == 0 else ("fast", "stock")
         for path in order:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             if path == "stock":
                 stock = env.render_views()
                 stock_s += time.perf_counter() - t
+                stock_cpu += time.process_time() - c
             else:
                 fast = renderer.render()
                 fast_s += time.perf_counter() - t
+                fast_cpu += time.process_time() - c
         abs_sum += np.abs(stock.astype(np.int16) - fast.astype(np.int16)).mean(axis=(1, 2, 3))
         done += n_views
         if sample is None or i == len(states) // 2:
             sample = (stock.copy(), fast.copy())
     profile = renderer.profile()
     per_view = (abs_sum / len(states)).tolist()
-    return Measurement(done, stock_s, fast_s, float(np.mean(per_view)), per_view,
+    return Measurement(done, stock_s, fast_s, stock_cpu, fast_cpu, float(np.mean(per_view)), per_view,
                        profile, renderer.stats_line, sample)
 
 
@@ -183,9 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         write_png(args.png, m, CAMERA_NAMES)
     lines = [
         f"task {args.suite}/{args.task}, {m.frames} frames (128x128 views) per path",
-        f"{'path':<6} {'frames/s':>9} {'ms/frame':>9}",
-        f"{'stock':<6} {stock_fps:9.1f} {1000 * m.stock_s / m.frames:9.1f}",
-        f"{'fast':<6} {fast_fps:9.1f} {1000 * m.fast_s / m.frames:9.1f}",
+        f"{'path':<6} {'frames/s':>9} {'ms/frame':>9} {'cpu ms/frame':>13}",
+        f"{'stock':<6} {stock_fps:9.1f} {1000 * m.stock_s / m.frames:9.1f} {1000 * m.stock_cpu_s / m.frames:13.1f}",
+        f"{'fast':<6} {fast_fps:9.1f} {1000 * m.fast_s / m.frames:9.1f} {1000 * m.fast_cpu_s / m.frames:13.1f}",
         f"speed-up {stock_fps and fast_fps / stock_fps:.2f}x, mean |diff| {m.mean_abs_diff:.2f} / 255 "
         f"(per view {', '.join(f'{c} {d:.2f}' for c, d in zip(CAMERA_NAMES, m.per_view_diff))})",
         *(f"fast {cam}: cull + scene {p['scene_ms']:.2f} ms, draw + read-back {p['draw_read_ms']:.2f} ms, "
