@@ -132,6 +132,11 @@ class ScriptedExpert:
                         motion.hold(3)  # let released objects settle before checking
                     except skills.SkillFailed as e:
                         reason = str(e)
+                    except (ValueError, IndexError, ZeroDivisionError, FloatingPointError) as e:
+                        # a geometry case the skill does not handle: report, don't crash
+                        # a whole generation run
+                        reason = f"skill error on {' '.join(pred)}: {type(e).__name__}: {e}"
+                        raise EpisodeOver(reason) from None
                         motion.open_gripper(4)
                         motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=15)
                 if not scene.holds(pred):

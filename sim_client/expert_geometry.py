@@ -48,8 +48,13 @@ class Scene:
         body_ids = set(body_ids)
         return [
             g for g in range(self.m.ngeom)
-            if self.m.geom_bodyid[g] in body_ids and self.m.geom_contype[g] != 0
+            if self.m.geom_bodyid[g] in body_ids and self.collides(g)
         ]
+
+    def collides(self, g: int) -> bool:
+        # MuJoCo pairs geoms by contype/conaffinity bits; some LIBERO assets (microwave)
+        # collide through conaffinity only. Pure visual geoms have both at zero.
+        return self.m.geom_contype[g] != 0 or self.m.geom_conaffinity[g] != 0
 
     def geom_box(self, geoms) -> Box:
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
@@ -137,7 +142,7 @@ class Clearance:
         m = scene.m
         robot_root = {b for b in range(m.nbody) if m.body(b).name.startswith(("robot0", "gripper0"))}
         skip = set(ignore_bodies) | robot_root
-        self.geoms = [g for g in range(m.ngeom) if m.geom_contype[g] != 0 and m.geom_bodyid[g] not in skip]
+        self.geoms = [g for g in range(m.ngeom) if scene.collides(g) and m.geom_bodyid[g] not in skip]
 
     def score(self, point: np.ndarray, axis: np.ndarray, opening: float = 0.045) -> float:
         """Sum over hand sample points of the free distance (capped at 5 cm)."""
@@ -156,7 +161,7 @@ class Clearance:
                 for da in (-0.01, 0.01):
                     samples.append(point + side * opening * axis + da * across + [0, 0, dz])
         for t in np.linspace(-0.1, 0.1, 7):  # the hand is ~20 cm long along the axis
-            for dz in (0.04, 0.08, 0.12):
+            for dz in (0.04, 0.08, 0.12, 0.18, 0.24):  # hand, then wrist above it
                 for da in (-0.035, 0.0, 0.035):  # the hand is ~7 cm thick across
                     samples.append(point + t * axis + da * across + [0, 0, dz])
         pts = np.array(samples)
@@ -185,7 +190,7 @@ def path_top(scene: Scene, start_xy, end_xy, radius: float, ignore_bodies: set[i
     top = -np.inf
     for g in range(m.ngeom):
         b = m.geom_bodyid[g]
-        if m.geom_contype[g] == 0 or b in ignore_bodies or m.body(b).name.startswith(("robot0", "gripper0")):
+        if not scene.collides(g) or b in ignore_bodies or m.body(b).name.startswith(("robot0", "gripper0")):
             continue
         box = scene.geom_box([g])
         gap = np.maximum(np.maximum(box.lo[:2] - pts, pts - box.hi[:2]), 0.0)

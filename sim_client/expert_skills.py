@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from sim_client.expert_geometry import Clearance, Scene, category, path_top
-from sim_client.expert_motion import CLOSE, OPEN, Motion, yaw_rotation
+from sim_client.expert_motion import CLOSE, OPEN, Motion, rotation_error, yaw_rotation
 
 GRASP_PARAMS_FILE = Path(__file__).with_name("grasp_params.json")
 MAX_OPENING_HALF = 0.036  # the Panda hand opens to ~8 cm
@@ -279,30 +279,98 @@ def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
 
 
 def hinge_door(scene: Scene, motion: Motion, fixture_name: str, want_open: bool) -> None:
-    """Push a hinged door round its axis (closing); opening pulls its free edge."""
+    """Swing a hinged door (microwave): push it shut, or pull it open by its handle."""
     fixture, joints = _fixture_of(scene, fixture_name)
     joint = joints[0]
     sign = _open_sign(fixture)
     axis = scene.joint_axis_world(joint)
     anchor = scene.joint_anchor(joint)
-    turn = sign if want_open else -sign            # direction of qpos change we want
-    motion.grip = CLOSE
-    for k in range(60):
-        geoms = scene.collision_geoms([scene.joint_body(joint)])
+    door = scene.subtree(scene.joint_body(joint))
+    goal = ["open" if want_open else "close", fixture_name]
+
+    def free_edge():
+        geoms = scene.collision_geoms(door)
         centers = np.array([scene.d.geom_xpos[g] for g in geoms])
         radial = centers - anchor
         radial -= np.outer(radial @ axis, axis)
-        edge = centers[int(np.argmax(np.linalg.norm(radial, axis=1)))]
-        r = edge - anchor
-        r -= (r @ axis) * axis
+        k = int(np.argmax(np.linalg.norm(radial, axis=1)))
+        return centers[k], radial[k]
+
+    if want_open:
+        _pull_door_open(scene, motion, joint, sign, axis, anchor, free_edge, goal)
+        return
+    turn = -sign                                   # qpos must move toward "closed"
+    motion.grip = CLOSE
+    for k in range(50):
+        if scene.holds(goal):
+            break
+        edge, r = free_edge()
         tangent = turn * np.cross(axis, r)
         tangent /= max(np.linalg.norm(tangent), 1e-9)
-        contact = anchor + r * 0.85 + axis * ((edge - anchor) @ axis)
+        contact = anchor + r * 0.8
+        contact[2] = edge[2]
         if k == 0:
             motion.transit(contact - tangent * 0.06 + [0, 0, 0.08], tol=0.02, max_steps=70)
-            motion.move_to(contact - tangent * 0.06, tol=0.01, max_steps=40, precise=True)
-        motion.move_to(contact + tangent * 0.03, tol=0.01, max_steps=3, precise=True)
-    motion.move_to(motion.eef_pos() + [0, 0, 0.06], tol=0.02, max_steps=20)
+            motion.move_to(contact - tangent * 0.05, tol=0.012, max_steps=40, precise=True)
+        motion.move_to(contact + tangent * 0.04, tol=0.01, max_steps=3, precise=True)
+    motion.move_to(motion.eef_pos() - np.cross(axis, r) * turn * 0.3 + [0, 0, 0.05], tol=0.02, max_steps=15)
+
+
+def _pull_door_open(scene, motion, joint, sign, axis, anchor, free_edge, goal) -> None:
+    """Pinch the door's handle (its free edge) with the hand facing the door, then walk
+    the hand round the hinge, turning the wrist with the door."""
+    edge, r = free_edge()
+    turn = sign
+    tangent = turn * np.cross(axis, r)
+    tangent /= max(np.linalg.norm(tangent), 1e-9)
+    # the hand approaches along the pull direction (facing the door's outside face)
+    motion.target_rot = motion.facing_rotation(-tangent)
+    along = r / max(np.linalg.norm(r), 1e-9)
+    # close across the handle: horizontal and parallel to the door face
+    motion.target_rot = _rotate_closing_axis_horizontal(motion, -tangent, along)
+    motion.grip = OPEN
+    motion.transit(edge + tangent * 0.12 + [0, 0, 0.02], tol=0.02, max_steps=80)
+    motion.move_to(edge + tangent * 0.10, tol=0.012, max_steps=30, precise=True)
+    motion.move_to(edge, tol=0.008, max_steps=40, precise=True)
+    motion.close_gripper(10)
+    grasp = motion.eef_pos() - anchor
+    rot0 = motion.target_rot.copy()
+    q0 = scene.joint_qpos(joint)
+    for _ in range(40):
+        if scene.holds(goal):
+            break
+        angle = (scene.joint_qpos(joint) - q0) + 0.15 * turn
+        spin = _axis_rotation(axis, angle)
+        motion.target_rot = spin @ rot0
+        motion.move_to(anchor + spin @ grasp, tol=0.01, max_steps=3, precise=True)
+    motion.open_gripper(6)
+    here = motion.eef_pos()
+    motion.move_to(here + (here - anchor) * 0.3 + [0, 0, 0.04], tol=0.02, max_steps=20)
+    motion.target_rot = motion.down.copy()
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    from robosuite.utils.transform_utils import quat2mat, axisangle2quat
+
+    return quat2mat(axisangle2quat(np.asarray(axis) * angle))
+
+
+def _rotate_closing_axis_horizontal(motion: Motion, approach: np.ndarray, close_dir: np.ndarray) -> np.ndarray:
+    """Hand pointing along `approach` with its fingers closing along `close_dir`."""
+    z = np.asarray(approach, float) / np.linalg.norm(approach)
+    x = np.asarray(close_dir, float) - (np.asarray(close_dir, float) @ z) * z
+    x /= np.linalg.norm(x)
+    local_close = motion.eef_rot().T @ motion._finger_axis_3d()
+    lc = local_close / np.linalg.norm(local_close)
+    frame_local = np.column_stack([lc, np.cross([0, 0, 1.0], lc), [0, 0, 1.0]])
+    best = None
+    for sx in (x, -x):
+        frame_world = np.column_stack([sx, np.cross(z, sx), z])
+        rot = frame_world @ frame_local.T
+        turn = np.linalg.norm(rotation_error(rot, motion.eef_rot()))
+        if best is None or turn < best[0]:
+            best = (turn, rot)
+    return best[1]
 
 
 def knob(scene: Scene, motion: Motion, fixture_name: str, want_on: bool) -> None:
