@@ -45,7 +45,7 @@ def parse_args(argv):
     p.add_argument("--frames", type=int, default=48, help="camera images per path, rounded up to whole states (default 48)")
     p.add_argument("--edge-mm", default=None, metavar="AGENT,WRIST",
                    help="fast path: target triangle side in mm per camera, e.g. 20,8 (default: FastRenderConfig's)")
-    p.add_argument("--no-cull", action="store_true", help="fast path: draw geoms outside the view frustum too")
+    p.add_argument("--cull", action="store_true", help="fast path: skip geoms outside the view frustum")
     p.add_argument("--msaa", type=int, default=None, metavar="N",
                    help="fast path: multisample count (default: FastRenderConfig's, 0 = off; stock uses 4)")
     p.add_argument("--png", default=None, help="write a side-by-side PNG (stock | fast | difference)")
@@ -151,7 +151,7 @@ def run(args) -> Measurement:
     from sim_client.suites import get_task
 
     task = get_task(args.suite, args.task)
-    config = FastRenderConfig(cull=not args.no_cull)
+    config = FastRenderConfig(cull=args.cull)
     if args.msaa is not None:
         config = replace(config, msaa_samples=args.msaa)
     if args.edge_mm is not None:

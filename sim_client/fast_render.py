@@ -5,8 +5,7 @@ The stock path (robosuite's `sim.render`) draws every visual mesh triangle of th
 `FastRenderer` draws each camera from a copy of the compiled model whose visible meshes
 are decimated (`sim_client.mesh_simplify`) to a level of detail chosen per camera (the
 agent view sees the table from ~1 m, the wrist camera sees objects from a few cm, and
-the gripper it rides on from closer still), skips geoms outside the camera's view
-frustum and, by default, multisampling. Poses come from the physics model's MjData
+the gripper it rides on from closer still) and, by default, without multisampling. Poses come from the physics model's MjData
 (or a flat LIBERO `states` row); physics is unchanged, only the pictures get cheaper.
 
     renderer = FastRenderer(raw_env)                  # OffScreenRenderEnv, robosuite env or MjSim
@@ -40,8 +39,10 @@ class FastRenderConfig:
     msaa_samples: multisampling of the fast path. 0 (default) halves its cost for about
         +1 mean abs diff against the stock images, which use the model's 4 samples;
         None keeps the model's setting.
-    cull: skip geoms whose bounding sphere lies outside the camera's view frustum
-        (exact: such geoms cannot reach a pixel).
+    cull: skip geoms whose bounding sphere lies outside the camera's view frustum. Exact
+        only while no light casts shadows (LIBERO's lights don't): a geom outside the
+        view can still shadow it. Off by default: measured, llvmpipe discards off-screen
+        triangles about as fast as the numpy test costs.
     geom_groups: groups drawn; robosuite shows 1 and 2 (visual) and hides 0 (collision).
     cache_dir: where simplified meshes are kept ('' = $TAIL_RENDER_CACHE or
         ~/.cache/tail/render_meshes); use_cache=False recomputes them every time.
@@ -51,7 +52,7 @@ class FastRenderConfig:
     camera_edge_m: tuple[tuple[str, float], ...] = (("agentview", 0.015), ("robot0_eye_in_hand", 0.012))
     attached_edge_m: float = 0.003
     msaa_samples: int | None = 0
-    cull: bool = True
+    cull: bool = False
     geom_groups: tuple[int, ...] = (1, 2)
     cache_dir: str = ""
     use_cache: bool = True

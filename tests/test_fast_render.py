@@ -76,7 +76,7 @@ TINY_SCENE = """
     <mesh name="tetra" vertex="0 0 0  0.2 0 0  0 0.2 0  0 0 0.2"/>
   </asset>
   <worldbody>
-    <light pos="0 0 3" dir="0 0 -1"/>
+    <light pos="0 0 3" dir="0 0 -1" castshadow="false"/>
     <camera name="top" pos="0 0 2" xyaxes="1 0 0 0 1 0" fovy="45"/>
     <geom name="red_box" type="box" pos="0 0.3 0" size="0.2 0.1 0.05" rgba="1 0 0 1" group="1"/>
     <geom name="green_floor" type="box" pos="0 0 -0.2" size="2 2 0.01" rgba="0 1 0 1" group="1"/>
@@ -102,6 +102,11 @@ def test_tiny_scene_right_side_up_and_culled(tmp_path):
         assert len(red_rows) > 20 and red_rows.max() < 32
         with pytest.raises(ValueError):
             r.render(np.zeros(3))
+    culled = FastRenderConfig(cache_dir=str(tmp_path), cull=True)
+    with FastRenderer((model, data), ["top"], size=64, config=culled) as r:
+        # Culling never changes a pixel as long as no light casts shadows (LIBERO's don't).
+        assert np.array_equal(r.render(), image)
+        assert r.profile()["top"]["scene_geoms"] == 3
     with pytest.raises(ValueError, match="unknown camera"):
         FastRenderer((model, data), ["nope"], size=64)
 
