@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{'fast':<6} {fast_fps:9.1f} {1000 * m.fast_s / m.frames:9.1f} {1000 * m.fast_cpu_s / m.frames:13.1f}",
         f"speed-up {stock_fps and fast_fps / stock_fps:.2f}x, mean |diff| {m.mean_abs_diff:.2f} / 255 "
         f"(per view {', '.join(f'{c} {d:.2f}' for c, d in zip(CAMERA_NAMES, m.per_view_diff))})",
-        *(f"fast {cam}: cull + scene {p['scene_ms']:.2f} ms, draw + read-back {p['draw_read_ms']:.2f} ms, "
+        *(f"fast {cam}: scene {p['scene_ms']:.2f} ms, draw + read-back {p['draw_read_ms']:.2f} ms, "
           f"{p['scene_geoms']} geoms drawn" for cam, p in m.profile.items()),
         f"fast path build: {m.stats_line}",
     ]

@@ -197,7 +197,8 @@ class FastRenderer:
         self._camera_ids = ids
         self.stats: dict[str, SimplifyStats] = {}
         self._camera_views = []
-        attached_cfg = self.config.simplify_for("", self.config.attached_edge_m)
+        # No cap on what the camera's own body keeps: it fills a good part of that view.
+        attached_cfg = replace(self.config.simplify_for("", self.config.attached_edge_m), max_fraction=1.0)
         try:
             for camera, camera_id in zip(self.camera_names, ids):
                 cfg = self.config.simplify_for(camera)

@@ -42,6 +42,8 @@ class SimplifyConfig:
         triangles (quadric collapse then spends them where the shape needs them).
     min_fraction: ...but at least this fraction of its triangles: curved silhouettes
         (a 12 cm bowl) need more than their area alone asks for.
+    max_fraction: ...and at most this fraction: large, mostly flat meshes (a kitchen's
+        walls) would otherwise keep everything.
     min_faces: no mesh goes below this many triangles (small knobs and handles).
     weld_tol_m: vertices closer than this are merged before decimation (many .obj
         meshes store three private vertices per triangle).
@@ -49,14 +51,15 @@ class SimplifyConfig:
 
     edge_m: float = 0.012
     min_fraction: float = 0.05
+    max_fraction: float = 0.1
     min_faces: int = 48
     weld_tol_m: float = 1e-6
 
     def __post_init__(self) -> None:
         if not self.edge_m > 0:
             raise ValueError(f"edge_m must be > 0, got {self.edge_m}")
-        if not 0 <= self.min_fraction <= 1:
-            raise ValueError(f"min_fraction must be in [0, 1], got {self.min_fraction}")
+        if not 0 <= self.min_fraction <= self.max_fraction <= 1:
+            raise ValueError(f"need 0 <= min_fraction <= max_fraction <= 1, got {self.min_fraction}, {self.max_fraction}")
         if self.min_faces < 4:
             raise ValueError(f"min_faces must be >= 4, got {self.min_faces}")
         if not self.weld_tol_m > 0:
@@ -129,10 +132,11 @@ def default_cache_dir() -> Path:
 
 
 def target_faces(mesh: MeshData, cfg: SimplifyConfig) -> int:
-    """max(area / edge**2, min_fraction * faces) triangles, clamped to [min_faces, faces]."""
+    """area / edge**2 triangles, clamped to [min_fraction, max_fraction] of the mesh's
+    triangles and then to [min_faces, faces]."""
     v, f = mesh.vert, mesh.face
     area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
-    wanted = max(area / cfg.edge_m**2, cfg.min_fraction * len(f))
+    wanted = np.clip(area / cfg.edge_m**2, cfg.min_fraction * len(f), cfg.max_fraction * len(f))
     return int(np.clip(round(wanted), cfg.min_faces, len(f)))
 
 

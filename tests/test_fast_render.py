@@ -59,7 +59,7 @@ def test_crease_normals_keep_cube_edges_sharp():
 def test_target_faces_and_disk_cache(tmp_path):
     vert, face = uv_sphere()
     source = mesh_data(vert, face)
-    cfg = SimplifyConfig(edge_m=0.01, min_fraction=0.0, min_faces=48)
+    cfg = SimplifyConfig(edge_m=0.01, min_fraction=0.0, max_fraction=1.0, min_faces=48)
     assert 280 < target_faces(source, cfg) < 320  # sphere area 4 pi r^2 over edge^2 = 314
     first, hit1 = cached_simplify(source, cfg, False, tmp_path)
     second, hit2 = cached_simplify(source, cfg, False, tmp_path)
