@@ -268,14 +268,18 @@ def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
         motion.target_rot = motion.down.copy()
         motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
     else:
+        # Push the handle home with the closed hand level, pointing into the cabinet, so
+        # the forearm stays out in front instead of hitting the cabinet above low drawers.
         travel = abs(scene.joint_qpos(joint) - (hi if sign < 0 else lo))
-        motion.set_yaw_for_axis(np.array([-pull[1], pull[0]]))
         motion.grip = CLOSE
-        start = handle + pull * 0.035
-        motion.transit(start + [0, 0, 0.08], tol=0.015, max_steps=70)
-        motion.move_to(start, tol=0.008, max_steps=30, precise=True)
-        motion.move_to(start - pull * (travel + 0.05), tol=0.008, max_steps=60, precise=True)
-        motion.move_to(motion.eef_pos() + pull * 0.06 + [0, 0, 0.04], tol=0.02, max_steps=25)
+        start = handle + pull * 0.07
+        motion.transit(start + [0, 0, 0.05], tol=0.02, max_steps=70)
+        # turn the wrist only once in front of the drawer, clear of nearby fixtures
+        motion.target_rot = motion.facing_rotation(-pull)
+        motion.move_to(start, tol=0.01, max_steps=30, precise=True)
+        motion.move_to(handle - pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
+        motion.move_to(motion.eef_pos() + pull * 0.08, tol=0.02, max_steps=25)
+        motion.target_rot = motion.down.copy()
 
 
 def hinge_door(scene: Scene, motion: Motion, fixture_name: str, want_open: bool) -> None:

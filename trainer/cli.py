@@ -36,6 +36,7 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
     d = p.add_argument_group("data")
     d.add_argument("--max-tasks", type=int, default=None, help="use only the first N tasks of each suite")
     d.add_argument("--max-demos", type=int, default=None, help="use only the first N training demos per task")
+    d.add_argument("--val-demos", type=int, default=10, help="validation demos per task (default 10, the paper's)")
     d.add_argument("--window-stride", type=int, default=1,
                    help="start a training window every K steps (default 1 = every step; K > 1 for short runs)")
     d.add_argument("--cache-mb", type=int, default=1024, help="in-memory image cache per dataset (default 1024 MiB)")
@@ -102,8 +103,10 @@ def _data_config(args):
     from trainer.data import DataConfig
     if args.window_stride < 1:
         raise ValueError("--window-stride must be >= 1")
+    if args.val_demos < 0:
+        raise ValueError("--val-demos must be >= 0")
     return DataConfig(max_tasks=args.max_tasks, max_demos=args.max_demos, image_cache_bytes=args.cache_mb << 20,
-                      stride=args.window_stride)
+                      stride=args.window_stride, val_demos=args.val_demos)
 
 
 def _check(args) -> None:
