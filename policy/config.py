@@ -91,7 +91,10 @@ def paper() -> PolicyConfig:
 
 
 def small() -> PolicyConfig:
+    # 32-px patches (4 x 4 grid + class token) make the spatial encoder 4x cheaper than
+    # 16-px ones; a training step on 2 cores is dominated by the 16 image encodings per window.
     return PolicyConfig(
+        patch_size=32,
         vision_width=128, vision_layers=4, vision_heads=4,
         vocab_size=514,  # the offline byte-level tokenizer's vocabulary (no BPE merges)
         text_width=128, text_layers=4, text_heads=4, embed_dim=128,
