@@ -42,8 +42,9 @@ class SimplifyConfig:
         triangles (quadric collapse then spends them where the shape needs them).
     min_fraction: ...but at least this fraction of its triangles: curved silhouettes
         (a 12 cm bowl) need more than their area alone asks for.
-    max_fraction: ...and at most this fraction: large, mostly flat meshes (a kitchen's
-        walls) would otherwise keep everything.
+    max_fraction: ...and at most this fraction (or `uncapped_faces`, if more): large,
+        mostly flat meshes (a kitchen's walls) would otherwise keep everything, while
+        small detailed ones (a stove's burner rings) keep what their area asks for.
     min_faces: no mesh goes below this many triangles (small knobs and handles).
     weld_tol_m: vertices closer than this are merged before decimation (many .obj
         meshes store three private vertices per triangle).
@@ -52,6 +53,7 @@ class SimplifyConfig:
     edge_m: float = 0.012
     min_fraction: float = 0.05
     max_fraction: float = 0.1
+    uncapped_faces: int = 1000
     min_faces: int = 48
     weld_tol_m: float = 1e-6
 
@@ -133,10 +135,11 @@ def default_cache_dir() -> Path:
 
 def target_faces(mesh: MeshData, cfg: SimplifyConfig) -> int:
     """area / edge**2 triangles, clamped to [min_fraction, max_fraction] of the mesh's
-    triangles and then to [min_faces, faces]."""
+    triangles (the upper bound at least uncapped_faces), then to [min_faces, faces]."""
     v, f = mesh.vert, mesh.face
     area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
-    wanted = np.clip(area / cfg.edge_m**2, cfg.min_fraction * len(f), cfg.max_fraction * len(f))
+    upper = max(cfg.max_fraction * len(f), cfg.uncapped_faces)
+    wanted = np.clip(area / cfg.edge_m**2, cfg.min_fraction * len(f), upper)
     return int(np.clip(round(wanted), cfg.min_faces, len(f)))
 
 
