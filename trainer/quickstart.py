@@ -159,33 +159,41 @@ def _drop(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
+def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int) -> dict:
+    """One tail-sim run (its own process, as an operator would start it); returns its summary."""
+    summary_path = mcap_dir / f"summary_seed{seed}.json"
+    proc = subprocess.Popen([_tool("tail-sim"), "run", "--suite", plan.suite, "--tasks", plan.suite_tasks,
+                             "--episodes", str(episodes), "--adapter", plan.suite, "--fallback", "base",
+                             "--workers", "1", "--max-steps", str(plan.max_steps), "--mcap-dir", str(mcap_dir),
+                             "--namespace", plan.namespace, "--connect", f"tcp/127.0.0.1:{plan.port}",
+                             "--server-wait", "60", "--seed", str(seed), "--summary", str(summary_path), "--fast-render"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+    _stream(proc, "sim").join()
+    if proc.wait() not in (0, 1):  # 1 = some episodes failed, which is a result, not an error
+        raise SystemExit(f"tail quickstart: tail-sim failed (exit {proc.returncode})")
+    return json.loads(summary_path.read_text())
+
+
 def stage_live(plan: Plan, cached: bool) -> dict:
+    """tail-serve up; tail-sim rounds while the adapter arrives (trained now, or replayed from cache)."""
     if plan.adapters.exists():
         shutil.rmtree(plan.adapters)
     plan.adapters.mkdir(parents=True)
     plan.versions.mkdir(parents=True, exist_ok=True)
     mcap_dir = plan.work / "episodes" / time.strftime("%Y%m%d-%H%M%S")
-    summary_path = mcap_dir / "summary.json"
     serve = subprocess.Popen([_tool("tail-serve"), "--base", str(plan.base), "--adapters", str(plan.adapters),
-                              "--namespace", plan.namespace, "--port", str(plan.port), "--summary-s", "20"],
+                              "--namespace", plan.namespace, "--port", str(plan.port), "--summary-s", "30"],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
     serve_log: list[str] = []
     _stream(serve, "serve", serve_log)
-    sim = None
+    rounds: list[dict] = []
+    adapt = None
     try:
-        sim = subprocess.Popen([_tool("tail-sim"), "run", "--suite", plan.suite, "--tasks", plan.suite_tasks,
-                                "--episodes", str(plan.episodes), "--adapter", plan.suite, "--fallback", "base",
-                                "--workers", "1", "--max-steps", str(plan.max_steps), "--mcap-dir", str(mcap_dir),
-                                "--namespace", plan.namespace, "--connect", f"tcp/127.0.0.1:{plan.port}",
-                                "--server-wait", "60", "--summary", str(summary_path)],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
-        _stream(sim, "sim", [])
         if cached:
             versions = sorted(plan.versions.glob(f"{plan.suite}.v*.safetensors"), key=lambda p: int(p.stem.split(".v")[-1]))
-            gap = 25.0
-            for v in versions:
-                time.sleep(gap)
-                _say(f"dropping cached {v.name} into {plan.adapters}")
+            for seed, v in enumerate(versions):
+                rounds.append(_sim_round(plan, mcap_dir, 1, seed))
+                _say(f"dropping cached {v.name} into {plan.adapters} (copy + atomic rename)")
                 _drop(v, plan.adapters / f"{plan.suite}.safetensors")
         else:
             for old in plan.versions.glob(f"{plan.suite}.v*.safetensors"):
@@ -193,26 +201,34 @@ def stage_live(plan: Plan, cached: bool) -> dict:
             keeper = VersionKeeper(plan)
             keeper.start()
             half = max(1, plan.adapt_epochs // 2)
-            _run([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite, "--method", "lora",
-                  "--data", str(plan.work / "demos"), "--out", str(plan.adapters), "--epochs", str(plan.adapt_epochs),
-                  "--save-every", str(half)], "adapt")
+            adapt = subprocess.Popen([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite,
+                                      "--method", "lora", "--data", str(plan.work / "demos"), "--out", str(plan.adapters),
+                                      "--epochs", str(plan.adapt_epochs), "--save-every", str(half)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+            pump = _stream(adapt, "adapt")
+            seed = 0
+            while adapt.poll() is None:  # keep the robot busy while its adapter trains
+                rounds.append(_sim_round(plan, mcap_dir, 1, seed))
+                seed += 1
+            pump.join()
+            if adapt.returncode != 0:
+                raise SystemExit(f"tail quickstart: tail-train adapt failed (exit {adapt.returncode})")
             time.sleep(0.5)
             keeper.stop.set()
             keeper.join()
-        if sim.wait() not in (0, 1):  # 1 = some episodes failed, which is a result, not an error
-            raise SystemExit(f"tail quickstart: tail-sim failed (exit {sim.returncode})")
+        time.sleep(1.0)  # the server scans its folder every 150 ms
+        _say(f"final round: {plan.episodes} episodes per task with the final adapter")
+        rounds.append(_sim_round(plan, mcap_dir, plan.episodes, 100))
     finally:
-        if sim is not None and sim.poll() is None:
-            sim.send_signal(signal.SIGINT)
-            sim.wait(timeout=30)
+        if adapt is not None and adapt.poll() is None:
+            adapt.terminate()
         serve.send_signal(signal.SIGTERM)
         try:
             serve.wait(timeout=30)
         except subprocess.TimeoutExpired:
             serve.kill()
-    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    return {"summary": summary, "mcap_dir": mcap_dir, "timeline": episode_timeline(mcap_dir),
-            "serve_events": [l for l in serve_log if " adapter " in l]}
+    return {"summary": rounds[-1], "rounds": rounds, "mcap_dir": mcap_dir, "timeline": episode_timeline(mcap_dir),
+            "serve_events": [line for line in serve_log if " adapter " in line]}
 
 
 def main(argv: list[str] | None = None) -> int:
