@@ -62,7 +62,8 @@ def markdown(results: list[TaskResult], command: str, created: str) -> str:
         "# tail-demos report", "",
         f"Command: `{command}`", "",
         f"Created {created}. Success rate = successful expert episodes / attempts; mean length "
-        "is over successful episodes (steps after the 5 settle steps of each reset).", "",
+        "is over successful episodes (steps after the 5 settle steps of each reset). Status "
+        "`skipped` = finished by an earlier run (its numbers are that run's).", "",
         f"**{t['tasks']} tasks, {t['successes']} / {t['attempts']} attempts succeeded "
         f"({100 * t['success_rate']:.1f}%); {t['tasks_at_target']} of {t['tasks']} tasks at "
         f">= {100 * TARGET_RATE:.0f}%; {t['demos_written']} demonstrations written.**", "",
