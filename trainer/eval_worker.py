@@ -52,6 +52,18 @@ def load_policy(spec: dict):
     return LocalPolicy(model, adapter=adapter, adapter_id=spec.get("label", "eval")), torch
 
 
+def _policy_key(spec: dict) -> str:
+    """The spec plus each file's size and mtime: a rewritten file (the weights under
+    evaluation are rewritten at every evaluation) is loaded again, never served stale."""
+    stamps = []
+    for k in ("base", "artefact", "packnet_state"):
+        path = spec.get(k)
+        if path:
+            st = os.stat(path)
+            stamps.append((k, st.st_size, st.st_mtime_ns))
+    return json.dumps([spec, stamps], sort_keys=True)
+
+
 def _make_render_context_current(env) -> None:
     """robosuite's offscreen render does not make its own GL context current, so with two
     envs in one process the second env's context stays current and the first env renders
@@ -89,7 +101,7 @@ def main() -> int:
             continue
         job = json.loads(line)["job"]
         try:
-            key = json.dumps(job["policy"], sort_keys=True)
+            key = _policy_key(job["policy"])
             if key != policy_key:
                 policy, _ = load_policy(job["policy"])
                 policy_key = key
