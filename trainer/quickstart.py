@@ -35,15 +35,16 @@ BIN = Path(sys.executable).parent
 @dataclass
 class Plan:
     work: Path
-    kitchen_tasks: str = "0,1,2"
+    kitchen_tasks: str = "0,7,9"  # close / open the top drawer, bowl on the plate: short, reliable expert tasks
     suite: str = "spatial"
     suite_tasks: str = "0,1"
-    demos: int = 12
+    demos: int = 10               # per task: 8 training + 2 validation
     workers: int = 2
-    pretrain_epochs: int = 20
-    adapt_epochs: int = 12
-    episodes: int = 6
-    max_steps: int = 160
+    pretrain_epochs: int = 8
+    adapt_epochs: int = 6
+    window_stride: int = 4        # a training window starts every 4 steps: 4x fewer, still overlapping
+    episodes: int = 3
+    max_steps: int = 220          # LIBERO-Spatial's step limit
     port: int = 7447
     namespace: str = "tail"
     timings: dict[str, float] = field(default_factory=dict)
@@ -123,12 +124,13 @@ def _stage(plan: Plan, name: str, fn) -> None:
 def stage_demos(plan: Plan) -> None:
     for suite, tasks in (("kitchen", plan.kitchen_tasks), (plan.suite, plan.suite_tasks)):
         _run([_tool("tail-demos"), "generate", "--suite", suite, "--tasks", tasks, "--demos", str(plan.demos),
-              "--out", str(plan.work / "demos"), "--workers", str(plan.workers), "--fast-render"], "demos")
+              "--valid", "2", "--out", str(plan.work / "demos"), "--workers", str(plan.workers), "--fast-render"], "demos")
 
 
 def stage_pretrain(plan: Plan) -> None:
     _run([_tool("tail-train"), "pretrain", "--suite", "kitchen", "--data", str(plan.work / "demos"),
-          "--preset", "small", "--out", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs)], "pretrain")
+          "--preset", "small", "--out", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs),
+          "--val-demos", "2", "--window-stride", str(plan.window_stride)], "pretrain")
 
 
 class VersionKeeper(threading.Thread):
@@ -203,7 +205,8 @@ def stage_live(plan: Plan, cached: bool) -> dict:
             half = max(1, plan.adapt_epochs // 2)
             adapt = subprocess.Popen([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite,
                                       "--method", "lora", "--data", str(plan.work / "demos"), "--out", str(plan.adapters),
-                                      "--epochs", str(plan.adapt_epochs), "--save-every", str(half)],
+                                      "--epochs", str(plan.adapt_epochs), "--save-every", str(half),
+                                      "--val-demos", "2", "--window-stride", str(plan.window_stride)],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
             pump = _stream(adapt, "adapt")
             seed = 0
@@ -243,14 +246,15 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--workers", type=int, default=Plan.workers)
     q.add_argument("--pretrain-epochs", type=int, default=Plan.pretrain_epochs)
     q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs)
-    q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task while the adapter trains")
+    q.add_argument("--window-stride", type=int, default=Plan.window_stride)
+    q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task in the final round (one per task per round while the adapter trains)")
     q.add_argument("--max-steps", type=int, default=Plan.max_steps)
     q.add_argument("--port", type=int, default=Plan.port)
     q.add_argument("--fresh", action="store_true", help="forget every cached stage first")
     args = ap.parse_args(argv)
     plan = Plan(work=Path(args.work), kitchen_tasks=args.kitchen_tasks, suite=args.suite, suite_tasks=args.suite_tasks,
                 demos=args.demos, workers=args.workers, pretrain_epochs=args.pretrain_epochs,
-                adapt_epochs=args.adapt_epochs, episodes=args.episodes, max_steps=args.max_steps, port=args.port)
+                adapt_epochs=args.adapt_epochs, window_stride=args.window_stride, episodes=args.episodes, max_steps=args.max_steps, port=args.port)
     if args.fresh and plan.work.exists():
         shutil.rmtree(plan.work)
     plan.work.mkdir(parents=True, exist_ok=True)

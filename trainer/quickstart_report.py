@@ -56,8 +56,14 @@ def format_report(plan, live: dict) -> str:
         o = summary.get("overall", {})
         lines.append(f"  all: {o.get('successes')}/{o.get('episodes')} episodes succeeded; statuses {o.get('statuses')}")
         lines.append(f"action latency seen by the client: p50 {o.get('latency_p50_ms')} ms, p99 {o.get('latency_p99_ms')} ms")
-        failed = {s: n for s, n in (o.get("statuses") or {}).items() if s not in ("success", "policy_failure")}
-        lines.append(f"requests that failed (not policy failures): {sum(failed.values()) if failed else 0} {failed or ''}")
+    failed: dict[str, int] = {}
+    for r in live["rounds"]:  # every round, not just the last: a swap must not fail a request
+        for s, n in (r.get("overall", {}).get("statuses") or {}).items():
+            if s not in ("success", "policy_failure"):
+                failed[s] = failed.get(s, 0) + n
+    n_eps = sum(r.get("overall", {}).get("episodes", 0) for r in live["rounds"])
+    lines.append(f"episodes over all {len(live['rounds'])} tail-sim rounds: {n_eps}; "
+                 f"ended by a failed request (server gone, errors): {sum(failed.values())} {failed or ''}")
     lines += ["", "server adapter events:"] + [f"  {e}" for e in live["serve_events"] or ["none"]]
     lines += ["", "where things are:",
               f"  demonstrations   {plan.work / 'demos'}",
