@@ -16,7 +16,7 @@ import torch
 from adapters.adapter_set import AdapterSet, adapter_tensor_shapes
 from adapters.config import AdapterConfig
 from policy.config import PolicyConfig
-from policy.safetensors_io import FileFormatError, non_finite, read_file, save_file
+from policy.safetensors_io import FileFormatError, non_finite, read_tail_file, save_file
 
 FORMAT = "tail-adapter"
 FORMAT_VERSION = 1
@@ -62,14 +62,7 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
                  policy_cfg: PolicyConfig | None = None) -> tuple[dict[str, torch.Tensor], dict]:
     """-> (tensors, metadata). Raises AdapterFileError with a one-line reason on any problem."""
     name = Path(path).name
-    try:
-        tensors, meta = read_file(Path(path))
-    except FileFormatError as exc:
-        raise AdapterFileError(str(exc)) from None
-    if meta.get("format") != FORMAT:
-        raise AdapterFileError(f"{name}: not a TAIL adapter file (format {meta.get('format')!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise AdapterFileError(f"{name}: adapter format version {meta.get('format_version')!r} is not supported (expected {FORMAT_VERSION})")
+    tensors, meta = read_tail_file(Path(path), FORMAT, FORMAT_VERSION, "adapter file", AdapterFileError)
     if base_fingerprint is not None and meta.get("base_fingerprint") != base_fingerprint:
         raise AdapterFileError(f"{name}: trained for base {meta.get('base_fingerprint')!r}, this base is {base_fingerprint!r}")
     try:

@@ -13,7 +13,7 @@ import torch
 
 from policy.config import PolicyConfig
 from policy.model import TAILPolicy
-from policy.safetensors_io import FileFormatError, non_finite, read_file, save_file
+from policy.safetensors_io import FileFormatError, non_finite, read_tail_file, save_file
 from policy.tokenizer import CLIPTokenizer
 
 FORMAT = "tail-base"
@@ -60,14 +60,7 @@ def save_base(path: str | Path, model: TAILPolicy, extra_meta: dict | None = Non
 def load_base(path: str | Path, verify: bool = True) -> tuple[TAILPolicy, str]:
     """-> (model in eval mode, fingerprint); raises CheckpointError with a one-line reason."""
     name = Path(path).name
-    try:
-        tensors, meta = read_file(Path(path))
-    except FileFormatError as exc:
-        raise CheckpointError(str(exc)) from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{name}: not a TAIL base checkpoint (format {meta.get('format')!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{name}: base format version {meta.get('format_version')} is not supported (expected {FORMAT_VERSION})")
+    tensors, meta = read_tail_file(Path(path), FORMAT, FORMAT_VERSION, "base checkpoint", CheckpointError)
     try:
         cfg = PolicyConfig.from_dict(meta["config"])
     except (KeyError, TypeError, ValueError) as exc:

@@ -99,6 +99,20 @@ def read_file(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
     return tensors, meta
 
 
+def read_tail_file(path: Path, fmt: str, version: int, what: str, error: type[FileFormatError]):
+    """read_file + the format name and version check every TAIL file kind shares."""
+    name = Path(path).name
+    try:
+        tensors, meta = read_file(Path(path))
+    except FileFormatError as exc:
+        raise error(str(exc)) from None
+    if meta.get("format") != fmt:
+        raise error(f"{name}: not a TAIL {what} (format {meta.get('format')!r})")
+    if meta.get("format_version") != version:
+        raise error(f"{name}: {what} format version {meta.get('format_version')!r} is not supported (expected {version})")
+    return tensors, meta
+
+
 def non_finite(tensors: dict[str, torch.Tensor]) -> str | None:
     """Name of the first tensor holding NaN or inf, else None."""
     for k in sorted(tensors):
