@@ -105,7 +105,7 @@ def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     root, base = setup
     out = root / "sim"
     res = subprocess.run(_continual(root, base, out, "--eval-episodes", "1", "--eval-max-steps", "2",
-                                    "--epochs", "1"), env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=600)
+                                    "--epochs", "2"), env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())
     lora = results["methods"]["lora"]
@@ -113,6 +113,8 @@ def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     prog = json.loads((out / "lora" / "progress.json").read_text())
     backward = [e for e in prog["history"][1]["evals"] if e["suite"] == "spatial"]
     assert backward and backward[0]["artefact"] == "spatial.safetensors"  # suite 0's own adapter file, re-run
-    first = prog["history"][0]["evals"][-1]  # the evaluation that gave F_0 (one eval in a 1-epoch stage)
-    assert backward[0]["actions_sha256"] == first["actions_sha256"]  # the re-run acted identically
+    e1, e2 = prog["history"][0]["evals"]  # epochs 1 and 2 of stage 0: the weights changed, so did the actions
+    assert e1["actions_sha256"] != e2["actions_sha256"]
+    best = e2 if prog["history"][0]["best_epoch"] == 2 else e1  # the evaluation that gave F_0
+    assert backward[0]["actions_sha256"] == best["actions_sha256"]  # the re-run acted identically
     assert results["methods"]["fft"]["fwt"] is not None
