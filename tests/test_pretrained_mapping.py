@@ -75,3 +75,20 @@ def test_position_embeddings_interpolate_224_to_128():
     out = interpolate_positions(pos, 8 * 8)
     assert out.shape == (65, 8)
     assert torch.equal(out[0], pos[0])
+
+
+def test_tail_train_init_from_clip_folder(tmp_path):
+    """`tail-train init --clip DIR` writes a base whose vision tower is the checkpoint's."""
+    from policy.checkpoint import load_base
+    from trainer.cli import main
+
+    hf = _tiny_clip(tmp_path / "clip")
+    sets = [x for k, v in TINY.items() for x in ("--set", f"{k}={v}")]
+    out = tmp_path / "base.safetensors"
+    assert main(["init", "--preset", "small", *sets, "--clip", str(tmp_path / "clip"), "--out", str(out)]) == 0
+    model, _ = load_base(out)
+    pixels = torch.randn(2, 3, 32, 32)
+    with torch.no_grad():
+        ref = _features(hf.get_image_features(pixel_values=pixels))
+        assert (ref - model.vision(pixels, normalise=False)).abs().max().item() <= 1e-5
+    assert main(["init", "--preset", "small", "--clip", str(tmp_path / "clip"), "--out", str(tmp_path / "x.safetensors")]) == 2

@@ -46,8 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tail-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    p = sub.add_parser("init", help="write a randomly initialised base (tests, smoke runs)")
+    p = sub.add_parser("init", help="write a randomly initialised base, or one from real CLIP/GPT-2 weights")
     p.add_argument("--preset", default="small", help="small | paper (default small)")
+    p.add_argument("--clip", default=None, metavar="DIR", help="local Hugging Face CLIP folder (config.json + model.safetensors)")
+    p.add_argument("--gpt2", default=None, metavar="DIR", help="local Hugging Face GPT-2 folder whose blocks fit the decoder")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a PolicyConfig field")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output file, e.g. base.safetensors")
@@ -122,7 +124,8 @@ def _run(args) -> int:
     from trainer.distributed import init_from_env, shutdown
 
     if args.cmd == "init":
-        fp = commands.run_init(args.preset, commands.parse_overrides(args.set), Path(args.out), args.seed)
+        fp = commands.run_init(args.preset, commands.parse_overrides(args.set), Path(args.out), args.seed,
+                               clip=args.clip, gpt2=args.gpt2)
         print(f"wrote {args.out} (fingerprint {fp})")
         return 0
     _check(args)

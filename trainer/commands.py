@@ -32,9 +32,23 @@ def build_model(preset_name: str, overrides: dict, seed: int) -> TAILPolicy:
     return TAILPolicy(preset(preset_name, **overrides))
 
 
-def run_init(preset_name: str, overrides: dict, out: Path, seed: int) -> str:
+def run_init(preset_name: str, overrides: dict, out: Path, seed: int, clip: str | None = None,
+             gpt2: str | None = None) -> str:
+    """A random base, or one whose towers come from local CLIP / GPT-2 folders (then --init-base it)."""
+    from policy.pretrained import load_clip, load_gpt2
+    from policy.tokenizer import CLIPTokenizer
+
     model = build_model(preset_name, overrides, seed)
-    return save_base(out, model, extra_meta={"preset": preset_name, "trained": "random initialisation"})
+    loaded = []
+    if clip:
+        if (Path(clip) / "vocab.json").is_file() and (Path(clip) / "merges.txt").is_file():
+            model.tokenizer = CLIPTokenizer.from_folder(clip, model.cfg.text_context)
+        loaded += [f"clip:{t}" for t in load_clip(model, clip)]
+    if gpt2:
+        load_gpt2(model, gpt2)
+        loaded.append("gpt2")
+    trained = "random initialisation" + (f", pretrained {'+'.join(loaded)}" if loaded else "")
+    return save_base(out, model, extra_meta={"preset": preset_name, "trained": trained})
 
 
 def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overrides: dict, out: Path,
