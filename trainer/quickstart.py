@@ -176,6 +176,15 @@ def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int) -> dict:
     return json.loads(summary_path.read_text())
 
 
+def _drop_as_episodes_start(plan: Plan, mcap_dir: Path, versions: list[Path]) -> None:
+    """Cached replay of the hot swap: version k goes in when episode k + 1 starts recording."""
+    for k, v in enumerate(versions, start=1):
+        while len(list(mcap_dir.glob("*.mcap"))) < k + 1:
+            time.sleep(0.2)
+        _say(f"dropping cached {v.name} into {plan.adapters} (copy + atomic rename)")
+        _drop(v, plan.adapters / f"{plan.suite}.safetensors")
+
+
 def stage_live(plan: Plan, cached: bool) -> dict:
     """tail-serve up; tail-sim rounds while the adapter arrives (trained now, or replayed from cache)."""
     if plan.adapters.exists():
@@ -192,11 +201,12 @@ def stage_live(plan: Plan, cached: bool) -> dict:
     adapt = None
     try:
         if cached:
+            # one tail-sim run; each cached version is dropped in as the next episode starts
             versions = sorted(plan.versions.glob(f"{plan.suite}.v*.safetensors"), key=lambda p: int(p.stem.split(".v")[-1]))
-            for seed, v in enumerate(versions):
-                rounds.append(_sim_round(plan, mcap_dir, 1, seed))
-                _say(f"dropping cached {v.name} into {plan.adapters} (copy + atomic rename)")
-                _drop(v, plan.adapters / f"{plan.suite}.safetensors")
+            dropper = threading.Thread(target=_drop_as_episodes_start, args=(plan, mcap_dir, versions), daemon=True)
+            dropper.start()
+            rounds.append(_sim_round(plan, mcap_dir, plan.episodes, 100))
+            dropper.join(timeout=1.0)
         else:
             for old in plan.versions.glob(f"{plan.suite}.v*.safetensors"):
                 old.unlink()
@@ -219,9 +229,9 @@ def stage_live(plan: Plan, cached: bool) -> dict:
             time.sleep(0.5)
             keeper.stop.set()
             keeper.join()
-        time.sleep(1.0)  # the server scans its folder every 150 ms
-        _say(f"final round: {plan.episodes} episodes per task with the final adapter")
-        rounds.append(_sim_round(plan, mcap_dir, plan.episodes, 100))
+            time.sleep(1.0)  # the server scans its folder every 150 ms
+            _say(f"final round: {plan.episodes} episodes per task with the final adapter")
+            rounds.append(_sim_round(plan, mcap_dir, plan.episodes, 100))
     finally:
         if adapt is not None and adapt.poll() is None:
             adapt.terminate()
