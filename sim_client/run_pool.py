@@ -279,6 +279,8 @@ def _missing_report(job: EpisodeJob, suite: str, status: str, reason: str) -> Ep
 
 def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple[list[EpisodeReport], bool]:
     """Run every job; returns (reports in job order, interrupted)."""
+    # a shell starts background jobs with SIGINT ignored; Ctrl-C must still finish the files
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     events: queue.Queue = queue.Queue()
     workers = [_Worker(i, config, events) for i in range(min(n_workers, len(jobs)))]
     scheduler = _Scheduler(jobs)
