@@ -227,6 +227,13 @@ def _fixture_of(scene: Scene, region_or_fixture: str):
     return obj, list(obj.joints)
 
 
+def _hinge_of(scene: Scene, fixture_name: str):
+    """A revolute fixture's first joint, its opening sign, world axis and anchor."""
+    fixture, joints = _fixture_of(scene, fixture_name)
+    joint = joints[0]
+    return joint, _open_sign(fixture), scene.joint_axis_world(joint), scene.joint_anchor(joint)
+
+
 def _open_sign(fixture) -> float:
     art = fixture.object_properties["articulation"]
     opened = np.mean(art.get("default_open_ranges") or art.get("default_turnon_ranges"))
@@ -284,11 +291,7 @@ def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
 
 def hinge_door(scene: Scene, motion: Motion, fixture_name: str, want_open: bool) -> None:
     """Swing a hinged door (microwave): push it shut, or pull it open by its handle."""
-    fixture, joints = _fixture_of(scene, fixture_name)
-    joint = joints[0]
-    sign = _open_sign(fixture)
-    axis = scene.joint_axis_world(joint)
-    anchor = scene.joint_anchor(joint)
+    joint, sign, axis, anchor = _hinge_of(scene, fixture_name)
     door = scene.subtree(scene.joint_body(joint))
     goal = ["open" if want_open else "close", fixture_name]
 
@@ -379,11 +382,7 @@ def _rotate_closing_axis_horizontal(motion: Motion, approach: np.ndarray, close_
 
 def knob(scene: Scene, motion: Motion, fixture_name: str, want_on: bool) -> None:
     """Pinch the stove knob over its axis and turn the wrist."""
-    fixture, joints = _fixture_of(scene, fixture_name)
-    joint = joints[0]
-    sign = _open_sign(fixture)
-    axis = scene.joint_axis_world(joint)
-    anchor = scene.joint_anchor(joint)
+    joint, sign, axis, anchor = _hinge_of(scene, fixture_name)
     box = scene.geom_box(scene.collision_geoms([scene.joint_body(joint)]))
     ext = box.half
     across = np.array([1.0, 0.0, 0.0]) if ext[0] < ext[1] else np.array([0.0, 1.0, 0.0])
