@@ -8,6 +8,18 @@ from trainer import artefacts as art
 from trainer.metrics import markdown_table, summary
 
 
+
+def _save_epoch_plot(fig, ax, path, ylabel: str) -> None:
+    """The shared x axis (epochs over all stages), legend and file of the training plots."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel("epoch (cumulative over stages)")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
 def method_results(prog: dict, n_suites: int) -> dict:
     """One method's FWT/BWT and its stage x suite success matrix (finished stages only).
 
@@ -88,12 +100,7 @@ def plot_success(path: Path, suites: list[str], methods: dict) -> None:
         ax.axvline(offsets[k], color="grey", lw=0.5)
         ax.text(offsets[k], 1.02, s, fontsize=8)
     ax.set_ylim(0, 1.08)
-    ax.set_xlabel("epoch (cumulative over stages)")
-    ax.set_ylabel("success rate on the current suite")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save_epoch_plot(fig, ax, path, "success rate on the current suite")
 
 
 def plot_losses(path: Path, suites: list[str], methods: dict) -> None:
@@ -115,9 +122,4 @@ def plot_losses(path: Path, suites: list[str], methods: dict) -> None:
                 ax.plot(xs, ys, style, label=f"{m} {kind.split('_')[0]}")
     for k in range(len(suites)):
         ax.axvline(offsets[k], color="grey", lw=0.5)
-    ax.set_xlabel("epoch (cumulative over stages)")
-    ax.set_ylabel("GMM negative log-likelihood")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save_epoch_plot(fig, ax, path, "GMM negative log-likelihood")
