@@ -44,12 +44,23 @@ class VisionTower(nn.Module):
     def forward(self, pixels: torch.Tensor, adapter=None, normalise: bool = True) -> torch.Tensor:
         """pixels (N, 3, H, W) in [0, 1] -> (N, embed_dim)."""
         x = (pixels - self.mean) / self.std if normalise else pixels
-        x = self.patch_embedding(x.to(self.patch_embedding.weight.dtype)).flatten(2).transpose(1, 2)  # (N, P, w)
+        x = self._patchify(x.to(self.patch_embedding.weight.dtype))  # (N, P, w)
         cls = self.class_embedding.expand(x.shape[0], 1, -1)
         x = self.pre_layrnorm(torch.cat([cls, x], dim=1) + self.position_embedding)
         for block in self.layers:
             x = block(x, causal=False, adapter=adapter)
         return self.visual_projection(self.post_layernorm(x[:, 0]))
+
+
+    def _patchify(self, x: torch.Tensor) -> torch.Tensor:
+        """The stride-p, kernel-p patch convolution as one matmul over non-overlapping
+        patches: the same numbers, but mkldnn's conv (and its backward) is ~10x slower
+        than a matmul for kernels this large on CPU. (N, 3, H, W) -> (N, P, w)."""
+        w = self.patch_embedding.weight  # (width, 3, p, p), kept in Conv2d layout for CLIP weights
+        N, C, H, W = x.shape
+        p = w.shape[-1]
+        x = x.view(N, C, H // p, p, W // p, p).permute(0, 2, 4, 1, 3, 5).reshape(N, (H // p) * (W // p), C * p * p)
+        return x @ w.view(w.shape[0], -1).t()
 
 
 class TextTower(nn.Module):
@@ -201,7 +212,14 @@ class TAILPolicy(nn.Module):
         return self.head(self.decoder(tokens, adapter), adapter)
 
     def forward(self, batch: dict, adapter=None) -> GMMParams:
-        task = self.encode_task(batch["token_ids"], adapter)
+        ids = batch["token_ids"]
+        if adapter is None or not adapter.batched:
+            # a training batch holds a few instructions many times: encode each once
+            # (the text tower is ~1/3 of a small-preset step otherwise)
+            unique, inverse = torch.unique(ids, dim=0, return_inverse=True)
+            task = self.encode_task(unique, adapter)[inverse] if len(unique) < len(ids) else self.encode_task(ids, adapter)
+        else:
+            task = self.encode_task(ids, adapter)
         return self.decode(self.encode_steps(batch["images"], batch["state"], task, adapter), adapter)
 
     @staticmethod
