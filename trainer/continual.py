@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import shutil
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -194,8 +195,14 @@ class MethodRun:
         eval_file = self.dir / "eval" / f"current-{suite}.safetensors"
         if st["phase"] == "train":
             for epoch in range(st["epoch"], cc.train.epochs):
+                t0 = time.monotonic()
                 st["train_loss"].append(engine.train_epoch(epoch))
                 st["val_loss"].append(engine.validate(sd.val))
+                if self.info.is_main:  # one line per epoch, also when the bars are off or piped
+                    val = st["val_loss"][-1]
+                    print(f"  {self.spec.name}/{suite} epoch {epoch + 1}/{cc.train.epochs}: train loss "
+                          f"{st['train_loss'][-1]:.3f}, val loss {'-' if val is None else f'{val:.3f}'}, "
+                          f"{time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
                 if (epoch + 1) % cc.eval_every and epoch + 1 != cc.train.epochs:
                     continue
                 self._evaluate_and_keep(k, suite, model, learner, st, epoch + 1, eval_file, meta)
