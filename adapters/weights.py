@@ -17,7 +17,9 @@ prefixes are `...prefix.kv`, with `...prefix.mask` when batched), `fusion.<p>` a
 """
 from __future__ import annotations
 
+import copy
 from collections import defaultdict
+from collections.abc import Mapping
 
 import torch
 
@@ -41,6 +43,7 @@ class AdapterWeights:
         self.tensors = tensors
         self.batched = batched
         self.group = group  # consecutive batch rows that belong to one sample (e.g. 2 camera views)
+        self._qkv: dict[str, tuple | None] = {}  # block site -> fused q/v LoRA factors (see qkv_lora)
         self.sites: dict[str, dict[str, dict[str, torch.Tensor]]] = defaultdict(dict)
         self.modules: dict[str, dict[str, torch.Tensor]] = {"fusion": {}, "head": {}}
         for name, t in tensors.items():
@@ -64,8 +67,8 @@ class AdapterWeights:
         return cls(out)
 
     def with_group(self, group: int) -> "AdapterWeights":
-        w = AdapterWeights.__new__(AdapterWeights)
-        w.tensors, w.batched, w.group, w.sites, w.modules = self.tensors, self.batched, group, self.sites, self.modules
+        w = copy.copy(self)  # same tensors and caches, another row grouping
+        w.group = group
         return w
 
     def to(self, dtype: torch.dtype) -> "AdapterWeights":
@@ -83,6 +86,48 @@ class AdapterWeights:
             return None
         p = kinds["lora"]
         return lora_delta(self._grouped(x), p["A"], p["B"], p["scale"]).reshape(*x.shape[:-1], -1)
+
+    def qkv_lora(self, site: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Block `site`'s q and v LoRA as one pair of factors for a fused (.., 3C) projection.
+
+        A = [A_q | A_v] (d, r_q + r_v); B (r_q + r_v, 3C) holds scale_q * B_q over the q
+        columns and scale_v * B_v over the v columns, zeros elsewhere (k gets exactly 0):
+        x A B = [dq | 0 | dv]. Leading batch dimension when batched. Built once per object."""
+        if site in self._qkv:
+            return self._qkv[site]
+        q = self.sites.get(f"{site}.q", {}).get("lora")
+        v = self.sites.get(f"{site}.v", {}).get("lora")
+        out = None
+        if q is not None or v is not None:
+            ref = q if q is not None else v
+            lead, (d, width) = ref["A"].shape[:-2], (ref["A"].shape[-2], ref["B"].shape[-1])
+            parts_a, rows = [], []
+            for col, p in ((0, q), (2, v)):
+                if p is None:
+                    continue
+                scale = p["scale"][..., None, None] if p["scale"].dim() else p["scale"]
+                parts_a.append(p["A"])
+                rows.append((col, p["B"] * scale))
+            b = ref["B"].new_zeros(*lead, sum(b.shape[-2] for _, b in rows), 3 * width)
+            r0 = 0
+            for col, bs in rows:
+                b[..., r0:r0 + bs.shape[-2], col * width:(col + 1) * width] = bs
+                r0 += bs.shape[-2]
+            out = (torch.cat(parts_a, dim=-1), b)
+        self._qkv[site] = out
+        return out
+
+    def parallel_qkv(self, site: str, x: torch.Tensor, qkv: torch.Tensor) -> torch.Tensor:
+        """qkv (rows, N, 3C) from a fused projection of x (rows, N, d) -> with the LoRA deltas added."""
+        fused = self.qkv_lora(site)
+        if fused is None:
+            return qkv
+        a, b = fused
+        if a.dim() == 2:
+            out = torch.addmm(qkv.reshape(-1, qkv.shape[-1]), x.reshape(-1, x.shape[-1]) @ a, b)
+        else:
+            out = torch.baddbmm(self._grouped(qkv), torch.bmm(self._grouped(x), a), b)
+        return out.view(qkv.shape)
 
     def sequential(self, site: str, h: torch.Tensor) -> torch.Tensor:
         kinds = self.sites.get(site)
@@ -163,3 +208,80 @@ def stack_adapters(model, adapters: list[AdapterWeights | None]) -> AdapterWeigh
             out[f"{mod}.{pname}"] = torch.stack([(p if p is not None else base_t.detach()).to(dtype) for p in per])
     return AdapterWeights(out, batched=True)
 
+
+
+class _RowsOf(Mapping):
+    """name -> pool[name] gathered at the batch's slot indices, on first use."""
+
+    def __init__(self, src: Mapping[str, torch.Tensor], idx: torch.Tensor):
+        self._src, self._idx, self._done = src, idx, {}
+
+    def __getitem__(self, name: str) -> torch.Tensor:
+        t = self._done.get(name)
+        if t is None:
+            t = self._done[name] = self._src[name].index_select(0, self._idx)
+        return t
+
+    def __iter__(self):
+        return iter(self._src)
+
+    def __len__(self) -> int:
+        return len(self._src)
+
+
+class _PoolRows(AdapterWeights):
+    """A batch's per-row view of an AdapterPool: batched weights whose tensors are gathered
+    from the pool by slot index when a site first asks for them (nothing stacked per batch)."""
+
+    def __init__(self, pool: "AdapterPool", idx: torch.Tensor, site_kinds: set, modules: set, lora_sites: set):
+        self.batched, self.group, self._qkv = True, 1, {}
+        self._pool, self._idx, self._lora_sites = pool, idx, lora_sites
+        src = pool.stacked
+        self.sites = {site: {kind: _RowsOf(params, idx) for kind, params in kinds.items() if (site, kind) in site_kinds}
+                      for site, kinds in src.sites.items()}
+        self.modules = {mod: (_RowsOf(params, idx) if mod in modules else {}) for mod, params in src.modules.items()}
+        self.tensors = _RowsOf(src.tensors, idx)
+
+    def qkv_lora(self, site: str):
+        if site not in self._qkv:
+            fused = self._pool.stacked.qkv_lora(site) if site in self._lora_sites else None
+            self._qkv[site] = None if fused is None else tuple(t.index_select(0, self._idx) for t in fused)
+        return self._qkv[site]
+
+
+class AdapterPool:
+    """Many adapters stacked once, slot 0 being "no adapter" (the base); a batch takes its
+    per-row weights by slot index, the way multi-LoRA servers (S-LoRA, Punica) gather from
+    a resident pool instead of stacking each batch's adapters anew.
+
+    `rows(keys)` equals `stack_adapters(model, [adapters[k] for k in keys])` row for row
+    (same zero padding, same base fusion/head for rows without their own), restricted to
+    the sites and kinds that some row of that batch uses."""
+
+    def __init__(self, model, adapters: dict):
+        self.keys = list(adapters)
+        self.slot = {k: i + 1 for i, k in enumerate(self.keys)}
+        weights = [adapters[k] for k in self.keys]
+        self.stacked = stack_adapters(model, [None] + weights)
+        self._uses = {}
+        for k, w in zip(self.keys, weights):
+            site_kinds = {(site, kind) for site, kinds in w.sites.items() for kind in kinds} if w is not None else set()
+            modules = {m for m, p in w.modules.items() if p} if w is not None else set()
+            lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if kind == "lora"}
+            self._uses[k] = (site_kinds, modules, lora)
+        for site in {s for _, _, lora in self._uses.values() for s in lora}:
+            self.stacked.qkv_lora(site)  # fused q/v factors once per pool, gathered per batch
+
+    def __contains__(self, key) -> bool:
+        return key in self.slot
+
+    def rows(self, keys: list) -> AdapterWeights:
+        """Batched weights whose row i is adapter keys[i] (None = the base)."""
+        idx = torch.tensor([0 if k is None else self.slot[k] for k in keys])
+        site_kinds, modules, lora = set(), set(), set()
+        for k in set(keys) - {None}:
+            s, m, q = self._uses[k]
+            site_kinds |= s
+            modules |= m
+            lora |= q
+        return _PoolRows(self, idx, site_kinds, modules, lora)

@@ -7,8 +7,6 @@ the sites `<site>.q`, `.v` (parallel), `.attn_out`, `.ffn_out` (sequential), `.a
 """
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -19,7 +17,8 @@ def quick_gelu(x: torch.Tensor) -> torch.Tensor:  # CLIP's activation
 
 
 def gelu_new(x: torch.Tensor) -> torch.Tensor:  # GPT-2's tanh approximation
-    return 0.5 * x * (1.0 + torch.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * torch.pow(x, 3.0))))
+    # = 0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3))), as one kernel instead of seven
+    return F.gelu(x, approximate="tanh")
 
 
 ACTIVATIONS = {"quick_gelu": quick_gelu, "gelu_new": gelu_new}
@@ -33,15 +32,43 @@ class Attention(nn.Module):
         self.k_proj = nn.Linear(width, width)
         self.v_proj = nn.Linear(width, width)
         self.out_proj = nn.Linear(width, width)
+        self._qkv: tuple | None = None  # fused projection for inference, see fuse_qkv
+
+    # -- inference: one (3C, C) projection instead of three --------------------------------
+    def _qkv_key(self) -> tuple:
+        return tuple((p.data_ptr(), p._version, p.dtype) for m in (self.q_proj, self.k_proj, self.v_proj)
+                     for p in (m.weight, m.bias))
+
+    @torch.no_grad()
+    def fuse_qkv(self) -> None:
+        """Keep q/k/v weights concatenated for gradient-free forwards (serving).
+
+        Used only while autograd is off and the three projections are unchanged since
+        (data pointer, version counter, dtype), so training never sees a stale copy."""
+        mods = (self.q_proj, self.k_proj, self.v_proj)
+        self._qkv = (torch.cat([m.weight for m in mods]), torch.cat([m.bias for m in mods]), self._qkv_key())
+
+    def _fused(self) -> tuple | None:
+        if self._qkv is None or torch.is_grad_enabled() or self._qkv[2] != self._qkv_key():
+            return None
+        return self._qkv
 
     def forward(self, x: torch.Tensor, causal: bool, adapter=None) -> torch.Tensor:
         B, N, C = x.shape
-        q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
+        fused = self._fused()
+        if fused is not None:
+            qkv = F.linear(x, fused[0], fused[1])  # (B, N, 3C)
+            if adapter is not None:
+                qkv = adapter.parallel_qkv(self.site, x, qkv)
+            q, k, v = qkv.split(C, dim=-1)
+        else:
+            q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
+            if adapter is not None:
+                dq, dv = adapter.parallel(f"{self.site}.q", x), adapter.parallel(f"{self.site}.v", x)
+                q = q if dq is None else q + dq
+                v = v if dv is None else v + dv
         mask = None
         if adapter is not None:
-            dq, dv = adapter.parallel(f"{self.site}.q", x), adapter.parallel(f"{self.site}.v", x)
-            q = q if dq is None else q + dq
-            v = v if dv is None else v + dv
             prefix = adapter.prefix(f"{self.site}.attn", B)
             if prefix is not None:
                 kv, keep = prefix  # (B, P, 2C), (B, P) or None

@@ -40,27 +40,35 @@ class VisionTower(nn.Module):
         self.visual_projection = nn.Linear(w, cfg.embed_dim, bias=False)
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
+        per_patch = lambda v: torch.tensor(v).repeat_interleave(cfg.patch_size ** 2)  # noqa: E731
+        self.register_buffer("patch_mean", per_patch(CLIP_MEAN), persistent=False)  # (3 p p,), _patches order
+        self.register_buffer("patch_std", per_patch(CLIP_STD), persistent=False)
 
     def forward(self, pixels: torch.Tensor, adapter=None, normalise: bool = True) -> torch.Tensor:
-        """pixels (N, 3, H, W) in [0, 1] -> (N, embed_dim)."""
-        x = (pixels - self.mean) / self.std if normalise else pixels
-        x = self._patchify(x.to(self.patch_embedding.weight.dtype))  # (N, P, w)
+        """pixels (N, 3, H, W) in [0, 1], any memory layout -> (N, embed_dim)."""
+        x = self._patches(pixels)  # (N, P, 3 p p)
+        if normalise:  # CLIP's per-channel normalisation, applied to each patch element: the same numbers
+            x = (x - self.patch_mean) / self.patch_std
+        w = self.patch_embedding.weight  # (width, 3, p, p), kept in Conv2d layout for CLIP weights
+        return self.forward_embedded(x.to(w.dtype) @ w.view(w.shape[0], -1).t(), adapter)
+
+    def forward_embedded(self, x: torch.Tensor, adapter=None) -> torch.Tensor:
+        """Patch embeddings (N, P, w), before the class token and positions -> (N, embed_dim)."""
         cls = self.class_embedding.expand(x.shape[0], 1, -1)
         x = self.pre_layrnorm(torch.cat([cls, x], dim=1) + self.position_embedding)
         for block in self.layers:
             x = block(x, causal=False, adapter=adapter)
         return self.visual_projection(self.post_layernorm(x[:, 0]))
 
-
-    def _patchify(self, x: torch.Tensor) -> torch.Tensor:
-        """The stride-p, kernel-p patch convolution as one matmul over non-overlapping
-        patches: the same numbers, but mkldnn's conv (and its backward) is ~10x slower
-        than a matmul for kernels this large on CPU. (N, 3, H, W) -> (N, P, w)."""
-        w = self.patch_embedding.weight  # (width, 3, p, p), kept in Conv2d layout for CLIP weights
+    def _patches(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) -> (N, P, 3 p p) non-overlapping patches in (channel, row, column) order,
+        so the stride-p, kernel-p patch convolution is one matmul (mkldnn's conv and its
+        backward are ~10x slower than a matmul for kernels this large on CPU). One copy,
+        whatever the input's strides; normalising after it runs on contiguous memory (a
+        channels-last batch normalised as (N, 3, H, W) costs more than the encoder here)."""
         N, C, H, W = x.shape
-        p = w.shape[-1]
-        x = x.view(N, C, H // p, p, W // p, p).permute(0, 2, 4, 1, 3, 5).reshape(N, (H // p) * (W // p), C * p * p)
-        return x @ w.view(w.shape[0], -1).t()
+        p = self.patch_embedding.weight.shape[-1]
+        return x.reshape(N, C, H // p, p, W // p, p).permute(0, 2, 4, 1, 3, 5).reshape(N, (H // p) * (W // p), C * p * p)
 
 
 class TextTower(nn.Module):

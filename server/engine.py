@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from server.sessions import Frame, Session, TaskCache, TokenKey
 from server.store import AdapterEntry
@@ -49,40 +50,98 @@ class Result:
 
 class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
-                 stack_cache_size: int = 32):
+                 stack_cache_size: int = 64, pool_capacity: int = 64):
+        from policy.blocks import Attention
+
         self.model = model.eval()
+        for module in model.modules():   # frozen base: q/k/v as one projection while serving
+            if isinstance(module, Attention):
+                module.fuse_qkv()
         self.dtype = dtype
         self.cfg = model.cfg
+        self._fold_patch_embedding()
         self.task_cache = task_cache or TaskCache()
-        self._stacks: OrderedDict[tuple, object] = OrderedDict()
+        self._stacks: OrderedDict[tuple, object] = OrderedDict()   # row layout -> per-row pool view
         self._stack_cache_size = stack_cache_size
+        self._pool = None
+        self._pool_members: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> weights, LRU
+        self._pool_capacity = pool_capacity
+        self.pool_builds = 0
         self.reencoded_frames = 0
 
     # ---------------------------------------------------------------- adapters per row
     def adapter_for(self, entries: list[AdapterEntry]):
-        """None (all base), one shared AdapterWeights, or a stacked per-row one (cached by row layout)."""
-        ids = {(e.adapter_id, e.version) for e in entries}
-        if len(ids) == 1:
-            return entries[0].weights
-        key = tuple((e.adapter_id, e.version) for e in entries)
-        stacked = self._stacks.get(key)
-        if stacked is None:
-            from adapters import stack_adapters
+        """None (all base), one shared AdapterWeights, or a per-row view of the adapter pool.
 
-            stacked = stack_adapters(self.model, [e.weights for e in entries])
-            self._stacks[key] = stacked
-            while len(self._stacks) > self._stack_cache_size:
-                self._stacks.popitem(last=False)
-        else:
+        Mixed batches gather their rows from one pool of every recently used adapter version,
+        stacked once (rebuilt only when a version it lacks arrives); the per-row views are
+        cached by row layout, so a repeated mix costs nothing at all."""
+        keys = [(e.adapter_id, e.version) for e in entries]
+        if len(set(keys)) == 1:
+            return entries[0].weights
+        key = tuple(keys)
+        rows = self._stacks.get(key)
+        if rows is not None:
             self._stacks.move_to_end(key)
-        return stacked
+            return rows
+        row_keys = [None if e.weights is None else k for e, k in zip(entries, keys)]
+        pool = self._pool_for({k: e.weights for e, k in zip(entries, row_keys) if k is not None})
+        rows = pool.rows(row_keys)
+        self._stacks[key] = rows
+        while len(self._stacks) > self._stack_cache_size:
+            self._stacks.popitem(last=False)
+        return rows
+
+    def _pool_for(self, needed: dict):
+        """The pool, rebuilt with `needed` ((id, version) -> weights) if it lacks any of them."""
+        from adapters.weights import AdapterPool
+
+        for k in needed:
+            self._pool_members[k] = needed[k]
+            self._pool_members.move_to_end(k)
+        if self._pool is not None and all(k in self._pool for k in needed):
+            return self._pool
+        newest = {}
+        for adapter_id, version in self._pool_members:
+            newest[adapter_id] = max(version, newest.get(adapter_id, version))
+        members = OrderedDict((k, w) for k, w in self._pool_members.items()
+                              if k in needed or k[1] == newest[k[0]])   # older versions leave the pool
+        while len(members) > max(self._pool_capacity, len(needed)):
+            oldest = next(k for k in members if k not in needed)
+            del members[oldest]
+        self._pool_members = members
+        self._pool = AdapterPool(self.model, dict(members))
+        self._stacks.clear()              # views of the old pool would keep it alive
+        self.pool_builds += 1
+        return self._pool
 
     # ---------------------------------------------------------------- stages
-    def _pixels(self, frames: list[Frame]) -> tuple[torch.Tensor, torch.Tensor]:
-        images = np.stack([f.images for f in frames])                        # (R, 2, H, W, 3) uint8
-        pixels = torch.from_numpy(images).permute(0, 1, 4, 2, 3).to(self.dtype).div_(255.0)  # (R, 2, 3, H, W)
-        state = torch.from_numpy(np.stack([f.state for f in frames])).to(self.dtype)         # (R, 9)
-        return pixels, state
+    def _fold_patch_embedding(self) -> None:
+        """The vision tower's first step for raw frames: uint8 (H, W, 3) patches times one
+        (width, p*p*3) matrix. The /255 and CLIP's per-channel normalisation are folded into
+        that matrix and a bias, so no elementwise pass over the pixels is left (those passes
+        cost more than the rest of a small-preset step encoding); the same affine map as
+        `VisionTower.forward` up to float rounding (~1e-6 relative)."""
+        from policy.model import CLIP_MEAN, CLIP_STD
+
+        w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
+        mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
+        self._patch = w.shape[-1]
+        self._patch_w = (w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1).to(self.dtype).contiguous()
+        self._patch_b = (-(w * (mean / std)).sum(dim=(1, 2, 3))).to(self.dtype)
+
+    def _encode(self, frames: list[Frame], task: torch.Tensor, adapter) -> torch.Tensor:
+        """One step token per frame (R, n_embd): `TAILPolicy.encode_step` from raw uint8 frames."""
+        m, p = self.model, self._patch
+        images = torch.from_numpy(np.stack([f.images for f in frames]))       # (R, V, H, W, 3) uint8
+        R, V, H, W, C = images.shape
+        patches = (images.view(R * V, H // p, p, W // p, p, C).permute(0, 1, 3, 2, 4, 5)
+                   .reshape(R * V, (H // p) * (W // p), p * p * C).to(self.dtype))   # (R*V, P, p*p*3)
+        vision_adapter = adapter.with_group(V) if adapter is not None else None
+        img = m.vision.forward_embedded(F.linear(patches, self._patch_w, self._patch_b), vision_adapter)  # (R*V, E)
+        state = torch.from_numpy(np.stack([f.state for f in frames])).to(img.dtype)     # (R, 9)
+        feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state)[:, None]], dim=-1)
+        return m.decoder.wte(m.fusion(feats, task.to(img.dtype), adapter))[:, 0]
 
     def task_embeddings(self, works: list[Work]) -> torch.Tensor:
         """(B, E): cached per (adapter id, version, instruction); misses run in one forward."""
@@ -112,10 +171,8 @@ class Engine:
             owner += [i] * len(frames)
             row_frames += frames
         self.reencoded_frames += len(row_frames) - len(works)
-        pixels, state = self._pixels(row_frames)
         owner_t = torch.tensor(owner)
-        new_tokens = self.model.encode_step(pixels, state, task[owner_t],
-                                            adapter=self.adapter_for([works[i].entry for i in owner]))  # (R, D)
+        new_tokens = self._encode(row_frames, task[owner_t], self.adapter_for([works[i].entry for i in owner]))  # (R, D)
         windows, row = [], 0
         for w in works:
             if w.kept_tokens is None:
@@ -129,37 +186,56 @@ class Engine:
         tokens = new_tokens.new_zeros(len(works), max(lengths), new_tokens.shape[-1])     # (B, T, D)
         for i, win in enumerate(windows):
             tokens[i, : len(win)] = torch.stack(win)
-        dist = self.model.decode(tokens, adapter=self.adapter_for([w.entry for w in works]))
+        adapter = self.adapter_for([w.entry for w in works])
+        hidden = self.model.decoder(tokens, adapter)                                 # (B, T, D)
         last = torch.tensor(lengths) - 1
-        rows = torch.arange(len(works))
-        dist_last = type(dist)(*(field[rows, last][:, None] for field in dist))      # T = 1 per row
-        actions = self.model.act_from(dist_last).float().numpy()                 # (B, 7)
+        # the head only where an action is read: each row's last real step (T = 1 per row)
+        dist = self.model.head(hidden[torch.arange(len(works)), last][:, None], adapter)
+        actions = self.model.act_from(dist).float().numpy()                          # (B, 7)
         return [Result(actions[i].copy(), windows[i], w.kept_frames + [w.frame]) for i, w in enumerate(works)]
 
 
 class NaiveEngine(Engine):
-    """Baseline: per request, copy the adapter's tensors into one resident slot, batch of one."""
+    """Baseline: per request, copy the adapter's tensors into one resident slot, batch of one.
+
+    The slot holds what the forward reads: every adapter tensor, except that q/v LoRA
+    factors are read in their fused (serving) form, prepared once per adapter version
+    like materialised prefixes. The model, its fused projections, the session token
+    cache and the task cache are the batched engine's own; only cross-request batching
+    and resident per-adapter weights are missing."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._slot = None            # AdapterWeights currently "in the model"
         self.swaps = 0
 
+    @staticmethod
+    def _serving_form(src) -> tuple[dict, dict]:
+        lora_sites = {site.rsplit(".", 1)[0] for site, kinds in src.sites.items() if "lora" in kinds}
+        fused = {site: src.qkv_lora(site) for site in sorted(lora_sites)}   # cached on the version's weights
+        plain = {k: t for k, t in src.tensors.items() if not (".lora." in k and k.split(".")[2] in ("q", "v"))}
+        return plain, fused
+
     def _swap_in(self, entry: AdapterEntry):
         if entry.weights is None:
             return None
-        src = entry.weights
+        plain, fused = self._serving_form(entry.weights)
         slot = self._slot
-        same_layout = slot is not None and slot.tensors.keys() == src.tensors.keys() and all(
-            slot.tensors[k].shape == t.shape for k, t in src.tensors.items())
+        same_layout = (slot is not None and slot.tensors.keys() == plain.keys() and slot._qkv.keys() == fused.keys()
+                       and all(slot.tensors[k].shape == t.shape for k, t in plain.items())
+                       and all(a.shape == b.shape for s, f in fused.items() for a, b in zip(slot._qkv[s], f)))
         if not same_layout:
             from adapters import AdapterWeights
 
-            slot = AdapterWeights({k: t.clone() for k, t in src.tensors.items()})
+            slot = AdapterWeights({k: t.clone() for k, t in plain.items()})
+            slot._qkv = {s: tuple(t.clone() for t in f) for s, f in fused.items()}
             self._slot = slot
         else:
-            for name, t in src.tensors.items():
+            for name, t in plain.items():
                 slot.tensors[name].copy_(t)
+            for site, f in fused.items():
+                for dst, t in zip(slot._qkv[site], f):
+                    dst.copy_(t)
         self.swaps += 1
         return slot
 
