@@ -53,7 +53,9 @@ class Attention(nn.Module):
             return None
         return self._qkv
 
-    def forward(self, x: torch.Tensor, causal: bool, adapter=None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, causal: bool, adapter=None, queries: int | None = None) -> torch.Tensor:
+        """x (B, N, C) -> (B, N, C); with `queries` = n, only the first n positions' outputs
+        (every position still serves as key and value)."""
         B, N, C = x.shape
         fused = self._fused()
         if fused is not None:
@@ -74,23 +76,28 @@ class Attention(nn.Module):
                 kv, keep = prefix  # (B, P, 2C), (B, P) or None
                 pk, pv = kv.to(x.dtype).split(C, dim=-1)
                 k, v = torch.cat([pk, k], dim=1), torch.cat([pv, v], dim=1)
-                mask = self._prefix_mask(B, N, kv.shape[1], keep, causal, x.device)
+                mask = self._prefix_mask(B, N, kv.shape[1], keep, causal, x.device, queries)
+        if queries is not None:
+            if causal:
+                raise ValueError("queries= is for non-causal attention (a class token)")
+            q = q[:, :queries]
         q, k, v = (t.view(B, t.shape[1], self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))  # (B, nh, N, hs)
         p = self.dropout if self.training else 0.0
         if mask is None:
             y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=causal)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
-        return self.out_proj(y.transpose(1, 2).reshape(B, N, C))
+        return self.out_proj(y.transpose(1, 2).reshape(B, q.shape[2], C))
 
     @staticmethod
-    def _prefix_mask(B, N, P, keep, causal, device) -> torch.Tensor:
-        """(B, 1, N, P + N) bool: prefix columns visible where kept, the rest causal or full."""
-        own = torch.ones(N, N, dtype=torch.bool, device=device)
+    def _prefix_mask(B, N, P, keep, causal, device, queries=None) -> torch.Tensor:
+        """(B, 1, Q, P + N) bool: prefix columns visible where kept, the rest causal or full."""
+        Q = N if queries is None else queries
+        own = torch.ones(Q, N, dtype=torch.bool, device=device)
         if causal:
             own = own.tril()
-        pre = torch.ones(B, N, P, dtype=torch.bool, device=device) if keep is None else keep[:, None, :].expand(B, N, P)
-        return torch.cat([pre, own.expand(B, N, N)], dim=-1)[:, None]
+        pre = torch.ones(B, Q, P, dtype=torch.bool, device=device) if keep is None else keep[:, None, :].expand(B, Q, P)
+        return torch.cat([pre, own.expand(B, Q, N)], dim=-1)[:, None]
 
 
 class Block(nn.Module):
@@ -105,8 +112,12 @@ class Block(nn.Module):
         self.act = ACTIVATIONS[act]
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, causal: bool, adapter=None) -> torch.Tensor:
-        y = self.self_attn(self.layer_norm1(x), causal, adapter)
+    def forward(self, x: torch.Tensor, causal: bool, adapter=None, queries: int | None = None) -> torch.Tensor:
+        """queries = n: only the first n positions' outputs (B, n, C), e.g. a last block whose
+        class token alone is read; the same numbers for those positions."""
+        y = self.self_attn(self.layer_norm1(x), causal, adapter, queries)
+        if queries is not None:
+            x = x[:, :queries]
         if adapter is not None:
             y = adapter.sequential(f"{self.site}.attn_out", y)
         x = x + self.drop(y)

@@ -56,8 +56,10 @@ class VisionTower(nn.Module):
         """Patch embeddings (N, P, w), before the class token and positions -> (N, embed_dim)."""
         cls = self.class_embedding.expand(x.shape[0], 1, -1)
         x = self.pre_layrnorm(torch.cat([cls, x], dim=1) + self.position_embedding)
-        for block in self.layers:
-            x = block(x, causal=False, adapter=adapter)
+        last = len(self.layers) - 1
+        for i, block in enumerate(self.layers):
+            # only the class token is read: the last block computes its output alone
+            x = block(x, causal=False, adapter=adapter, queries=1 if i == last else None)
         return self.visual_projection(self.post_layernorm(x[:, 0]))
 
     def _patches(self, x: torch.Tensor) -> torch.Tensor:
