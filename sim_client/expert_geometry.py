@@ -119,6 +119,24 @@ class Scene:
     def joint_body(self, joint: str) -> int:
         return int(self.m.jnt_bodyid[self.m.joint(joint).id])
 
+    def robot_base(self) -> np.ndarray:
+        return np.array(self.d.xpos[self.m.body("robot0_base").id])
+
+    def robot_blocked_by(self, obj: str) -> list[str]:
+        """Bodies other than `obj` (and the robot) that the robot is touching now."""
+        own = set(self.subtree(self.object_body(obj)))
+        out = set()
+        for i in range(self.d.ncon):
+            c = self.d.contact[i]
+            b1, b2 = int(self.m.geom_bodyid[c.geom1]), int(self.m.geom_bodyid[c.geom2])
+            r1, r2 = (self.m.body(b).name.startswith(("robot0", "gripper0")) for b in (b1, b2))
+            if r1 == r2:
+                continue
+            other = b2 if r1 else b1
+            if other not in own:
+                out.add(self.m.body(other).name)
+        return sorted(out)
+
     def holds(self, predicate: list[str]) -> bool:
         return bool(self.le._eval_predicate(predicate))
 

@@ -17,6 +17,7 @@ from sim_client.env import TaskEnv
 POS_SCALE = 0.05   # metres per unit action (robosuite OSC_POSE default output_max)
 ROT_SCALE = 0.5    # radians per unit action
 OPEN, CLOSE = -1.0, 1.0
+STALL_STEPS, STALL_DIST = 8, 0.003  # move_to gives up when the hand moved < 3 mm in 8 steps
 
 
 class EpisodeOver(Exception):
@@ -75,6 +76,7 @@ class Motion:
         self.style = MotionStyle.sample(rng)
         self.rec = Recorder()
         self.success = False
+        self.failed_grasps: dict[str, set] = {}  # object -> keys of grasps that failed
         self.grip = OPEN
         self._prev = np.zeros(6)
         self._ou = np.zeros(3)
@@ -191,9 +193,16 @@ class Motion:
     def move_to(self, target, tol: float = 0.01, max_steps: int = 80, precise: bool = False):
         """Move the hand to `target` (world xyz) keeping the gripper command."""
         target = np.asarray(target, dtype=np.float64)
+        trail = []
         for _ in range(max_steps):
-            if np.linalg.norm(target - self.eef_pos()) < tol and self._rot_ok():
+            here = self.eef_pos()
+            if np.linalg.norm(target - here) < tol and self._rot_ok():
                 return True
+            # stalled: pressed against something (or at the edge of the workspace) for
+            # STALL_STEPS steps; waiting longer only spends the episode's step budget
+            trail.append(here)
+            if len(trail) > STALL_STEPS and np.linalg.norm(here - trail[-1 - STALL_STEPS]) < STALL_DIST:
+                return False
             self.step(np.concatenate([self._arm_action(target, precise), [self.grip]]))
         return False
 
@@ -239,6 +248,20 @@ class Motion:
 
     def close_gripper(self, steps: int = 10) -> None:
         self.hold(steps, CLOSE)
+
+    def grip_firmly(self, min_steps: int = 8, max_steps: int = 24, extra: int = 3) -> None:
+        """Close the gripper until the fingers stop moving (they have met the object and
+        the grip force has built up), then a few steps more. A fixed short close can
+        still be mid-travel when the lift starts, and a thin wall then slips out."""
+        self.hold(min_steps, CLOSE)
+        prev = self.finger_gap()
+        for _ in range(max_steps - min_steps):
+            self.hold(1, CLOSE)
+            gap = self.finger_gap()
+            if abs(prev - gap) < 0.0005:
+                break
+            prev = gap
+        self.hold(extra, CLOSE)
 
     def open_gripper(self, steps: int = 8) -> None:
         self.hold(steps, OPEN)

@@ -38,53 +38,93 @@ def grasp_params(object_name: str) -> dict:
 
 
 # -- pick and place ------------------------------------------------------------------------
-def _grasp_pose(scene: Scene, motion: Motion, obj: str, p: dict):
-    """World grasp point and the closing axis for `obj` given its parameters."""
+def _grasp_candidates(scene: Scene, motion: Motion, obj: str, p: dict):
+    """Grasps for `obj`, best first: (key, world point, closing axis, box) each.
+
+    `key` names the candidate (a rim angle, a side and slide) so a grasp that failed
+    (blocked on the way down, or slipped) can be skipped on the next try.
+    """
     box = scene.object_box(obj)
     rot = scene.object_rot(obj)
     ext, mid = scene.local_extents(obj)
     center = scene.object_pos(obj) + rot @ mid
     clear = Clearance(scene, set(scene.subtree(scene.object_body(obj))))
     z = max(box.hi[2] - p["depth"], box.lo[2] + 0.008)
+    out = []
     if p["mode"] == "rim":
         # Pinch the wall with a radial closing axis, on the side with most free space.
-        radius = float(np.mean(box.half[:2]))
-        best = None
-        for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        # The rim is a circle in the object's own xy plane: a bowl that fell over
+        # (leaning on the ramekin it slid off) is pinched where its wall is upright,
+        # at the two rim points level with the rim's centre, never on its low side.
+        radius = float(np.mean(ext[:2]))
+        tilt = float(np.degrees(np.arccos(np.clip(rot[2, 2], -1.0, 1.0))))
+        rim_center = center + rot[:, 2] * ext[2]
+        tilted = tilt > 15.0
+        n_ang = 16 if tilted else 8
+        for k, ang in enumerate(np.linspace(0, 2 * np.pi, n_ang, endpoint=False)):
             u = np.array([np.cos(ang), np.sin(ang), 0.0])
-            cand = center + u * (radius - p["rim_inset"])
-            cand[2] = z
-            reach = -0.2 * np.linalg.norm(cand[:2] - motion.eef_pos()[:2])
-            score = clear.score(cand, u, opening=0.042) + reach
-            if best is None or score > best[0]:
-                best = (score, cand, u)
-        _, point, axis = best
+            if tilted:
+                u = rot @ u
+                if abs(u[2]) > 0.35:
+                    continue  # the wall slopes there: a horizontal pinch would squeeze it out
+                cand = rim_center + u * (radius - p["rim_inset"])
+                cand[2] = max(cand[2] - p["depth"], box.lo[2] + 0.008)
+            else:
+                cand = center + u * (float(np.mean(box.half[:2])) - p["rim_inset"])
+                cand[2] = z
+            flat = np.array([u[0], u[1], 0.0]) / max(np.linalg.norm(u[:2]), 1e-9)
+            reach = -0.2 * np.linalg.norm(cand[:2] - motion.eef_pos()[:2]) + _reach_penalty(scene, cand)
+            score = clear.score(cand, flat, opening=0.042) + reach
+            out.append((score, ("rim", k), cand, flat))
     elif p["mode"] == "handle":
         point = scene.object_pos(obj) + rot @ np.asarray(p["handle_offset"])
         axis = rot @ np.asarray(p.get("handle_axis", [0.0, 1.0, 0.0]))
+        out.append((0.0, ("handle",), point, axis))
     else:
         # Close across a horizontal side the hand can span (the narrower one if none),
         # sliding the grasp along the other side to where the hand has most room.
         horiz = [i for i in range(3) if abs(rot[2, i]) < 0.7]
         horiz = horiz if len(horiz) >= 2 else [0, 1]
         fits = [i for i in horiz if ext[i] <= MAX_OPENING_HALF] or [min(horiz, key=lambda i: ext[i])]
-        best = None
         for i in fits:
             u = rot[:, i].copy()
             along = rot[:, [j for j in horiz if j != i][0]].copy()
             slide = min(0.4 * ext[[j for j in horiz if j != i][0]], 0.03)
-            for t in (0.0, -slide, slide):
+            for n, t in enumerate((0.0, -slide, slide)):
                 cand = center + t * along
                 cand[2] = z
                 flat_u = np.array([u[0], u[1], 0.0]) / max(np.linalg.norm(u[:2]), 1e-9)
-                score = clear.score(cand, flat_u, opening=ext[i] + 0.02) - 2.0 * abs(t)
-                if best is None or score > best[0] + 1e-6:
-                    best = (score, cand, u)
-        _, point, axis = best
-    axis = np.array([axis[0], axis[1], 0.0])
-    axis /= max(np.linalg.norm(axis), 1e-9)
-    point = np.array([point[0], point[1], z])
-    return point, axis, box
+                score = (clear.score(cand, flat_u, opening=ext[i] + 0.02) - 2.0 * abs(t)
+                         + _reach_penalty(scene, cand) - 1e-6 * n)
+                out.append((score, ("side", i, n), cand, u))
+    out.sort(key=lambda c: -c[0])
+    result = []
+    for _, key, point, axis in out:
+        axis = np.array([axis[0], axis[1], 0.0])
+        axis /= max(np.linalg.norm(axis), 1e-9)
+        point = np.array([point[0], point[1], point[2] if p["mode"] == "rim" else z])
+        result.append((key, point, axis, box))
+    return result
+
+
+COMFORT_REACH = 0.72  # metres from the robot base (horizontal) the hand reaches easily
+
+
+def _reach_penalty(scene: Scene, point: np.ndarray) -> float:
+    """Negative score for grasps near the edge of the arm's workspace (a far-side rim
+    point of a bowl at the back of the table is out of reach; its near side is not)."""
+    dist = float(np.linalg.norm(np.asarray(point)[:2] - scene.robot_base()[:2]))
+    return -20.0 * max(0.0, dist - COMFORT_REACH)
+
+
+def _grasp_pose(scene: Scene, motion: Motion, obj: str, p: dict, skip=()):
+    """The best grasp not in `skip`: world point, closing axis, box and its key."""
+    cands = _grasp_candidates(scene, motion, obj, p)
+    for key, point, axis, box in cands:
+        if key not in skip:
+            return point, axis, box, key
+    key, point, axis, box = cands[0]
+    return point, axis, box, key
 
 
 def _place_target(scene: Scene, obj: str, target: str, relation: str):
@@ -119,19 +159,7 @@ def _place_target(scene: Scene, obj: str, target: str, relation: str):
 def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: str) -> None:
     p = grasp_params(obj)
     rng = motion.rng
-    point, axis, box = _grasp_pose(scene, motion, obj, p)
-    motion.set_yaw_for_axis(axis)
-    above = point + np.array([0, 0, rng.uniform(0.08, 0.12)])
-    motion.grip = OPEN
-    motion.transit(above, tol=0.015, max_steps=70)
-    # re-aim from above: the object may have moved (settling, nudged by the approach)
-    point, axis, box = _grasp_pose(scene, motion, obj, p)
-    motion.set_yaw_for_axis(axis)
-    motion.move_to(point + [0, 0, 0.02], tol=0.01, max_steps=30, precise=True)
-    motion.move_to(point, tol=0.008, max_steps=25, precise=True)
-    motion.close_gripper(int(rng.integers(8, 11)))
-    if motion.finger_gap() < 0.004:
-        raise SkillFailed(f"grasp of {obj} closed on nothing")
+    box = _grasp_securely(scene, motion, obj, p)
     # lift straight up to the carrying height first (never drag the object sideways
     # into a fixture), then measure how it hangs below the hand
     xy, support_z, drop = _place_target(scene, obj, target, relation)
@@ -158,6 +186,59 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
     motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=0.01, max_steps=40, precise=True)
     motion.open_gripper(int(rng.integers(5, 8)))
     motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
+
+
+GRASP_TRIES = 3
+
+
+def _grasp_securely(scene: Scene, motion: Motion, obj: str, p: dict):
+    """Take hold of `obj`, trying the next-best grasp when one fails, and return the
+    object's box before the grasp.
+
+    A grasp fails when the hand cannot get down to it (the forearm or hand meets a
+    fixture next to the object) or when a short, slow test lift leaves the object
+    behind (a thin wall pinched at a bad spot). The failed grasp is remembered for the
+    episode (motion.failed_grasps), so a retry of the whole skill also skips it.
+    """
+    rng = motion.rng
+    failed = motion.failed_grasps.setdefault(obj, set())
+    last = ""
+    for _ in range(GRASP_TRIES):
+        point, axis, box, key = _grasp_pose(scene, motion, obj, p, failed)
+        motion.set_yaw_for_axis(axis)
+        above = point + np.array([0, 0, rng.uniform(0.08, 0.12)])
+        motion.grip = OPEN
+        motion.transit(above, tol=0.015, max_steps=70)
+        # re-aim from above: the object may have moved (settling, nudged by the approach)
+        point, axis, box, key = _grasp_pose(scene, motion, obj, p, failed)
+        motion.set_yaw_for_axis(axis)
+        motion.move_to(point + [0, 0, 0.02], tol=0.01, max_steps=30, precise=True)
+        motion.move_to(point, tol=0.008, max_steps=25, precise=True)
+        if motion.eef_pos()[2] > point[2] + 0.015 and scene.robot_blocked_by(obj):
+            failed.add(key)
+            last = f"the hand could not get down to {obj}"
+            motion.move_to(motion.eef_pos() + [0, 0, 0.05], tol=0.02, max_steps=15)
+            continue
+        motion.grip_firmly(min_steps=int(rng.integers(8, 11)))
+        if motion.finger_gap() < 0.004:
+            failed.add(key)
+            last = f"grasp of {obj} closed on nothing"
+            motion.open_gripper(5)
+            motion.move_to(motion.eef_pos() + [0, 0, 0.05], tol=0.02, max_steps=15)
+            continue
+        # a held object rises with the hand (a rim-pinched bowl tilts as it comes up, so
+        # its centre rises less than the hand); a lost one stays put, fingers shut
+        z0, hand0 = scene.object_box(obj).center[2], motion.eef_pos()[2]
+        motion.move_to(motion.eef_pos() + [0, 0, 0.04], tol=0.01, max_steps=15, precise=True)
+        rise = motion.eef_pos()[2] - hand0
+        if motion.finger_gap() < 0.003 or scene.object_box(obj).center[2] - z0 < 0.3 * rise:
+            failed.add(key)
+            last = f"{obj} slipped out of the grasp"
+            motion.open_gripper(5)
+            motion.move_to(motion.eef_pos() + [0, 0, 0.04], tol=0.02, max_steps=15)
+            continue
+        return box
+    raise SkillFailed(last)
 
 
 def push(scene: Scene, motion: Motion, obj: str, target: str) -> None:
@@ -198,7 +279,7 @@ def push(scene: Scene, motion: Motion, obj: str, target: str) -> None:
 def drag(scene: Scene, motion: Motion, obj: str, target: str) -> None:
     """Pinch the object's rim and slide it over the table to `target` (no lift)."""
     p = grasp_params(obj)
-    point, axis, box = _grasp_pose(scene, motion, obj, p)
+    point, axis, box, _ = _grasp_pose(scene, motion, obj, p)
     motion.set_yaw_for_axis(axis)
     motion.grip = OPEN
     motion.transit(point + [0, 0, 0.08], tol=0.015, max_steps=70)
