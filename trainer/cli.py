@@ -32,6 +32,9 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
     g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    g.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process (default: torch's, one per core); on a shared or "
+                        "busy machine 1 is several times faster than 2 (measured at load 5: 2.7 steps/s with 1, under 0.5 with 2)")
     g.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
     d = p.add_argument_group("data")
     d.add_argument("--max-tasks", type=int, default=None, help="use only the first N tasks of each suite")
@@ -129,6 +132,11 @@ def _run(args) -> int:
         print(f"wrote {args.out} (fingerprint {fp})")
         return 0
     _check(args)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError("--threads must be >= 1")
+        import torch
+        torch.set_num_threads(args.threads)
     info = init_from_env()
     try:
         if args.cmd == "pretrain":
