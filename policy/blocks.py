@@ -87,7 +87,8 @@ class Attention(nn.Module):
             y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=causal)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
-        return self.out_proj(y.transpose(1, 2).reshape(B, q.shape[2], C))
+        y = y.transpose(1, 2).reshape(B, q.shape[2], C)
+        return self.out_proj(y) if fused is None else F.linear(y, self.out_proj.weight, self.out_proj.bias)
 
     @staticmethod
     def _prefix_mask(B, N, P, keep, causal, device, queries=None) -> torch.Tensor:
@@ -110,11 +111,42 @@ class Block(nn.Module):
         self.fc1 = nn.Linear(width, mlp_width)
         self.fc2 = nn.Linear(mlp_width, width)
         self.act = ACTIVATIONS[act]
+        self.act_name = act
         self.drop = nn.Dropout(dropout)
+        self._mlp: tuple | None = None  # inference form of the feed-forward, see prepare_inference
+
+    # -- inference (serving): fused q/k/v, one-kernel activation, no module dispatch ---------
+    def _mlp_key(self) -> tuple:
+        return tuple((p.data_ptr(), p._version, p.dtype) for p in (self.fc1.weight, self.fc1.bias, self.fc2.weight))
+
+    @torch.no_grad()
+    def prepare_inference(self) -> None:
+        """Keep gradient-free forwards' weights in a faster form (what tail-serve calls on its
+        frozen base): q/k/v concatenated, and for quick_gelu the 1.702 folded into fc1 and
+        fc2, so x * sigmoid(1.702 x) becomes silu(1.702 x) / 1.702, one kernel instead of
+        three. Used only while autograd is off, in eval mode, and while the weights are the
+        ones prepared (data pointer, version counter, dtype); otherwise the plain path."""
+        self.self_attn.fuse_qkv()
+        w1, b1, w2 = self.fc1.weight, self.fc1.bias, self.fc2.weight
+        if self.act_name == "quick_gelu":
+            k = 1.702
+            w1, b1, w2 = ((w1.float() * k).to(w1.dtype), (b1.float() * k).to(b1.dtype), (w2.float() / k).to(w2.dtype))
+            act = F.silu
+        else:
+            act = self.act
+        self._mlp = (w1, b1, w2, act, self._mlp_key())
+
+    def _fast(self) -> tuple | None:
+        if self._mlp is None or self.training or torch.is_grad_enabled() or self._mlp[4] != self._mlp_key():
+            return None
+        return self._mlp
 
     def forward(self, x: torch.Tensor, causal: bool, adapter=None, queries: int | None = None) -> torch.Tensor:
         """queries = n: only the first n positions' outputs (B, n, C), e.g. a last block whose
         class token alone is read; the same numbers for those positions."""
+        fast = self._fast()
+        if fast is not None:
+            return self._forward_inference(x, causal, adapter, queries, fast)
         y = self.self_attn(self.layer_norm1(x), causal, adapter, queries)
         if queries is not None:
             x = x[:, :queries]
@@ -125,3 +157,18 @@ class Block(nn.Module):
         if adapter is not None:
             y = adapter.sequential(f"{self.site}.ffn_out", y)
         return x + self.drop(y)
+
+    def _forward_inference(self, x, causal, adapter, queries, fast) -> torch.Tensor:
+        ln1, ln2 = self.layer_norm1, self.layer_norm2
+        y = self.self_attn(F.layer_norm(x, ln1.normalized_shape, ln1.weight, ln1.bias, ln1.eps), causal, adapter, queries)
+        if queries is not None:
+            x = x[:, :queries]
+        if adapter is not None:
+            y = adapter.sequential(f"{self.site}.attn_out", y)
+        x = x + y
+        w1, b1, w2, act, _ = fast
+        y = F.linear(act(F.linear(F.layer_norm(x, ln2.normalized_shape, ln2.weight, ln2.bias, ln2.eps), w1, b1)),
+                     w2, self.fc2.bias)
+        if adapter is not None:
+            y = adapter.sequential(f"{self.site}.ffn_out", y)
+        return x + y

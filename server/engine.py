@@ -51,12 +51,12 @@ class Result:
 class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 64, pool_capacity: int = 64):
-        from policy.blocks import Attention
+        from policy.blocks import Block
 
         self.model = model.eval()
-        for module in model.modules():   # frozen base: q/k/v as one projection while serving
-            if isinstance(module, Attention):
-                module.fuse_qkv()
+        for module in model.modules():   # frozen base: blocks keep their weights in inference form
+            if isinstance(module, Block):
+                module.prepare_inference()
         self.dtype = dtype
         self.cfg = model.cfg
         self._fold_patch_embedding()
