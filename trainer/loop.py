@@ -161,7 +161,8 @@ class Engine:
         batches = [b for b in batches if len(b) >= info.world]
         loss_sum, count = torch.zeros(()), torch.zeros(())
         bar = tqdm(total=len(batches), desc=f"epoch {epoch + 1}/{self.epochs}", leave=False, file=sys.stderr,
-                   disable=not (cfg.progress and info.is_main), dynamic_ncols=True)
+                   disable=not (cfg.progress and info.is_main), dynamic_ncols=True,
+                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line per 30 s, not per step
         for i, raw in enumerate(self._loader(batches, self.data)):
             if cfg.max_steps is not None and self.step >= cfg.max_steps:
                 break
