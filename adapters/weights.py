@@ -123,11 +123,16 @@ class AdapterWeights:
         if fused is None:
             return qkv
         a, b = fused
+        if torch.is_grad_enabled():
+            if a.dim() == 2:
+                return torch.addmm(qkv.reshape(-1, qkv.shape[-1]), x.reshape(-1, x.shape[-1]) @ a, b).view(qkv.shape)
+            return torch.baddbmm(self._grouped(qkv), torch.bmm(self._grouped(x), a), b).view(qkv.shape)
+        # no autograd (serving): accumulate into the projection's fresh output, no copy of it
         if a.dim() == 2:
-            out = torch.addmm(qkv.reshape(-1, qkv.shape[-1]), x.reshape(-1, x.shape[-1]) @ a, b)
+            qkv.view(-1, qkv.shape[-1]).addmm_(x.reshape(-1, x.shape[-1]) @ a, b)
         else:
-            out = torch.baddbmm(self._grouped(qkv), torch.bmm(self._grouped(x), a), b)
-        return out.view(qkv.shape)
+            self._grouped(qkv).baddbmm_(torch.bmm(self._grouped(x), a), b)
+        return qkv
 
     def sequential(self, site: str, h: torch.Tensor) -> torch.Tensor:
         kinds = self.sites.get(site)
