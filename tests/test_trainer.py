@@ -149,6 +149,23 @@ def test_method_names():
             parse_method(bad)
 
 
+def test_adapter_lr_applies_to_frozen_base_methods_only(demos, base):
+    from policy.checkpoint import load_base
+    from trainer.loop import Engine
+    from trainer.methods import stage_learner
+
+    cfg = TrainConfig(epochs=1, lr=1e-4, adapter_lr=1e-3, progress=False)
+    tasks = load_suite(demos, "spatial", DataConfig())
+    train = WindowDataset(tasks, "train", DataConfig())
+    lrs = {}
+    for name in ("lora", "fpf", "fft", "ewc"):
+        model, _ = load_base(base)
+        learner = stage_learner(parse_method(name), model, 0, None, torch.Generator().manual_seed(0))
+        engine = Engine(model, learner, train, cfg, DistInfo(), [t.instruction for t in tasks])
+        lrs[name] = engine.lr
+    assert lrs == {"lora": 1e-3, "fpf": 1e-3, "fft": 1e-4, "ewc": 1e-4}
+
+
 def test_er_batches_are_half_replay():
     batches = plan_epoch(10, 4, seed=0, epoch=0, n_replay=30)
     assert sum(len(b) for b in batches) == 20

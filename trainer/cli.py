@@ -21,6 +21,9 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
     g.add_argument("--epochs", type=int, default=epochs, help=f"epochs per stage (default {epochs})")
     g.add_argument("--batch-size", type=int, default=16, help="global batch size, split across ranks (default 16)")
     g.add_argument("--lr", type=float, default=1e-4)
+    g.add_argument("--adapter-lr", type=float, default=None,
+                   help="lr of the frozen-base methods (TAIL adapters, FPF), which train a few small "
+                        "tensors and usually want a larger step than full fine-tuning (default: --lr)")
     g.add_argument("--weight-decay", type=float, default=0.1)
     g.add_argument("--warmup-steps", type=int, default=500,
                    help="linear warm-up steps (capped at a fifth of a shorter run); then linear decay")
@@ -97,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _train_config(args):
     from trainer.loop import TrainConfig
-    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, adapter_lr=args.adapter_lr,
+                       weight_decay=args.weight_decay,
                        warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, max_steps=args.max_steps,
                        bf16=False if args.no_bf16 else {"auto": None, "bf16": True, "fp32": False}[args.precision],
                        seed=args.seed, num_workers=args.num_workers,

@@ -135,7 +135,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks] + replay_instr, replay)
     target = Path(out) / f"{name or suite}.safetensors"
     training = {"method": spec.name, "suite": suite, "stage": stage, "epochs": cfg.epochs,
-                "batch_size": cfg.batch_size, "lr": cfg.lr, "weight_decay": cfg.weight_decay,
+                "batch_size": cfg.batch_size, "lr": cfg.lr, "adapter_lr": cfg.adapter_lr, "weight_decay": cfg.weight_decay,
                 "init_from": str(init_from) if init_from else None}
     log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} windows, "
               f"{sum(p.numel() for p in learner.params) / 1e6:.3f}M trainable parameters -> {target}")

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from trainer.augment import AugmentConfig, augment
 from trainer.data import WindowDataset, collate
 from trainer.distributed import DistInfo, all_reduce_grads, all_reduce_sum, broadcast_params
-from trainer.methods import Learner
+from trainer.methods import Learner, frozen_base
 
 
 @dataclass
@@ -28,6 +28,7 @@ class TrainConfig:
     epochs: int = 100
     batch_size: int = 16          # global: split across data-parallel ranks
     lr: float = 1e-4
+    adapter_lr: float | None = None  # lr of the frozen-base methods (TAIL kinds, FPF); None: lr
     weight_decay: float = 0.1
     warmup_steps: int = 500
     grad_clip: float = 1.0
@@ -124,9 +125,10 @@ class Engine:
         self.warmup = max(1, min(cfg.warmup_steps, self.total_steps // 5))
         decay = [p for p in learner.params if p.ndim >= 2]
         no_decay = [p for p in learner.params if p.ndim < 2]
+        self.lr = cfg.adapter_lr if cfg.adapter_lr is not None and frozen_base(learner.method) else cfg.lr
         self.optimizer = torch.optim.AdamW(
             [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-            lr=cfg.lr, betas=(0.9, 0.999))
+            lr=self.lr, betas=(0.9, 0.999))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, linear_schedule(self.warmup, self.total_steps))
         self.step = 0
         self.bf16 = cfg.bf16 if cfg.bf16 is not None else bf16_helps(model.cfg, info.device)

@@ -63,6 +63,12 @@ def parse_method(name: str) -> MethodSpec:
     return MethodSpec("+".join(kinds))
 
 
+def frozen_base(method: str) -> bool:
+    """Whether a learner's method keeps the base frozen (TAIL kinds and FPF; not pretraining
+    or the whole-model baselines): those train a few small tensors and take `adapter_lr`."""
+    return method != "pretrain" and method not in WHOLE_MODEL
+
+
 def parse_methods(text: str) -> list[MethodSpec]:
     specs = [parse_method(m) for m in text.split(",") if m.strip()]
     if not specs:
