@@ -24,6 +24,7 @@ from sim_client import expert_skills as skills
 from sim_client.suites import TaskSpec
 
 MAX_ATTEMPTS_PER_PREDICATE = 3
+ROOM_STEP = ("open", "room")  # ["open", X, "room"]: open X enough to put something in
 
 
 @dataclass
@@ -44,24 +45,30 @@ def plan_goal(goal_state: list[list[str]], articulated: dict[str, str] | None = 
 
     Switches first (turnon/turnoff), then openings, then closing drawers that nothing is
     put into, then placements, then the remaining closings. Putting something `in` an
-    articulated region (a drawer, the microwave) needs it open: an `open` step is added
-    (it is skipped at run time if the region is open already).
+    articulated region (a drawer, the microwave) needs room: a `["open", X, "room"]`
+    step is added before the placements (skipped at run time if X is open already). For
+    a drawer it opens only as far as leaves the objects in front of it reachable (a
+    fully opened top drawer can overhang the bowl that is to go into it); if the goal
+    itself asks for X open, that `open` comes after the placements and finishes the job.
     """
     goal_state = [list(p) for p in goal_state]
     articulated = articulated or {}
     filled = {p[2] for p in goal_state if p[0] == "in" and len(p) == 3}
     filled |= {articulated[r] for r in filled if r in articulated}
+    openers = []
     for region in sorted(filled & set(articulated)):
-        opener = ["open", articulated[region]]
-        if opener not in goal_state:
-            goal_state.append(opener)
+        opener = [ROOM_STEP[0], articulated[region], ROOM_STEP[1]]
+        if opener not in openers:
+            openers.append(opener)
+    goal_state += openers
+    roomed = {p[1] for p in openers}
 
     def rank(p: list[str]) -> int:
         kind = p[0]
         if kind in ("turnon", "turnoff"):
             return 0
         if kind == "open":
-            return 1
+            return 4 if len(p) == 2 and p[1] in roomed else 1
         if kind == "close" and p[1] not in filled:
             return 2
         if kind in ("on", "in"):
@@ -87,13 +94,29 @@ def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
         fixture, joints = skills._fixture_of(scene, pred[1])
         slide = scene.m.jnt_type[scene.m.joint(joints[0]).id] == 2
         if slide:
-            skills.drawer(scene, motion, pred[1], want_open=kind == "open")
+            skills.drawer(scene, motion, pred[1], want_open=kind == "open", room=_is_room_step(pred))
         else:
             skills.hinge_door(scene, motion, pred[1], want_open=kind == "open")
     elif kind in ("turnon", "turnoff"):
         skills.knob(scene, motion, pred[1], want_on=kind == "turnon")
     else:
         raise skills.SkillFailed(f"no skill for predicate {pred}")
+
+
+def _is_room_step(pred: list[str]) -> bool:
+    return len(pred) == 3 and (pred[0], pred[2]) == ROOM_STEP
+
+
+def _step_done(scene: Scene, pred: list[str], tried: int) -> bool:
+    """Whether a plan step holds. A room step holds once the fixture is open, or, for a
+    drawer opened part-way on purpose, once it has been run."""
+    if _is_room_step(pred):
+        if scene.holds(pred[:2]):
+            return True
+        _, joints = skills._fixture_of(scene, pred[1])
+        slide = scene.m.jnt_type[scene.m.joint(joints[0]).id] == 2
+        return slide and tried > 0
+    return scene.holds(pred)
 
 
 def _articulated_regions(scene: Scene) -> dict[str, str]:
@@ -125,7 +148,7 @@ class ScriptedExpert:
             motion.wait_until_still()
             for pred in plan:
                 for attempt in range(MAX_ATTEMPTS_PER_PREDICATE):
-                    if scene.holds(pred):
+                    if _step_done(scene, pred, attempt):
                         break
                     try:
                         _run_predicate(scene, motion, pred)
@@ -139,8 +162,8 @@ class ScriptedExpert:
                         raise EpisodeOver(reason) from None
                         motion.open_gripper(4)
                         motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=15)
-                if not scene.holds(pred):
-                    raise EpisodeOver(reason or f"{' '.join(pred)} does not hold")
+                if not _step_done(scene, pred, MAX_ATTEMPTS_PER_PREDICATE):
+                    raise EpisodeOver(reason or f"{' '.join(pred[:2])} does not hold")
             # every predicate held on its own; wait briefly for the whole goal to hold
             motion.hold(10)
             reason = "goal predicates held one by one but not together"

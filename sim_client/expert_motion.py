@@ -115,13 +115,15 @@ class Motion:
         self.target_rot = yaw_rotation(a) @ self.down
 
     def facing_rotation(self, approach: np.ndarray) -> np.ndarray:
-        """Hand orientation pointing along horizontal `approach`, fingers closing vertically."""
+        """Hand orientation pointing along `approach`, fingers closing in the vertical
+        plane that contains it (vertically for a horizontal approach)."""
         local_close = self.eef_rot().T @ self._finger_axis_3d()
         # hand frame: column 2 is the approach axis; the closing axis is fixed in the hand
         z = np.asarray(approach, float) / np.linalg.norm(approach)
         best = None
         for up in (np.array([0, 0, 1.0]), np.array([0, 0, -1.0])):
-            x_close = up
+            x_close = up - (up @ z) * z
+            x_close /= np.linalg.norm(x_close)
             # build a frame whose closing axis (in hand coords local_close) maps to `up`
             # and whose approach axis (hand z) maps to z
             y = np.cross(z, x_close)

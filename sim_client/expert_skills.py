@@ -329,7 +329,34 @@ def _front_geom_point(scene: Scene, joint: str, direction: np.ndarray) -> np.nda
     return centers[int(np.argmax(centers @ direction))]
 
 
-def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
+ROOM_MIN_TRAVEL = 0.07   # a drawer opened to make room sticks out at least this far
+ROOM_OVERLAP = 0.0       # how far its front may reach over an object in front of it
+
+
+def _room_travel(scene: Scene, joint: str, pull: np.ndarray) -> float:
+    """How far to pull a drawer that is opened only to put something in: as far as it
+    goes, unless its front would then overhang an object standing in front of it (the
+    hand could no longer reach down to that object past the drawer)."""
+    moving = set(scene.subtree(scene.joint_body(joint)))
+    geoms = scene.collision_geoms(moving)
+    front = max(float(scene.d.geom_xpos[g] @ pull) for g in geoms)
+    box = scene.geom_box(geoms)
+    side = np.array([-pull[1], pull[0], 0.0])
+    lo_s, hi_s = sorted([float(box.lo @ side), float(box.hi @ side)])
+    limit = np.inf
+    for name in scene.le.objects_dict:
+        ob = scene.object_box(name)
+        if ob.hi[2] > box.lo[2]:
+            continue  # level with or above the drawer: not underneath its sweep
+        corners = np.array([[x, y, 0.0] for x in (ob.lo[0], ob.hi[0]) for y in (ob.lo[1], ob.hi[1])])
+        along, across = corners @ pull, corners @ side
+        if across.max() < lo_s or across.min() > hi_s or along.min() < front - 0.01:
+            continue
+        limit = min(limit, along.min() - front + ROOM_OVERLAP)
+    return max(limit, ROOM_MIN_TRAVEL)
+
+
+def drawer(scene: Scene, motion: Motion, region: str, want_open: bool, room: bool = False) -> None:
     fixture, joints = _fixture_of(scene, region)
     joint = joints[0]
     sign = _open_sign(fixture)
@@ -350,6 +377,8 @@ def drawer(scene: Scene, motion: Motion, region: str, want_open: bool) -> None:
         motion.move_to(handle + pull * 0.005, tol=0.006, max_steps=40, precise=True)
         motion.close_gripper(10)
         travel = abs(target_q - scene.joint_qpos(joint))
+        if room:
+            travel = min(travel, _room_travel(scene, joint, pull))
         motion.move_to(motion.eef_pos() + pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
         motion.open_gripper(6)
         motion.move_to(motion.eef_pos() + pull * 0.06, tol=0.02, max_steps=25)

@@ -14,15 +14,20 @@ def test_plan_orders_two_step_goals():
     # "put the black bowl in the bottom drawer and close it" lists close first in BDDL
     goal = [["close", "cab_bottom_region"], ["in", "bowl_1", "cab_bottom_region"]]
     plan = plan_goal(goal, {"cab_bottom_region": "cab_bottom_region"})
-    assert plan == [["open", "cab_bottom_region"], ["in", "bowl_1", "cab_bottom_region"],
+    assert plan == [["open", "cab_bottom_region", "room"], ["in", "bowl_1", "cab_bottom_region"],
                     ["close", "cab_bottom_region"]]
+    # "open the drawer and put the bowl in it": open part-way (room), place, then open fully
+    goal = [["open", "cab_top_region"], ["in", "bowl_1", "cab_top_region"]]
+    plan = plan_goal(goal, {"cab_top_region": "cab_top_region"})
+    assert plan == [["open", "cab_top_region", "room"], ["in", "bowl_1", "cab_top_region"],
+                    ["open", "cab_top_region"]]
     # switches come first; a drawer nothing goes into is closed before placements
     goal = [["on", "pan_1", "stove_1_cook_region"], ["turnon", "stove_1"], ["close", "cab_top_region"]]
     assert [p[0] for p in plan_goal(goal)] == ["turnon", "close", "on"]
     # the microwave's contain region is opened through the fixture itself
     goal = [["in", "mug_1", "microwave_1_heating_region"], ["close", "microwave_1"]]
     plan = plan_goal(goal, {"microwave_1_heating_region": "microwave_1"})
-    assert plan == [["open", "microwave_1"], ["in", "mug_1", "microwave_1_heating_region"],
+    assert plan == [["open", "microwave_1", "room"], ["in", "mug_1", "microwave_1_heating_region"],
                     ["close", "microwave_1"]]
 
 
