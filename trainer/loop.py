@@ -172,7 +172,7 @@ class Engine:
             nll_sum, n = self.train_step(raw, epoch, i, len(batches[i]), offset)
             loss_sum += nll_sum
             count += n
-            bar.set_postfix(loss=f"{float(nll_sum / n.clamp_min(1)):.3f}")
+            bar.set_postfix(loss=f"{float(nll_sum / n.clamp_min(1)):.3f}", refresh=False)
             bar.update(1)
         bar.close()
         loss_sum, count = all_reduce_sum(info, loss_sum), all_reduce_sum(info, count)
