@@ -78,6 +78,9 @@ def bmm_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torc
     """x (G, N, in); w (out, in) shared or (G, out, in) per group; b (out,) or (G, out)."""
     if w.dim() == 2:
         return torch.nn.functional.linear(x, w, b)
+    segmented = getattr(w, "segment_linear", None)  # per-row weights as runs of one pool slice
+    if segmented is not None:
+        return segmented(x, b)
     y = torch.matmul(x, w.transpose(1, 2))
     return y if b is None else y + b[:, None, :]
 

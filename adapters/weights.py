@@ -234,17 +234,71 @@ class _RowsOf(Mapping):
         return len(self._src)
 
 
-class _PoolRows(AdapterWeights):
-    """A batch's per-row view of an AdapterPool: batched weights whose tensors are gathered
-    from the pool by slot index when a site first asks for them (nothing stacked per batch)."""
+class _RowSegments:
+    """Per-row matrices of a pool tensor as runs of rows sharing one slot: (start, end, slot).
 
-    def __init__(self, pool: "AdapterPool", idx: torch.Tensor, site_kinds: set, modules: set, lora_sites: set):
+    `bmm_linear` applies it segment by segment with the pool's own slice of each adapter
+    (a view), so no per-row copy of the weights is made (Punica's segmented matmul)."""
+
+    def __init__(self, t: torch.Tensor, segments: list[tuple[int, int, int]]):
+        self.t, self.segments = t, segments
+
+    def dim(self) -> int:
+        return self.t.dim()
+
+    def segment_linear(self, x: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+        """x (G, N, in), b (G, out) per row or None -> (G, N, out)."""
+        out = x.new_empty(x.shape[0], x.shape[1], self.t.shape[1])
+        for start, end, slot in self.segments:
+            xs, w, o = x[start:end].reshape(-1, x.shape[-1]), self.t[slot], out[start:end].view(-1, out.shape[-1])
+            if b is None:
+                torch.mm(xs, w.t(), out=o)
+            else:
+                torch.addmm(b[start], xs, w.t(), out=o)
+        return out
+
+
+class _ModuleRows(Mapping):
+    """A fusion/head copy per row: matrices as row segments, vectors gathered."""
+
+    def __init__(self, src: Mapping[str, torch.Tensor], idx: torch.Tensor, segments: list):
+        self._src, self._rows, self._segments = src, _RowsOf(src, idx), segments
+
+    def __getitem__(self, name: str):
+        t = self._src[name]
+        return _RowSegments(t, self._segments) if t.dim() == 3 else self._rows[name]
+
+    def __iter__(self):
+        return iter(self._src)
+
+    def __len__(self) -> int:
+        return len(self._src)
+
+
+class _PoolRows(AdapterWeights):
+    """A batch's per-row view of an AdapterPool. Without autograd (serving), LoRA, bottleneck
+    and fusion/head matrices are applied per run of consecutive rows that share an adapter,
+    straight from the pool's slices; prefixes and vectors are gathered by slot index on first
+    use. With autograd, every tensor is gathered (the plain batched path)."""
+
+    def __init__(self, pool: "AdapterPool", keys: list, idx: torch.Tensor, site_kinds: set, modules: set,
+                 lora_sites: set):
         self.batched, self.group, self._qkv = True, 1, {}
-        self._pool, self._idx, self._lora_sites = pool, idx, lora_sites
+        self._pool, self._idx, self._lora_sites, self._site_kinds = pool, idx, lora_sites, site_kinds
+        self._n = len(keys)
+        runs = []  # (start, end, key) over samples
+        for i, k in enumerate(keys):
+            if runs and runs[-1][2] == k:
+                runs[-1][1] = i + 1
+            else:
+                runs.append([i, i + 1, k])
+        self._runs = [(a, b, pool.slot.get(k, 0) if k is not None else 0, pool.uses(k)) for a, b, k in runs]
+        segments = [(a, b, slot) for a, b, slot, _ in self._runs]
         src = pool.stacked
         self.sites = {site: {kind: _RowsOf(params, idx) for kind, params in kinds.items() if (site, kind) in site_kinds}
                       for site, kinds in src.sites.items()}
-        self.modules = {mod: (_RowsOf(params, idx) if mod in modules else {}) for mod, params in src.modules.items()}
+        self.modules = {mod: (_ModuleRows(params, idx, segments) if mod in modules else {})
+                        for mod, params in src.modules.items()}
         self.tensors = _RowsOf(src.tensors, idx)
 
     def qkv_lora(self, site: str):
@@ -252,6 +306,39 @@ class _PoolRows(AdapterWeights):
             fused = self._pool.stacked.qkv_lora(site) if site in self._lora_sites else None
             self._qkv[site] = None if fused is None else tuple(t.index_select(0, self._idx) for t in fused)
         return self._qkv[site]
+
+    def parallel_qkv(self, site: str, x: torch.Tensor, qkv: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled():
+            return super().parallel_qkv(site, x, qkv)
+        fused = self._pool.stacked.qkv_lora(site) if site in self._lora_sites else None
+        if fused is None:
+            return qkv
+        a, b = fused
+        g, d, width = x.shape[0] // self._n, x.shape[-1], qkv.shape[-1]
+        for start, end, slot, (_, _, lora) in self._runs:
+            if site in lora:  # rows without LoRA here get exactly nothing added
+                rows = slice(start * g, end * g)
+                qkv[rows].view(-1, width).addmm_(x[rows].reshape(-1, d) @ a[slot], b[slot])
+        return qkv
+
+    def sequential(self, site: str, h: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled():
+            return super().sequential(site, h)
+        kinds = self._pool.stacked.sites.get(site, {})
+        present = [k for k in ("bottleneck", "roboadapter") if k in kinds and (site, k) in self._site_kinds]
+        if not present:
+            return h
+        g, out = h.shape[0] // self._n, h.clone()
+        for start, end, slot, (site_kinds, _, _) in self._runs:
+            rows = slice(start * g, end * g)
+            r = out[rows]
+            for kind in present:
+                if (site, kind) in site_kinds:  # zero weights are the identity: skipping is exact
+                    p = kinds[kind]
+                    r = bottleneck_apply(r, p["down_w"][slot], p["down_b"][slot], p["up_w"][slot], p["up_b"][slot])
+            if r is not out[rows]:
+                out[rows] = r
+        return out
 
 
 class AdapterPool:
@@ -280,6 +367,10 @@ class AdapterPool:
     def __contains__(self, key) -> bool:
         return key in self.slot
 
+    def uses(self, key) -> tuple[set, set, set]:
+        """(site, kind) pairs, own modules and LoRA block sites of adapter `key` (None: the base)."""
+        return self._uses.get(key, (set(), set(), set())) if key is not None else (set(), set(), set())
+
     def rows(self, keys: list) -> AdapterWeights:
         """Batched weights whose row i is adapter keys[i] (None = the base)."""
         idx = torch.tensor([0 if k is None else self.slot[k] for k in keys])
@@ -289,4 +380,4 @@ class AdapterPool:
             site_kinds |= s
             modules |= m
             lora |= q
-        return _PoolRows(self, idx, site_kinds, modules, lora)
+        return _PoolRows(self, keys, idx, site_kinds, modules, lora)
