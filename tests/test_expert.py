@@ -78,3 +78,20 @@ def test_expert_solves_a_spatial_task_and_its_actions_replay():
         assert not np.allclose(ep.actions[:n], ep2.actions[:n])
     finally:
         env.close()
+
+
+def test_expert_report_counts_tasks_at_target_and_lists_reasons():
+    from sim_client.expert_report import render
+
+    rows = [
+        {"suite": "goal", "task": 3, "attempts": 3, "successes": 2, "mean_len": 250.0, "seconds": 9.0,
+         "instruction": "open the top drawer and put the bowl inside", "failures": ["17: step budget spent"]},
+        {"suite": "spatial", "task": 0, "attempts": 3, "successes": 3, "mean_len": 120.0, "seconds": 8.0,
+         "instruction": "pick up the black bowl", "failures": []},
+    ]
+    md = render(rows, notes="a note")
+    assert "**1 of 2 tasks reach >= 80% of attempts (5/6 episodes succeeded).**" in md
+    assert "not every task succeeded" in md and "a note" in md
+    assert md.index("| spatial | 0 |") < md.index("| goal | 3 |")  # suites in the report's order
+    assert "- goal 3 (open the top drawer and put the bowl inside): 2/3. 17: step budget spent" in md
+    assert "- spatial: 1/1 tasks >= 80%, 3/3 episodes" in md
