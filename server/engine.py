@@ -135,8 +135,10 @@ class Engine:
         m, p = self.model, self._patch
         images = torch.from_numpy(np.stack([f.images for f in frames]))       # (R, V, H, W, 3) uint8
         R, V, H, W, C = images.shape
-        patches = (images.view(R * V, H // p, p, W // p, p, C).permute(0, 1, 3, 2, 4, 5)
-                   .reshape(R * V, (H // p) * (W // p), p * p * C).to(self.dtype))   # (R*V, P, p*p*3)
+        g_h, g_w = H // p, W // p
+        patches = torch.empty(R * V, g_h * g_w, p * p * C, dtype=self.dtype)            # (R*V, P, p*p*3)
+        # gather and convert in one pass
+        patches.view(R * V, g_h, g_w, p, p, C).copy_(images.view(R * V, g_h, p, g_w, p, C).permute(0, 1, 3, 2, 4, 5))
         vision_adapter = adapter.with_group(V) if adapter is not None else None
         img = m.vision.forward_embedded(F.linear(patches, self._patch_w, self._patch_b), vision_adapter)  # (R*V, E)
         state = torch.from_numpy(np.stack([f.state for f in frames])).to(img.dtype)     # (R, 9)
