@@ -140,6 +140,22 @@ def test_fwt_bwt_hand_made_matrix():
     assert "| lora | 0.60 | - | 0.40 | -0.10 | 0.80 | -0.25 | 0.60 | -0.17 |" in table
 
 
+def test_replay_checks_compare_backward_evaluations_with_the_kept_ones():
+    from trainer.report import episode_counts, replay_checks
+
+    def rec(suite, wins, digests, artefact="x"):
+        return {"suite": suite, "successes": wins, "episodes": len(digests), "actions_sha256": digests,
+                "artefact": artefact}
+    s0 = {"eval_epochs": [2, 4], "best_epoch": 4, "evals": [rec("goal", 0, ["a", "b"]), rec("goal", 1, ["c", "d"])]}
+    same = {"eval_epochs": [2], "best_epoch": 2, "evals": [rec("spatial", 0, ["e", "f"]), rec("goal", 1, ["c", "d"], "goal.st")]}
+    moved = {"eval_epochs": [2], "best_epoch": 2, "evals": [rec("spatial", 0, ["e", "f"]), rec("goal", 0, ["c", "z"])]}
+    assert replay_checks([s0, same], ["goal", "spatial"]) == [
+        {"stage": "spatial", "suite": "goal", "artefact": "goal.st", "successes": 1, "episodes": 2,
+         "kept_successes": 1, "identical_actions": True}]
+    assert replay_checks([s0, moved], ["goal", "spatial"])[0]["identical_actions"] is False
+    assert episode_counts([s0, same]) == {"evaluations": 4, "episodes": 8, "successes": 2}
+
+
 # -- methods -----------------------------------------------------------------------------------
 def test_method_names():
     assert parse_method("LoRA+prefix").name == "lora+prefix" and parse_method("lora").is_tail

@@ -8,7 +8,6 @@ from trainer import artefacts as art
 from trainer.metrics import markdown_table, summary
 
 
-
 def _save_epoch_plot(fig, ax, path, ylabel: str) -> None:
     """The shared x axis (epochs over all stages), legend and file of the training plots."""
     import matplotlib.pyplot as plt
@@ -19,6 +18,40 @@ def _save_epoch_plot(fig, ax, path, ylabel: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _kept_record(stage: dict, suite: str) -> dict | None:
+    """The evaluation record that chose the stage's kept model (its best epoch's)."""
+    own = [r for r in stage.get("evals", []) if r["suite"] == suite][: len(stage.get("eval_epochs", []))]
+    epochs = stage.get("eval_epochs", [])
+    if stage.get("best_epoch") in epochs and len(own) == len(epochs):
+        return own[epochs.index(stage["best_epoch"])]
+    return None
+
+
+def replay_checks(hist: list[dict], suites: list[str]) -> list[dict]:
+    """Per backward evaluation: did it repeat, action for action, the episodes of the
+    evaluation that kept suite i's model? For TAIL (suite i's own, untouched adapter file)
+    it must, and then BWT = 0 is measured, not assumed; for FFT it shows what changed."""
+    out = []
+    for k, st in enumerate(hist):
+        back = [r for r in st.get("evals", []) if r["suite"] != suites[k]]
+        for i, rec in enumerate(back[:k]):
+            kept = _kept_record(hist[i], suites[i])
+            same = kept is not None and kept.get("actions_sha256") == rec.get("actions_sha256")
+            out.append({"stage": suites[k], "suite": suites[i], "artefact": rec.get("artefact"),
+                        "successes": rec.get("successes"), "episodes": rec.get("episodes"),
+                        "kept_successes": kept.get("successes") if kept else None,
+                        "identical_actions": same})
+    return out
+
+
+def episode_counts(hist: list[dict]) -> dict:
+    """Evaluation episodes run and won over the whole curriculum (every evaluation)."""
+    recs = [r for st in hist for r in st.get("evals", [])]
+    return {"evaluations": len(recs), "episodes": sum(r["episodes"] for r in recs),
+            "successes": sum(r["successes"] for r in recs)}
+
 
 def method_results(prog: dict, n_suites: int) -> dict:
     """One method's FWT/BWT and its stage x suite success matrix (finished stages only).
@@ -36,7 +69,8 @@ def method_results(prog: dict, n_suites: int) -> dict:
     out = {"stages_done": len(hist),
            "success": [r + [None] * (n_suites - len(r)) for r in rows],
            "curves": curves, "eval_epochs": [h["eval_epochs"] for h in hist],
-           "train_loss": [h["train_loss"] for h in hist], "val_loss": [h["val_loss"] for h in hist]}
+           "train_loss": [h["train_loss"] for h in hist], "val_loss": [h["val_loss"] for h in hist],
+           "replay_checks": replay_checks(hist, prog.get("suites", [])), "episode_counts": episode_counts(hist)}
     measured = all(v is not None for r in rows for v in r) and all(v is not None for c in curves for v in c)
     if hist and measured:
         out.update(summary(curves, rows))
@@ -61,6 +95,14 @@ def write_reports(out_dir: Path, suites: list[str], progress: dict[str, dict], c
         lines.append("|---|" + "---|" * len(suites))
         for k, row in enumerate(r["success"]):
             lines.append(f"| {suites[k]} | " + " | ".join("-" if v is None else f"{v:.2f}" for v in row) + " |")
+        lines.append("")
+        c = r["episode_counts"]
+        lines.append(f"Evaluation episodes won over the curriculum: {c['successes']} of {c['episodes']} "
+                     f"({c['evaluations']} evaluations).")
+        for chk in r["replay_checks"]:
+            lines.append(f"- after {chk['stage']}, {chk['suite']} re-evaluated with {chk['artefact']}: "
+                         f"{chk['successes']}/{chk['episodes']} (kept: {chk['kept_successes']}/{chk['episodes']}); "
+                         f"actions {'identical to' if chk['identical_actions'] else 'differ from'} the kept evaluation's")
         lines.append("")
     (out_dir / "table.md").write_text("\n".join(lines))
     plot_success(out_dir / "success.png", suites, results["methods"])
