@@ -100,7 +100,7 @@ class AdapterWeights:
         out = None
         if q is not None or v is not None:
             ref = q if q is not None else v
-            lead, (d, width) = ref["A"].shape[:-2], (ref["A"].shape[-2], ref["B"].shape[-1])
+            lead, width = ref["A"].shape[:-2], ref["B"].shape[-1]
             parts_a, rows = [], []
             for col, p in ((0, q), (2, v)):
                 if p is None:

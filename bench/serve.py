@@ -1,11 +1,16 @@
 """tail-bench serve: latency, throughput, cross-adapter batching and hot-swap figures of tail-serve.
 
 Everything is measured in one run against real `tail-serve` processes over Zenoh on
-loopback: a batched server and a `--naive` one (adapter weights copied into the model per
-request, one request at a time), both on the same base and the same 8 LoRA adapters.
+loopback: a batched server and a `--naive` one, both on the same base and the same 8 LoRA
+adapters. The naive server is the same program with the same model code, session token
+cache and instruction cache, minus cross-request batching and resident per-adapter
+weights: one request at a time, and before each one the request's adapter tensors are
+copied into the single adapter slot the model reads (server/engine.py, NaiveEngine).
 Clients are threads in this process stepping their own episodes (the server keeps each
 session's last 8 step tokens, so a step encodes one new frame). Throughput figures are
-medians over --runs runs of --seconds each.
+medians over --runs runs of --seconds each; `cpu_ms_per_request_16` is the CPU time per
+reply of this load generator and of each server process at 16 clients (they share the
+machine's cores, so the generator's own cost is part of every throughput figure).
 
     tail-bench serve --preset small --json
     tail-bench serve --preset paper --dtype bfloat16 --only latency --json
@@ -224,25 +229,52 @@ def latency(bench: Bench, requests: int) -> dict:
     return out
 
 
-def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float) -> dict:
+def process_cpu_s(pid: int | None = None) -> float:
+    """CPU seconds (user + system) used so far by process `pid` (None: this one), all threads."""
+    if pid is None:
+        t = os.times()
+        return t.user + t.system
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float, pids: dict | None = None) -> dict:
     """16 clients: 8 adapters vs one adapter vs the naive server, interleaved run by run so
-    that the ratios compare loads that saw the same machine (others share its cores)."""
+    that the ratios compare loads that saw the same machine (others share its cores).
+
+    Also the CPU time per request of the load generator (this process: 16 client threads
+    and their Zenoh session) and of each server process, which share the machine's cores."""
     hetero_clients = [f"ad{i % N_ADAPTERS}" for i in range(16)]
     phases = {"hetero": (bench, hetero_clients), "homo": (bench, ["ad0"] * 16), "naive": (naive, hetero_clients)}
+    pids = pids or {}
+    server_pid = {"hetero": pids.get("batched"), "homo": pids.get("batched"), "naive": pids.get("naive")}
     for b, clients in phases.values():
         b.load(clients, min(1.0, seconds))  # warm-up: sessions, task cache, stacked weights
     rates: dict[str, list[float]] = {k: [] for k in phases}
+    cpu = {k: {"client": 0.0, "server": 0.0, "replies": 0} for k in phases}
     batches: list[int] = []
     for r in range(runs):
         for name, (b, clients) in phases.items():
+            c0, s0 = process_cpu_s(), process_cpu_s(server_pid[name]) if server_pid[name] else float("nan")
             load = b.load(clients, seconds)
+            c1, s1 = process_cpu_s(), process_cpu_s(server_pid[name]) if server_pid[name] else float("nan")
+            cpu[name]["client"] += c1 - c0
+            cpu[name]["server"] += s1 - s0
+            cpu[name]["replies"] += load.replies
             rates[name].append(load.throughput)
             if name == "hetero":
                 batches += load.batch_sizes
         say(f"run {r + 1}/{runs}: 16 clients over 8 adapters {rates['hetero'][-1]:.1f} req/s, on one adapter "
             f"{rates['homo'][-1]:.1f}, naive server {rates['naive'][-1]:.1f}")
     ratio = lambda a, b: statistics.median(x / y for x, y in zip(rates[a], rates[b]))  # noqa: E731
-    return {"throughput_16": round(statistics.median(rates["hetero"]), 1),
+    per_req = lambda name, who: round(1000 * cpu[name][who] / max(1, cpu[name]["replies"]), 3)  # noqa: E731
+    return {"cpu_ms_per_request_16": {"client": per_req("hetero", "client"), "server": per_req("hetero", "server"),
+                                      "naive_client": per_req("naive", "client"),
+                                      "naive_server": per_req("naive", "server")},
+            "throughput_16": round(statistics.median(rates["hetero"]), 1),
             "throughput_homo_16": round(statistics.median(rates["homo"]), 1),
             "throughput_naive_16": round(statistics.median(rates["naive"]), 1),
             "mean_batch_16": round(float(np.mean(batches)), 2),
@@ -272,7 +304,8 @@ def run(args: argparse.Namespace) -> dict:
                 rate, _ = median_throughput(bench, [f"ad{i}" for i in range(n)], args.seconds, args.runs)
                 result["throughput"][str(n)] = round(rate, 1)
                 say(f"{n} client(s) over {n} adapter(s): {rate:.1f} req/s")
-            paired = paired_runs(bench, Bench(servers[1][1], image_size), args.runs, args.seconds)
+            paired = paired_runs(bench, Bench(servers[1][1], image_size), args.runs, args.seconds,
+                                 pids={"batched": servers[0][0].proc.pid, "naive": servers[1][0].proc.pid})
             result["throughput"]["16"] = paired.pop("throughput_16")
             result.update(paired)
             say(f"replacing ad0 {args.swaps} times under 16-client load")
