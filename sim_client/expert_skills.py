@@ -203,6 +203,7 @@ def _grasp_securely(scene: Scene, motion: Motion, obj: str, p: dict):
     rng = motion.rng
     failed = motion.failed_grasps.setdefault(obj, set())
     last = ""
+    nudged = False
     for _ in range(GRASP_TRIES):
         point, axis, box, key = _grasp_pose(scene, motion, obj, p, failed)
         motion.set_yaw_for_axis(axis)
@@ -215,9 +216,16 @@ def _grasp_securely(scene: Scene, motion: Motion, obj: str, p: dict):
         motion.move_to(point + [0, 0, 0.02], tol=0.01, max_steps=30, precise=True)
         motion.move_to(point, tol=0.008, max_steps=25, precise=True)
         if motion.eef_pos()[2] > point[2] + 0.015 and scene.robot_blocked_by(obj):
-            failed.add(key)
             last = f"the hand could not get down to {obj}"
+            blocker = None if nudged else _blocking_drawer(scene, obj)
             motion.move_to(motion.eef_pos() + [0, 0, 0.05], tol=0.02, max_steps=15)
+            if blocker is not None:
+                # an open drawer is in the way (its handle above the object): push it
+                # back a little and try the same grasp again
+                nudged = True
+                nudge_drawer(scene, motion, *blocker)
+            else:
+                failed.add(key)
             continue
         motion.grip_firmly(min_steps=int(rng.integers(8, 11)))
         if motion.finger_gap() < 0.004:
@@ -356,6 +364,66 @@ def _room_travel(scene: Scene, joint: str, pull: np.ndarray) -> float:
     return max(limit, ROOM_MIN_TRAVEL)
 
 
+NUDGE = 0.05  # how far an open drawer that blocks a grasp is pushed back in
+
+
+def _blocking_drawer(scene: Scene, obj: str):
+    """The sliding drawer joint whose moving part the robot touches now, if that drawer
+    is open far enough to be pushed back NUDGE and still leave room in it."""
+    touching = set(scene.robot_blocked_by(obj))
+    if not touching:
+        return None
+    for j in range(scene.m.njnt):
+        if scene.m.jnt_type[j] != 2:
+            continue
+        name = scene.m.joint(j).name
+        moving = {scene.m.body(b).name for b in scene.subtree(scene.joint_body(name))}
+        if not touching & moving:
+            continue
+        fixture = _fixture_of_joint(scene, name)
+        if fixture is None:
+            return None
+        lo, hi = scene.joint_range(name)
+        closed = hi if _open_sign(fixture) < 0 else lo
+        if abs(scene.joint_qpos(name) - closed) > ROOM_MIN_TRAVEL + NUDGE:
+            return name, fixture
+    return None
+
+
+def _fixture_of_joint(scene: Scene, joint: str):
+    for fixture in scene.le.fixtures_dict.values():
+        if joint in list(getattr(fixture, "joints", []) or []):
+            return fixture
+    for site in scene.le.object_sites_dict.values():
+        if site.joints and joint in site.joints:
+            return scene.le.get_object(site.parent_name)
+    return None
+
+
+def nudge_drawer(scene: Scene, motion: Motion, joint: str, fixture, distance: float = NUDGE) -> None:
+    """Push an open drawer `distance` back in (its front was in the hand's way)."""
+    pull = _open_sign(fixture) * scene.joint_axis_world(joint)
+    pull[2] = 0
+    pull /= np.linalg.norm(pull)
+    handle = _front_geom_point(scene, joint, pull)
+    _push_drawer(scene, motion, handle, pull, distance)
+
+
+def _push_drawer(scene: Scene, motion: Motion, handle: np.ndarray, pull: np.ndarray, travel: float) -> None:
+    """Push the handle `travel` back with the closed hand level, pointing into the
+    cabinet, so the forearm stays out in front instead of hitting the cabinet above low
+    drawers."""
+    motion.grip = CLOSE
+    start = handle + pull * 0.07
+    motion.transit(start + [0, 0, 0.05], tol=0.02, max_steps=70)
+    # turn the wrist only once in front of the drawer, clear of nearby fixtures
+    motion.target_rot = motion.facing_rotation(-pull)
+    motion.move_to(start, tol=0.01, max_steps=30, precise=True)
+    motion.move_to(handle - pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
+    motion.move_to(motion.eef_pos() + pull * 0.08, tol=0.02, max_steps=25)
+    motion.target_rot = motion.down.copy()
+
+
 def drawer(scene: Scene, motion: Motion, region: str, want_open: bool, room: bool = False) -> None:
     fixture, joints = _fixture_of(scene, region)
     joint = joints[0]
@@ -385,18 +453,8 @@ def drawer(scene: Scene, motion: Motion, region: str, want_open: bool, room: boo
         motion.target_rot = motion.down.copy()
         motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
     else:
-        # Push the handle home with the closed hand level, pointing into the cabinet, so
-        # the forearm stays out in front instead of hitting the cabinet above low drawers.
         travel = abs(scene.joint_qpos(joint) - (hi if sign < 0 else lo))
-        motion.grip = CLOSE
-        start = handle + pull * 0.07
-        motion.transit(start + [0, 0, 0.05], tol=0.02, max_steps=70)
-        # turn the wrist only once in front of the drawer, clear of nearby fixtures
-        motion.target_rot = motion.facing_rotation(-pull)
-        motion.move_to(start, tol=0.01, max_steps=30, precise=True)
-        motion.move_to(handle - pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
-        motion.move_to(motion.eef_pos() + pull * 0.08, tol=0.02, max_steps=25)
-        motion.target_rot = motion.down.copy()
+        _push_drawer(scene, motion, handle, pull, travel)
 
 
 def hinge_door(scene: Scene, motion: Motion, fixture_name: str, want_open: bool) -> None:
