@@ -44,6 +44,7 @@ class AdapterWeights:
         self.batched = batched
         self.group = group  # consecutive batch rows that belong to one sample (e.g. 2 camera views)
         self._qkv: dict[str, tuple | None] = {}  # block site -> fused q/v LoRA factors (see qkv_lora)
+        self._merged: dict | None = None           # block site -> merged q/k/v weight, when enabled (merged_view)
         self.sites: dict[str, dict[str, dict[str, torch.Tensor]]] = defaultdict(dict)
         self.modules: dict[str, dict[str, torch.Tensor]] = {"fusion": {}, "head": {}}
         for name, t in tensors.items():
@@ -116,6 +117,30 @@ class AdapterWeights:
             out = (torch.cat(parts_a, dim=-1), b)
         self._qkv[site] = out
         return out
+
+    def merged_view(self) -> "AdapterWeights":
+        """The same adapter, whose q/v LoRA is merged into the fused q/k/v weight of each block
+        it reaches on first use (W + [s_q (A_q B_q)^T; 0; s_v (A_v B_v)^T], summed in float32
+        and rounded once): one matmul per projection instead of three. Shared (unbatched)
+        weights only; costs one q/k/v weight per LoRA block, so callers bound how many they keep."""
+        if self.batched:
+            raise ValueError("merged_view takes one unbatched adapter")
+        w = copy.copy(self)
+        w._merged = {}
+        return w
+
+    def merged_qkv(self, site: str, w: torch.Tensor) -> torch.Tensor | None:
+        """Block `site`'s fused q/k/v weight w (3C, d) with this adapter's LoRA merged in, or
+        None (merging not enabled, or no LoRA there: use `parallel_qkv`)."""
+        merged = getattr(self, "_merged", None)
+        if merged is None:
+            return None
+        hit = merged.get(site)
+        if hit is None or hit[0] != (w.data_ptr(), w._version):
+            fused = self.qkv_lora(site)
+            weight = None if fused is None else (w.float() + (fused[0].float() @ fused[1].float()).t()).to(w.dtype)
+            hit = merged[site] = ((w.data_ptr(), w._version), weight)
+        return hit[1]
 
     def parallel_qkv(self, site: str, x: torch.Tensor, qkv: torch.Tensor) -> torch.Tensor:
         """qkv (rows, N, 3C) from a fused projection of x (rows, N, d) -> with the LoRA deltas added."""
@@ -283,7 +308,7 @@ class _PoolRows(AdapterWeights):
 
     def __init__(self, pool: "AdapterPool", keys: list, idx: torch.Tensor, site_kinds: set, modules: set,
                  lora_sites: set):
-        self.batched, self.group, self._qkv = True, 1, {}
+        self.batched, self.group, self._qkv, self._merged = True, 1, {}, None
         self._pool, self._idx, self._lora_sites, self._site_kinds = pool, idx, lora_sites, site_kinds
         self._n = len(keys)
         runs = []  # (start, end, key) over samples

@@ -59,9 +59,13 @@ class Attention(nn.Module):
         B, N, C = x.shape
         fused = self._fused()
         if fused is not None:
-            qkv = F.linear(x, fused[0], fused[1])  # (B, N, 3C)
-            if adapter is not None:
-                qkv = adapter.parallel_qkv(self.site, x, qkv)
+            merged = adapter.merged_qkv(self.site, fused[0]) if adapter is not None else None
+            if merged is not None:  # the adapter's LoRA already in the weight
+                qkv = F.linear(x, merged, fused[1])
+            else:
+                qkv = F.linear(x, fused[0], fused[1])  # (B, N, 3C)
+                if adapter is not None:
+                    qkv = adapter.parallel_qkv(self.site, x, qkv)
             q, k, v = qkv.split(C, dim=-1)
         else:
             q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)

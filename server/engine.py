@@ -50,7 +50,11 @@ class Result:
 
 class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
-                 stack_cache_size: int = 64, pool_capacity: int = 64):
+                 stack_cache_size: int = 64, pool_capacity: int = 64, merge_mb: float = 256.0):
+        """merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
+        (single-adapter batches, e.g. one client: one matmul per projection instead of
+        three); the most recently used versions that fit are kept merged, the rest run the
+        LoRA factors beside the base weights (same results within float rounding)."""
         from policy.blocks import Block
 
         self.model = model.eval()
@@ -67,6 +71,10 @@ class Engine:
         self._pool_members: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> weights, LRU
         self._pool_capacity = pool_capacity
         self.pool_builds = 0
+        qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
+                        for m in model.modules() if isinstance(m, Block))
+        self._merge_capacity = int(merge_mb * 2**20 // max(1, qkv_bytes))
+        self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self.reencoded_frames = 0
 
     # ---------------------------------------------------------------- adapters per row
@@ -78,7 +86,7 @@ class Engine:
         cached by row layout, so a repeated mix costs nothing at all."""
         keys = [(e.adapter_id, e.version) for e in entries]
         if len(set(keys)) == 1:
-            return entries[0].weights
+            return self._single(keys[0], entries[0].weights)
         key = tuple(keys)
         rows = self._stacks.get(key)
         if rows is not None:
@@ -91,6 +99,18 @@ class Engine:
         while len(self._stacks) > self._stack_cache_size:
             self._stacks.popitem(last=False)
         return rows
+
+    def _single(self, key: tuple, weights):
+        if weights is None or self._merge_capacity < 1:
+            return weights
+        view = self._merged.get(key)
+        if view is None:
+            view = self._merged[key] = weights.merged_view()
+            while len(self._merged) > self._merge_capacity:
+                self._merged.popitem(last=False)
+        else:
+            self._merged.move_to_end(key)
+        return view
 
     def _pool_for(self, needed: dict):
         """The pool, rebuilt with `needed` ((id, version) -> weights) if it lacks any of them."""
@@ -207,6 +227,7 @@ class NaiveEngine(Engine):
     and resident per-adapter weights are missing."""
 
     def __init__(self, *args, **kwargs):
+        kwargs["merge_mb"] = 0       # no resident per-adapter weights of any form
         super().__init__(*args, **kwargs)
         self._slot = None            # AdapterWeights currently "in the model"
         self.swaps = 0
