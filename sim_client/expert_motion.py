@@ -198,12 +198,15 @@ class Motion:
         trail = []
         for _ in range(max_steps):
             here = self.eef_pos()
-            if np.linalg.norm(target - here) < tol and self._rot_ok():
+            near = np.linalg.norm(target - here) < tol
+            if near and self._rot_ok():
                 return True
             # stalled: pressed against something (or at the edge of the workspace) for
-            # STALL_STEPS steps; waiting longer only spends the episode's step budget
+            # STALL_STEPS steps short of the target; waiting longer only spends the
+            # episode's step budget (turning the wrist in place is not a stall)
             trail.append(here)
-            if len(trail) > STALL_STEPS and np.linalg.norm(here - trail[-1 - STALL_STEPS]) < STALL_DIST:
+            if (not near and len(trail) > STALL_STEPS
+                    and np.linalg.norm(here - trail[-1 - STALL_STEPS]) < STALL_DIST):
                 return False
             self.step(np.concatenate([self._arm_action(target, precise), [self.grip]]))
         return False

@@ -130,30 +130,43 @@ def _grasp_pose(scene: Scene, motion: Motion, obj: str, p: dict, skip=()):
 def _place_target(scene: Scene, obj: str, target: str, relation: str):
     """Where the object's body origin should end up (xy) and the support height (z)."""
     if scene.is_site(target):
-        pos = scene.site_pos(target)
-        size = scene.site_size(target)
-        parent = scene.le.object_sites_dict[target].parent_name
-        top = pos[2] + abs(scene.site_mat(target) @ size)[2]
-        if relation == "in" and parent in scene.le.objects_dict:
-            # a container (basket, tray, caddy): clear its walls, drop inside
-            top = max(top, scene.object_box(parent).hi[2])
-        elif relation == "in":
-            # a drawer: aim at the part of the region that sticks out of the cabinet
-            half = abs(scene.site_mat(target) @ size)
-            top = pos[2] - half[2] * 0.5
-            joints = scene.le.object_sites_dict[target].joints
-            if joints:
-                fixture = scene.le.get_object(parent)
-                pull = _open_sign(fixture) * scene.joint_axis_world(joints[0])
-                pull[2] = 0.0
-                pull /= max(np.linalg.norm(pull), 1e-9)
-                reach = max(float(abs(pull[:2]) @ half[:2]) - 0.012, 0.0)
-                pos = pos + pull * reach
-        elif relation == "on":
-            top = pos[2] + size[2]
-        return pos[:2], top, relation == "in"
+        return _place_in_site(scene, obj, target, relation)
     box = scene.object_box(target)
     return scene.object_pos(target)[:2], box.hi[2], False
+
+
+FINGER_ROOM = 0.025  # beside a held object, per side, for the fingers to go down with it
+
+
+def _place_in_site(scene: Scene, obj: str, target: str, relation: str):
+    """_place_target for a region site (a drawer's, a container's, a compartment's)."""
+    pos = scene.site_pos(target)
+    size = scene.site_size(target)
+    parent = scene.le.object_sites_dict[target].parent_name
+    top = pos[2] + abs(scene.site_mat(target) @ size)[2]
+    joints = scene.le.object_sites_dict[target].joints
+    half = abs(scene.site_mat(target) @ size)
+    ext, _ = scene.local_extents(obj)
+    narrow = min(half[:2]) < min(ext[:2]) + FINGER_ROOM
+    if relation == "in" and (parent in scene.le.objects_dict or (not joints and narrow)):
+        # a container (basket, tray), or a compartment too narrow for the fingers to
+        # go down into with the object (a caddy's book slot): clear its walls, drop
+        top = max(top, scene.object_box(parent).hi[2])
+    elif relation == "in":
+        # a drawer: aim at the part of the region that sticks out of the cabinet
+        half = abs(scene.site_mat(target) @ size)
+        top = pos[2] - half[2] * 0.5
+        joints = scene.le.object_sites_dict[target].joints
+        if joints:
+            fixture = scene.le.get_object(parent)
+            pull = _open_sign(fixture) * scene.joint_axis_world(joints[0])
+            pull[2] = 0.0
+            pull /= max(np.linalg.norm(pull), 1e-9)
+            reach = max(float(abs(pull[:2]) @ half[:2]) - 0.012, 0.0)
+            pos = pos + pull * reach
+    elif relation == "on":
+        top = pos[2] + size[2]
+    return pos[:2], top, relation == "in"
 
 
 def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: str) -> None:
@@ -170,6 +183,13 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
     obj_box = scene.object_box(obj)
     if obj_box.lo[2] < box.lo[2] + 0.02:
         raise SkillFailed(f"{obj} slipped out of the grasp")
+    turn = _turn_to_fit(scene, obj, target) if relation == "in" else 0.0
+    if abs(turn) > 0.05:
+        # a book held broadside to a narrow compartment: turn it to line up
+        here = motion.eef_pos()
+        motion.target_rot = yaw_rotation(turn) @ motion.target_rot
+        motion.move_to(here, tol=0.01, max_steps=30)
+        obj_box = scene.object_box(obj)
     hang = motion.eef_pos() - scene.object_pos(obj)       # hand relative to body origin
     below = motion.eef_pos()[2] - obj_box.lo[2]            # hand above object bottom
     xy, support_z, drop = _place_target(scene, obj, target, relation)
@@ -186,6 +206,29 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
     motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=0.01, max_steps=40, precise=True)
     motion.open_gripper(int(rng.integers(5, 8)))
     motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
+
+
+def _turn_to_fit(scene: Scene, obj: str, target: str) -> float:
+    """The yaw turn (radians, 0 for none) that lines the held object's long horizontal
+    side up with the long side of the container region it goes into, when it does not
+    fit that region as it is turned now but does fit lined up (a book carried broadside
+    to a narrow caddy compartment)."""
+    if not scene.is_site(target):
+        return 0.0
+    region = np.abs(scene.site_mat(target) @ scene.site_size(target))[:2]
+    if np.all(scene.object_box(obj).half[:2] <= region + 0.005):
+        return 0.0
+    rot = scene.object_rot(obj)
+    ext, _ = scene.local_extents(obj)
+    horiz = sorted((i for i in range(3) if abs(rot[2, i]) < 0.7), key=lambda i: -ext[i])
+    if len(horiz) < 2:
+        return 0.0
+    long_i, short_i = horiz[0], horiz[1]
+    if ext[long_i] > max(region) + 0.005 or ext[short_i] > min(region) + 0.005:
+        return 0.0  # does not fit either way
+    obj_yaw = np.arctan2(rot[1, long_i], rot[0, long_i])
+    region_yaw = 0.0 if region[0] >= region[1] else np.pi / 2
+    return float((region_yaw - obj_yaw + np.pi / 2) % np.pi - np.pi / 2)
 
 
 GRASP_TRIES = 3
