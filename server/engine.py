@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from server.sessions import Frame, Session, TaskCache, TokenKey
+from server.sessions import Frame, TaskCache, TokenKey
 from server.store import AdapterEntry
 
 
