@@ -163,7 +163,7 @@ class ScriptedExpert:
                         motion.open_gripper(4)
                         motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=15)
                 if not _step_done(scene, pred, MAX_ATTEMPTS_PER_PREDICATE):
-                    raise EpisodeOver(reason or f"{' '.join(pred[:2])} does not hold")
+                    raise EpisodeOver(reason or f"{' '.join(pred[:3 if pred[0] in ('on', 'in') else 2])} does not hold")
             # every predicate held on its own; wait briefly for the whole goal to hold
             motion.hold(10)
             reason = "goal predicates held one by one but not together"
