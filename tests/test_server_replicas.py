@@ -16,6 +16,32 @@ from server.zenoh_config import client_settings, free_port, loopback
 pytestmark = pytest.mark.slow
 
 
+def _start_router(log_path, attempts: int = 3, timeout_s: float = 60.0):
+    """A router that is listening before anything dials it: replicas in Zenoh client mode
+    fail at once (no retry) when the router is not up yet, which a loaded machine makes
+    possible. Its stderr goes to a file (an unread pipe could fill and stall it), and a
+    port taken between free_port() and the router's bind is retried with another one."""
+    for _ in range(attempts):
+        port = free_port()
+        log = open(log_path, "w")
+        router = subprocess.Popen([sys.executable, "-m", "server.router", "--listen", loopback(port)],
+                                  stdout=subprocess.DEVNULL, stderr=log, text=True)
+        router.log = log
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and router.poll() is None:
+            if "listening" in log_path.read_text():
+                return router, port
+            time.sleep(0.05)
+        router.kill()
+        router.wait()
+        log.close()
+    raise RuntimeError(f"the Zenoh router did not start: {log_path.read_text()[-500:]}")
+
+
+def _served(client) -> dict[str, int]:
+    return {rid: client.health(rid)["served"] for rid in ("r1", "r2")}
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     root = tmp_path_factory.mktemp("replicas")
@@ -23,9 +49,7 @@ def cluster(tmp_path_factory):
     folder.mkdir()
     model, fp = make_base(root / "base.safetensors")
     make_adapter(folder / "a.safetensors", model, fp, "lora", seed=1)
-    router_port = free_port()
-    router = subprocess.Popen([sys.executable, "-m", "server.router", "--listen", loopback(router_port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    router, router_port = _start_router(root / "router.log")
     config = root / "replica.json5"
     config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [loopback(router_port)]},
                                   "scouting": {"multicast": {"enabled": False}}}))
@@ -42,6 +66,7 @@ def cluster(tmp_path_factory):
             r.stop()
         router.terminate()
         router.wait(timeout=10)
+        router.log.close()
 
 
 def test_replicas_share_the_load_and_survive_one_leaving(cluster):
@@ -52,13 +77,18 @@ def test_replicas_share_the_load_and_survive_one_leaving(cluster):
             reply = client.act(request("a", f"ep{i}", step, rng))
             served_by.setdefault(f"ep{i}", set()).add(reply.replica_id)
     assert all(len(r) == 1 for r in served_by.values()), "a session must stay on one replica"
-    counts = {rid: client.health(rid)["served"] for rid in ("r1", "r2")}
+    # a replica counts a batch as served just after sending its replies, so a health query
+    # can overtake the count of the reply the client already has: wait for the counts
+    counts, deadline = _served(client), time.monotonic() + 30
+    while sum(counts.values()) < 32 and time.monotonic() < deadline:
+        time.sleep(0.05)
+        counts = _served(client)
     assert counts["r1"] > 0 and counts["r2"] > 0, counts
-    assert counts["r1"] + counts["r2"] == 32, f"replicas duplicated work: {counts}"
+    assert counts["r1"] + counts["r2"] == 32, f"replicas duplicated (> 32) or lost (< 32) work: {counts}"
 
     # one replica leaves (SIGTERM): its liveliness token goes, new episodes go to the other
-    assert cluster["replicas"][0].stop() == 0
-    deadline = time.monotonic() + 10
+    assert cluster["replicas"][0].stop(timeout_s=60) == 0
+    deadline = time.monotonic() + 30
     while client.replicas() != ["r2"] and time.monotonic() < deadline:
         time.sleep(0.05)
     assert client.replicas() == ["r2"]
