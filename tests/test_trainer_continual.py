@@ -106,7 +106,8 @@ def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     out = root / "sim"
     res = subprocess.run(_continual(root, base, out, "--eval-episodes", "1", "--eval-max-steps", "2",
                                     "--epochs", "2"), env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
+    workers_log = out / "eval_workers.log"   # the evaluation workers' stderr: says why an episode could not run
+    assert res.returncode == 0, (res.stderr[-2000:], workers_log.read_text()[-2000:] if workers_log.exists() else "")
     results = json.loads((out / "results.json").read_text())
     lora = results["methods"]["lora"]
     assert len(lora["success"]) == 2 and lora["success"][1][0] is not None and lora["bwt"][1] == 0.0
@@ -114,7 +115,7 @@ def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     backward = [e for e in prog["history"][1]["evals"] if e["suite"] == "spatial"]
     assert backward and backward[0]["artefact"] == "spatial.safetensors"  # suite 0's own adapter file, re-run
     e1, e2 = prog["history"][0]["evals"]  # epochs 1 and 2 of stage 0: the weights changed, so did the actions
-    assert e1["actions_sha256"] != e2["actions_sha256"]
+    assert e1["actions_sha256"] != e2["actions_sha256"], prog["history"][0]["evals"]
     best = e2 if prog["history"][0]["best_epoch"] == 2 else e1  # the evaluation that gave F_0
-    assert backward[0]["actions_sha256"] == best["actions_sha256"]  # the re-run acted identically
+    assert backward[0]["actions_sha256"] == best["actions_sha256"], (backward, best)  # the re-run acted identically
     assert results["methods"]["fft"]["fwt"] is not None
