@@ -313,7 +313,8 @@ def run_continual(cc: ContinualConfig, info: DistInfo, workers: int = 1, eval_ma
     evaluator = (Evaluator(workers, eval_max_steps, fast_render, log_path=Path(cc.out) / "eval_workers.log")
                  if (need_sim and info.is_main) else None)
     config = {"suites": cc.suites, "methods": [m.name for m in cc.methods], "epochs": cc.train.epochs,
-              "batch_size": cc.train.batch_size, "lr": cc.train.lr, "adapter_lr": cc.train.adapter_lr, "eval_every": cc.eval_every, "eval_episodes": cc.eval_episodes,
+              "batch_size": cc.train.batch_size, "lr": cc.train.lr, "adapter_lr": cc.train.adapter_lr,
+              "eval_every": cc.eval_every, "eval_episodes": cc.eval_episodes,
               "eval_max_steps": eval_max_steps, "seed": cc.train.seed, "base": str(cc.base),
               "tasks_per_suite": {s: [t.name for t in d.tasks] for s, d in data.items()},
               "train_demos_per_task": cc.data_cfg.max_demos or cc.data_cfg.train_demos, "world_size": info.world}
