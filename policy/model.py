@@ -38,8 +38,6 @@ class VisionTower(nn.Module):
                                     for i in range(cfg.vision_layers))
         self.post_layernorm = nn.LayerNorm(w, eps=1e-5)
         self.visual_projection = nn.Linear(w, cfg.embed_dim, bias=False)
-        self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
         per_patch = lambda v: torch.tensor(v).repeat_interleave(cfg.patch_size ** 2)  # noqa: E731
         self.register_buffer("patch_mean", per_patch(CLIP_MEAN), persistent=False)  # (3 p p,), _patches order
         self.register_buffer("patch_std", per_patch(CLIP_STD), persistent=False)
@@ -227,7 +225,7 @@ class TAILPolicy(nn.Module):
             # a training batch holds a few instructions many times: encode each once
             # (the text tower is ~1/3 of a small-preset step otherwise)
             unique, inverse = torch.unique(ids, dim=0, return_inverse=True)
-            task = self.encode_task(unique, adapter)[inverse] if len(unique) < len(ids) else self.encode_task(ids, adapter)
+            task = self.encode_task(unique, adapter)[inverse]
         else:
             task = self.encode_task(ids, adapter)
         return self.decode(self.encode_steps(batch["images"], batch["state"], task, adapter), adapter)
