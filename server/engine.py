@@ -1,8 +1,9 @@
 """Model calls for one batch of act requests: task embeddings, step tokens, decode, action.
 
-A batch may mix adapters (and kinds): the per-row adapter weights come from the adapter
-package's `stack_adapters`, so each of the three stages is one forward pass whatever the
-mix. A batch with a single adapter passes that adapter's shared weights directly.
+A batch may mix adapters (and kinds): the per-row adapter weights are views of one
+`AdapterPool` of the recently used versions (adapters.weights), so each of the three stages
+is one forward pass whatever the mix. A batch with a single adapter uses that adapter's
+weights directly, with its LoRA merged into the base's q/k/v while it fits `merge_mb`.
 
 Windows of different lengths (a session's first steps have fewer than 8 tokens) are
 right-padded: the decoder is causal, so a step's output never sees the padding, and each
