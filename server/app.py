@@ -63,6 +63,8 @@ class StartupError(RuntimeError):
 
 
 class Server:
+    SHUTDOWN_GRACE_S = 0.3
+
     def __init__(self, cfg: ServeConfig):
         self.cfg = cfg
         self.keys = Keys(cfg.namespace)
@@ -151,7 +153,6 @@ class Server:
             raise StartupError(str(exc)) from None
         rid, keys, s = cfg.replica_id, self.keys, self.session
         self._events_pub = s.declare_publisher(keys.events)
-        self.batcher.start()
         for key, handler, complete in ((keys.replica(rid, "act"), self.batcher.submit, False),
                                        (keys.act, self.batcher.submit, True),
                                        (keys.replica(rid, "health"), self._on_health, False),
@@ -204,17 +205,22 @@ class Server:
 
     # ---------------------------------------------------------------- running and stopping
     def serve_forever(self) -> None:
-        last = time.monotonic()
-        last_served = 0
-        while not self._stopped.wait(0.2):
-            if time.monotonic() - last >= self.cfg.summary_s:
-                snap = self.batcher.stats.snapshot()
-                rate = (snap["served"] - last_served) / (time.monotonic() - last)
-                last, last_served = time.monotonic(), snap["served"]
-                log.info("summary %.1f req/s, p50 %s ms, p99 %s ms, mean batch %s, %d adapters resident, %d sessions",
-                         rate, snap["p50_ms"], snap["p99_ms"], snap["mean_batch"], self.store.resident_count(),
-                         len(self.sessions), extra={"fields": {"requests_per_s": round(rate, 2), **snap,
-                                                               "adapters_resident": self.store.resident_count()}})
+        """Serve on this thread (the main one: see server.batcher) until request_stop()."""
+        last, last_served = time.monotonic(), 0
+
+        def summary() -> None:
+            nonlocal last, last_served
+            if time.monotonic() - last < self.cfg.summary_s:
+                return
+            snap = self.batcher.stats.snapshot()
+            rate = (snap["served"] - last_served) / (time.monotonic() - last)
+            last, last_served = time.monotonic(), snap["served"]
+            log.info("summary %.1f req/s, p50 %s ms, p99 %s ms, mean batch %s, %d adapters resident, %d sessions",
+                     rate, snap["p50_ms"], snap["p99_ms"], snap["mean_batch"], self.store.resident_count(),
+                     len(self.sessions), extra={"fields": {"requests_per_s": round(rate, 2), **snap,
+                                                           "adapters_resident": self.store.resident_count()}})
+
+        self.batcher.serve(until=self._stopped, tick=summary)
 
     def request_stop(self) -> None:
         self._stopped.set()
@@ -225,7 +231,14 @@ class Server:
         if self._token is not None:
             self._token.undeclare()          # clients stop choosing this replica first
         if hasattr(self, "batcher"):
-            self.batcher.drain_and_stop()
+            left = self.batcher.drain()
+            if left:
+                log.warning("%d queued request(s) answered shutting_down (drain timed out)", left)
+            if self.session is not None:
+                # the key stays declared a moment longer (arrivals get `shutting_down`, which
+                # clients retry elsewhere) so that clients see the token go before the key does;
+                # otherwise a get in that gap finds nothing and waits out its timeout
+                time.sleep(self.SHUTDOWN_GRACE_S)
         if hasattr(self, "store"):
             self.store.stop()
         for q in self._declared:
@@ -233,6 +246,8 @@ class Server:
                 q.undeclare()
             except Exception:
                 pass
+        if hasattr(self, "batcher"):
+            self.batcher.drain(timeout_s=0.0)   # anything that slipped in before the undeclare
         if self.session is not None:
             self.session.close()
             self.session = None

@@ -1,8 +1,10 @@
 """The worker that turns queued act queries into batched forward passes and replies.
 
-Zenoh callbacks only enqueue (query, payload, arrival time) and return; this one thread
+Zenoh callbacks only enqueue (query, payload, arrival time) and return; the batcher loop
 decodes, validates, groups, computes and replies, so a slow forward never stalls Zenoh's
-delivery threads. A batch takes whatever is already queued (up to --max-batch); it waits
+delivery threads. tail-serve runs that loop on its main thread (`serve`): torch's OpenMP
+parallel regions entered from a second Python thread ran 1.5-1.8x slower here with 2
+compute threads (paper base, bf16: 50 ms per step on the main thread, 75-95 ms on another). A batch takes whatever is already queued (up to --max-batch); it waits
 up to --max-wait-ms for more only while recent batches show concurrent clients, so a
 lone client pays no batching delay.
 
@@ -88,8 +90,6 @@ class Batcher:
         self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
         self._recent_batch = 1.0                  # moving average of batch size
         self._stop = threading.Event()
-        self._busy = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="batcher", daemon=True)
 
     # ---------------------------------------------------------------- called from Zenoh threads
     def submit(self, query) -> None:
@@ -104,42 +104,44 @@ class Batcher:
         except queue.Full:
             self._reply_error(pending, ErrorReply("overloaded", f"request queue full ({self.queue.maxsize}); retry later"))
 
-    # ---------------------------------------------------------------- lifetime
-    def start(self) -> None:
-        self._thread.start()
-
-    def drain_and_stop(self, timeout_s: float = 10.0) -> None:
-        """Stop taking new work, finish what is queued, then stop the thread."""
-        self._stop.set()
-        if not self._thread.is_alive():
-            return
-        deadline = time.monotonic() + timeout_s
-        while (not self.queue.empty() or self._carry or self._busy.is_set()) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        self._thread.join(timeout=max(0.1, deadline - time.monotonic()))
-
     # ---------------------------------------------------------------- the loop
-    def _loop(self) -> None:
-        last_sweep = time.monotonic()
-        while True:
-            batch = self._collect()
+    def serve(self, until: threading.Event, tick=None, tick_s: float = 1.0) -> None:
+        """Run batches in the calling thread until `until` is set; `tick()` about every
+        `tick_s` (housekeeping: session expiry here, the caller's summary log)."""
+        last_tick = time.monotonic()
+        while not until.is_set():
+            batch = self._collect(wait_s=0.1)
             if batch:
-                self._busy.set()
-                try:
-                    self._process(batch)
-                finally:
-                    self._busy.clear()
-            elif self._stop.is_set() and self.queue.empty() and not self._carry:
-                return
-            if time.monotonic() - last_sweep > 1.0:
+                self._process(batch)
+            if time.monotonic() - last_tick >= tick_s:
                 self.sessions.expire()
-                last_sweep = time.monotonic()
+                if tick is not None:
+                    tick()
+                last_tick = time.monotonic()
 
-    def _collect(self) -> list[Pending]:
+    def drain(self, timeout_s: float = 10.0) -> int:
+        """Refuse new work, then finish what is queued (in the calling thread); -> requests left."""
+        self._stop.set()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            batch = self._collect(wait_s=0.0)
+            if not batch:
+                break
+            self._process(batch)
+        left = self.queue.qsize() + len(self._carry)
+        while True:  # past the deadline: every request still gets its one reply
+            try:
+                pending = self._carry.popleft() if self._carry else self.queue.get_nowait()
+            except queue.Empty:
+                break
+            self._reply_error(pending, ErrorReply("shutting_down", "tail-serve stopped before serving this request"))
+        return left
+
+    def _collect(self, wait_s: float) -> list[Pending]:
         batch = [self._carry.popleft() for _ in range(min(len(self._carry), self.max_batch))]
         if not batch:
             try:
-                batch.append(self.queue.get(timeout=0.1))
+                batch.append(self.queue.get(timeout=wait_s) if wait_s > 0 else self.queue.get_nowait())
             except queue.Empty:
                 return []
         wait_until = time.perf_counter() + (self.max_wait_s if self._recent_batch > 1.5 else 0.0)
