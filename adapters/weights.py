@@ -129,17 +129,21 @@ class AdapterWeights:
         w._merged = {}
         return w
 
-    def merged_qkv(self, site: str, w: torch.Tensor) -> torch.Tensor | None:
-        """Block `site`'s fused q/k/v weight w (3C, d) with this adapter's LoRA merged in, or
-        None (merging not enabled, or no LoRA there: use `parallel_qkv`)."""
+    def merged_qkv(self, site: str, linear):
+        """Block `site`'s fused q/k/v projection (policy.blocks.FrozenLinear, weight (3C, d))
+        with this adapter's LoRA merged in, or None (merging not enabled, or no LoRA there:
+        use `parallel_qkv`)."""
         merged = getattr(self, "_merged", None)
         if merged is None:
             return None
+        w = linear.weight
         hit = merged.get(site)
         if hit is None or hit[0] != (w.data_ptr(), w._version):
             fused = self.qkv_lora(site)
-            weight = None if fused is None else (w.float() + (fused[0].float() @ fused[1].float()).t()).to(w.dtype)
-            hit = merged[site] = ((w.data_ptr(), w._version), weight)
+            dense = linear.dense
+            out = None if fused is None else linear.with_weight(
+                (dense.float() + (fused[0].float() @ fused[1].float()).t()).to(dense.dtype))
+            hit = merged[site] = ((w.data_ptr(), w._version), out)
         return hit[1]
 
     def parallel_qkv(self, site: str, x: torch.Tensor, qkv: torch.Tensor) -> torch.Tensor:

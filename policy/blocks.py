@@ -24,6 +24,38 @@ def gelu_new(x: torch.Tensor) -> torch.Tensor:  # GPT-2's tanh approximation
 ACTIVATIONS = {"quick_gelu": quick_gelu, "gelu_new": gelu_new}
 
 
+class FrozenLinear:
+    """y = x W^T + b for gradient-free forwards, with W kept in the layout fastest for its dtype.
+
+    float32 GEMMs on this CPU ran 1.3-2.3x faster with W stored transposed, (in, out)
+    contiguous, through addmm than through F.linear on the (out, in) weight (e.g. a
+    (34, 512) x (512, 128) projection: 32 vs 58 us, the patch embedding 169 vs 392 us);
+    bfloat16 (oneDNN) was as fast or faster untransposed, so it keeps (out, in)."""
+
+    __slots__ = ("weight", "bias", "transposed")
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None, transposed: bool | None = None):
+        self.transposed = weight.dtype == torch.float32 if transposed is None else transposed
+        self.weight = weight.t().contiguous() if self.transposed else weight.contiguous()
+        self.bias = bias
+
+    @property
+    def dense(self) -> torch.Tensor:
+        """The weight as (out, in), whatever the stored layout (a view)."""
+        return self.weight.t() if self.transposed else self.weight
+
+    def with_weight(self, weight: torch.Tensor) -> "FrozenLinear":
+        """Same bias and layout, another (out, in) weight (e.g. with a LoRA merged in)."""
+        return FrozenLinear(weight, self.bias, self.transposed)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.transposed:
+            return F.linear(x, self.weight, self.bias)
+        x2 = x.reshape(-1, x.shape[-1])
+        y = x2 @ self.weight if self.bias is None else torch.addmm(self.bias, x2, self.weight)
+        return y.view(*x.shape[:-1], y.shape[-1])
+
+
 class Attention(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float, site: str):
         super().__init__()
@@ -32,7 +64,7 @@ class Attention(nn.Module):
         self.k_proj = nn.Linear(width, width)
         self.v_proj = nn.Linear(width, width)
         self.out_proj = nn.Linear(width, width)
-        self._qkv: tuple | None = None  # fused projection for inference, see fuse_qkv
+        self._qkv: tuple | None = None  # (fused q/k/v, out projection, key) for inference, see fuse_qkv
 
     # -- inference: one (3C, C) projection instead of three --------------------------------
     def _qkv_key(self) -> tuple:
@@ -46,7 +78,8 @@ class Attention(nn.Module):
         Used only while autograd is off and the three projections are unchanged since
         (data pointer, version counter, dtype), so training never sees a stale copy."""
         mods = (self.q_proj, self.k_proj, self.v_proj)
-        self._qkv = (torch.cat([m.weight for m in mods]), torch.cat([m.bias for m in mods]), self._qkv_key())
+        qkv = FrozenLinear(torch.cat([m.weight for m in mods]), torch.cat([m.bias for m in mods]))
+        self._qkv = (qkv, FrozenLinear(self.out_proj.weight, self.out_proj.bias), self._qkv_key())
 
     def _fused(self) -> tuple | None:
         if self._qkv is None or torch.is_grad_enabled() or self._qkv[2] != self._qkv_key():
@@ -61,9 +94,9 @@ class Attention(nn.Module):
         if fused is not None:
             merged = adapter.merged_qkv(self.site, fused[0]) if adapter is not None else None
             if merged is not None:  # the adapter's LoRA already in the weight
-                qkv = F.linear(x, merged, fused[1])
+                qkv = merged(x)
             else:
-                qkv = F.linear(x, fused[0], fused[1])  # (B, N, 3C)
+                qkv = fused[0](x)  # (B, N, 3C)
                 if adapter is not None:
                     qkv = adapter.parallel_qkv(self.site, x, qkv)
             q, k, v = qkv.split(C, dim=-1)
@@ -92,7 +125,7 @@ class Attention(nn.Module):
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
         y = y.transpose(1, 2).reshape(B, q.shape[2], C)
-        return self.out_proj(y) if fused is None else F.linear(y, self.out_proj.weight, self.out_proj.bias)
+        return self.out_proj(y) if fused is None else fused[1](y)
 
     @staticmethod
     def _prefix_mask(B, N, P, keep, causal, device, queries=None) -> torch.Tensor:
@@ -138,10 +171,10 @@ class Block(nn.Module):
             act = F.silu
         else:
             act = self.act
-        self._mlp = (w1, b1, w2, act, self._mlp_key())
+        self._mlp = (FrozenLinear(w1, b1), FrozenLinear(w2, self.fc2.bias), act, self._mlp_key())
 
     def _fast(self) -> tuple | None:
-        if self._mlp is None or self.training or torch.is_grad_enabled() or self._mlp[4] != self._mlp_key():
+        if self._mlp is None or self.training or torch.is_grad_enabled() or self._mlp[3] != self._mlp_key():
             return None
         return self._mlp
 
@@ -170,9 +203,8 @@ class Block(nn.Module):
         if adapter is not None:
             y = adapter.sequential(f"{self.site}.attn_out", y)
         x = x + y
-        w1, b1, w2, act, _ = fast
-        y = F.linear(act(F.linear(F.layer_norm(x, ln2.normalized_shape, ln2.weight, ln2.bias, ln2.eps), w1, b1)),
-                     w2, self.fc2.bias)
+        fc1, fc2, act, _ = fast
+        y = fc2(act(fc1(F.layer_norm(x, ln2.normalized_shape, ln2.weight, ln2.bias, ln2.eps))))
         if adapter is not None:
             y = adapter.sequential(f"{self.site}.ffn_out", y)
         return x + y

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from server.sessions import Frame, TaskCache, TokenKey
 from server.store import AdapterEntry
@@ -143,13 +142,14 @@ class Engine:
         that matrix and a bias, so no elementwise pass over the pixels is left (those passes
         cost more than the rest of a small-preset step encoding); the same affine map as
         `VisionTower.forward` up to float rounding (~1e-6 relative)."""
+        from policy.blocks import FrozenLinear
         from policy.model import CLIP_MEAN, CLIP_STD
 
         w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
         mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
         self._patch = w.shape[-1]
-        self._patch_w = (w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1).to(self.dtype).contiguous()
-        self._patch_b = (-(w * (mean / std)).sum(dim=(1, 2, 3))).to(self.dtype)
+        self._patch_embed = FrozenLinear((w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1).to(self.dtype),
+                                         (-(w * (mean / std)).sum(dim=(1, 2, 3))).to(self.dtype))
 
     def _encode(self, frames: list[Frame], task: torch.Tensor, adapter) -> torch.Tensor:
         """One step token per frame (R, n_embd): `TAILPolicy.encode_step` from raw uint8 frames."""
@@ -161,7 +161,7 @@ class Engine:
         # gather and convert in one pass
         patches.view(R * V, g_h, g_w, p, p, C).copy_(images.view(R * V, g_h, p, g_w, p, C).permute(0, 1, 3, 2, 4, 5))
         vision_adapter = adapter.with_group(V) if adapter is not None else None
-        img = m.vision.forward_embedded(F.linear(patches, self._patch_w, self._patch_b), vision_adapter)  # (R*V, E)
+        img = m.vision.forward_embedded(self._patch_embed(patches), vision_adapter)  # (R*V, E)
         state = torch.from_numpy(np.stack([f.state for f in frames])).to(img.dtype)     # (R, 9)
         feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state)[:, None]], dim=-1)
         return m.decoder.wte(m.fusion(feats, task.to(img.dtype), adapter))[:, 0]
