@@ -100,9 +100,10 @@ class Server:
             model, fingerprint = load_base(cfg.base)
         except CheckpointError as exc:
             raise StartupError(f"base checkpoint {cfg.base} cannot be served: {exc}") from None
-        # Small bases are overhead-bound: leave one core to Zenoh, message coding and co-located
-        # clients (on 2 cores, two compute threads stall each other whenever anything else
-        # runs). A base as large as the paper's is compute-bound and gets every core.
+        # A small base gets one compute thread and leaves the other cores to Zenoh, message
+        # coding and co-located clients: with two, OpenMP's threads wait for each other
+        # whenever anything else preempts one (README, Benchmark: 9-559 req/s from run to
+        # run beside one busy core). A base as large as the paper's gets every core.
         cores = os.cpu_count() or 2
         n_params = sum(p.numel() for p in model.parameters())
         self.threads = cfg.threads or (cores if n_params > 20e6 else max(1, cores - 1))

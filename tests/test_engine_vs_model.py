@@ -90,7 +90,7 @@ class InProcessServer:
         self.batcher = Batcher(self.engine, self.store, self.sessions, "in-process")
 
     def act(self, requests: list[ActRequest]) -> list[ActReply]:
-        """One batch, exactly as the batcher's worker thread processes it."""
+        """One batch, exactly as the batcher loop processes it."""
         queries = [_Query() for _ in requests]
         self.batcher._process([Pending(q, encode(r), time.perf_counter()) for q, r in zip(queries, requests)])
         replies = [decode(q.data, (ActReply, ErrorReply)) for q in queries]
