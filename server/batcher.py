@@ -1,12 +1,14 @@
-"""The worker that turns queued act queries into batched forward passes and replies.
+"""The loop that turns queued act queries into batched forward passes and replies.
 
 Zenoh callbacks only enqueue (query, payload, arrival time) and return; the batcher loop
 decodes, validates, groups, computes and replies, so a slow forward never stalls Zenoh's
 delivery threads. tail-serve runs that loop on its main thread (`serve`): torch's OpenMP
-parallel regions entered from a second Python thread ran 1.5-1.8x slower here with 2
-compute threads (paper base, bf16: 50 ms per step on the main thread, 75-95 ms on another). A batch takes whatever is already queued (up to --max-batch); it waits
-up to --max-wait-ms for more only while recent batches show concurrent clients, so a
-lone client pays no batching delay.
+parallel regions entered from a second Python thread ran 1.5-1.8x slower here with two
+compute threads (paper base, bf16: 50 ms a step on the main thread, 75-95 ms on another).
+
+A batch takes whatever is already queued (up to --max-batch); it waits up to
+--max-wait-ms for more only while recent batches show concurrent clients, so a lone
+client pays no batching delay.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
 wrong. A request whose session already has a step in the current batch waits for the

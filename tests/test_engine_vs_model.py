@@ -266,3 +266,32 @@ def test_hot_swapped_version_serves_its_own_weights(files, tmp_path):
                     + [_diff(out["long"][s], want[version]["long"][s]) for s in range(start, stop)])
     print(f"\nhot swap v1 -> v2 -> v3: max |server - model| = {worst:.2e}")
     assert worst <= TOL
+
+
+class _Payload:
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _QueryWithPayload(_Query):
+    def __init__(self, data: bytes):
+        super().__init__()
+        self.payload = _Payload(data)
+
+
+def test_drain_answers_every_queued_request_then_refuses_new_ones(files, tmp_path):
+    """What SIGTERM runs after the loop stops: queued requests are computed, later ones refused."""
+    server = _server(files, tmp_path, [])
+    rng = np.random.default_rng(5)
+    queued = [_QueryWithPayload(encode(_request(BASE_ID, f"d{i}", 0, observation(rng)))) for i in range(3)]
+    for q in queued:
+        server.batcher.submit(q)
+    assert server.batcher.drain(timeout_s=30.0) == 0
+    assert all(isinstance(decode(q.data, (ActReply, ErrorReply)), ActReply) for q in queued)
+    late = _QueryWithPayload(encode(_request(BASE_ID, "late", 0, observation(rng))))
+    server.batcher.submit(late)
+    reply = decode(late.data, (ActReply, ErrorReply))
+    assert isinstance(reply, ErrorReply) and reply.code == "shutting_down"
