@@ -1,4 +1,9 @@
-"""Per-task generation reports: report.json and report.md in the output folder."""
+"""Per-task generation reports: report.json and report.md in the output folder.
+
+The folder's report covers every task ever generated into it: a run rewrites the rows of
+the tasks it ran and keeps the earlier runs' rows (and commands) for the others, so
+generating spatial, then kitchen into one folder leaves one report of both.
+"""
 from __future__ import annotations
 
 import json
@@ -8,6 +13,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from sim_client.demos import TaskResult
+
+SUITE_ORDER = ("spatial", "goal", "object", "kitchen", "living_room", "study_room", "libero_10")
 
 TARGET_RATE = 0.8  # issue 3: >= 80% of attempts succeed
 
@@ -37,15 +44,42 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _earlier(json_path: Path, current: list[TaskResult]) -> tuple[list[TaskResult], list[str]]:
+    """Rows (and commands) of the folder's earlier report for tasks this run did not touch;
+    an unreadable earlier report contributes nothing (it is replaced, not merged)."""
+    try:
+        doc = json.loads(json_path.read_text())
+    except (OSError, ValueError):
+        return [], []
+    ran = {(r.suite, r.index, r.mode) for r in current}
+    rows = []
+    for row in doc.get("tasks", []) if isinstance(doc, dict) else []:
+        try:
+            r = TaskResult(**row)
+        except TypeError:
+            continue
+        if (r.suite, r.index, r.mode) not in ran:
+            rows.append(r)
+    commands = doc.get("commands") or ([doc["command"]] if doc.get("command") else [])
+    return rows, [c for c in commands if isinstance(c, str)]
+
+
+def _order(r: TaskResult) -> tuple:
+    return (SUITE_ORDER.index(r.suite) if r.suite in SUITE_ORDER else len(SUITE_ORDER), r.suite, r.index, r.mode)
+
+
 def write_reports(out: Path, results: list[TaskResult], command: str) -> tuple[Path, Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     created = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    doc = {"command": command, "created": created, "totals": totals(results),
-           "tasks": report_rows(results)}
     json_path, md_path = out / "report.json", out / "report.md"
+    earlier, commands = _earlier(json_path, results)
+    rows = sorted(earlier + list(results), key=_order)
+    commands = [c for c in commands if c != command] + [command] if earlier else [command]
+    doc = {"command": command, "commands": commands, "created": created, "totals": totals(rows),
+           "tasks": report_rows(rows)}
     _atomic_write(json_path, json.dumps(doc, indent=1) + "\n")
-    _atomic_write(md_path, markdown(results, command, created))
+    _atomic_write(md_path, markdown(rows, commands, created))
     return json_path, md_path
 
 
@@ -56,11 +90,13 @@ def _reasons(r: TaskResult, n: int = 3) -> str:
     return "; ".join(f"{reason} (x{count})" for reason, count in top) or "no failure reason recorded"
 
 
-def markdown(results: list[TaskResult], command: str, created: str) -> str:
+def markdown(results: list[TaskResult], commands: list[str], created: str) -> str:
     t = totals(results)
+    runs = ([f"Command: `{commands[0]}`"] if len(commands) == 1 else
+            ["Commands (the runs into this folder, oldest first):", ""] + [f"- `{c}`" for c in commands])
     lines = [
         "# tail-demos report", "",
-        f"Command: `{command}`", "",
+        *runs, "",
         f"Created {created}. Success rate = successful expert episodes / attempts; mean length "
         "is over successful episodes (steps after the 5 settle steps of each reset). Status "
         "`skipped` = finished by an earlier run (its numbers are that run's).", "",

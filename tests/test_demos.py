@@ -335,3 +335,21 @@ def test_real_libero_generate_inspect_replay(tmp_path, capsys):
     assert demos_cli.main(argv) == 0
     (again,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tasks"]
     assert again["status"] == "skipped" and again["successes"] == 2
+
+
+def test_report_keeps_earlier_runs_tasks(tmp_path):
+    """A second invocation into the same folder adds its tasks to the report; it loses none."""
+    cfg = GenerateConfig(suites=["spatial"], tasks=[0], demos=20, out=tmp_path, images=False)
+    (r0,) = generate(cfg, task_names=fake_names, runner=InlineRunner(), progress=False)
+    write_reports(tmp_path, [r0], "tail-demos generate --tasks 0 --no-images")
+    cfg = GenerateConfig(suites=["spatial"], tasks=[1], demos=20, out=tmp_path, images=False)
+    (r1,) = generate(cfg, task_names=fake_names, runner=InlineRunner(), progress=False)
+    json_path, md_path = write_reports(tmp_path, [r1], "tail-demos generate --tasks 1 --no-images")
+    doc = json.loads(json_path.read_text())
+    assert [t["index"] for t in doc["tasks"]] == [0, 1] and doc["totals"]["attempts"] == 40
+    assert doc["commands"] == ["tail-demos generate --tasks 0 --no-images", "tail-demos generate --tasks 1 --no-images"]
+    md = md_path.read_text()
+    assert "| spatial | 0 | task0 |" in md and "| spatial | 1 | task1 |" in md and "--tasks 0" in md
+    # a re-run of task 1 replaces its row instead of adding a second one
+    write_reports(tmp_path, [r1], "tail-demos generate --tasks 1 --no-images")
+    assert [t["index"] for t in json.loads(json_path.read_text())["tasks"]] == [0, 1]
