@@ -131,8 +131,8 @@ class Server:
         self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s,
                                      max_sessions=cfg.max_sessions)
         engine_cls = NaiveEngine if cfg.naive else Engine
-        # the engine's stacked pool holds at most as many adapter versions as the store keeps resident
-        self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters)
+        # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
+        self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb)
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,

@@ -48,10 +48,19 @@ class Result:
     frames: list[Frame]          # the matching frames
 
 
+def _nbytes(weights) -> int:
+    return sum(t.numel() * t.element_size() for t in weights.tensors.values())
+
+
 class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
-                 stack_cache_size: int = 64, pool_capacity: int = 64, merge_mb: float = 256.0):
-        """merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
+                 stack_cache_size: int = 64, pool_capacity: int = 64, pool_mb: float = 2048.0,
+                 merge_mb: float = 256.0):
+        """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
+        of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;
+        the least recently used leave it first (the store's own --max-adapters and
+        --max-adapter-mb, so the pool never holds more than the store keeps resident).
+        merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
         (single-adapter batches, e.g. one client: one matmul per projection instead of
         three); the most recently used versions that fit are kept merged, the rest run the
         LoRA factors beside the base weights (same results within float rounding)."""
@@ -70,6 +79,7 @@ class Engine:
         self._pool = None
         self._pool_members: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> weights, LRU
         self._pool_capacity = pool_capacity
+        self._pool_bytes = int(pool_mb * 2**20)
         self.pool_builds = 0
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
@@ -126,7 +136,10 @@ class Engine:
             newest[adapter_id] = max(version, newest.get(adapter_id, version))
         members = OrderedDict((k, w) for k, w in self._pool_members.items()
                               if k in needed or k[1] == newest[k[0]])   # older versions leave the pool
-        while len(members) > max(self._pool_capacity, len(needed)):
+        def too_big() -> bool:
+            return len(members) > self._pool_capacity or sum(map(_nbytes, members.values())) > self._pool_bytes
+
+        while too_big() and any(k not in needed for k in members):
             oldest = next(k for k in members if k not in needed)
             del members[oldest]
         self._pool_members = members
