@@ -7,10 +7,11 @@ cache and instruction cache, minus cross-request batching and resident per-adapt
 weights: one request at a time, and before each one the request's adapter tensors are
 copied into the single adapter slot the model reads (server/engine.py, NaiveEngine).
 Clients are threads in this process stepping their own episodes (the server keeps each
-session's last 8 step tokens, so a step encodes one new frame). Throughput figures are
-medians over --runs runs of --seconds each; `cpu_ms_per_request_16` is the CPU time per
-reply of this load generator and of each server process at 16 clients (they share the
-machine's cores, so the generator's own cost is part of every throughput figure).
+session's last 8 step tokens, so a step encodes one new frame). Latency (1 client) and
+throughput figures are medians over --runs runs (of --latency-requests steps, or of
+--seconds each); `cpu_ms_per_request_16` is the CPU time per reply of this load generator
+and of each server process at 16 clients (they share the machine's cores, so the
+generator's own cost is part of every throughput figure).
 
     tail-bench serve --preset small --json
     tail-bench serve --preset paper --dtype bfloat16 --only latency --json
@@ -219,13 +220,19 @@ def swap_phase(bench: Bench, files: dict, adapters: list[str], swaps: int) -> tu
     return visible, out
 
 
-def latency(bench: Bench, requests: int) -> dict:
+def latency(bench: Bench, requests: int, runs: int) -> dict:
+    """1 client: p50/p99 of each of `runs` runs of `requests` steps; the medians over runs."""
     bench.load(["ad0"], 1.0)
-    lat = bench.load(["ad0"], 3600, count=requests)
-    out = {"p50_ms": round(pct(lat.latencies_ms, 0.5), 2), "p99_ms": round(pct(lat.latencies_ms, 0.99), 2),
-           "server_p50_ms": round(pct(lat.server_ms, 0.5), 2), "compute_p50_ms": round(pct(lat.compute_ms, 0.5), 2)}
-    say(f"1 client: p50 {out['p50_ms']} ms, p99 {out['p99_ms']} ms (in the server {out['server_p50_ms']} ms, "
-        f"forward {out['compute_p50_ms']} ms)")
+    per_run = []
+    for _ in range(runs):
+        lat = bench.load(["ad0"], 3600, count=requests)
+        per_run.append({"p50": pct(lat.latencies_ms, 0.5), "p99": pct(lat.latencies_ms, 0.99),
+                        "server": pct(lat.server_ms, 0.5), "compute": pct(lat.compute_ms, 0.5)})
+    med = {k: round(statistics.median(r[k] for r in per_run), 2) for k in per_run[0]}
+    out = {"p50_ms": med["p50"], "p99_ms": med["p99"], "server_p50_ms": med["server"],
+           "compute_p50_ms": med["compute"], "p50_runs_ms": [round(r["p50"], 2) for r in per_run]}
+    say(f"1 client: p50 {out['p50_ms']} ms (runs: {out['p50_runs_ms']}), p99 {out['p99_ms']} ms "
+        f"(in the server {out['server_p50_ms']} ms, forward {out['compute_p50_ms']} ms)")
     return out
 
 
@@ -297,7 +304,7 @@ def run(args: argparse.Namespace) -> dict:
         client = servers[0][1]
         image_size = client.health()["image_size"]
         bench = Bench(client, image_size)
-        result.update(latency(bench, args.latency_requests))
+        result.update(latency(bench, args.latency_requests, args.runs))
         if not latency_only:
             result["throughput"] = {}
             for n in (1, 4):
@@ -339,9 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=["small", "paper"], default="small")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
-    p.add_argument("--runs", type=int, default=3, help="runs per throughput figure (median)")
+    p.add_argument("--runs", type=int, default=3, help="runs per latency and throughput figure (median)")
     p.add_argument("--seconds", type=float, default=3.0, help="seconds per throughput run")
-    p.add_argument("--latency-requests", type=int, default=300, help="requests for p50/p99 (1 client)")
+    p.add_argument("--latency-requests", type=int, default=300, help="requests per latency run (1 client)")
     p.add_argument("--swaps", type=int, default=20, help="adapter replacements under load")
     p.add_argument("--threads", type=int, default=0, help="server torch threads (0: the server's default)")
     p.add_argument("--max-batch", type=int, default=16, help="the batched server's --max-batch")
