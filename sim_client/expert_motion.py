@@ -18,6 +18,7 @@ POS_SCALE = 0.05   # metres per unit action (robosuite OSC_POSE default output_m
 ROT_SCALE = 0.5    # radians per unit action
 OPEN, CLOSE = -1.0, 1.0
 STALL_STEPS, STALL_DIST = 8, 0.003  # move_to gives up when the hand moved < 3 mm in 8 steps
+TURN_FIRST_RAD, TURN_FIRST_STEPS = 0.4, 20  # transit turns the wrist in place down to this
 
 
 class EpisodeOver(Exception):
@@ -224,6 +225,14 @@ class Motion:
             if hz - here[2] > 0.02:
                 self.move_to([here[0], here[1], hz], tol=0.02, max_steps=30)
             self.move_to([target[0], target[1], hz], tol=0.02, max_steps=max_steps)
+        else:
+            # already above it: turn the wrist (most of the way) before going down;
+            # turning on the way down, the open fingers can catch on something beside
+            # the goal (the front of an open drawer) and then cannot turn
+            for _ in range(TURN_FIRST_STEPS):
+                if np.linalg.norm(rotation_error(self.target_rot, self.eef_rot())) < TURN_FIRST_RAD:
+                    break
+                self.step(np.concatenate([self._arm_action(here, precise=False), [self.grip]]))
         return self.move_to(target, tol=tol, max_steps=max_steps)
 
     def _rot_ok(self) -> bool:

@@ -80,6 +80,15 @@ def _grasp_candidates(scene: Scene, motion: Motion, obj: str, p: dict):
         point = scene.object_pos(obj) + rot @ np.asarray(p["handle_offset"])
         axis = rot @ np.asarray(p.get("handle_axis", [0.0, 1.0, 0.0]))
         out.append((0.0, ("handle",), point, axis))
+        # further along the handle (handle_slides, metres along handle_length_axis):
+        # only tried once the grasp at the handle point failed (a moka pot beside the
+        # handle blocks the open fingers), the one with most room for the hand first
+        length_axis = rot @ np.asarray(p.get("handle_length_axis", [1.0, 0.0, 0.0]))
+        flat = np.array([axis[0], axis[1], 0.0]) / max(np.linalg.norm(axis[:2]), 1e-9)
+        for n, t in enumerate(p.get("handle_slides", [])):
+            cand = point + float(t) * length_axis
+            score = -10.0 + clear.score(cand, flat, opening=0.042) - 2.0 * abs(t) - 1e-6 * n
+            out.append((score, ("handle", n), cand, axis))
     else:
         # Close across a horizontal side the hand can span (the narrower one if none),
         # sliding the grasp along the other side to where the hand has most room.
@@ -148,6 +157,9 @@ def _place_in_site(scene: Scene, obj: str, target: str, relation: str):
     half = abs(scene.site_mat(target) @ size)
     ext, _ = scene.local_extents(obj)
     narrow = min(half[:2]) < min(ext[:2]) + FINGER_ROOM
+    if _is_compartment(scene, target, relation):
+        pos = pos.copy()
+        pos[:2] = _between_walls(scene, target)
     if relation == "in" and (parent in scene.le.objects_dict or (not joints and narrow)):
         # a container (basket, tray), or a compartment too narrow for the fingers to
         # go down into with the object (a caddy's book slot): clear its walls, drop
@@ -164,9 +176,62 @@ def _place_in_site(scene: Scene, obj: str, target: str, relation: str):
             pull /= max(np.linalg.norm(pull), 1e-9)
             reach = max(float(abs(pull[:2]) @ half[:2]) - 0.012, 0.0)
             pos = pos + pull * reach
+            tip = _tip_plan(scene, obj, target, relation)
+            if tip is not None:
+                pos = np.array([*tip[0], pos[2]])
     elif relation == "on":
         top = pos[2] + size[2]
     return pos[:2], top, relation == "in"
+
+
+TIP_MARGIN = 0.012  # gap left between a drawer's wall and an object stood up to be tipped
+
+
+def _tip_plan(scene: Scene, obj: str, target: str, relation: str):
+    """For an upright object going `in` a drawer that it would stand taller than (its
+    origin would be above the region's top, so standing it does not count as in: a
+    ketchup bottle in a 6 cm deep drawer): where to stand it (xy of its origin: just
+    inside the drawer's front wall, at the end of the drawer's width nearer the robot)
+    and the horizontal direction to tip it over in, along the width, so that it lies in
+    the drawer. None for any other placement."""
+    if relation != "in" or not scene.is_site(target):
+        return None
+    site = scene.le.object_sites_dict[target]
+    if not site.joints:
+        return None
+    pos = scene.site_pos(target)
+    half = np.abs(scene.site_mat(target) @ scene.site_size(target))
+    box = scene.object_box(obj)
+    rise = scene.object_pos(obj)[2] - box.lo[2]          # origin above the object's bottom
+    if pos[2] - half[2] + rise < pos[2] + half[2] - 0.005:
+        return None
+    pull = _open_sign(scene.le.get_object(site.parent_name)) * scene.joint_axis_world(site.joints[0])
+    pull = np.array([pull[0], pull[1]]) / max(np.linalg.norm(pull[:2]), 1e-9)
+    side = np.array([-pull[1], pull[0]])
+    def inset(axis):  # region half-width less the object's, less the margin
+        return float(np.abs(axis) @ half[:2]) - float(np.abs(axis) @ box.half[:2]) - TIP_MARGIN
+
+    along = float(pos[:2] @ pull) + inset(pull)
+    reach = inset(side)
+    ends = [float(pos[:2] @ side) + k * reach for k in (-1.0, 1.0)]
+    base = scene.robot_base()[:2]
+    k = int(np.argmin([np.linalg.norm(along * pull + e * side - base) for e in ends]))
+    xy = along * pull + ends[k] * side
+    u = side * (1.0 if k == 0 else -1.0)
+    return xy, np.array([u[0], u[1], 0.0])
+
+
+def _tip_over(scene: Scene, motion: Motion, obj: str, u: np.ndarray) -> None:
+    """Push the top of a standing object along `u` with the closed hand so it falls
+    over (it lands lying down in the drawer it was stood in)."""
+    box = scene.object_box(obj)
+    start = box.center - u * (float(np.abs(u) @ box.half) + 0.025)
+    start[2] = box.hi[2] - 0.025
+    motion.grip = CLOSE
+    motion.transit(start + [0, 0, 0.05], tol=0.015, max_steps=40)
+    motion.move_to(start, tol=0.01, max_steps=25, precise=True)
+    motion.move_to(start + u * 0.10, tol=0.01, max_steps=30, precise=True)
+    motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=20)
 
 
 def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: str) -> None:
@@ -176,6 +241,7 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
     # lift straight up to the carrying height first (never drag the object sideways
     # into a fixture), then measure how it hangs below the hand
     xy, support_z, drop = _place_target(scene, obj, target, relation)
+    tip = _tip_plan(scene, obj, target, relation)  # stood up in a drawer, then tipped over
     below_est = motion.eef_pos()[2] - box.lo[2]
     carry_z = max(motion.eef_pos()[2] + 0.10, support_z + below_est + 0.07)
     here = motion.eef_pos()
@@ -190,7 +256,13 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
         motion.target_rot = yaw_rotation(turn) @ motion.target_rot
         motion.move_to(here, tol=0.01, max_steps=30)
         obj_box = scene.object_box(obj)
-    hang = motion.eef_pos() - scene.object_pos(obj)       # hand relative to body origin
+    # hand relative to the body origin, or, going into a fixture's compartment (a caddy
+    # slot, a shelf), to the middle of the object's own box: a book's origin sits ~1 cm
+    # off its middle, more than the slot leaves it on either side
+    ref = scene.object_pos(obj)
+    if _is_compartment(scene, target, relation):
+        ref = ref + scene.object_rot(obj) @ scene.local_extents(obj)[1]
+    hang = motion.eef_pos() - ref
     below = motion.eef_pos()[2] - obj_box.lo[2]            # hand above object bottom
     xy, support_z, drop = _place_target(scene, obj, target, relation)
     goal_xy = np.asarray(xy) + hang[:2]
@@ -203,9 +275,93 @@ def pick_place(scene: Scene, motion: Motion, obj: str, target: str, relation: st
         motion.move_to([here[0], here[1], carry_z], tol=0.02, max_steps=30)
     motion.move_to([goal_xy[0], goal_xy[1], carry_z], tol=0.02, max_steps=90)
     release_z = support_z + below + (0.03 if drop else p["place_clearance"])
-    motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=0.01, max_steps=40, precise=True)
+    tol = 0.01
+    if _is_compartment(scene, target, relation):
+        # a compartment leaves the object ~1 cm a side: lower it in (a book dropped
+        # from above the caddy's walls lands tilted across its slot) and let go within
+        # a few millimetres of the middle
+        release_z = _compartment_release(scene, motion, obj, target, goal_xy, below)
+        tol = COMPARTMENT_TOL
+        # line up above it first: a book going down at a slant catches on a wall
+        motion.move_to([goal_xy[0], goal_xy[1], carry_z], tol=tol, max_steps=30, precise=True)
+    motion.move_to([goal_xy[0], goal_xy[1], release_z], tol=tol, max_steps=40, precise=True)
     motion.open_gripper(int(rng.integers(5, 8)))
     motion.move_to(motion.eef_pos() + [0, 0, 0.08], tol=0.02, max_steps=25)
+    if tip is not None:
+        _tip_over(scene, motion, obj, tip[1])
+
+
+def _is_compartment(scene: Scene, target: str, relation: str) -> bool:
+    """Whether `target` is a fixed region of a fixture to put something in (no drawer,
+    no container object): the object has to fit between the fixture's walls."""
+    if relation != "in" or not scene.is_site(target):
+        return False
+    site = scene.le.object_sites_dict[target]
+    return not site.joints and site.parent_name not in scene.le.objects_dict
+
+
+COMPARTMENT_TOL = 0.004  # how close to its release point a compartment's object is let go
+WALL_SEARCH = 0.03  # how far outside a compartment's region its walls are looked for
+WALL_THICK = 0.03   # a compartment wall is at most this thick
+
+
+def _compartment_release(scene: Scene, motion: Motion, obj: str, target: str, hand_xy,
+                         below: float) -> float:
+    """Hand height at which to let go of `obj` in a compartment: its bottom 1 cm above
+    the region's floor, unless the fingertips (beside the object, along the closing
+    axis) would then meet the compartment's walls; then 1 cm above those."""
+    site = scene.le.object_sites_dict[target]
+    pos = scene.site_pos(target)
+    floor = pos[2] - np.abs(scene.site_mat(target) @ scene.site_size(target))[2]
+    axis = motion.closing_axis()
+    across = np.array([-axis[1], axis[0], 0.0])
+    ext, _ = scene.local_extents(obj)
+    span = float(np.abs(scene.object_rot(obj).T @ axis) @ ext) + FINGER_ROOM
+    pts = [np.asarray(hand_xy[:2]) + t * axis[:2] + d * across[:2]
+           for t in np.linspace(-span, span, 9) for d in (-0.012, 0.0, 0.012)]
+    walls = floor
+    for g in scene.collision_geoms(scene.subtree(scene.object_body(site.parent_name))):
+        b = scene.geom_box([g])
+        if b.hi[2] <= walls:
+            continue
+        if any(np.all(q >= b.lo[:2] - 0.005) and np.all(q <= b.hi[:2] + 0.005) for q in pts):
+            walls = b.hi[2]
+    return max(floor + 0.01 + below, walls + 0.01)
+
+
+def _between_walls(scene: Scene, target: str) -> np.ndarray:
+    """The xy midway between the walls that bound a fixture's compartment region.
+
+    A region's box need not be centred in its compartment (the caddy's front slot
+    region sits 3-4 mm off the middle of its walls, which leave a book ~1 cm a side).
+    Per horizontal axis: the nearest wall of the fixture on either side of the region's
+    centre, among its collision geoms that are thin along that axis, overlap the region
+    across it by 2 cm or more and stand above the region's floor; the region's own edge
+    where there is none."""
+    site = scene.le.object_sites_dict[target]
+    pos = scene.site_pos(target)
+    half = np.abs(scene.site_mat(target) @ scene.site_size(target))
+    lo_r, hi_r = pos - half, pos + half
+    fixture = scene.subtree(scene.object_body(site.parent_name))
+    boxes = [scene.geom_box([g]) for g in scene.collision_geoms(fixture)]
+    out = pos[:2].copy()
+    for a in (0, 1):
+        o = 1 - a
+        low, high = lo_r[a] - WALL_SEARCH, hi_r[a] + WALL_SEARCH
+        found_low = found_high = False
+        for b in boxes:
+            if b.hi[2] < lo_r[2] + 0.01 or b.hi[a] - b.lo[a] > WALL_THICK:
+                continue  # a floor, or not a wall across this axis
+            if min(b.hi[o], hi_r[o]) - max(b.lo[o], lo_r[o]) < 0.02:
+                continue  # beside the region, not across it
+            if b.center[a] < pos[a] and b.hi[a] > low:
+                low, found_low = b.hi[a], True
+            elif b.center[a] >= pos[a] and b.lo[a] < high:
+                high, found_high = b.lo[a], True
+        low = low if found_low else lo_r[a]
+        high = high if found_high else hi_r[a]
+        out[a] = (low + high) / 2
+    return out
 
 
 def _turn_to_fit(scene: Scene, obj: str, target: str) -> float:
@@ -458,6 +614,9 @@ def _push_drawer(scene: Scene, motion: Motion, handle: np.ndarray, pull: np.ndar
     drawers."""
     motion.grip = CLOSE
     start = handle + pull * 0.07
+    # unwind the wrist to the reset yaw on the way (a hand turned for a grasp first would
+    # run joint 7 into its limit when it then turns to face the drawer)
+    motion.target_rot = motion.down.copy()
     motion.transit(start + [0, 0, 0.05], tol=0.02, max_steps=70)
     # turn the wrist only once in front of the drawer, clear of nearby fixtures
     motion.target_rot = motion.facing_rotation(-pull)
@@ -465,6 +624,7 @@ def _push_drawer(scene: Scene, motion: Motion, handle: np.ndarray, pull: np.ndar
     motion.move_to(handle - pull * (travel + 0.01), tol=0.008, max_steps=60, precise=True)
     motion.move_to(motion.eef_pos() + pull * 0.08, tol=0.02, max_steps=25)
     motion.target_rot = motion.down.copy()
+    motion.move_to(motion.eef_pos() + [0, 0, 0.03], tol=0.02, max_steps=25)
 
 
 def drawer(scene: Scene, motion: Motion, region: str, want_open: bool, room: bool = False) -> None:
