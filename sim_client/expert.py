@@ -1,8 +1,8 @@
 """ScriptedExpert: demonstrations from privileged simulator state and the task's BDDL goal.
 
 The goal's predicates (`on`, `in`, `open`, `close`, `turnon`, `turnoff`) become an ordered
-plan of skills (sim_client/expert_skills.py): fixtures are switched and drawers opened
-before objects go in, drawers are closed after. Each step of the plan is skipped if its
+plan of skills (sim_client/expert_skills.py, expert_fixtures.py): fixtures are switched and
+drawers opened before objects go in, drawers are closed after. Each step of the plan is skipped if its
 predicate already holds and retried (budget permitting) if it does not hold afterwards.
 The episode ends at the first step where the whole BDDL goal holds, like LIBERO's demos.
 
@@ -20,6 +20,7 @@ import numpy as np
 from sim_client.env import TaskEnv
 from sim_client.expert_geometry import Scene
 from sim_client.expert_motion import EpisodeOver, Motion
+from sim_client import expert_fixtures as fixtures
 from sim_client import expert_skills as skills
 from sim_client.suites import TaskSpec
 
@@ -91,14 +92,14 @@ def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
         else:
             skills.pick_place(scene, motion, obj, target, kind)
     elif kind in ("open", "close"):
-        fixture, joints = skills._fixture_of(scene, pred[1])
+        fixture, joints = fixtures.fixture_of(scene, pred[1])
         slide = scene.m.jnt_type[scene.m.joint(joints[0]).id] == 2
         if slide:
-            skills.drawer(scene, motion, pred[1], want_open=kind == "open", room=_is_room_step(pred))
+            fixtures.drawer(scene, motion, pred[1], want_open=kind == "open", room=_is_room_step(pred))
         else:
-            skills.hinge_door(scene, motion, pred[1], want_open=kind == "open")
+            fixtures.hinge_door(scene, motion, pred[1], want_open=kind == "open")
     elif kind in ("turnon", "turnoff"):
-        skills.knob(scene, motion, pred[1], want_on=kind == "turnon")
+        fixtures.knob(scene, motion, pred[1], want_on=kind == "turnon")
     else:
         raise skills.SkillFailed(f"no skill for predicate {pred}")
 
@@ -113,7 +114,7 @@ def _step_done(scene: Scene, pred: list[str], tried: int) -> bool:
     if _is_room_step(pred):
         if scene.holds(pred[:2]):
             return True
-        _, joints = skills._fixture_of(scene, pred[1])
+        _, joints = fixtures.fixture_of(scene, pred[1])
         slide = scene.m.jnt_type[scene.m.joint(joints[0]).id] == 2
         return slide and tried > 0
     return scene.holds(pred)

@@ -7,7 +7,7 @@ import pytest
 
 from sim_client.expert import ExpertEpisode, ScriptedExpert, plan_goal
 from sim_client.expert_geometry import category
-from sim_client.expert_skills import GRASP_PARAMS_FILE, grasp_params
+from sim_client.expert_grasp import GRASP_PARAMS_FILE, grasp_params
 
 
 def test_plan_orders_two_step_goals():
