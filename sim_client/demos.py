@@ -237,6 +237,11 @@ def generate(cfg: GenerateConfig, task_names: Callable[[str], list[str]] = suite
         previous = None if cfg.force else finished_result(job, names[job.suite][job.task_index])
         if previous is not None:
             done[(job.suite, job.task_index)] = previous
+            if job.images and previous.demos < job.demos:
+                # kept, never silently replaced: its demonstrations may be in use
+                print(f"tail-demos: {previous.file} is finished with {previous.demos} demos, fewer than the "
+                      f"{job.demos} asked; kept as it is (--force regenerates it, or pass another --out)",
+                      file=sys.stderr)
         else:
             todo.append(job)
     if done and progress:

@@ -353,3 +353,18 @@ def test_report_keeps_earlier_runs_tasks(tmp_path):
     # a re-run of task 1 replaces its row instead of adding a second one
     write_reports(tmp_path, [r1], "tail-demos generate --tasks 1 --no-images")
     assert [t["index"] for t in json.loads(json_path.read_text())["tasks"]] == [0, 1]
+
+
+def test_finished_file_with_fewer_demos_is_kept_and_named(tmp_path, capsys):
+    """Asking for more demos than a finished file holds keeps the file (never replaced
+    behind the user's back) and says so in one line."""
+    generate(GenerateConfig(suites=["spatial"], tasks=[0], demos=3, out=tmp_path), task_names=fake_names,
+             runner=InlineRunner(), progress=False)
+    path = task_file(tmp_path, "spatial", "task0")
+    stamp = os.stat(path).st_mtime_ns
+    again = InlineRunner()
+    (r,) = generate(GenerateConfig(suites=["spatial"], tasks=[0], demos=5, out=tmp_path), task_names=fake_names,
+                    runner=again, progress=False)
+    assert again.ran == [] and r.status == "skipped" and r.demos == 3
+    assert os.stat(path).st_mtime_ns == stamp
+    assert "finished with 3 demos, fewer than the 5 asked" in capsys.readouterr().err
