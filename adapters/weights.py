@@ -72,6 +72,10 @@ class AdapterWeights:
         w.group = group
         return w
 
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.tensors.values())
+
     def to(self, dtype: torch.dtype) -> "AdapterWeights":
         cast = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in self.tensors.items()}
         return AdapterWeights(cast, self.batched, self.group)

@@ -48,10 +48,6 @@ class Result:
     frames: list[Frame]          # the matching frames
 
 
-def _nbytes(weights) -> int:
-    return sum(t.numel() * t.element_size() for t in weights.tensors.values())
-
-
 class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 64, pool_capacity: int = 64, pool_mb: float = 2048.0,
@@ -136,12 +132,11 @@ class Engine:
             newest[adapter_id] = max(version, newest.get(adapter_id, version))
         members = OrderedDict((k, w) for k, w in self._pool_members.items()
                               if k in needed or k[1] == newest[k[0]])   # older versions leave the pool
-        def too_big() -> bool:
-            return len(members) > self._pool_capacity or sum(map(_nbytes, members.values())) > self._pool_bytes
-
-        while too_big() and any(k not in needed for k in members):
+        total = sum(w.nbytes for w in members.values())
+        while ((len(members) > self._pool_capacity or total > self._pool_bytes)
+               and any(k not in needed for k in members)):
             oldest = next(k for k in members if k not in needed)
-            del members[oldest]
+            total -= members.pop(oldest).nbytes
         self._pool_members = members
         self._pool = AdapterPool(self.model, dict(members))
         self._stacks.clear()              # views of the old pool would keep it alive

@@ -308,7 +308,6 @@ def safetensors_loader(base_fingerprint: str, dtype) -> Loader:
         except Exception as exc:  # whatever else a hostile file makes the reader raise
             raise AdapterRejected(f"unreadable adapter file: {' '.join(str(exc).split())[:200]}") from None
         weights = AdapterWeights.from_tensors(tensors).to(dtype)
-        nbytes = sum(t.numel() * t.element_size() for t in weights.tensors.values())
-        return LoadedFile(weights, meta, nbytes)
+        return LoadedFile(weights, meta, weights.nbytes)
 
     return load

@@ -13,8 +13,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from sim_client.demos import TaskResult
-
-SUITE_ORDER = ("spatial", "goal", "object", "kitchen", "living_room", "study_room", "libero_10")
+from sim_client.suites import SUITES
 
 TARGET_RATE = 0.8  # issue 3: >= 80% of attempts succeed
 
@@ -51,9 +50,11 @@ def _earlier(json_path: Path, current: list[TaskResult]) -> tuple[list[TaskResul
         doc = json.loads(json_path.read_text())
     except (OSError, ValueError):
         return [], []
+    if not isinstance(doc, dict):
+        return [], []
     ran = {(r.suite, r.index, r.mode) for r in current}
     rows = []
-    for row in doc.get("tasks", []) if isinstance(doc, dict) else []:
+    for row in doc.get("tasks", []):
         try:
             r = TaskResult(**row)
         except TypeError:
@@ -65,7 +66,7 @@ def _earlier(json_path: Path, current: list[TaskResult]) -> tuple[list[TaskResul
 
 
 def _order(r: TaskResult) -> tuple:
-    return (SUITE_ORDER.index(r.suite) if r.suite in SUITE_ORDER else len(SUITE_ORDER), r.suite, r.index, r.mode)
+    return (SUITES.index(r.suite) if r.suite in SUITES else len(SUITES), r.suite, r.index, r.mode)
 
 
 def write_reports(out: Path, results: list[TaskResult], command: str) -> tuple[Path, Path]:

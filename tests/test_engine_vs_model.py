@@ -300,19 +300,17 @@ def test_drain_answers_every_queued_request_then_refuses_new_ones(files, tmp_pat
 def test_pool_stays_within_its_byte_budget(files, tmp_path):
     """Mixed batches over more adapters than the pool's MiB allow: the least recently used
     leave the pool, each batch still gets every adapter it needs, results stay exact."""
-    from server.engine import _nbytes
-
     names = [_name(m) for m in KINDS[:4]]
     server = _server(files, tmp_path, names)
     rng = np.random.default_rng(7)
-    sizes = {n: _nbytes(server.store.resolve(n).weights) for n in names}
+    sizes = {n: server.store.resolve(n).weights.nbytes for n in names}
     server.engine._pool_bytes = max(sizes.values()) * 2 + 1          # about two adapters
     for step, pair in enumerate([names[:2], names[2:], names[1:3], names[:2]]):
         obs = [observation(rng) for _ in pair]
         replies = server.act([_request(a, f"p{step}_{i}", 0, o) for i, (a, o) in enumerate(zip(pair, obs))])
         members = server.engine._pool_members
         assert set(pair) <= {k[0] for k in members}
-        assert sum(_nbytes(w) for w in members.values()) <= server.engine._pool_bytes
+        assert sum(w.nbytes for w in members.values()) <= server.engine._pool_bytes
         for a, o, reply in zip(pair, obs, replies):
             assert reply.adapter_id == a
             assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL
