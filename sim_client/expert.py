@@ -22,6 +22,7 @@ from sim_client.expert_geometry import Scene
 from sim_client.expert_motion import EpisodeOver, Motion
 from sim_client import expert_fixtures as fixtures
 from sim_client import expert_skills as skills
+from sim_client.expert_grasp import SkillFailed, grasp_params
 from sim_client.suites import TaskSpec
 
 MAX_ATTEMPTS_PER_PREDICATE = 3
@@ -83,10 +84,10 @@ def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
     kind = pred[0]
     if kind in ("on", "in"):
         obj, target = pred[1], pred[2]
-        if kind == "on" and skills.grasp_params(obj).get("push"):
+        if kind == "on" and grasp_params(obj).get("push"):
             try:
                 skills.push(scene, motion, obj, target)
-            except skills.SkillFailed:
+            except SkillFailed:
                 # no room behind it (a cabinet in the way): drag it by the rim instead
                 skills.drag(scene, motion, obj, target)
         else:
@@ -101,7 +102,7 @@ def _run_predicate(scene: Scene, motion: Motion, pred: list[str]) -> None:
     elif kind in ("turnon", "turnoff"):
         fixtures.knob(scene, motion, pred[1], want_on=kind == "turnon")
     else:
-        raise skills.SkillFailed(f"no skill for predicate {pred}")
+        raise SkillFailed(f"no skill for predicate {pred}")
 
 
 def _is_room_step(pred: list[str]) -> bool:
@@ -154,7 +155,7 @@ class ScriptedExpert:
                     try:
                         _run_predicate(scene, motion, pred)
                         motion.hold(3)  # let released objects settle before checking
-                    except skills.SkillFailed as e:
+                    except SkillFailed as e:
                         reason = str(e)
                     except (ValueError, IndexError, ZeroDivisionError, FloatingPointError) as e:
                         # a geometry case the skill does not handle: report, don't crash
