@@ -1,4 +1,8 @@
-"""The suites match the paper's appendix tables ("Evaluation Task Details"), parsed from the tex."""
+"""The suites match the paper's appendix tables ("Evaluation Task Details"), parsed from the tex.
+
+The tables come from tests/data/paper_task_tables.tex, a verbatim excerpt of the paper, so
+the check runs on any clone; where the paper itself is at hand, the excerpt is checked
+against it too."""
 
 from __future__ import annotations
 
@@ -14,8 +18,8 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER_CANDIDATES = [
     Path(os.environ.get("TAIL_PAPER_TEX", "")),
     REPO.parent / "shared" / "seed" / "tail_paper.tex",
-    REPO / "docs" / "tail_paper.tex",
 ]
+EXCERPT = REPO / "tests" / "data" / "paper_task_tables.tex"
 
 # Paper table labels (first column) -> our suite names.
 PAPER_LABELS = {
@@ -33,7 +37,12 @@ def _paper_text() -> str:
     for p in PAPER_CANDIDATES:
         if str(p) not in ("", ".") and p.is_file():
             return p.read_text()
-    pytest.skip("paper tex not found (set TAIL_PAPER_TEX)")
+    pytest.skip("paper tex not found (set TAIL_PAPER_TEX): the excerpt cannot be compared with it here")
+
+
+def _excerpt_section() -> str:
+    """The excerpt without its % header lines."""
+    return "".join(l for l in EXCERPT.read_text().splitlines(keepends=True) if not l.startswith("% "))
 
 
 def parse_paper_tables(tex: str) -> dict[str, list[str]]:
@@ -58,8 +67,14 @@ def parse_paper_tables(tex: str) -> dict[str, list[str]]:
     return tables
 
 
+def test_excerpt_is_the_papers_text():
+    tex = _paper_text()
+    start = tex.index(r"\section{Evaluation Task Details}")
+    assert tex[start:tex.index(r"\end{document}", start)].rstrip() + "\n" == _excerpt_section()
+
+
 def test_every_suite_matches_paper_tables():
-    tables = parse_paper_tables(_paper_text())
+    tables = parse_paper_tables(_excerpt_section())
     assert set(tables) == set(SUITES)
     for name in SUITES:
         suite = get_suite(name)
