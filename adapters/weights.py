@@ -137,7 +137,7 @@ class AdapterWeights:
         """Block `site`'s fused q/k/v projection (policy.blocks.FrozenLinear, weight (3C, d))
         with this adapter's LoRA merged in, or None (merging not enabled, or no LoRA there:
         use `parallel_qkv`)."""
-        merged = getattr(self, "_merged", None)
+        merged = self._merged
         if merged is None:
             return None
         w = linear.weight
@@ -364,12 +364,13 @@ class _PoolRows(AdapterWeights):
         g, out = h.shape[0] // self._n, h.clone()
         for start, end, slot, (site_kinds, _, _) in self._runs:
             rows = slice(start * g, end * g)
-            r = out[rows]
+            r, changed = out[rows], False
             for kind in present:
                 if (site, kind) in site_kinds:  # zero weights are the identity: skipping is exact
                     p = kinds[kind]
                     r = bottleneck_apply(r, p["down_w"][slot], p["down_b"][slot], p["up_w"][slot], p["up_b"][slot])
-            if r is not out[rows]:
+                    changed = True
+            if changed:
                 out[rows] = r
         return out
 
@@ -402,7 +403,7 @@ class AdapterPool:
 
     def uses(self, key) -> tuple[set, set, set]:
         """(site, kind) pairs, own modules and LoRA block sites of adapter `key` (None: the base)."""
-        return self._uses.get(key, (set(), set(), set())) if key is not None else (set(), set(), set())
+        return self._uses.get(key, (set(), set(), set()))
 
     def rows(self, keys: list) -> AdapterWeights:
         """Batched weights whose row i is adapter keys[i] (None = the base)."""
