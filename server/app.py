@@ -64,6 +64,7 @@ class StartupError(RuntimeError):
 
 class Server:
     SHUTDOWN_GRACE_S = 0.3
+    ACT_CHANNEL_SIZE = 4096
 
     def __init__(self, cfg: ServeConfig):
         self.cfg = cfg
@@ -142,6 +143,8 @@ class Server:
                  " (naive mode: one request at a time, weights swapped per request)" if cfg.naive else "")
 
     def open(self) -> None:
+        import zenoh
+
         from server.zenoh_config import ZenohConfigError, open_session, port_is_free, server_settings
 
         cfg = self.cfg
@@ -154,9 +157,14 @@ class Server:
             raise StartupError(str(exc)) from None
         rid, keys, s = cfg.replica_id, self.keys, self.session
         self._events_pub = s.declare_publisher(keys.events)
-        for key, handler, complete in ((keys.replica(rid, "act"), self.batcher.submit, False),
-                                       (keys.act, self.batcher.submit, True),
-                                       (keys.replica(rid, "health"), self._on_health, False),
+        # act queries wait in Zenoh's FIFO channels for the batcher (no Python callback per
+        # request: see server.batcher); when a channel is full Zenoh holds further arrivals back
+        channels = []
+        for key, complete in ((keys.replica(rid, "act"), False), (keys.act, True)):
+            channels.append(s.declare_queryable(key, zenoh.handlers.FifoChannel(self.ACT_CHANNEL_SIZE), complete=complete))
+        self._declared += channels
+        self.batcher.attach(channels)
+        for key, handler, complete in ((keys.replica(rid, "health"), self._on_health, False),
                                        (keys.health, self._on_health, False),
                                        (keys.replica(rid, "adapters"), self._on_adapters, False),
                                        (keys.adapters, self._on_adapters, False)):
@@ -182,7 +190,7 @@ class Server:
         return {"status": "draining" if self._stopped.is_set() else "ok", "replica_id": self.cfg.replica_id,
                 "base_fingerprint": self.fingerprint, "dtype": self.cfg.dtype, "naive": self.cfg.naive, "threads": self.threads,
                 "image_size": self.model.cfg.image_size, "context": self.model.cfg.context,
-                "uptime_s": round(time.time() - self.started_at, 1), "queue": self.batcher.queue.qsize(),
+                "uptime_s": round(time.time() - self.started_at, 1), "queue": len(self.batcher.queue),
                 "sessions": len(self.sessions), "adapters_resident": self.store.resident_count(),
                 "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
 
@@ -239,16 +247,17 @@ class Server:
                 # the key stays declared a moment longer (arrivals get `shutting_down`, which
                 # clients retry elsewhere) so that clients see the token go before the key does;
                 # otherwise a get in that gap finds nothing and waits out its timeout
-                time.sleep(self.SHUTDOWN_GRACE_S)
+                self.batcher.refuse(self.SHUTDOWN_GRACE_S)
         if hasattr(self, "store"):
             self.store.stop()
+        if hasattr(self, "batcher"):
+            self.batcher.drain(timeout_s=0.0)   # anything that slipped in meanwhile
+            self.batcher.attach([])             # the channels go with their queryables
         for q in self._declared:
             try:
                 q.undeclare()
             except Exception:
                 pass
-        if hasattr(self, "batcher"):
-            self.batcher.drain(timeout_s=0.0)   # anything that slipped in before the undeclare
         if self.session is not None:
             self.session.close()
             self.session = None

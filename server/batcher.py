@@ -1,10 +1,16 @@
 """The loop that turns queued act queries into batched forward passes and replies.
 
-Zenoh callbacks only enqueue (query, payload, arrival time) and return; the batcher loop
-decodes, validates, groups, computes and replies, so a slow forward never stalls Zenoh's
-delivery threads. tail-serve runs that loop on its main thread (`serve`): torch's OpenMP
-parallel regions entered from a second Python thread ran 1.5-1.8x slower here with two
-compute threads (paper base, bf16: 50 ms a step on the main thread, 75-95 ms on another).
+Act queries wait in Zenoh's own FIFO channels (one per act key) until this loop, on
+tail-serve's main thread, takes them: no Python callback runs per request. Callbacks would
+take the GIL from the compute thread for every arrival, and each handoff costs the forward
+pass a thread wake-up (16 clients, small base: 7-15% more throughput without them). torch's
+OpenMP regions entered from a second Python thread also ran 1.5-1.8x slower here (paper
+base, bf16: 50 ms a step on the main thread, 75-95 ms on another), so compute stays on the
+main thread too.
+
+Between batches the loop polls the channels: every 0.1 ms while requests are coming,
+every 1 ms after IDLE_AFTER_S without any (a request after a quiet spell waits at most
+that long to be seen; an idle server wakes 1000 times a second, ~1% of a core).
 
 A batch takes whatever is already queued (up to --max-batch); it waits up to
 --max-wait-ms for more only while recent batches show concurrent clients, so a lone
@@ -17,7 +23,6 @@ next batch (its previous step must be committed first).
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import deque
@@ -87,24 +92,57 @@ class Batcher:
         self.max_batch = max_batch
         self.max_wait_s = max_wait_ms / 1000.0
         self.image_size = engine.cfg.image_size
-        self.queue: queue.Queue[Pending] = queue.Queue(maxsize=queue_size)
+        self.queue_size = queue_size
+        self.queue: deque[Pending] = deque()      # taken off the channels, not yet in a batch
+        self._sources: list = []                  # objects with try_recv() -> query | None
+        self._last_arrival = 0.0
         self.stats = Stats()
         self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
         self._recent_batch = 1.0                  # moving average of batch size
         self._stop = threading.Event()
 
-    # ---------------------------------------------------------------- called from Zenoh threads
+    # ---------------------------------------------------------------- intake
+    POLL_BUSY_S = 0.0001
+    POLL_IDLE_S = 0.001
+    IDLE_AFTER_S = 0.05
+
+    def attach(self, sources: list) -> None:
+        """Take act queries from these channels (zenoh queryables with a FifoChannel handler)."""
+        self._sources = list(sources)
+
     def submit(self, query) -> None:
-        """Enqueue without blocking; a full queue is answered at once with `overloaded`."""
+        """Queue one act query; past queue_size (or while stopping) it is answered at once."""
         payload = query.payload.to_bytes() if query.payload is not None else None
         pending = Pending(query, payload, time.perf_counter())
+        self._last_arrival = pending.received
         if self._stop.is_set():
             self._reply_error(pending, ErrorReply("shutting_down", "tail-serve is shutting down; try another replica"))
-            return
-        try:
-            self.queue.put_nowait(pending)
-        except queue.Full:
-            self._reply_error(pending, ErrorReply("overloaded", f"request queue full ({self.queue.maxsize}); retry later"))
+        elif len(self.queue) >= self.queue_size:
+            self._reply_error(pending, ErrorReply("overloaded", f"request queue full ({self.queue_size}); retry later"))
+        else:
+            self.queue.append(pending)
+
+    def poll(self) -> int:
+        """Move every query waiting in the channels to the queue; -> how many arrived."""
+        n = 0
+        for source in self._sources:
+            while (query := source.try_recv()) is not None:
+                self.submit(query)
+                n += 1
+        return n
+
+    def _next(self, deadline: float) -> Pending | None:
+        """The oldest queued request, polling the channels until `deadline` (perf_counter)."""
+        while True:
+            if not self.queue:
+                self.poll()          # (what it answers at once, e.g. while stopping, is not queued)
+            if self.queue:
+                return self.queue.popleft()
+            now = time.perf_counter()
+            if now >= deadline:
+                return None
+            idle = now - self._last_arrival > self.IDLE_AFTER_S
+            time.sleep(min(deadline - now, self.POLL_IDLE_S if idle else self.POLL_BUSY_S))
 
     # ---------------------------------------------------------------- the loop
     def serve(self, until: threading.Event, tick=None, tick_s: float = 1.0) -> None:
@@ -123,6 +161,7 @@ class Batcher:
 
     def drain(self, timeout_s: float = 10.0) -> int:
         """Refuse new work, then finish what is queued (in the calling thread); -> requests left."""
+        self.poll()  # what arrived before the stop is served
         self._stop.set()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -130,36 +169,31 @@ class Batcher:
             if not batch:
                 break
             self._process(batch)
-        left = self.queue.qsize() + len(self._carry)
-        while True:  # past the deadline: every request still gets its one reply
-            try:
-                pending = self._carry.popleft() if self._carry else self.queue.get_nowait()
-            except queue.Empty:
-                break
+        left = len(self.queue) + len(self._carry)
+        while self._carry or self.queue:  # past the deadline: every request still gets its one reply
+            pending = self._carry.popleft() if self._carry else self.queue.popleft()
             self._reply_error(pending, ErrorReply("shutting_down", "tail-serve stopped before serving this request"))
         return left
+
+    def refuse(self, seconds: float) -> None:
+        """For `seconds`, answer every arrival `shutting_down` (after drain: see Server.close)."""
+        deadline = time.perf_counter() + seconds
+        while self._next(deadline) is not None:
+            pass  # (nothing is queued once stopping: submit() answers each arrival)
 
     def _collect(self, wait_s: float) -> list[Pending]:
         batch = [self._carry.popleft() for _ in range(min(len(self._carry), self.max_batch))]
         if not batch:
-            try:
-                batch.append(self.queue.get(timeout=wait_s) if wait_s > 0 else self.queue.get_nowait())
-            except queue.Empty:
+            first = self._next(time.perf_counter() + wait_s)
+            if first is None:
                 return []
+            batch.append(first)
         wait_until = time.perf_counter() + (self.max_wait_s if self._recent_batch > 1.5 else 0.0)
         while len(batch) < self.max_batch:
-            try:
-                batch.append(self.queue.get_nowait())
-                continue
-            except queue.Empty:
-                pass
-            remaining = wait_until - time.perf_counter()
-            if remaining <= 0:
+            pending = self._next(wait_until)
+            if pending is None:
                 break
-            try:
-                batch.append(self.queue.get(timeout=remaining))
-            except queue.Empty:
-                break
+            batch.append(pending)
         self._recent_batch = 0.8 * self._recent_batch + 0.2 * len(batch)
         return batch
 

@@ -145,31 +145,28 @@ class Engine:
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:
-        """The vision tower's first step for raw frames: uint8 (H, W, 3) patches times one
-        (width, p*p*3) matrix. The /255 and CLIP's per-channel normalisation are folded into
-        that matrix and a bias, so no elementwise pass over the pixels is left (those passes
-        cost more than the rest of a small-preset step encoding); the same affine map as
-        `VisionTower.forward` up to float rounding (~1e-6 relative)."""
-        from policy.blocks import FrozenLinear
+        """The vision tower's first step for raw frames (server.patch_embedding): uint8 patches
+        times one matrix into which the /255 and CLIP's per-channel normalisation are folded,
+        so no elementwise pass over the pixels is left (those passes cost more than the rest
+        of a small-preset step encoding); the same affine map as `VisionTower.forward` up to
+        float rounding (~1e-6 relative)."""
         from policy.model import CLIP_MEAN, CLIP_STD
+        from server.patch_embedding import PatchEmbedding
 
         w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
         mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
-        self._patch = w.shape[-1]
-        self._patch_embed = FrozenLinear((w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1).to(self.dtype),
-                                         (-(w * (mean / std)).sum(dim=(1, 2, 3))).to(self.dtype))
+        self._patch_embed = PatchEmbedding((w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1),
+                                           -(w * (mean / std)).sum(dim=(1, 2, 3)), w.shape[-1], self.cfg.image_size,
+                                           self.dtype)
 
     def _encode(self, frames: list[Frame], task: torch.Tensor, adapter) -> torch.Tensor:
         """One step token per frame (R, n_embd): `TAILPolicy.encode_step` from raw uint8 frames."""
-        m, p = self.model, self._patch
+        m = self.model
         images = torch.from_numpy(np.stack([f.images for f in frames]))       # (R, V, H, W, 3) uint8
-        R, V, H, W, C = images.shape
-        g_h, g_w = H // p, W // p
-        patches = torch.empty(R * V, g_h * g_w, p * p * C, dtype=self.dtype)            # (R*V, P, p*p*3)
-        # gather and convert in one pass
-        patches.view(R * V, g_h, g_w, p, p, C).copy_(images.view(R * V, g_h, p, g_w, p, C).permute(0, 1, 3, 2, 4, 5))
+        R, V = images.shape[:2]
+        patches = self._patch_embed(images.view(R * V, *images.shape[2:]))     # (R*V, P, width)
         vision_adapter = adapter.with_group(V) if adapter is not None else None
-        img = m.vision.forward_embedded(self._patch_embed(patches), vision_adapter)  # (R*V, E)
+        img = m.vision.forward_embedded(patches, vision_adapter)                   # (R*V, E)
         state = torch.from_numpy(np.stack([f.state for f in frames])).to(img.dtype)     # (R, 9)
         feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state)[:, None]], dim=-1)
         return m.decoder.wte(m.fusion(feats, task.to(img.dtype), adapter))[:, 0]
