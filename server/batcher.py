@@ -12,9 +12,12 @@ Between batches the loop polls the channels: every 0.1 ms while requests are com
 every 1 ms after IDLE_AFTER_S without any (a request after a quiet spell waits at most
 that long to be seen; an idle server wakes 1000 times a second, ~1% of a core).
 
-A batch takes whatever is already queued (up to --max-batch); it waits up to
---max-wait-ms for more only while recent batches show concurrent clients, so a lone
-client pays no batching delay.
+A batch takes whatever is already queued (up to --max-batch), then waits (at most
+--max-wait-ms) only for sessions whose next step is due any moment: clients that answered
+their previous reply within Arrivals.PROMPT_S. A lone client, or robots stepping at 10 Hz,
+pay no batching delay; 16 closed-loop clients go out as one batch of 16 instead of
+alternating 11 and 5 behind a fixed wait. `server_ms` and `queue_ms` in replies count from
+when the loop took the request off its channel.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
 wrong. A request whose session already has a step in the current batch waits for the
@@ -39,15 +42,52 @@ log = logging.getLogger("tail-serve")
 @dataclass
 class Pending:
     query: object                # zenoh.Query (reply + drop)
-    payload: bytes | None
-    received: float              # time.perf_counter() at arrival
+    request: ActRequest
+    received: float              # time.perf_counter() when taken off the channel
 
 
 @dataclass
 class _Ready:
     pending: Pending
-    request: ActRequest
     work: Work
+
+    @property
+    def request(self) -> ActRequest:
+        return self.pending.request
+
+
+class Arrivals:
+    """Which sessions' next requests are due any moment, so a batch can wait for exactly those.
+
+    A session is prompt when its last request came within PROMPT_S of its previous reply
+    (a closed-loop client, or a fast control loop); a robot stepping at 10 Hz is not, and is
+    never waited for. After a batch's replies, the next batch waits (up to --max-wait-ms)
+    while some prompt session replied to in the last PROMPT_S has not sent its next step."""
+
+    PROMPT_S = 0.025
+
+    def __init__(self):
+        self._replied: dict[str, float] = {}   # session -> reply time, until its next request
+        self._prompt: set[str] = set()
+
+    def arrived(self, session_id: str, at: float) -> None:
+        """at: when the request arrived, or the latest time known to be before (a request
+        that came during a forward pass is only seen after it)."""
+        replied = self._replied.pop(session_id, None)
+        if replied is not None and at - replied <= self.PROMPT_S:
+            self._prompt.add(session_id)
+        else:
+            self._prompt.discard(session_id)
+
+    def replied(self, session_id: str, now: float) -> None:
+        self._replied[session_id] = now
+
+    def awaited(self, now: float) -> int:
+        """Prompt sessions replied to within PROMPT_S that have not come back yet."""
+        stale = [sid for sid, t in self._replied.items() if now - t > self.PROMPT_S]
+        for sid in stale:          # not coming soon: no longer waited for (nor kept)
+            del self._replied[sid]
+        return sum(1 for sid in self._replied if sid in self._prompt)
 
 
 class Stats:
@@ -96,9 +136,10 @@ class Batcher:
         self.queue: deque[Pending] = deque()      # taken off the channels, not yet in a batch
         self._sources: list = []                  # objects with try_recv() -> query | None
         self._last_arrival = 0.0
+        self._polled_at = 0.0                     # when the channels were last looked at
         self.stats = Stats()
         self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
-        self._recent_batch = 1.0                  # moving average of batch size
+        self.arrivals = Arrivals()
         self._stop = threading.Event()
 
     # ---------------------------------------------------------------- intake
@@ -110,24 +151,32 @@ class Batcher:
         """Take act queries from these channels (zenoh queryables with a FifoChannel handler)."""
         self._sources = list(sources)
 
-    def submit(self, query) -> None:
-        """Queue one act query; past queue_size (or while stopping) it is answered at once."""
-        payload = query.payload.to_bytes() if query.payload is not None else None
-        pending = Pending(query, payload, time.perf_counter())
-        self._last_arrival = pending.received
+    def submit(self, query, arrived_after: float | None = None) -> None:
+        """Queue one act query; a malformed one, one past queue_size, or any while stopping
+        is answered at once. arrived_after: when its channel was last found empty."""
+        now = time.perf_counter()
+        self._last_arrival = now
+        try:
+            request = decode(query.payload.to_bytes() if query.payload is not None else b"", ActRequest)
+        except ProtocolError as exc:
+            self._reply_error(query, ErrorReply("bad_request", str(exc)))
+            self.stats.record([], 1, 0)
+            return
+        self.arrivals.arrived(request.session_id, now if arrived_after is None else arrived_after)
         if self._stop.is_set():
-            self._reply_error(pending, ErrorReply("shutting_down", "tail-serve is shutting down; try another replica"))
+            self._reply_error(query, ErrorReply("shutting_down", "tail-serve is shutting down; try another replica"))
         elif len(self.queue) >= self.queue_size:
-            self._reply_error(pending, ErrorReply("overloaded", f"request queue full ({self.queue_size}); retry later"))
+            self._reply_error(query, ErrorReply("overloaded", f"request queue full ({self.queue_size}); retry later"))
         else:
-            self.queue.append(pending)
+            self.queue.append(Pending(query, request, now))
 
     def poll(self) -> int:
         """Move every query waiting in the channels to the queue; -> how many arrived."""
-        n = 0
+        n, since = 0, self._polled_at
+        self._polled_at = time.perf_counter()
         for source in self._sources:
             while (query := source.try_recv()) is not None:
-                self.submit(query)
+                self.submit(query, arrived_after=since)
                 n += 1
         return n
 
@@ -172,7 +221,7 @@ class Batcher:
         left = len(self.queue) + len(self._carry)
         while self._carry or self.queue:  # past the deadline: every request still gets its one reply
             pending = self._carry.popleft() if self._carry else self.queue.popleft()
-            self._reply_error(pending, ErrorReply("shutting_down", "tail-serve stopped before serving this request"))
+            self._reply_error(pending.query, ErrorReply("shutting_down", "tail-serve stopped before serving this request"))
         return left
 
     def refuse(self, seconds: float) -> None:
@@ -188,24 +237,24 @@ class Batcher:
             if first is None:
                 return []
             batch.append(first)
-        wait_until = time.perf_counter() + (self.max_wait_s if self._recent_batch > 1.5 else 0.0)
-        while len(batch) < self.max_batch:
-            pending = self._next(wait_until)
-            if pending is None:
+        self.poll()
+        while len(batch) < self.max_batch and self.queue:
+            batch.append(self.queue.popleft())
+        # then wait only for sessions whose next step is due any moment (see Arrivals)
+        wait_until = time.perf_counter() + self.max_wait_s
+        while (len(batch) < self.max_batch and not self._stop.is_set()
+               and self.arrivals.awaited(time.perf_counter())):
+            pending = self._next(min(wait_until, time.perf_counter() + self.POLL_BUSY_S))
+            if pending is not None:
+                batch.append(pending)
+            elif time.perf_counter() >= wait_until:
                 break
-            batch.append(pending)
-        self._recent_batch = 0.8 * self._recent_batch + 0.2 * len(batch)
         return batch
 
     def _process(self, batch: list[Pending]) -> None:
         ready, errors, in_batch = [], 0, set()
         for pending in batch:
-            try:
-                request = decode(pending.payload or b"", ActRequest)
-            except ProtocolError as exc:
-                self._reply_error(pending, ErrorReply("bad_request", str(exc)))
-                errors += 1
-                continue
+            request = pending.request
             if request.session_id in in_batch:
                 self._carry.append(pending)
                 continue
@@ -221,7 +270,7 @@ class Batcher:
 
     def _validate(self, pending: Pending, req: ActRequest) -> _Ready | None:
         def fail(code: str, message: str) -> None:
-            self._reply_error(pending, ErrorReply(code, message, req.session_id, req.step))
+            self._reply_error(pending.query, ErrorReply(code, message, req.session_id, req.step))
 
         h, w = req.images.shape[1:3]
         if (h, w) != (self.image_size, self.image_size):
@@ -240,7 +289,7 @@ class Batcher:
         key = (entry.adapter_id, entry.version, req.instruction)
         frames, tokens = self.sessions.history(session, key)
         frame = Frame(req.images, req.state)
-        return _Ready(pending, req, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
+        return _Ready(pending, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
 
     def _compute(self, ready: list[_Ready]) -> None:
         # rows grouped by adapter: the same mix then has the same row layout, so the
@@ -252,7 +301,7 @@ class Batcher:
         except Exception as exc:  # a bug must cost one batch, never the server
             log.exception("batch of %d failed", len(ready))
             for r in ready:
-                self._reply_error(r.pending, ErrorReply("internal", f"forward pass failed: {type(exc).__name__}: {exc}",
+                self._reply_error(r.pending.query, ErrorReply("internal", f"forward pass failed: {type(exc).__name__}: {exc}",
                                                         r.request.session_id, r.request.step))
             self.stats.record([], len(ready), 0)
             return
@@ -267,21 +316,22 @@ class Batcher:
                              client_time_ns=req.client_time_ns, server_ms=(done - r.pending.received) * 1000,
                              queue_ms=(start - r.pending.received) * 1000, compute_ms=compute_ms,
                              batch_size=len(ready), replica_id=self.replica_id)
-            self._reply(r.pending, encode(reply))
+            self._reply(r.pending.query, encode(reply))
+            self.arrivals.replied(req.session_id, time.perf_counter())
             latencies.append(reply.server_ms)
         self.stats.record(latencies, 0, len(ready))
 
     # ---------------------------------------------------------------- replies
-    def _reply(self, pending: Pending, data: bytes) -> None:
+    def _reply(self, query, data: bytes) -> None:
         try:
-            pending.query.reply(pending.query.key_expr, data)
+            query.reply(query.key_expr, data)
         except Exception as exc:  # the querier may have gone away; nothing to do but log
             log.debug("reply failed: %s", exc)
         finally:
             try:
-                pending.query.drop()
+                query.drop()
             except Exception:
                 pass
 
-    def _reply_error(self, pending: Pending, error: ErrorReply) -> None:
-        self._reply(pending, encode(error))
+    def _reply_error(self, query, error: ErrorReply) -> None:
+        self._reply(query, encode(error))

@@ -1,7 +1,7 @@
 """Model calls for one batch of act requests: task embeddings, step tokens, decode, action.
 
 A batch may mix adapters (and kinds): the per-row adapter weights are views of one
-`AdapterPool` of the recently used versions (adapters.weights), so each of the three stages
+`AdapterPool` of the recently used versions (adapters.pool), so each of the three stages
 is one forward pass whatever the mix. A batch with a single adapter uses that adapter's
 weights directly, with its LoRA merged into the base's q/k/v while it fits `merge_mb`.
 
@@ -120,7 +120,7 @@ class Engine:
 
     def _pool_for(self, needed: dict):
         """The pool, rebuilt with `needed` ((id, version) -> weights) if it lacks any of them."""
-        from adapters.weights import AdapterPool
+        from adapters.pool import AdapterPool
 
         for k in needed:
             self._pool_members[k] = needed[k]

@@ -13,7 +13,6 @@ same rolling window of `context` step tokens.
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ from adapters import AdapterWeights
 from adapters.file import load_adapter
 from policy.blocks import Block
 from policy.checkpoint import load_base
-from server.batcher import Batcher, Pending
+from server.batcher import Batcher
 from server.engine import Engine
 from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from server.sessions import SessionTable
@@ -75,6 +74,20 @@ class _Query:
         pass
 
 
+class _Payload:
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _QueryWithPayload(_Query):
+    def __init__(self, data: bytes):
+        super().__init__()
+        self.payload = _Payload(data)
+
+
 class InProcessServer:
     """What `tail-serve` builds in server/app.py load(), minus Zenoh; float32."""
 
@@ -91,8 +104,10 @@ class InProcessServer:
 
     def act(self, requests: list[ActRequest]) -> list[ActReply]:
         """One batch, exactly as the batcher loop processes it."""
-        queries = [_Query() for _ in requests]
-        self.batcher._process([Pending(q, encode(r), time.perf_counter()) for q, r in zip(queries, requests)])
+        queries = [_QueryWithPayload(encode(r)) for r in requests]
+        for q in queries:
+            self.batcher.submit(q)
+        self.batcher._process([self.batcher.queue.popleft() for _ in queries])
         replies = [decode(q.data, (ActReply, ErrorReply)) for q in queries]
         errors = [r for r in replies if isinstance(r, ErrorReply)]
         assert not errors, errors
@@ -266,20 +281,6 @@ def test_hot_swapped_version_serves_its_own_weights(files, tmp_path):
                     + [_diff(out["long"][s], want[version]["long"][s]) for s in range(start, stop)])
     print(f"\nhot swap v1 -> v2 -> v3: max |server - model| = {worst:.2e}")
     assert worst <= TOL
-
-
-class _Payload:
-    def __init__(self, data: bytes):
-        self._data = data
-
-    def to_bytes(self) -> bytes:
-        return self._data
-
-
-class _QueryWithPayload(_Query):
-    def __init__(self, data: bytes):
-        super().__init__()
-        self.payload = _Payload(data)
 
 
 def test_drain_answers_every_queued_request_then_refuses_new_ones(files, tmp_path):
