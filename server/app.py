@@ -38,7 +38,7 @@ class ServeConfig:
     max_adapters: int = 64
     max_adapter_mb: float = 2048.0
     max_batch: int = 16
-    max_wait_ms: float = 2.0
+    max_wait_ms: float = 5.0
     session_ttl_s: float = 300.0
     max_sessions: int = 1024             # each keeps up to 8 raw frames (~0.8 MB at 128 px)
     poll_ms: float = 150.0

@@ -124,7 +124,7 @@ class Stats:
 
 class Batcher:
     def __init__(self, engine: Engine, store: AdapterStore, sessions: SessionTable, replica_id: str,
-                 max_batch: int = 16, max_wait_ms: float = 2.0, queue_size: int = 1024):
+                 max_batch: int = 16, max_wait_ms: float = 5.0, queue_size: int = 1024):
         self.engine = engine
         self.store = store
         self.sessions = sessions
