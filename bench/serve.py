@@ -11,7 +11,9 @@ session's last 8 step tokens, so a step encodes one new frame). Latency (1 clien
 throughput figures are medians over --runs runs (of --latency-requests steps, or of
 --seconds each); `cpu_ms_per_request_16` is the CPU time per reply of this load generator
 and of each server process at 16 clients (they share the machine's cores, so the
-generator's own cost is part of every throughput figure).
+generator's own cost is part of every throughput figure). `engine_speedup_vs_naive` is the
+same comparison in this process without Zenoh (bench/serve_engine.py): the ceiling of the
+served ratio.
 
     tail-bench serve --preset small --json
     tail-bench serve --preset paper --dtype bfloat16 --only latency --json
@@ -327,6 +329,13 @@ def run(args: argparse.Namespace) -> dict:
         for proc, client in servers:
             client.close()
             proc.stop()
+    if not latency_only:  # the same comparison without Zenoh: what the served ratio is bounded by
+        from bench.serve_engine import engine_ceiling
+
+        result.update(engine_ceiling(files["base"], files["folder"], [f"ad{i}" for i in range(N_ADAPTERS)],
+                                     args.dtype, threads=args.threads))
+        say(f"in-process engines: {result['engine_ms_per_request']} ms per request, "
+            f"{result['engine_speedup_vs_naive']}x")
     result["load_avg_after"] = round(os.getloadavg()[0], 2)
     peak = matmul_gflops(args.dtype)
     result[f"{args.dtype}_matmul_gflops_after"] = round(peak, 1)

@@ -58,6 +58,16 @@ class ServeConfig:
             raise ValueError(f"--replica-id {self.replica_id!r} must be one plain key chunk (no / * $ ? # or spaces)")
 
 
+def default_threads(model) -> int:
+    """A small base gets one compute thread and leaves the other cores to Zenoh, message
+    coding and co-located clients: with two, OpenMP's threads wait for each other whenever
+    anything else preempts one (README, Benchmark: 9-559 req/s from run to run beside one
+    busy core). A base as large as the paper's gets every core."""
+    cores = os.cpu_count() or 2
+    n_params = sum(p.numel() for p in model.parameters())
+    return cores if n_params > 20e6 else max(1, cores - 1)
+
+
 class StartupError(RuntimeError):
     """The server cannot start; str(err) is one line saying why and what to do."""
 
@@ -101,13 +111,7 @@ class Server:
             model, fingerprint = load_base(cfg.base)
         except CheckpointError as exc:
             raise StartupError(f"base checkpoint {cfg.base} cannot be served: {exc}") from None
-        # A small base gets one compute thread and leaves the other cores to Zenoh, message
-        # coding and co-located clients: with two, OpenMP's threads wait for each other
-        # whenever anything else preempts one (README, Benchmark: 9-559 req/s from run to
-        # run beside one busy core). A base as large as the paper's gets every core.
-        cores = os.cpu_count() or 2
-        n_params = sum(p.numel() for p in model.parameters())
-        self.threads = cfg.threads or (cores if n_params > 20e6 else max(1, cores - 1))
+        self.threads = cfg.threads or default_threads(model)
         torch.set_num_threads(self.threads)
         if cfg.preset:
             from policy.config import preset

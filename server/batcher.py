@@ -8,15 +8,17 @@ OpenMP regions entered from a second Python thread also ran 1.5-1.8x slower here
 base, bf16: 50 ms a step on the main thread, 75-95 ms on another), so compute stays on the
 main thread too.
 
-Between batches the loop polls the channels: every 0.1 ms while requests are coming,
-every 1 ms after IDLE_AFTER_S without any (a request after a quiet spell waits at most
-that long to be seen; an idle server wakes 1000 times a second, ~1% of a core).
+Between batches the loop polls the channels: every 50 us while requests are coming (the
+thread's timer slack is cut to 10 us so such sleeps are that short; as fast as a callback
+here, 0.83 against 0.85-0.89 ms round trip for a 98 KB request), every 1 ms after
+IDLE_AFTER_S without any (a request after a quiet spell waits at most that long to be
+seen; an idle server wakes 1000 times a second, ~1% of a core).
 
 A batch takes whatever is already queued (up to --max-batch), then waits (at most
 --max-wait-ms) only for sessions whose next step is due any moment: clients that answered
 their previous reply within Arrivals.PROMPT_S. A lone client, or robots stepping at 10 Hz,
-pay no batching delay; 16 closed-loop clients go out as one batch of 16 instead of
-alternating 11 and 5 behind a fixed wait. `server_ms` and `queue_ms` in replies count from
+pay no batching delay; 16 closed-loop clients made batches of 13.9-14.4 on average with
+a 5 ms bound, against 11.6-11.8 with the fixed 2 ms wait this replaced. `server_ms` and `queue_ms` in replies count from
 when the loop took the request off its channel.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
@@ -90,6 +92,16 @@ class Arrivals:
         return sum(1 for sid in self._replied if sid in self._prompt)
 
 
+def _fine_sleeps(slack_ns: int = 10_000) -> None:
+    """Let this thread's short sleeps end on time (Linux's default timer slack adds 50 us)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(29, slack_ns, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
 class Stats:
     """Counters and a window of recent latencies for the summary log and health."""
 
@@ -143,7 +155,7 @@ class Batcher:
         self._stop = threading.Event()
 
     # ---------------------------------------------------------------- intake
-    POLL_BUSY_S = 0.0001
+    POLL_BUSY_S = 0.00005
     POLL_IDLE_S = 0.001
     IDLE_AFTER_S = 0.05
 
@@ -197,6 +209,7 @@ class Batcher:
     def serve(self, until: threading.Event, tick=None, tick_s: float = 1.0) -> None:
         """Run batches in the calling thread until `until` is set; `tick()` about every
         `tick_s` (housekeeping: session expiry here, the caller's summary log)."""
+        _fine_sleeps()
         last_tick = time.monotonic()
         while not until.is_set():
             batch = self._collect(wait_s=0.1)
