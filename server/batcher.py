@@ -11,8 +11,9 @@ main thread too.
 Between batches the loop polls the channels: every 50 us while requests are coming (the
 thread's timer slack is cut to 10 us so such sleeps are that short; as fast as a callback
 here, 0.83 against 0.85-0.89 ms round trip for a 98 KB request), every 1 ms after
-IDLE_AFTER_S without any (a request after a quiet spell waits at most that long to be
-seen; an idle server wakes 1000 times a second, ~1% of a core).
+IDLE_AFTER_S without any (a 10 Hz robot's steps are seen within 1 ms), every 5 ms after
+ASLEEP_AFTER_S (the first request after a quiet second waits up to 5 ms to be seen). An
+idle tail-serve used 2% of a core here (polling every 1 ms: 5%; with callbacks: 0.8%).
 
 A batch takes whatever is already queued (up to --max-batch), then waits (at most
 --max-wait-ms) only for sessions whose next step is due any moment: clients that answered
@@ -157,7 +158,9 @@ class Batcher:
     # ---------------------------------------------------------------- intake
     POLL_BUSY_S = 0.00005
     POLL_IDLE_S = 0.001
+    POLL_ASLEEP_S = 0.005
     IDLE_AFTER_S = 0.05
+    ASLEEP_AFTER_S = 1.0
 
     def attach(self, sources: list) -> None:
         """Take act queries from these channels (zenoh queryables with a FifoChannel handler)."""
@@ -202,8 +205,10 @@ class Batcher:
             now = time.perf_counter()
             if now >= deadline:
                 return None
-            idle = now - self._last_arrival > self.IDLE_AFTER_S
-            time.sleep(min(deadline - now, self.POLL_IDLE_S if idle else self.POLL_BUSY_S))
+            quiet = now - self._last_arrival
+            pause = (self.POLL_BUSY_S if quiet < self.IDLE_AFTER_S else
+                     self.POLL_IDLE_S if quiet < self.ASLEEP_AFTER_S else self.POLL_ASLEEP_S)
+            time.sleep(min(deadline - now, pause))
 
     # ---------------------------------------------------------------- the loop
     def serve(self, until: threading.Event, tick=None, tick_s: float = 1.0) -> None:
