@@ -44,14 +44,13 @@ def int8_limbs(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class PatchEmbedding:
-    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, patch: int, image_size: int, dtype: torch.dtype,
-                 allow_int8: bool = True):
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, patch: int, image_size: int, dtype: torch.dtype):
         """weight (width, p*p*3) float, applied to patches of raw pixels in (row, column, RGB)
         order; bias (width,); image_size: the side of the frames it will see (for the timing)."""
         self.patch, self.image_size, self.dtype = patch, image_size, dtype
         self.width, self.k = weight.shape
         self._float = FrozenLinear(weight.to(dtype), bias.to(dtype))
-        self._int8 = self._build_int8(weight, bias) if allow_int8 and dtype == torch.float32 else None
+        self._int8 = self._build_int8(weight, bias) if dtype == torch.float32 else None
         if self._int8 is not None and not self._int8_is_faster():
             self._int8 = None
         self.form = "int8 limbs" if self._int8 is not None else "float"
