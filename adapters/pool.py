@@ -122,7 +122,9 @@ class _PoolRows(AdapterWeights):
         runs = [(start, end, slot) for start, end, slot, (_, _, lora) in self._runs if site in lora]
         if len(runs) > self.MAX_SEGMENTS:
             # many adapters: each row's factors gathered (rows without LoRA here get zeros,
-            # adding exactly nothing), then two batched matmuls instead of two per run
+            # adding exactly nothing), then two batched matmuls instead of two per run. Not
+            # through the cached qkv_lora(): mixes rarely repeat, and per cached layout the
+            # gathered factors would hold ~0.5 MB a site
             a, b = a.index_select(0, self._idx), b.index_select(0, self._idx)
             self._grouped(qkv).baddbmm_(torch.bmm(self._grouped(x), a), b)
             return qkv

@@ -30,6 +30,7 @@ def engine_ceiling(base: Path, folder: Path, adapters: list[str], dtype: str = "
     from server.engine import Engine, NaiveEngine, Work
     from server.sessions import Frame
     from server.store import AdapterStore, safetensors_loader
+    from server.testkit import observation
 
     previous_threads = torch.get_num_threads()
     try:
@@ -45,8 +46,7 @@ def engine_ceiling(base: Path, folder: Path, adapters: list[str], dtype: str = "
         size, context = model.cfg.image_size, model.cfg.context
 
         def frame() -> Frame:
-            return Frame(rng.integers(0, 256, (2, size, size, 3), dtype=np.uint8),
-                         rng.standard_normal(9).astype(np.float32))
+            return Frame(*observation(rng, size))
 
         per_request = {}
         for name, engine_cls in (("batched_16", Engine), ("naive", NaiveEngine)):

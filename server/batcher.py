@@ -19,8 +19,8 @@ A batch takes whatever is already queued (up to --max-batch), then waits (at mos
 --max-wait-ms) only for sessions whose next step is due any moment: clients that answered
 their previous reply within Arrivals.PROMPT_S. A lone client, or robots stepping at 10 Hz,
 pay no batching delay; 16 closed-loop clients made batches of 13.9-14.4 on average with
-a 5 ms bound, against 11.6-11.8 with the fixed 2 ms wait this replaced. `server_ms` and `queue_ms` in replies count from
-when the loop took the request off its channel.
+a 5 ms bound, against 11.6-11.8 with the fixed 2 ms wait this replaced. `server_ms` and
+`queue_ms` in replies count from when the loop took the request off its channel.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
 wrong. A request whose session already has a step in the current batch waits for the
