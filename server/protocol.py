@@ -12,7 +12,11 @@ No pickle. Every message is one byte string:
 The header is ``{"type": T, "fields": {...}, "arrays": [{"name", "dtype", "shape"}, ...]}``.
 Array dtypes are explicit little-endian numpy strings from a whitelist (``|u1``, ``<f4``);
 each array's byte length must equal prod(shape) * itemsize, and the array section must be
-consumed exactly. A whole message is at most MAX_MESSAGE_BYTES (4 MiB).
+consumed exactly. A whole message is at most MAX_MESSAGE_BYTES (4 MiB). Before anything is
+parsed or allocated the decoder bounds the header (MAX_HEADER_BYTES), its JSON nesting
+(MAX_JSON_DEPTH) and integers (MAX_INT_DIGITS), and every array dimension and byte count
+(by what the payload holds); any other failure while decoding is a ProtocolError too, so a
+receiver that catches ProtocolError has caught everything a hostile peer can send.
 
 Message types:
 
@@ -40,6 +44,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -51,6 +56,8 @@ PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 MAX_HEADER_BYTES = 64 * 1024
 MAX_STRING_CHARS = 2048
+MAX_JSON_DEPTH = 16
+MAX_INT_DIGITS = 24                    # int64 and nanosecond clocks fit; a 4,300-digit int does not
 MAX_IMAGE_SIDE = 512
 N_VIEWS = 2
 STATE_DIM = 9
@@ -63,6 +70,7 @@ ERROR_CODES = (
     "unknown_adapter",  # no such adapter id in the store
     "adapter_invalid",  # the adapter exists but its file cannot be served
     "bad_step",         # out-of-order or repeated step for the session
+    "non_finite_action",  # the policy produced NaN or inf for this observation (never sent as an action)
     "overloaded",       # queue full
     "shutting_down",    # server is draining
     "internal",         # a bug on the server side; message says what
@@ -179,9 +187,10 @@ def _unpack(data: bytes) -> tuple[str, dict[str, Any], dict[str, np.ndarray]]:
         raise ProtocolError(f"protocol version {version} not supported (this side speaks {PROTOCOL_VERSION})")
     if header_len > MAX_HEADER_BYTES or _PREFIX.size + header_len > len(data):
         raise ProtocolError(f"header length {header_len} does not fit the payload of {len(data)} bytes")
+    raw = data[_PREFIX.size:_PREFIX.size + header_len]
+    _check_nesting(raw)
     try:
-        header = json.loads(data[_PREFIX.size:_PREFIX.size + header_len].decode("utf-8"),
-                            parse_constant=_reject_constant)
+        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant, parse_int=_parse_int)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ProtocolError(f"header is not valid UTF-8 JSON: {exc}") from None
     if not isinstance(header, dict) or not isinstance(header.get("type"), str):
@@ -200,6 +209,31 @@ def _unpack(data: bytes) -> tuple[str, dict[str, Any], dict[str, np.ndarray]]:
     return header["type"], fields, arrays
 
 
+# one left-to-right pass: a string (an unterminated one runs to the end) or a bracket
+_JSON_TOKEN = re.compile(rb'"(?:[^"\\]+|\\.)*"?|[\[\]{}]')
+
+
+def _check_nesting(raw: bytes) -> None:
+    """Refuse JSON nested deeper than MAX_JSON_DEPTH before the (recursive) parser sees it."""
+    if raw.count(b"[") + raw.count(b"{") <= MAX_JSON_DEPTH:
+        return
+    depth = 0
+    for match in _JSON_TOKEN.finditer(raw):
+        token = match.group()
+        if token in (b"[", b"{"):
+            depth += 1
+            if depth > MAX_JSON_DEPTH:
+                raise ProtocolError(f"header JSON is nested deeper than {MAX_JSON_DEPTH} levels")
+        elif token in (b"]", b"}"):
+            depth -= 1
+
+
+def _parse_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise ProtocolError(f"header holds an integer of {len(text.lstrip('-'))} digits (at most {MAX_INT_DIGITS})")
+    return int(text)
+
+
 def _reject_constant(name: str):
     raise ProtocolError(f"header contains {name}; non-finite numbers are not allowed")
 
@@ -213,10 +247,13 @@ def _read_array(spec: Any, data: bytes, offset: int) -> tuple[str, np.ndarray, i
     if (not isinstance(shape, list) or len(shape) > 8
             or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d for d in shape)):
         raise ProtocolError(f"array {name!r}: shape must be a list of at most 8 non-negative ints, got {shape!r}")
+    left = len(data) - offset
+    if any(d > MAX_MESSAGE_BYTES for d in shape) or math.prod(d for d in shape if d) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"array {name!r}: shape {shape} is larger than any message can carry")
     count = math.prod(shape)
     nbytes = count * np.dtype(dtype).itemsize
-    if offset + nbytes > len(data):
-        raise ProtocolError(f"array {name!r}: needs {nbytes} bytes, only {len(data) - offset} left (truncated?)")
+    if nbytes > left:
+        raise ProtocolError(f"array {name!r}: needs {nbytes} bytes, only {left} left (truncated?)")
     arr = np.frombuffer(data, dtype=np.dtype(dtype), count=count, offset=offset).reshape(shape)
     return name, arr, offset + nbytes
 
@@ -333,8 +370,14 @@ def decode(data: bytes, expect: type | tuple[type, ...] | None = None) -> Messag
 
     ``expect`` restricts the accepted message classes, e.g. ``decode(b, ActRequest)``.
     """
-    msg_type, fields, arrays = _unpack(data)
-    msg = _build(msg_type, fields, arrays)
+    try:
+        msg_type, fields, arrays = _unpack(data)
+        msg = _build(msg_type, fields, arrays)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # whatever a hostile payload makes the parser raise: still one line
+        text = " ".join(str(exc).split())[:200]
+        raise ProtocolError(f"undecodable message ({type(exc).__name__}: {text})") from None
     if expect is not None and not isinstance(msg, expect):
         names = expect.__name__ if isinstance(expect, type) else "/".join(t.__name__ for t in expect)
         raise ProtocolError(f"expected {names}, got a {msg_type!r} message")
