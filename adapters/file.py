@@ -30,8 +30,10 @@ class AdapterFileError(FileFormatError):
 def expected_tensor_shapes(policy_cfg: PolicyConfig, cfg: AdapterConfig, model=None) -> dict[str, tuple[int, ...]]:
     shapes = dict(adapter_tensor_shapes(policy_cfg, cfg))
     if cfg.train_fusion_head:
-        from policy.model import FiLMFusion, GMMHead  # shapes only; tiny modules
-        for prefix, mod in (("fusion", FiLMFusion(policy_cfg)), ("head", GMMHead(policy_cfg))):
+        from policy.model import FiLMFusion, GMMHead
+        with torch.device("meta"):   # shapes only: a config cannot make this allocate memory
+            modules = (("fusion", FiLMFusion(policy_cfg)), ("head", GMMHead(policy_cfg)))
+        for prefix, mod in modules:
             shapes.update({f"{prefix}.{k}": tuple(v.shape) for k, v in mod.named_parameters()})
     return shapes
 
@@ -59,18 +61,30 @@ def save_adapter(path: str | Path, adapter: AdapterSet, base_fingerprint: str, *
 
 
 def load_adapter(path: str | Path, base_fingerprint: str | None = None,
-                 policy_cfg: PolicyConfig | None = None) -> tuple[dict[str, torch.Tensor], dict]:
-    """-> (tensors, metadata). Raises AdapterFileError with a one-line reason on any problem."""
+                 policy_cfg: PolicyConfig | None = None, data: bytes | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+    """-> (tensors, metadata). Raises AdapterFileError with a one-line reason on any problem.
+
+    policy_cfg: the base being served; shapes are checked against it (not against the
+    config the file declares), and a file declaring another config is refused.
+    data: the file's bytes, when the caller has read them (path then only names the file)."""
     name = Path(path).name
-    tensors, meta = read_tail_file(Path(path), FORMAT, FORMAT_VERSION, "adapter file", AdapterFileError)
+    tensors, meta = read_tail_file(Path(path), FORMAT, FORMAT_VERSION, "adapter file", AdapterFileError, data)
     if base_fingerprint is not None and meta.get("base_fingerprint") != base_fingerprint:
-        raise AdapterFileError(f"{name}: trained for base {meta.get('base_fingerprint')!r}, this base is {base_fingerprint!r}")
+        found = str(meta.get("base_fingerprint"))[:64]
+        raise AdapterFileError(f"{name}: trained for base {found!r}, this base is {base_fingerprint!r}")
     try:
         cfg = AdapterConfig.from_dict(meta["config"])
-        pcfg = policy_cfg or PolicyConfig.from_dict(meta["base_config"])
+        declared = PolicyConfig.from_dict(meta["base_config"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise AdapterFileError(f"{name}: bad adapter config in metadata ({str(exc).splitlines()[0]})") from None
-    expected = expected_tensor_shapes(pcfg, cfg)
+        raise AdapterFileError(f"{name}: bad adapter config in metadata ({_line(exc)})") from None
+    if policy_cfg is not None and declared != policy_cfg:
+        diff = [k for k, v in policy_cfg.to_dict().items() if declared.to_dict().get(k) != v]
+        raise AdapterFileError(f"{name}: made for a base with another config ({', '.join(diff[:4])} differ) "
+                               f"than the one served")
+    try:
+        expected = expected_tensor_shapes(policy_cfg or declared, cfg)
+    except Exception as exc:  # a config the adapter kinds cannot lay out on this base
+        raise AdapterFileError(f"{name}: adapter config does not fit the base ({type(exc).__name__}: {_line(exc)})") from None
     missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
     if missing:
         raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")
@@ -83,6 +97,10 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
     if bad:
         raise AdapterFileError(f"{name}: tensor {bad} holds NaN or inf")
     return tensors, meta
+
+
+def _line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:160]
 
 
 def adapter_config_of(meta: dict) -> AdapterConfig:

@@ -52,11 +52,17 @@ def read_file(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
         raise FileFormatError(f"{name}: no such file") from None
     except OSError as exc:
         raise FileFormatError(f"{name}: cannot read ({exc.strerror})") from None
+    return parse_file(data, name)
+
+
+def parse_file(data: bytes, name: str) -> tuple[dict[str, torch.Tensor], dict]:
+    """read_file on bytes already read (e.g. by a caller that checked the file first).
+    Reasons never quote the bytes of a file that is not a safetensors file."""
     if len(data) < 8:
         raise FileFormatError(f"{name}: truncated ({len(data)} bytes, not a safetensors file)")
     (n,) = struct.unpack("<Q", data[:8])
     if n > MAX_HEADER:
-        raise FileFormatError(f"{name}: not a safetensors file (header length {n})")
+        raise FileFormatError(f"{name}: not a safetensors file (its first 8 bytes are no header length)")
     if 8 + n > len(data):
         raise FileFormatError(f"{name}: truncated (header needs {8 + n} bytes, file has {len(data)})")
     try:
@@ -99,11 +105,12 @@ def read_file(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
     return tensors, meta
 
 
-def read_tail_file(path: Path, fmt: str, version: int, what: str, error: type[FileFormatError]):
-    """read_file + the format name and version check every TAIL file kind shares."""
+def read_tail_file(path: Path, fmt: str, version: int, what: str, error: type[FileFormatError],
+                   data: bytes | None = None):
+    """read_file (or parse_file of `data`) + the format name and version check every TAIL file kind shares."""
     name = Path(path).name
     try:
-        tensors, meta = read_file(Path(path))
+        tensors, meta = read_file(Path(path)) if data is None else parse_file(data, name)
     except FileFormatError as exc:
         raise error(str(exc)) from None
     if meta.get("format") != fmt:

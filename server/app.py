@@ -41,6 +41,8 @@ class ServeConfig:
     max_wait_ms: float = 5.0
     session_ttl_s: float = 300.0
     max_sessions: int = 1024             # each keeps up to 8 raw frames (~0.8 MB at 128 px)
+    max_session_mb: float = 256.0        # all sessions' frames and tokens together
+    max_adapter_file_mb: float = 256.0   # bigger files in the folder are rejected unread
     poll_ms: float = 150.0
     threads: int = 0                     # 0: all cores for a large base, cores - 1 for a small one
     naive: bool = False
@@ -52,6 +54,8 @@ class ServeConfig:
             raise ValueError(f"--dtype must be float32 or bfloat16, got {self.dtype!r}")
         if self.max_batch < 1 or self.max_adapters < 1:
             raise ValueError("--max-batch and --max-adapters must be >= 1")
+        if self.max_session_mb <= 0 or self.max_adapter_file_mb <= 0 or self.max_sessions < 1:
+            raise ValueError("--max-session-mb, --max-adapter-file-mb and --max-sessions must be > 0")
         if not self.replica_id:
             self.replica_id = f"{os.uname().nodename.split('.')[0]}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
         if any(c in self.replica_id for c in "/*$?# "):
@@ -123,9 +127,10 @@ class Server:
         model = model.to(self.dtype).eval()
         model.requires_grad_(False)
         self.model, self.fingerprint = model, fingerprint
-        self.store = AdapterStore(cfg.adapters, safetensors_loader(fingerprint, self.dtype), fingerprint,
+        self.store = AdapterStore(cfg.adapters, safetensors_loader(fingerprint, self.dtype, model.cfg), fingerprint,
                                   on_event=self._on_event, max_adapters=cfg.max_adapters,
-                                  max_bytes=int(cfg.max_adapter_mb * 2**20), poll_s=cfg.poll_ms / 1000)
+                                  max_bytes=int(cfg.max_adapter_mb * 2**20), poll_s=cfg.poll_ms / 1000,
+                                  max_file_bytes=int(cfg.max_adapter_file_mb * 2**20))
         found = self.store.initial_scan()
         if cfg.preload:
             for adapter_id in found:
@@ -134,7 +139,7 @@ class Server:
                 except Exception:
                     pass  # already reported as a rejection event
         self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s,
-                                     max_sessions=cfg.max_sessions)
+                                     max_sessions=cfg.max_sessions, max_bytes=int(cfg.max_session_mb * 2**20))
         engine_cls = NaiveEngine if cfg.naive else Engine
         # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
         self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb)
@@ -195,7 +200,8 @@ class Server:
                 "base_fingerprint": self.fingerprint, "dtype": self.cfg.dtype, "naive": self.cfg.naive, "threads": self.threads,
                 "image_size": self.model.cfg.image_size, "context": self.model.cfg.context,
                 "uptime_s": round(time.time() - self.started_at, 1), "queue": len(self.batcher.queue),
-                "sessions": len(self.sessions), "adapters_resident": self.store.resident_count(),
+                "sessions": len(self.sessions), "session_mb": round(self.sessions.nbytes / 2**20, 2),
+                "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.resident_count(),
                 "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
 
     def _on_health(self, query) -> None:
@@ -207,7 +213,7 @@ class Server:
 
     def _on_event(self, event: dict) -> None:
         event = {"time": round(time.time(), 3), "replica_id": self.cfg.replica_id, **event}
-        level = logging.WARNING if event["event"] in ("rejected", "watcher_error") else logging.INFO
+        level = logging.WARNING if event["event"] in ("rejected", "quarantined", "watcher_error") else logging.INFO
         log.log(level, "adapter %s %s", event.get("adapter_id", ""), event["event"],
                 extra={"fields": {k: v for k, v in event.items() if k not in ("time",)}})
         if self._events_pub is not None:

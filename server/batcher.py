@@ -34,10 +34,12 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 from server.engine import Engine, Work
 from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode
 from server.sessions import Frame, SessionTable, StepError
-from server.store import AdapterRejected, AdapterStore, UnknownAdapter
+from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter
 
 log = logging.getLogger("tail-serve")
 
@@ -71,19 +73,30 @@ class Arrivals:
 
     def __init__(self):
         self._replied: dict[str, float] = {}   # session -> reply time, until its next request
-        self._prompt: set[str] = set()
+        self._prompt: dict[str, float] = {}    # prompt session -> when its last request came
 
     def arrived(self, session_id: str, at: float) -> None:
         """at: when the request arrived, or the latest time known to be before (a request
         that came during a forward pass is only seen after it)."""
         replied = self._replied.pop(session_id, None)
         if replied is not None and at - replied <= self.PROMPT_S:
-            self._prompt.add(session_id)
+            self._prompt[session_id] = at
         else:
-            self._prompt.discard(session_id)
+            self._prompt.pop(session_id, None)
 
     def replied(self, session_id: str, now: float) -> None:
         self._replied[session_id] = now
+
+    FORGET_S = 10.0
+
+    def forget(self, now: float) -> None:
+        """Drop sessions not heard of for FORGET_S (housekeeping: gone clients leave nothing)."""
+        self.awaited(now)
+        for sid in [sid for sid, t in self._prompt.items() if now - t > self.FORGET_S and sid not in self._replied]:
+            del self._prompt[sid]
+
+    def __len__(self) -> int:
+        return len(self._replied) + len(self._prompt)
 
     def awaited(self, now: float) -> int:
         """Prompt sessions replied to within PROMPT_S that have not come back yet."""
@@ -173,8 +186,9 @@ class Batcher:
         self._last_arrival = now
         try:
             request = decode(query.payload.to_bytes() if query.payload is not None else b"", ActRequest)
-        except ProtocolError as exc:
-            self._reply_error(query, ErrorReply("bad_request", str(exc)))
+        except Exception as exc:  # decode raises ProtocolError for anything a peer can send
+            self._reply_error(query, ErrorReply("bad_request", str(exc) if isinstance(exc, ProtocolError)
+                                                else f"undecodable request ({type(exc).__name__})"))
             self.stats.record([], 1, 0)
             return
         self.arrivals.arrived(request.session_id, now if arrived_after is None else arrived_after)
@@ -221,9 +235,13 @@ class Batcher:
             if batch:
                 self._process(batch)
             if time.monotonic() - last_tick >= tick_s:
-                self.sessions.expire()
-                if tick is not None:
-                    tick()
+                try:
+                    self.sessions.expire()
+                    self.arrivals.forget(time.perf_counter())
+                    if tick is not None:
+                        tick()
+                except Exception:  # housekeeping must not stop serving
+                    log.exception("housekeeping failed")
                 last_tick = time.monotonic()
 
     def drain(self, timeout_s: float = 10.0) -> int:
@@ -276,7 +294,12 @@ class Batcher:
             if request.session_id in in_batch:
                 self._carry.append(pending)
                 continue
-            item = self._validate(pending, request)
+            try:
+                item = self._validate(pending, request)
+            except Exception as exc:  # a bug must cost this request only
+                log.exception("validating a request failed")
+                item = self._reply_error(pending.query, ErrorReply(
+                    "internal", f"validation failed: {type(exc).__name__}: {exc}", request.session_id, request.step))
             if item is None:
                 errors += 1
                 continue
@@ -306,7 +329,7 @@ class Batcher:
             return fail("adapter_invalid", str(exc))
         key = (entry.adapter_id, entry.version, req.instruction)
         frames, tokens = self.sessions.history(session, key)
-        frame = Frame(req.images, req.state)
+        frame = Frame(req.images.copy(), req.state.copy())   # not a view pinning the whole message
         return _Ready(pending, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
 
     def _compute(self, ready: list[_Ready]) -> None:
@@ -314,30 +337,105 @@ class Batcher:
         # engine's stacked per-row weights are reused from batch to batch
         ready.sort(key=lambda r: (r.work.entry.adapter_id, r.work.entry.version))
         start = time.perf_counter()
-        try:
-            results = self.engine.run([r.work for r in ready])
-        except Exception as exc:  # a bug must cost one batch, never the server
-            log.exception("batch of %d failed", len(ready))
-            for r in ready:
-                self._reply_error(r.pending.query, ErrorReply("internal", f"forward pass failed: {type(exc).__name__}: {exc}",
-                                                        r.request.session_id, r.request.step))
-            self.stats.record([], len(ready), 0)
-            return
+        outcomes = self._run_isolated(ready)
         compute_ms = (time.perf_counter() - start) * 1000
-        latencies = []
-        for r, result in zip(ready, results):
-            req, work = r.request, r.work
-            self.sessions.commit(req.session_id, req.step, work.key, result.tokens, result.frames)
-            done = time.perf_counter()
-            reply = ActReply(action=result.action, adapter_id=work.entry.adapter_id,
-                             adapter_version=work.entry.version, session_id=req.session_id, step=req.step,
-                             client_time_ns=req.client_time_ns, server_ms=(done - r.pending.received) * 1000,
-                             queue_ms=(start - r.pending.received) * 1000, compute_ms=compute_ms,
-                             batch_size=len(ready), replica_id=self.replica_id)
-            self._reply(r.pending.query, encode(reply))
+        latencies, errors = [], 0
+        for r, outcome in zip(ready, outcomes):
+            req = r.request
+            if isinstance(outcome, ErrorReply):
+                self._reply_error(r.pending.query, outcome)
+                errors += 1
+                continue
+            try:
+                data = self._encode_reply(r, outcome, start, compute_ms, len(ready))
+            except Exception as exc:
+                self._reply_error(r.pending.query, ErrorReply("internal", f"cannot encode the reply: {exc}",
+                                                              req.session_id, req.step))
+                errors += 1
+                continue
+            if data is None:
+                self._reply_error(r.pending.query, ErrorReply(
+                    "non_finite_action", f"the policy's action for this observation is not finite "
+                                         f"({outcome.action.tolist()}); check the state and images sent",
+                    req.session_id, req.step))
+                errors += 1
+                continue
+            self.sessions.commit(req.session_id, req.step, r.work.key, outcome.tokens, outcome.frames)
+            self._reply(r.pending.query, data)
             self.arrivals.replied(req.session_id, time.perf_counter())
-            latencies.append(reply.server_ms)
-        self.stats.record(latencies, 0, len(ready))
+            latencies.append((time.perf_counter() - r.pending.received) * 1000)
+        self.stats.record(latencies, errors, len(ready))
+
+    def _encode_reply(self, r: _Ready, result, start: float, compute_ms: float, batch: int) -> bytes | None:
+        """The reply's bytes, or None when the action holds NaN or inf (never sent to a robot)."""
+        if not np.isfinite(result.action).all():
+            return None
+        req, entry = r.request, r.work.entry
+        reply = ActReply(action=result.action, adapter_id=entry.adapter_id, adapter_version=entry.version,
+                         session_id=req.session_id, step=req.step, client_time_ns=req.client_time_ns,
+                         server_ms=(time.perf_counter() - r.pending.received) * 1000,
+                         queue_ms=(start - r.pending.received) * 1000, compute_ms=compute_ms,
+                         batch_size=batch, replica_id=self.replica_id)
+        return encode(reply)
+
+    def _run_isolated(self, ready: list[_Ready]) -> list:
+        """One result (or ErrorReply) per row. A failing batch is re-run per adapter version
+        and then per row, so one adapter or one request that breaks the forward pass fails
+        only its own rows; an adapter version whose every row fails alone is quarantined
+        (the store restores its previous version)."""
+        try:
+            return self.engine.run([r.work for r in ready])
+        except Exception as exc:
+            log.warning("batch of %d failed (%s: %s); re-running its rows apart", len(ready), type(exc).__name__, exc)
+            first = exc
+        groups: dict[tuple, list[int]] = {}
+        for i, r in enumerate(ready):
+            groups.setdefault((r.work.entry.adapter_id, r.work.entry.version), []).append(i)
+        out: list = [None] * len(ready)
+        for rows in groups.values():
+            results = None
+            if len(groups) > 1:
+                try:
+                    results = self.engine.run([ready[i].work for i in rows])
+                except Exception as exc:
+                    first = exc
+            if results is None:
+                results = [first] if len(ready) == 1 else [self._run_one(ready[i].work) for i in rows]
+                if all(isinstance(x, Exception) for x in results) and self._adapter_at_fault(ready[rows[0]]):
+                    results = self._quarantine(ready[rows[0]].work.entry, results)
+            for i, result in zip(rows, results):
+                req = ready[i].request
+                out[i] = result if not isinstance(result, Exception) else ErrorReply(
+                    "internal", f"forward pass failed: {type(result).__name__}: {result}", req.session_id, req.step)
+        return [self._as_error(r, x) for r, x in zip(ready, out)]
+
+    def _run_one(self, work: Work):
+        try:
+            return self.engine.run([work])[0]
+        except Exception as exc:
+            return exc
+
+    def _adapter_at_fault(self, r: _Ready) -> bool:
+        """The adapter, not the request: the same observation computes with the bare base."""
+        entry = r.work.entry
+        if entry.adapter_id == BASE_ID:
+            return False
+        w = r.work
+        base = Work(self.store.resolve(BASE_ID), w.session_id, w.step, w.instruction, w.frame, w.kept_frames, None)
+        return not isinstance(self._run_one(base), Exception)
+
+    def _quarantine(self, entry, results: list) -> list:
+        """Take an adapter version that fails at compute time out of service."""
+        reason = f"{type(results[0]).__name__}: {' '.join(str(results[0]).split())[:200]}"
+        self.engine.forget(entry.adapter_id, entry.version)
+        message = self.store.quarantine(entry.adapter_id, entry.version, f"failed at compute time ({reason})")
+        return [ErrorReply("adapter_invalid", message) for _ in results]
+
+    @staticmethod
+    def _as_error(r: _Ready, outcome):
+        if isinstance(outcome, ErrorReply) and not outcome.session_id:
+            return ErrorReply(outcome.code, outcome.message, r.request.session_id, r.request.step)
+        return outcome
 
     # ---------------------------------------------------------------- replies
     def _reply(self, query, data: bytes) -> None:

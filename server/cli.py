@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--session-ttl", type=float, default=300.0, help="seconds before an idle session is dropped")
     p.add_argument("--max-sessions", type=int, default=1024,
                    help="episodes kept at once (least recently used dropped; ~0.8 MB each at 128 px)")
+    p.add_argument("--max-session-mb", type=float, default=256.0,
+                   help="memory for all sessions' kept frames and tokens (idle sessions dropped first)")
+    p.add_argument("--max-adapter-file-mb", type=float, default=256.0,
+                   help="adapter files larger than this are rejected without being read")
     p.add_argument("--poll-ms", type=float, default=150.0, help="adapter folder scan interval")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores for a base over 20M parameters, else cores - 1)")
     p.add_argument("--preload", action="store_true", help="load every adapter at start instead of on first request")
@@ -65,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
                           zenoh_config=args.zenoh_config, replica_id=args.replica_id,
                           max_adapters=args.max_adapters, max_adapter_mb=args.max_adapter_mb,
                           max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, session_ttl_s=args.session_ttl,
-                          max_sessions=args.max_sessions,
+                          max_sessions=args.max_sessions, max_session_mb=args.max_session_mb,
+                          max_adapter_file_mb=args.max_adapter_file_mb,
                           poll_ms=args.poll_ms, threads=args.threads, naive=args.naive, preload=args.preload,
                           summary_s=args.summary_s)
     except ValueError as exc:

@@ -106,6 +106,15 @@ class Engine:
             self._stacks.popitem(last=False)
         return rows
 
+    def forget(self, adapter_id: str, version: int) -> None:
+        """Drop every cached form of one adapter version (it was taken out of service)."""
+        key = (adapter_id, version)
+        self._merged.pop(key, None)
+        if self._pool_members.pop(key, None) is not None or (self._pool is not None and key in self._pool):
+            self._pool = None
+            self._stacks.clear()
+        self.task_cache.drop_version(adapter_id, version)
+
     def _single(self, key: tuple, weights):
         if weights is None or self._merge_capacity < 1:
             return weights
@@ -149,9 +158,16 @@ class Engine:
         times one matrix into which the /255 and CLIP's per-channel normalisation are folded,
         so no elementwise pass over the pixels is left (those passes cost more than the rest
         of a small-preset step encoding); the same affine map as `VisionTower.forward` up to
-        float rounding (~1e-6 relative)."""
+        float rounding (~1e-6 relative). A convolutional stem has no single matrix to fold:
+        it runs as `VisionTower.embed` on the frames scaled to [0, 1]."""
         from policy.model import CLIP_MEAN, CLIP_STD
         from server.patch_embedding import PatchEmbedding
+
+        if self.cfg.vision_stem != "patch":
+            vision = self.model.vision
+            self._patch_embed = lambda frames: vision.embed(  # noqa: E731  (N, H, W, 3) uint8 -> (N, P, w)
+                frames.permute(0, 3, 1, 2).to(self.dtype).div_(255.0))
+            return
 
         w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
         mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)

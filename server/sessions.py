@@ -9,7 +9,8 @@ kept raw frames are re-encoded with the new key, never mixed across versions.
 Step rules: step 0 (or any step with reset=true) starts the session afresh; afterwards
 each request must carry exactly the previous step + 1. Repeated, out-of-order or skipped
 steps are refused with a message that says what was expected. Sessions idle for longer
-than the TTL are dropped. Also caches instruction embeddings per (adapter id, version,
+than the TTL are dropped, and the table is bounded by count and by bytes (raw frames plus
+tokens): past either bound the least recently used sessions, the idle ones, go first. Also caches instruction embeddings per (adapter id, version,
 instruction), with an LRU bound.
 """
 from __future__ import annotations
@@ -42,17 +43,34 @@ class Session:
     frames: deque = field(default_factory=deque)    # Frame, oldest first
     tokens: deque = field(default_factory=deque)    # encoded tokens (n_embd,), same order as frames
     last_used: float = 0.0
+    nbytes: int = 0                                 # frames + tokens held
+
+
+def _own(token: Any) -> Any:
+    """A token that holds only its own bytes (not a row view keeping a whole batch alive)."""
+    if hasattr(token, "untyped_storage") and token.untyped_storage().nbytes() > token.numel() * token.element_size():
+        return token.clone()
+    return token
+
+
+def _nbytes(frames, tokens) -> int:
+    total = sum(f.images.nbytes + f.state.nbytes for f in frames)
+    return total + sum(t.numel() * t.element_size() if hasattr(t, "numel") else 0 for t in tokens)
 
 
 class SessionTable:
-    def __init__(self, context: int = 8, ttl_s: float = 300.0, max_sessions: int = 10000):
+    def __init__(self, context: int = 8, ttl_s: float = 300.0, max_sessions: int = 10000,
+                 max_bytes: int = 256 << 20):
         if context < 1:
             raise ValueError(f"context must be >= 1, got {context}")
         self.context = context
         self.ttl_s = ttl_s
         self.max_sessions = max_sessions
+        self.max_bytes = max_bytes
         self._sessions: OrderedDict[str, Session] = OrderedDict()  # least recently used first
-        self.expired = 0
+        self.nbytes = 0
+        self.expired = 0         # dropped after ttl_s idle
+        self.evicted = 0         # dropped for the count or byte bound
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -96,22 +114,27 @@ class SessionTable:
                now: float | None = None) -> None:
         """Record a served step: `tokens`/`frames` are the full window that was decoded (new one last)."""
         now = time.monotonic() if now is None else now
-        session = Session(session_id, key, step, deque(frames[-self.context:], maxlen=self.context),
-                          deque(tokens[-self.context:], maxlen=self.context), now)
-        self._sessions[session_id] = session
-        self._sessions.move_to_end(session_id)
-        while len(self._sessions) > self.max_sessions:
-            self._sessions.popitem(last=False)
-            self.expired += 1
+        frames, tokens = frames[-self.context:], [_own(t) for t in tokens[-self.context:]]
+        session = Session(session_id, key, step, deque(frames, maxlen=self.context),
+                          deque(tokens, maxlen=self.context), now, _nbytes(frames, tokens))
+        self.drop(session_id)
+        self._sessions[session_id] = session       # most recently used last
+        self.nbytes += session.nbytes
+        while len(self._sessions) > 1 and (len(self._sessions) > self.max_sessions or self.nbytes > self.max_bytes):
+            _, old = self._sessions.popitem(last=False)
+            self.nbytes -= old.nbytes
+            self.evicted += 1
 
     def drop(self, session_id: str) -> None:
-        self._sessions.pop(session_id, None)
+        old = self._sessions.pop(session_id, None)
+        if old is not None:
+            self.nbytes -= old.nbytes
 
     def expire(self, now: float | None = None) -> int:
         now = time.monotonic() if now is None else now
         stale = [sid for sid, s in self._sessions.items() if now - s.last_used > self.ttl_s]
         for sid in stale:
-            del self._sessions[sid]
+            self.drop(sid)
         self.expired += len(stale)
         return len(stale)
 
@@ -143,6 +166,10 @@ class TaskCache:
     def drop_adapter(self, adapter_id: str, keep_version: int | None = None) -> None:
         """Forget embeddings of an adapter's other versions (they can never be asked for again)."""
         for key in [k for k in self._items if k[0] == adapter_id and k[1] != keep_version]:
+            del self._items[key]
+
+    def drop_version(self, adapter_id: str, version: int) -> None:
+        for key in [k for k in self._items if k[:2] == (adapter_id, version)]:
             del self._items[key]
 
     def __len__(self) -> int:

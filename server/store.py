@@ -1,16 +1,24 @@
 """The adapter store: a watched folder of `.safetensors` files, versioned and hot-swapped.
 
-- A scan every `poll_s` (150 ms) compares each `<id>.safetensors` file's (mtime, size,
-  inode) with the last one seen; other suffixes (`.tmp`, `.partial`, ...) and hidden files
-  are ignored, so writers drop `NAME.safetensors.tmp` and rename it. A changed file is
-  loaded at once; if that fails it is only rejected once it looks the same on the next
-  scan (a copy in progress is not reported as broken).
-- A new or replaced file is validated (the adapter file loader's own checks, the base
-  fingerprint, finite values) and published as the next version of its id by swapping
-  one dict entry under a lock. A request resolves its entry once, at the start of its
-  batch, so in-flight requests finish on the version they started with.
+- A scan every `poll_s` (150 ms) looks at each `<id>.safetensors` entry (server.folder):
+  only regular files (or symlinks to regular files inside the folder) under the size cap
+  count; any other entry with such a name is rejected once, and never opened. Other
+  suffixes (`.tmp`, `.partial`, ...) and hidden files are ignored, so writers drop
+  `NAME.safetensors.tmp` and rename it.
+- A renamed-in file (new inode) is loaded on the scan that first sees it. A file changed
+  in place (same inode) is loaded only once its (mtime, size) has stayed the same for
+  `settle_s`, and its bytes are read once, hashed and parsed from that one read, which
+  must match the scan's stat: a half-written or torn file is never published. A failure
+  is reported only for a file that has settled (a copy in progress is not "broken").
+- A new or replaced file is validated against the served base (the adapter file loader's
+  checks: format, fingerprint, the served config and shapes, finite values) and published
+  as the next version of its id by swapping one dict entry under a lock. A request
+  resolves its entry once, at the start of its batch, so in-flight requests finish on the
+  version they started with.
 - A bad file is rejected with its reason (event + log line) and the previous version,
-  if any, keeps serving. A removed file stops serving; versions never go backwards.
+  if any, keeps serving. A version that fails at compute time is quarantined: its previous
+  version's weights are published again, as a new version. A removed file stops serving;
+  versions never go backwards.
 - `base` is reserved: the base model with its own fusion and head, no adapter.
 - Files present at start-up load lazily on first request; resident adapters are capped
   by count and bytes, the least recently used being unloaded (it reloads on demand).
@@ -24,8 +32,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from server import folder as folder_io
+
 BASE_ID = "base"
-SUFFIX = ".safetensors"
+SUFFIX = folder_io.SUFFIX
 
 
 class AdapterRejected(ValueError):
@@ -44,7 +54,7 @@ class LoadedFile:
     weight_bytes: int
 
 
-Loader = Callable[[Path], LoadedFile]  # raises AdapterRejected
+Loader = Callable[[Path, bytes], LoadedFile]  # (path for its name, the file's bytes); raises AdapterRejected
 
 
 @dataclass
@@ -77,23 +87,26 @@ class AdapterEntry:
 
 @dataclass
 class _FileSeen:
-    stat_key: tuple
-    handled: bool = False        # validated (published or rejected) for this stat_key
-    reason: str = ""
+    entry: folder_io.FolderEntry
+    since: float                 # time.monotonic() when this stat key was first seen
+    new_inode: bool              # not the inode seen before under this name (renamed in)
+    tried: bool = False          # loaded once already for this stat key (a quiet attempt)
+    handled: bool = False        # published or rejected for this stat key
 
 
-def file_fingerprint(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()[:16]
+def file_fingerprint(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    return " ".join(str(text).split())[:limit]
 
 
 class AdapterStore:
     def __init__(self, folder: Path, loader: Loader, base_fingerprint: str,
                  on_event: Callable[[dict], None] = lambda e: None, max_adapters: int = 64,
-                 max_bytes: int = 2 << 30, poll_s: float = 0.15):
+                 max_bytes: int = 2 << 30, poll_s: float = 0.15, max_file_bytes: int = 256 << 20,
+                 settle_s: float | None = None):
         self.folder = Path(folder)
         self.loader = loader
         self.base_fingerprint = base_fingerprint
@@ -101,6 +114,8 @@ class AdapterStore:
         self.max_adapters = max_adapters
         self.max_bytes = max_bytes
         self.poll_s = poll_s
+        self.max_file_bytes = max_file_bytes
+        self.settle_s = 2 * poll_s if settle_s is None else settle_s
         self._lock = threading.RLock()          # guards _entries, _pending, counters
         self._load_lock = threading.Lock()      # one file load at a time (watcher vs lazy loads)
         self._entries: dict[str, AdapterEntry] = {
@@ -108,6 +123,7 @@ class AdapterStore:
         self._pending: dict[str, Path] = {}     # present at start-up, not loaded yet
         self._broken: dict[str, str] = {}       # id -> why its file (with no good version) was rejected
         self._last_version: dict[str, int] = {}
+        self._previous: dict[str, AdapterEntry] = {}   # the version each current one replaced
         self._seen: dict[str, _FileSeen] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -115,56 +131,52 @@ class AdapterStore:
         self.evictions = 0
 
     # ---------------------------------------------------------------- folder scanning
-    def _scan_files(self) -> dict[str, tuple[Path, tuple]]:
-        found = {}
-        try:
-            for path in self.folder.iterdir():
-                if path.name.startswith(".") or not path.name.endswith(SUFFIX):
-                    continue
-                try:
-                    st = path.stat()
-                except FileNotFoundError:
-                    continue  # renamed away between listing and stat
-                found[path.name[: -len(SUFFIX)]] = (path, (st.st_mtime_ns, st.st_size, st.st_ino))
-        except FileNotFoundError:
-            pass
-        return found
-
     def initial_scan(self) -> list[str]:
         """Register the files already there, without loading them (they load on first request)."""
-        found = self._scan_files()
+        found = folder_io.scan(self.folder, self.max_file_bytes)
+        now = time.monotonic()
         with self._lock:
-            for adapter_id, (path, key) in found.items():
-                self._seen[adapter_id] = _FileSeen(key, handled=True)
-                if adapter_id != BASE_ID:
-                    self._pending[adapter_id] = path
-        if BASE_ID in found:
-            self._reject(BASE_ID, found[BASE_ID][0], "the adapter id 'base' is reserved for the bare base model")
+            for adapter_id, entry in found.items():
+                self._seen[adapter_id] = _FileSeen(entry, now, True, handled=True)
+                if adapter_id != BASE_ID and not entry.problem:
+                    self._pending[adapter_id] = entry.path
+        for adapter_id, entry in sorted(found.items()):
+            if adapter_id == BASE_ID:
+                self._reject(BASE_ID, entry.path, "the adapter id 'base' is reserved for the bare base model")
+            elif entry.problem:
+                self._reject(adapter_id, entry.path, entry.problem)
         return sorted(self._pending)
 
     def poll_once(self) -> None:
-        found = self._scan_files()
-        for adapter_id, (path, key) in found.items():
+        """One scan (stat only), then the loads it found due, each on its own: an entry
+        that cannot be read is rejected once and never holds up the others."""
+        found = folder_io.scan(self.folder, self.max_file_bytes)
+        now, due = time.monotonic(), []
+        for adapter_id, entry in found.items():
             seen = self._seen.get(adapter_id)
-            fresh = seen is None or seen.stat_key != key
-            if fresh:
-                seen = self._seen[adapter_id] = _FileSeen(key)
-            elif seen.handled:
+            if seen is None or seen.entry.key != entry.key:
+                renamed_in = seen is None or seen.entry.inode != entry.inode
+                seen = self._seen[adapter_id] = _FileSeen(entry, now, renamed_in)
+            if seen.handled:
                 continue
-            if adapter_id == BASE_ID:
-                if not fresh:
-                    seen.handled = True
-                    self._reject(BASE_ID, path, "the adapter id 'base' is reserved for the bare base model")
-                continue
-            # A renamed-in file is complete: load it at once. A failure on first sight may be
-            # a copy still in progress, so it is only reported once the file looks the same
-            # on the next scan.
-            try:
-                self._load_and_publish(adapter_id, path, quiet=fresh)
+            settled = now - seen.since >= self.settle_s and seen.since < now
+            if adapter_id == BASE_ID or entry.problem:
                 seen.handled = True
-            except AdapterRejected as exc:
-                if not fresh:
-                    seen.handled, seen.reason = True, str(exc)
+                self._reject(adapter_id, entry.path, entry.problem or
+                             "the adapter id 'base' is reserved for the bare base model")
+            elif settled or (seen.new_inode and not seen.tried):
+                due.append((adapter_id, seen, settled))
+        for adapter_id, seen, settled in due:
+            # A renamed-in file is complete: it loads at once. A failure before the file
+            # has settled may be a copy in progress, so it is only reported once settled.
+            seen.tried = True
+            try:
+                self._load_and_publish(adapter_id, seen.entry.path, quiet=not settled, expect_key=seen.entry.key)
+                seen.handled = True
+            except folder_io.Changed:
+                pass  # written to while read: a later scan sees the new stat
+            except AdapterRejected:
+                seen.handled = settled
         for adapter_id in [a for a in self._seen if a not in found]:
             del self._seen[adapter_id]
             self._remove(adapter_id)
@@ -186,19 +198,20 @@ class AdapterStore:
                 self.on_event({"event": "watcher_error", "reason": " ".join(str(exc).split())[:300]})
 
     # ---------------------------------------------------------------- loading and publishing
-    def _load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False) -> AdapterEntry:
-        """Validate, load and publish; quiet: a failure raises without a rejection event."""
+    def _load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False,
+                          expect_key: tuple | None = None) -> AdapterEntry:
+        """Read once, validate, publish; quiet: a failure raises without a rejection event."""
         with self._load_lock:
             start = time.perf_counter()
             try:
-                size = path.stat().st_size
-                fingerprint = file_fingerprint(path)
-                loaded = self.loader(path)
-            except (FileNotFoundError, AdapterRejected) as exc:
+                data, _ = folder_io.read_regular(path, self.max_file_bytes, expect_key)
+                loaded = self.loader(path, data)
+            except (FileNotFoundError, folder_io.Unreadable, AdapterRejected) as exc:
                 reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
                 if quiet:
                     raise AdapterRejected(reason) from None
                 raise self._reject(adapter_id, path, reason) from None
+            fingerprint = file_fingerprint(data)
             load_ms = (time.perf_counter() - start) * 1000
             with self._lock:
                 old = self._entries.get(adapter_id)
@@ -208,12 +221,13 @@ class AdapterStore:
                     entry = replace(old, weights=loaded.weights, path=path, loaded_at=time.time(), load_ms=load_ms)
                     event = None  # same bytes reloaded after eviction, or touched: same version
                 else:
-                    version = self._last_version.get(adapter_id, 0) + 1
-                    self._last_version[adapter_id] = version
-                    entry = AdapterEntry(adapter_id, version, fingerprint, list(loaded.meta.get("kinds", [])),
-                                         size, path, loaded.weights, loaded.weight_bytes, loaded.meta,
-                                         time.time(), load_ms, old.requests if old else 0, time.monotonic())
+                    entry = AdapterEntry(adapter_id, self._next_version(adapter_id), fingerprint,
+                                         list(loaded.meta.get("kinds", [])), len(data), path, loaded.weights,
+                                         loaded.weight_bytes, loaded.meta, time.time(), load_ms,
+                                         old.requests if old else 0, time.monotonic())
                     event = "replaced" if old is not None else "loaded"
+                    if old is not None:
+                        self._previous[adapter_id] = old
                 self._entries[adapter_id] = entry
                 self._evict(keep=adapter_id)
         if event:
@@ -222,7 +236,34 @@ class AdapterStore:
                            "previous_version": old.version if old else None})
         return entry
 
+    def _next_version(self, adapter_id: str) -> int:
+        version = self._last_version.get(adapter_id, 0) + 1
+        self._last_version[adapter_id] = version
+        return version
+
+    def quarantine(self, adapter_id: str, version: int, reason: str) -> str:
+        """Take a version that fails at compute time out of service; its previous version's
+        weights serve again as a new version (or the id has no valid version). -> one line."""
+        with self._lock:
+            current = self._entries.get(adapter_id)
+            if current is None or current.version != version:
+                return f"adapter {adapter_id!r} version {version} {reason}; it no longer serves"
+            previous = self._previous.pop(adapter_id, None)
+            if previous is not None and previous.weights is not None:
+                restored = replace(previous, version=self._next_version(adapter_id), loaded_at=time.time())
+                self._entries[adapter_id] = restored
+                outcome = f"version {previous.version}'s weights serve again as version {restored.version}"
+            else:
+                del self._entries[adapter_id]
+                self._broken[adapter_id] = f"version {version} {reason}"
+                restored, outcome = None, "no earlier version to serve"
+            self.rejections += 1
+        self.on_event({"event": "quarantined", "adapter_id": adapter_id, "version": version, "reason": reason,
+                       "serving_version": restored.version if restored else None})
+        return f"adapter {adapter_id!r} version {version} {reason}; quarantined, {outcome}"
+
     def _reject(self, adapter_id: str, path: Path, reason: str) -> AdapterRejected:
+        reason = _one_line(reason)
         with self._lock:
             self.rejections += 1
             serving = self._entries.get(adapter_id)
@@ -238,6 +279,7 @@ class AdapterStore:
             self._pending.pop(adapter_id, None)
             self._broken.pop(adapter_id, None)
             old = self._entries.pop(adapter_id, None) if adapter_id != BASE_ID else None
+            self._previous.pop(adapter_id, None)
         if old is not None:
             self.on_event({"event": "removed", "adapter_id": adapter_id, "version": old.version})
 
@@ -269,7 +311,11 @@ class AdapterStore:
             known = ", ".join(self.ids()[:20])
             raise UnknownAdapter(f"unknown adapter {adapter_id!r}; serving: {known}")
         if entry is None or not entry.resident:
-            entry = self._load_and_publish(adapter_id, entry.path if entry else pending)
+            try:
+                entry = self._load_and_publish(adapter_id, entry.path if entry else pending)
+            except folder_io.Changed:
+                raise AdapterRejected(f"adapter {adapter_id!r}: its file changed while being read; "
+                                      f"it is served once the new file settles") from None
         with self._lock:
             current = self._entries.get(adapter_id, entry)
             current.requests += 1
@@ -295,18 +341,19 @@ class AdapterStore:
             return sum(1 for e in self._entries.values() if e.resident)
 
 
-def safetensors_loader(base_fingerprint: str, dtype) -> Loader:
-    """The real loader: adapters.file's checks (format, shapes, base fingerprint, finite values)."""
+def safetensors_loader(base_fingerprint: str, dtype, policy_cfg=None) -> Loader:
+    """The real loader: adapters.file's checks (format, base fingerprint, shapes on the
+    served base's config `policy_cfg`, finite values), on bytes already read."""
     from adapters import AdapterWeights
     from adapters.file import AdapterFileError, load_adapter
 
-    def load(path: Path) -> LoadedFile:
+    def load(path: Path, data: bytes) -> LoadedFile:
         try:
-            tensors, meta = load_adapter(path, base_fingerprint=base_fingerprint)
+            tensors, meta = load_adapter(path, base_fingerprint=base_fingerprint, policy_cfg=policy_cfg, data=data)
         except AdapterFileError as exc:
             raise AdapterRejected(str(exc)) from None
         except Exception as exc:  # whatever else a hostile file makes the reader raise
-            raise AdapterRejected(f"unreadable adapter file: {' '.join(str(exc).split())[:200]}") from None
+            raise AdapterRejected(f"unreadable adapter file ({type(exc).__name__})") from None
         weights = AdapterWeights.from_tensors(tensors).to(dtype)
         return LoadedFile(weights, meta, weights.nbytes)
 

@@ -26,7 +26,8 @@ def setup(tmp_path_factory):
 
 def _store(setup, folder: Path, **kw) -> tuple[AdapterStore, list[dict]]:
     events: list[dict] = []
-    store = AdapterStore(folder, safetensors_loader(setup["fp"], torch.float32), setup["fp"],
+    kw.setdefault("settle_s", 0.0)   # a changed file settles on the scan after the one that saw it
+    store = AdapterStore(folder, safetensors_loader(setup["fp"], torch.float32, setup["model"].cfg), setup["fp"],
                          on_event=events.append, **kw)
     return store, events
 

@@ -1,0 +1,121 @@
+"""What the adapter store may read from its folder, and reading it safely.
+
+Only `<id>.safetensors` entries that are regular files count, or symlinks to regular files
+inside the folder. Anything else with that name (a directory, a FIFO, a socket, a device,
+a dangling link or a link loop, a link leading out of the folder, a file over the size cap)
+is a `problem`: the store rejects it once, with a reason that never quotes the entry's
+contents, and nothing is ever opened that could block (no FIFO, no device) or read past
+the cap.
+"""
+from __future__ import annotations
+
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+SUFFIX = ".safetensors"
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"),
+          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
+
+
+class Changed(Exception):
+    """The file changed while it was being read; look again on a later scan."""
+
+
+class Unreadable(ValueError):
+    """The entry cannot be an adapter file; str(err) is the one-line reason."""
+
+
+@dataclass(frozen=True)
+class FolderEntry:
+    path: Path
+    key: tuple                   # (mtime_ns, size, inode) of the file; ("problem", reason) otherwise
+    problem: str = ""
+
+    @property
+    def inode(self) -> int | None:
+        return None if self.problem else self.key[2]
+
+
+def _kind(mode: int) -> str:
+    return next((name for test, name in _KINDS if test(mode)), "not a regular file")
+
+
+def stat_key(st: os.stat_result) -> tuple:
+    return (st.st_mtime_ns, st.st_size, st.st_ino)
+
+
+def inspect(path: Path, folder: Path, max_bytes: int) -> FolderEntry:
+    """One folder entry as the store sees it (never opens it)."""
+    def problem(reason: str) -> FolderEntry:
+        return FolderEntry(path, ("problem", reason), reason)
+
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        return problem(f"cannot stat the entry ({exc.strerror})")
+    if stat.S_ISLNK(st.st_mode):
+        try:
+            target = path.resolve(strict=True)
+        except (OSError, RuntimeError):
+            return problem("a symlink that leads nowhere (dangling, or a loop)")
+        if target.parent != folder.resolve():
+            return problem("a symlink to a file outside the adapter folder (links may only point inside it)")
+        try:
+            st = os.stat(target)
+        except OSError as exc:
+            return problem(f"cannot stat the symlink's target ({exc.strerror})")
+    if not stat.S_ISREG(st.st_mode):
+        return problem(f"not a regular file ({_kind(st.st_mode)})")
+    if st.st_size > max_bytes:
+        return problem(f"larger than the {max_bytes / 2**20:g} MiB cap on adapter files (--max-adapter-file-mb)")
+    return FolderEntry(path, stat_key(st))
+
+
+def scan(folder: Path, max_bytes: int) -> dict[str, FolderEntry]:
+    """adapter id -> entry, for every non-hidden `<id>.safetensors` name in the folder."""
+    found: dict[str, FolderEntry] = {}
+    try:
+        names = os.listdir(folder)
+    except FileNotFoundError:
+        return found
+    for name in names:
+        if name.startswith(".") or not name.endswith(SUFFIX) or len(name) == len(SUFFIX):
+            continue
+        try:
+            found[name[: -len(SUFFIX)]] = inspect(folder / name, folder, max_bytes)
+        except FileNotFoundError:
+            continue  # renamed away between listing and stat
+    return found
+
+
+def read_regular(path: Path, max_bytes: int, expect_key: tuple | None = None) -> tuple[bytes, tuple]:
+    """-> (the file's bytes, its stat key). Never blocks on a FIFO or reads past max_bytes;
+    raises Unreadable, FileNotFoundError, or Changed if it is not what the scan saw."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise Unreadable(f"cannot open the file ({exc.strerror})") from None
+    try:
+        before = os.fstat(fd)
+        if not stat.S_ISREG(before.st_mode):
+            raise Unreadable(f"not a regular file ({_kind(before.st_mode)})")
+        if before.st_size > max_bytes:
+            raise Unreadable(f"larger than the {max_bytes / 2**20:g} MiB cap on adapter files (--max-adapter-file-mb)")
+        chunks, left = [], before.st_size + 1
+        while left > 0 and (chunk := os.read(fd, min(left, 1 << 20))):
+            chunks.append(chunk)
+            left -= len(chunk)
+        after = os.fstat(fd)
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    key = stat_key(after)
+    if key != stat_key(before) or len(data) != after.st_size or (expect_key is not None and key != expect_key):
+        raise Changed(path.name)
+    return data, key
