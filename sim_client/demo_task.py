@@ -137,27 +137,29 @@ def render_episode(env, sim_states: np.ndarray) -> np.ndarray:
 
 
 def _file_info(spec, fast_render: bool) -> TaskFileInfo:
+    """The task attributes as LIBERO's own scripts write them (sim_client.libero_file):
+    problem_name from the BDDL file (lower case), env_kwargs as update_env_kwargs leaves
+    them, bddl_file_name relative to the libero package. The instruction is the benchmark's
+    (the one TAIL trains and evaluates with), not the BDDL `:language` text."""
+    from sim_client import libero_file
+
+    problem = libero_file.problem_info(spec.bddl_file)
+    bddl_name = libero_file.relative_bddl(spec.bddl_file)
     return TaskFileInfo(
         suite=spec.suite, task_index=spec.index, task_name=spec.name, language=spec.language,
-        bddl_file=str(spec.bddl_file), libero_suite=spec.libero_suite,
-        libero_index=spec.libero_index, problem_name=_problem_name(spec.bddl_file),
-        env_args={"robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
-                  "camera_names": ["agentview", "robot0_eye_in_hand"],
-                  "camera_heights": 128, "camera_widths": 128, "wrapper": "sim_client.env.TaskEnv",
-                  "fast_render": bool(fast_render)},
+        bddl_file=bddl_name, libero_suite=spec.libero_suite, libero_index=spec.libero_index,
+        problem_name=problem["problem_name"], env_name=libero_file.env_class_name(problem["problem_name"]),
+        env_args=libero_file.env_kwargs(bddl_name, camera_size=128),
+        extra_attrs={"renderer": "fast" if fast_render else "stock", "env_wrapper": "sim_client.env.TaskEnv"},
     )
 
 
-def _problem_name(bddl_file) -> str:
-    """The (:problem NAME) of a BDDL file, which LIBERO's TASK_MAPPING keys on."""
+def _model_xml(env) -> str:
+    """The MuJoCo XML of the env's model (LIBERO's per-demo `model_file`), '' if unavailable."""
     try:
-        text = Path(bddl_file).read_text()
-    except OSError:
+        return str(env.sim.model.get_xml())
+    except Exception:  # noqa: BLE001 (test doubles without a simulator)
         return ""
-    start = text.find("(problem")
-    if start < 0:
-        return ""
-    return text[start + len("(problem"):].split(")")[0].strip()
 
 
 @dataclass
@@ -288,10 +290,12 @@ def _render_and_write(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskW
                 continue
             if env is None:
                 env = make_env(spec, cameras=True, fast_render=job.fast_render)
-                # A reset turns robosuite's visualisation sites (the green grip cylinder)
-                # off; a fresh env shows them until its first reset.
-                env.reset(rec.init_index)
+            # The demo's own reset: LIBERO re-draws fixture positions (model body_pos, not in
+            # the states) per reset, seeded by the init index. A reset also turns robosuite's
+            # visualisation sites (the green grip cylinder) off.
+            env.reset(rec.init_index)
             t0 = time.monotonic()
+            model_file = _model_xml(env)
             ep = work.load_episode(k)
             frames = render_episode(env, ep.sim_states)
             obs = {"agentview_rgb": frames[:, 0], "eye_in_hand_rgb": frames[:, 1], **ep.low_dim}
@@ -299,7 +303,7 @@ def _render_and_write(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskW
             with writer:
                 writer.add_demo(DemoData(actions=ep.actions, states=ep.sim_states, obs=obs,
                                          rewards=ep.rewards, dones=ep.dones, init_index=rec.init_index,
-                                         expert_seed=rec.seed))
+                                         expert_seed=rec.seed, model_file=model_file))
                 seconds = time.monotonic() - t0
                 writer.finish({"seconds": seconds})
             render_seconds += seconds

@@ -125,7 +125,7 @@ def _print_summary(s) -> None:
 
 
 def cmd_inspect(args) -> int:
-    from sim_client.hdf5_io import DemoFileError, summarise
+    from sim_client.hdf5_summary import DemoFileError, summarise
 
     try:
         s = summarise(args.file)
@@ -189,7 +189,7 @@ def replay_demo(path: Path, index: int) -> dict:
 
 
 def cmd_replay(args) -> int:
-    from sim_client.hdf5_io import DemoFileError, summarise
+    from sim_client.hdf5_summary import DemoFileError, summarise
 
     try:
         s = summarise(args.file)

@@ -5,14 +5,20 @@ Layout (the one LIBERO's own datasets use, read by LIBERO and robomimic loaders)
     data                          attrs: problem_info, env_args, env_name, bddl_file_name,
                                          bddl_file_content, macros_image_convention,
                                          num_demos, total (+ tail_* attrs, see below)
-    data/demo_i                   attrs: num_samples, init_state (+ init_index, expert_seed, split)
+    data/demo_i                   attrs: num_samples, model_file, init_state (+ init_index,
+                                         expert_seed, split)
     data/demo_i/obs/{agentview_rgb, eye_in_hand_rgb}   uint8 (T, H, W, 3)
     data/demo_i/obs/{joint_states (T,7), gripper_states (T,2), ee_states (T,6),
                      ee_pos (T,3), ee_ori (T,3)}
     data/demo_i/{actions (T,7), states (T,S), robot_states (T,9), rewards (T,), dones (T,)}
-    mask/{train, valid}           robomimic-style filter keys: byte strings "demo_i"
+    mask/{train, valid}           robomimic-style filter keys: byte strings "demo_i" (a split
+                                  with no demos has no mask)
 
-Images are stored right side up (`macros_image_convention = "opencv"`). LIBERO's
+`problem_info` and `env_args` are what LIBERO's own scripts write: `problem_name` in lower
+case (LIBERO's TASK_MAPPING key), `env_args.env_kwargs` as `update_env_kwargs` leaves them
+(`bddl_file_name`, `controller_configs`, cameras, ...), and `bddl_file_name` relative to
+the folder that holds the `libero` package (`libero/libero/bddl_files/<suite>/<task>.bddl`,
+`resolve_bddl` finds it on this machine). Images are stored right side up (`macros_image_convention = "opencv"`). LIBERO's
 official datasets were recorded upside down (`"opengl"`); readers flip those.
 A file is written to `NAME.tmp` and renamed when complete, so a file with the final
 name is always whole.
@@ -26,6 +32,8 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+from sim_client.libero_file import instruction_text, resolve_bddl
 
 FORMAT_VERSION = 1
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
@@ -50,7 +58,9 @@ class TaskFileInfo:
     libero_suite: str = ""
     libero_index: int = -1
     problem_name: str = ""
-    env_args: dict = field(default_factory=dict)
+    env_args: dict = field(default_factory=dict)  # LIBERO's env_kwargs (bddl_file_name is added)
+    env_name: str = ""  # the task env's class name (LIBERO's data.attrs["env_name"])
+    extra_attrs: dict = field(default_factory=dict)  # more tail_* attributes (name without tail_)
 
 
 @dataclass
@@ -65,6 +75,7 @@ class DemoData:
     init_index: int = -1  # index into the task's 50 fixed init states, -1 if unknown
     expert_seed: int = -1
     split: str = "train"
+    model_file: str = ""  # MuJoCo XML of the model the demo ran in (LIBERO's per-demo attribute)
 
     @property
     def length(self) -> int:
@@ -112,14 +123,16 @@ class DemoFileWriter:
             "language_instruction": info.language,
         }
         attrs["problem_info"] = json.dumps(problem_info)
-        attrs["env_name"] = info.problem_name
+        env_name = info.env_name or info.problem_name
+        attrs["env_name"] = env_name
+        env_kwargs = {**info.env_args, "bddl_file_name": info.bddl_file}
         attrs["env_args"] = json.dumps(
-            {"type": 1, "env_name": info.problem_name, "problem_name": info.problem_name,
-             "bddl_file": info.bddl_file, "env_kwargs": info.env_args}
+            {"type": 1, "env_name": env_name, "problem_name": info.problem_name,
+             "bddl_file": info.bddl_file, "env_kwargs": env_kwargs}
         )
         attrs["bddl_file_name"] = info.bddl_file
-        bddl = Path(info.bddl_file)
-        attrs["bddl_file_content"] = bddl.read_text() if bddl.is_file() else ""
+        bddl = resolve_bddl(info.bddl_file)
+        attrs["bddl_file_content"] = bddl.read_text() if bddl is not None else ""
         attrs["macros_image_convention"] = "opencv"
         attrs["tag"] = "tail-demos"
         attrs["tail_format_version"] = FORMAT_VERSION
@@ -128,6 +141,8 @@ class DemoFileWriter:
         attrs["tail_task_name"] = info.task_name
         attrs["tail_libero_suite"] = info.libero_suite
         attrs["tail_libero_index"] = info.libero_index
+        for name, value in info.extra_attrs.items():
+            attrs[f"tail_{name}"] = value
         attrs["tail_complete"] = False
 
     def add_demo(self, demo: DemoData) -> str:
@@ -161,6 +176,8 @@ class DemoFileWriter:
         grp.create_dataset("rewards", data=np.asarray(demo.rewards, dtype=np.uint8))
         grp.create_dataset("dones", data=np.asarray(demo.dones, dtype=np.uint8))
         grp.attrs["num_samples"] = length
+        if demo.model_file:
+            grp.attrs["model_file"] = demo.model_file
         grp.attrs["init_state"] = np.asarray(demo.states[0], dtype=np.float64)
         grp.attrs["init_index"] = int(demo.init_index)
         grp.attrs["expert_seed"] = int(demo.expert_seed)
@@ -192,9 +209,9 @@ class DemoFileWriter:
         attrs["tail_init_indices"] = np.asarray(init_indices, dtype=np.int64)
         attrs["tail_report"] = json.dumps(report or {})
         attrs["tail_complete"] = True
-        mask = self.file.create_group("mask")
         for split, keys in self.splits.items():
-            mask.create_dataset(split, data=np.asarray(keys, dtype="S"))
+            if keys:  # robomimic treats an empty filter key as an error
+                self.file.create_dataset(f"mask/{split}", data=np.asarray(keys, dtype="S"))
         self.file.flush()
         self.file.close()
         os.replace(self.tmp, self.path)
@@ -246,9 +263,8 @@ def _json_attr(data: h5py.Group, name: str) -> dict:
 
 
 def read_language(data: h5py.Group) -> str:
-    """The instruction from problem_info (LIBERO stores it as a string or a char list)."""
-    lang = _json_attr(data, "problem_info").get("language_instruction", "")
-    return ("".join(lang) if isinstance(lang, list) else str(lang)).strip().strip('"')
+    """The instruction from problem_info ('' when there is none)."""
+    return instruction_text(_json_attr(data, "problem_info").get("language_instruction", ""))
 
 
 def is_finished_file(path: Path) -> bool:
@@ -299,130 +315,16 @@ def _split_from_mask(f: h5py.File, key: str) -> str:
     return ""
 
 
-@dataclass
-class FileSummary:
-    """What `tail-demos inspect` prints."""
-
-    path: str
-    language: str
-    problem_name: str
-    bddl_file_name: str
-    image_convention: str
-    num_demos: int
-    total_steps: int
-    length_min: int
-    length_mean: float
-    length_max: int
-    obs: dict[str, dict]  # key -> {"shape": [...per step], "dtype": str} from the first demo
-    datasets: dict[str, dict]  # actions, states, ... -> {"shape", "dtype"}
-    masks: dict[str, int]
-    action_min: float
-    action_max: float
-    tail: dict  # tail-demos attributes (suite, task, init indices, report); {} for others
-    problems: list[str]  # structural problems found; empty means well formed
-
-    def to_json(self) -> dict:
-        return self.__dict__.copy()
-
-
-def _spec(ds: h5py.Dataset) -> dict:
-    return {"shape": list(ds.shape[1:]), "dtype": str(ds.dtype)}
-
-
-def _check_demo(key: str, grp: h5py.Group) -> list[str]:
-    problems = []
-    if "actions" not in grp or not isinstance(grp["actions"], h5py.Dataset):
-        return [f"{key}: no actions dataset"]
-    n = grp["actions"].shape[0]
-    if grp["actions"].ndim != 2:
-        problems.append(f"{key}: actions has shape {grp['actions'].shape}, expected (T, A)")
-    if "obs" not in grp:
-        problems.append(f"{key}: no obs group")
-    else:
-        for name, ds in grp["obs"].items():
-            if isinstance(ds, h5py.Dataset) and ds.shape[0] != n:
-                problems.append(f"{key}: obs/{name} has {ds.shape[0]} steps, actions {n}")
-        missing = [k for k in OBS_KEYS if k not in grp["obs"]]
-        if missing:
-            problems.append(f"{key}: obs lacks {', '.join(missing)}")
-        for name in IMAGE_KEYS:
-            if name in grp["obs"]:
-                ds = grp["obs"][name]
-                if ds.ndim != 4 or ds.shape[-1] != 3 or ds.dtype != np.uint8:
-                    problems.append(f"{key}: obs/{name} is {ds.dtype} {ds.shape}, expected uint8 (T,H,W,3)")
-    for name in ("states", "rewards", "dones"):
-        if name not in grp:
-            problems.append(f"{key}: no {name} dataset")
-        elif grp[name].shape[0] != n:
-            problems.append(f"{key}: {name} has {grp[name].shape[0]} steps, actions {n}")
-    return problems
-
-
-def summarise(path: Path) -> FileSummary:
-    """Summarise and check any LIBERO-layout hdf5 (ours or LIBERO's official datasets).
-
-    Raises DemoFileError when the file is not a LIBERO demo file at all; smaller
-    structural problems are listed in `problems`.
-    """
-    try:
-        return _summarise(path)
-    except (KeyError, AttributeError, TypeError, ValueError, OSError) as err:
-        raise DemoFileError(f"{path}: not a readable LIBERO demo file ({type(err).__name__}: {err})") from None
-
-
-def _summarise(path: Path) -> FileSummary:
+def read_task_identity(path: Path) -> dict:
+    """What names a file's task: its file stem (without `_demo`), bddl_file_name stem,
+    instruction and tail_task_index (-1 when absent)."""
     with _open(path) as f:
-        if "data" not in f or not isinstance(f["data"], h5py.Group):
-            raise DemoFileError(f"{path}: not a LIBERO demo file (no 'data' group)")
-        data = f["data"]
-        keys = _demo_keys(data)
-        if not keys:
-            raise DemoFileError(f"{path}: not a LIBERO demo file (no data/demo_<i> groups)")
-        problems: list[str] = []
-        lengths, amin, amax = [], np.inf, -np.inf
-        for key in keys:
-            grp = data[key]
-            problems += _check_demo(key, grp)
-            if "actions" in grp:
-                actions = grp["actions"][()]
-                lengths.append(actions.shape[0])
-                if actions.size:
-                    amin, amax = min(amin, float(actions.min())), max(amax, float(actions.max()))
-        first = data[keys[0]]
-        obs = {k: _spec(v) for k, v in first["obs"].items()} if "obs" in first else {}
-        datasets = {k: _spec(v) for k, v in first.items() if isinstance(v, h5py.Dataset)}
-        masks = {k: int(v.shape[0]) for k, v in f["mask"].items()} if "mask" in f else {}
-        if "num_demos" in data.attrs and int(data.attrs["num_demos"]) != len(keys):
-            problems.append(f"num_demos attribute says {int(data.attrs['num_demos'])}, file has {len(keys)}")
-        if "total" in data.attrs and lengths and int(data.attrs["total"]) != sum(lengths):
-            problems.append(f"total attribute says {int(data.attrs['total'])}, demos sum to {sum(lengths)}")
-        problem_name = str(_json_attr(data, "problem_info").get("problem_name", ""))
-        lengths = lengths or [0]
-        return FileSummary(
-            path=str(path), language=read_language(data), problem_name=problem_name,
-            bddl_file_name=_text(data.attrs.get("bddl_file_name", "")),
-            image_convention=_text(data.attrs.get("macros_image_convention", "unknown")),
-            num_demos=len(keys), total_steps=int(sum(lengths)), length_min=int(min(lengths)),
-            length_mean=float(np.mean(lengths)), length_max=int(max(lengths)), obs=obs,
-            datasets=datasets, masks=masks,
-            action_min=float(amin) if np.isfinite(amin) else 0.0,
-            action_max=float(amax) if np.isfinite(amax) else 0.0,
-            tail=_tail_attrs(data), problems=problems,
-        )
-
-
-def _tail_attrs(data: h5py.Group) -> dict:
-    out = {}
-    for name, value in data.attrs.items():
-        if not name.startswith("tail_"):
-            continue
-        if isinstance(value, np.ndarray):
-            value = value.tolist()
-        elif isinstance(value, np.generic):
-            value = value.item()
-        elif isinstance(value, bytes):
-            value = value.decode()
-        if name == "tail_report":
-            value = _json_attr(data, name)
-        out[name[5:]] = value
-    return out
+        data = f["data"] if "data" in f else None
+        attrs = data.attrs if data is not None else {}
+        stem = Path(path).stem
+        return {
+            "stem": stem[: -len("_demo")] if stem.endswith("_demo") else stem,
+            "bddl_stem": Path(_text(attrs.get("bddl_file_name", ""))).stem,
+            "language": read_language(data) if data is not None else "",
+            "task_index": int(attrs.get("tail_task_index", -1)),
+        }

@@ -11,7 +11,8 @@ import pytest
 from sim_client import demos
 from sim_client.demos import GenerateConfig, TaskJob, attempt_plan, generate, run_task, task_file
 from sim_client.demos_report import write_reports
-from sim_client.hdf5_io import read_demo, summarise, tmp_path as tmp_file_of
+from sim_client.hdf5_io import read_demo, tmp_path as tmp_file_of
+from sim_client.hdf5_summary import summarise
 
 FAIL_INITS = {3, 17}  # the fake expert fails the first time it meets these init states
 

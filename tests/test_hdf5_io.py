@@ -8,8 +8,9 @@ import pytest
 from sim_client import demos_cli
 from sim_client.hdf5_io import (
     DemoData, DemoFileError, DemoFileWriter, TaskFileInfo, is_finished_file, read_demo,
-    read_report, summarise,
+    read_report,
 )
+from sim_client.hdf5_summary import summarise
 from sim_client.hdf5_io import tmp_path as tmp_file_of
 
 

@@ -62,12 +62,37 @@ def load_suites(cc: ContinualConfig, need_sim: bool) -> dict[str, SuiteData]:
     out = {}
     for suite in cc.suites:
         tasks = load_suite(cc.data, suite, cc.data_cfg)
-        sim = list(range(len(tasks)))
-        if need_sim:
-            from trainer.evaluate import match_tasks
-            sim = match_tasks(suite, [t.instruction for t in tasks], [t.task_index for t in tasks])
+        sim = match_files_to_tasks(suite, tasks) if need_sim else list(range(len(tasks)))
         out[suite] = SuiteData(tasks, sim, WindowDataset(tasks, "train", cc.data_cfg),
                                WindowDataset(tasks, "val", cc.data_cfg))
+    return out
+
+
+def match_files_to_tasks(suite: str, tasks: list[TaskDemos]) -> list[int]:
+    """The suite task index of each demonstration file, for simulation: the file's own
+    tail_task_index, else its file stem or bddl_file_name stem (LIBERO names both after the
+    task), else its instruction (the benchmark's or the BDDL `:language` text)."""
+    from sim_client.hdf5_io import read_task_identity
+    from sim_client.libero_file import problem_info
+    from sim_client.suites import get_suite
+    from trainer.evaluate import EvalError
+
+    specs = get_suite(suite).tasks
+    by_name = {t.name: t.index for t in specs}
+    norm = lambda x: " ".join(x.lower().replace(",", " ").split())  # noqa: E731
+    by_text = {norm(t.language): t.index for t in specs}
+    by_text.update({norm(problem_info(t.bddl_file)["language_instruction"]): t.index for t in specs})
+    out = []
+    for task in tasks:
+        ident = read_task_identity(Path(task.path))
+        index = ident["task_index"] if 0 <= ident["task_index"] < len(specs) else None
+        for key in (ident["stem"], ident["bddl_stem"]):
+            index = by_name.get(key) if index is None else index
+        index = by_text.get(norm(task.instruction)) if index is None else index
+        if index is None:
+            raise EvalError(f"{task.path}: no task of suite {suite!r} has its file name, bddl_file_name "
+                            f"or instruction {task.instruction!r}")
+        out.append(index)
     return out
 
 

@@ -23,6 +23,8 @@ import h5py
 import numpy as np
 import torch
 
+from sim_client.libero_file import instruction_text
+
 VIEWS = ("agentview_rgb", "eye_in_hand_rgb")
 
 
@@ -72,9 +74,7 @@ def _instruction(data: h5py.Group, path: str) -> str:
         text = json.loads(raw)["language_instruction"]
     except (ValueError, KeyError, TypeError):
         raise DataError(f"{path}: data.attrs['problem_info'] is not JSON with language_instruction") from None
-    if isinstance(text, list):  # some LIBERO files store the instruction as a token list
-        text = " ".join(text)
-    return str(text).strip().strip('"')
+    return instruction_text(text)  # the one reader of that field (strings, char or word lists)
 
 
 def _stored_upside_down(data: h5py.Group) -> bool:
