@@ -1,0 +1,1 @@
+../../server/zenoh_config.py

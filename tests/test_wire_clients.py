@@ -1,0 +1,73 @@
+"""Clients that are not this project's Python: a raw-zenoh client written from
+docs/INTERFACES.md alone, and the tail-client distribution installed into a bare venv
+(no torch), both acting against a real tail-serve on loopback."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from server.client import PolicyClient, PolicyError
+from server.testkit import ServerProcess, make_adapter, make_base
+from server.zenoh_config import client_settings, free_port, loopback
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parent.parent
+CLIENTS = Path(__file__).resolve().parent / "wire_clients"
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wire")
+    folder = root / "adapters"
+    folder.mkdir()
+    model, fp = make_base(root / "base.safetensors")
+    make_adapter(folder / "spatial.safetensors", model, fp, "lora", seed=1)
+    port = free_port()
+    proc = ServerProcess(root / "base.safetensors", folder, port, root / "serve.log").start()
+    try:
+        with PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20) as client:
+            client.wait_for_replicas(timeout_s=60)
+    except PolicyError:
+        proc.stop()
+        pytest.fail("server did not come up: " + proc.log()[-2000:])
+    yield {"root": root, "endpoint": loopback(port)}
+    assert proc.stop() == 0, proc.log()[-2000:]
+
+
+def test_raw_zenoh_client_from_the_document_gets_an_action(served):
+    # -I: isolated mode, neither the repository nor the script's folder is on sys.path
+    res = subprocess.run([sys.executable, "-I", str(CLIENTS / "raw_act.py"), served["endpoint"]],
+                         capture_output=True, text=True, timeout=120, cwd=served["root"])
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["health_type"] == "info" and out["type"] == "act_reply", out
+    assert out["fields"]["adapter_id"] == "base" and out["fields"]["client_time_ns"] == 123
+    assert len(out["action"]) == 7 and all(-1e6 < a < 1e6 for a in out["action"])
+
+
+def test_tail_client_installs_into_a_bare_venv_and_acts(served, tmp_path):
+    src = tmp_path / "robot_client"
+    shutil.copytree(ROOT / "robot_client", src, symlinks=False)  # the links become the files they name
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    pip = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check",
+                          "-c", str(ROOT / "constraints.txt"), str(src)],
+                         capture_output=True, text=True, timeout=600)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    listed = subprocess.run([str(py), "-m", "pip", "list", "--format", "json"], capture_output=True, text=True,
+                            check=True).stdout
+    names = {p["name"].lower() for p in json.loads(listed)}
+    assert {"tail-client", "eclipse-zenoh", "numpy"} <= names and "torch" not in names, names
+    res = subprocess.run([str(py), "-I", str(CLIENTS / "robot_act.py"), served["endpoint"], "spatial"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["server_package"].startswith(str(venv)), out
+    assert out["adapter_id"] == "spatial" and out["adapter_version"] == 1 and out["steps"] == [0, 1, 2]
+    assert len(out["action"]) == 7

@@ -1,0 +1,35 @@
+"""Runs in a bare venv holding only the tail-client distribution: PolicyClient acts against a
+running tail-serve. Usage: python -I robot_act.py tcp/127.0.0.1:PORT ADAPTER"""
+import importlib.util
+import json
+import sys
+
+import numpy as np
+
+from server.client import PolicyClient
+from server.protocol import ActRequest
+from server.zenoh_config import client_settings
+
+
+def main() -> None:
+    endpoint, adapter = sys.argv[1], sys.argv[2]
+    absent = [m for m in ("torch", "mujoco", "libero", "robosuite", "h5py") if importlib.util.find_spec(m)]
+    assert not absent, f"the bare venv has {absent}"
+    with PolicyClient("tail", client_settings([endpoint]), timeout_s=30) as client:
+        client.wait_for_replicas(timeout_s=30)
+        size = client.health()["image_size"]
+        rng = np.random.default_rng(0)
+        replies = []
+        for step in range(3):
+            images = rng.integers(0, 256, (2, size, size, 3), dtype=np.uint8)
+            state = rng.standard_normal(9).astype(np.float32)
+            replies.append(client.act(ActRequest(adapter, "robot-0", step, images, state, "pick up the bowl",
+                                                 reset=step == 0)))
+    import server
+    print(json.dumps({"server_package": server.__file__, "adapter_id": replies[-1].adapter_id,
+                      "adapter_version": replies[-1].adapter_version, "steps": [r.step for r in replies],
+                      "action": replies[-1].action.tolist()}))
+
+
+if __name__ == "__main__":
+    main()
