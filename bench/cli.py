@@ -13,6 +13,7 @@ SUBCOMMANDS = {
     "render": "stock vs fast rendering frames/s and pixel difference",
     "serve": "tail-serve latency, throughput, batching and hot-swap figures",
     "train": "training samples/s and peak memory per method",
+    "fuzz": "hostile requests against tail-serve: answered, error codes, crashes, RSS",
 }
 
 

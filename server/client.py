@@ -86,7 +86,12 @@ class PolicyClient:
         for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
-            return reply.err.payload.to_bytes()
+            # tail-serve answers errors as TAIL messages in ok replies; an err reply is
+            # Zenoh's own (its query timeout, say), not a message of ours
+            text = " ".join(bytes(reply.err.payload.to_bytes()).decode("utf-8", "replace").split())[:200]
+            code = "timeout" if "timeout" in text.lower() else "zenoh_error"
+            raise PolicyError(code, f"zenoh error reply on {key} after {time.monotonic() - start:.2f} s: "
+                                    f"{text or 'no text'}")
         waited = time.monotonic() - start
         if waited < 0.9 * timeout:  # code stays "timeout" (retryable); the text says what happened
             raise PolicyError("timeout", f"no reply on {key} after {waited:.2f} s: nothing serves that key now "
