@@ -23,11 +23,13 @@ def fft_parameters(model) -> list[nn.Parameter]:
     return list(model.parameters())
 
 
-def pretrain_parameters(model, adapter_set) -> list[nn.Parameter]:
-    """Pretraining: CLIP towers frozen (their adapters train), every other module learnable."""
+def pretrain_parameters(model, adapter_set, train_towers: bool = False) -> list[nn.Parameter]:
+    """Pretraining: CLIP towers frozen (their adapters train), every other module learnable.
+    `train_towers`: the towers learn too (they were not initialised from CLIP: frozen random
+    towers would leave a random image encoder under every adapter)."""
     model.requires_grad_(True)
     for tower in CLIP_TOWERS:
-        getattr(model, tower).requires_grad_(False)
+        getattr(model, tower).requires_grad_(train_towers)
     own = [p for n, p in model.named_parameters() if p.requires_grad]
     return own + adapter_set.trainable_parameters()
 

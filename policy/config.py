@@ -14,7 +14,10 @@ from dataclasses import dataclass
 class PolicyConfig:
     # spatial encoder: CLIP ViT, shared by the two camera views
     image_size: int = 128
-    patch_size: int = 16
+    patch_size: int = 16  # the token grid's stride in pixels (CLIP's patch convolution, or the conv stem's)
+    vision_stem: str = "patch"  # "patch": CLIP's patch convolution; "conv": a small convolutional stem
+    vision_pool: str = "cls"    # "cls": the class token (CLIP); "cls+keypoints": plus spatial-softmax keypoints
+    keypoints: int = 32         # keypoints per view for "cls+keypoints"
     vision_width: int = 768
     vision_layers: int = 12
     vision_heads: int = 12
@@ -28,6 +31,7 @@ class PolicyConfig:
     # low-dimensional state encoder (learned from scratch)
     state_dim: int = 9  # joint states 7 + gripper states 2
     state_width: int = 64
+    state_fk: bool = False  # append the Panda's flange pose (policy/kinematics.py) to the state features
     # FiLM fusion: task embedding -> (gamma, beta) for image and state features
     film_layers: int = 2
     film_hidden: int = 64
@@ -42,6 +46,7 @@ class PolicyConfig:
     head_layers: int = 2
     gmm_modes: int = 5
     min_std: float = 1e-4
+    aux_l1: float = 0.0  # weight of an L1 term on the acted mode's mean, added to the NLL (0: the paper's loss)
     action_dim: int = 7
     n_views: int = 2  # agentview, eye-in-hand
 
@@ -54,6 +59,12 @@ class PolicyConfig:
                                    ("decoder", self.n_embd, self.n_head)):
             if width % heads:
                 problems.append(f"{name} width {width} is not divisible by its {heads} heads")
+        if self.vision_stem not in ("patch", "conv"):
+            problems.append(f"vision_stem must be 'patch' or 'conv', got {self.vision_stem!r}")
+        elif self.vision_stem == "conv" and (self.patch_size < 4 or self.patch_size & (self.patch_size - 1)):
+            problems.append(f"the conv stem needs a power-of-two patch_size >= 4, got {self.patch_size}")
+        if self.vision_pool not in ("cls", "cls+keypoints"):
+            problems.append(f"vision_pool must be 'cls' or 'cls+keypoints', got {self.vision_pool!r}")
         if self.film_layers < 1 or self.head_layers < 1:
             problems.append("film_layers and head_layers must be >= 1")
         if problems:
@@ -69,7 +80,13 @@ class PolicyConfig:
         return self.n_views * self.embed_dim + self.state_width
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        # fields added after the first base files are left out at their defaults, so those
+        # files (and their fingerprints, which hash this dict) stay valid
+        d = dataclasses.asdict(self)
+        for name in LATER_FIELDS:
+            if d[name] == _DEFAULTS[name]:
+                del d[name]
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -83,6 +100,10 @@ class PolicyConfig:
         return cls(**d)
 
 
+LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "state_fk", "aux_l1")
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
+
+
 def paper() -> PolicyConfig:
     # CLIP ViT-B/16 at 128 px (8x8 patches) + CLIP text tower: 149.5M.
     # GPT-2: 6 layers, 8 heads; width 544 (8 x 68) is the width at which 6 GPT-2 blocks
@@ -91,10 +112,15 @@ def paper() -> PolicyConfig:
 
 
 def small() -> PolicyConfig:
-    # 32-px patches (4 x 4 grid + class token) make the spatial encoder 4x cheaper than
-    # 16-px ones; a training step on 2 cores is dominated by the 16 image encodings per window.
+    # TAIL's structure at a width two CPU cores train (results/learning/ABLATIONS.md says
+    # what each departure from `paper` gave): a convolutional stem in front of the vision
+    # transformer (a 4 x 4 token grid at 128 px: an 8 x 8 grid cost 3.5x more per image
+    # for a step dominated by image encodings), the class token plus spatial-softmax
+    # keypoints per view, the flange pose from forward kinematics beside the 9-D state,
+    # and an L1 term on the acted mode's mean beside the GMM NLL.
     return PolicyConfig(
-        patch_size=32,
+        patch_size=32, vision_stem="conv", vision_pool="cls+keypoints", keypoints=32,
+        state_fk=True, min_std=1e-2, aux_l1=1.0,
         vision_width=128, vision_layers=4, vision_heads=4,
         vocab_size=514,  # the offline byte-level tokenizer's vocabulary (no BPE merges)
         text_width=128, text_layers=4, text_heads=4, embed_dim=128,

@@ -32,3 +32,15 @@ def gmm_mode_mean(dist: GMMParams) -> torch.Tensor:
     k = dist.logits.argmax(dim=-1)  # (B, T)
     idx = k[..., None, None].expand(*k.shape, 1, dist.means.shape[-1])
     return dist.means.gather(2, idx).squeeze(2)
+
+
+def gmm_mode_l1(dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean |action - mean of the most probable mode| over dimensions and (valid) steps.
+
+    The NLL alone is dominated by near-constant dimensions (rotations, the +-1 gripper): an
+    L1 on the mode the policy acts with weighs every dimension by its error in action units."""
+    err = (gmm_mode_mean(dist) - actions.float()).abs().mean(-1)  # (B, T)
+    if mask is None:
+        return err.mean()
+    m = mask.to(err.dtype)
+    return (err * m).sum() / m.sum().clamp_min(1.0)

@@ -10,6 +10,8 @@ the policy head read their parameters from it when the adapter carries its own c
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -17,48 +19,100 @@ import torch.nn.functional as F
 from adapters.bottleneck import bmm_linear
 from policy.blocks import Block
 from policy.config import PolicyConfig
-from policy.gmm import GMMParams, gmm_mode_mean, gmm_nll
+from policy.gmm import GMMParams, gmm_mode_l1, gmm_mode_mean, gmm_nll
+from policy.kinematics import FK_FEATURES, panda_fk_features
 from policy.tokenizer import CLIPTokenizer
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
+class ConvStem(nn.Module):
+    """A small convolutional stem (the `small` preset's tokeniser in place of CLIP's single
+    patch convolution): a stride-4 patchify convolution, then stride-2 3x3 convolutions
+    until the grid's stride is `patch_size`; GELU between. (N, 3, H, W) -> (N, P, width)."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        w, n_down = cfg.vision_width, int(math.log2(cfg.patch_size // 4))
+        widths = [max(8, w // 2 ** (n_down + 1 - i)) for i in range(n_down + 1)] + [w]  # e.g. 32, 64, 128
+        self.convs = nn.ModuleList([nn.Conv2d(3, widths[0], 4, 4)] + [
+            nn.Conv2d(a, b, 3, 2, padding=1) for a, b in zip(widths[:-1], widths[1:])][:n_down])
+        if widths[n_down] != w:
+            self.convs.append(nn.Conv2d(widths[n_down], w, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, conv in enumerate(self.convs):
+            x = conv(F.gelu(x) if i else x)
+        return x.flatten(2).transpose(1, 2)  # (N, P, width)
+
+
 class VisionTower(nn.Module):
-    """CLIP ViT: patches + class token, pre-LN, blocks, post-LN on the class token, projection."""
+    """CLIP ViT: patches + class token, pre-LN, blocks, post-LN on the class token, projection.
+
+    With `vision_stem="conv"` a ConvStem makes the patch tokens; with `vision_pool=
+    "cls+keypoints"` the projection also reads spatial-softmax keypoints over the tokens
+    (per keypoint channel, the softmax-weighted mean grid position, as robomimic's
+    SpatialSoftmax), which keep where things are in the view."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         w = cfg.vision_width
-        self.patch_embedding = nn.Conv2d(3, w, cfg.patch_size, cfg.patch_size, bias=False)
+        self.cfg = cfg
+        if cfg.vision_stem == "conv":
+            self.stem = ConvStem(cfg)
+        else:
+            self.patch_embedding = nn.Conv2d(3, w, cfg.patch_size, cfg.patch_size, bias=False)
         self.class_embedding = nn.Parameter(torch.randn(w) * w ** -0.5)
         self.position_embedding = nn.Parameter(torch.randn(cfg.n_patches + 1, w) * 0.02)
         self.pre_layrnorm = nn.LayerNorm(w, eps=1e-5)
         self.layers = nn.ModuleList(Block(w, cfg.vision_heads, 4 * w, "quick_gelu", 0.0, f"vision.{i}")
                                     for i in range(cfg.vision_layers))
         self.post_layernorm = nn.LayerNorm(w, eps=1e-5)
-        self.visual_projection = nn.Linear(w, cfg.embed_dim, bias=False)
+        pooled = w
+        if cfg.vision_pool == "cls+keypoints":
+            self.keypoint_logits = nn.Linear(w, cfg.keypoints)
+            side = cfg.image_size // cfg.patch_size
+            ys, xs = torch.meshgrid(torch.linspace(-1, 1, side), torch.linspace(-1, 1, side), indexing="ij")
+            self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), persistent=False)  # (P, 2)
+            pooled += 2 * cfg.keypoints
+        self.visual_projection = nn.Linear(pooled, cfg.embed_dim, bias=False)
         per_patch = lambda v: torch.tensor(v).repeat_interleave(cfg.patch_size ** 2)  # noqa: E731
         self.register_buffer("patch_mean", per_patch(CLIP_MEAN), persistent=False)  # (3 p p,), _patches order
         self.register_buffer("patch_std", per_patch(CLIP_STD), persistent=False)
+        self.register_buffer("pixel_mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, pixels: torch.Tensor, adapter=None, normalise: bool = True) -> torch.Tensor:
         """pixels (N, 3, H, W) in [0, 1], any memory layout -> (N, embed_dim)."""
+        return self.forward_embedded(self.embed(pixels, normalise), adapter)
+
+    def embed(self, pixels: torch.Tensor, normalise: bool = True) -> torch.Tensor:
+        """pixels (N, 3, H, W) in [0, 1] -> patch tokens (N, P, width), before the class token."""
+        if self.cfg.vision_stem == "conv":
+            x = (pixels - self.pixel_mean) / self.pixel_std if normalise else pixels
+            return self.stem(x.to(self.class_embedding.dtype).contiguous())
         x = self._patches(pixels)  # (N, P, 3 p p)
         if normalise:  # CLIP's per-channel normalisation, applied to each patch element: the same numbers
             x = (x - self.patch_mean) / self.patch_std
         w = self.patch_embedding.weight  # (width, 3, p, p), kept in Conv2d layout for CLIP weights
-        return self.forward_embedded(x.to(w.dtype) @ w.view(w.shape[0], -1).t(), adapter)
+        return x.to(w.dtype) @ w.view(w.shape[0], -1).t()
 
     def forward_embedded(self, x: torch.Tensor, adapter=None) -> torch.Tensor:
         """Patch embeddings (N, P, w), before the class token and positions -> (N, embed_dim)."""
         cls = self.class_embedding.expand(x.shape[0], 1, -1)
         x = self.pre_layrnorm(torch.cat([cls, x], dim=1) + self.position_embedding)
         last = len(self.layers) - 1
+        cls_only = self.cfg.vision_pool == "cls"
         for i, block in enumerate(self.layers):
-            # only the class token is read: the last block computes its output alone
-            x = block(x, causal=False, adapter=adapter, queries=1 if i == last else None)
-        return self.visual_projection(self.post_layernorm(x[:, 0]))
+            # when only the class token is read, the last block computes its output alone
+            x = block(x, causal=False, adapter=adapter, queries=1 if cls_only and i == last else None)
+        x = self.post_layernorm(x)
+        if cls_only:
+            return self.visual_projection(x[:, 0])
+        attn = torch.softmax(self.keypoint_logits(x[:, 1:]).float(), dim=1)  # (N, P, K): where each keypoint is
+        points = (attn.transpose(1, 2) @ self.grid).to(x.dtype)            # (N, K, 2) in [-1, 1]
+        return self.visual_projection(torch.cat([x[:, 0], points.flatten(1)], dim=-1))
 
     def _patches(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) -> (N, P, 3 p p) non-overlapping patches in (channel, row, column) order,
@@ -97,12 +151,18 @@ class TextTower(nn.Module):
 
 
 class StateEncoder(nn.Module):
+    """MLP on the 9-D state (joints 7 + gripper 2); with `state_fk`, on the state and the
+    flange pose the joints imply (policy/kinematics.py)."""
+
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
-        self.fc1 = nn.Linear(cfg.state_dim, cfg.state_width)
+        self.fk = cfg.state_fk
+        self.fc1 = nn.Linear(cfg.state_dim + (FK_FEATURES if cfg.state_fk else 0), cfg.state_width)
         self.fc2 = nn.Linear(cfg.state_width, cfg.state_width)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
+        if self.fk:
+            state = torch.cat([state, panda_fk_features(state[..., :7])], dim=-1)
         return self.fc2(F.relu(self.fc1(state)))
 
 
@@ -228,13 +288,31 @@ class TAILPolicy(nn.Module):
             task = self.encode_task(unique, adapter)[inverse]
         else:
             task = self.encode_task(ids, adapter)
-        return self.decode(self.encode_steps(batch["images"], batch["state"], task, adapter), adapter)
+        tokens = self.encode_steps(batch["images"], batch["state"], task, adapter)  # (B, F, n_embd)
+        if "window_index" not in batch:
+            return self.decode(tokens, adapter)
+        return self.decode_windows(tokens, batch["window_index"], batch["window_last"], adapter)
+
+    def decode_windows(self, tokens: torch.Tensor, index: torch.Tensor, last: torch.Tensor, adapter=None) -> GMMParams:
+        """Segments: each frame encoded once, then every target step decoded over exactly the
+        context window tail-serve would hold at that step.
+
+        tokens (B, F, D); index (B, L, context) frame positions of each target's window
+        (oldest first, padded past its end); last (B, L) the target's place in its window
+        -> GMM parameters (B, L, K, A), one per target step."""
+        B, L, C = index.shape
+        windows = tokens[torch.arange(B, device=tokens.device)[:, None, None], index]  # (B, L, C, D)
+        hidden = self.decoder(windows.flatten(0, 1), adapter)                         # (B*L, C, D)
+        read = hidden[torch.arange(B * L, device=tokens.device), last.flatten()]      # (B*L, D)
+        dist = self.head(read[:, None], adapter)
+        return GMMParams(*(t.view(B, L, *t.shape[2:]) for t in dist))
 
     @staticmethod
     def act_from(dist: GMMParams) -> torch.Tensor:
         """(B, 7): the mean of the most probable mode at the last step (deterministic)."""
         return gmm_mode_mean(dist)[:, -1]
 
-    @staticmethod
-    def loss(dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        return gmm_nll(dist, actions, mask)
+    def loss(self, dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The GMM's NLL (the paper's loss), plus `aux_l1` times the acted mode's L1 error."""
+        nll = gmm_nll(dist, actions, mask)
+        return nll + self.cfg.aux_l1 * gmm_mode_l1(dist, actions, mask) if self.cfg.aux_l1 else nll

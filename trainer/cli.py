@@ -33,6 +33,10 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
                    help="bf16 autocast or fp32; auto = bf16 for wide models (paper preset, GPU), fp32 for small")
     g.add_argument("--no-bf16", action="store_true", help="same as --precision fp32")
     g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
+    g.add_argument("--train-path", choices=("segments", "windows"), default="segments",
+                   help="segments: consecutive targets, each frame encoded once per epoch and every target "
+                        "decoded over the window tail-serve holds (default); windows: every 8-step window, "
+                        "loss on each of its steps")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     g.add_argument("--threads", type=int, default=None,
@@ -66,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="small", help="small | paper (default small)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a PolicyConfig field")
     p.add_argument("--init-base", default=None, help="start from this base instead of a random one")
+    p.add_argument("--towers", choices=("auto", "frozen", "train"), default="auto",
+                   help="the image and text towers during pretraining: frozen with LoRA (the paper's way, for "
+                        "CLIP towers) or trained; auto: frozen only when the towers came from CLIP (tail-train init --clip)")
     p.add_argument("--out", required=True, help="output folder; writes base.safetensors and pretrain.json")
     _train_args(p, epochs=100)
 
@@ -105,7 +112,7 @@ def _train_config(args):
                        warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, max_steps=args.max_steps,
                        bf16=False if args.no_bf16 else {"auto": None, "bf16": True, "fp32": False}[args.precision],
                        seed=args.seed, num_workers=args.num_workers,
-                       augment=not args.no_augment, progress=not args.no_progress)
+                       augment=not args.no_augment, progress=not args.no_progress, path=args.train_path)
 
 
 def _data_config(args):
@@ -146,7 +153,7 @@ def _run(args) -> int:
         if args.cmd == "pretrain":
             res = commands.run_pretrain(info, args.suite, args.data, args.preset, commands.parse_overrides(args.set),
                                         Path(args.out), _train_config(args), _data_config(args),
-                                        Path(args.init_base) if args.init_base else None)
+                                        Path(args.init_base) if args.init_base else None, args.towers)
             if info.is_main:
                 print(f"wrote {Path(args.out) / 'base.safetensors'} (fingerprint {res.get('fingerprint')})")
         elif args.cmd == "adapt":

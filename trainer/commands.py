@@ -10,13 +10,15 @@ import torch
 
 from adapters.file import load_adapter
 from adapters.merge import merge_lora
-from policy.checkpoint import load_base, save_base
+from policy.checkpoint import FORMAT as BASE_FORMAT, FORMAT_VERSION as BASE_FORMAT_VERSION
+from policy.checkpoint import CheckpointError, load_base, save_base
+from policy.safetensors_io import read_tail_file
 from policy.config import preset
 from policy.model import TAILPolicy
 from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
-from trainer.data import DataConfig, WindowDataset, load_suite
+from trainer.data import DataConfig, SegmentDataset, WindowDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.loop import Engine, TrainConfig, consolidate_ewc
 from trainer.methods import parse_method, pretrain_learner, stage_learner
@@ -51,41 +53,77 @@ def run_init(preset_name: str, overrides: dict, out: Path, seed: int, clip: str 
     return save_base(out, model, extra_meta={"preset": preset_name, "trained": trained})
 
 
+def towers_from_clip(base: Path | None) -> bool:
+    """Whether a base's image and text towers were initialised from CLIP weights."""
+    if base is None:
+        return False
+    _, meta = read_tail_file(Path(base), BASE_FORMAT, BASE_FORMAT_VERSION, "base checkpoint", CheckpointError)
+    return "clip:" in str(meta.get("trained", ""))
+
+
+class EpochMetrics:
+    """Per epoch: the GMM loss (training and validation) and the teacher-forced action error
+    per dimension on training and validation demos (Engine.action_error), logged and kept."""
+
+    TRAIN_ITEMS = 40  # segments of the training split scored each epoch (~1,000 steps)
+
+    def __init__(self, info: DistInfo, tasks, data_cfg: DataConfig):
+        self.info = info
+        self.train, self.val = SegmentDataset(tasks, "train", data_cfg), SegmentDataset(tasks, "val", data_cfg)
+        self.history = {"train_loss": [], "val_loss": [], "train_action_error": [], "val_action_error": [],
+                        "epoch_seconds": []}
+
+    def record(self, engine: Engine, epoch: int, train_loss: float, val_loss: float | None, seconds: float,
+               label: str) -> None:
+        h = self.history
+        h["train_loss"].append(train_loss)
+        h["val_loss"].append(val_loss)
+        h["train_action_error"].append(engine.action_error(self.train, self.TRAIN_ITEMS))
+        h["val_action_error"].append(engine.action_error(self.val))
+        h["epoch_seconds"].append(round(seconds, 2))
+        fmt = lambda e: "-" if e is None else "/".join(f"{v:.3f}" for v in e[:3]) + f" rot {max(e[3:6]):.3f} grip {e[6]:.3f}"  # noqa: E731
+        log(self.info, f"{label} epoch {epoch + 1}/{engine.epochs}: train {train_loss:.4f} "
+                       f"val {val_loss if val_loss is not None else float('nan'):.4f}; |action error| x/y/z "
+                       f"train {fmt(h['train_action_error'][-1])}, val {fmt(h['val_action_error'][-1])} ({seconds:.1f} s)")
+
+    def last(self) -> dict:
+        return {k: (v[-1] if v else None) for k, v in self.history.items() if k != "epoch_seconds"}
+
+
 def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overrides: dict, out: Path,
-                 cfg: TrainConfig, data_cfg: DataConfig, init_base: Path | None = None) -> dict:
+                 cfg: TrainConfig, data_cfg: DataConfig, init_base: Path | None = None, towers: str = "auto") -> dict:
     """The paper's pretraining: CLIP towers frozen with trainable LoRA, the rest learnable.
 
-    The towers' LoRA is merged into the base at the end, so base.safetensors is a plain
-    TAILPolicy that every later stage (and tail-serve) uses as is.
+    Towers that did not come from CLIP train with the rest (`towers="auto"`). The towers'
+    LoRA is merged into the base at the end, so base.safetensors is a plain TAILPolicy that
+    every later stage (and tail-serve) uses as is.
     """
     tasks = load_suite(data, suite, data_cfg)
     if init_base is not None:
         model, _ = load_base(init_base)
     else:
         model = build_model(preset_name, overrides, cfg.seed)
+    train_towers = towers == "train" or (towers == "auto" and not towers_from_clip(init_base))
     model.to(info.device)
     torch.manual_seed(cfg.seed)
-    learner = pretrain_learner(model)
+    learner = pretrain_learner(model, train_towers)
     learner.aset.to(info.device)
-    train, val = WindowDataset(tasks, "train", data_cfg), WindowDataset(tasks, "val", data_cfg)
+    train, val = training_data(tasks, "train", data_cfg, cfg.path), WindowDataset(tasks, "val", data_cfg)
     engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks])
-    log(info, f"pretrain: {len(tasks)} tasks, {len(train)} training windows, {len(val)} validation windows, "
-              f"{sum(p.numel() for p in learner.params) / 1e6:.2f}M trainable parameters, "
-              f"{engine.total_steps} steps")
-    history = {"train_loss": [], "val_loss": [], "epoch_seconds": []}
+    metrics = EpochMetrics(info, tasks, data_cfg)
+    log(info, f"pretrain: {len(tasks)} tasks, {len(train)} training {cfg.path}, {len(val)} validation windows, "
+              f"{sum(p.numel() for p in learner.params) / 1e6:.2f}M trainable parameters "
+              f"(towers {'trained' if train_towers else 'frozen, with LoRA'}), {engine.total_steps} steps")
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
-        history["train_loss"].append(engine.train_epoch(epoch))
-        history["val_loss"].append(engine.validate(val))
-        history["epoch_seconds"].append(round(time.perf_counter() - t0, 2))
-        log(info, f"pretrain epoch {epoch + 1}/{cfg.epochs}: train {history['train_loss'][-1]:.4f} "
-                  f"val {history['val_loss'][-1] if history['val_loss'][-1] is not None else float('nan'):.4f} "
-                  f"({history['epoch_seconds'][-1]:.1f} s)")
+        train_loss = engine.train_epoch(epoch)
+        metrics.record(engine, epoch, train_loss, engine.validate(val), time.perf_counter() - t0, "pretrain")
         if cfg.max_steps is not None and engine.step >= cfg.max_steps:
             break
+    history = metrics.history
     merged = merge_lora(model, learner.aset.weights())
     result = {"suite": suite, "tasks": art.task_list(tasks), "steps": engine.step, "merged_lora_sites": merged,
-              **history}
+              "towers": "trained" if train_towers else "frozen", "train_path": cfg.path, **history}
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
         model.cpu()
@@ -129,25 +167,24 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
         log(info, "adapt er: no --replay-suites given, so the replay buffer is empty (this is plain fft)")
     if spec.name == "er" and replay_suites:
         old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)]
-        replay = WindowDataset(old, "train", data_cfg, task_offset=len(tasks))
+        replay = training_data(old, "train", data_cfg, cfg.path, task_offset=len(tasks))
         replay_instr = [t.instruction for t in old]
-    train, val = WindowDataset(tasks, "train", data_cfg), WindowDataset(tasks, "val", data_cfg)
+    train, val = training_data(tasks, "train", data_cfg, cfg.path), WindowDataset(tasks, "val", data_cfg)
     engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks] + replay_instr, replay)
+    metrics = EpochMetrics(info, tasks, data_cfg)
     target = Path(out) / f"{name or suite}.safetensors"
     training = {"method": spec.name, "suite": suite, "stage": stage, "epochs": cfg.epochs,
                 "batch_size": cfg.batch_size, "lr": cfg.lr, "adapter_lr": cfg.adapter_lr, "weight_decay": cfg.weight_decay,
                 "init_from": str(init_from) if init_from else None}
-    log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} windows, "
+    log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} training {cfg.path}, "
               f"{sum(p.numel() for p in learner.params) / 1e6:.3f}M trainable parameters -> {target}")
-    history = {"train_loss": [], "val_loss": []}
+    history = metrics.history
     for epoch in range(cfg.epochs):
-        history["train_loss"].append(engine.train_epoch(epoch))
-        history["val_loss"].append(engine.validate(val))
-        log(info, f"epoch {epoch + 1}/{cfg.epochs}: train {history['train_loss'][-1]:.4f} "
-                  f"val {history['val_loss'][-1] if history['val_loss'][-1] is not None else float('nan'):.4f}")
+        t0 = time.perf_counter()
+        train_loss = engine.train_epoch(epoch)
+        metrics.record(engine, epoch, train_loss, engine.validate(val), time.perf_counter() - t0, "adapt")
         if save_every and (epoch + 1) % save_every == 0 and epoch + 1 < cfg.epochs and info.is_main:
-            art.write_artefact(target, model, learner, fp, suite, tasks, training,
-                               {"epoch": epoch + 1, **{k: v[-1] for k, v in history.items()}})
+            art.write_artefact(target, model, learner, fp, suite, tasks, training, {"epoch": epoch + 1, **metrics.last()})
             log(info, f"wrote {target} (epoch {epoch + 1})")
         if cfg.max_steps is not None and engine.step >= cfg.max_steps:
             break

@@ -29,7 +29,7 @@ from policy.checkpoint import load_base
 from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
-from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite
+from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import Engine, TrainConfig, consolidate_ewc
@@ -54,7 +54,7 @@ class ContinualConfig:
 class SuiteData:
     tasks: list[TaskDemos]
     sim_tasks: list[int]            # suite task index of each file (for simulation)
-    train: WindowDataset
+    train: torch.utils.data.Dataset  # trainer.data.training_data: windows or segments
     val: WindowDataset
 
 
@@ -63,7 +63,7 @@ def load_suites(cc: ContinualConfig, need_sim: bool) -> dict[str, SuiteData]:
     for suite in cc.suites:
         tasks = load_suite(cc.data, suite, cc.data_cfg)
         sim = match_files_to_tasks(suite, tasks) if need_sim else list(range(len(tasks)))
-        out[suite] = SuiteData(tasks, sim, WindowDataset(tasks, "train", cc.data_cfg),
+        out[suite] = SuiteData(tasks, sim, training_data(tasks, "train", cc.data_cfg, cc.train.path),
                                WindowDataset(tasks, "val", cc.data_cfg))
     return out
 
@@ -186,12 +186,13 @@ class MethodRun:
             return None
         return art.load_tensors(self.kept_path(self.cc.suites[k - 1]))[0]
 
-    def _replay(self, k: int) -> tuple[WindowDataset | None, list[str]]:
+    def _replay(self, k: int) -> tuple[torch.utils.data.Dataset | None, list[str]]:
         if self.spec.name != "er" or k == 0:
             return None, []
         tasks = [t for s in self.cc.suites[:k] for t in self.data[s].tasks]
         offset = len(self.data[self.cc.suites[k]].tasks)
-        return WindowDataset(tasks, "train", self.cc.data_cfg, task_offset=offset), [t.instruction for t in tasks]
+        return (training_data(tasks, "train", self.cc.data_cfg, self.cc.train.path, task_offset=offset),
+                [t.instruction for t in tasks])
 
     def _training_meta(self, suite: str, stage: int) -> dict:
         t = self.cc.train

@@ -260,5 +260,73 @@ class WindowDataset(torch.utils.data.Dataset):
         }
 
 
+class SegmentDataset(torch.utils.data.Dataset):
+    """Consecutive targets of a split, each frame encoded once (the faster training path).
+
+    An item is `segment` consecutive target steps of one demo plus the up to `window - 1`
+    steps before them, so every target is decoded over exactly the window tail-serve holds
+    at that step (TAILPolicy.decode_windows); an epoch visits each step once as a target.
+    Items: images uint8 (F, 2, H, W, 3) and state (F, 9) with F = segment + window - 1
+    (padded by repeating the last frame), actions (L, 7) and mask (L,) per target,
+    window_index (L, window) and window_last (L,) into the F frames, task.
+    """
+
+    def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, segment: int = 24, task_offset: int = 0):
+        self.tasks, self.cfg, self.split, self.task_offset, self.segment = tasks, cfg, split, task_offset, segment
+        index = [(ti, d, s) for ti, t in enumerate(tasks) for d in t.split[split]
+                 for s in range(0, len(t.actions[d]), segment)]
+        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
+        self.reader = _ImageReader(cfg.image_cache_bytes)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def demos(self) -> list[tuple[int, int]]:
+        return sorted({(int(t), int(d)) for t, d, _ in self.index})
+
+    def targets(self) -> int:
+        """Target steps in the split (each is one supervised step per epoch)."""
+        return int(sum(min(self.segment, len(self.tasks[t].actions[d]) - s) for t, d, s in self.index))
+
+    def __getitem__(self, i: int) -> dict:
+        ti, d, start = (int(x) for x in self.index[i])
+        task, C, L = self.tasks[ti], self.cfg.window, self.segment
+        n = len(task.actions[d])
+        first, stop = max(0, start - (C - 1)), min(n, start + L)
+        frames, valid = C - 1 + L, stop - start
+        imgs = self.reader.window(ti, task, d, first, stop)
+        state, action = task.states[d][first:stop], task.actions[d][start:stop]
+        if len(imgs) < frames:  # repeat the last frame; windows never read the padding
+            imgs = np.concatenate([imgs, np.repeat(imgs[-1:], frames - len(imgs), 0)])
+            state = np.concatenate([state, np.repeat(state[-1:], frames - len(state), 0)])
+        if valid < L:
+            action = np.concatenate([action, np.repeat(action[-1:], L - valid, 0)])
+        steps = np.minimum(start + np.arange(L), stop - 1)            # each target's step in the demo
+        window_first = np.maximum(0, steps - (C - 1))                  # the oldest step tail-serve holds
+        index = np.minimum(window_first[:, None] - first + np.arange(C), frames - 1)
+        mask = np.zeros(L, dtype=bool)
+        mask[:valid] = True
+        return {
+            "images": torch.from_numpy(np.ascontiguousarray(imgs)),
+            "state": torch.from_numpy(np.ascontiguousarray(state)),
+            "actions": torch.from_numpy(np.ascontiguousarray(action)),
+            "mask": torch.from_numpy(mask),
+            "window_index": torch.from_numpy(index.astype(np.int64)),
+            "window_last": torch.from_numpy((steps - window_first).astype(np.int64)),
+            "task": torch.tensor(ti + self.task_offset),
+        }
+
+
+def training_data(tasks: list[TaskDemos], split: str, cfg: DataConfig, path: str = "windows",
+                  task_offset: int = 0) -> torch.utils.data.Dataset:
+    """The dataset of a training path: "windows" (every 8-step window, the paper's way) or
+    "segments" (consecutive targets, each frame encoded once per epoch)."""
+    if path == "segments":
+        return SegmentDataset(tasks, split, cfg, task_offset=task_offset)
+    if path != "windows":
+        raise ValueError(f"unknown training path {path!r}; choose windows or segments")
+    return WindowDataset(tasks, split, cfg, task_offset=task_offset)
+
+
 def collate(items: list[dict]) -> dict:
     return {k: torch.stack([it[k] for it in items]) for k in items[0]}

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from trainer.augment import AugmentConfig, augment
+from policy.gmm import gmm_mode_mean
 from trainer.data import WindowDataset, collate
 from trainer.distributed import DistInfo, all_reduce_grads, all_reduce_sum, broadcast_params
 from trainer.methods import Learner, frozen_base
@@ -38,6 +39,7 @@ class TrainConfig:
     num_workers: int = 0
     augment: bool = True
     progress: bool = True
+    path: str = "windows"         # "windows" (every 8-step window) or "segments" (trainer/data.py)
 
 
 def plan_epoch(n_new: int, batch_size: int, seed: int, epoch: int, n_replay: int = 0) -> list[list[int]]:
@@ -86,8 +88,12 @@ def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, a
                              align_corners=False).view(b, t, v, 3, size, size)
     if aug is not None:
         imgs = augment(imgs, aug, generator, global_batch=global_batch, offset=offset)
-    return {"images": imgs, "state": raw["state"].to(device), "actions": raw["actions"].to(device),
-            "mask": raw["mask"].to(device), "token_ids": tokens(raw["task"])}
+    batch = {"images": imgs, "state": raw["state"].to(device), "actions": raw["actions"].to(device),
+             "mask": raw["mask"].to(device), "token_ids": tokens(raw["task"])}
+    for key in ("window_index", "window_last"):  # segments (trainer/data.py SegmentDataset)
+        if key in raw:
+            batch[key] = raw[key].to(device)
+    return batch
 
 
 def bf16_helps(model_cfg, device: torch.device) -> bool:
@@ -219,6 +225,31 @@ class Engine:
         loss_sum, count = all_reduce_sum(self.info, loss_sum), all_reduce_sum(self.info, count)
         self.model.train()
         return float(loss_sum / count.clamp_min(1.0))
+
+    @torch.no_grad()
+    def action_error(self, data, max_items: int | None = None) -> list[float] | None:
+        """Teacher-forced mean |action error| per action dimension (x, y, z, 3 rotations,
+        gripper): the acted mode's mean against the demonstrated action, every step fed the
+        true observations of its window. Unlike the NLL, it is in action units for each
+        dimension. `data`: a SegmentDataset (a window per target, as tail-serve holds)."""
+        n = len(data) if max_items is None else min(len(data), max_items)
+        if n == 0:
+            return None
+        self.model.eval()
+        err_sum, count = torch.zeros(self.model.cfg.action_dim, dtype=torch.float64), torch.zeros((), dtype=torch.float64)
+        size = max(1, self.cfg.batch_size // 2)
+        for lo in range(self.info.rank * size, n, size * self.info.world):
+            raw = collate([data[i] for i in range(lo, min(lo + size, n))])
+            batch = to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
+            with self._autocast():
+                dist = self.model(batch, adapter=self.learner.adapter())
+            act = gmm_mode_mean(type(dist)(*(t.float() for t in dist)))
+            m = batch["mask"].to(act.dtype)[..., None]
+            err_sum += ((act - batch["actions"].float()).abs() * m).sum(dim=(0, 1)).double().cpu()
+            count += m.sum().double().cpu()
+        err_sum, count = all_reduce_sum(self.info, err_sum), all_reduce_sum(self.info, count)
+        self.model.train()
+        return [round(float(v), 4) for v in err_sum / count.clamp_min(1.0)]
 
     # -- resume --------------------------------------------------------------------------
     def optimizer_state(self) -> tuple[dict[str, torch.Tensor], dict]:

@@ -127,9 +127,9 @@ class Learner:
             self.aset.load_tensors({k[len("aset."):]: v for k, v in tensors.items() if k.startswith("aset.")})
 
 
-def pretrain_learner(model: nn.Module) -> Learner:
+def pretrain_learner(model: nn.Module, train_towers: bool = False) -> Learner:
     aset = AdapterSet(model, pretrain_adapter_config()).to(next(model.parameters()).device)
-    return Learner("pretrain", pretrain_parameters(model, aset), aset=aset)
+    return Learner("pretrain", pretrain_parameters(model, aset, train_towers), aset=aset)
 
 
 def stage_learner(spec: MethodSpec, model: nn.Module, stage: int, prev_adapter: dict | None,

@@ -1,0 +1,58 @@
+"""Forward kinematics of the Franka Panda: the end-effector pose from the 7 joint angles.
+
+The scripted and human demonstrations move the hand in Cartesian space (OSC deltas), so
+the action is a simple function of where the hand is; the 9-D state carries only joint
+angles, from which a small network would have to learn the arm's kinematics. The `small`
+preset (`PolicyConfig.state_fk`) appends the flange pose computed here to the state
+instead. The wire format and the demonstration files keep the paper's 9-D state.
+
+Modified Denavit-Hartenberg parameters from Franka's documentation (robosuite's Panda
+model has the same link offsets): T_i = RotX(alpha) TransX(a) RotZ(q_i) TransZ(d).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+#            a        d       alpha
+PANDA_DH = ((0.0,     0.333,  0.0),
+            (0.0,     0.0,    -math.pi / 2),
+            (0.0,     0.316,  math.pi / 2),
+            (0.0825,  0.0,    math.pi / 2),
+            (-0.0825, 0.384,  -math.pi / 2),
+            (0.0,     0.0,    math.pi / 2),
+            (0.088,   0.0,    math.pi / 2))
+FLANGE_D = 0.107
+FK_FEATURES = 12  # flange position (3) + rotation matrix (9), in the robot base frame
+
+
+def _dh(q: torch.Tensor, a: float, d: float, alpha: float) -> torch.Tensor:
+    """(N,) joint angles -> (N, 4, 4) modified-DH link transforms."""
+    c, s = torch.cos(q), torch.sin(q)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    zero, one = torch.zeros_like(q), torch.ones_like(q)
+    rows = [torch.stack([c, -s, zero, zero + a], -1),
+            torch.stack([s * ca, c * ca, zero - sa, zero - d * sa], -1),
+            torch.stack([s * sa, c * sa, zero + ca, zero + d * ca], -1),
+            torch.stack([zero, zero, zero, one], -1)]
+    return torch.stack(rows, -2)
+
+
+def panda_flange_pose(joints: torch.Tensor) -> torch.Tensor:
+    """joints (..., 7) radians -> (..., 4, 4) flange pose in the robot base frame."""
+    shape = joints.shape[:-1]
+    q = joints.reshape(-1, 7).to(torch.float64 if joints.dtype == torch.float64 else torch.float32)
+    pose = torch.eye(4, dtype=q.dtype, device=q.device).expand(q.shape[0], 4, 4)
+    for i, (a, d, alpha) in enumerate(PANDA_DH):
+        pose = pose @ _dh(q[:, i], a, d, alpha)
+    flange = torch.eye(4, dtype=q.dtype, device=q.device)
+    flange[2, 3] = FLANGE_D
+    return (pose @ flange).reshape(*shape, 4, 4)
+
+
+def panda_fk_features(joints: torch.Tensor) -> torch.Tensor:
+    """joints (..., 7) -> (..., 12): flange position and flattened rotation matrix."""
+    pose = panda_flange_pose(joints)
+    feats = torch.cat([pose[..., :3, 3], pose[..., :3, :3].flatten(-2)], dim=-1)
+    return feats.to(joints.dtype)

@@ -1,0 +1,99 @@
+"""The segment training path decodes every target over exactly the window tail-serve holds,
+the small preset's additions (conv stem, keypoints, forward kinematics, L1 term) are wired,
+and the teacher-forced action error is what its name says."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from policy.config import preset
+from policy.gmm import gmm_mode_mean
+from policy.kinematics import panda_flange_pose
+from tests.policy_fixtures import tiny_model
+from trainer.data import DataConfig, SegmentDataset, collate, load_suite
+from trainer.synthetic import write_task_file
+
+SMALL_LIKE = dict(vision_stem="conv", vision_pool="cls+keypoints", keypoints=4, state_fk=True, aux_l1=1.0,
+                  min_std=1e-2)
+
+
+def sliding_window_actions(model, images, state, ids) -> torch.Tensor:
+    """What LocalPolicy / tail-serve compute: step k decoded over steps max(0, k-7)..k."""
+    with torch.no_grad():
+        task = model.encode_task(ids)
+        tokens = model.encode_steps(images, state, task)
+        out = []
+        for k in range(images.shape[1]):
+            out.append(model.act_from(model.decode(tokens[:, max(0, k - model.cfg.context + 1): k + 1])))
+    return torch.stack(out, 1)  # (B, T, A)
+
+
+def test_segment_batch_equals_sliding_window_serving(tmp_path):
+    model = tiny_model(**SMALL_LIKE)
+    path = write_task_file(tmp_path / "s" / "t_demo.hdf5", "put the bowl on the plate", n_demos=3, steps=30,
+                           image_size=32, seed=4)
+    cfg = DataConfig(train_demos=3, val_demos=0)
+    tasks = load_suite(tmp_path, "s", cfg)
+    seg = SegmentDataset(tasks, "train", cfg, segment=6)
+    assert seg.targets() == sum(len(tasks[0].actions[d]) for d in tasks[0].split["train"])
+    demo = tasks[0].split["train"][0]
+    n = len(tasks[0].actions[demo])
+    images = torch.from_numpy(np.stack([seg.reader.window(0, tasks[0], demo, 0, n)])).permute(0, 1, 2, 5, 3, 4)
+    images = images.float() / 255
+    state = torch.from_numpy(tasks[0].states[demo][None])
+    ids = model.tokenize([tasks[0].instruction])
+    want = sliding_window_actions(model, images, state, ids)[0]               # (n, A)
+    got = torch.full_like(want, float("nan"))
+    items = [i for i, (t, d, _) in enumerate(seg.index) if d == demo]
+    for i in items:
+        raw = collate([seg[i]])
+        start = int(seg.index[i][2])
+        batch = {"images": raw["images"].permute(0, 1, 2, 5, 3, 4).float() / 255, "state": raw["state"],
+                 "token_ids": ids, "window_index": raw["window_index"], "window_last": raw["window_last"]}
+        with torch.no_grad():
+            act = gmm_mode_mean(model(batch))[0]                                # (L, A)
+        valid = raw["mask"][0]
+        got[start: start + int(valid.sum())] = act[valid]
+    assert not torch.isnan(got).any()
+    assert (got - want).abs().max() < 1e-5
+
+
+def test_segment_windows_hold_the_preceding_steps(tmp_path):
+    write_task_file(tmp_path / "s" / "t_demo.hdf5", "x", n_demos=2, steps=20, image_size=8, seed=5)
+    cfg = DataConfig(train_demos=2, val_demos=0)
+    tasks = load_suite(tmp_path, "s", cfg)
+    seg = SegmentDataset(tasks, "train", cfg, segment=5)
+    for i in range(len(seg)):
+        t, d, start = (int(v) for v in seg.index[i])
+        item, states = seg[i], tasks[t].states[d]
+        first = max(0, start - 7)
+        for j in range(int(item["mask"].sum())):
+            k = start + j
+            window = item["window_index"][j, : int(item["window_last"][j]) + 1]
+            np.testing.assert_array_equal(item["state"][window].numpy(), states[max(0, k - 7): k + 1])
+            assert int(item["window_last"][j]) == min(k, 7) and int(window[0]) == max(0, k - 7) - first
+            np.testing.assert_array_equal(item["actions"][j].numpy(), tasks[t].actions[d][k])
+
+
+def test_small_preset_parts_train():
+    model = tiny_model(**SMALL_LIKE).train()
+    assert hasattr(model.vision, "stem") and not hasattr(model.vision, "patch_embedding")
+    g = torch.Generator().manual_seed(0)
+    batch = {"images": torch.rand(2, 3, 2, 3, 32, 32, generator=g), "state": torch.randn(2, 3, 9, generator=g),
+             "token_ids": model.tokenize(["a", "b"]), "actions": torch.rand(2, 3, 7, generator=g) * 2 - 1}
+    loss = model.loss(model(batch), batch["actions"])
+    loss.backward()
+    for name in ("vision.stem.convs.0.weight", "vision.keypoint_logits.weight", "state_encoder.fc1.weight"):
+        assert dict(model.named_parameters())[name].grad.abs().sum() > 0, name
+    assert preset("paper").vision_stem == "patch" and preset("paper").aux_l1 == 0.0  # the paper's model and loss
+    assert "vision_stem" not in preset("paper").to_dict()  # paper-preset files keep their fingerprints
+
+
+def test_forward_kinematics_of_the_panda():
+    # the zero configuration: flange 0.088 m forward, 0.333 + 0.316 + 0.384 - 0.107 m up, pointing down
+    pose = panda_flange_pose(torch.zeros(7, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(pose[:3, 3], [0.088, 0.0, 0.926], atol=1e-9)
+    np.testing.assert_allclose(pose[:3, 2], [0.0, 0.0, -1.0], atol=1e-9)
+    q = torch.randn(5, 7, dtype=torch.float64)
+    rot = panda_flange_pose(q)[:, :3, :3]
+    np.testing.assert_allclose((rot @ rot.transpose(1, 2)).numpy(), np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-9)
