@@ -3,9 +3,10 @@
 Checks, in order: magic and record framing, chunk CRCs and the data-section CRC (read
 sequentially with mcap's StreamReader), the summary CRC in the footer, the summary's
 statistics against the messages actually read, the required topics with their schema
-names and encodings, one message per step on each per-step topic at log time
-step x control period, and every image message (fields, base64, PNG/JPEG magic, and the
-registered Foxglove schema through jsonschema when it is installed).
+names and encodings (Foxglove's official protobuf schemas, our JSON schemas), one message
+per step on each per-step topic at the same wall-clock log time, and every message decoded
+with the schema the file carries: JSON ones validated against it (jsonschema), Foxglove ones
+parsed as protobuf, images also for a PNG/JPEG signature.
 
 A file whose writer was killed has no summary or footer: it is reported as truncated
 (invalid) but everything up to its last complete chunk is still read and summarised.
@@ -13,7 +14,6 @@ A file whose writer was killed has no summary or footer: it is reported as trunc
 
 from __future__ import annotations
 
-import base64
 import json
 import struct
 import zlib
@@ -26,11 +26,12 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from sim_client.mcap_log import (CAMERA_TOPICS, END_METADATA, IMAGE_SCHEMA_NAME, JSON_SCHEMAS,
-                                 PER_STEP_TOPICS, RESULT_TOPIC, START_METADATA)
+from sim_client.mcap_log import (CAMERA_TOPICS, END_METADATA, FOXGLOVE_TOPICS, JSON_SCHEMAS, LOG_TOPIC,
+                                 PER_STEP_TOPICS, RESULT_TOPIC, START_METADATA, MessageDecoder, foxglove_schema)
 
 _IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 _FOOTER_BODY = 8 + 8 + 4  # summary_start, summary_offset_start, summary_crc
+_YEAR_2001_NS = 978_307_200 * 10**9  # log times before this are not wall-clock times
 
 
 @dataclass
@@ -45,6 +46,7 @@ class McapReport:
     result: dict[str, Any] | None = None
     images_checked: int = 0
     schema_validated: bool = False  # messages checked against their registered JSON schemas
+    encodings: dict[str, str] = field(default_factory=dict)  # topic -> message encoding
 
     @property
     def valid(self) -> bool:
@@ -162,29 +164,31 @@ def _check_statistics(reading: _Reading, report: McapReport) -> None:
 
 def _check_topics(reading: _Reading, report: McapReport) -> dict[str, int]:
     by_topic = {c.topic: cid for cid, c in reading.channels.items()}
-    expected = {t: IMAGE_SCHEMA_NAME for t in CAMERA_TOPICS}
-    expected.update({t: name for t, (name, _) in JSON_SCHEMAS.items()})
-    for topic, schema_name in expected.items():
+    expected = {t: (foxglove_schema(cls)[0], "protobuf", "protobuf") for t, cls in FOXGLOVE_TOPICS.items()}
+    expected.update({t: (name, "jsonschema", "json") for t, (name, _) in JSON_SCHEMAS.items()})
+    required = {*CAMERA_TOPICS, LOG_TOPIC, *JSON_SCHEMAS}  # /tf and calibrations need a scene
+    for topic, (schema_name, schema_encoding, message_encoding) in expected.items():
         if topic not in by_topic:
-            report.errors.append(f"required topic {topic} is missing")
+            if topic in required:
+                report.errors.append(f"required topic {topic} is missing")
             continue
         channel = reading.channels[by_topic[topic]]
         schema = reading.schemas.get(channel.schema_id)
         name = schema.name if schema else "<none>"
         report.schemas[topic] = name
+        report.encodings[topic] = channel.message_encoding
         if name != schema_name:
             report.errors.append(f"{topic} has schema {name!r}, expected {schema_name!r}")
-        if schema and schema.encoding != "jsonschema":
-            report.errors.append(f"{topic} schema encoding is {schema.encoding!r}, expected 'jsonschema'")
-        if channel.message_encoding != "json":
-            report.errors.append(f"{topic} message encoding is {channel.message_encoding!r}, expected 'json'")
+        if schema and schema.encoding != schema_encoding:
+            report.errors.append(f"{topic} schema encoding is {schema.encoding!r}, expected {schema_encoding!r}")
+        if channel.message_encoding != message_encoding:
+            report.errors.append(f"{topic} message encoding is {channel.message_encoding!r}, "
+                                 f"expected {message_encoding!r}")
     report.counts = {c.topic: reading.counts.get(cid, 0) for cid, c in reading.channels.items()}
     return by_topic
 
 
 def _check_steps(reading: _Reading, by_topic: dict[str, int], report: McapReport) -> None:
-    meta = reading.metadata.get(END_METADATA) or reading.metadata.get(START_METADATA) or {}
-    period = int(meta.get("control_period_ns", "0") or 0)
     if RESULT_TOPIC in by_topic:
         results = reading.messages.get(by_topic[RESULT_TOPIC], [])
         if len(results) == 1:
@@ -192,23 +196,32 @@ def _check_steps(reading: _Reading, by_topic: dict[str, int], report: McapReport
         elif not report.truncated:
             report.errors.append(f"{RESULT_TOPIC} has {len(results)} messages, expected 1")
     steps = int(report.result["steps"]) if report.result else None
+    step_times = None
     for topic in PER_STEP_TOPICS:
         if topic not in by_topic:
             continue
         times = reading.times.get(by_topic[topic], [])
         if steps is not None and len(times) != steps:
             report.errors.append(f"{topic} has {len(times)} messages for {steps} steps")
-        if period and sorted(times) != [k * period for k in range(len(times))]:
-            report.errors.append(f"{topic} log times are not one per step at step x {period} ns")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            report.errors.append(f"{topic} log times do not increase step by step")
+        if times and times[0] < _YEAR_2001_NS:
+            report.errors.append(f"{topic} log times are not wall-clock times (first is {times[0]} ns)")
+        n = min(len(times), len(step_times)) if step_times is not None else 0
+        if step_times is not None and times[:n] != step_times[:n]:
+            report.errors.append(f"{topic} log times differ from the other per-step topics'")
+        step_times = times if step_times is None else step_times
 
 
 def _check_messages(reading: _Reading, by_topic: dict[str, int], report: McapReport) -> None:
-    """Every message against its channel's registered JSON schema (when jsonschema is
-    installed); images also for base64 data with a PNG/JPEG signature."""
+    """Every message decoded with the schema the file carries: JSON ones validated against
+    it (when jsonschema is installed), protobuf ones parsed; images also for a PNG/JPEG
+    signature."""
     try:
         import jsonschema
     except ImportError:
         jsonschema = None
+    decode = MessageDecoder()
     for topic, channel_id in sorted(by_topic.items()):
         channel = reading.channels[channel_id]
         schema = reading.schemas.get(channel.schema_id)
@@ -218,36 +231,32 @@ def _check_messages(reading: _Reading, by_topic: dict[str, int], report: McapRep
             report.schema_validated = True
         is_image = topic in CAMERA_TOPICS
         for i, data in enumerate(reading.messages.get(channel_id, [])):
-            problem = _message_problem(data, validator, schema.name if schema else "", is_image)
+            problem = _message_problem(decode, schema, channel, data, validator, is_image)
             if problem:
                 report.errors.append(f"{topic} message {i}: {problem}")
                 break
             report.images_checked += is_image
 
 
-def _message_problem(data: bytes, validator: Any, schema_name: str, is_image: bool) -> str:
+def _message_problem(decode: MessageDecoder, schema: Any, channel: Any, data: bytes, validator: Any,
+                     is_image: bool) -> str:
     try:
-        msg = json.loads(data)
-    except ValueError as e:
-        return f"not JSON ({e})"
+        msg = decode(schema, channel, data)
+    except Exception as e:  # noqa: BLE001 (JSON, protobuf or missing-decoder errors alike)
+        return f"cannot decode as {channel.message_encoding} ({type(e).__name__}: {e})"
     if validator is not None:
         errors = sorted(validator.iter_errors(msg), key=lambda e: list(e.path))
         if errors:
-            return f"violates {schema_name}: {errors[0].message}"
+            return f"violates {schema.name}: {errors[0].message}"
     if not is_image:
         return ""
-    for key in ("timestamp", "frame_id", "data", "format"):
-        if key not in msg:
-            return f"missing field {key!r}"
-    magic = _IMAGE_MAGIC.get(msg["format"])
+    if not msg.frame_id:
+        return "image has no frame_id"
+    magic = _IMAGE_MAGIC.get(msg.format)
     if magic is None:
-        return f"format {msg['format']!r} is not png or jpeg"
-    try:
-        raw = base64.b64decode(msg["data"], validate=True)
-    except ValueError:
-        return "data is not valid base64"
-    if not raw.startswith(magic):
-        return f"data does not start with the {msg['format']} signature"
+        return f"format {msg.format!r} is not png or jpeg"
+    if not bytes(msg.data).startswith(magic):
+        return f"data does not start with the {msg.format} signature"
     return ""
 
 
@@ -298,9 +307,9 @@ def format_report(report: McapReport) -> str:
     else:
         lines.append(f"result: none ({report.steps} complete steps readable)")
     lines.append(f"chunks: {report.chunks}, images checked: {report.images_checked}"
-                 f"{', every message validated against its registered JSON schema' if report.schema_validated else ''}")
+                 f"{', every message decoded with its schema' if report.schema_validated else ''}")
     for topic, n in sorted(report.counts.items()):
-        lines.append(f"  {topic:34s} {n:5d}  {report.schemas.get(topic, '')}")
+        lines.append(f"  {topic:42s} {n:5d}  {report.schemas.get(topic, ''):28s} {report.encodings.get(topic, '')}")
     if report.valid:
         lines.append("valid: yes")
     else:

@@ -4,41 +4,59 @@ One file per episode, zstd chunks. The writer closes a chunk every `flush_every`
 flushes it to disk, so a client killed mid-episode leaves a file that a streaming reader
 reads up to its last complete chunk (it only lacks the summary and footer).
 
-Topics (log time = simulation time = step index x control period):
-  /observation/images/agentview    foxglove.CompressedImage (jsonschema / json, base64 PNG or JPEG)
-  /observation/images/eye_in_hand  foxglove.CompressedImage
-  /observation/state               tail.ObservationState
-  /action                          tail.Action
-  /policy/timing                   tail.PolicyTiming
-  /episode/result                  tail.EpisodeResult (one message, at the end)
+Log times are wall-clock (UTC ns, steady within the file): every message of one step has
+that step's time, and the step index is in each tail.* message. Foxglove topics use the
+official schemas of the `foxglove-sdk` package (protobuf):
+  /observation/images/agentview              foxglove.CompressedImage (PNG or JPEG)
+  /observation/images/eye_in_hand            foxglove.CompressedImage
+  /observation/images/<view>/calibration     foxglove.CameraCalibration (once, at step 0)
+  /tf                                        foxglove.FrameTransforms (world, robot0_base,
+                                             end_effector and both cameras, per step)
+  /log                                       foxglove.Log (instruction, adapter changes, result)
+and our own messages are JSON with a JSON schema:
+  /observation/state                         tail.ObservationState
+  /action                                    tail.Action
+  /policy/timing                             tail.PolicyTiming
+  /episode/result                            tail.EpisodeResult (one message, at the end)
+/tf and the calibrations need the scene (`EpisodeRecorder(..., scene=task_env)`).
 Metadata records: "tail.episode_start" when the file opens (so a killed file still says
 what it was) and "tail.episode" when it is finished (the same fields plus the outcome).
+`docs/foxglove_layout.json` is a Foxglove layout for these topics.
 """
 
 from __future__ import annotations
 
-import base64
 import io
 import json
+import time
 from dataclasses import asdict, dataclass, field
-from importlib import resources
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from foxglove.messages import CameraCalibration, CompressedImage, FrameTransforms, Log, LogLevel
 from mcap.writer import CompressionType, Writer
 from PIL import Image
+
+from sim_client import mcap_scene
 
 IMAGE_SCHEMA_NAME = "foxglove.CompressedImage"
 CAMERA_TOPICS = ("/observation/images/agentview", "/observation/images/eye_in_hand")
 CAMERA_FRAMES = ("agentview", "eye_in_hand")
+CALIBRATION_TOPICS = tuple(f"{t}/calibration" for t in CAMERA_TOPICS)
+TF_TOPIC = "/tf"
+LOG_TOPIC = "/log"
+FOXGLOVE_TOPICS: dict[str, type] = {  # topic -> the foxglove-sdk message class it carries
+    **{t: CompressedImage for t in CAMERA_TOPICS}, **{t: CameraCalibration for t in CALIBRATION_TOPICS},
+    TF_TOPIC: FrameTransforms, LOG_TOPIC: Log}
+LOG_NAME = "tail-sim"
 STATE_TOPIC = "/observation/state"
 ACTION_TOPIC = "/action"
 TIMING_TOPIC = "/policy/timing"
 RESULT_TOPIC = "/episode/result"
 PER_STEP_TOPICS = (*CAMERA_TOPICS, STATE_TOPIC, ACTION_TOPIC, TIMING_TOPIC)
-REQUIRED_TOPICS = (*PER_STEP_TOPICS, RESULT_TOPIC)
+REQUIRED_TOPICS = (*PER_STEP_TOPICS, RESULT_TOPIC, LOG_TOPIC)
 START_METADATA = "tail.episode_start"
 END_METADATA = "tail.episode"
 # robosuite / LIBERO run the controller at 20 Hz.
@@ -116,9 +134,10 @@ def package_version() -> str:
         return "0+unknown"
 
 
-def compressed_image_schema() -> bytes:
-    """Foxglove's published CompressedImage JSON schema, shipped with the package."""
-    return (resources.files("sim_client") / "schemas" / "foxglove.CompressedImage.json").read_bytes()
+def foxglove_schema(message_class: type) -> tuple[str, str, bytes]:
+    """(name, encoding, data) of a foxglove-sdk message class's official schema."""
+    schema = message_class.get_schema()
+    return schema.name, schema.encoding, bytes(schema.data)
 
 
 @dataclass
@@ -156,8 +175,30 @@ def encode_image(image: np.ndarray, fmt: str = "png", jpeg_quality: int = 90) ->
     return buf.getvalue()
 
 
-def _stamp(ns: int) -> dict[str, int]:
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+class MessageDecoder:
+    """Decodes the messages of these files: JSON ones to dicts, Foxglove ones to protobuf
+    objects built from the schema the file itself carries (mcap-protobuf-support)."""
+
+    def __init__(self) -> None:
+        from mcap_protobuf.decoder import DecoderFactory
+
+        self._factory = DecoderFactory()
+        self._decoders: dict[int, Any] = {}
+
+    def __call__(self, schema: Any, channel: Any, data: bytes) -> Any:
+        if channel.message_encoding == "json":
+            return json.loads(data)
+        if schema is None or schema.id not in self._decoders:
+            decoder = self._factory.decoder_for(channel.message_encoding, schema) if schema else None
+            if decoder is None:
+                raise ValueError(f"{channel.topic}: no decoder for {channel.message_encoding!r} messages")
+            self._decoders[schema.id] = decoder
+        return self._decoders[schema.id](data)
+
+
+def decode_image(msg: Any) -> np.ndarray:
+    """A decoded foxglove.CompressedImage -> uint8 (H, W, 3)."""
+    return np.asarray(Image.open(io.BytesIO(bytes(msg.data))).convert("RGB"))
 
 
 def _floats(values: Any) -> list[float]:
@@ -169,15 +210,20 @@ class EpisodeRecorder:
     Ctrl-C included) finishes the file with a result, so it always gets its summary."""
 
     def __init__(self, path: str | Path, info: EpisodeInfo, image_format: str = "png",
-                 flush_every: int = 1):
+                 flush_every: int = 1, scene: Any = None):
+        """scene: the TaskEnv (or anything with `.sim`) whose poses and cameras go to /tf and
+        the calibrations; None records without them."""
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image format must be png or jpeg, not {image_format!r}")
         self.path = Path(path)
         self.info = info
         self.image_format = image_format
         self.flush_every = max(1, int(flush_every))
+        self.scene = scene
         self.steps_logged = 0
         self.finished = False
+        self._wall0, self._mono0, self._last_ns = time.time_ns(), time.monotonic_ns(), 0
+        self._answered: tuple | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         # chunk_size is large on purpose: chunks are cut by flush(), every flush_every steps.
@@ -191,23 +237,36 @@ class EpisodeRecorder:
 
     def _register_channels(self) -> dict[str, int]:
         channels: dict[str, int] = {}
-        image_schema = self._writer.register_schema(IMAGE_SCHEMA_NAME, "jsonschema",
-                                                    compressed_image_schema())
-        for topic in CAMERA_TOPICS:
-            channels[topic] = self._writer.register_channel(topic, "json", image_schema)
+        schema_ids: dict[type, int] = {}
+        for topic, cls in FOXGLOVE_TOPICS.items():
+            if self.scene is None and cls in (CameraCalibration, FrameTransforms):
+                continue
+            if cls not in schema_ids:
+                name, encoding, data = foxglove_schema(cls)
+                schema_ids[cls] = self._writer.register_schema(name, encoding, data)
+            channels[topic] = self._writer.register_channel(topic, "protobuf", schema_ids[cls])
         for topic, (name, schema) in JSON_SCHEMAS.items():
             schema_id = self._writer.register_schema(name, "jsonschema",
                                                      json.dumps(schema).encode())
             channels[topic] = self._writer.register_channel(topic, "json", schema_id)
         return channels
 
-    def time_ns(self, step: int) -> int:
-        return int(step) * int(self.info.control_period_ns)
+    def now_ns(self) -> int:
+        """Wall-clock ns, steady within the file (from the monotonic clock), always increasing."""
+        t = self._wall0 + time.monotonic_ns() - self._mono0
+        self._last_ns = max(t, self._last_ns + 1)
+        return self._last_ns
 
-    def _add(self, topic: str, t_ns: int, message: dict[str, Any]) -> None:
-        data = json.dumps(message, separators=(",", ":")).encode()
+    def _add(self, topic: str, t_ns: int, message: dict[str, Any] | Any) -> None:
+        data = (json.dumps(message, separators=(",", ":")).encode() if isinstance(message, dict)
+                else message.encode())
         self._writer.add_message(self._channels[topic], log_time=t_ns, data=data,
                                  publish_time=t_ns)
+
+    def log_line(self, t_ns: int, text: str, level: Any = LogLevel.Info) -> None:
+        """One foxglove.Log line on /log."""
+        self._add(LOG_TOPIC, t_ns, Log(timestamp=mcap_scene.stamp(t_ns), level=level, message=text,
+                                       name=LOG_NAME, file="", line=0))
 
     def log_step(self, step: int, images: np.ndarray, state: np.ndarray, action: np.ndarray,
                  timing: dict[str, Any]) -> None:
@@ -215,14 +274,16 @@ class EpisodeRecorder:
         how long it took. images: uint8 (2, H, W, 3) = (agentview, eye_in_hand)."""
         if self.finished:
             raise RuntimeError("episode recorder already finished")
-        t = self.time_ns(step)
+        t = self.now_ns()
+        if self.steps_logged == 0:
+            self._first_step(t, images)
+        self._log_adapter_change(t, step, timing)
         for topic, frame, image in zip(CAMERA_TOPICS, CAMERA_FRAMES, images):
-            self._add(topic, t, {
-                "timestamp": _stamp(t),
-                "frame_id": frame,
-                "data": base64.b64encode(encode_image(image, self.image_format)).decode("ascii"),
-                "format": self.image_format,
-            })
+            self._add(topic, t, CompressedImage(timestamp=mcap_scene.stamp(t), frame_id=frame,
+                                                data=encode_image(image, self.image_format),
+                                                format=self.image_format))
+        if self.scene is not None:
+            self._add(TF_TOPIC, t, mcap_scene.transforms(self.scene.sim, t))
         state = _floats(state)
         self._add(STATE_TOPIC, t, {"step": step, "joint_states": state[:7],
                                    "gripper_states": state[7:9]})
@@ -231,6 +292,28 @@ class EpisodeRecorder:
         self.steps_logged += 1
         if self.steps_logged % self.flush_every == 0:
             self.flush()
+
+    def _first_step(self, t: int, images: np.ndarray) -> None:
+        info = self.info
+        self.log_line(t, f"suite {info.suite} task {info.task_index} init {info.init_index}: "
+                         f"instruction: {info.instruction}")
+        if self.scene is not None:
+            height, width = int(images.shape[1]), int(images.shape[2])
+            for topic, frame in zip(CALIBRATION_TOPICS, CAMERA_FRAMES):
+                self._add(topic, t, mcap_scene.calibration(self.scene.sim, frame, width, height, t))
+
+    def _log_adapter_change(self, t: int, step: int, timing: dict[str, Any]) -> None:
+        who = (timing.get("adapter_id"), timing.get("adapter_version"))
+        if who == self._answered:
+            return
+        text = f"step {step}: answered by adapter {who[0]} version {who[1] or '-'}"
+        if self._answered is not None:
+            text += f" (was {self._answered[0]} version {self._answered[1] or '-'})"
+        mismatch = bool(timing.get("version_mismatch"))
+        if mismatch:
+            text += f", expected version {timing.get('expected_adapter_version')}"
+        self.log_line(t, text, LogLevel.Warning if mismatch else LogLevel.Info)
+        self._answered = who
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS, so a kill loses at most this chunk."""
@@ -243,7 +326,12 @@ class EpisodeRecorder:
             return
         self.finished = True
         steps = int(result.get("steps", self.steps_logged))
-        self._add(RESULT_TOPIC, self.time_ns(steps), result)
+        t = self.now_ns()
+        success = bool(result.get("success", False))
+        reason = f": {result['failure_reason']}" if result.get("failure_reason") else ""
+        self.log_line(t, f"result: {'success' if success else 'failed'} ({result.get('status', '')}) after "
+                         f"{steps} steps{reason}", LogLevel.Info if success else LogLevel.Warning)
+        self._add(RESULT_TOPIC, t, result)
         meta = self.info.as_metadata()
         meta.update({
             "success": str(bool(result.get("success", False))).lower(),

@@ -157,7 +157,7 @@ def worker_main(config: RunConfig) -> int:
                                        session_id=job.session_id,
                                        renderer="fast" if config.fast_render else "stock",
                                        control_period_ns=int(1e9 / env.libero_env.control_freq))
-                    recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format)
+                    recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format, scene=env)
                 report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
                                      session_id=job.session_id, should_stop=lambda: stop["requested"])
             except EpisodeInterrupted as e:

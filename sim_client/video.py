@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import base64
 import importlib.util
-import io
-import json
 from pathlib import Path
 
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
-from PIL import Image
 
-from sim_client.mcap_log import CAMERA_TOPICS, DEFAULT_CONTROL_PERIOD_NS
+from sim_client.mcap_log import CAMERA_TOPICS, DEFAULT_CONTROL_PERIOD_NS, MessageDecoder, decode_image
 
 
 class VideoError(ValueError):
@@ -29,19 +25,22 @@ def mp4_writer_available() -> bool:
 def read_frames(path: str | Path) -> list[np.ndarray]:
     """Side-by-side frames (H, 2W, 3), one per step present on both camera topics.
     Reads sequentially, so a truncated file gives the frames up to its last chunk."""
-    topics_by_channel: dict[int, str] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
     images: dict[str, dict[int, np.ndarray]] = {t: {} for t in CAMERA_TOPICS}
+    decode = MessageDecoder()
     with open(path, "rb") as f:
         try:
             for record in StreamReader(f).records:
-                if isinstance(record, Channel):
-                    topics_by_channel[record.id] = record.topic
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
                 elif isinstance(record, Message):
-                    topic = topics_by_channel.get(record.channel_id)
-                    if topic in images:
-                        msg = json.loads(record.data)
-                        pil = Image.open(io.BytesIO(base64.b64decode(msg["data"])))
-                        images[topic][record.log_time] = np.asarray(pil.convert("RGB"))
+                    channel = channels.get(record.channel_id)
+                    if channel is not None and channel.topic in images:
+                        msg = decode(schemas.get(channel.schema_id), channel, record.data)
+                        images[channel.topic][record.log_time] = decode_image(msg)
         except EndOfFile:
             pass  # killed writer: keep what was complete
         except (McapError, ValueError) as e:

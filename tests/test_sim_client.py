@@ -166,7 +166,7 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
     from mcap.reader import make_reader
 
     from sim_client.mcap_inspect import inspect_mcap
-    from sim_client.mcap_log import PER_STEP_TOPICS, RESULT_TOPIC
+    from sim_client.mcap_log import CALIBRATION_TOPICS, LOG_TOPIC, PER_STEP_TOPICS, RESULT_TOPIC, TF_TOPIC
 
     namespace, endpoint = cli_server
     proc = subprocess.run(_run_args(namespace, endpoint, tmp_path, 20), cwd=REPO,
@@ -191,7 +191,8 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
                 assert timing["backend"] == "remote" and timing["adapter_version"] == "1"
                 assert timing["server_latency_ms"] > 0 and timing["client_latency_ms"] >= timing["server_latency_ms"]
         meta = {m.name: m.metadata for m in reader.iter_metadata()}["tail.episode"]
-    assert counts == {**{t: steps for t in PER_STEP_TOPICS}, RESULT_TOPIC: 1}
+    assert counts == {**{t: steps for t in PER_STEP_TOPICS}, RESULT_TOPIC: 1, TF_TOPIC: steps, LOG_TOPIC: 3,
+                      **{t: 1 for t in CALIBRATION_TOPICS}}
     assert meta["base_fingerprint"] == served.fingerprint and meta["adapter_version"] == "1"
     assert meta["init_index"] == "40" and meta["suite"] == "spatial"
     assert inspect_mcap(path).valid
@@ -352,18 +353,16 @@ def test_fallback_then_hot_swapped_versions_are_logged_and_recorded(served, env,
 
 
 def _episode_frames(make_reader, path: Path):
-    import base64
-    import io
+    from sim_client.mcap_log import CAMERA_TOPICS, MessageDecoder, decode_image
 
-    from PIL import Image
-
+    decode = MessageDecoder()
     images: dict[int, list] = {}
     states, actions = [], []
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages():
-            msg = json.loads(message.data)
-            if channel.topic.startswith("/observation/images/"):
-                img = np.asarray(Image.open(io.BytesIO(base64.b64decode(msg["data"]))).convert("RGB"))
+        for schema, channel, message in make_reader(f).iter_messages():
+            msg = decode(schema, channel, message.data)
+            if channel.topic in CAMERA_TOPICS:
+                img = decode_image(msg)
                 images.setdefault(message.log_time, []).append((channel.topic, img))
             elif channel.topic == "/observation/state":
                 states.append(np.array(msg["joint_states"] + msg["gripper_states"], dtype=np.float32))
