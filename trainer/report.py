@@ -1,23 +1,13 @@
 """results.json, the markdown table (like the paper's table 2) and the plots
-(success over training like figures 4-5, train/validation loss like figure 6)."""
+(success over training like figures 4-5 with episode counts and Wilson 95% intervals, the
+stage x suite success heatmap, train/validation loss like figure 6; trainer.report_plots)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 from trainer import artefacts as art
 from trainer.metrics import markdown_table, summary
-
-
-def _save_epoch_plot(fig, ax, path, ylabel: str) -> None:
-    """The shared x axis (epochs over all stages), legend and file of the training plots."""
-    import matplotlib.pyplot as plt
-
-    ax.set_xlabel("epoch (cumulative over stages)")
-    ax.set_ylabel(ylabel)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+from trainer.report_plots import plot_losses, plot_success, plot_success_matrix
 
 
 def _kept_record(stage: dict, suite: str) -> dict | None:
@@ -46,6 +36,23 @@ def replay_checks(hist: list[dict], suites: list[str]) -> list[dict]:
     return out
 
 
+def _counts(rec: dict | None) -> list[int] | None:
+    return [int(rec["successes"]), int(rec["episodes"])] if rec and rec.get("episodes") else None
+
+
+def evaluation_counts(hist: list[dict], suites: list[str], packnet: bool = False) -> tuple[list, list]:
+    """[successes, episodes] (None where unknown) of each point of `curves` and each cell of
+    `success`, from the evaluation records the progress keeps."""
+    curve_counts, matrix = [], []
+    for k, st in enumerate(hist):
+        own = [r for r in st.get("evals", []) if r["suite"] == suites[k]]
+        back = [r for r in st.get("evals", []) if r["suite"] != suites[k]][:k]
+        curve_counts.append([_counts(r) for r in own[: len(st.get("curve", []))]])
+        kept = own[len(st.get("curve", [])) - 1] if packnet and own else _kept_record(st, suites[k])
+        matrix.append([_counts(r) for r in back] + [None] * (k - len(back)) + [_counts(kept)])
+    return curve_counts, matrix
+
+
 def episode_counts(hist: list[dict]) -> dict:
     """Evaluation episodes run and won over the whole curriculum (every evaluation)."""
     recs = [r for st in hist for r in st.get("evals", [])]
@@ -71,6 +78,10 @@ def method_results(prog: dict, n_suites: int) -> dict:
            "curves": curves, "eval_epochs": [h["eval_epochs"] for h in hist],
            "train_loss": [h["train_loss"] for h in hist], "val_loss": [h["val_loss"] for h in hist],
            "replay_checks": replay_checks(hist, prog.get("suites", [])), "episode_counts": episode_counts(hist)}
+    if len(prog.get("suites", [])) >= len(hist):
+        curve_counts, matrix = evaluation_counts(hist, prog["suites"], prog.get("method") == "packnet")
+        out["curve_counts"] = curve_counts
+        out["success_counts"] = [r + [None] * (n_suites - len(r)) for r in matrix]
     measured = all(v is not None for r in rows for v in r) and all(v is not None for c in curves for v in c)
     if hist and measured:
         out.update(summary(curves, rows))
@@ -106,62 +117,6 @@ def write_reports(out_dir: Path, suites: list[str], progress: dict[str, dict], c
         lines.append("")
     (out_dir / "table.md").write_text("\n".join(lines))
     plot_success(out_dir / "success.png", suites, results["methods"])
+    plot_success_matrix(out_dir / "success_matrix.png", suites, results["methods"])
     plot_losses(out_dir / "loss.png", suites, results["methods"])
     return results
-
-
-def _stage_offsets(methods: dict, suites: list[str]) -> list[int]:
-    lengths = [0] * len(suites)
-    for r in methods.values():
-        for k, tl in enumerate(r["train_loss"]):
-            lengths[k] = max(lengths[k], len(tl))
-    offsets, acc = [], 0
-    for n in lengths:
-        offsets.append(acc)
-        acc += n
-    return offsets
-
-
-def plot_success(path: Path, suites: list[str], methods: dict) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    offsets = _stage_offsets(methods, suites)
-    for m, r in methods.items():
-        xs, ys = [], []
-        for k, (curve, epochs) in enumerate(zip(r["curves"], r["eval_epochs"])):
-            for c, e in zip(curve, epochs):
-                if c is not None:
-                    xs.append(offsets[k] + e)
-                    ys.append(c)
-        if xs:
-            ax.plot(xs, ys, marker="o", label=m)
-    for k, s in enumerate(suites):
-        ax.axvline(offsets[k], color="grey", lw=0.5)
-        ax.text(offsets[k], 1.02, s, fontsize=8)
-    ax.set_ylim(0, 1.08)
-    _save_epoch_plot(fig, ax, path, "success rate on the current suite")
-
-
-def plot_losses(path: Path, suites: list[str], methods: dict) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    offsets = _stage_offsets(methods, suites)
-    for m, r in methods.items():
-        for kind, style in (("train_loss", "-"), ("val_loss", "--")):
-            xs, ys = [], []
-            for k, losses in enumerate(r[kind]):
-                for e, v in enumerate(losses):
-                    if v is not None:
-                        xs.append(offsets[k] + e + 1)
-                        ys.append(v)
-            if xs:
-                ax.plot(xs, ys, style, label=f"{m} {kind.split('_')[0]}")
-    for k in range(len(suites)):
-        ax.axvline(offsets[k], color="grey", lw=0.5)
-    _save_epoch_plot(fig, ax, path, "GMM negative log-likelihood")

@@ -1,0 +1,149 @@
+"""The plots of `tail-train continual`: success while adapting (with episode counts and Wilson
+95% intervals), the stage x suite success heatmap (the paper's view of continual learning),
+and the train/validation loss, each with its stage names and a title that says what it shows."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+Z95 = 1.959963984540054
+
+
+def wilson(successes: int, episodes: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95% by default); (0, 1) for no episodes."""
+    if episodes <= 0:
+        return 0.0, 1.0
+    p = successes / episodes
+    centre = (p + z * z / (2 * episodes)) / (1 + z * z / episodes)
+    half = z * math.sqrt(p * (1 - p) / episodes + z * z / (4 * episodes * episodes)) / (1 + z * z / episodes)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def stage_offsets(methods: dict, suites: list[str]) -> list[int]:
+    """Cumulative epoch at which each stage starts (the longest method's stages)."""
+    lengths = [0] * len(suites)
+    for r in methods.values():
+        for k, tl in enumerate(r["train_loss"]):
+            lengths[k] = max(lengths[k], len(tl))
+    offsets, acc = [], 0
+    for n in lengths:
+        offsets.append(acc)
+        acc += n
+    return offsets
+
+
+def _stages(ax, offsets: list[int], suites: list[str], end: float) -> None:
+    """Shade every other stage and name each one above the plot."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    # stage k holds epochs offsets[k] + 1 .. offsets[k + 1]
+    bounds = [o + 0.5 for o in offsets] + [max(end, offsets[-1] + 1.5 if offsets else 1.5)]
+    for k, s in enumerate(suites):
+        lo, hi = bounds[k], max(bounds[k + 1], bounds[k] + 1)
+        if k % 2:
+            ax.axvspan(lo, hi, color="0.93", zorder=0)
+        ax.text((lo + hi) / 2, 1.0, f"stage {k + 1}: {s}", transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=8)
+
+
+def _save(fig, ax, path: Path, title: str, ylabel: str) -> None:
+    plt = _pyplot()
+    ax.set_title(title, fontsize=10, pad=16)
+    ax.set_xlabel("epoch (cumulative over stages)")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_success(path: Path, suites: list[str], methods: dict) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    offsets = stage_offsets(methods, suites)
+    end = 0.0
+    for m, r in methods.items():
+        xs, ys, lo, hi, labels = [], [], [], [], []
+        for k, (curve, epochs) in enumerate(zip(r["curves"], r["eval_epochs"])):
+            counts = (r.get("curve_counts") or [[]] * len(r["curves"]))[k]
+            for i, (c, e) in enumerate(zip(curve, epochs)):
+                if c is None:
+                    continue
+                xs.append(offsets[k] + e)
+                ys.append(c)
+                sn = counts[i] if i < len(counts) else None
+                a, b = wilson(*sn) if sn else (c, c)
+                lo.append(c - a)
+                hi.append(b - c)
+                labels.append(f"{sn[0]}/{sn[1]}" if sn else "")
+        if xs:
+            line = ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=m)
+            for x, y, text in zip(xs, ys, labels):
+                ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7,
+                            color=line[0].get_color())
+            end = max(end, max(xs))
+    _stages(ax, offsets, suites, end + 0.5)
+    ax.set_ylim(-0.02, 1.02)
+    _save(fig, ax, path, "Success on the suite being learned (labels: successes/episodes; bars: Wilson 95%)",
+          "success rate")
+
+
+def plot_success_matrix(path: Path, suites: list[str], methods: dict) -> None:
+    """One heatmap per method: row = model kept after stage k, column = suite, cell = success."""
+    plt = _pyplot()
+    n = max(1, len(methods))
+    fig, axes = plt.subplots(1, n, figsize=(1.2 + 1.1 * len(suites) * n + 0.6 * n, 1.4 + 0.6 * len(suites)),
+                             squeeze=False)
+    for ax, (m, r) in zip(axes[0], methods.items()):
+        rows = [row + [None] * (len(suites) - len(row)) for row in r["success"]]
+        rows += [[None] * len(suites)] * (len(suites) - len(rows))
+        values = [[float("nan") if v is None else v for v in row] for row in rows]
+        image = ax.imshow(values, vmin=0, vmax=1, cmap="viridis")
+        counts = r.get("success_counts") or []
+        for k, row in enumerate(rows):
+            for i, v in enumerate(row):
+                if v is None:
+                    continue
+                sn = counts[k][i] if k < len(counts) and i < len(counts[k]) else None
+                text = f"{v:.2f}" + (f"\n{sn[0]}/{sn[1]}" if sn else "")
+                ax.text(i, k, text, ha="center", va="center", fontsize=7, color="white" if v < 0.6 else "black")
+        ax.set_xticks(range(len(suites)), suites, rotation=30, ha="right", fontsize=8)
+        ax.set_yticks(range(len(suites)), [f"after {s}" for s in suites] if ax is axes[0][0] else [], fontsize=8)
+        ax.set_title(m, fontsize=9)
+    fig.colorbar(image, ax=axes[0].tolist(), fraction=0.04, label="success rate")
+    fig.suptitle("Success on each suite (column) of the model kept after each stage (row)", fontsize=10, y=1.06)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_losses(path: Path, suites: list[str], methods: dict) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    offsets = stage_offsets(methods, suites)
+    end = 0.0
+    for m, r in methods.items():
+        for kind, style in (("train_loss", "-"), ("val_loss", "--")):
+            xs, ys = [], []
+            for k, losses in enumerate(r[kind]):
+                for e, v in enumerate(losses):
+                    if v is not None:
+                        xs.append(offsets[k] + e + 1)
+                        ys.append(v)
+            if xs:
+                ax.plot(xs, ys, style, label=f"{m} {kind.split('_')[0]}")
+                end = max(end, max(xs))
+    _stages(ax, offsets, suites, end + 0.5)
+    ax.text(0.01, 0.02, "GMM loss = negative log-likelihood of the demonstrated actions: lower is better, and it "
+                        "goes below 0 on near-constant action dimensions,\nso it says little about closed-loop "
+                        "success (see success.png)", transform=ax.transAxes, fontsize=7, va="bottom")
+    _save(fig, ax, path, "Training (solid) and validation (dashed) loss per epoch",
+          "GMM negative log-likelihood")
