@@ -120,7 +120,18 @@ def measure(env, renderer, states: list[np.ndarray]) -> Measurement:
                        profile, renderer.stats_line, sample)
 
 
-def write_png(path: str, m: Measurement, camera_names) -> None:
+def png_title(m: Measurement, suite: str, task: int) -> str:
+    """The figures of this run (what --json prints) and the conditions they were measured in."""
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    load = os.getloadavg()[0]
+    return (f"tail-bench render, {suite} task {task}, {m.frames} frames (128x128 views) per path, {when}, "
+            f"load {load:.1f} on {os.cpu_count()} cores\n"
+            f"stock {m.frames / m.stock_s:.2f} frames/s ({1000 * m.stock_cpu_s / m.frames:.0f} ms CPU/frame), "
+            f"fast {m.frames / m.fast_s:.2f} frames/s ({1000 * m.fast_cpu_s / m.frames:.0f} ms CPU/frame): "
+            f"{m.stock_s / m.fast_s:.2f}x; mean |diff| {m.mean_abs_diff:.3f} / 255")
+
+
+def write_png(path: str, m: Measurement, camera_names, title: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -136,8 +147,8 @@ def write_png(path: str, m: Measurement, camera_names) -> None:
             ax.imshow(img, cmap="magma", vmin=0, vmax=64) if img.ndim == 2 else ax.imshow(img)
             ax.set_title(title, fontsize=8)
             ax.axis("off")
-    fig.suptitle(f"stock {m.frames / m.stock_s:.1f} fps, fast {m.frames / m.fast_s:.1f} fps "
-                 f"({m.stock_s / m.fast_s:.1f}x), mean |diff| {m.mean_abs_diff:.2f} / 255", fontsize=9)
+    fig.suptitle(title or f"stock {m.frames / m.stock_s:.2f} frames/s, fast {m.frames / m.fast_s:.2f} frames/s "
+                 f"({m.stock_s / m.fast_s:.2f}x), mean |diff| {m.mean_abs_diff:.3f} / 255", fontsize=8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -184,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     from sim_client.env import CAMERA_NAMES
 
     if args.png:
-        write_png(args.png, m, CAMERA_NAMES)
+        write_png(args.png, m, CAMERA_NAMES, png_title(m, args.suite, args.task))
     lines = [
         f"task {args.suite}/{args.task}, {m.frames} frames (128x128 views) per path",
         f"{'path':<6} {'frames/s':>9} {'ms/frame':>9} {'cpu ms/frame':>13}",

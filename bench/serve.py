@@ -16,6 +16,7 @@ same comparison in this process without Zenoh (bench/serve_engine.py): the ceili
 served ratio.
 
     tail-bench serve --preset small --json
+    tail-bench serve --preset small --only latency --histogram latency.png
     tail-bench serve --preset paper --dtype bfloat16 --only latency --json
 """
 from __future__ import annotations
@@ -222,12 +223,15 @@ def swap_phase(bench: Bench, files: dict, adapters: list[str], swaps: int) -> tu
     return visible, out
 
 
-def latency(bench: Bench, requests: int, runs: int) -> dict:
-    """1 client: p50/p99 of each of `runs` runs of `requests` steps; the medians over runs."""
+def latency(bench: Bench, requests: int, runs: int, samples: list[float] | None = None) -> dict:
+    """1 client: p50/p99 of each of `runs` runs of `requests` steps; the medians over runs.
+    Every latency is appended to `samples` when given (the histogram)."""
     bench.load(["ad0"], 1.0)
     per_run = []
     for _ in range(runs):
         lat = bench.load(["ad0"], 3600, count=requests)
+        if samples is not None:
+            samples.extend(lat.latencies_ms)
         per_run.append({"p50": pct(lat.latencies_ms, 0.5), "p99": pct(lat.latencies_ms, 0.99),
                         "server": pct(lat.server_ms, 0.5), "compute": pct(lat.compute_ms, 0.5)})
     med = {k: round(statistics.median(r[k] for r in per_run), 2) for k in per_run[0]}
@@ -306,7 +310,15 @@ def run(args: argparse.Namespace) -> dict:
         client = servers[0][1]
         image_size = client.health()["image_size"]
         bench = Bench(client, image_size)
-        result.update(latency(bench, args.latency_requests, args.runs))
+        samples: list[float] = []
+        result.update(latency(bench, args.latency_requests, args.runs, samples))
+        if args.histogram:
+            from bench.plots import latency_histogram
+
+            latency_histogram(args.histogram, samples, f"tail-serve, 1 client, {args.preset} preset, {args.dtype}, "
+                                                       f"{args.runs} runs: p50 {result['p50_ms']} ms and p99 "
+                                                       f"{result['p99_ms']} ms are medians over the runs")
+            result["histogram"] = str(args.histogram)
         if not latency_only:
             result["throughput"] = {}
             for n in (1, 4):
@@ -364,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", choices=["all", "latency"], default="all",
                    help="latency: p50/p99 per action only (with FLOPs and the bf16 matmul peak)")
     p.add_argument("--workdir", help="keep the base, adapters and server logs here")
+    p.add_argument("--histogram", metavar="PNG", help="write a histogram of the 1-client latencies to this PNG")
     args = p.parse_args(argv)
     if args.runs < 1 or args.seconds <= 0 or args.swaps < 1:
         print("tail-bench serve: --runs, --seconds and --swaps must be positive", file=sys.stderr)

@@ -11,7 +11,7 @@ from bench.serve import main
 
 def test_serve_bench_prints_every_figure(capsys, tmp_path):
     rc = main(["--preset", "small", "--json", "--runs", "2", "--seconds", "0.3", "--latency-requests", "10",
-               "--swaps", "2", "--threads", "1", "--workdir", str(tmp_path)])
+               "--swaps", "2", "--threads", "1", "--workdir", str(tmp_path), "--histogram", str(tmp_path / "lat.png")])
     assert rc == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("p50_ms", "p99_ms", "hetero_over_homo", "speedup_vs_naive", "swap_visible_ms"):
@@ -20,3 +20,4 @@ def test_serve_bench_prints_every_figure(capsys, tmp_path):
     assert set(result["throughput"]) == {"1", "4", "16"} and all(v > 0 for v in result["throughput"].values())
     assert result["swap_failed"] == 0 and result["swap_requests"] > 0
     assert result["gflop_per_action"] > 0 and 0 < result["fraction_of_float32_matmul_rate"] < 1
+    assert result["histogram"] == str(tmp_path / "lat.png") and (tmp_path / "lat.png").stat().st_size > 0
