@@ -143,9 +143,9 @@ def write_png(path: str, m: Measurement, camera_names, title: str = "") -> None:
         diff = np.abs(stock[row].astype(np.int16) - fast[row].astype(np.int16)).mean(axis=2)
         panels = [(stock[row], f"stock {cam}"), (fast[row], f"fast {cam}"),
                   (diff, f"|diff| mean {diff.mean():.2f}")]
-        for ax, (img, title) in zip(axes[row], panels):
+        for ax, (img, label) in zip(axes[row], panels):
             ax.imshow(img, cmap="magma", vmin=0, vmax=64) if img.ndim == 2 else ax.imshow(img)
-            ax.set_title(title, fontsize=8)
+            ax.set_title(label, fontsize=8)
             ax.axis("off")
     fig.suptitle(title or f"stock {m.frames / m.stock_s:.2f} frames/s, fast {m.frames / m.fast_s:.2f} frames/s "
                  f"({m.stock_s / m.fast_s:.2f}x), mean |diff| {m.mean_abs_diff:.3f} / 255", fontsize=8)

@@ -26,5 +26,13 @@ def test_render_picture_title_carries_the_json_figures(tmp_path):
     title = png_title(m, "spatial", 0)
     assert "stock 12.00 frames/s" in title and "fast 96.00 frames/s" in title and "8.00x" in title
     assert "mean |diff| 2.851 / 255" in title and "spatial task 0, 48 frames" in title and "load " in title
-    write_png(str(tmp_path / "r.png"), m, ("agentview", "robot0_eye_in_hand"), title)
-    assert (tmp_path / "r.png").stat().st_size > 0
+    import matplotlib.figure
+
+    seen = []
+    original = matplotlib.figure.Figure.suptitle
+    matplotlib.figure.Figure.suptitle = lambda self, t, **kw: seen.append(t) or original(self, t, **kw)
+    try:
+        write_png(str(tmp_path / "r.png"), m, ("agentview", "robot0_eye_in_hand"), title)
+    finally:
+        matplotlib.figure.Figure.suptitle = original
+    assert seen == [title] and (tmp_path / "r.png").stat().st_size > 0
