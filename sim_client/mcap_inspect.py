@@ -32,6 +32,7 @@ from sim_client.mcap_log import (CAMERA_TOPICS, END_METADATA, FOXGLOVE_TOPICS, J
 _IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 _FOOTER_BODY = 8 + 8 + 4  # summary_start, summary_offset_start, summary_crc
 _YEAR_2001_NS = 978_307_200 * 10**9  # log times before this are not wall-clock times
+_TRUNCATED = "truncated"
 
 
 @dataclass
@@ -84,9 +85,7 @@ def _read_records(path: Path, report: McapReport) -> _Reading:
                 _take(record, reading)
         except EndOfFile:
             report.truncated = True
-            report.errors.append(
-                f"truncated: the file ends after {reading.chunks} complete chunk(s) with no "
-                "summary or footer (was the writer killed?)")
+            report.errors.append(_TRUNCATED)  # completed by inspect_mcap with what is readable
         except CRCValidationError as e:
             report.errors.append(f"CRC check failed: {e}")
         except (McapError, ValueError, struct.error) as e:
@@ -277,6 +276,11 @@ def inspect_mcap(path: str | Path) -> McapReport:
     by_topic = _check_topics(reading, report)
     _check_steps(reading, by_topic, report)
     _check_messages(reading, by_topic, report)
+    if report.truncated:
+        report.errors[report.errors.index(_TRUNCATED)] = (
+            f"truncated: no summary or footer (was the writer killed?); {report.chunks} complete chunk(s) "
+            f"with {sum(report.counts.values())} messages and {report.steps} complete steps are readable; "
+            f"`tail-sim recover {path.name}` rewrites them into a valid indexed file")
     if not report.truncated and END_METADATA not in reading.metadata:
         report.errors.append(f"metadata record {END_METADATA!r} is missing")
     return report
@@ -309,7 +313,7 @@ def format_report(report: McapReport) -> str:
     lines.append(f"chunks: {report.chunks}, images checked: {report.images_checked}"
                  f"{', every message decoded with its schema' if report.schema_validated else ''}")
     for topic, n in sorted(report.counts.items()):
-        lines.append(f"  {topic:42s} {n:5d}  {report.schemas.get(topic, ''):28s} {report.encodings.get(topic, '')}")
+        lines.append(f"  {topic:44s} {n:5d}  {report.schemas.get(topic, ''):28s} {report.encodings.get(topic, '')}")
     if report.valid:
         lines.append("valid: yes")
     else:
