@@ -4,8 +4,8 @@ Starts `tail-serve` on a fresh random `small` base with one LoRA adapter, sends 
 payloads from server.fuzz's seeded generator (every named case first, then random draws)
 to its act key one after another, and reports: answered, act replies, error replies by
 code, undecodable replies, unanswered requests, NaN actions sent (must be 0), crashes (the
-process exited; it is restarted and the run goes on; must be 0), the server's RSS before
-and after, and whether a fixed valid request gets the same action before and after.
+process exited; it is restarted and the run goes on; must be 0), the server's RSS before,
+every 500 cases and after, and whether a fixed valid request gets the same action before and after.
 
     tail-bench fuzz --cases 10000 --json
 """
@@ -86,13 +86,15 @@ def run(args, root: Path) -> dict:
         size = model.cfg.image_size
         probe = [client.act(fuzz.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
         rss_before = rss_mb(target.proc.proc.pid)
-        tally, chunk = fuzz.Tally(), 500
+        tally, chunk, trace = fuzz.Tally(), 500, []
         payloads = list(fuzz.cases(args.seed, args.cases, size, ("base", "a")))
         for i in range(0, len(payloads), chunk):
             fuzz.run(client, "fuzz", payloads[i:i + chunk], args.timeout, tally)
             if not target.check():
                 client.wait_for_replicas(timeout_s=120)
-            say(f"{tally.sent}/{args.cases} sent, {tally.answered} answered, {tally.unanswered} unanswered")
+            trace.append(rss_mb(target.proc.proc.pid))
+            say(f"{tally.sent}/{args.cases} sent, {tally.answered} answered, {tally.unanswered} unanswered, "
+                f"server RSS {trace[-1]} MB")
         rss_after = rss_mb(target.proc.proc.pid)
         alive = target.check()
         health = client.health("fuzz")
@@ -104,6 +106,8 @@ def run(args, root: Path) -> dict:
     named = {k: dict(v) for k, v in tally.by_kind.items() if k in {n for n, _ in fuzz.Generator().named()}}
     return {**tally.as_dict(), "crashes": target.crashes, "alive_after": alive, "stop_rc": rc,
             "health_after": health.get("status"), "rss_mb_before": rss_before, "rss_mb_after": rss_after,
+            "rss_mb_every_500": trace, "sessions_after": health.get("sessions"),
+            "session_mb_after": health.get("session_mb"),
             "probe_max_abs_diff": same, "cases_per_s": round(tally.sent / max(tally.seconds, 1e-9), 1),
             "named_cases": named, "seed": args.seed, "preset": args.preset}
 

@@ -3,7 +3,8 @@
 Default: peer mode on loopback with multicast scouting off, so nothing leaves the machine
 and nothing is found by accident. The server listens on ``tcp/127.0.0.1:<port>``; clients
 connect to it. A ``--zenoh-config FILE`` (json5, Zenoh's own format) replaces the default
-entirely and is how routers, TLS and access control are switched on (see README_SECTION.md).
+entirely and is how routers, TLS and access control are switched on (README, "Serving and
+running across machines"; docs/SERVING_SECURITY.md).
 """
 from __future__ import annotations
 
