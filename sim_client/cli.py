@@ -26,7 +26,7 @@ EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tail-sim", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,video}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,recover,video}")
     r = sub.add_parser("run", help="run LIBERO episodes against tail-serve")
     r.add_argument("--suite", required=True, help="TAIL suite, e.g. spatial, goal, kitchen")
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --local-base: the adapter file to apply")
     i = sub.add_parser("inspect", help="validate an episode MCAP file and print its summary")
     i.add_argument("file")
+    c = sub.add_parser("recover", help="rewrite a file cut by a killed writer into a valid indexed one")
+    c.add_argument("file")
+    c.add_argument("--out", default=None, help="output file (default: FILE with .recovered.mcap)")
     v = sub.add_parser("video", help="render both camera views side by side")
     v.add_argument("file")
     v.add_argument("--out", required=True, help="output .gif or .mp4")
@@ -73,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     _setup_logging()
     if args.command == "inspect":
         return cmd_inspect(args.file)
+    if args.command == "recover":
+        return cmd_recover(args.file, args.out)
     if args.command == "video":
         return cmd_video(args)
     if args.command == "_worker":
@@ -111,6 +116,26 @@ def cmd_inspect(path: str) -> int:
     if not report.valid:
         print(f"tail-sim inspect: {path} is invalid: {report.errors[0]}", file=sys.stderr)
         return 1
+    return 0
+
+
+def cmd_recover(path: str, out: str | None) -> int:
+    from sim_client.mcap_inspect import inspect_mcap
+    from sim_client.mcap_recover import recover
+
+    src = Path(path)
+    if not src.is_file():
+        print(f"tail-sim recover: no such file: {path}", file=sys.stderr)
+        return EXIT_USAGE
+    dst = Path(out) if out else src.with_name(src.stem + ".recovered.mcap")
+    try:
+        got = recover(src, dst)
+    except (OSError, ValueError) as exc:
+        print(f"tail-sim recover: {path}: {exc}", file=sys.stderr)
+        return 1
+    report = inspect_mcap(dst)
+    print(f"{dst}: {got.messages} messages on {got.channels} channels, {got.metadata} metadata record(s), "
+          f"{report.steps} complete steps" + (f"; the original stopped early: {got.cut}" if got.cut else ""))
     return 0
 
 

@@ -1,0 +1,54 @@
+"""An episode file cut by kill -9: inspect says what is readable, `tail-sim recover` rewrites it valid."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+from sim_client import cli
+from sim_client.mcap_inspect import inspect_mcap
+from sim_client.mcap_log import END_METADATA, PER_STEP_TOPICS
+
+REPO = Path(__file__).resolve().parent.parent
+WRITER = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    info = EpisodeInfo(suite="spatial", task_index=0, task_name="t", instruction="i", adapter_id="a")
+    rec = EpisodeRecorder(sys.argv[1], info, flush_every=3)
+    rng = np.random.default_rng(0)
+    for step in range(10):
+        rec.log_step(step, rng.integers(0, 255, (2, 64, 64, 3), dtype=np.uint8), np.zeros(9),
+                     np.zeros(7), {"backend": "local", "client_latency_ms": 1.0,
+                                    "adapter_id": "a", "adapter_version": None})
+    print("ten steps logged", flush=True)
+    time.sleep(60)
+""")
+
+
+def test_killed_file_is_reported_and_recovered(tmp_path, capsys):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ten steps logged"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    report = inspect_mcap(path)
+    assert report.truncated and report.steps == 9          # chunks every 3 steps: 0-8 on disk
+    why = report.errors[0]
+    assert "3 complete chunk(s)" in why and "9 complete steps" in why and "tail-sim recover" in why
+
+    assert cli.main(["recover", str(path)]) == 0
+    fixed = tmp_path / "killed.recovered.mcap"
+    assert "9 complete steps" in capsys.readouterr().out
+    again = inspect_mcap(fixed)
+    assert not again.truncated and again.steps == 9 and again.result is None
+    assert {t: again.counts[t] for t in PER_STEP_TOPICS} == {t: 9 for t in PER_STEP_TOPICS}
+    assert again.metadata["tail.episode_start"]["suite"] == "spatial"
+    # what is missing is the episode's end, nothing else
+    assert all(END_METADATA in e or "result" in e for e in again.errors), again.errors
+    assert cli.main(["recover", str(tmp_path / "missing.mcap")]) == 2
