@@ -27,7 +27,7 @@ class AdapterFileError(FileFormatError):
     pass
 
 
-def expected_tensor_shapes(policy_cfg: PolicyConfig, cfg: AdapterConfig, model=None) -> dict[str, tuple[int, ...]]:
+def expected_tensor_shapes(policy_cfg: PolicyConfig, cfg: AdapterConfig) -> dict[str, tuple[int, ...]]:
     shapes = dict(adapter_tensor_shapes(policy_cfg, cfg))
     if cfg.train_fusion_head:
         from policy.model import FiLMFusion, GMMHead
@@ -101,7 +101,3 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
 
 def _line(exc: BaseException) -> str:
     return " ".join(str(exc).split())[:160]
-
-
-def adapter_config_of(meta: dict) -> AdapterConfig:
-    return AdapterConfig.from_dict(meta["config"])

@@ -23,7 +23,9 @@ a 5 ms bound, against 11.6-11.8 with the fixed 2 ms wait this replaced. `server_
 `queue_ms` in replies count from when the loop took the request off its channel.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
-wrong. A request whose session already has a step in the current batch waits for the
+wrong. A failure decoding, validating or computing one request is that request's error
+reply and nothing else's (server.isolation re-runs a failed batch apart); an action with
+NaN or inf is answered `non_finite_action`, never sent. A request whose session already has a step in the current batch waits for the
 next batch (its previous step must be committed first).
 """
 from __future__ import annotations
@@ -36,10 +38,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.arrivals import Arrivals
 from server.engine import Engine, Work
+from server.isolation import run_isolated
 from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode
 from server.sessions import Frame, SessionTable, StepError
-from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter
+from server.store import AdapterRejected, AdapterStore, UnknownAdapter
 
 log = logging.getLogger("tail-serve")
 
@@ -59,51 +63,6 @@ class _Ready:
     @property
     def request(self) -> ActRequest:
         return self.pending.request
-
-
-class Arrivals:
-    """Which sessions' next requests are due any moment, so a batch can wait for exactly those.
-
-    A session is prompt when its last request came within PROMPT_S of its previous reply
-    (a closed-loop client, or a fast control loop); a robot stepping at 10 Hz is not, and is
-    never waited for. After a batch's replies, the next batch waits (up to --max-wait-ms)
-    while some prompt session replied to in the last PROMPT_S has not sent its next step."""
-
-    PROMPT_S = 0.025
-
-    def __init__(self):
-        self._replied: dict[str, float] = {}   # session -> reply time, until its next request
-        self._prompt: dict[str, float] = {}    # prompt session -> when its last request came
-
-    def arrived(self, session_id: str, at: float) -> None:
-        """at: when the request arrived, or the latest time known to be before (a request
-        that came during a forward pass is only seen after it)."""
-        replied = self._replied.pop(session_id, None)
-        if replied is not None and at - replied <= self.PROMPT_S:
-            self._prompt[session_id] = at
-        else:
-            self._prompt.pop(session_id, None)
-
-    def replied(self, session_id: str, now: float) -> None:
-        self._replied[session_id] = now
-
-    FORGET_S = 10.0
-
-    def forget(self, now: float) -> None:
-        """Drop sessions not heard of for FORGET_S (housekeeping: gone clients leave nothing)."""
-        self.awaited(now)
-        for sid in [sid for sid, t in self._prompt.items() if now - t > self.FORGET_S and sid not in self._replied]:
-            del self._prompt[sid]
-
-    def __len__(self) -> int:
-        return len(self._replied) + len(self._prompt)
-
-    def awaited(self, now: float) -> int:
-        """Prompt sessions replied to within PROMPT_S that have not come back yet."""
-        stale = [sid for sid, t in self._replied.items() if now - t > self.PROMPT_S]
-        for sid in stale:          # not coming soon: no longer waited for (nor kept)
-            del self._replied[sid]
-        return sum(1 for sid in self._replied if sid in self._prompt)
 
 
 def _fine_sleeps(slack_ns: int = 10_000) -> None:
@@ -337,7 +296,7 @@ class Batcher:
         # engine's stacked per-row weights are reused from batch to batch
         ready.sort(key=lambda r: (r.work.entry.adapter_id, r.work.entry.version))
         start = time.perf_counter()
-        outcomes = self._run_isolated(ready)
+        outcomes = run_isolated(self.engine, self.store, [r.work for r in ready])
         compute_ms = (time.perf_counter() - start) * 1000
         latencies, errors = [], 0
         for r, outcome in zip(ready, outcomes):
@@ -377,65 +336,6 @@ class Batcher:
                          queue_ms=(start - r.pending.received) * 1000, compute_ms=compute_ms,
                          batch_size=batch, replica_id=self.replica_id)
         return encode(reply)
-
-    def _run_isolated(self, ready: list[_Ready]) -> list:
-        """One result (or ErrorReply) per row. A failing batch is re-run per adapter version
-        and then per row, so one adapter or one request that breaks the forward pass fails
-        only its own rows; an adapter version whose every row fails alone is quarantined
-        (the store restores its previous version)."""
-        try:
-            return self.engine.run([r.work for r in ready])
-        except Exception as exc:
-            log.warning("batch of %d failed (%s: %s); re-running its rows apart", len(ready), type(exc).__name__, exc)
-            first = exc
-        groups: dict[tuple, list[int]] = {}
-        for i, r in enumerate(ready):
-            groups.setdefault((r.work.entry.adapter_id, r.work.entry.version), []).append(i)
-        out: list = [None] * len(ready)
-        for rows in groups.values():
-            results = None
-            if len(groups) > 1:
-                try:
-                    results = self.engine.run([ready[i].work for i in rows])
-                except Exception as exc:
-                    first = exc
-            if results is None:
-                results = [first] if len(ready) == 1 else [self._run_one(ready[i].work) for i in rows]
-                if all(isinstance(x, Exception) for x in results) and self._adapter_at_fault(ready[rows[0]]):
-                    results = self._quarantine(ready[rows[0]].work.entry, results)
-            for i, result in zip(rows, results):
-                req = ready[i].request
-                out[i] = result if not isinstance(result, Exception) else ErrorReply(
-                    "internal", f"forward pass failed: {type(result).__name__}: {result}", req.session_id, req.step)
-        return [self._as_error(r, x) for r, x in zip(ready, out)]
-
-    def _run_one(self, work: Work):
-        try:
-            return self.engine.run([work])[0]
-        except Exception as exc:
-            return exc
-
-    def _adapter_at_fault(self, r: _Ready) -> bool:
-        """The adapter, not the request: the same observation computes with the bare base."""
-        entry = r.work.entry
-        if entry.adapter_id == BASE_ID:
-            return False
-        w = r.work
-        base = Work(self.store.resolve(BASE_ID), w.session_id, w.step, w.instruction, w.frame, w.kept_frames, None)
-        return not isinstance(self._run_one(base), Exception)
-
-    def _quarantine(self, entry, results: list) -> list:
-        """Take an adapter version that fails at compute time out of service."""
-        reason = f"{type(results[0]).__name__}: {' '.join(str(results[0]).split())[:200]}"
-        self.engine.forget(entry.adapter_id, entry.version)
-        message = self.store.quarantine(entry.adapter_id, entry.version, f"failed at compute time ({reason})")
-        return [ErrorReply("adapter_invalid", message) for _ in results]
-
-    @staticmethod
-    def _as_error(r: _Ready, outcome):
-        if isinstance(outcome, ErrorReply) and not outcome.session_id:
-            return ErrorReply(outcome.code, outcome.message, r.request.session_id, r.request.step)
-        return outcome
 
     # ---------------------------------------------------------------- replies
     def _reply(self, query, data: bytes) -> None:

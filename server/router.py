@@ -1,6 +1,6 @@
 """A minimal Zenoh router for machines without `zenohd`: `python -m server.router --listen ENDPOINT`.
 
-Replicas and clients run in client mode and dial it (see README_SECTION.md); the router
+Replicas and clients run in client mode and dial it (README, "Two machines, through a router"); the router
 forwards each query to the replica key it names. `zenohd` from the Zenoh project does the
 same job with more features (admin space, plugins, TLS) and is the choice for production.
 """

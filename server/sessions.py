@@ -163,11 +163,6 @@ class TaskCache:
         while len(self._items) > self.capacity:
             self._items.popitem(last=False)
 
-    def drop_adapter(self, adapter_id: str, keep_version: int | None = None) -> None:
-        """Forget embeddings of an adapter's other versions (they can never be asked for again)."""
-        for key in [k for k in self._items if k[0] == adapter_id and k[1] != keep_version]:
-            del self._items[key]
-
     def drop_version(self, adapter_id: str, version: int) -> None:
         for key in [k for k in self._items if k[:2] == (adapter_id, version)]:
             del self._items[key]
