@@ -191,11 +191,16 @@ class AdapterStore:
             self._thread.join(timeout=5)
 
     def _watch(self) -> None:
+        last_error = ""
         while not self._stop.wait(self.poll_s):
             try:
                 self.poll_once()
+                last_error = ""
             except Exception as exc:  # the watcher must outlive any one bad file system moment
-                self.on_event({"event": "watcher_error", "reason": " ".join(str(exc).split())[:300]})
+                reason = _one_line(f"{type(exc).__name__}: {exc}")
+                if reason != last_error:   # reported when it starts, not every scan
+                    self.on_event({"event": "watcher_error", "reason": reason})
+                last_error = reason
 
     # ---------------------------------------------------------------- loading and publishing
     def _load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False,

@@ -48,7 +48,8 @@ def setup(tmp_path_factory):
     make_adapter(folder / "a.safetensors", model, fp, "lora", seed=1)
     make_adapter(folder / "b.safetensors", model, fp, "lora", seed=2)
     make_adapter(folder / "c.safetensors", model, fp, "lora", seed=3)
-    make_adapter(spare / "c_v2.safetensors", model, fp, "lora", seed=4)
+    (spare / "v2").mkdir()
+    make_adapter(spare / "v2" / "c.safetensors", model, fp, "lora", seed=4)   # same id: same file size
     make_adapter(spare / "d.safetensors", model, fp, "prefix", seed=5)
     from policy.model import TAILPolicy
 
@@ -112,6 +113,16 @@ def _slow_overwrite_in_place(path: Path, data: bytes, chunks: int = 8, pause_s: 
             time.sleep(pause_s)
 
 
+def _slow_write(path: Path, data: bytes, chunks: int = 8, pause_s: float = 0.06) -> None:
+    """A new file written under its final name a chunk at a time (a slow copy, no rename)."""
+    step = -(-len(data) // chunks)
+    with open(path, "wb") as f:
+        for i in range(0, len(data), step):
+            f.write(data[i:i + step])
+            f.flush()
+            time.sleep(pause_s)
+
+
 def test_messy_folder_under_load(setup):
     client, events, folder, spare, proc = (setup[k] for k in ("client", "events", "folder", "spare", "proc"))
     # entries present at start-up: each rejected once, with a reason, and start-up went on
@@ -125,9 +136,10 @@ def test_messy_folder_under_load(setup):
 
     new_bad = _bad_entries(folder, "1")
     atomic_copy(spare / "wrong.safetensors", folder / "b.safetensors")     # replaces b: must be refused
-    c_old, c_new = (folder / "c.safetensors").read_bytes(), (spare / "c_v2.safetensors").read_bytes()
+    c_old, c_new = (folder / "c.safetensors").read_bytes(), (spare / "v2" / "c.safetensors").read_bytes()
     assert len(c_old) == len(c_new)
     _slow_overwrite_in_place(folder / "c.safetensors", c_new)
+    _slow_write(folder / "e.safetensors", (spare / "d.safetensors").read_bytes())   # a slow cp, no rename
     time.sleep(0.2)
     dropped = time.monotonic()
     atomic_copy(spare / "d.safetensors", folder / "d.safetensors")
@@ -168,6 +180,8 @@ def test_messy_folder_under_load(setup):
     assert published and all(e["fingerprint"] in whole for e in published), published
     assert published[-1]["fingerprint"] == file_fingerprint(c_new)
     assert not _rejections(events, "c")
+    assert not _rejections(events, "e")                                   # a slow copy is not "broken"
+    assert [e["version"] for e in events if e.get("adapter_id") == "e" and e["event"] == "loaded"] == [1]
     listing = {row["id"]: row for row in client.adapters()["adapters"]}
     assert listing["c"]["fingerprint"] == file_fingerprint(c_new) and listing["d"]["version"] == 1
 

@@ -193,3 +193,19 @@ def test_metadata_cannot_make_the_loader_allocate(files, tmp_path):
                          text=True, timeout=120, check=True).stdout.splitlines()
     assert out[0].startswith("refused") and "shape" in out[0], out
     assert json.loads(out[-1]) < 100, f"loader grew by {out[-1]} MB"
+
+
+def test_zenoh_error_reply_is_a_retryable_timeout_not_bad_reply():
+    """Zenoh answers a get whose queryable did not reply in time with its own error reply."""
+    from server.client import PolicyClient, PolicyError
+    from server.protocol import Keys
+
+    class _Err:
+        ok, err = None, type("E", (), {"payload": type("P", (), {"to_bytes": lambda _s: b"Timeout"})()})()
+
+    client = object.__new__(PolicyClient)
+    client.keys, client.timeout_s = Keys("tail"), 1.0
+    client.session = type("S", (), {"get": lambda _s, key, payload=None, timeout=None: iter([_Err()])})()
+    with pytest.raises(PolicyError) as info:
+        client.act(request("base", "s", 0, np.random.default_rng(0)), replica="r0")
+    assert info.value.code == "timeout" and "Timeout" in info.value.message
