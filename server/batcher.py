@@ -190,9 +190,12 @@ class Batcher:
         _fine_sleeps()
         last_tick = time.monotonic()
         while not until.is_set():
-            batch = self._collect(wait_s=0.1)
-            if batch:
-                self._process(batch)
+            try:
+                batch = self._collect(wait_s=0.1)
+                if batch:
+                    self._process(batch)
+            except Exception:  # a bug here must not stop serving (each request's own failures are
+                log.exception("batch loop failed")   # answered inside _process already)
             if time.monotonic() - last_tick >= tick_s:
                 try:
                     self.sessions.expire()

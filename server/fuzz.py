@@ -125,6 +125,8 @@ class Generator:
             ("adapter_path", self.valid(adapter_id="../../etc/passwd")),
             ("instruction_long", self.valid(instruction="x" * 2048)),
             ("instruction_unicode", self.valid(instruction="\u202e\U0001f916\0\ud7ff" * 100)),
+            ("instruction_surrogate", self.valid(instruction="pick \ud800 up")),
+            ("session_surrogate", self.valid(session_id="\udfff")),
             ("fields_not_object", _frame(b'{"type":"act_request","fields":[],"arrays":[]}')),
             ("arrays_not_list", _frame(b'{"type":"act_request","fields":{},"arrays":{}}')),
             ("spec_not_object", _frame(b'{"type":"act_request","fields":{},"arrays":[1]}')),

@@ -266,6 +266,10 @@ def _str(fields: dict, key: str, default: str | None = None, allow_empty: bool =
         raise ProtocolError(f"field {key!r} must be a string, got {type(value).__name__}")
     if len(value) > MAX_STRING_CHARS:
         raise ProtocolError(f"field {key!r} is {len(value)} characters, more than {MAX_STRING_CHARS}")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ProtocolError(f"field {key!r} is not valid Unicode (a lone surrogate escape)") from None
     if not allow_empty and not value:
         raise ProtocolError(f"field {key!r} must not be empty")
     return value

@@ -53,7 +53,8 @@ def test_fuzzed_requests_are_all_answered_and_the_server_stays_right(server):
     assert "internal" not in tally.errors, tally.as_dict()              # no request met a server bug
     outcome = {k: set(v) for k, v in tally.by_kind.items()}
     for named in ("int_5000_digits", "json_depth_30000", "json_depth_in_fields", "shape_0_1e30",
-                  "shape_0_2e62_2e62", "shape_0_8x4M", "message_over_cap", "header_length_lies"):
+                  "shape_0_2e62_2e62", "shape_0_8x4M", "message_over_cap", "header_length_lies",
+                  "instruction_surrogate", "session_surrogate"):
         assert outcome[named] == {"bad_request"}, (named, outcome[named])
     assert outcome["state_1e25"] == {"non_finite_action"}
     assert proc.proc.poll() is None, proc.log()[-2000:]
