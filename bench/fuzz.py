@@ -2,10 +2,12 @@
 
 Starts `tail-serve` on a fresh random `small` base with one LoRA adapter, sends --cases
 payloads from server.fuzz's seeded generator (every named case first, then random draws)
-to its act key one after another, and reports: answered, act replies, error replies by
-code, undecodable replies, unanswered requests, NaN actions sent (must be 0), crashes (the
-process exited; it is restarted and the run goes on; must be 0), the server's RSS before,
-every 500 cases and after, and whether a fixed valid request gets the same action before and after.
+to its act key from --clients concurrent senders (so malformed requests share batches
+with valid ones), and reports: answered, act replies, error replies by code, undecodable
+replies, unanswered requests, NaN actions sent (must be 0), crashes (the process exited;
+it is restarted and the run goes on; must be 0), tracebacks in the server's log, the
+server's RSS before, every 500 cases and after, and whether a fixed valid request gets
+the same action before and after.
 
     tail-bench fuzz --cases 10000 --json
 """
@@ -15,6 +17,8 @@ import argparse
 import json
 import sys
 import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cases", type=int, default=10000, help="payloads to send")
     p.add_argument("--seed", type=int, default=0, help="generator seed (same seed, same payloads)")
     p.add_argument("--preset", choices=["small", "paper"], default="small")
+    p.add_argument("--clients", type=int, default=4, help="concurrent senders (so bad requests share batches with good ones)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each reply")
     p.add_argument("--work", type=Path, help="folder for the base, adapter and server log (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -89,7 +94,13 @@ def run(args, root: Path) -> dict:
         tally, chunk, trace = fuzz.Tally(), 500, []
         payloads = list(fuzz.cases(args.seed, args.cases, size, ("base", "a")))
         for i in range(0, len(payloads), chunk):
-            fuzz.run(client, "fuzz", payloads[i:i + chunk], args.timeout, tally)
+            start = time.perf_counter()
+            part = payloads[i:i + chunk]
+            with ThreadPoolExecutor(args.clients) as pool:
+                for t in pool.map(lambda k: fuzz.run(client, "fuzz", part[k::args.clients], args.timeout),
+                                  range(args.clients)):
+                    tally.merge(t)
+            tally.seconds += time.perf_counter() - start
             if not target.check():
                 client.wait_for_replicas(timeout_s=120)
             trace.append(rss_mb(target.proc.proc.pid))
@@ -103,19 +114,20 @@ def run(args, root: Path) -> dict:
     finally:
         client.close()
         rc = target.proc.stop()
+    tracebacks = sum(log.read_text().count("Traceback") for log in target.logs)
     named = {k: dict(v) for k, v in tally.by_kind.items() if k in {n for n, _ in fuzz.Generator().named()}}
-    return {**tally.as_dict(), "crashes": target.crashes, "alive_after": alive, "stop_rc": rc,
+    return {**tally.as_dict(), "crashes": target.crashes, "server_log_tracebacks": tracebacks, "alive_after": alive, "stop_rc": rc,
             "health_after": health.get("status"), "rss_mb_before": rss_before, "rss_mb_after": rss_after,
             "rss_mb_every_500": trace, "sessions_after": health.get("sessions"),
             "session_mb_after": health.get("session_mb"),
             "probe_max_abs_diff": same, "cases_per_s": round(tally.sent / max(tally.seconds, 1e-9), 1),
-            "named_cases": named, "seed": args.seed, "preset": args.preset}
+            "named_cases": named, "seed": args.seed, "preset": args.preset, "clients": args.clients}
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.cases < 1:
-        print("tail-bench fuzz: --cases must be >= 1", file=sys.stderr)
+    if args.cases < 1 or args.clients < 1:
+        print("tail-bench fuzz: --cases and --clients must be >= 1", file=sys.stderr)
         return 2
     try:
         if args.work:

@@ -196,6 +196,13 @@ class Tally:
     by_kind: dict = field(default_factory=dict)         # kind -> Counter of outcomes
     seconds: float = 0.0
 
+    def merge(self, other: "Tally") -> None:
+        for name in ("sent", "answered", "actions", "undecodable", "unanswered", "non_finite_actions"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        self.errors.update(other.errors)
+        for kind, outcomes in other.by_kind.items():
+            self.by_kind.setdefault(kind, Counter()).update(outcomes)
+
     def as_dict(self) -> dict:
         return {"sent": self.sent, "answered": self.answered, "act_replies": self.actions,
                 "error_replies": dict(sorted(self.errors.items())), "undecodable_replies": self.undecodable,
