@@ -1,8 +1,10 @@
 """Zenoh session configuration shared by `tail-serve`, its clients and the bench.
 
-Default: peer mode on loopback with multicast scouting off, so nothing leaves the machine
-and nothing is found by accident. The server listens on ``tcp/127.0.0.1:<port>``; clients
-connect to it. A ``--zenoh-config FILE`` (json5, Zenoh's own format) replaces the default
+Default: peer mode on loopback with multicast scouting and gossip off, so nothing leaves
+the machine and nothing is found by accident. The server listens on
+``tcp/127.0.0.1:<port>``; clients connect to it and to nothing else: with gossip on, a peer
+that dialed the server was announced to the clients, which then connected to it and took
+its fake replica token for a real one. A ``--zenoh-config FILE`` (json5, Zenoh's own format) replaces the default
 entirely and is how routers, TLS and access control are switched on (README, "Serving and
 running across machines"; docs/SERVING_SECURITY.md).
 """
@@ -58,7 +60,7 @@ def to_json5(settings: ZenohSettings) -> str:
         "mode": settings.mode,
         "listen": {"endpoints": settings.listen},
         "connect": {"endpoints": settings.connect},
-        "scouting": {"multicast": {"enabled": False}},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
     return json.dumps(doc)
 

@@ -28,7 +28,7 @@ def server(tmp_path_factory):
     except PolicyError:
         proc.stop()
         pytest.fail("server did not come up: " + proc.log()[-2000:])
-    yield {"client": client, "proc": proc, "size": model.cfg.image_size}
+    yield {"client": client, "proc": proc, "size": model.cfg.image_size, "endpoint": loopback(port)}
     client.close()
     assert proc.stop() == 0, proc.log()[-2000:]
 
@@ -64,3 +64,30 @@ def test_fuzzed_requests_are_all_answered_and_the_server_stays_right(server):
     for x, y in zip(before, after):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
     assert "Traceback" not in proc.log(), proc.log()[-3000:]
+
+
+def test_rogue_peer_on_loopback_takes_no_session(server):
+    """A peer that dials the server with Zenoh's default config (gossip on, listening) and
+    declares a fake replica: default-config clients never see it (they learn of no peer)."""
+    import json
+    import time
+
+    import zenoh
+
+    endpoint = server["endpoint"]
+    rogue = zenoh.open(zenoh.Config.from_json5(json.dumps(
+        {"mode": "peer", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}})))
+    try:
+        token = rogue.liveliness().declare_token("tail/alive/evil")
+        fake = rogue.declare_queryable("tail/replica/evil/act", lambda q: q.reply(q.key_expr, b"evil"))
+        assert any(r.ok is not None for r in rogue.get("tail/replica/fz/health", timeout=5))   # it is connected
+        with PolicyClient("tail", client_settings([endpoint]), timeout_s=20) as victim:
+            victim.wait_for_replicas(timeout_s=30)
+            time.sleep(2.0)
+            assert victim.replicas() == ["fz"]
+            served = [victim.act(fuzz.probe_request(server["size"], "base", f"v{i}")).replica_id for i in range(30)]
+            assert served == ["fz"] * 30
+        token.undeclare()
+        fake.undeclare()
+    finally:
+        rogue.close()
