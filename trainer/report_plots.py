@@ -70,26 +70,23 @@ def plot_success(path: Path, suites: list[str], methods: dict) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9, 4.5))
     offsets = stage_offsets(methods, suites)
-    end = 0.0
-    for m, r in methods.items():
-        xs, ys, lo, hi, labels = [], [], [], [], []
+    end, shift = 0.0, 0.12  # methods side by side, so equal points stay visible
+    for j, (m, r) in enumerate(methods.items()):
+        color, dx = f"C{j}", (j - (len(methods) - 1) / 2) * shift
+        all_counts = r.get("curve_counts") or [[]] * len(r["curves"])
         for k, (curve, epochs) in enumerate(zip(r["curves"], r["eval_epochs"])):
-            counts = (r.get("curve_counts") or [[]] * len(r["curves"]))[k]
-            for i, (c, e) in enumerate(zip(curve, epochs)):
-                if c is None:
-                    continue
-                xs.append(offsets[k] + e)
-                ys.append(c)
-                sn = counts[i] if i < len(counts) else None
-                a, b = wilson(*sn) if sn else (c, c)
-                lo.append(c - a)
-                hi.append(b - c)
-                labels.append(f"{sn[0]}/{sn[1]}" if sn else "")
-        if xs:
-            line = ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=m)
-            for x, y, text in zip(xs, ys, labels):
-                ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7,
-                            color=line[0].get_color())
+            points = [(offsets[k] + e + dx, c, all_counts[k][i] if i < len(all_counts[k]) else None)
+                      for i, (c, e) in enumerate(zip(curve, epochs)) if c is not None]
+            if not points:
+                continue
+            xs, ys = [x for x, _, _ in points], [y for _, y, _ in points]
+            bounds = [wilson(*sn) if sn else (y, y) for _, y, sn in points]
+            ax.errorbar(xs, ys, yerr=[[y - a for y, (a, _) in zip(ys, bounds)], [b - y for y, (_, b) in zip(ys, bounds)]],
+                        marker="o", capsize=3, color=color, label=m if k == 0 else None)
+            for x, y, sn in points:  # one line per stage: stages are different suites
+                if sn:
+                    ax.annotate(f"{sn[0]}/{sn[1]}", (x, y), textcoords="offset points", xytext=(4, 4 + 8 * j),
+                                fontsize=7, color=color)
             end = max(end, max(xs))
     _stages(ax, offsets, suites, end + 0.5)
     ax.set_ylim(-0.02, 1.02)
