@@ -61,7 +61,8 @@ def save_adapter(path: str | Path, adapter: AdapterSet, base_fingerprint: str, *
 
 
 def load_adapter(path: str | Path, base_fingerprint: str | None = None,
-                 policy_cfg: PolicyConfig | None = None, data: bytes | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+                 policy_cfg: PolicyConfig | None = None,
+                 data: bytes | None = None) -> tuple[dict[str, torch.Tensor], dict]:
     """-> (tensors, metadata). Raises AdapterFileError with a one-line reason on any problem.
 
     policy_cfg: the base being served; shapes are checked against it (not against the
@@ -84,7 +85,8 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
     try:
         expected = expected_tensor_shapes(policy_cfg or declared, cfg)
     except Exception as exc:  # a config the adapter kinds cannot lay out on this base
-        raise AdapterFileError(f"{name}: adapter config does not fit the base ({type(exc).__name__}: {_line(exc)})") from None
+        raise AdapterFileError(f"{name}: adapter config does not fit the base "
+                               f"({type(exc).__name__}: {_line(exc)})") from None
     missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
     if missing:
         raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")

@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cases", type=int, default=10000, help="payloads to send")
     p.add_argument("--seed", type=int, default=0, help="generator seed (same seed, same payloads)")
     p.add_argument("--preset", choices=["small", "paper"], default="small")
-    p.add_argument("--clients", type=int, default=4, help="concurrent senders (so bad requests share batches with good ones)")
+    p.add_argument("--clients", type=int, default=4,
+                   help="concurrent senders (so bad requests share batches with good ones)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each reply")
     p.add_argument("--work", type=Path, help="folder for the base, adapter and server log (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -116,7 +117,8 @@ def run(args, root: Path) -> dict:
         rc = target.proc.stop()
     tracebacks = sum(log.read_text().count("Traceback") for log in target.logs)
     named = {k: dict(v) for k, v in tally.by_kind.items() if k in {n for n, _ in fuzz.Generator().named()}}
-    return {**tally.as_dict(), "crashes": target.crashes, "server_log_tracebacks": tracebacks, "alive_after": alive, "stop_rc": rc,
+    return {**tally.as_dict(), "crashes": target.crashes, "server_log_tracebacks": tracebacks,
+            "alive_after": alive, "stop_rc": rc,
             "health_after": health.get("status"), "rss_mb_before": rss_before, "rss_mb_after": rss_after,
             "rss_mb_every_500": trace, "sessions_after": health.get("sessions"),
             "session_mb_after": health.get("session_mb"),

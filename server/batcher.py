@@ -25,8 +25,9 @@ a 5 ms bound, against 11.6-11.8 with the fixed 2 ms wait this replaced. `server_
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
 wrong. A failure decoding, validating or computing one request is that request's error
 reply and nothing else's (server.isolation re-runs a failed batch apart); an action with
-NaN or inf is answered `non_finite_action`, never sent. A request whose session already has a step in the current batch waits for the
-next batch (its previous step must be committed first).
+NaN or inf is answered `non_finite_action`, never sent. A request whose session already
+has a step in the current batch waits for the next batch (its previous step must be
+committed first).
 """
 from __future__ import annotations
 
@@ -219,7 +220,8 @@ class Batcher:
         left = len(self.queue) + len(self._carry)
         while self._carry or self.queue:  # past the deadline: every request still gets its one reply
             pending = self._carry.popleft() if self._carry else self.queue.popleft()
-            self._reply_error(pending.query, ErrorReply("shutting_down", "tail-serve stopped before serving this request"))
+            self._reply_error(pending.query,
+                              ErrorReply("shutting_down", "tail-serve stopped before serving this request"))
         return left
 
     def refuse(self, seconds: float) -> None:

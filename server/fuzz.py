@@ -78,7 +78,8 @@ class Generator:
             ("valid", self.valid()),
             ("int_5000_digits", _frame(b'{"type":"act_request","fields":{"step":' + b"7" * 5000 + b'},"arrays":[]}')),
             ("json_depth_30000", _frame(deep)),
-            ("json_depth_in_fields", _frame(b'{"type":"act_request","fields":{"x":' + b"[" * 5000 + b"]" * 5000 + b"}}")),
+            ("json_depth_in_fields", _frame(b'{"type":"act_request","fields":{"x":' + b"[" * 5000 + b"]" * 5000
+                                            + b"}}")),
             ("shape_0_1e30", _message(f(), [("images", "|u1", [0, 10**30], b""), ("state", "<f4", [9], self.state())])),
             ("shape_0_2e62_2e62", _message(f(), [("images", "|u1", [0, 2**62, 2**62], b""),
                                                  ("state", "<f4", [9], self.state())])),
@@ -130,8 +131,10 @@ class Generator:
             ("fields_not_object", _frame(b'{"type":"act_request","fields":[],"arrays":[]}')),
             ("arrays_not_list", _frame(b'{"type":"act_request","fields":{},"arrays":{}}')),
             ("spec_not_object", _frame(b'{"type":"act_request","fields":{},"arrays":[1]}')),
-            ("shape_negative", _message(f(), [("images", "|u1", [-2, s, s, 3], b""), ("state", "<f4", [9], self.state())])),
-            ("shape_float", _message(f(), [("images", "|u1", [2.0, s, s, 3], b""), ("state", "<f4", [9], self.state())])),
+            ("shape_negative", _message(f(), [("images", "|u1", [-2, s, s, 3], b""),
+                                              ("state", "<f4", [9], self.state())])),
+            ("shape_float", _message(f(), [("images", "|u1", [2.0, s, s, 3], b""),
+                                           ("state", "<f4", [9], self.state())])),
             ("shape_deep_list", _message(f(), [("images", "|u1", [[2]], b""), ("state", "<f4", [9], self.state())])),
         ]
 
@@ -176,7 +179,8 @@ class Generator:
                 [1, [2, [3]]], {"a": {"b": 1}}][pick]
 
 
-def cases(seed: int, n: int, image_size: int = 128, adapters: tuple[str, ...] = ("base",)) -> Iterator[tuple[str, bytes]]:
+def cases(seed: int, n: int, image_size: int = 128,
+          adapters: tuple[str, ...] = ("base",)) -> Iterator[tuple[str, bytes]]:
     """n payloads: every named case first (cycled if n is smaller than their count), then random draws."""
     gen = Generator(seed, image_size, adapters)
     named = gen.named()

@@ -10,8 +10,9 @@ Step rules: step 0 (or any step with reset=true) starts the session afresh; afte
 each request must carry exactly the previous step + 1. Repeated, out-of-order or skipped
 steps are refused with a message that says what was expected. Sessions idle for longer
 than the TTL are dropped, and the table is bounded by count and by bytes (raw frames plus
-tokens): past either bound the least recently used sessions, the idle ones, go first. Also caches instruction embeddings per (adapter id, version,
-instruction), with an LRU bound.
+tokens): past either bound the least recently used sessions, the idle ones, go first.
+Also caches instruction embeddings per (adapter id, version, instruction), with an LRU
+bound.
 """
 from __future__ import annotations
 

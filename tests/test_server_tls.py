@@ -35,7 +35,8 @@ def _config(name: str, certs: Path, port: int, out: Path, drop: tuple[str, ...] 
 def tls(tmp_path_factory):
     root = tmp_path_factory.mktemp("tls")
     certs = root / "certs"
-    subprocess.run(["sh", str(DOCS / "make-certs.sh"), str(certs)], check=True, capture_output=True, env={"DAYS": "2", "PATH": "/usr/bin:/bin"})
+    subprocess.run(["sh", str(DOCS / "make-certs.sh"), str(certs)], check=True, capture_output=True,
+                   env={"DAYS": "2", "PATH": "/usr/bin:/bin"})
     (root / "adapters").mkdir()
     make_base(root / "base.safetensors")
     port = free_port()
