@@ -195,8 +195,13 @@ class Server:
         finally:
             query.drop()
 
+    STALLED_S = 10.0
+
     def health(self) -> dict:
-        return {"status": "draining" if self._stopped.is_set() else "ok", "replica_id": self.cfg.replica_id,
+        """status: ok, draining, or stalled (the serving loop has not gone round for STALLED_S)."""
+        idle = time.monotonic() - self.batcher.turned
+        status = "draining" if self._stopped.is_set() else "stalled" if idle > self.STALLED_S else "ok"
+        return {"status": status, "loop_idle_s": round(idle, 2), "replica_id": self.cfg.replica_id,
                 "base_fingerprint": self.fingerprint, "dtype": self.cfg.dtype, "naive": self.cfg.naive, "threads": self.threads,
                 "image_size": self.model.cfg.image_size, "context": self.model.cfg.context,
                 "uptime_s": round(time.time() - self.started_at, 1), "queue": len(self.batcher.queue),

@@ -127,6 +127,7 @@ class Batcher:
         self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
         self.arrivals = Arrivals()
         self._stop = threading.Event()
+        self.turned = time.monotonic()            # when the serving loop last went round (health)
 
     # ---------------------------------------------------------------- intake
     POLL_BUSY_S = 0.00005
@@ -191,6 +192,7 @@ class Batcher:
         _fine_sleeps()
         last_tick = time.monotonic()
         while not until.is_set():
+            self.turned = time.monotonic()
             try:
                 batch = self._collect(wait_s=0.1)
                 if batch:

@@ -166,6 +166,7 @@ class AdapterStore:
                              "the adapter id 'base' is reserved for the bare base model")
             elif settled or (seen.new_inode and not seen.tried):
                 due.append((adapter_id, seen, settled))
+        due.sort(key=lambda d: d[1].entry.key[1])   # smallest first: a big file delays no small one
         for adapter_id, seen, settled in due:
             # A renamed-in file is complete: it loads at once. A failure before the file
             # has settled may be a copy in progress, so it is only reported once settled.
