@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from adapters.adapter_set import AdapterSet, adapter_tensor_shapes
+from adapters.adapter_set import AdapterSet, adapter_tensor_shapes, tower_shapes
 from adapters.config import AdapterConfig
 from policy.config import PolicyConfig
 from policy.safetensors_io import FileFormatError, non_finite, read_tail_file, save_file
@@ -87,6 +87,7 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
     except Exception as exc:  # a config the adapter kinds cannot lay out on this base
         raise AdapterFileError(f"{name}: adapter config does not fit the base "
                                f"({type(exc).__name__}: {_line(exc)})") from None
+    _check_sizes(name, expected, policy_cfg or declared)
     missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
     if missing:
         raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")
@@ -99,6 +100,17 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
     if bad:
         raise AdapterFileError(f"{name}: tensor {bad} holds NaN or inf")
     return tensors, meta
+
+
+def _check_sizes(name: str, expected: dict[str, tuple[int, ...]], policy_cfg: PolicyConfig) -> None:
+    """No adapter dimension (rank, prefix tokens, bottleneck) beyond 4x the base's widest layer:
+    serving expands them (prefix keys/values are tokens x 2 widths), so a small file with an
+    absurd hyperparameter would make the server allocate without bound."""
+    limit = 4 * max(width for _, width in tower_shapes(policy_cfg).values())
+    for k, shape in expected.items():
+        if not k.startswith(("fusion.", "head.")) and shape and max(shape) > limit:
+            raise AdapterFileError(f"{name}: tensor {k} would have shape {tuple(shape)}, a dimension over "
+                                   f"{limit} (4x the base's widest layer): not an adapter for this base")
 
 
 def _line(exc: BaseException) -> str:

@@ -209,3 +209,17 @@ def test_zenoh_error_reply_is_a_retryable_timeout_not_bad_reply():
     with pytest.raises(PolicyError) as info:
         client.act(request("base", "s", 0, np.random.default_rng(0)), replica="r0")
     assert info.value.code == "timeout" and "Timeout" in info.value.message
+
+
+def test_absurd_adapter_hyperparameters_are_refused(files, tmp_path):
+    """4,096 prefix tokens of rank 1 is a small file, but 4,096 x 2 widths per site when served."""
+    from adapters import AdapterConfig, AdapterSet
+    from adapters.file import save_adapter
+
+    cfg = AdapterConfig.from_method("prefix")
+    cfg = dataclasses.replace(cfg, prefix=dataclasses.replace(cfg.prefix, n_tokens=4096, rank=1))
+    path = tmp_path / "wide.safetensors"
+    save_adapter(path, AdapterSet(files["model"], cfg), files["fp"])
+    load = safetensors_loader(files["fp"], torch.float32, files["model"].cfg)
+    with pytest.raises(AdapterRejected, match="widest layer"):
+        load(path, path.read_bytes())
