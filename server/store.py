@@ -210,6 +210,9 @@ class AdapterStore:
         with self._load_lock:
             start = time.perf_counter()
             try:
+                now = folder_io.inspect(path, self.folder, self.max_file_bytes)   # what it is by now
+                if now.problem:
+                    raise folder_io.Unreadable(now.problem)
                 data, _ = folder_io.read_regular(path, self.max_file_bytes, expect_key)
                 loaded = self.loader(path, data)
             except (FileNotFoundError, folder_io.Unreadable, AdapterRejected) as exc:

@@ -223,3 +223,19 @@ def test_absurd_adapter_hyperparameters_are_refused(files, tmp_path):
     load = safetensors_loader(files["fp"], torch.float32, files["model"].cfg)
     with pytest.raises(AdapterRejected, match="widest layer"):
         load(path, path.read_bytes())
+
+
+def test_an_evicted_adapter_whose_file_became_a_link_out_is_not_read(files, tmp_path):
+    """The version in memory keeps serving; reloading it later refuses what the name now is."""
+    import os
+
+    atomic_copy(files["spare"] / "good.safetensors", tmp_path / "a.safetensors")
+    b = _batcher(files, tmp_path)
+    store = b.store
+    assert store.resolve("a").version == 1
+    (tmp_path / "a.safetensors").unlink()
+    os.symlink("/etc/passwd", tmp_path / "a.safetensors")
+    store._entries["a"] = dataclasses.replace(store._entries["a"], weights=None)     # as if evicted
+    with pytest.raises(AdapterRejected, match="outside the adapter folder") as info:
+        store.resolve("a")
+    assert "root" not in str(info.value)
