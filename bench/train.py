@@ -1,10 +1,15 @@
 """tail-bench train: training throughput and peak memory per method at one batch size.
 
 Each method runs in its own fresh process (so its peak resident memory is its own), on
-the same synthetic LIBERO-layout windows (128 x 128 views, 8-step windows), with the
-same optimizer, augmentations and autocast setting as `tail-train`. Reported: samples/s
-over the timed steps (after warm-up steps), peak RSS of the process, trainable
-parameters, and each method's ratios to FFT (the paper: LoRA needs 23% less memory).
+the same synthetic LIBERO-layout demos (128 x 128 views), with the same optimizer,
+augmentations and autocast setting as `tail-train`, once per training path:
+  windows   every 8-step window, loss on each of its steps (the paper's way)
+  segments  24 consecutive targets with the 7 steps before them, each frame encoded
+            once and every target decoded over the window tail-serve holds
+Reported per (method, path): samples/s (windows or segments), supervised_steps_per_s
+(loss terms), demo_steps_per_s (how fast an epoch goes: one window per demo step, or
+one target), frames encoded per second, peak RSS, trainable parameters, each method's
+ratios to FFT (the paper: LoRA needs 23% less memory) and segments over windows.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ def _child(args) -> dict:
     from policy.model import TAILPolicy
     from trainer.baselines.ewc import OnlineEWC
     from trainer.baselines.packnet import PackNet
-    from trainer.data import DataConfig, WindowDataset, collate, load_suite
+    from trainer.data import DataConfig, collate, load_suite, training_data
     from trainer.distributed import DistInfo
     from trainer.loop import Engine, TrainConfig, consolidate_ewc, plan_epoch
     from trainer.methods import parse_method, stage_learner
@@ -39,12 +44,14 @@ def _child(args) -> dict:
     spec = parse_method(args.child)
     model = TAILPolicy(preset(args.preset))
     info, dcfg = DistInfo(), DataConfig()
+    segments = args.path == "segments"
     with tempfile.TemporaryDirectory() as tmp:
-        write_suite(Path(tmp), "bench", n_tasks=2, n_demos=3, steps=24, image_size=model.cfg.image_size)
-        write_suite(Path(tmp), "old", n_tasks=2, n_demos=3, steps=24, image_size=model.cfg.image_size, seed=1)
+        shape = dict(n_tasks=2, n_demos=6, steps=48) if segments else dict(n_tasks=2, n_demos=3, steps=24)
+        write_suite(Path(tmp), "bench", **shape, image_size=model.cfg.image_size)
+        write_suite(Path(tmp), "old", **shape, image_size=model.cfg.image_size, seed=1)
         tasks, old = load_suite(tmp, "bench", dcfg), load_suite(tmp, "old", dcfg)
-        train = WindowDataset(tasks, "train", dcfg)
-        replay = WindowDataset(old, "train", dcfg, task_offset=len(tasks)) if spec.name == "er" else None
+        train = training_data(tasks, "train", dcfg, args.path)
+        replay = training_data(old, "train", dcfg, args.path, task_offset=len(tasks)) if spec.name == "er" else None
         instr = [t.instruction for t in tasks] + ([t.instruction for t in old] if replay else [])
         cfg = TrainConfig(batch_size=args.batch_size, bf16=False if args.no_bf16 else (True if args.bf16 else None),
                           progress=False, warmup_steps=1)
@@ -72,7 +79,13 @@ def _child(args) -> dict:
             engine.train_step(raws[j], 0, j, cfg.batch_size, 0)
         seconds = time.perf_counter() - t0
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"method": spec.name, "samples_per_s": round(args.batch_size * args.steps / seconds, 3),
+    timed = raws[args.warmup:]
+    targets = sum(int(r["mask"].sum()) for r in timed)       # supervised (loss) terms
+    demo_steps = targets if segments else sum(len(r["mask"]) for r in timed)  # one window per demo step
+    frames = sum(r["images"].shape[0] * r["images"].shape[1] for r in timed)
+    return {"method": spec.name, "path": args.path, "samples_per_s": round(args.batch_size * args.steps / seconds, 3),
+            "supervised_steps_per_s": round(targets / seconds, 2), "demo_steps_per_s": round(demo_steps / seconds, 2),
+            "frames_per_s": round(frames / seconds, 1),
             "step_s": round(seconds / args.steps, 4), "peak_rss_mib": round(peak_kib / 1024, 1),
             "trainable_params": sum(p.numel() for p in learner.params),
             "total_params": sum(p.numel() for p in model.parameters()) + (
@@ -85,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset", default="small", help="small | paper (default small)")
     ap.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated (default {DEFAULT_METHODS})")
     ap.add_argument("--batch-size", type=int, default=None, help="windows per step (default 16 small, 2 paper)")
+    ap.add_argument("--paths", default="windows,segments",
+                    help="training paths to measure side by side (default windows,segments); a segments step "
+                         "takes batch-size / 4 segments, about the frames of a windows step")
     ap.add_argument("--steps", type=int, default=5, help="timed steps per method (default 5)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads per run (default: all cores)")
@@ -92,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bf16", action="store_true", help="force bf16 autocast")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--path", default="windows", help=argparse.SUPPRESS)
     return ap
 
 
@@ -118,34 +135,48 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if "fft" not in methods:
         methods.insert(0, "fft")  # the baseline every ratio is relative to
+    paths = [p.strip() for p in args.paths.split(",") if p.strip()]
+    if not paths or any(p not in ("windows", "segments") for p in paths):
+        print(f"tail-bench train: --paths takes windows and/or segments, got {args.paths!r}", file=sys.stderr)
+        return 2
     rows = []
-    for m in methods:
-        cmd = [sys.executable, "-m", "bench.train", "--child", m, "--preset", args.preset, "--batch-size",
-               str(args.batch_size), "--steps", str(args.steps), "--warmup", str(args.warmup),
-               "--threads", str(args.threads)] + (["--no-bf16"] if args.no_bf16 else []) + (["--bf16"] if args.bf16 else [])
-        res = subprocess.run(cmd, capture_output=True, text=True, cwd=str(Path(__file__).resolve().parent.parent))
-        if res.returncode != 0:
-            reason = (res.stderr.strip().splitlines() or ["no output"])[-1]
-            print(f"tail-bench train: {m} failed: {reason}", file=sys.stderr)
-            return 1
-        row = json.loads(res.stdout.strip().splitlines()[-1])
-        rows.append(row)
-        print(f"{m:>24}: {row['samples_per_s']:8.2f} samples/s  peak RSS {row['peak_rss_mib']:8.1f} MiB  "
-              f"trainable {row['trainable_params'] / 1e6:8.3f}M", file=sys.stderr, flush=True)
-    fft = next(r for r in rows if r["method"] == "fft")
-    for r in rows:
-        r["throughput_vs_fft"] = round(r["samples_per_s"] / fft["samples_per_s"], 3)
-        r["memory_vs_fft"] = round(r["peak_rss_mib"] / fft["peak_rss_mib"], 3)
-        r["memory_saving_vs_fft_pct"] = round(100 * (1 - r["memory_vs_fft"]), 1)
+    for path in paths:
+        batch = args.batch_size if path == "windows" else max(1, args.batch_size // 4)
+        for m in methods:
+            cmd = [sys.executable, "-m", "bench.train", "--child", m, "--path", path, "--preset", args.preset,
+                   "--batch-size", str(batch), "--steps", str(args.steps), "--warmup", str(args.warmup),
+                   "--threads", str(args.threads)] + (["--no-bf16"] if args.no_bf16 else []) + (["--bf16"] if args.bf16 else [])
+            res = subprocess.run(cmd, capture_output=True, text=True, cwd=str(Path(__file__).resolve().parent.parent))
+            if res.returncode != 0:
+                reason = (res.stderr.strip().splitlines() or ["no output"])[-1]
+                print(f"tail-bench train: {m} ({path}) failed: {reason}", file=sys.stderr)
+                return 1
+            row = json.loads(res.stdout.strip().splitlines()[-1])
+            row["batch_size"] = batch
+            rows.append(row)
+            print(f"{m:>24} {path:>8}: {row['demo_steps_per_s']:8.2f} demo steps/s  {row['supervised_steps_per_s']:8.1f} "
+                  f"supervised/s  peak RSS {row['peak_rss_mib']:8.1f} MiB  trainable {row['trainable_params'] / 1e6:8.3f}M",
+                  file=sys.stderr, flush=True)
+    for path in paths:
+        fft = next(r for r in rows if r["method"] == "fft" and r["path"] == path)
+        for r in (r for r in rows if r["path"] == path):
+            r["throughput_vs_fft"] = round(r["demo_steps_per_s"] / fft["demo_steps_per_s"], 3)
+            r["memory_vs_fft"] = round(r["peak_rss_mib"] / fft["peak_rss_mib"], 3)
+            r["memory_saving_vs_fft_pct"] = round(100 * (1 - r["memory_vs_fft"]), 1)
+    by = {(r["method"], r["path"]): r for r in rows}
+    speedup = {m: round(by[(m, "segments")]["demo_steps_per_s"] / by[(m, "windows")]["demo_steps_per_s"], 2)
+               for m in methods if (m, "segments") in by and (m, "windows") in by}
     out = {"benchmark": "train", "preset": args.preset, "batch_size": args.batch_size, "window": 8,
            "steps": args.steps, "warmup": args.warmup, "threads": args.threads,
            "precision": "fp32" if args.no_bf16 else ("bf16" if args.bf16 else "auto"),
-           "baseline": "fft", "methods": rows}
+           "baseline": "fft", "paths": paths, "segments_vs_windows_demo_steps": speedup, "methods": rows}
     if not args.json:
-        print(f"{'method':>24} {'samples/s':>10} {'x FFT':>7} {'peak MiB':>9} {'x FFT':>7}")
+        print(f"{'method':>24} {'path':>8} {'demo steps/s':>12} {'supervised/s':>12} {'x FFT':>7} {'peak MiB':>9} {'x FFT':>7}")
         for r in rows:
-            print(f"{r['method']:>24} {r['samples_per_s']:10.2f} {r['throughput_vs_fft']:7.2f} "
-                  f"{r['peak_rss_mib']:9.1f} {r['memory_vs_fft']:7.2f}")
+            print(f"{r['method']:>24} {r['path']:>8} {r['demo_steps_per_s']:12.2f} {r['supervised_steps_per_s']:12.1f} "
+                  f"{r['throughput_vs_fft']:7.2f} {r['peak_rss_mib']:9.1f} {r['memory_vs_fft']:7.2f}")
+        for m, x in speedup.items():
+            print(f"{m}: segments {x:.2f}x the windows path's demo steps per second")
     else:
         print(json.dumps(out))
     return 0

@@ -72,6 +72,9 @@ def load_clip(model: TAILPolicy, folder: str | Path) -> list[str]:
     loaded = []
     try:
         if "vision_model.embeddings.patch_embedding.weight" in src:
+            if model.cfg.vision_stem != "patch" or model.cfg.vision_pool != "cls":
+                raise PretrainedError(f"{folder}: CLIP's vision tower needs vision_stem=patch and vision_pool=cls "
+                                      f"(this config has {model.cfg.vision_stem} / {model.cfg.vision_pool})")
             v, e = model.vision, "vision_model.embeddings"
             _copy(v.patch_embedding.weight, src[f"{e}.patch_embedding.weight"], "patch_embedding")
             _copy(v.class_embedding, src[f"{e}.class_embedding"], "class_embedding")

@@ -31,7 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run LIBERO episodes against tail-serve")
     r.add_argument("--suite", required=True, help="TAIL suite, e.g. spatial, goal, kitchen")
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
-    r.add_argument("--episodes", type=int, default=1, help="episodes per task (held-out init states 40-49)")
+    r.add_argument("--episodes", type=int, default=1,
+                   help="episodes per task (held-out init states 40-49, or any number with --placements sampled)")
+    r.add_argument("--placements", choices=("held-out", "sampled"), default="held-out",
+                   help="held-out: the 10 init states no demonstration uses (default); sampled: fresh object "
+                        "layouts from the benchmark's placement sampler, seeded by --seed")
     r.add_argument("--adapter", default=None, help="adapter id to ask for (default: the suite name)")
     r.add_argument("--fallback", default=None, metavar="ID",
                    help="adapter to ask while --adapter is not served yet (e.g. base); "
@@ -44,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (routers, TLS, ...)")
     r.add_argument("--connect", action="append", default=None,
                    help="endpoint to dial (repeatable; default tcp/127.0.0.1:7447)")
-    r.add_argument("--seed", type=int, default=0, help="offsets which held-out init states are used")
+    r.add_argument("--seed", type=int, default=0,
+                   help="offsets which held-out init states are used; seeds the sampled placements")
     r.add_argument("--json", action="store_true", help="print the summary JSON as the last stdout line")
     r.add_argument("--summary", default=None, help="summary JSON path (default <mcap-dir>/summary.json)")
     r.add_argument("--server-wait", type=float, default=10.0, help="seconds to wait for tail-serve at start")
@@ -193,12 +198,14 @@ def cmd_run(args) -> int:
         return _fail(str(e), EXIT_NO_SERVER)
     except RuntimeError as e:  # reachable, but it cannot serve this run
         return _fail(str(e))
-    if args.episodes > len(EVAL_INIT):
+    if args.episodes > len(EVAL_INIT) and args.placements == "held-out":
         print(f"tail-sim run: only {len(EVAL_INIT)} held-out init states per task; episodes beyond "
-              f"{len(EVAL_INIT)} repeat them (the policy is deterministic)", file=sys.stderr)
-    jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir)
+              f"{len(EVAL_INIT)} repeat them (the policy is deterministic; --placements sampled draws "
+              f"fresh layouts)", file=sys.stderr)
+    jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir, args.placements)
     reports, interrupted = run_pool(config, jobs, args.workers)
     summary = summarize(config, suite, tasks, jobs, reports, interrupted)
+    summary["placements"] = args.placements
     print(format_table(summary))
     summary_path = Path(args.summary or (Path(mcap_dir) / "summary.json" if mcap_dir
                                          else f"runs/sim/summary-{stamp}.json"))

@@ -19,7 +19,11 @@ every reset; `reset(i)` seeds that draw with `i`, so reset(i) is identical in ev
 process (see reset_to_state).
 
 Init-state split: TRAIN_INIT (the first 40 of a task's 50 fixed states) for
-demonstrations, EVAL_INIT (the last 10) held out for evaluation only.
+demonstrations, EVAL_INIT (the last 10) held out for evaluation only. For evaluations of
+any size, `reset_sampled(seed)` draws a fresh object layout from the benchmark's own
+placement samplers (the BDDL regions LIBERO drew its 50 fixed states from), seeded from
+PLACEMENT_SEED_BASE + seed: a stream no reset of a fixed state draws from, and never one
+of the fixed states a demonstration started from.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ TRAIN_INIT = range(0, 40)
 EVAL_INIT = range(40, 50)
 SETTLE_STEPS = 5
 LAYOUT_SEED_BASE = 7919  # fixture-layout seed = base + init index (see reset_to_state)
+PLACEMENT_SEED_BASE = 1_000_003  # sampled placements: numpy seed = base + placement seed
 CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 
@@ -125,6 +130,24 @@ class TaskEnv:
                 f"init_index must be in 0-{len(self._init_states) - 1}, got {init_index}"
             )
         return self.reset_to_state(self._init_states[init_index], layout_seed=init_index)
+
+    def reset_sampled(self, seed: int) -> Observation:
+        """A fresh object layout from the task's placement samplers (seeded), then settle."""
+        if seed < 0:
+            raise EnvError(f"placement seed must be >= 0, got {seed}")
+        saved = np.random.get_state()
+        try:
+            np.random.seed((PLACEMENT_SEED_BASE + int(seed)) % 2**32)
+            with contextlib.redirect_stdout(io.StringIO()):
+                raw = self._env.reset()
+        finally:
+            np.random.set_state(saved)
+        for robot in self.libero_env.robots:
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+        for _ in range(SETTLE_STEPS):
+            raw, _, _, _ = self._env.step(SETTLE_ACTION)
+        self.steps = 0
+        return self._observation(raw)
 
     def reset_to_state(self, flat_state: np.ndarray, layout_seed: int = 0) -> Observation:
         """Reset to any flattened MuJoCo state (e.g. a randomised extra start), then settle.

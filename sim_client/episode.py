@@ -318,6 +318,7 @@ class EpisodeReport:
     answered_by: list[str] = field(default_factory=list)
     mcap_path: str = ""
     latencies_ms: list[float] = field(default_factory=list, repr=False)
+    placement_seed: int | None = None  # a sampled object layout (init_index is then -1)
 
     def to_dict(self, with_latencies: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -341,8 +342,9 @@ def percentiles(latencies_ms: list[float]) -> tuple[float | None, float | None]:
 
 def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                 recorder: EpisodeRecorder | None = None, session_id: str = "",
-                should_stop: Callable[[], bool] | None = None) -> EpisodeReport:
-    """Reset `env` to init state `init_index`, act until success or `max_steps`.
+                should_stop: Callable[[], bool] | None = None, placement_seed: int | None = None) -> EpisodeReport:
+    """Reset `env` to init state `init_index` (or, with `placement_seed`, to that sampled
+    object layout: TaskEnv.reset_sampled), act until success or `max_steps`.
 
     `should_stop` is polled before each step (workers set it from their SIGINT handler so
     a step and its MCAP records are never cut in half); an in-process Ctrl-C works too.
@@ -354,7 +356,7 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
     steps, success, status, reason, version, retries = 0, False, "policy_failure", "", None, 0
     start = time.perf_counter()
     try:
-        obs = env.reset(init_index)
+        obs = env.reset(init_index) if placement_seed is None else env.reset_sampled(placement_seed)
         policy.start_episode(session_id, task.language)
         while steps < max_steps:
             if should_stop is not None and should_stop():
@@ -398,7 +400,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
         failure_reason=reason, latency_p50_ms=p50, latency_p99_ms=p99, adapter_version=version,
         version_mismatches=getattr(policy, "version_mismatches", 0), retries=retries,
         answered_by=answered_by,
-        mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies)
+        mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies,
+        placement_seed=placement_seed)
     if recorder is not None:
         if version is not None:
             recorder.info.adapter_version = version

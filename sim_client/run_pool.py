@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from sim_client.episode import EpisodeReport, percentiles
+from sim_client.stats import format_rate, rate_record
 
 RESULT_PREFIX = "@@tail-sim "  # marks a worker's protocol lines among library chatter
 
@@ -67,20 +68,36 @@ class EpisodeJob:
     init_index: int
     mcap_path: str | None
     session_id: str
+    placement_seed: int | None = None  # a sampled layout (TaskEnv.reset_sampled) instead of init_index
 
 
-def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str | None) -> list[EpisodeJob]:
+def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str | None,
+              placements: str = "held-out") -> list[EpisodeJob]:
+    """Episode e of task t starts from held-out init state 40 + (seed + e) % 10, or with
+    placements="sampled" from the fresh layout of placement seed (seed, t, e): any number
+    of episodes, none of them a layout a demonstration started from."""
     from sim_client.env import EVAL_INIT
 
     run_id = f"{os.getpid()}-{time.time_ns() % 10**9}"
     jobs = []
     for t in tasks:
         for e in range(episodes):
+            if placements == "sampled":
+                placement = placement_seed(seed, t, e)
+                name = f"{suite.name}_t{t}_placement{placement}_ep{e}.mcap"
+                jobs.append(EpisodeJob(t, e, -1, str(Path(mcap_dir) / name) if mcap_dir else None,
+                                       f"{suite.name}-{t}-{e}-{run_id}", placement))
+                continue
             init = EVAL_INIT[(seed + e) % len(EVAL_INIT)]
             name = f"{suite.name}_t{t}_init{init}_ep{e}.mcap"
             jobs.append(EpisodeJob(t, e, init, str(Path(mcap_dir) / name) if mcap_dir else None,
                                    f"{suite.name}-{t}-{e}-{run_id}"))
     return jobs
+
+
+def placement_seed(seed: int, task: int, episode: int) -> int:
+    """The sampled layout of episode `episode` of task `task` under run seed `seed`."""
+    return seed * 1_000_000 + task * 10_000 + episode
 
 
 # ------------------------------------------------------------------ worker side
@@ -159,7 +176,8 @@ def worker_main(config: RunConfig) -> int:
                                        control_period_ns=int(1e9 / env.libero_env.control_freq))
                     recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format, scene=env)
                 report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
-                                     session_id=job.session_id, should_stop=lambda: stop["requested"])
+                                     session_id=job.session_id, should_stop=lambda: stop["requested"],
+                                     placement_seed=job.placement_seed)
             except EpisodeInterrupted as e:
                 report = e.report
             except Exception as e:  # env construction or file errors: report, keep serving jobs
@@ -373,11 +391,13 @@ def _aggregate(reports: list[EpisodeReport]) -> dict[str, Any]:
     latencies = [x for r in reports for x in r.latencies_ms]
     p50, p99 = percentiles(latencies)
     n = len(evaluated)
+    wins = sum(r.success for r in evaluated)
     return {
         "episodes": len(reports),
         "evaluated": n,
-        "successes": sum(r.success for r in evaluated),
-        "success_rate": round(sum(r.success for r in evaluated) / n, 4) if n else None,
+        "successes": wins,
+        "success_rate": round(wins / n, 4) if n else None,
+        "success_ci95": rate_record(wins, n)["ci95"],
         "mean_steps": round(sum(r.steps for r in evaluated) / n, 1) if n else None,
         "latency_p50_ms": p50,
         "latency_p99_ms": p99,
@@ -407,13 +427,10 @@ def summarize(config: RunConfig, suite, tasks: list[int], jobs: list[EpisodeJob]
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    def pct(x):
-        return "-" if x is None else f"{100 * x:5.1f}%"
-
     def num(x, fmt):
         return "-" if x is None else format(x, fmt)
 
-    head = (f"{'task':>4}  {'name':<44} {'episodes':>8} {'success':>8} {'mean steps':>10} "
+    head = (f"{'task':>4}  {'name':<44} {'episodes':>8} {'success [Wilson 95%]':>24} {'mean steps':>10} "
             f"{'p50 ms':>8} {'p99 ms':>8} {'not eval':>8}")
     answered = ", ".join(summary["answered_by"]) or "nobody"
     lines = [f"suite {summary['suite']}, adapter {summary['adapter_id']} (answered by {answered}), "
@@ -422,7 +439,8 @@ def format_table(summary: dict[str, Any]) -> str:
     rows = [(str(t["task_index"]), t["name"][:44], t) for t in summary["tasks"]]
     rows.append(("all", "", summary["overall"]))
     for key, name, r in rows:
-        lines.append(f"{key:>4}  {name:<44} {r['episodes']:>8} {pct(r['success_rate']):>8} "
+        rate = format_rate(r["successes"], r["evaluated"]) if r["evaluated"] else "-"
+        lines.append(f"{key:>4}  {name:<44} {r['episodes']:>8} {rate:>24} "
                      f"{num(r['mean_steps'], '.1f'):>10} {num(r['latency_p50_ms'], '.2f'):>8} "
                      f"{num(r['latency_p99_ms'], '.2f'):>8} {r['not_evaluated']:>8}")
     other = {s: n for s, n in summary["overall"]["statuses"].items() if s not in EVALUATED}

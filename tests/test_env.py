@@ -102,3 +102,40 @@ def test_camera_less_env_refuses_render():
             e.render_views()
     finally:
         e.close()
+
+
+def _object_positions(env) -> np.ndarray:
+    """World positions of the task's movable objects (not fixtures, not the robot)."""
+    sim = env.sim
+    names = sorted(env.libero_env.objects_dict)
+    return np.stack([sim.data.body_xpos[sim.model.body_name2id(env.libero_env.objects_dict[n].root_body)]
+                     for n in names])
+
+
+def test_sampled_placements_are_fresh_seeded_layouts():
+    """--placements sampled: reproducible per seed, different across seeds, and never one of
+    the task's 50 fixed init states (the 40 the demonstrations start from included)."""
+    e = TaskEnv(get_task("spatial", 0), cameras=False)
+    try:
+        fixed = []
+        for i in range(e.n_init_states):
+            e.reset(i)
+            fixed.append(_object_positions(e))
+        sampled = []
+        for seed in range(4):
+            e.reset_sampled(seed)
+            sampled.append(_object_positions(e))
+        e.reset_sampled(2)
+        np.testing.assert_allclose(_object_positions(e), sampled[2], atol=1e-9)  # seeded: the same layout
+        for i, a in enumerate(sampled):
+            for b in sampled[i + 1:]:
+                assert np.abs(a - b).max() > 0.01
+            nearest = min(np.abs(a - f).max() for f in fixed)
+            assert nearest > 0.005, f"placement {i} reproduces a fixed init state ({nearest:.4f} m)"
+        # fixed states still reset as before: the sampler's stream does not leak into them
+        e.reset(3)
+        np.testing.assert_allclose(_object_positions(e), fixed[3], atol=1e-9)
+        with pytest.raises(EnvError, match="seed"):
+            e.reset_sampled(-1)
+    finally:
+        e.close()

@@ -83,7 +83,8 @@ def test_tail_train_init_from_clip_folder(tmp_path):
     from trainer.cli import main
 
     hf = _tiny_clip(tmp_path / "clip")
-    sets = [x for k, v in TINY.items() for x in ("--set", f"{k}={v}")]
+    clip_vision = {"vision_stem": "patch", "vision_pool": "cls"}  # the small preset's own stem is convolutional
+    sets = [x for k, v in {**TINY, **clip_vision}.items() for x in ("--set", f"{k}={v}")]
     out = tmp_path / "base.safetensors"
     assert main(["init", "--preset", "small", *sets, "--clip", str(tmp_path / "clip"), "--out", str(out)]) == 0
     model, _ = load_base(out)

@@ -31,6 +31,8 @@ class AugmentConfig:
     erase_p: float = 0.1
     erase_scale: tuple[float, float] = (0.02, 0.33)
     erase_ratio: tuple[float, float] = (0.3, 3.3)
+    geometry: str = "affine"  # "affine": the paper's rotation + translation; "shift": random shifts only
+    shift_pixels: int = 8     # "shift": up to this many pixels each way (edges replicated)
 
 
 def _uniform(n: int, lo: float, hi: float, g: torch.Generator) -> torch.Tensor:
@@ -96,6 +98,18 @@ def random_affine(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator, n: in
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+def random_shift(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator, n: int, offset: int) -> torch.Tensor:
+    """Integer translations of up to shift_pixels (DrQ's pad-and-crop): a copy per image
+    instead of a bilinear resampling, ~10x cheaper than random_affine on CPU."""
+    sl = slice(offset, offset + x.shape[0])
+    p = cfg.shift_pixels
+    dy = torch.randint(0, 2 * p + 1, (n,), generator=g)[sl]
+    dx = torch.randint(0, 2 * p + 1, (n,), generator=g)[sl]
+    h, w = x.shape[-2:]
+    padded = F.pad(x, (p, p, p, p), mode="replicate")
+    return torch.stack([padded[i, :, dy[i]: dy[i] + h, dx[i]: dx[i] + w] for i in range(x.shape[0])])
+
+
 def random_erase(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator, n: int, offset: int) -> torch.Tensor:
     sl = slice(offset, offset + x.shape[0])
     _, _, h, w = x.shape
@@ -111,8 +125,12 @@ def random_erase(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator, n: int
     cols = torch.arange(w).view(1, 1, w)
     box = ((rows >= top.view(-1, 1, 1)) & (rows < (top + eh).view(-1, 1, 1))
            & (cols >= left.view(-1, 1, 1)) & (cols < (left + ew).view(-1, 1, 1)))
-    box = box & apply.view(-1, 1, 1)
-    return x.masked_fill(box.unsqueeze(1), 0.0)
+    rows_hit = apply.nonzero().flatten()
+    if len(rows_hit) == 0:
+        return x
+    x = x.clone()  # only the erased images are touched (p 0.1): the rest are copied once
+    x[rows_hit] = x[rows_hit].masked_fill(box[rows_hit].unsqueeze(1), 0.0)
+    return x
 
 
 def augment(images: torch.Tensor, cfg: AugmentConfig, g: torch.Generator,
@@ -130,6 +148,6 @@ def augment(images: torch.Tensor, cfg: AugmentConfig, g: torch.Generator,
     x = color_jitter(x, cfg, g, n, rows_offset, repeat=t)
     # geometry: fold time into channels so every step gets the same warp and erase box
     flat = x.reshape(b * v, t * c, h, w)
-    flat = random_affine(flat, cfg, g, n, rows_offset)
+    flat = (random_shift if cfg.geometry == "shift" else random_affine)(flat, cfg, g, n, rows_offset)
     flat = random_erase(flat, cfg, g, n, rows_offset)
     return flat.reshape(b, v, t, c, h, w).permute(0, 2, 1, 3, 4, 5).contiguous()

@@ -33,6 +33,9 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
                    help="bf16 autocast or fp32; auto = bf16 for wide models (paper preset, GPU), fp32 for small")
     g.add_argument("--no-bf16", action="store_true", help="same as --precision fp32")
     g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
+    g.add_argument("--augment-geometry", choices=("affine", "shift"), default="affine",
+                   help="affine: the paper's rotation (15 deg) + translation (10%%); shift: random shifts of up to "
+                        "8 px, about a tenth of the cost on CPU")
     g.add_argument("--train-path", choices=("segments", "windows"), default="segments",
                    help="segments: consecutive targets, each frame encoded once per epoch and every target "
                         "decoded over the window tail-serve holds (default); windows: every 8-step window, "
@@ -100,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-max-steps", type=int, default=None, help="cap episode length (default: the suite's)")
     p.add_argument("--workers", type=int, default=1, help="parallel simulation workers (default 1)")
     p.add_argument("--fast-render", action="store_true", help="simplified render meshes in evaluation")
+    p.add_argument("--eval-placements", choices=("held-out", "sampled"), default="held-out",
+                   help="held-out: init states 40-49 (default, at most 10 episodes per task); sampled: fresh "
+                        "object layouts from the benchmark's placement sampler, seeded by --seed")
     p.add_argument("--packnet-finetune-epochs", type=int, default=None)
     _train_args(p, epochs=100)
     return ap
@@ -112,7 +118,8 @@ def _train_config(args):
                        warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, max_steps=args.max_steps,
                        bf16=False if args.no_bf16 else {"auto": None, "bf16": True, "fp32": False}[args.precision],
                        seed=args.seed, num_workers=args.num_workers,
-                       augment=not args.no_augment, progress=not args.no_progress, path=args.train_path)
+                       augment=not args.no_augment, progress=not args.no_progress, path=args.train_path,
+                       augment_geometry=args.augment_geometry)
 
 
 def _data_config(args):
@@ -175,7 +182,8 @@ def _run(args) -> int:
                 raise ValueError(f"--suites must name distinct suites, got {args.suites!r}")
             cc = ContinualConfig(suites=suites, methods=parse_methods(args.methods), data=args.data, out=out, base=base,
                                  train=_train_config(args), data_cfg=_data_config(args), eval_every=args.eval_every,
-                                 eval_episodes=args.eval_episodes, packnet_finetune_epochs=args.packnet_finetune_epochs)
+                                 eval_episodes=args.eval_episodes, packnet_finetune_epochs=args.packnet_finetune_epochs,
+                                 eval_placements=args.eval_placements)
             log = (lambda m: print(m, file=sys.stderr, flush=True)) if info.is_main else (lambda m: None)
             results = run_continual(cc, info, args.workers, args.eval_max_steps, args.fast_render, log)
             if info.is_main:

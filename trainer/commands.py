@@ -18,7 +18,7 @@ from policy.model import TAILPolicy
 from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
-from trainer.data import DataConfig, SegmentDataset, WindowDataset, load_suite, training_data
+from trainer.data import DataConfig, SegmentDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.loop import Engine, TrainConfig, consolidate_ewc
 from trainer.methods import parse_method, pretrain_learner, stage_learner
@@ -63,7 +63,8 @@ def towers_from_clip(base: Path | None) -> bool:
 
 class EpochMetrics:
     """Per epoch: the GMM loss (training and validation) and the teacher-forced action error
-    per dimension on training and validation demos (Engine.action_error), logged and kept."""
+    per dimension on training and validation demos (Engine.score), logged and kept. Scored
+    on segments: every step once, over the window tail-serve would hold."""
 
     TRAIN_ITEMS = 40  # segments of the training split scored each epoch (~1,000 steps)
 
@@ -73,13 +74,13 @@ class EpochMetrics:
         self.history = {"train_loss": [], "val_loss": [], "train_action_error": [], "val_action_error": [],
                         "epoch_seconds": []}
 
-    def record(self, engine: Engine, epoch: int, train_loss: float, val_loss: float | None, seconds: float,
-               label: str) -> None:
+    def record(self, engine: Engine, epoch: int, train_loss: float, seconds: float, label: str) -> None:
         h = self.history
+        val_loss, val_error = engine.score(self.val)
         h["train_loss"].append(train_loss)
         h["val_loss"].append(val_loss)
-        h["train_action_error"].append(engine.action_error(self.train, self.TRAIN_ITEMS))
-        h["val_action_error"].append(engine.action_error(self.val))
+        h["train_action_error"].append(engine.score(self.train, self.TRAIN_ITEMS)[1])
+        h["val_action_error"].append(val_error)
         h["epoch_seconds"].append(round(seconds, 2))
         fmt = lambda e: "-" if e is None else "/".join(f"{v:.3f}" for v in e[:3]) + f" rot {max(e[3:6]):.3f} grip {e[6]:.3f}"  # noqa: E731
         log(self.info, f"{label} epoch {epoch + 1}/{engine.epochs}: train {train_loss:.4f} "
@@ -108,16 +109,16 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     torch.manual_seed(cfg.seed)
     learner = pretrain_learner(model, train_towers)
     learner.aset.to(info.device)
-    train, val = training_data(tasks, "train", data_cfg, cfg.path), WindowDataset(tasks, "val", data_cfg)
+    train = training_data(tasks, "train", data_cfg, cfg.path)
     engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks])
     metrics = EpochMetrics(info, tasks, data_cfg)
-    log(info, f"pretrain: {len(tasks)} tasks, {len(train)} training {cfg.path}, {len(val)} validation windows, "
+    log(info, f"pretrain: {len(tasks)} tasks, {len(train)} training {cfg.path}, {len(metrics.val)} validation segments, "
               f"{sum(p.numel() for p in learner.params) / 1e6:.2f}M trainable parameters "
               f"(towers {'trained' if train_towers else 'frozen, with LoRA'}), {engine.total_steps} steps")
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
         train_loss = engine.train_epoch(epoch)
-        metrics.record(engine, epoch, train_loss, engine.validate(val), time.perf_counter() - t0, "pretrain")
+        metrics.record(engine, epoch, train_loss, time.perf_counter() - t0, "pretrain")
         if cfg.max_steps is not None and engine.step >= cfg.max_steps:
             break
     history = metrics.history
@@ -169,7 +170,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
         old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)]
         replay = training_data(old, "train", data_cfg, cfg.path, task_offset=len(tasks))
         replay_instr = [t.instruction for t in old]
-    train, val = training_data(tasks, "train", data_cfg, cfg.path), WindowDataset(tasks, "val", data_cfg)
+    train = training_data(tasks, "train", data_cfg, cfg.path)
     engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks] + replay_instr, replay)
     metrics = EpochMetrics(info, tasks, data_cfg)
     target = Path(out) / f"{name or suite}.safetensors"
@@ -182,7 +183,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
         train_loss = engine.train_epoch(epoch)
-        metrics.record(engine, epoch, train_loss, engine.validate(val), time.perf_counter() - t0, "adapt")
+        metrics.record(engine, epoch, train_loss, time.perf_counter() - t0, "adapt")
         if save_every and (epoch + 1) % save_every == 0 and epoch + 1 < cfg.epochs and info.is_main:
             art.write_artefact(target, model, learner, fp, suite, tasks, training, {"epoch": epoch + 1, **metrics.last()})
             log(info, f"wrote {target} (epoch {epoch + 1})")

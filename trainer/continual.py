@@ -29,6 +29,7 @@ from policy.checkpoint import load_base
 from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
+from sim_client.stats import format_rate, rate_record
 from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
@@ -48,6 +49,7 @@ class ContinualConfig:
     eval_every: int = 5
     eval_episodes: int = 8          # 0: no simulation; keep the lowest validation loss instead
     packnet_finetune_epochs: int | None = None
+    eval_placements: str = "held-out"  # or "sampled": fresh seeded layouts (any number of episodes)
 
 
 @dataclass
@@ -143,11 +145,12 @@ class MethodRun:
             res = self.evaluator.evaluate(policy, suite, self.data[suite].sim_tasks, self.cc.eval_episodes)
             result = res.success
             wins = sum(e["success"] for e in res.episodes)
-            print(f"  {self.spec.name}: {policy.label} on {suite}: {wins}/{len(res.episodes)} episodes succeeded",
-                  file=sys.stderr, flush=True)
+            print(f"  {self.spec.name}: {policy.label} on {suite}: {format_rate(wins, len(res.episodes))} "
+                  f"episodes succeeded (Wilson 95%)", file=sys.stderr, flush=True)
             if record is not None:
                 record.append({"suite": suite, "policy": policy.label, "artefact": Path(policy.artefact).name
                                if policy.artefact else None, "successes": wins, "episodes": len(res.episodes),
+                               "ci95": rate_record(wins, len(res.episodes))["ci95"],
                                "per_task": res.to_json()["per_task"],
                                "steps": [e["steps"] for e in res.episodes],
                                "actions_sha256": [e["actions_sha256"] for e in res.episodes]})
@@ -336,7 +339,8 @@ def run_continual(cc: ContinualConfig, info: DistInfo, workers: int = 1, eval_ma
 
     need_sim = cc.eval_episodes > 0
     data = load_suites(cc, need_sim)
-    evaluator = (Evaluator(workers, eval_max_steps, fast_render, log_path=Path(cc.out) / "eval_workers.log")
+    evaluator = (Evaluator(workers, eval_max_steps, fast_render, log_path=Path(cc.out) / "eval_workers.log",
+                           placements=cc.eval_placements, seed=cc.train.seed)
                  if (need_sim and info.is_main) else None)
     config = {"suites": cc.suites, "methods": [m.name for m in cc.methods], "epochs": cc.train.epochs,
               "batch_size": cc.train.batch_size, "lr": cc.train.lr, "adapter_lr": cc.train.adapter_lr,

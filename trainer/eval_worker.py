@@ -116,7 +116,8 @@ def main() -> int:
             _make_render_context_current(envs[ekey])
             digest = hashlib.sha256()
             policy.act = _recording(type(policy).act.__get__(policy), digest)
-            report = run_episode(envs[ekey], policy, job["init_index"], job["max_steps"])
+            report = run_episode(envs[ekey], policy, job["init_index"], job["max_steps"],
+                                 placement_seed=job.get("placement_seed"))
             _emit({"result": {"id": job["id"], "success": bool(report.success), "steps": report.steps,
                               "status": report.status, "reason": report.failure_reason,
                               "seconds": report.seconds, "actions_sha256": digest.hexdigest()[:16]}})

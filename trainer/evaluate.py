@@ -16,6 +16,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sim_client.run_pool import placement_seed
 from trainer.eval_worker import PREFIX
 
 EVAL_INIT_START = 40  # sim_client.env.EVAL_INIT = range(40, 50): never used for demonstrations
@@ -49,8 +50,13 @@ class EvalResult:
     episodes: list[dict] = field(default_factory=list)
 
     def to_json(self) -> dict:
+        from sim_client.stats import rate_record
+
+        counts = {str(t): rate_record(sum(e["success"] for e in self.episodes if e["task"] == t),
+                                      sum(e["task"] == t for e in self.episodes)) for t in self.per_task}
         return {"success": self.success, "per_task": {str(k): v for k, v in self.per_task.items()},
-                "episodes": self.episodes}
+                "overall": rate_record(sum(e["success"] for e in self.episodes), len(self.episodes)),
+                "per_task_counts": counts, "episodes": self.episodes}
 
 
 class _Worker:
@@ -84,10 +90,13 @@ class _Worker:
 
 class Evaluator:
     def __init__(self, workers: int = 1, max_steps: int | None = None, fast_render: bool = False,
-                 log_path: Path | None = None):
+                 log_path: Path | None = None, placements: str = "held-out", seed: int = 0):
         if workers < 1:
             raise EvalError("--workers must be >= 1")
+        if placements not in ("held-out", "sampled"):
+            raise EvalError(f"placements must be held-out or sampled, got {placements!r}")
         self.n_workers, self.max_steps, self.fast_render = workers, max_steps, fast_render
+        self.placements, self.seed = placements, seed
         self.log_path = log_path
         self.workers: list[_Worker] = []
         self.streams: list = []
@@ -106,8 +115,9 @@ class Evaluator:
             self.streams.append(stream)
 
     def evaluate(self, policy: PolicySpec, suite: str, tasks: list[int], episodes: int) -> EvalResult:
-        if not 1 <= episodes <= EVAL_INIT_COUNT:
-            raise EvalError(f"--eval-episodes must be 1-{EVAL_INIT_COUNT} (held-out init states 40-49)")
+        if episodes < 1 or (self.placements == "held-out" and episodes > EVAL_INIT_COUNT):
+            raise EvalError(f"--eval-episodes must be 1-{EVAL_INIT_COUNT} (held-out init states 40-49); "
+                            "more need sampled placements")
         from sim_client.suites import get_suite
 
         s = get_suite(suite)
@@ -119,9 +129,11 @@ class Evaluator:
             for e in range(episodes):
                 # fixed job -> worker assignment; every episode starts from its own init state
                 # in a freshly reset env, so the outcome does not depend on the worker anyway
+                start = ({"init_index": -1, "placement_seed": placement_seed(self.seed, t, e)}
+                         if self.placements == "sampled" else {"init_index": EVAL_INIT_START + e})
                 per_worker[jid % len(self.workers)].append({
                     "id": jid, "policy": policy.to_json(), "suite": suite, "task_index": t,
-                    "init_index": EVAL_INIT_START + e, "max_steps": max_steps, "fast_render": self.fast_render})
+                    **start, "max_steps": max_steps, "fast_render": self.fast_render})
                 jid += 1
         results: dict[int, dict] = {}
         errors: list[str] = []
@@ -154,7 +166,9 @@ class Evaluator:
             for job in jobs:
                 if job["task_index"] == t:
                     r = results[job["id"]]
-                    episodes_out.append({"task": t, "init": job["init_index"], "success": r["success"],
+                    episodes_out.append({"task": t, "init": job["init_index"],
+                                         **({"placement": job["placement_seed"]} if "placement_seed" in job else {}),
+                                         "success": r["success"],
                                          "steps": r["steps"], "status": r["status"],
                                          "actions_sha256": r["actions_sha256"]})
             wins = [e["success"] for e in episodes_out if e["task"] == t]

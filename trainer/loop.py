@@ -40,6 +40,7 @@ class TrainConfig:
     augment: bool = True
     progress: bool = True
     path: str = "windows"         # "windows" (every 8-step window) or "segments" (trainer/data.py)
+    augment_geometry: str = "affine"  # "affine" (the paper's) or "shift" (cheap random shifts)
 
 
 def plan_epoch(n_new: int, batch_size: int, seed: int, epoch: int, n_replay: int = 0) -> list[list[int]]:
@@ -120,7 +121,7 @@ class Engine:
         self.train, self.replay = train, replay
         self.data = torch.utils.data.ConcatDataset([train, replay]) if replay is not None else train
         self.tokens = TokenTable(model, instructions, info.device)
-        self.aug = AugmentConfig() if cfg.augment else None
+        self.aug = AugmentConfig(geometry=cfg.augment_geometry) if cfg.augment else None
         self.epochs = cfg.epochs if epochs is None else epochs
         self.steps_per_epoch = len(plan_epoch(len(train), cfg.batch_size, cfg.seed, 0, len(replay) if replay else 0))
         total = self.steps_per_epoch * self.epochs
@@ -208,48 +209,41 @@ class Engine:
         self.step += 1
         return nll_sum.detach(), n.detach()
 
-    @torch.no_grad()
-    def validate(self, val: WindowDataset, instructions_offset: int = 0) -> float | None:
-        """Mean NLL over the validation windows (no augmentation, eval mode)."""
-        if len(val) == 0:
-            return None
-        self.model.eval()
-        batches = [list(range(i, min(i + self.cfg.batch_size, len(val)))) for i in range(0, len(val), self.cfg.batch_size)]
-        batches = [b for b in batches if len(b) >= self.info.world]
-        loss_sum, count = torch.zeros(()), torch.zeros(())
-        for raw in self._loader(batches, val):
-            batch = to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
-            s, n = self._loss_terms(batch)
-            loss_sum += s
-            count += n
-        loss_sum, count = all_reduce_sum(self.info, loss_sum), all_reduce_sum(self.info, count)
-        self.model.train()
-        return float(loss_sum / count.clamp_min(1.0))
+    def validate(self, val) -> float | None:
+        """Mean NLL over a validation split (no augmentation, eval mode)."""
+        return self.score(val)[0]
 
     @torch.no_grad()
-    def action_error(self, data, max_items: int | None = None) -> list[float] | None:
-        """Teacher-forced mean |action error| per action dimension (x, y, z, 3 rotations,
-        gripper): the acted mode's mean against the demonstrated action, every step fed the
-        true observations of its window. Unlike the NLL, it is in action units for each
-        dimension. `data`: a SegmentDataset (a window per target, as tail-serve holds)."""
+    def score(self, data, max_items: int | None = None) -> tuple[float | None, list[float] | None]:
+        """(mean NLL, teacher-forced mean |action error| per action dimension) over the first
+        `max_items` items of `data`, no augmentation, eval mode.
+
+        The action error compares the acted mode's mean with the demonstrated action (x, y, z,
+        3 rotations, gripper), every step fed the true observations of its window. Unlike the
+        NLL, which near-constant dimensions dominate, it is in action units per dimension."""
         n = len(data) if max_items is None else min(len(data), max_items)
-        if n == 0:
-            return None
+        batches = [list(range(i, min(i + self.cfg.batch_size, n))) for i in range(0, n, self.cfg.batch_size)]
+        batches = [b for b in batches if len(b) >= self.info.world]
+        if not batches:
+            return None, None
         self.model.eval()
-        err_sum, count = torch.zeros(self.model.cfg.action_dim, dtype=torch.float64), torch.zeros((), dtype=torch.float64)
-        size = max(1, self.cfg.batch_size // 2)
-        for lo in range(self.info.rank * size, n, size * self.info.world):
-            raw = collate([data[i] for i in range(lo, min(lo + size, n))])
+        nll_sum, count = torch.zeros(()), torch.zeros(())
+        err_sum = torch.zeros(self.model.cfg.action_dim, dtype=torch.float64)
+        for raw in self._loader(batches, data):
             batch = to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
             with self._autocast():
                 dist = self.model(batch, adapter=self.learner.adapter())
-            act = gmm_mode_mean(type(dist)(*(t.float() for t in dist)))
-            m = batch["mask"].to(act.dtype)[..., None]
-            err_sum += ((act - batch["actions"].float()).abs() * m).sum(dim=(0, 1)).double().cpu()
-            count += m.sum().double().cpu()
-        err_sum, count = all_reduce_sum(self.info, err_sum), all_reduce_sum(self.info, count)
+            dist = type(dist)(*(t.float() for t in dist))
+            m = batch["mask"].float()
+            nll_sum += self.model.loss(dist, batch["actions"], batch["mask"]).cpu() * m.sum().cpu()
+            count += m.sum().cpu()
+            err = (gmm_mode_mean(dist) - batch["actions"].float()).abs() * m[..., None]
+            err_sum += err.sum(dim=(0, 1)).double().cpu()
+        nll_sum, count = all_reduce_sum(self.info, nll_sum), all_reduce_sum(self.info, count)
+        err_sum = all_reduce_sum(self.info, err_sum)
         self.model.train()
-        return [round(float(v), 4) for v in err_sum / count.clamp_min(1.0)]
+        per_dim = [round(float(v), 4) for v in err_sum / max(float(count), 1.0)]
+        return float(nll_sum / count.clamp_min(1.0)), per_dim
 
     # -- resume --------------------------------------------------------------------------
     def optimizer_state(self) -> tuple[dict[str, torch.Tensor], dict]:

@@ -1,0 +1,32 @@
+"""Evaluation bookkeeping: Wilson 95% intervals and sampled-placement episode plans."""
+from __future__ import annotations
+
+import pytest
+
+from sim_client.run_pool import make_jobs, placement_seed
+from sim_client.stats import format_rate, rate_record, wilson_interval
+from sim_client.suites import get_suite
+
+
+def test_wilson_interval_known_values():
+    assert wilson_interval(0, 0) is None
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = wilson_interval(20, 20)
+    assert lo == pytest.approx(0.8389, abs=1e-4) and hi == 1.0
+    assert rate_record(14, 20) == {"successes": 14, "episodes": 20, "rate": 0.7, "ci95": [0.4810, 0.8545]}
+    assert format_rate(14, 20) == "14/20 = 70% [48-85%]"
+
+
+def test_sampled_placements_plan_any_number_of_distinct_episodes(tmp_path):
+    suite = get_suite("spatial")
+    held_out = make_jobs(suite, [0, 1], 3, 0, None)
+    assert [j.init_index for j in held_out] == [40, 41, 42, 40, 41, 42] and all(j.placement_seed is None for j in held_out)
+    sampled = make_jobs(suite, [0, 1], 25, 7, str(tmp_path), "sampled")
+    seeds = [j.placement_seed for j in sampled]
+    assert len(sampled) == 50 and len(set(seeds)) == 50 and all(j.init_index == -1 for j in sampled)
+    assert sampled[0].mcap_path.endswith(f"spatial_t0_placement{placement_seed(7, 0, 0)}_ep0.mcap")
+    other = {j.placement_seed for j in make_jobs(suite, [0, 1], 25, 8, None, "sampled")}
+    assert not other & set(seeds)  # another --seed draws other layouts
