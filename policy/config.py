@@ -63,8 +63,8 @@ class PolicyConfig:
             problems.append(f"vision_stem must be 'patch' or 'conv', got {self.vision_stem!r}")
         elif self.vision_stem == "conv" and (self.patch_size < 4 or self.patch_size & (self.patch_size - 1)):
             problems.append(f"the conv stem needs a power-of-two patch_size >= 4, got {self.patch_size}")
-        if self.vision_pool not in ("cls", "cls+keypoints"):
-            problems.append(f"vision_pool must be 'cls' or 'cls+keypoints', got {self.vision_pool!r}")
+        if self.vision_pool not in ("cls", "cls+keypoints", "tokens"):
+            problems.append(f"vision_pool must be 'cls', 'cls+keypoints' or 'tokens', got {self.vision_pool!r}")
         if self.film_layers < 1 or self.head_layers < 1:
             problems.append("film_layers and head_layers must be >= 1")
         if problems:
@@ -120,7 +120,7 @@ def small() -> PolicyConfig:
     # and an L1 term on the acted mode's mean beside the GMM NLL.
     return PolicyConfig(
         patch_size=32, vision_stem="conv", vision_pool="cls+keypoints", keypoints=32,
-        state_fk=True, min_std=1e-2, aux_l1=1.0,
+        state_fk=True, min_std=0.1, aux_l1=5.0,
         vision_width=128, vision_layers=4, vision_heads=4,
         vocab_size=514,  # the offline byte-level tokenizer's vocabulary (no BPE merges)
         text_width=128, text_layers=4, text_heads=4, embed_dim=128,

@@ -70,6 +70,8 @@ class VisionTower(nn.Module):
                                     for i in range(cfg.vision_layers))
         self.post_layernorm = nn.LayerNorm(w, eps=1e-5)
         pooled = w
+        if cfg.vision_pool == "tokens":  # every token, in grid order: where things are stays in the layout
+            pooled = w * (cfg.n_patches + 1)
         if cfg.vision_pool == "cls+keypoints":
             self.keypoint_logits = nn.Linear(w, cfg.keypoints)
             side = cfg.image_size // cfg.patch_size
@@ -77,6 +79,11 @@ class VisionTower(nn.Module):
             self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), persistent=False)  # (P, 2)
             pooled += 2 * cfg.keypoints
         self.visual_projection = nn.Linear(pooled, cfg.embed_dim, bias=False)
+        if cfg.vision_stem == "conv":
+            # a tower trained from scratch starts silent: at initialisation its output barely varies
+            # from frame to frame (std 0.0004 against a mean of 0.57) and that constant swamped
+            # the step token, so nothing was learned; zero, it grows along what predicts actions
+            nn.init.zeros_(self.visual_projection.weight)
         per_patch = lambda v: torch.tensor(v).repeat_interleave(cfg.patch_size ** 2)  # noqa: E731
         self.register_buffer("patch_mean", per_patch(CLIP_MEAN), persistent=False)  # (3 p p,), _patches order
         self.register_buffer("patch_std", per_patch(CLIP_STD), persistent=False)
@@ -110,6 +117,8 @@ class VisionTower(nn.Module):
         x = self.post_layernorm(x)
         if cls_only:
             return self.visual_projection(x[:, 0])
+        if self.cfg.vision_pool == "tokens":
+            return self.visual_projection(x.flatten(1))
         attn = torch.softmax(self.keypoint_logits(x[:, 1:]).float(), dim=1)  # (N, P, K): where each keypoint is
         points = (attn.transpose(1, 2) @ self.grid).to(x.dtype)            # (N, K, 2) in [-1, 1]
         return self.visual_projection(torch.cat([x[:, 0], points.flatten(1)], dim=-1))
@@ -152,18 +161,37 @@ class TextTower(nn.Module):
 
 class StateEncoder(nn.Module):
     """MLP on the 9-D state (joints 7 + gripper 2); with `state_fk`, on the state and the
-    flange pose the joints imply (policy/kinematics.py)."""
+    flange pose the joints imply (policy/kinematics.py), standardised by per-feature
+    statistics of the pretraining data (buffers of the base: `set_statistics`). Within an
+    episode the joints move by a few hundredths of a radian; unscaled, those differences
+    were too small next to the features' means for the network to pick up."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.fk = cfg.state_fk
-        self.fc1 = nn.Linear(cfg.state_dim + (FK_FEATURES if cfg.state_fk else 0), cfg.state_width)
+        width = cfg.state_dim + (FK_FEATURES if cfg.state_fk else 0)
+        if cfg.state_fk:
+            self.register_buffer("input_mean", torch.zeros(width))
+            self.register_buffer("input_std", torch.ones(width))
+        self.fc1 = nn.Linear(width, cfg.state_width)
         self.fc2 = nn.Linear(cfg.state_width, cfg.state_width)
 
+    def features(self, state: torch.Tensor) -> torch.Tensor:
+        """(..., 9) -> (..., width) before standardisation."""
+        return torch.cat([state, panda_fk_features(state[..., :7])], dim=-1) if self.fk else state
+
+    @torch.no_grad()
+    def set_statistics(self, states: torch.Tensor) -> None:
+        """Standardise with the mean and std of these states (N, 9), e.g. every training step."""
+        f = self.features(states.float())
+        self.input_mean.copy_(f.mean(0))
+        self.input_std.copy_(f.std(0).clamp_min(1e-3))
+
     def forward(self, state: torch.Tensor) -> torch.Tensor:
+        x = self.features(state)
         if self.fk:
-            state = torch.cat([state, panda_fk_features(state[..., :7])], dim=-1)
-        return self.fc2(F.relu(self.fc1(state)))
+            x = (x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype)
+        return self.fc2(F.relu(self.fc1(x)))
 
 
 def _params(module: nn.Module, adapter, name: str) -> tuple[dict, bool]:

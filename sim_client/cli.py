@@ -33,9 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
     r.add_argument("--episodes", type=int, default=1,
                    help="episodes per task (held-out init states 40-49, or any number with --placements sampled)")
-    r.add_argument("--placements", choices=("held-out", "sampled"), default="held-out",
+    r.add_argument("--placements", choices=("held-out", "sampled", "train"), default="held-out",
                    help="held-out: the 10 init states no demonstration uses (default); sampled: fresh object "
-                        "layouts from the benchmark's placement sampler, seeded by --seed")
+                        "layouts from the benchmark's placement sampler, seeded by --seed; train: the 40 init "
+                        "states demonstrations start from (an overfit check, not an evaluation)")
     r.add_argument("--adapter", default=None, help="adapter id to ask for (default: the suite name)")
     r.add_argument("--fallback", default=None, metavar="ID",
                    help="adapter to ask while --adapter is not served yet (e.g. base); "

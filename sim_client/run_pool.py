@@ -75,8 +75,10 @@ def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str |
               placements: str = "held-out") -> list[EpisodeJob]:
     """Episode e of task t starts from held-out init state 40 + (seed + e) % 10, or with
     placements="sampled" from the fresh layout of placement seed (seed, t, e): any number
-    of episodes, none of them a layout a demonstration started from."""
-    from sim_client.env import EVAL_INIT
+    of episodes, none of them a layout a demonstration started from. placements="train"
+    starts from the training init states 0-39 the demonstrations came from: an overfit
+    check, never an evaluation."""
+    from sim_client.env import EVAL_INIT, TRAIN_INIT
 
     run_id = f"{os.getpid()}-{time.time_ns() % 10**9}"
     jobs = []
@@ -88,7 +90,8 @@ def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str |
                 jobs.append(EpisodeJob(t, e, -1, str(Path(mcap_dir) / name) if mcap_dir else None,
                                        f"{suite.name}-{t}-{e}-{run_id}", placement))
                 continue
-            init = EVAL_INIT[(seed + e) % len(EVAL_INIT)]
+            starts = TRAIN_INIT if placements == "train" else EVAL_INIT
+            init = starts[(seed + e) % len(starts)]
             name = f"{suite.name}_t{t}_init{init}_ep{e}.mcap"
             jobs.append(EpisodeJob(t, e, init, str(Path(mcap_dir) / name) if mcap_dir else None,
                                    f"{suite.name}-{t}-{e}-{run_id}"))

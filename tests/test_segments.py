@@ -83,10 +83,24 @@ def test_small_preset_parts_train():
              "token_ids": model.tokenize(["a", "b"]), "actions": torch.rand(2, 3, 7, generator=g) * 2 - 1}
     loss = model.loss(model(batch), batch["actions"])
     loss.backward()
-    for name in ("vision.stem.convs.0.weight", "vision.keypoint_logits.weight", "state_encoder.fc1.weight"):
-        assert dict(model.named_parameters())[name].grad.abs().sum() > 0, name
+    grads = {n: p.grad for n, p in model.named_parameters()}
+    # a tower trained from scratch starts silent (zero projection): only the projection learns first
+    assert model.vision.visual_projection.weight.abs().sum() == 0
+    for name in ("vision.visual_projection.weight", "state_encoder.fc1.weight"):
+        assert grads[name].abs().sum() > 0, name
+    assert grads["vision.stem.convs.0.weight"].abs().sum() == 0
     assert preset("paper").vision_stem == "patch" and preset("paper").aux_l1 == 0.0  # the paper's model and loss
     assert "vision_stem" not in preset("paper").to_dict()  # paper-preset files keep their fingerprints
+
+
+def test_state_standardisation_is_part_of_the_base():
+    model = tiny_model(**SMALL_LIKE)
+    states = torch.randn(100, 9) * torch.tensor([0.3] * 7 + [0.01, 0.01]) + 1.0
+    model.state_encoder.set_statistics(states)
+    feats = model.state_encoder.features(states)
+    z = (feats - model.state_encoder.input_mean) / model.state_encoder.input_std
+    assert z.mean(0).abs().max() < 1e-4 and (z.std(0) - 1).abs().max() < 1e-3
+    assert {"state_encoder.input_mean", "state_encoder.input_std"} <= set(model.state_dict())
 
 
 def test_forward_kinematics_of_the_panda():

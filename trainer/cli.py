@@ -4,6 +4,7 @@
   tail-train pretrain  --suite kitchen --data DEMOS --preset small --out runs/base
   tail-train adapt     --base runs/base/base.safetensors --suite spatial --method lora --data DEMOS --out adapters/
   tail-train continual --suites spatial,goal --methods lora,fft --data DEMOS --out runs/cl --base runs/base/base.safetensors
+  tail-train plot-actions --base B --adapter adapters/spatial.safetensors --demos FILE.hdf5 --demo 45 --out plots/
 
 Data parallel: torchrun --nproc_per_node=2 -m trainer <subcommand> ... (gloo on CPU, NCCL on GPU).
 """
@@ -91,6 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay-suites", default="", help="ER: earlier suites whose demos fill the replay buffer")
     _train_args(p, epochs=100)
 
+    p = sub.add_parser("plot-actions", help="predicted vs demonstrated actions along one demo (PNGs + JSON)")
+    p.add_argument("--base", required=True)
+    p.add_argument("--adapter", default=None, help="adapter file (default: the base alone)")
+    p.add_argument("--demos", required=True, help="a LIBERO-layout hdf5 file")
+    p.add_argument("--demo", type=int, default=0, help="demo number (the i of data/demo_i; default 0)")
+    p.add_argument("--out", required=True, help="folder for actions_{translation,rotation,gripper}.png and actions.json")
+
     p = sub.add_parser("continual", help="the curriculum: sequential suites, evaluation, FWT/BWT, report")
     p.add_argument("--suites", required=True, help="comma-separated, in curriculum order")
     p.add_argument("--methods", required=True, help="comma-separated methods")
@@ -148,6 +156,12 @@ def _run(args) -> int:
         fp = commands.run_init(args.preset, commands.parse_overrides(args.set), Path(args.out), args.seed,
                                clip=args.clip, gpt2=args.gpt2)
         print(f"wrote {args.out} (fingerprint {fp})")
+        return 0
+    if args.cmd == "plot-actions":
+        from trainer.action_plot import run_plot_actions
+        res = run_plot_actions(Path(args.base), Path(args.adapter) if args.adapter else None, Path(args.demos),
+                               args.demo, Path(args.out))
+        print(f"mean |error| {res['mean_abs_error']}; wrote {', '.join(res['plots'])}")
         return 0
     _check(args)
     if args.threads is not None:

@@ -105,6 +105,9 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     else:
         model = build_model(preset_name, overrides, cfg.seed)
     train_towers = towers == "train" or (towers == "auto" and not towers_from_clip(init_base))
+    if model.cfg.state_fk:  # the state encoder's standardisation: statistics of this training data
+        model.state_encoder.set_statistics(torch.cat([torch.from_numpy(t.states[d]) for t in tasks
+                                                      for d in t.split["train"]]))
     model.to(info.device)
     torch.manual_seed(cfg.seed)
     learner = pretrain_learner(model, train_towers)

@@ -1,8 +1,10 @@
 """tail quickstart: the whole system on the embedded default, from demonstrations to a
 served, hot-swapped, recorded policy, in one command.
 
-  1. demos     tail-demos generates demonstrations for a few kitchen tasks and one suite
-  2. pretrain  tail-train pretrains the small base on the kitchen tasks
+  1. demos     tail-demos generates demonstrations for the adaptation suite's tasks
+  2. base      the shipped small base (results/learning/base.safetensors, pretrained on
+               LIBERO-Spatial tasks 2-7); with --from-scratch, tail-demos also records a
+               few kitchen tasks and tail-train pretrains a base on them
   3. serve     tail-serve starts with an empty adapter folder (peer-to-peer Zenoh on loopback)
   4. live      tail-sim runs episodes against it while a separate tail-train process trains
                the suite's LoRA adapter and drops its file into the folder twice (part-way
@@ -30,6 +32,7 @@ from pathlib import Path
 from trainer.quickstart_report import episode_timeline, format_report
 
 BIN = Path(sys.executable).parent
+SHIPPED_BASE = Path(__file__).resolve().parents[1] / "results" / "learning" / "base.safetensors"
 
 
 @dataclass
@@ -38,11 +41,11 @@ class Plan:
     kitchen_tasks: str = "0,7,9"  # close / open the top drawer, bowl on the plate: short, reliable expert tasks
     suite: str = "spatial"
     suite_tasks: str = "0,1"
-    demos: int = 10               # per task: 8 training + 2 validation
+    demos: int = 20               # per task: 16 training + 4 validation
     workers: int = 2
+    from_scratch: bool = False    # pretrain a base on kitchen demos instead of the shipped one
     pretrain_epochs: int = 8
-    adapt_epochs: int = 6
-    window_stride: int = 4        # a training window starts every 4 steps: 4x fewer, still overlapping
+    adapt_epochs: int = 8
     episodes: int = 3
     max_steps: int = 220          # LIBERO-Spatial's step limit
     port: int = 7447
@@ -59,7 +62,7 @@ class Plan:
 
     @property
     def base(self) -> Path:
-        return self.work / "base" / "base.safetensors"
+        return self.work / "base" / "base.safetensors" if self.from_scratch else SHIPPED_BASE
 
     @property
     def stamp(self) -> Path:
@@ -122,15 +125,21 @@ def _stage(plan: Plan, name: str, fn) -> None:
 
 
 def stage_demos(plan: Plan) -> None:
-    for suite, tasks in (("kitchen", plan.kitchen_tasks), (plan.suite, plan.suite_tasks)):
+    suites = ([("kitchen", plan.kitchen_tasks)] if plan.from_scratch else []) + [(plan.suite, plan.suite_tasks)]
+    for suite, tasks in suites:
         _run([_tool("tail-demos"), "generate", "--suite", suite, "--tasks", tasks, "--demos", str(plan.demos),
-              "--valid", "2", "--out", str(plan.work / "demos"), "--workers", str(plan.workers), "--fast-render"], "demos")
+              "--valid", str(max(1, plan.demos // 5)), "--out", str(plan.work / "demos"), "--workers",
+              str(plan.workers), "--fast-render"], "demos")
+
+
+TRAIN_RECIPE = ["--augment-geometry", "shift", "--threads", "2"]  # results/learning/ABLATIONS.md
+ADAPTER_LR = "1e-3"
 
 
 def stage_pretrain(plan: Plan) -> None:
     _run([_tool("tail-train"), "pretrain", "--suite", "kitchen", "--data", str(plan.work / "demos"),
           "--preset", "small", "--out", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs),
-          "--val-demos", "2", "--window-stride", str(plan.window_stride)], "pretrain")
+          "--val-demos", str(max(1, plan.demos // 5)), "--lr", "5e-4", "--batch-size", "8", *TRAIN_RECIPE], "pretrain")
 
 
 class VersionKeeper(threading.Thread):
@@ -216,7 +225,8 @@ def stage_live(plan: Plan, cached: bool) -> dict:
             adapt = subprocess.Popen([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite,
                                       "--method", "lora", "--data", str(plan.work / "demos"), "--out", str(plan.adapters),
                                       "--epochs", str(plan.adapt_epochs), "--save-every", str(half),
-                                      "--val-demos", "2", "--window-stride", str(plan.window_stride)],
+                                      "--val-demos", str(max(1, plan.demos // 5)), "--batch-size", "8",
+                                      "--adapter-lr", ADAPTER_LR, *TRAIN_RECIPE],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
             pump = _stream(adapt, "adapt")
             seed = 0
@@ -248,29 +258,41 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tail", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
     q = sub.add_parser("quickstart", help="demos -> base -> tail-serve + tail-sim with a hot-swapped adapter")
-    q.add_argument("--work", default="work/quickstart", help="working folder; finished stages are cached here")
+    q.add_argument("--work", default=None,
+                   help="working folder; finished stages are cached here (default work/quickstart, or "
+                        "work/quickstart-from-scratch with --from-scratch)")
     q.add_argument("--kitchen-tasks", default=Plan.kitchen_tasks)
     q.add_argument("--suite", default=Plan.suite)
     q.add_argument("--suite-tasks", default=Plan.suite_tasks)
     q.add_argument("--demos", type=int, default=Plan.demos, help="demonstrations per task")
     q.add_argument("--workers", type=int, default=Plan.workers)
-    q.add_argument("--pretrain-epochs", type=int, default=Plan.pretrain_epochs)
+    q.add_argument("--from-scratch", action="store_true",
+                   help="record kitchen demos and pretrain a base on them instead of using the shipped base")
+    q.add_argument("--pretrain-epochs", type=int, default=Plan.pretrain_epochs, help="with --from-scratch")
     q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs)
-    q.add_argument("--window-stride", type=int, default=Plan.window_stride)
     q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task in the final round (one per task per round while the adapter trains)")
     q.add_argument("--max-steps", type=int, default=Plan.max_steps)
     q.add_argument("--port", type=int, default=Plan.port)
     q.add_argument("--fresh", action="store_true", help="forget every cached stage first")
     args = ap.parse_args(argv)
-    plan = Plan(work=Path(args.work), kitchen_tasks=args.kitchen_tasks, suite=args.suite, suite_tasks=args.suite_tasks,
-                demos=args.demos, workers=args.workers, pretrain_epochs=args.pretrain_epochs,
-                adapt_epochs=args.adapt_epochs, window_stride=args.window_stride, episodes=args.episodes, max_steps=args.max_steps, port=args.port)
+    work = args.work or ("work/quickstart-from-scratch" if args.from_scratch else "work/quickstart")
+    plan = Plan(work=Path(work), kitchen_tasks=args.kitchen_tasks, suite=args.suite, suite_tasks=args.suite_tasks,
+                demos=args.demos, workers=args.workers, from_scratch=args.from_scratch,
+                pretrain_epochs=args.pretrain_epochs, adapt_epochs=args.adapt_epochs, episodes=args.episodes,
+                max_steps=args.max_steps, port=args.port)
+    if not plan.from_scratch and not plan.base.is_file():
+        print(f"tail quickstart: the shipped base {plan.base} is missing; pass --from-scratch to pretrain one",
+              file=sys.stderr)
+        return 2
     if args.fresh and plan.work.exists():
         shutil.rmtree(plan.work)
     plan.work.mkdir(parents=True, exist_ok=True)
+    _say(f"base: {plan.base}" + (" (pretrained here on kitchen demos)" if plan.from_scratch else
+                                 " (the shipped base, pretrained on LIBERO-Spatial tasks 2-7; --from-scratch pretrains one)"))
     t0 = time.monotonic()
     _stage(plan, "demos", lambda: stage_demos(plan))
-    _stage(plan, "pretrain", lambda: stage_pretrain(plan))
+    if plan.from_scratch:
+        _stage(plan, "pretrain", lambda: stage_pretrain(plan))
     cached = "adapt" in _stages(plan) and any(plan.versions.glob(f"{plan.suite}.v*.safetensors"))
     _say("stage live: tail-serve + tail-sim" + (" (replaying cached adapter versions)" if cached else " + tail-train adapt"))
     t1 = time.monotonic()
