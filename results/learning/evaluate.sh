@@ -4,6 +4,7 @@
 # the fast and the stock renderer; the training init states as the overfit check.
 #   results/learning/evaluate.sh BASE ADAPTERS OUT [TASKS] [EPISODES]
 set -euo pipefail
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BASE=$1; ADAPTERS=$2; OUT=$3; TASKS=${4:-0,1}; EPISODES=${5:-10}
 PORT=${PORT:-7461}; NS=learn$$
 mkdir -p "$OUT"
