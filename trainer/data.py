@@ -211,22 +211,18 @@ class _ImageReader:
         self.files.clear()
 
 
-class WindowDataset(torch.utils.data.Dataset):
-    """Every (demo, start step) of a split as a window of up to cfg.window steps.
+def _repeat_last(a: np.ndarray, n: int) -> np.ndarray:
+    """`a` padded to n rows by repeating its last row (padded inputs stay in-distribution)."""
+    return a if len(a) >= n else np.concatenate([a, np.repeat(a[-1:], n - len(a), 0)])
 
-    Windows start at each step and are padded at the end (causal decoder: padding after
-    the valid steps cannot influence them); `mask` marks the valid steps.
-    Items: images uint8 (T, 2, H, W, 3), state (T, 9), actions (T, 7), mask bool (T,),
-    task (index into `tasks`).
-    """
 
-    def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, task_offset: int = 0):
+class _DemoSteps(torch.utils.data.Dataset):
+    """Items starting every `every` steps of each demo of a split, read through one image cache."""
+
+    def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, task_offset: int, every: int):
         self.tasks, self.cfg, self.split, self.task_offset = tasks, cfg, split, task_offset
-        index = []
-        for ti, t in enumerate(tasks):
-            for d in t.split[split]:
-                for s in range(0, len(t.actions[d]), max(1, cfg.stride)):
-                    index.append((ti, d, s))
+        index = [(ti, d, s) for ti, t in enumerate(tasks) for d in t.split[split]
+                 for s in range(0, len(t.actions[d]), every)]
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
         self.reader = _ImageReader(cfg.image_cache_bytes)
 
@@ -236,31 +232,36 @@ class WindowDataset(torch.utils.data.Dataset):
     def demos(self) -> list[tuple[int, int]]:
         return sorted({(int(t), int(d)) for t, d, _ in self.index})
 
+    def _item(self, ti: int, mask: np.ndarray, **arrays: np.ndarray) -> dict:
+        item = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        return {**item, "mask": torch.from_numpy(mask), "task": torch.tensor(ti + self.task_offset)}
+
+
+class WindowDataset(_DemoSteps):
+    """Every (demo, start step) of a split as a window of up to cfg.window steps.
+
+    Windows start at each step and are padded at the end (causal decoder: padding after
+    the valid steps cannot influence them); `mask` marks the valid steps.
+    Items: images uint8 (T, 2, H, W, 3), state (T, 9), actions (T, 7), mask bool (T,),
+    task (index into `tasks`).
+    """
+
+    def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, task_offset: int = 0):
+        super().__init__(tasks, split, cfg, task_offset, max(1, cfg.stride))
+
     def __getitem__(self, i: int) -> dict:
         ti, d, start = (int(x) for x in self.index[i])
         task = self.tasks[ti]
         n, w = len(task.actions[d]), self.cfg.window
         stop = min(start + w, n)
-        valid = stop - start
         imgs = self.reader.window(ti, task, d, start, stop)
-        pad = w - valid
-        state, action = task.states[d][start:stop], task.actions[d][start:stop]
-        if pad:  # repeat the last step so padded inputs stay in-distribution; masked in the loss
-            imgs = np.concatenate([imgs, np.repeat(imgs[-1:], pad, 0)])
-            state = np.concatenate([state, np.repeat(state[-1:], pad, 0)])
-            action = np.concatenate([action, np.repeat(action[-1:], pad, 0)])
         mask = np.zeros(w, dtype=bool)
-        mask[:valid] = True
-        return {
-            "images": torch.from_numpy(np.ascontiguousarray(imgs)),
-            "state": torch.from_numpy(np.ascontiguousarray(state)),
-            "actions": torch.from_numpy(np.ascontiguousarray(action)),
-            "mask": torch.from_numpy(mask),
-            "task": torch.tensor(ti + self.task_offset),
-        }
+        mask[:stop - start] = True  # padded steps are masked in the loss
+        return self._item(ti, mask, images=_repeat_last(imgs, w), state=_repeat_last(task.states[d][start:stop], w),
+                          actions=_repeat_last(task.actions[d][start:stop], w))
 
 
-class SegmentDataset(torch.utils.data.Dataset):
+class SegmentDataset(_DemoSteps):
     """Consecutive targets of a split, each frame encoded once (the faster training path).
 
     An item is `segment` consecutive target steps of one demo plus the up to `window - 1`
@@ -272,17 +273,8 @@ class SegmentDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, segment: int = 24, task_offset: int = 0):
-        self.tasks, self.cfg, self.split, self.task_offset, self.segment = tasks, cfg, split, task_offset, segment
-        index = [(ti, d, s) for ti, t in enumerate(tasks) for d in t.split[split]
-                 for s in range(0, len(t.actions[d]), segment)]
-        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
-        self.reader = _ImageReader(cfg.image_cache_bytes)
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def demos(self) -> list[tuple[int, int]]:
-        return sorted({(int(t), int(d)) for t, d, _ in self.index})
+        super().__init__(tasks, split, cfg, task_offset, segment)
+        self.segment = segment
 
     def targets(self) -> int:
         """Target steps in the split (each is one supervised step per epoch)."""
@@ -293,28 +285,17 @@ class SegmentDataset(torch.utils.data.Dataset):
         task, C, L = self.tasks[ti], self.cfg.window, self.segment
         n = len(task.actions[d])
         first, stop = max(0, start - (C - 1)), min(n, start + L)
-        frames, valid = C - 1 + L, stop - start
-        imgs = self.reader.window(ti, task, d, first, stop)
-        state, action = task.states[d][first:stop], task.actions[d][start:stop]
-        if len(imgs) < frames:  # repeat the last frame; windows never read the padding
-            imgs = np.concatenate([imgs, np.repeat(imgs[-1:], frames - len(imgs), 0)])
-            state = np.concatenate([state, np.repeat(state[-1:], frames - len(state), 0)])
-        if valid < L:
-            action = np.concatenate([action, np.repeat(action[-1:], L - valid, 0)])
+        frames = C - 1 + L
+        imgs = self.reader.window(ti, task, d, first, stop)           # windows never read the padding
         steps = np.minimum(start + np.arange(L), stop - 1)            # each target's step in the demo
         window_first = np.maximum(0, steps - (C - 1))                  # the oldest step tail-serve holds
         index = np.minimum(window_first[:, None] - first + np.arange(C), frames - 1)
         mask = np.zeros(L, dtype=bool)
-        mask[:valid] = True
-        return {
-            "images": torch.from_numpy(np.ascontiguousarray(imgs)),
-            "state": torch.from_numpy(np.ascontiguousarray(state)),
-            "actions": torch.from_numpy(np.ascontiguousarray(action)),
-            "mask": torch.from_numpy(mask),
-            "window_index": torch.from_numpy(index.astype(np.int64)),
-            "window_last": torch.from_numpy((steps - window_first).astype(np.int64)),
-            "task": torch.tensor(ti + self.task_offset),
-        }
+        mask[:stop - start] = True
+        return self._item(ti, mask, images=_repeat_last(imgs, frames),
+                          state=_repeat_last(task.states[d][first:stop], frames),
+                          actions=_repeat_last(task.actions[d][start:stop], L),
+                          window_index=index.astype(np.int64), window_last=(steps - window_first).astype(np.int64))
 
 
 def training_data(tasks: list[TaskDemos], split: str, cfg: DataConfig, path: str = "windows",
