@@ -19,7 +19,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from server.protocol import ErrorReply, Keys, encode, encode_info
+from server.protocol import ErrorReply, Keys, encode, encode_info, encoding_of
 
 log = logging.getLogger("tail-serve")
 
@@ -186,10 +186,12 @@ class Server:
     # ---------------------------------------------------------------- handlers (Zenoh threads: no blocking)
     def _reply_info(self, query, data: dict) -> None:
         try:
-            query.reply(query.key_expr, encode_info(data))
+            payload = encode_info(data)
+            query.reply(query.key_expr, payload, encoding=encoding_of(payload))
         except Exception as exc:
             try:
-                query.reply(query.key_expr, encode(ErrorReply("internal", f"cannot encode reply: {exc}")))
+                payload = encode(ErrorReply("internal", f"cannot encode reply: {exc}"))
+                query.reply(query.key_expr, payload, encoding=encoding_of(payload))
             except Exception:
                 pass
         finally:
@@ -223,7 +225,8 @@ class Server:
                 extra={"fields": {k: v for k, v in event.items() if k not in ("time",)}})
         if self._events_pub is not None:
             try:
-                self._events_pub.put(encode_info(event))
+                payload = encode_info(event)
+                self._events_pub.put(payload, encoding=encoding_of(payload))
             except Exception as exc:
                 log.debug("event publish failed: %s", exc)
 

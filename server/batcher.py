@@ -42,7 +42,7 @@ import numpy as np
 from server.arrivals import Arrivals
 from server.engine import Engine, Work
 from server.isolation import run_isolated
-from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode
+from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode, encoding_of
 from server.sessions import Frame, SessionTable, StepError
 from server.store import AdapterRejected, AdapterStore, UnknownAdapter
 
@@ -347,7 +347,7 @@ class Batcher:
     # ---------------------------------------------------------------- replies
     def _reply(self, query, data: bytes) -> None:
         try:
-            query.reply(query.key_expr, data)
+            query.reply(query.key_expr, data, encoding=encoding_of(data))
         except Exception as exc:  # the querier may have gone away; nothing to do but log
             log.debug("reply failed: %s", exc)
         finally:

@@ -18,7 +18,8 @@ import hashlib
 import threading
 import time
 
-from server.protocol import ActReply, ActRequest, ErrorReply, Keys, ProtocolError, decode, decode_info, encode
+from server.protocol import (ActReply, ActRequest, ErrorReply, Keys, ProtocolError, decode, decode_info, encode,
+                             encoding_of)
 from server.zenoh_config import ZenohSettings, client_settings, open_session
 
 
@@ -82,7 +83,8 @@ class PolicyClient:
     def _get(self, key: str, payload: bytes | None, timeout_s: float | None) -> bytes:
         timeout = self.timeout_s if timeout_s is None else timeout_s
         start = time.monotonic()
-        replies = self.session.get(key, payload=payload, timeout=timeout)
+        replies = (self.session.get(key, timeout=timeout) if payload is None else
+                   self.session.get(key, payload=payload, encoding=encoding_of(payload), timeout=timeout))
         for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()

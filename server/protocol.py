@@ -1,6 +1,7 @@
 """Wire schema between `tail-serve` and its clients (imports only numpy and the standard library).
 
-No pickle. Every message is one byte string:
+No pickle. ``act_request`` and ``act_reply`` carry arrays and are binary byte strings
+(Zenoh encoding ``application/octet-stream``, ENCODING_BINARY):
 
     offset  size  field
     0       4     magic b"TAIL"
@@ -17,6 +18,11 @@ parsed or allocated the decoder bounds the header (MAX_HEADER_BYTES), its JSON n
 (MAX_JSON_DEPTH) and integers (MAX_INT_DIGITS), and every array dimension and byte count
 (by what the payload holds); any other failure while decoding is a ProtocolError too, so a
 receiver that catches ProtocolError has caught everything a hostile peer can send.
+
+``error`` and ``info`` carry no arrays and are plain UTF-8 JSON, ``{"type": T, "fields": {...}}``
+(Zenoh encoding ``application/json``, ENCODING_JSON), so generic Zenoh tools (``z_get``,
+``z_sub``) and any language's JSON parser read health, adapter listings, events and errors.
+The decoder tells the two forms apart by the first byte (``{`` or ``T``).
 
 Message types:
 
@@ -63,6 +69,9 @@ N_VIEWS = 2
 STATE_DIM = 9
 ACTION_DIM = 7
 _PREFIX = struct.Struct("<4sHI")
+ENCODING_BINARY = "application/octet-stream"  # act_request, act_reply
+ENCODING_JSON = "application/json"            # error, info
+_JSON_TYPES = ("error", "info")
 _DTYPES = {"|u1": np.uint8, "<f4": np.float32}
 
 ERROR_CODES = (
@@ -172,12 +181,46 @@ def _pack(msg_type: str, fields: dict[str, Any], arrays: list[tuple[str, np.ndar
     return out
 
 
+def _pack_json(msg_type: str, fields: dict[str, Any]) -> bytes:
+    out = json.dumps({"type": msg_type, "fields": fields}, separators=(",", ":"),
+                     allow_nan=False).encode("utf-8")
+    if len(out) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"message of {len(out)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    return out
+
+
+def encoding_of(payload: bytes) -> str:
+    """The Zenoh encoding a payload made by `encode` is sent with."""
+    return ENCODING_JSON if bytes(payload[:1]) == b"{" else ENCODING_BINARY
+
+
+def _parse_json(raw: bytes, what: str) -> dict[str, Any]:
+    _check_nesting(raw)
+    try:
+        obj = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant, parse_int=_parse_int)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ProtocolError(f"{what} is not valid UTF-8 JSON: {exc}") from None
+    if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
+        raise ProtocolError(f"{what} must be a JSON object with a string 'type'")
+    return obj
+
+
 def _unpack(data: bytes) -> tuple[str, dict[str, Any], dict[str, np.ndarray]]:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"payload must be bytes, got {type(data).__name__}")
     data = bytes(data)
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"payload of {len(data)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte cap")
+    if data[:1] == b"{":  # the JSON form: error and info only
+        message = _parse_json(data, "JSON message")
+        if message["type"] not in _JSON_TYPES:
+            raise ProtocolError(f"{message['type']!r} messages are binary (only {', '.join(_JSON_TYPES)} are JSON)")
+        if set(message) - {"type", "fields"}:
+            raise ProtocolError(f"JSON message has keys {sorted(set(message) - {'type', 'fields'})} beside type and fields")
+        fields = message.get("fields", {})
+        if not isinstance(fields, dict):
+            raise ProtocolError("JSON message 'fields' must be an object")
+        return message["type"], fields, {}
     if len(data) < _PREFIX.size:
         raise ProtocolError(f"payload of {len(data)} bytes is shorter than the {_PREFIX.size}-byte prefix")
     magic, version, header_len = _PREFIX.unpack_from(data)
@@ -187,14 +230,7 @@ def _unpack(data: bytes) -> tuple[str, dict[str, Any], dict[str, np.ndarray]]:
         raise ProtocolError(f"protocol version {version} not supported (this side speaks {PROTOCOL_VERSION})")
     if header_len > MAX_HEADER_BYTES or _PREFIX.size + header_len > len(data):
         raise ProtocolError(f"header length {header_len} does not fit the payload of {len(data)} bytes")
-    raw = data[_PREFIX.size:_PREFIX.size + header_len]
-    _check_nesting(raw)
-    try:
-        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant, parse_int=_parse_int)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ProtocolError(f"header is not valid UTF-8 JSON: {exc}") from None
-    if not isinstance(header, dict) or not isinstance(header.get("type"), str):
-        raise ProtocolError("header must be a JSON object with a string 'type'")
+    header = _parse_json(data[_PREFIX.size:_PREFIX.size + header_len], "header")
     fields, specs = header.get("fields", {}), header.get("arrays", [])
     if not isinstance(fields, dict) or not isinstance(specs, list):
         raise ProtocolError("header 'fields' must be an object and 'arrays' a list")
@@ -223,7 +259,7 @@ def _check_nesting(raw: bytes) -> None:
         if token in (b"[", b"{"):
             depth += 1
             if depth > MAX_JSON_DEPTH:
-                raise ProtocolError(f"header JSON is nested deeper than {MAX_JSON_DEPTH} levels")
+                raise ProtocolError(f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
         elif token in (b"]", b"}"):
             depth -= 1
 
@@ -341,11 +377,11 @@ def encode(msg: Message) -> bytes:
         if msg.code not in ERROR_CODES:
             raise ProtocolError(f"error code {msg.code!r} not one of {', '.join(ERROR_CODES)}")
         message = " ".join(str(msg.message).split())[:MAX_STRING_CHARS]  # one line
-        return _pack("error", {"code": msg.code, "message": message,
-                               "session_id": msg.session_id, "step": msg.step}, [])
+        return _pack_json("error", {"code": msg.code, "message": message,
+                                    "session_id": msg.session_id, "step": msg.step})
     if isinstance(msg, Info):
         try:
-            return _pack("info", msg.data, [])
+            return _pack_json("info", msg.data)
         except (TypeError, ValueError) as exc:
             if isinstance(exc, ProtocolError):
                 raise

@@ -66,6 +66,28 @@ def request(adapter_id: str, session_id: str, step: int, rng: np.random.Generato
     return ActRequest(adapter_id, session_id, step, images, state, instruction, client_time_ns=time.time_ns())
 
 
+class FakeQuery:
+    """Stands in for zenoh.Query in in-process tests: carries a payload, keeps the one reply
+    (and the encoding it was sent with)."""
+    key_expr = "tail/act"
+
+    def __init__(self, data: bytes = b""):
+        self._request = bytes(data)
+        self.payload = self  # zenoh's query.payload.to_bytes()
+        self.data: bytes | None = None
+        self.encoding: str | None = None
+
+    def to_bytes(self) -> bytes:
+        return self._request
+
+    def reply(self, key_expr, data: bytes, encoding=None) -> None:
+        assert self.data is None, "two replies to one query"
+        self.data, self.encoding = bytes(data), None if encoding is None else str(encoding)
+
+    def drop(self) -> None:
+        pass
+
+
 class ServerProcess:
     """`tail-serve` as a child process; stop() sends SIGTERM and waits (the real shutdown path)."""
 

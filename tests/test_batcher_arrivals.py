@@ -6,29 +6,16 @@ import numpy as np
 
 from server.batcher import Arrivals, Batcher
 from server.protocol import ActRequest, ErrorReply, decode, encode
-
-
-class _Query:
-    key_expr = "tail/act"
-
-    def __init__(self, data: bytes):
-        self.payload = SimpleNamespace(to_bytes=lambda: data)
-        self.reply_data: bytes | None = None
-
-    def reply(self, key_expr, data: bytes) -> None:
-        self.reply_data = bytes(data)
-
-    def drop(self) -> None:
-        pass
+from server.testkit import FakeQuery
 
 
 class _Channel:
     """A FIFO channel whose queries become visible at given times (perf_counter)."""
 
     def __init__(self):
-        self.items: list[tuple[float, _Query]] = []
+        self.items: list[tuple[float, FakeQuery]] = []
 
-    def add(self, at: float, query: _Query) -> None:
+    def add(self, at: float, query: FakeQuery) -> None:
         self.items.append((at, query))
         self.items.sort(key=lambda x: x[0])
 
@@ -38,9 +25,9 @@ class _Channel:
         return None
 
 
-def _query(session: str, step: int = 1) -> _Query:
+def _query(session: str, step: int = 1) -> FakeQuery:
     images = np.zeros((2, 32, 32, 3), np.uint8)
-    return _Query(encode(ActRequest("base", session, step, images, np.zeros(9, np.float32))))
+    return FakeQuery(encode(ActRequest("base", session, step, images, np.zeros(9, np.float32))))
 
 
 def _batcher(max_wait_ms: float = 50.0) -> tuple[Batcher, _Channel]:
@@ -99,8 +86,8 @@ def test_batch_does_not_wait_for_a_lone_client_or_slow_sessions():
 
 def test_malformed_query_is_answered_at_intake_and_never_queued():
     b, channel = _batcher()
-    bad = _Query(b"not a tail message")
+    bad = FakeQuery(b"not a tail message")
     channel.add(0.0, bad)
     assert b.poll() == 1 and not b.queue
-    reply = decode(bad.reply_data, (ErrorReply,))
-    assert reply.code == "bad_request"
+    reply = decode(bad.data, (ErrorReply,))
+    assert reply.code == "bad_request" and bad.encoding == "application/json"

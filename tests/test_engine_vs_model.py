@@ -28,7 +28,7 @@ from server.engine import Engine
 from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from server.sessions import SessionTable
 from server.store import BASE_ID, AdapterStore, safetensors_loader
-from server.testkit import atomic_copy, make_adapter, make_base, observation
+from server.testkit import FakeQuery, atomic_copy, make_adapter, make_base, observation
 from sim_client.episode import LocalPolicy
 
 TOL = 1e-5        # float32: server path vs plain model
@@ -59,33 +59,10 @@ def files(tmp_path_factory):
     return {"root": root, "fp": fp, "spare": spare, "ref_model": ref_model}
 
 
-class _Query:
-    """Stands in for zenoh.Query: keeps the one reply the batcher sends."""
-    key_expr = "tail/act"
-
-    def __init__(self):
-        self.data: bytes | None = None
-
-    def reply(self, key_expr, data: bytes) -> None:
-        assert self.data is None, "two replies to one query"
-        self.data = bytes(data)
-
-    def drop(self) -> None:
-        pass
 
 
-class _Payload:
-    def __init__(self, data: bytes):
-        self._data = data
-
-    def to_bytes(self) -> bytes:
-        return self._data
 
 
-class _QueryWithPayload(_Query):
-    def __init__(self, data: bytes):
-        super().__init__()
-        self.payload = _Payload(data)
 
 
 class InProcessServer:
@@ -104,7 +81,7 @@ class InProcessServer:
 
     def act(self, requests: list[ActRequest]) -> list[ActReply]:
         """One batch, exactly as the batcher loop processes it."""
-        queries = [_QueryWithPayload(encode(r)) for r in requests]
+        queries = [FakeQuery(encode(r)) for r in requests]
         for q in queries:
             self.batcher.submit(q)
         self.batcher._process([self.batcher.queue.popleft() for _ in queries])
@@ -287,12 +264,12 @@ def test_drain_answers_every_queued_request_then_refuses_new_ones(files, tmp_pat
     """What SIGTERM runs after the loop stops: queued requests are computed, later ones refused."""
     server = _server(files, tmp_path, [])
     rng = np.random.default_rng(5)
-    queued = [_QueryWithPayload(encode(_request(BASE_ID, f"d{i}", 0, observation(rng)))) for i in range(3)]
+    queued = [FakeQuery(encode(_request(BASE_ID, f"d{i}", 0, observation(rng)))) for i in range(3)]
     for q in queued:
         server.batcher.submit(q)
     assert server.batcher.drain(timeout_s=30.0) == 0
     assert all(isinstance(decode(q.data, (ActReply, ErrorReply)), ActReply) for q in queued)
-    late = _QueryWithPayload(encode(_request(BASE_ID, "late", 0, observation(rng))))
+    late = FakeQuery(encode(_request(BASE_ID, "late", 0, observation(rng))))
     server.batcher.submit(late)
     reply = decode(late.data, (ActReply, ErrorReply))
     assert isinstance(reply, ErrorReply) and reply.code == "shutting_down"

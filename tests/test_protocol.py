@@ -57,6 +57,23 @@ def test_reply_error_info_round_trip():
     assert P.decode_info(P.encode_info({"ok": True, "n": [1, 2]})) == {"ok": True, "n": [1, 2]}
 
 
+def test_error_and_info_are_plain_json_and_act_messages_binary():
+    info = P.encode_info({"status": "ok", "adapters": [{"id": "a" * 100}] * 1000})  # > the binary header cap
+    assert json.loads(info) == {"type": "info", "fields": {"status": "ok", "adapters": [{"id": "a" * 100}] * 1000}}
+    err = P.encode(P.ErrorReply("bad_request", "payload of 300 bytes", "s", 3))
+    assert json.loads(err)["fields"] == {"code": "bad_request", "message": "payload of 300 bytes",
+                                         "session_id": "s", "step": 3}
+    assert P.encoding_of(info) == P.encoding_of(err) == "application/json"
+    assert P.encoding_of(P.encode(_request())) == "application/octet-stream"
+    for bad, match in [(b'{"type": "act_request", "fields": {}}', "binary"),
+                       (b'{"type": "info", "fields": [1]}', "object"),
+                       (b'{"type": "info", "fields": {}, "arrays": []}', "beside"),
+                       (b'{"type": "info"', "JSON"), (b"{" * 40 + b"}" * 40, "nested"),
+                       (b'{"type": "error", "fields": {"code": "nope"}}', "error code")]:
+        with pytest.raises(P.ProtocolError, match=match):
+            P.decode(bad)
+
+
 def test_big_endian_input_is_normalised():
     req = _request(state=np.arange(9, dtype=">f4"))
     out = P.decode(P.encode(req))
@@ -141,7 +158,7 @@ def test_encode_rejects_invalid_messages():
     with pytest.raises(P.ProtocolError, match="error code"):
         P.encode(P.ErrorReply("nope", "x"))
     with pytest.raises(P.ProtocolError, match="exceeds"):
-        P.encode(P.Info({"blob": "x" * (P.MAX_HEADER_BYTES + 1)}))
+        P.encode(P.Info({"blob": "x" * (P.MAX_MESSAGE_BYTES + 1)}))
     with pytest.raises(P.ProtocolError, match="JSON"):
         P.encode(P.Info({"x": float("nan")}))
 

@@ -19,23 +19,11 @@ from server.engine import Engine
 from server.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from server.sessions import Frame, SessionTable
 from server.store import AdapterRejected, AdapterStore, safetensors_loader
-from server.testkit import atomic_copy, make_adapter, make_base, request
+from server.testkit import FakeQuery, atomic_copy, make_adapter, make_base, request
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-class _Query:
-    key_expr = "tail/act"
-
-    def __init__(self, data: bytes):
-        self.payload = type("P", (), {"to_bytes": lambda _self: data})()
-        self.data: bytes | None = None
-
-    def reply(self, key_expr, data: bytes) -> None:
-        self.data = bytes(data)
-
-    def drop(self) -> None:
-        pass
 
 
 def test_decode_raises_only_protocol_errors():
@@ -69,7 +57,7 @@ def _batcher(files, folder: Path) -> Batcher:
 
 
 def _run(batcher: Batcher, requests) -> list:
-    queries = [_Query(encode(r)) for r in requests]
+    queries = [FakeQuery(encode(r)) for r in requests]
     for q in queries:
         batcher.submit(q)
     batcher._process([batcher.queue.popleft() for _ in queries])
@@ -205,7 +193,7 @@ def test_zenoh_error_reply_is_a_retryable_timeout_not_bad_reply():
 
     client = object.__new__(PolicyClient)
     client.keys, client.timeout_s = Keys("tail"), 1.0
-    client.session = type("S", (), {"get": lambda _s, key, payload=None, timeout=None: iter([_Err()])})()
+    client.session = type("S", (), {"get": lambda _s, key, timeout=None, **kwargs: iter([_Err()])})()
     with pytest.raises(PolicyError) as info:
         client.act(request("base", "s", 0, np.random.default_rng(0)), replica="r0")
     assert info.value.code == "timeout" and "Timeout" in info.value.message

@@ -48,6 +48,52 @@ def test_raw_zenoh_client_from_the_document_gets_an_action(served):
     assert out["health_type"] == "info" and out["type"] == "act_reply", out
     assert out["fields"]["adapter_id"] == "base" and out["fields"]["client_time_ns"] == 123
     assert len(out["action"]) == 7 and all(-1e6 < a < 1e6 for a in out["action"])
+    assert out["encodings"] == {"tail/health": "application/json", "tail/act": "application/octet-stream"}, out
+
+
+def test_generic_zenoh_tools_read_health_adapters_errors_and_events_as_json(served):
+    """What zenoh-python's z_get / z_sub examples do: print payload.to_string() and the
+    encoding. Health, the adapter listing, an error reply and an adapter event are plain JSON."""
+    import time
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([served["endpoint"]]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    try:
+        def z_get(key: str, payload: bytes | None = None) -> tuple[str, dict]:
+            kwargs = {} if payload is None else {"payload": payload}
+            for reply in session.get(key, timeout=20.0, **kwargs):
+                assert reply.ok is not None, reply.err.payload.to_string()
+                return str(reply.ok.encoding), json.loads(reply.ok.payload.to_string())
+            pytest.fail(f"no reply on {key}")
+
+        events: list[tuple[str, dict]] = []
+        sub = session.declare_subscriber(
+            "tail/events", lambda s: events.append((str(s.encoding), json.loads(s.payload.to_string()))))
+        time.sleep(1.0)
+        enc, health = z_get("tail/health")
+        assert enc == "application/json" and health["type"] == "info" and health["fields"]["status"] == "ok"
+        enc, listing = z_get("tail/adapters")
+        assert enc == "application/json" and "spatial" in [a["id"] for a in listing["fields"]["adapters"]]
+        # a length byte >= 0x80 was what broke the examples' to_string(): a long garbage request
+        enc, error = z_get("tail/act", b"\xff" * 300)
+        assert enc == "application/json" and error["type"] == "error", error
+        assert error["fields"]["code"] == "bad_request" and "\n" not in error["fields"]["message"]
+        # a foreign file dropped into the folder: its rejection is published as JSON
+        (served["root"] / "adapters" / "foreign.safetensors").write_bytes(b"\x80" * 64)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any(e[1]["fields"].get("event") == "rejected" for e in events):
+            time.sleep(0.2)
+        sub.undeclare()
+        rejected = [e for e in events if e[1]["fields"].get("event") == "rejected"]
+        assert rejected and rejected[0][0] == "application/json", events
+        (served["root"] / "adapters" / "foreign.safetensors").unlink()
+    finally:
+        session.close()
 
 
 def test_tail_client_installs_into_a_bare_venv_and_acts(served, tmp_path):

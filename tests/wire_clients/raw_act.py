@@ -21,6 +21,8 @@ def pack(msg_type: str, fields: dict, arrays: list) -> bytes:
 
 
 def unpack(payload: bytes) -> tuple[dict, dict]:
+    if payload[:1] == b"{":  # error and info messages are plain JSON
+        return json.loads(payload.decode()), {}
     magic, version, n = PREFIX.unpack_from(payload)
     assert magic == b"TAIL" and version == 1, (magic, version)
     header = json.loads(payload[PREFIX.size:PREFIX.size + n].decode())
@@ -37,10 +39,15 @@ def unpack(payload: bytes) -> tuple[dict, dict]:
     return header, arrays
 
 
+ENCODINGS = {}  # key -> the Zenoh encoding of its reply
+
+
 def get(session, key: str, payload: bytes | None = None) -> bytes:
-    for reply in session.get(key, payload=payload, timeout=30.0):
+    kwargs = {} if payload is None else {"payload": payload, "encoding": "application/octet-stream"}
+    for reply in session.get(key, timeout=30.0, **kwargs):
         if reply.ok is None:
             raise SystemExit(f"error reply on {key}: {reply.err.payload.to_bytes()!r}")
+        ENCODINGS[key] = str(reply.ok.encoding)
         return reply.ok.payload.to_bytes()
     raise SystemExit(f"no reply on {key}")
 
@@ -63,7 +70,8 @@ def main() -> None:
                        [("images", "|u1", (2, size, size, 3), images), ("state", "<f4", (9,), state)])
         header, arrays = unpack(get(session, f"{ns}/act", request))
         print(json.dumps({"health_type": health_header["type"], "image_size": size, "type": header["type"],
-                          "fields": header["fields"], "action": arrays.get("action")}))
+                          "fields": header["fields"], "action": arrays.get("action"),
+                          "encodings": ENCODINGS}))
     finally:
         session.close()
     project = {"server", "policy", "adapters", "trainer", "sim_client", "bench", "numpy", "torch"}
