@@ -8,6 +8,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from policy.command_line import package_version
+
 SUBCOMMANDS = {
     "params": "parameter counts and adapter file sizes (paper table 4)",
     "render": "stock vs fast rendering frames/s and pixel difference",
@@ -19,8 +21,12 @@ SUBCOMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "--version":
+        print(f"tail-bench {package_version()}")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: tail-bench {" + ",".join(SUBCOMMANDS) + "} [options]\n")
+        print("usage: tail-bench [--version] {" + ",".join(SUBCOMMANDS) + "} [options]\n")
+        print(__doc__)
         for name, what in SUBCOMMANDS.items():
             print(f"  {name:<8} {what}")
         return 0 if argv else 2
@@ -28,14 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     if name not in SUBCOMMANDS:
         print(f"tail-bench: unknown benchmark {name!r}; choose one of {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         return 2
-    try:
-        module = importlib.import_module(f"bench.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name == f"bench.{name}":
-            print(f"tail-bench {name}: not yet implemented", file=sys.stderr)
-            return 3
-        raise
-    return int(module.main(rest) or 0)
+    return int(importlib.import_module(f"bench.{name}").main(rest) or 0)
 
 
 if __name__ == "__main__":

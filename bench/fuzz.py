@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policy import command_line
+from policy.config import PRESETS
 from server import fuzz
 from server.client import PolicyClient, PolicyError
 from server.testkit import ServerProcess, make_adapter, make_base
@@ -44,14 +46,14 @@ def rss_mb(pid: int) -> float | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tail-bench fuzz", description=__doc__.split("\n\n")[0])
+    p = command_line.parser("tail-bench fuzz", __doc__)
     p.add_argument("--cases", type=int, default=10000, help="payloads to send")
     p.add_argument("--seed", type=int, default=0, help="generator seed (same seed, same payloads)")
-    p.add_argument("--preset", choices=["small", "paper"], default="small")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="small", help="model preset of the served base")
     p.add_argument("--clients", type=int, default=4,
                    help="concurrent senders (so bad requests share batches with good ones)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each reply")
-    p.add_argument("--work", type=Path, help="folder for the base, adapter and server log (default: a temp dir)")
+    p.add_argument("--work-dir", type=Path, help="folder for the base, adapter and server log (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     return p
 
@@ -132,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         print("tail-bench fuzz: --cases and --clients must be >= 1", file=sys.stderr)
         return 2
     try:
-        if args.work:
-            args.work.mkdir(parents=True, exist_ok=True)
-            out = run(args, args.work)
+        if args.work_dir:
+            args.work_dir.mkdir(parents=True, exist_ok=True)
+            out = run(args, args.work_dir)
         else:
             with tempfile.TemporaryDirectory(prefix="tail-fuzz-") as tmp:
                 out = run(args, Path(tmp))

@@ -11,7 +11,8 @@ import torch
 
 from adapters import AdapterConfig, AdapterSet, adapter_tensor_shapes
 from adapters.file import save_adapter
-from policy.config import preset
+from policy import command_line
+from policy.config import PRESETS, preset
 from policy.model import TAILPolicy
 
 METHODS = ("lora", "prefix", "bottleneck", "roboadapter")
@@ -57,11 +58,15 @@ def file_sizes(model: TAILPolicy) -> dict[str, int]:
     return sizes
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="tail-bench params", description=__doc__)
-    ap.add_argument("--preset", default="small", choices=("small", "paper"))
+def build_parser() -> argparse.ArgumentParser:
+    ap = command_line.parser("tail-bench params", __doc__)
+    ap.add_argument("--preset", default="small", choices=sorted(PRESETS), help="model preset")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     torch.manual_seed(0)
     model = TAILPolicy(preset(args.preset))
     rows = count_rows(model)

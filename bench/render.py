@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policy import command_line
+
 STEPS_PER_START = 8   # recorded states per init state: the arm moves between them
 
 
@@ -38,8 +40,8 @@ class Measurement:
     sample: tuple[np.ndarray, np.ndarray]  # (stock, fast) images of one state
 
 
-def parse_args(argv):
-    p = argparse.ArgumentParser(prog="tail-bench render", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = command_line.parser("tail-bench render", __doc__)
     p.add_argument("--suite", default="spatial", help="TAIL suite (default spatial)")
     p.add_argument("--task", type=int, default=0, help="task index inside the suite (default 0)")
     p.add_argument("--frames", type=int, default=48, help="camera images per path, rounded up to whole states (default 48)")
@@ -49,8 +51,13 @@ def parse_args(argv):
     p.add_argument("--msaa", type=int, default=None, metavar="N",
                    help="fast path: multisample count (default: FastRenderConfig's, 0 = off; stock uses 4)")
     p.add_argument("--png", default=None, help="write a side-by-side PNG (stock | fast | difference)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="which init states are rendered")
     p.add_argument("--json", action="store_true", help="last stdout line is the result JSON")
+    return p
+
+
+def parse_args(argv):
+    p = build_parser()
     args = p.parse_args(argv)
     if args.frames < 2:
         p.error("--frames must be >= 2")

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policy import command_line
+from policy.config import PRESETS
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter, make_base
@@ -296,7 +298,7 @@ def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float, pids: dic
 
 
 def run(args: argparse.Namespace) -> dict:
-    root = Path(args.workdir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
+    root = Path(args.work_dir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
     root.mkdir(parents=True, exist_ok=True)
     latency_only = args.only == "latency"
     files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS)
@@ -362,10 +364,10 @@ def run(args: argparse.Namespace) -> dict:
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tail-bench serve", description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", choices=["small", "paper"], default="small")
-    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+def build_parser() -> argparse.ArgumentParser:
+    p = command_line.parser("tail-bench serve", __doc__)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="small", help="model preset of the served base")
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="the server's compute dtype")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     p.add_argument("--runs", type=int, default=3, help="runs per latency and throughput figure (median)")
     p.add_argument("--seconds", type=float, default=3.0, help="seconds per throughput run")
@@ -375,9 +377,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-batch", type=int, default=16, help="the batched server's --max-batch")
     p.add_argument("--only", choices=["all", "latency"], default="all",
                    help="latency: p50/p99 per action only (with FLOPs and the bf16 matmul peak)")
-    p.add_argument("--workdir", help="keep the base, adapters and server logs here")
+    p.add_argument("--work-dir", help="keep the base, adapters and server logs here")
     p.add_argument("--histogram", metavar="PNG", help="write a histogram of the 1-client latencies to this PNG")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.runs < 1 or args.seconds <= 0 or args.swaps < 1:
         print("tail-bench serve: --runs, --seconds and --swaps must be positive", file=sys.stderr)
         return 2

@@ -23,6 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from policy.command_line import parser
+from policy.config import PRESETS
+
 DEFAULT_METHODS = "fft,lora,prefix,bottleneck,roboadapter,lora+prefix+bottleneck,fpf,er,ewc,packnet"
 
 
@@ -53,7 +56,7 @@ def _child(args) -> dict:
         train = training_data(tasks, "train", dcfg, args.path)
         replay = training_data(old, "train", dcfg, args.path, task_offset=len(tasks)) if spec.name == "er" else None
         instr = [t.instruction for t in tasks] + ([t.instruction for t in old] if replay else [])
-        cfg = TrainConfig(batch_size=args.batch_size, bf16=False if args.no_bf16 else (True if args.bf16 else None),
+        cfg = TrainConfig(batch_size=args.batch_size, bf16={"auto": None, "bf16": True, "fp32": False}[args.precision],
                           progress=False, warmup_steps=1)
         ewc = OnlineEWC() if spec.name == "ewc" else None
         packnet = PackNet(model) if spec.name == "packnet" else None
@@ -93,9 +96,8 @@ def _child(args) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="tail-bench train", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="small", help="small | paper (default small)")
+    ap = parser("tail-bench train", __doc__)
+    ap.add_argument("--preset", default="small", choices=sorted(PRESETS), help="model preset")
     ap.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma-separated (default {DEFAULT_METHODS})")
     ap.add_argument("--batch-size", type=int, default=None, help="windows per step (default 16 small, 2 paper)")
     ap.add_argument("--paths", default="windows,segments",
@@ -104,8 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=5, help="timed steps per method (default 5)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads per run (default: all cores)")
-    ap.add_argument("--no-bf16", action="store_true", help="fp32 (default: tail-train's auto choice)")
-    ap.add_argument("--bf16", action="store_true", help="force bf16 autocast")
+    ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
+                    help="as tail-train's --precision: auto = bf16 for wide models on a GPU, fp32 for small")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--path", default="windows", help=argparse.SUPPRESS)
@@ -117,9 +119,6 @@ def main(argv: list[str] | None = None) -> int:
     args.threads = args.threads or os.cpu_count() or 1
     if args.batch_size is None:
         args.batch_size = 2 if args.preset == "paper" else 16
-    if args.preset not in ("small", "paper"):
-        print(f"tail-bench train: unknown preset {args.preset!r}; choose small or paper", file=sys.stderr)
-        return 2
     if args.batch_size < 1 or args.steps < 1 or args.warmup < 0:
         print("tail-bench train: --batch-size and --steps must be >= 1, --warmup >= 0", file=sys.stderr)
         return 2
@@ -145,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in methods:
             cmd = [sys.executable, "-m", "bench.train", "--child", m, "--path", path, "--preset", args.preset,
                    "--batch-size", str(batch), "--steps", str(args.steps), "--warmup", str(args.warmup),
-                   "--threads", str(args.threads)] + (["--no-bf16"] if args.no_bf16 else []) + (["--bf16"] if args.bf16 else [])
+                   "--threads", str(args.threads), "--precision", args.precision]
             res = subprocess.run(cmd, capture_output=True, text=True, cwd=str(Path(__file__).resolve().parent.parent))
             if res.returncode != 0:
                 reason = (res.stderr.strip().splitlines() or ["no output"])[-1]
@@ -168,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                for m in methods if (m, "segments") in by and (m, "windows") in by}
     out = {"benchmark": "train", "preset": args.preset, "batch_size": args.batch_size, "window": 8,
            "steps": args.steps, "warmup": args.warmup, "threads": args.threads,
-           "precision": "fp32" if args.no_bf16 else ("bf16" if args.bf16 else "auto"),
+           "precision": args.precision,
            "baseline": "fft", "paths": paths, "segments_vs_windows_demo_steps": speedup, "methods": rows}
     if not args.json:
         print(f"{'method':>24} {'path':>8} {'demo steps/s':>12} {'supervised/s':>12} {'x FFT':>7} {'peak MiB':>9} {'x FFT':>7}")

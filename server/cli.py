@@ -13,18 +13,19 @@ import signal
 import sys
 from pathlib import Path
 
+from policy.command_line import parser, run
+from policy.config import PRESETS
 from server.app import JsonFormatter, ServeConfig, Server, StartupError, TextFormatter, log
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tail-serve", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = parser("tail-serve", __doc__)
     p.add_argument("--base", required=True, type=Path, help="base checkpoint (base.safetensors)")
     p.add_argument("--adapters", required=True, type=Path, help="folder of NAME.safetensors adapter files, watched")
-    p.add_argument("--preset", choices=["small", "paper"], help="refuse a base not built with this preset")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="refuse a base not built with this preset")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
     p.add_argument("--namespace", default="tail", help="Zenoh key prefix")
-    p.add_argument("--port", type=int, default=7447, help="loopback TCP port to listen on (default config)")
+    p.add_argument("--port", type=int, default=7447, help="loopback TCP port to listen on, with the built-in Zenoh config")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="also dial this Zenoh endpoint, e.g. tcp/127.0.0.1:7446 (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE", help="json5 Zenoh config (routers, TLS, access control); "
@@ -61,6 +62,10 @@ def setup_logging(as_json: bool, verbose: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run(_main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.log_json, args.verbose)
     try:

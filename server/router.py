@@ -1,4 +1,4 @@
-"""A minimal Zenoh router for machines without `zenohd`: `python -m server.router --listen ENDPOINT`.
+"""A minimal Zenoh router for machines without `zenohd`: `tail-router --listen ENDPOINT` (or `python -m server.router`).
 
 Replicas and clients run in client mode and dial it (README, "Two machines, through a router"); the router
 forwards each query to the replica key it names. `zenohd` from the Zenoh project does the
@@ -18,12 +18,18 @@ def router_json5(listen: list[str], connect: list[str]) -> str:
                        "scouting": {"multicast": {"enabled": False}}})
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m server.router", description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    from policy.command_line import parser
+
+    p = parser("tail-router", __doc__)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7446 (repeatable; default tcp/127.0.0.1:7446)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to dial")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     import zenoh
 
     from server.zenoh_config import _one_line

@@ -20,15 +20,21 @@ import sys
 import time
 from pathlib import Path
 
+from policy.command_line import parser, print_json, run, subparser
 from sim_client.run_pool import RunConfig
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tail-sim", description=__doc__.split("\n\n")[0])
+    p = parser("tail-sim", __doc__)
     sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,recover,video}")
-    r = sub.add_parser("run", help="run LIBERO episodes against tail-serve")
+    examples = {line.split()[1]: line.strip() for line in __doc__.splitlines() if line.startswith("  tail-sim ")}
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        return subparser(sub, name, help, f"{help}\n\n  {examples[name]}" if name in examples else help)
+
+    r = command("run", "run LIBERO episodes against tail-serve")
     r.add_argument("--suite", required=True, help="TAIL suite, e.g. spatial, goal, kitchen")
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
     r.add_argument("--episodes", type=int, default=1,
@@ -44,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     r.add_argument("--mcap-dir", default=None, help="where episode MCAP files go (default runs/sim/<run>)")
     r.add_argument("--no-mcap", action="store_true", help="record nothing")
-    r.add_argument("--max-steps", type=int, default=0, help="step limit (default: the suite's)")
+    r.add_argument("--episode-steps", type=int, default=0, help="step limit per episode (default: the suite's)")
     r.add_argument("--namespace", default="tail", help="Zenoh key namespace of tail-serve")
     r.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (routers, TLS, ...)")
     r.add_argument("--connect", action="append", default=None,
@@ -56,33 +62,38 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--server-wait", type=float, default=10.0, help="seconds to wait for tail-serve at start")
     r.add_argument("--request-timeout", type=float, default=5.0, help="seconds per action request")
     r.add_argument("--retries", type=int, default=6, help="tries per step when the server is gone")
-    r.add_argument("--image-format", choices=("png", "jpeg"), default="png")
+    r.add_argument("--image-format", choices=("png", "jpeg"), default="png", help="how camera frames are stored in the MCAP")
     r.add_argument("--fast-render", action="store_true",
                    help="render with simplified meshes (faster; images differ slightly from stock)")
     r.add_argument("--local-base", default=None, metavar="FILE",
                    help="no server: run this base.safetensors in each worker (local back end)")
     r.add_argument("--local-adapter", default=None, metavar="FILE",
                    help="with --local-base: the adapter file to apply")
-    i = sub.add_parser("inspect", help="validate an episode MCAP file and print its summary")
-    i.add_argument("file")
-    c = sub.add_parser("recover", help="rewrite a file cut by a killed writer into a valid indexed one")
-    c.add_argument("file")
+    i = command("inspect", "validate an episode MCAP file and print its summary")
+    i.add_argument("file", help="an episode .mcap file")
+    i.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
+    c = command("recover", "rewrite a file cut by a killed writer into a valid indexed one")
+    c.add_argument("file", help="the cut .mcap file")
     c.add_argument("--out", default=None, help="output file (default: FILE with .recovered.mcap)")
-    v = sub.add_parser("video", help="render both camera views side by side")
-    v.add_argument("file")
+    v = command("video", "render both camera views side by side")
+    v.add_argument("file", help="an episode .mcap file")
     v.add_argument("--out", required=True, help="output .gif or .mp4")
     v.add_argument("--fps", type=float, default=None, help="frames per second (default: control rate, 20)")
     v.add_argument("--scale", type=int, default=2, help="integer upscale factor")
     w = sub.add_parser("_worker")  # internal: one worker process of `run`
-    w.add_argument("--config", required=True)
+    w.add_argument("--config", required=True, help="the worker's RunConfig as JSON")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run(_main, argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging()
     if args.command == "inspect":
-        return cmd_inspect(args.file)
+        return cmd_inspect(args.file, args.json)
     if args.command == "recover":
         return cmd_recover(args.file, args.out)
     if args.command == "video":
@@ -109,17 +120,16 @@ def _setup_logging() -> None:
         logger.propagate = False
 
 
-def cmd_inspect(path: str) -> int:
+def cmd_inspect(path: str, as_json: bool = False) -> int:
     from sim_client.mcap_inspect import format_report, inspect_mcap
 
     if not Path(path).is_file():
         print(f"tail-sim inspect: no such file: {path}", file=sys.stderr)
         return EXIT_USAGE
     report = inspect_mcap(path)
-    try:
-        print(format_report(report), flush=True)
-    except BrokenPipeError:  # e.g. piped into head
-        sys.stdout = open(os.devnull, "w")
+    print(format_report(report), flush=True)
+    if as_json:
+        print_json(report.to_json())
     if not report.valid:
         print(f"tail-sim inspect: {path} is invalid: {report.errors[0]}", file=sys.stderr)
         return 1
@@ -168,8 +178,8 @@ def cmd_run(args) -> int:
     from sim_client.run_pool import format_table, make_jobs, run_pool, summarize
     from sim_client.suites import SuiteError, get_suite, parse_task_list
 
-    if args.episodes < 1 or args.workers < 1 or args.max_steps < 0:
-        return _fail("--episodes and --workers must be >= 1 and --max-steps >= 0")
+    if args.episodes < 1 or args.workers < 1 or args.episode_steps < 0:
+        return _fail("--episodes and --workers must be >= 1 and --episode-steps >= 0")
     if args.request_timeout <= 0 or args.server_wait < 0:
         return _fail("--request-timeout must be > 0 and --server-wait >= 0")
     try:
@@ -184,7 +194,7 @@ def cmd_run(args) -> int:
     mcap_dir = None if args.no_mcap else (args.mcap_dir or f"runs/sim/{args.suite}-{adapter}-{stamp}")
     config = RunConfig(suite=args.suite, adapter=adapter, namespace=args.namespace,
                        connect=args.connect, zenoh_config=args.zenoh_config,
-                       max_steps=args.max_steps or suite.max_steps, seed=args.seed,
+                       max_steps=args.episode_steps or suite.max_steps, seed=args.seed,
                        mcap_dir=mcap_dir, image_format=args.image_format,
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
                        server_wait_s=args.server_wait, local_base=args.local_base,

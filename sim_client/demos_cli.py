@@ -17,11 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from policy.command_line import parser, run, subparser
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tail-demos", description=__doc__.split("\n")[0])
+    p = parser("tail-demos", __doc__)
     sub = p.add_subparsers(dest="command", required=True)
-    g = sub.add_parser("generate", help="run the scripted expert and write one hdf5 per task")
+    g = subparser(sub, "generate", "run the scripted expert and write one hdf5 per task")
     g.add_argument("--suite", required=True, help="suite name, comma list, or 'all'")
     g.add_argument("--tasks", default=None, help="task indices within each suite, e.g. 0,3,5-7 (default all)")
     g.add_argument("--demos", type=int, default=50,
@@ -35,11 +37,11 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--max-attempts", type=int, default=None, help="expert attempts per task before giving up (default 3 x demos)")
     g.add_argument("--force", action="store_true", help="regenerate tasks that are already finished")
     g.add_argument("--json", action="store_true", help='print {"tasks": [...]} as the last stdout line')
-    i = sub.add_parser("inspect", help="summarise and check a LIBERO hdf5 (ours or the official datasets)")
-    i.add_argument("file", type=Path)
+    i = subparser(sub, "inspect", "summarise and check a LIBERO hdf5 (ours or the official datasets)")
+    i.add_argument("file", type=Path, help="a LIBERO-layout .hdf5 file")
     i.add_argument("--json", action="store_true", help="print the summary as one JSON line")
-    r = sub.add_parser("replay", help="replay a demo's actions from its init state and check success")
-    r.add_argument("file", type=Path)
+    r = subparser(sub, "replay", "replay a demo's actions from its init state and check success")
+    r.add_argument("file", type=Path, help="a LIBERO-layout .hdf5 file")
     r.add_argument("--demo", type=int, default=0, help="demo index i of data/demo_i (default 0)")
     r.add_argument("--json", action="store_true", help="print the result as one JSON line")
     return p
@@ -210,6 +212,10 @@ def cmd_replay(args) -> int:
 
 
 def main(argv=None) -> int:
+    return run(_main, argv)
+
+
+def _main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
     if args.command == "generate":

@@ -18,7 +18,7 @@ import json
 import struct
 import zlib
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +57,9 @@ class McapReport:
     def steps(self) -> int:
         """Complete steps read: the fewest messages on any per-step topic."""
         return min((self.counts.get(t, 0) for t in PER_STEP_TOPICS), default=0)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "valid": self.valid, "steps": self.steps}
 
 
 class _Reading:

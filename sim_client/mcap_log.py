@@ -30,7 +30,6 @@ import io
 import json
 import time
 from dataclasses import asdict, dataclass, field
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +38,7 @@ from foxglove.messages import CameraCalibration, CompressedImage, FrameTransform
 from mcap.writer import CompressionType, Writer
 from PIL import Image
 
+from policy.command_line import package_version
 from sim_client import mcap_scene
 
 IMAGE_SCHEMA_NAME = "foxglove.CompressedImage"
@@ -125,13 +125,6 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "required": ["success", "steps", "status", "failure_reason"],
     }),
 }
-
-
-def package_version() -> str:
-    try:
-        return version("tail-robot")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 def foxglove_schema(message_class: type) -> tuple[str, str, bytes]:

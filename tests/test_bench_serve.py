@@ -11,7 +11,7 @@ from bench.serve import main
 
 def test_serve_bench_prints_every_figure(capsys, tmp_path):
     rc = main(["--preset", "small", "--json", "--runs", "2", "--seconds", "0.3", "--latency-requests", "10",
-               "--swaps", "2", "--threads", "1", "--workdir", str(tmp_path), "--histogram", str(tmp_path / "lat.png")])
+               "--swaps", "2", "--threads", "1", "--work-dir", str(tmp_path), "--histogram", str(tmp_path / "lat.png")])
     assert rc == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("p50_ms", "p99_ms", "hetero_over_homo", "speedup_vs_naive", "swap_visible_ms"):

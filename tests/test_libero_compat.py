@@ -199,7 +199,7 @@ def test_create_dataset_layout_trains_through_adapt(official):
     root, base = official
     res = subprocess.run([sys.executable, "-m", "trainer", "adapt", "--base", str(base), "--suite", "spatial",
                           "--method", "lora", "--data", str(root / "data"), "--out", str(root / "adapt"),
-                          "--epochs", "1", "--max-steps", "2", "--batch-size", "4", "--no-progress", "--no-bf16"],
+                          "--epochs", "1", "--max-steps", "2", "--batch-size", "4", "--no-progress", "--precision", "fp32"],
                          env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (root / "adapt" / "spatial.safetensors").exists()
@@ -211,8 +211,8 @@ def test_create_dataset_layout_trains_through_continual_with_simulation(official
     out = root / "cl"
     res = subprocess.run([sys.executable, "-m", "trainer", "continual", "--suites", "spatial", "--methods", "lora",
                           "--data", str(root / "data"), "--out", str(out), "--base", str(base), "--epochs", "1",
-                          "--eval-every", "1", "--eval-episodes", "1", "--eval-max-steps", "2",
-                          "--batch-size", "4", "--no-progress", "--no-bf16"],
+                          "--eval-every", "1", "--eval-episodes", "1", "--episode-steps", "2",
+                          "--batch-size", "4", "--no-progress", "--precision", "fp32"],
                          env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     prog = json.loads((out / "lora" / "progress.json").read_text())

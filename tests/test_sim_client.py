@@ -148,7 +148,7 @@ def env():
 
 def _run_args(namespace: str, endpoint: str, mcap_dir: Path, max_steps: int) -> list[str]:
     return TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "1", "--adapter", "spatial",
-                       "--max-steps", str(max_steps), "--namespace", namespace, "--connect", endpoint,
+                       "--episode-steps", str(max_steps), "--namespace", namespace, "--connect", endpoint,
                        "--mcap-dir", str(mcap_dir), "--server-wait", "60", "--json"]
 
 
@@ -204,7 +204,7 @@ def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
     """`tail-sim run` with the in-process back end (no server), interrupted mid-episode."""
     from sim_client.mcap_inspect import inspect_mcap
 
-    args = TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "2", "--max-steps", "200",
+    args = TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "2", "--episode-steps", "200",
                        "--local-base", str(served.base), "--local-adapter",
                        str(served.adapters / "spatial.safetensors"), "--mcap-dir", str(tmp_path), "--json"]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

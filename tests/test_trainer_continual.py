@@ -36,7 +36,7 @@ def setup(tmp_path_factory):
 def _continual(root: Path, base: Path, out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "trainer", "continual", "--suites", "spatial,goal", "--methods", "lora,fft",
             "--data", str(root / "demos"), "--out", str(out), "--base", str(base), "--epochs", "3",
-            "--eval-every", "1", "--batch-size", "8", "--no-progress", "--no-bf16", *extra]
+            "--eval-every", "1", "--batch-size", "8", "--no-progress", "--precision", "fp32", *extra]
 
 
 def _kept(out: Path) -> dict[str, torch.Tensor]:
@@ -86,7 +86,7 @@ def test_resume_after_kill_gives_the_uninterrupted_result(setup):
 def test_two_process_ddp_matches_one_process(setup):
     root, base = setup
     args = ["adapt", "--base", str(base), "--suite", "spatial", "--method", "lora", "--data", str(root / "demos"),
-            "--epochs", "1", "--max-steps", "3", "--batch-size", "4", "--no-progress", "--no-bf16"]
+            "--epochs", "1", "--max-steps", "3", "--batch-size", "4", "--no-progress", "--precision", "fp32"]
     one = subprocess.run([sys.executable, "-m", "trainer", *args, "--out", str(root / "one")], env=ENV, cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert one.returncode == 0, one.stderr[-2000:]
@@ -104,7 +104,7 @@ def test_two_process_ddp_matches_one_process(setup):
 def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     root, base = setup
     out = root / "sim"
-    res = subprocess.run(_continual(root, base, out, "--eval-episodes", "1", "--eval-max-steps", "2",
+    res = subprocess.run(_continual(root, base, out, "--eval-episodes", "1", "--episode-steps", "2",
                                     "--epochs", "2"), env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=600)
     workers_log = out / "eval_workers.log"   # the evaluation workers' stderr: says why an episode could not run
     assert res.returncode == 0, (res.stderr[-2000:], workers_log.read_text()[-2000:] if workers_log.exists() else "")

@@ -14,6 +14,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from policy.command_line import parser, print_json, run, subparser
+from policy.config import PRESETS
+
 EXIT_USAGE = 2
 
 
@@ -21,18 +24,17 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
     g = p.add_argument_group("training (paper appendix B.3 defaults)")
     g.add_argument("--epochs", type=int, default=epochs, help=f"epochs per stage (default {epochs})")
     g.add_argument("--batch-size", type=int, default=16, help="global batch size, split across ranks (default 16)")
-    g.add_argument("--lr", type=float, default=1e-4)
+    g.add_argument("--lr", type=float, default=1e-4, help="peak learning rate")
     g.add_argument("--adapter-lr", type=float, default=None,
                    help="lr of the frozen-base methods (TAIL adapters, FPF), which train a few small "
                         "tensors and usually want a larger step than full fine-tuning (default: --lr)")
-    g.add_argument("--weight-decay", type=float, default=0.1)
+    g.add_argument("--weight-decay", type=float, default=0.1, help="AdamW weight decay")
     g.add_argument("--warmup-steps", type=int, default=500,
                    help="linear warm-up steps (capped at a fifth of a shorter run); then linear decay")
-    g.add_argument("--grad-clip", type=float, default=1.0)
+    g.add_argument("--grad-clip", type=float, default=1.0, help="clip the global gradient norm to this")
     g.add_argument("--max-steps", type=int, default=None, help="stop a stage after N optimizer steps (smoke runs)")
     g.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
                    help="bf16 autocast or fp32; auto = bf16 for wide models (paper preset, GPU), fp32 for small")
-    g.add_argument("--no-bf16", action="store_true", help="same as --precision fp32")
     g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
     g.add_argument("--augment-geometry", choices=("affine", "shift"), default="affine",
                    help="affine: the paper's rotation (15 deg) + translation (10%%); shift: random shifts of up to "
@@ -41,7 +43,7 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
                    help="segments: consecutive targets, each frame encoded once per epoch and every target "
                         "decoded over the window tail-serve holds (default); windows: every 8-step window, "
                         "loss on each of its steps")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="batch order, augmentation and initialisation seed")
     g.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     g.add_argument("--threads", type=int, default=None,
                    help="torch threads per process (default: torch's, one per core); on a shared or "
@@ -57,21 +59,28 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="tail-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = parser("tail-train", __doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
+    examples = {line.split()[1]: line.strip() for line in __doc__.splitlines() if line.startswith("  tail-train ")}
 
-    p = sub.add_parser("init", help="write a randomly initialised base, or one from real CLIP/GPT-2 weights")
-    p.add_argument("--preset", default="small", help="small | paper (default small)")
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        p = subparser(sub, name, help, f"{help}\n\n  {examples[name]}" if name in examples else help)
+        p.add_argument("--json", action="store_true",
+                       help="print the result (artefact paths and final metrics) as one JSON object, the last stdout line")
+        return p
+
+    p = command("init", "write a randomly initialised base, or one from real CLIP/GPT-2 weights")
+    p.add_argument("--preset", default="small", choices=sorted(PRESETS), help="model preset")
     p.add_argument("--clip", default=None, metavar="DIR", help="local Hugging Face CLIP folder (config.json + model.safetensors)")
     p.add_argument("--gpt2", default=None, metavar="DIR", help="local Hugging Face GPT-2 folder whose blocks fit the decoder")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a PolicyConfig field")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="initialisation seed")
     p.add_argument("--out", required=True, help="output file, e.g. base.safetensors")
 
-    p = sub.add_parser("pretrain", help="pretrain a base on a suite (paper: kitchen)")
-    p.add_argument("--suite", default="kitchen")
+    p = command("pretrain", "pretrain a base on a suite (paper: kitchen)")
+    p.add_argument("--suite", default="kitchen", help="suite whose demonstrations pretrain the base")
     p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5 (or DIR/*.hdf5)")
-    p.add_argument("--preset", default="small", help="small | paper (default small)")
+    p.add_argument("--preset", default="small", choices=sorted(PRESETS), help="model preset")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a PolicyConfig field")
     p.add_argument("--init-base", default=None, help="start from this base instead of a random one")
     p.add_argument("--towers", choices=("auto", "frozen", "train"), default="auto",
@@ -80,11 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder; writes base.safetensors and pretrain.json")
     _train_args(p, epochs=100)
 
-    p = sub.add_parser("adapt", help="train one suite's adapter (or a baseline's checkpoint)")
-    p.add_argument("--base", required=True)
-    p.add_argument("--suite", required=True)
+    p = command("adapt", "train one suite's adapter (or a baseline's checkpoint)")
+    p.add_argument("--base", required=True, help="the frozen base (base.safetensors)")
+    p.add_argument("--suite", required=True, help="suite to adapt to")
     p.add_argument("--method", required=True, help="lora, prefix, bottleneck, roboadapter, a+b+..., fft, fpf, er, ewc, packnet")
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5 (or DIR/*.hdf5)")
     p.add_argument("--out", required=True, help="adapter folder; writes <suite>.safetensors atomically")
     p.add_argument("--name", default=None, help="file name stem / adapter id (default: the suite)")
     p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
@@ -92,29 +101,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay-suites", default="", help="ER: earlier suites whose demos fill the replay buffer")
     _train_args(p, epochs=100)
 
-    p = sub.add_parser("plot-actions", help="predicted vs demonstrated actions along one demo (PNGs + JSON)")
-    p.add_argument("--base", required=True)
+    p = command("plot-actions", "predicted vs demonstrated actions along one demo (PNGs + JSON)")
+    p.add_argument("--base", required=True, help="the base (base.safetensors)")
     p.add_argument("--adapter", default=None, help="adapter file (default: the base alone)")
     p.add_argument("--demos", required=True, help="a LIBERO-layout hdf5 file")
     p.add_argument("--demo", type=int, default=0, help="demo number (the i of data/demo_i; default 0)")
     p.add_argument("--out", required=True, help="folder for actions_{translation,rotation,gripper}.png and actions.json")
 
-    p = sub.add_parser("continual", help="the curriculum: sequential suites, evaluation, FWT/BWT, report")
+    p = command("continual", "the curriculum: sequential suites, evaluation, FWT/BWT, report")
     p.add_argument("--suites", required=True, help="comma-separated, in curriculum order")
     p.add_argument("--methods", required=True, help="comma-separated methods")
-    p.add_argument("--data", required=True)
-    p.add_argument("--out", required=True)
+    p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5")
+    p.add_argument("--out", required=True, help="output folder: results.json, table.md, plots, per-stage files")
     p.add_argument("--base", default=None, help="base checkpoint (default OUT/base.safetensors)")
     p.add_argument("--eval-every", type=int, default=5, help="evaluate in simulation every K epochs (default 5)")
     p.add_argument("--eval-episodes", type=int, default=8,
                    help="episodes per task on held-out init states 40..; 0 = no simulation (default 8)")
-    p.add_argument("--eval-max-steps", type=int, default=None, help="cap episode length (default: the suite's)")
+    p.add_argument("--episode-steps", type=int, default=None, help="step limit per episode (default: the suite's)")
     p.add_argument("--workers", type=int, default=1, help="parallel simulation workers (default 1)")
     p.add_argument("--fast-render", action="store_true", help="simplified render meshes in evaluation")
     p.add_argument("--eval-placements", choices=("held-out", "sampled"), default="held-out",
                    help="held-out: init states 40-49 (default, at most 10 episodes per task); sampled: fresh "
                         "object layouts from the benchmark's placement sampler, seeded by --seed")
-    p.add_argument("--packnet-finetune-epochs", type=int, default=None)
+    p.add_argument("--packnet-finetune-epochs", type=int, default=None,
+                   help="PackNet: epochs of fine-tuning after each pruning (default: a fifth of --epochs)")
     _train_args(p, epochs=100)
     return ap
 
@@ -124,7 +134,7 @@ def _train_config(args):
     return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, adapter_lr=args.adapter_lr,
                        weight_decay=args.weight_decay,
                        warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, max_steps=args.max_steps,
-                       bf16=False if args.no_bf16 else {"auto": None, "bf16": True, "fp32": False}[args.precision],
+                       bf16={"auto": None, "bf16": True, "fp32": False}[args.precision],
                        seed=args.seed, num_workers=args.num_workers,
                        augment=not args.no_augment, progress=not args.no_progress, path=args.train_path,
                        augment_geometry=args.augment_geometry)
@@ -156,12 +166,16 @@ def _run(args) -> int:
         fp = commands.run_init(args.preset, commands.parse_overrides(args.set), Path(args.out), args.seed,
                                clip=args.clip, gpt2=args.gpt2)
         print(f"wrote {args.out} (fingerprint {fp})")
+        if args.json:
+            print_json({"artefact": str(args.out), "fingerprint": fp})
         return 0
     if args.cmd == "plot-actions":
         from trainer.action_plot import run_plot_actions
         res = run_plot_actions(Path(args.base), Path(args.adapter) if args.adapter else None, Path(args.demos),
                                args.demo, Path(args.out))
         print(f"mean |error| {res['mean_abs_error']}; wrote {', '.join(res['plots'])}")
+        if args.json:
+            print_json({"artefact": res["plots"], "mean_abs_error": res["mean_abs_error"]})
         return 0
     _check(args)
     if args.threads is not None:
@@ -177,6 +191,9 @@ def _run(args) -> int:
                                         Path(args.init_base) if args.init_base else None, args.towers)
             if info.is_main:
                 print(f"wrote {Path(args.out) / 'base.safetensors'} (fingerprint {res.get('fingerprint')})")
+                if args.json:
+                    print_json({"artefact": str(Path(args.out) / "base.safetensors"), "fingerprint": res.get("fingerprint"),
+                                "metrics": _final(res)})
         elif args.cmd == "adapt":
             path = commands.run_adapt(info, Path(args.base), args.suite, args.method, args.data, Path(args.out),
                                       _train_config(args), _data_config(args),
@@ -184,6 +201,9 @@ def _run(args) -> int:
                                       [s for s in args.replay_suites.split(",") if s.strip()], args.name)
             if info.is_main:
                 print(f"wrote {path}")
+                if args.json:
+                    from trainer.artefacts import artefact_metrics
+                    print_json({"artefact": str(path), "metrics": artefact_metrics(path)})
         elif args.cmd == "continual":
             from trainer.continual import ContinualConfig, run_continual
             from trainer.methods import parse_methods
@@ -199,17 +219,26 @@ def _run(args) -> int:
                                  eval_episodes=args.eval_episodes, packnet_finetune_epochs=args.packnet_finetune_epochs,
                                  eval_placements=args.eval_placements)
             log = (lambda m: print(m, file=sys.stderr, flush=True)) if info.is_main else (lambda m: None)
-            results = run_continual(cc, info, args.workers, args.eval_max_steps, args.fast_render, log)
+            results = run_continual(cc, info, args.workers, args.episode_steps, args.fast_render, log)
             if info.is_main:
                 print((out / "table.md").read_text())
                 print(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}, {out / 'loss.png'}")
+                if args.json:
+                    print_json({"artefact": str(out / "results.json"),
+                                "metrics": {m: {"fwt_mean": r.get("fwt_mean"), "bwt_mean": r.get("bwt_mean")}
+                                            for m, r in results.get("methods", {}).items()}})
                 del results
     finally:
         shutdown(info)
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def _final(history: dict) -> dict:
+    """The last epoch's value of every per-epoch list in a training history."""
+    return {k: v[-1] for k, v in history.items() if isinstance(v, list) and v and not isinstance(v[-1], (list, dict))}
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from adapters.file import AdapterFileError
     from policy.checkpoint import CheckpointError
@@ -227,6 +256,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tail-train {args.cmd}: interrupted; a re-run resumes from the last finished evaluation", file=sys.stderr)
         return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(_main, argv)
 
 
 if __name__ == "__main__":

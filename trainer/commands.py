@@ -104,6 +104,7 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
         model, _ = load_base(init_base)
     else:
         model = build_model(preset_name, overrides, cfg.seed)
+    data_cfg = data_cfg.for_context(model.cfg.context)
     train_towers = towers == "train" or (towers == "auto" and not towers_from_clip(init_base))
     if model.cfg.state_fk:  # the state encoder's standardisation: statistics of this training data
         model.state_encoder.set_statistics(torch.cat([torch.from_numpy(t.states[d]) for t in tasks
@@ -147,6 +148,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     spec = parse_method(method)
     model, fp = load_base(base)
     model.to(info.device)
+    data_cfg = data_cfg.for_context(model.cfg.context)
     tasks = load_suite(data, suite, data_cfg)
     prev_adapter, stage = None, 0
     ewc = OnlineEWC() if spec.name == "ewc" else None

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 from collections import OrderedDict
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +42,10 @@ class DataConfig:
     max_tasks: int | None = None  # keep only the first N tasks (small experiments)
     max_demos: int | None = None  # keep only the first N training demos per task
     stride: int = 1               # start a window every `stride` steps (1: every step, the default)
+
+    def for_context(self, context: int) -> "DataConfig":
+        """The same data, windowed as a model with this decoder context reads it."""
+        return dataclasses.replace(self, window=context)
 
 
 @dataclass

@@ -11,7 +11,7 @@ served, hot-swapped, recorded policy, in one command.
                and final): the client's steps are answered by `base`, then version 1, then 2
   5. report    success per task, served versions, latency, and where everything is
 
-Every finished stage is cached under --work; a second run skips to serving and replays the
+Every finished stage is cached under --work-dir; a second run skips to serving and replays the
 hot swap with the cached adapter versions. Each tool runs as its own process, exactly as
 an operator would run it; this module only orchestrates them.
 """
@@ -28,6 +28,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from policy.command_line import parser, print_json, run, subparser
 
 from trainer.quickstart_report import episode_timeline, format_report
 
@@ -175,7 +177,7 @@ def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int) -> dict:
     summary_path = mcap_dir / f"summary_seed{seed}.json"
     proc = subprocess.Popen([_tool("tail-sim"), "run", "--suite", plan.suite, "--tasks", plan.suite_tasks,
                              "--episodes", str(episodes), "--adapter", plan.suite, "--fallback", "base",
-                             "--workers", "1", "--max-steps", str(plan.max_steps), "--mcap-dir", str(mcap_dir),
+                             "--workers", "1", "--episode-steps", str(plan.max_steps), "--mcap-dir", str(mcap_dir),
                              "--namespace", plan.namespace, "--connect", f"tcp/127.0.0.1:{plan.port}",
                              "--server-wait", "60", "--seed", str(seed), "--summary", str(summary_path), "--fast-render"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -255,31 +257,40 @@ def stage_live(plan: Plan, cached: bool) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="tail", description=__doc__.split("\n\n")[0])
+    return run(_main, argv)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = parser("tail", __doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
-    q = sub.add_parser("quickstart", help="demos -> base -> tail-serve + tail-sim with a hot-swapped adapter")
-    q.add_argument("--work", default=None,
+    q = subparser(sub, "quickstart", "demos -> base -> tail-serve + tail-sim with a hot-swapped adapter", __doc__)
+    q.add_argument("--work-dir", default=None,
                    help="working folder; finished stages are cached here (default work/quickstart, or "
                         "work/quickstart-from-scratch with --from-scratch)")
-    q.add_argument("--kitchen-tasks", default=Plan.kitchen_tasks)
-    q.add_argument("--suite", default=Plan.suite)
-    q.add_argument("--suite-tasks", default=Plan.suite_tasks)
+    q.add_argument("--kitchen-tasks", default=Plan.kitchen_tasks, help="with --from-scratch: kitchen tasks to pretrain on")
+    q.add_argument("--suite", default=Plan.suite, help="the suite the adapter is trained for")
+    q.add_argument("--suite-tasks", default=Plan.suite_tasks, help="its tasks, e.g. 0,1")
     q.add_argument("--demos", type=int, default=Plan.demos, help="demonstrations per task")
-    q.add_argument("--workers", type=int, default=Plan.workers)
+    q.add_argument("--workers", type=int, default=Plan.workers, help="parallel demonstration workers")
     q.add_argument("--from-scratch", action="store_true",
                    help="record kitchen demos and pretrain a base on them instead of using the shipped base")
     q.add_argument("--pretrain-epochs", type=int, default=Plan.pretrain_epochs, help="with --from-scratch")
-    q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs)
+    q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs, help="epochs of the adapter's training")
     q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task in the final round (one per task per round while the adapter trains)")
-    q.add_argument("--max-steps", type=int, default=Plan.max_steps)
-    q.add_argument("--port", type=int, default=Plan.port)
+    q.add_argument("--episode-steps", type=int, default=Plan.max_steps, help="step limit per episode")
+    q.add_argument("--port", type=int, default=Plan.port, help="loopback port of tail-serve")
+    q.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
     q.add_argument("--fresh", action="store_true", help="forget every cached stage first")
-    args = ap.parse_args(argv)
-    work = args.work or ("work/quickstart-from-scratch" if args.from_scratch else "work/quickstart")
+    return ap
+
+
+def _main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    work = args.work_dir or ("work/quickstart-from-scratch" if args.from_scratch else "work/quickstart")
     plan = Plan(work=Path(work), kitchen_tasks=args.kitchen_tasks, suite=args.suite, suite_tasks=args.suite_tasks,
                 demos=args.demos, workers=args.workers, from_scratch=args.from_scratch,
                 pretrain_epochs=args.pretrain_epochs, adapt_epochs=args.adapt_epochs, episodes=args.episodes,
-                max_steps=args.max_steps, port=args.port)
+                max_steps=args.episode_steps, port=args.port)
     if not plan.from_scratch and not plan.base.is_file():
         print(f"tail quickstart: the shipped base {plan.base} is missing; pass --from-scratch to pretrain one",
               file=sys.stderr)
@@ -302,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         _mark(plan, "adapt", plan.timings["live"])
     plan.timings["total"] = time.monotonic() - t0
     print(format_report(plan, live), flush=True)
+    if args.json:
+        print_json({"work_dir": str(plan.work), "timings_s": plan.timings, **live})
     return 0
 
 

@@ -1,0 +1,60 @@
+"""What every tail-* command line shares: `--version`, help that shows the module's usage
+examples (its docstring, kept as written), and a quiet end when stdout is a closed pipe
+(`tail-sim inspect FILE | head`)."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any, Callable
+
+EXIT_CLOSED_PIPE = 141  # 128 + SIGPIPE, what a C tool killed by the signal reports
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description as written (examples stay examples); each option's default said once:
+    appended unless its help already says it, or there is none worth saying."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("default" in text or not action.option_strings or action.default in (None, False, "", [])
+                or action.default is argparse.SUPPRESS):
+            return text
+        return text + " (default: %(default)s)"
+
+
+def package_version() -> str:
+    try:
+        return version("tail-robot")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def parser(prog: str, doc: str | None, **kwargs: Any) -> argparse.ArgumentParser:
+    """An ArgumentParser with the module docstring as its description and `--version`."""
+    p = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=HelpFormatter, **kwargs)
+    p.add_argument("--version", action="version", version=f"{prog} {package_version()}")
+    return p
+
+
+def subparser(sub: Any, name: str, help: str, doc: str | None = None, **kwargs: Any) -> argparse.ArgumentParser:
+    """A subcommand whose --help shows `doc` (default: its one-line help) as written."""
+    return sub.add_parser(name, help=help, description=doc or help, formatter_class=HelpFormatter, **kwargs)
+
+
+def print_json(obj: Any) -> None:
+    """The machine-readable result: one JSON object as the last line of stdout."""
+    print(json.dumps(obj, sort_keys=True, default=str), flush=True)
+
+
+def run(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
+    """Call `main`; if the reader of stdout went away, stop quietly instead of a traceback."""
+    try:
+        return main(argv)
+    except BrokenPipeError:
+        # Python flushes stdout again at exit; point it at /dev/null so that flush is silent too
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_CLOSED_PIPE
