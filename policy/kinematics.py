@@ -25,6 +25,7 @@ PANDA_DH = ((0.0,     0.333,  0.0),
             (0.088,   0.0,    math.pi / 2))
 FLANGE_D = 0.107
 FK_FEATURES = 12  # flange position (3) + rotation matrix (9), in the robot base frame
+FK_POSITION_FEATURES = 3
 
 
 def _dh(q: torch.Tensor, a: float, d: float, alpha: float) -> torch.Tensor:
@@ -51,8 +52,11 @@ def panda_flange_pose(joints: torch.Tensor) -> torch.Tensor:
     return (pose @ flange).reshape(*shape, 4, 4)
 
 
-def panda_fk_features(joints: torch.Tensor) -> torch.Tensor:
-    """joints (..., 7) -> (..., 12): flange position and flattened rotation matrix."""
+def panda_fk_features(joints: torch.Tensor, rotation: bool = True) -> torch.Tensor:
+    """joints (..., 7) -> (..., 12): flange position and flattened rotation matrix, or with
+    rotation=False (..., 3): the position alone."""
     pose = panda_flange_pose(joints)
+    if not rotation:
+        return pose[..., :3, 3].to(joints.dtype)
     feats = torch.cat([pose[..., :3, 3], pose[..., :3, :3].flatten(-2)], dim=-1)
     return feats.to(joints.dtype)

@@ -20,7 +20,7 @@ from adapters.bottleneck import bmm_linear
 from policy.blocks import Block
 from policy.config import PolicyConfig
 from policy.gmm import GMMParams, gmm_mode_l1, gmm_mode_mean, gmm_nll
-from policy.kinematics import FK_FEATURES, panda_fk_features
+from policy.kinematics import FK_FEATURES, FK_POSITION_FEATURES, panda_fk_features
 from policy.tokenizer import CLIPTokenizer
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -161,15 +161,15 @@ class TextTower(nn.Module):
 
 class StateEncoder(nn.Module):
     """MLP on the 9-D state (joints 7 + gripper 2); with `state_fk`, on the state and the
-    flange pose the joints imply (policy/kinematics.py), standardised by per-feature
+    flange pose (or, without `fk_rotation`, position) the joints imply (policy/kinematics.py), standardised by per-feature
     statistics of the pretraining data (buffers of the base: `set_statistics`). Within an
     episode the joints move by a few hundredths of a radian; unscaled, those differences
     were too small next to the features' means for the network to pick up."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
-        self.fk = cfg.state_fk
-        width = cfg.state_dim + (FK_FEATURES if cfg.state_fk else 0)
+        self.fk, self.fk_rotation = cfg.state_fk, cfg.fk_rotation
+        width = cfg.state_dim + ((FK_FEATURES if cfg.fk_rotation else FK_POSITION_FEATURES) if cfg.state_fk else 0)
         if cfg.state_fk:
             self.register_buffer("input_mean", torch.zeros(width))
             self.register_buffer("input_std", torch.ones(width))
@@ -178,7 +178,9 @@ class StateEncoder(nn.Module):
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
         """(..., 9) -> (..., width) before standardisation."""
-        return torch.cat([state, panda_fk_features(state[..., :7])], dim=-1) if self.fk else state
+        if not self.fk:
+            return state
+        return torch.cat([state, panda_fk_features(state[..., :7], self.fk_rotation)], dim=-1)
 
     @torch.no_grad()
     def set_statistics(self, states: torch.Tensor) -> None:

@@ -9,6 +9,7 @@ import torch
 from policy.config import preset
 from policy.gmm import gmm_mode_mean
 from policy.kinematics import panda_flange_pose
+from policy.model import TAILPolicy
 from tests.policy_fixtures import tiny_model
 from trainer.data import DataConfig, SegmentDataset, collate, load_suite
 from trainer.synthetic import write_task_file
@@ -111,3 +112,17 @@ def test_forward_kinematics_of_the_panda():
     q = torch.randn(5, 7, dtype=torch.float64)
     rot = panda_flange_pose(q)[:, :3, :3]
     np.testing.assert_allclose((rot @ rot.transpose(1, 2)).numpy(), np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-9)
+
+
+def test_state_features_without_the_flange_rotation():
+    """`fk_rotation=False` (the small preset): the state and the flange position, nothing else."""
+    from policy.kinematics import panda_fk_features
+
+    q = torch.randn(4, 7)
+    assert preset("small").fk_rotation is False
+    model = TAILPolicy(preset("small", state_dim=9))
+    states = torch.cat([q, torch.zeros(4, 2)], dim=-1)
+    feats = model.state_encoder.features(states)
+    assert feats.shape == (4, 12) and model.state_encoder.fc1.in_features == 12
+    torch.testing.assert_close(feats[:, 9:], panda_flange_pose(q)[:, :3, 3])
+    assert panda_fk_features(q).shape == (4, 12)  # with rotation: position + rotation matrix
