@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from adapters.base import AdapterKind, Site, register
+from policy.blocks import bmm_linear
 
 
 @dataclass(frozen=True)
@@ -72,17 +73,6 @@ class RoboAdapter(_Bottleneck):
 
 def roboadapter_config() -> BottleneckConfig:
     return BottleneckConfig(size=64, placements=("ffn_out",), layers=(0, 1, 5, 6, 10, 11))
-
-
-def bmm_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
-    """x (G, N, in); w (out, in) shared or (G, out, in) per group; b (out,) or (G, out)."""
-    if w.dim() == 2:
-        return torch.nn.functional.linear(x, w, b)
-    segmented = getattr(w, "segment_linear", None)  # per-row weights as runs of one pool slice
-    if segmented is not None:
-        return segmented(x, b)
-    y = torch.matmul(x, w.transpose(1, 2))
-    return y if b is None else y + b[:, None, :]
 
 
 def bottleneck_apply(h, down_w, down_b, up_w, up_b) -> torch.Tensor:

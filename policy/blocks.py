@@ -24,6 +24,20 @@ def gelu_new(x: torch.Tensor) -> torch.Tensor:  # GPT-2's tanh approximation
 ACTIVATIONS = {"quick_gelu": quick_gelu, "gelu_new": gelu_new}
 
 
+def bmm_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """x (G, N, in); w (out, in) shared or (G, out, in) per group; b (out,) or (G, out).
+
+    A per-group weight may instead be an object with `segment_linear(x, b)` (the adapter
+    pool's runs of rows that share one adapter slice), which then computes the product."""
+    if w.dim() == 2:
+        return torch.nn.functional.linear(x, w, b)
+    segmented = getattr(w, "segment_linear", None)  # per-row weights as runs of one pool slice
+    if segmented is not None:
+        return segmented(x, b)
+    y = torch.matmul(x, w.transpose(1, 2))
+    return y if b is None else y + b[:, None, :]
+
+
 class FrozenLinear:
     """y = x W^T + b for gradient-free forwards, with W kept in the layout fastest for its dtype.
 

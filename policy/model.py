@@ -16,8 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from adapters.bottleneck import bmm_linear
-from policy.blocks import Block
+from policy.blocks import Block, bmm_linear
 from policy.config import PolicyConfig
 from policy.gmm import GMMParams, gmm_mode_l1, gmm_mode_mean, gmm_nll
 from policy.kinematics import FK_FEATURES, FK_POSITION_FEATURES, panda_fk_features
