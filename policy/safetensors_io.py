@@ -7,7 +7,6 @@ raising a library traceback. Nothing here executes code from a file.
 from __future__ import annotations
 
 import json
-import os
 import struct
 from pathlib import Path
 
@@ -15,24 +14,14 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from policy.files import atomic_write_bytes
+
 MAX_HEADER = 100 * 1024 * 1024
 _DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1}
 
 
 class FileFormatError(ValueError):
     """A file that cannot be used; str(err) is one line naming the file and the reason."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write NAME.tmp, fsync, rename: readers see the old file or the new one, never half."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def save_file(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> int:

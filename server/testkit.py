@@ -48,13 +48,6 @@ def make_adapter(path: Path, model, base_fingerprint: str, method: str = "lora",
     return path
 
 
-def atomic_copy(src: Path, dst: Path) -> None:
-    """Drop a file the way writers must: NAME.safetensors.tmp, then rename."""
-    tmp = dst.with_name(dst.name + ".tmp")
-    tmp.write_bytes(Path(src).read_bytes())
-    os.replace(tmp, dst)
-
-
 def observation(rng: np.random.Generator, image_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
     images = rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8)
     return images, rng.standard_normal(9).astype(np.float32)

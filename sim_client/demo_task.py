@@ -20,7 +20,6 @@ attempt order) are the training split, the rest validation (`mask/train`, `mask/
 from __future__ import annotations
 
 import json
-import os
 import time
 import zlib
 from collections import Counter
@@ -30,6 +29,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from policy.files import atomic_write_text
 from sim_client.demo_work import AttemptRecord, SavedEpisode, TaskWork
 from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo, is_finished_file
 
@@ -337,7 +337,4 @@ def _assemble(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskWork, res
 
 def save_expert_result(job: TaskJob, result: TaskResult) -> None:
     path = expert_report_file(Path(job.out), job.suite, result.task)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({**asdict(result), "seed": job.seed}, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps({**asdict(result), "seed": job.seed}, indent=1))

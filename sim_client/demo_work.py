@@ -11,6 +11,7 @@ the same attempts as an uninterrupted one. The folder is removed once the task f
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -18,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from policy.files import atomic_write_bytes
 
 LOW_DIM = ("joint_states", "gripper_states", "ee_states")
 
@@ -60,7 +63,7 @@ class TaskWork:
             if not same:
                 self.clear()
         self.dir.mkdir(parents=True, exist_ok=True)
-        _atomic_bytes(stored, json.dumps(params).encode())
+        atomic_write_bytes(stored, json.dumps(params).encode())
 
     def clear(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
@@ -81,7 +84,7 @@ class TaskWork:
                     break
                 kept += rec.success
                 records.append(rec)
-            _atomic_bytes(path, "".join(json.dumps(r.__dict__) + "\n" for r in records).encode())
+            atomic_write_bytes(path, "".join(json.dumps(r.__dict__) + "\n" for r in records).encode())
         return records
 
     def log_attempt(self, record: AttemptRecord) -> None:
@@ -95,13 +98,11 @@ class TaskWork:
         return self.dir / f"episode_{k:03d}.npz"
 
     def save_episode(self, k: int, ep) -> None:
-        path = self.episode_path(k)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, actions=np.asarray(ep.actions), sim_states=np.asarray(ep.sim_states),
-                     rewards=np.asarray(ep.rewards), dones=np.asarray(ep.dones),
-                     **{k2: np.asarray(ep.low_dim[k2]) for k2 in LOW_DIM})
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.savez(buf, actions=np.asarray(ep.actions), sim_states=np.asarray(ep.sim_states),
+                 rewards=np.asarray(ep.rewards), dones=np.asarray(ep.dones),
+                 **{k2: np.asarray(ep.low_dim[k2]) for k2 in LOW_DIM})
+        atomic_write_bytes(self.episode_path(k), buf.getvalue())
 
     def load_episode(self, k: int) -> SavedEpisode:
         with np.load(self.episode_path(k), allow_pickle=False) as z:
@@ -114,7 +115,4 @@ class TaskWork:
         return self.dir / f"part_{k:03d}.hdf5"
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+

@@ -7,11 +7,11 @@ generating spatial, then kitchen into one folder leaves one report of both.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
 
+from policy.files import atomic_write_text
 from sim_client.demos import TaskResult
 from sim_client.suites import SUITES
 
@@ -35,12 +35,6 @@ def totals(results: list[TaskResult]) -> dict:
         "demos_written": sum(r.demos for r in results),
         "seconds": sum(r.seconds for r in results if r.status != "skipped"),
     }
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _earlier(json_path: Path, current: list[TaskResult]) -> tuple[list[TaskResult], list[str]]:
@@ -79,8 +73,8 @@ def write_reports(out: Path, results: list[TaskResult], command: str) -> tuple[P
     commands = [c for c in commands if c != command] + [command] if earlier else [command]
     doc = {"command": command, "commands": commands, "created": created, "totals": totals(rows),
            "tasks": report_rows(rows)}
-    _atomic_write(json_path, json.dumps(doc, indent=1) + "\n")
-    _atomic_write(md_path, markdown(rows, commands, created))
+    atomic_write_text(json_path, json.dumps(doc, indent=1) + "\n")
+    atomic_write_text(md_path, markdown(rows, commands, created))
     return json_path, md_path
 
 

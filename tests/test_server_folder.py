@@ -18,7 +18,8 @@ import pytest
 
 from server.client import PolicyClient, PolicyError
 from server.store import file_fingerprint
-from server.testkit import ServerProcess, atomic_copy, make_adapter, make_base, request
+from policy.files import atomic_copy
+from server.testkit import ServerProcess, make_adapter, make_base, request
 from server.zenoh_config import client_settings, free_port, loopback
 
 pytestmark = pytest.mark.slow

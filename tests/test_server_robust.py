@@ -19,7 +19,8 @@ from server.engine import Engine
 from server.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from server.sessions import Frame, SessionTable
 from server.store import AdapterRejected, AdapterStore, safetensors_loader
-from server.testkit import FakeQuery, atomic_copy, make_adapter, make_base, request
+from policy.files import atomic_copy
+from server.testkit import FakeQuery, make_adapter, make_base, request
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -10,7 +10,8 @@ import torch
 from server.engine import Engine, NaiveEngine, Work
 from server.sessions import Frame, SessionTable, StepError, TaskCache
 from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter, safetensors_loader
-from server.testkit import atomic_copy, make_adapter, make_base
+from policy.files import atomic_copy
+from server.testkit import make_adapter, make_base
 
 
 @pytest.fixture(scope="module")

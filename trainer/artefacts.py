@@ -4,7 +4,6 @@ method state (EWC Fisher/anchor, PackNet owners) and resume state. safetensors +
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
@@ -12,6 +11,7 @@ import torch.nn as nn
 
 from adapters.file import save_adapter
 from policy.checkpoint import save_base
+from policy.files import atomic_write_text
 from policy.safetensors_io import FileFormatError, read_file, save_file
 from trainer.data import TaskDemos
 
@@ -50,14 +50,7 @@ def artefact_metrics(path: Path) -> dict:
 
 def write_json(path: Path, obj) -> None:
     """Atomic JSON write (tmp + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True))
 
 
 def read_json(path: Path) -> dict:

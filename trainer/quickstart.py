@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -30,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from policy.command_line import parser, print_json, run, subparser
+from policy.files import atomic_copy, atomic_write_text
 
 from trainer.quickstart_report import episode_timeline, format_report
 
@@ -108,9 +108,7 @@ def _stages(plan: Plan) -> dict:
 def _mark(plan: Plan, stage: str, seconds: float, **info) -> None:
     done = _stages(plan)
     done[stage] = {"seconds": round(seconds, 1), **info}
-    tmp = plan.stamp.with_name(plan.stamp.name + ".tmp")
-    tmp.write_text(json.dumps(done, indent=2))
-    os.replace(tmp, plan.stamp)
+    atomic_write_text(plan.stamp, json.dumps(done, indent=2))
 
 
 def _stage(plan: Plan, name: str, fn) -> None:
@@ -167,9 +165,7 @@ class VersionKeeper(threading.Thread):
 
 def _drop(src: Path, dst: Path) -> None:
     """What an operator does: copy next to the folder's file, then rename over it atomically."""
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+    atomic_copy(src, dst)
 
 
 def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int) -> dict:
