@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "serve": "tail-serve latency, throughput, batching and hot-swap figures",
     "train": "training samples/s and peak memory per method",
     "fuzz": "hostile requests against tail-serve: answered, error codes, crashes, RSS",
+    "overfit": "one task's adapter, closed loop from its own demonstrations' init states",
 }
 
 

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _parsers() -> dict[str, argparse.ArgumentParser]:
-    from bench import fuzz, params, render, serve, train
+    from bench import fuzz, overfit, params, render, serve, train
     from server import cli as serve_cli, router
     from sim_client import cli as sim_cli, demos_cli
     from trainer import cli as train_cli, quickstart
@@ -25,6 +25,7 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
             "tail-router": router.build_parser(), "tail-sim": sim_cli.build_parser(),
             "tail-demos": demos_cli._parser(), "tail-train": train_cli.build_parser(),
             "tail-bench fuzz": fuzz.build_parser(), "tail-bench params": params.build_parser(),
+            "tail-bench overfit": overfit.build_parser(),
             "tail-bench render": render.build_parser(), "tail-bench serve": serve.build_parser(),
             "tail-bench train": train.build_parser()}
 
@@ -74,7 +75,7 @@ def test_one_meaning_per_flag_and_presets_from_one_place():
 
 def test_result_printing_commands_have_json():
     want = {"tail quickstart", "tail-sim inspect", "tail-sim run", "tail-demos generate", "tail-demos inspect",
-            "tail-bench fuzz", "tail-bench params", "tail-bench render", "tail-bench serve", "tail-bench train"}
+            "tail-bench fuzz", "tail-bench overfit", "tail-bench params", "tail-bench render", "tail-bench serve", "tail-bench train"}
     want |= {cmd for cmd, _ in ALL if cmd.startswith("tail-train ")}
     have = {cmd for cmd, p in ALL if any("--json" in a.option_strings for a in _options(p))}
     assert want <= have, sorted(want - have)
