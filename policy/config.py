@@ -35,6 +35,10 @@ class PolicyConfig:
     # with state_fk: the flange's rotation matrix too. Its entries barely vary in the demos (std down to
     # 0.001), so standardised they went 5.6 std out of range when the hand tilted a little closed loop
     fk_rotation: bool = True
+    # training only (like dropout): Gaussian noise, in standard deviations of each state feature, added to
+    # the standardised state at every step. Without it the policy read its own recent motion from the
+    # state history and ignored images and instruction (actions moved 0.004 when every frame was replaced)
+    state_noise: float = 0.0
     # FiLM fusion: task embedding -> (gamma, beta) for image and state features
     film_layers: int = 2
     film_hidden: int = 64
@@ -103,7 +107,7 @@ class PolicyConfig:
         return cls(**d)
 
 
-LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "state_fk", "fk_rotation", "aux_l1")
+LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "state_fk", "fk_rotation", "state_noise", "aux_l1")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
 
 
@@ -123,7 +127,7 @@ def small() -> PolicyConfig:
     # and an L1 term on the acted mode's mean beside the GMM NLL.
     return PolicyConfig(
         patch_size=32, vision_stem="conv", vision_pool="cls+keypoints", keypoints=32,
-        state_fk=True, fk_rotation=False, min_std=0.1, aux_l1=5.0,
+        state_fk=True, fk_rotation=False, state_noise=0.2, min_std=0.1, aux_l1=5.0,
         vision_width=128, vision_layers=4, vision_heads=4,
         vocab_size=514,  # the offline byte-level tokenizer's vocabulary (no BPE merges)
         text_width=128, text_layers=4, text_heads=4, embed_dim=128,

@@ -167,7 +167,7 @@ class StateEncoder(nn.Module):
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
-        self.fk, self.fk_rotation = cfg.state_fk, cfg.fk_rotation
+        self.fk, self.fk_rotation, self.noise = cfg.state_fk, cfg.fk_rotation, cfg.state_noise
         width = cfg.state_dim + ((FK_FEATURES if cfg.fk_rotation else FK_POSITION_FEATURES) if cfg.state_fk else 0)
         if cfg.state_fk:
             self.register_buffer("input_mean", torch.zeros(width))
@@ -192,6 +192,8 @@ class StateEncoder(nn.Module):
         x = self.features(state)
         if self.fk:
             x = (x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype)
+        if self.training and self.noise > 0:  # the images, not the state's history, must say where things are
+            x = x + self.noise * torch.randn_like(x)
         return self.fc2(F.relu(self.fc1(x)))
 
 

@@ -126,3 +126,16 @@ def test_state_features_without_the_flange_rotation():
     assert feats.shape == (4, 12) and model.state_encoder.fc1.in_features == 12
     torch.testing.assert_close(feats[:, 9:], panda_flange_pose(q)[:, :3, 3])
     assert panda_fk_features(q).shape == (4, 12)  # with rotation: position + rotation matrix
+
+
+def test_state_noise_acts_in_training_only():
+    model = TAILPolicy(preset("small"))
+    enc = model.state_encoder
+    with torch.no_grad():
+        enc.fc1.weight.normal_()
+        enc.fc2.weight.normal_()
+    state = torch.randn(3, 9)
+    enc.eval()
+    torch.testing.assert_close(enc(state), enc(state))
+    enc.train()
+    assert (enc(state) - enc(state)).abs().max() > 1e-3
