@@ -227,6 +227,9 @@ def test_pretrain_writes_base_with_merged_encoder_lora(demos, tmp_path):
     assert fp == res["fingerprint"] and res["merged_lora_sites"] == 2 * 2  # q, v in 1 vision + 1 text layer
     meta = json.loads((tmp_path / "pretrain.json").read_text())
     assert meta["steps"] == 2 and len(meta["train_loss"]) == 1
+    # how far actions move with frozen frames / another instruction: measured every epoch
+    assert len(meta["image_reliance"]) == len(meta["instruction_reliance"]) == 1
+    assert meta["image_reliance"][0] >= 0 and meta["instruction_reliance"][0] >= 0
 
 
 def test_cli_errors_are_one_line(demos, base, tmp_path, capsys):
