@@ -111,12 +111,12 @@ def run(args: argparse.Namespace) -> dict:
         data = work / "data"
         _run([_tool("tail-demos"), "generate", "--suite", args.suite, "--tasks", str(args.task),
               "--demos", str(args.demos + 1), "--valid", "1", "--workers", "1", "--fast-render",
-              "--out", str(data)], log)
+              "--out-dir", str(data)], log)
     demo_s = time.perf_counter() - t0
     _, inits = _train_inits(data, args.suite, args.task, args.demos)
     adapters = work / "adapters"
     train = [_tool("tail-train"), "adapt", "--base", str(args.base), "--suite", args.suite, "--method", args.method,
-             "--data", str(data), "--out", str(adapters), "--epochs", str(args.epochs),
+             "--data", str(data), "--out-dir", str(adapters), "--epochs", str(args.epochs),
              "--adapter-lr", str(args.adapter_lr), "--batch-size", str(args.batch_size),
              "--max-demos", str(args.demos), "--val-demos", "1", "--augment-geometry", "shift", "--no-progress",
              "--json"]

@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default=None, help="output file (default: FILE with .recovered.mcap)")
     v = command("video", "render both camera views side by side")
     v.add_argument("file", help="an episode .mcap file")
-    v.add_argument("--out", required=True, help="output .gif or .mp4")
+    v.add_argument("--out", required=True, help="output file, .gif or .mp4")
     v.add_argument("--fps", type=float, default=None, help="frames per second (default: control rate, 20)")
     v.add_argument("--scale", type=int, default=2, help="integer upscale factor")
     w = sub.add_parser("_worker")  # internal: one worker process of `run`

@@ -1,6 +1,6 @@
 """tail-demos: generate LIBERO-layout demonstrations with the scripted expert, inspect and replay them.
 
-  tail-demos generate --suite spatial --demos 50 --out data/demos [--tasks 0,3] [--workers 2]
+  tail-demos generate --suite spatial --demos 50 --out-dir data/demos [--tasks 0,3] [--workers 2]
                       [--no-images] [--fast-render] [--seed 0] [--json]
   tail-demos inspect FILE [--json]
   tail-demos replay FILE --demo 0 [--json]
@@ -28,7 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--tasks", default=None, help="task indices within each suite, e.g. 0,3,5-7 (default all)")
     g.add_argument("--demos", type=int, default=50,
                    help="demonstrations kept per task; with --no-images, expert attempts per task (default 50)")
-    g.add_argument("--out", required=True, type=Path, help="output folder (OUT/<suite>/<task>_demo.hdf5)")
+    g.add_argument("--out-dir", required=True, type=Path, help="output folder (OUT_DIR/<suite>/<task>_demo.hdf5)")
     g.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     g.add_argument("--no-images", action="store_true", help="run the expert only, report success, write no hdf5")
     g.add_argument("--fast-render", action="store_true", help="render with sim_client.fast_render if available")
@@ -78,7 +78,7 @@ def cmd_generate(args, argv: list[str]) -> int:
             print("tail-demos: --fast-render: sim_client.fast_render not found, using the stock renderer",
                   file=sys.stderr)
             fast = False
-        cfg = GenerateConfig(suites=suites, tasks=tasks, demos=args.demos, out=args.out,
+        cfg = GenerateConfig(suites=suites, tasks=tasks, demos=args.demos, out=args.out_dir,
                              workers=args.workers, images=not args.no_images, seed=args.seed,
                              fast_render=fast, valid=args.valid, max_attempts=args.max_attempts,
                              force=args.force)

@@ -51,7 +51,7 @@ def _options(p: argparse.ArgumentParser):
 
 ALL = [(cmd, p) for name, top in _parsers().items() for cmd, p in _commands(name, top)]
 # a flag name means one thing everywhere: what its help must say
-MEANINGS = {"--max-steps": "optimizer steps", "--episode-steps": "per episode"}
+MEANINGS = {"--max-steps": "optimizer steps", "--episode-steps": "per episode", "--out": "file", "--out-dir": "folder"}
 RETIRED = ("--work", "--workdir", "--no-bf16", "--eval-max-steps", "--bf16")
 
 

@@ -270,9 +270,9 @@ def test_episode_whose_actions_do_not_replay_is_dropped(tmp_path):
 def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
     from sim_client import demos_cli
 
-    for argv in (["generate", "--suite", "nope", "--out", str(tmp_path)],
-                 ["generate", "--suite", "spatial", "--tasks", "9", "--out", str(tmp_path)],
-                 ["generate", "--suite", "spatial", "--demos", "0", "--out", str(tmp_path)]):
+    for argv in (["generate", "--suite", "nope", "--out-dir", str(tmp_path)],
+                 ["generate", "--suite", "spatial", "--tasks", "9", "--out-dir", str(tmp_path)],
+                 ["generate", "--suite", "spatial", "--demos", "0", "--out-dir", str(tmp_path)]):
         assert demos_cli.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("tail-demos: ") and len(err.splitlines()) == 1, err
@@ -306,7 +306,7 @@ def test_real_libero_generate_inspect_replay(tmp_path, capsys):
     # --fast-render keeps this test short (simplified meshes, ~7x cheaper frames); without
     # sim_client.fast_render the CLI falls back to the stock renderer.
     argv = ["generate", "--suite", "spatial", "--tasks", "0", "--demos", "2", "--valid", "1",
-            "--fast-render", "--out", str(out), "--json"]
+            "--fast-render", "--out-dir", str(out), "--json"]
     assert demos_cli.main(argv) == 0
     (row,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tasks"]
     assert (row["suite"], row["index"], row["status"], row["successes"]) == ("spatial", 0, "done", 2)

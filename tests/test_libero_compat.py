@@ -198,7 +198,7 @@ def official(tmp_path_factory):
 def test_create_dataset_layout_trains_through_adapt(official):
     root, base = official
     res = subprocess.run([sys.executable, "-m", "trainer", "adapt", "--base", str(base), "--suite", "spatial",
-                          "--method", "lora", "--data", str(root / "data"), "--out", str(root / "adapt"),
+                          "--method", "lora", "--data", str(root / "data"), "--out-dir", str(root / "adapt"),
                           "--epochs", "1", "--max-steps", "2", "--batch-size", "4", "--no-progress", "--precision", "fp32"],
                          env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -210,7 +210,7 @@ def test_create_dataset_layout_trains_through_continual_with_simulation(official
     root, base = official
     out = root / "cl"
     res = subprocess.run([sys.executable, "-m", "trainer", "continual", "--suites", "spatial", "--methods", "lora",
-                          "--data", str(root / "data"), "--out", str(out), "--base", str(base), "--epochs", "1",
+                          "--data", str(root / "data"), "--out-dir", str(out), "--base", str(base), "--epochs", "1",
                           "--eval-every", "1", "--eval-episodes", "1", "--episode-steps", "2",
                           "--batch-size", "4", "--no-progress", "--precision", "fp32"],
                          env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=600)

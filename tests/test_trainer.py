@@ -236,11 +236,11 @@ def test_cli_errors_are_one_line(demos, base, tmp_path, capsys):
     from trainer.cli import main
 
     assert main(["adapt", "--base", str(base), "--suite", "spatial", "--method", "dora", "--data", str(demos),
-                 "--out", str(tmp_path)]) == 2
+                 "--out-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("tail-train adapt: unknown method 'dora'") and "\n" not in err
     assert main(["adapt", "--base", str(tmp_path / "nope.safetensors"), "--suite", "spatial", "--method", "lora",
-                 "--data", str(demos), "--out", str(tmp_path)]) == 2
+                 "--data", str(demos), "--out-dir", str(tmp_path)]) == 2
     assert main(["continual", "--suites", "spatial", "--methods", "lora", "--data", str(demos),
-                 "--out", str(tmp_path / "cl")]) == 2
+                 "--out-dir", str(tmp_path / "cl")]) == 2
     assert "no base model" in capsys.readouterr().err

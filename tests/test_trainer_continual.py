@@ -29,13 +29,14 @@ def setup(tmp_path_factory):
     for i, suite in enumerate(("spatial", "goal")):
         write_suite(root / "demos", suite, n_tasks=1, n_demos=4, steps=8, image_size=32, seed=i)
     base = root / "base.safetensors"
-    commands.run_init("small", TINY, base, seed=0)
+    # no state noise: its draws differ per rank, and the DDP test compares one process with two
+    commands.run_init("small", {**TINY, "state_noise": 0.0}, base, seed=0)
     return root, base
 
 
 def _continual(root: Path, base: Path, out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "trainer", "continual", "--suites", "spatial,goal", "--methods", "lora,fft",
-            "--data", str(root / "demos"), "--out", str(out), "--base", str(base), "--epochs", "3",
+            "--data", str(root / "demos"), "--out-dir", str(out), "--base", str(base), "--epochs", "3",
             "--eval-every", "1", "--batch-size", "8", "--no-progress", "--precision", "fp32", *extra]
 
 
@@ -87,11 +88,11 @@ def test_two_process_ddp_matches_one_process(setup):
     root, base = setup
     args = ["adapt", "--base", str(base), "--suite", "spatial", "--method", "lora", "--data", str(root / "demos"),
             "--epochs", "1", "--max-steps", "3", "--batch-size", "4", "--no-progress", "--precision", "fp32"]
-    one = subprocess.run([sys.executable, "-m", "trainer", *args, "--out", str(root / "one")], env=ENV, cwd=ROOT,
+    one = subprocess.run([sys.executable, "-m", "trainer", *args, "--out-dir", str(root / "one")], env=ENV, cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert one.returncode == 0, one.stderr[-2000:]
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "trainer"]
-    two = subprocess.run([*torchrun, *args, "--out", str(root / "two")], env=ENV, cwd=ROOT,
+    two = subprocess.run([*torchrun, *args, "--out-dir", str(root / "two")], env=ENV, cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert two.returncode == 0, two.stderr[-2000:]
     a, b = load_file(root / "one" / "spatial.safetensors"), load_file(root / "two" / "spatial.safetensors")

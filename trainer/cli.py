@@ -1,10 +1,10 @@
 """tail-train: base models, per-suite adapters, baselines, and the continual curriculum.
 
   tail-train init      --preset small --out base.safetensors
-  tail-train pretrain  --suite kitchen --data DEMOS --preset small --out runs/base
-  tail-train adapt     --base runs/base/base.safetensors --suite spatial --method lora --data DEMOS --out adapters/
-  tail-train continual --suites spatial,goal --methods lora,fft --data DEMOS --out runs/cl --base runs/base/base.safetensors
-  tail-train plot-actions --base B --adapter adapters/spatial.safetensors --demos FILE.hdf5 --demo 45 --out plots/
+  tail-train pretrain  --suite kitchen --data DEMOS --preset small --out-dir runs/base
+  tail-train adapt     --base runs/base/base.safetensors --suite spatial --method lora --data DEMOS --out-dir adapters/
+  tail-train continual --suites spatial,goal --methods lora,fft --data DEMOS --out-dir runs/cl --base runs/base/base.safetensors
+  tail-train plot-actions --base B --adapter adapters/spatial.safetensors --demos FILE.hdf5 --demo 45 --out-dir plots/
 
 Data parallel: torchrun --nproc_per_node=2 -m trainer <subcommand> ... (gloo on CPU, NCCL on GPU).
 """
@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--towers", choices=("auto", "frozen", "train"), default="auto",
                    help="the image and text towers during pretraining: frozen with LoRA (the paper's way, for "
                         "CLIP towers) or trained; auto: frozen only when the towers came from CLIP (tail-train init --clip)")
-    p.add_argument("--out", required=True, help="output folder; writes base.safetensors and pretrain.json")
+    p.add_argument("--out-dir", required=True, help="output folder; writes base.safetensors and pretrain.json")
     _train_args(p, epochs=100)
 
     p = command("adapt", "train one suite's adapter (or a baseline's checkpoint)")
@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", required=True, help="suite to adapt to")
     p.add_argument("--method", required=True, help="lora, prefix, bottleneck, roboadapter, a+b+..., fft, fpf, er, ewc, packnet")
     p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5 (or DIR/*.hdf5)")
-    p.add_argument("--out", required=True, help="adapter folder; writes <suite>.safetensors atomically")
+    p.add_argument("--out-dir", required=True, help="adapter folder; writes <suite>.safetensors atomically")
     p.add_argument("--name", default=None, help="file name stem / adapter id (default: the suite)")
     p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
     p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs")
@@ -106,13 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adapter", default=None, help="adapter file (default: the base alone)")
     p.add_argument("--demos", required=True, help="a LIBERO-layout hdf5 file")
     p.add_argument("--demo", type=int, default=0, help="demo number (the i of data/demo_i; default 0)")
-    p.add_argument("--out", required=True, help="folder for actions_{translation,rotation,gripper}.png and actions.json")
+    p.add_argument("--out-dir", required=True, help="folder for actions_{translation,rotation,gripper}.png and actions.json")
 
     p = command("continual", "the curriculum: sequential suites, evaluation, FWT/BWT, report")
     p.add_argument("--suites", required=True, help="comma-separated, in curriculum order")
     p.add_argument("--methods", required=True, help="comma-separated methods")
     p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5")
-    p.add_argument("--out", required=True, help="output folder: results.json, table.md, plots, per-stage files")
+    p.add_argument("--out-dir", required=True, help="output folder: results.json, table.md, plots, per-stage files")
     p.add_argument("--base", default=None, help="base checkpoint (default OUT/base.safetensors)")
     p.add_argument("--eval-every", type=int, default=5, help="evaluate in simulation every K epochs (default 5)")
     p.add_argument("--eval-episodes", type=int, default=8,
@@ -172,7 +172,7 @@ def _run(args) -> int:
     if args.cmd == "plot-actions":
         from trainer.action_plot import run_plot_actions
         res = run_plot_actions(Path(args.base), Path(args.adapter) if args.adapter else None, Path(args.demos),
-                               args.demo, Path(args.out))
+                               args.demo, Path(args.out_dir))
         print(f"mean |error| {res['mean_abs_error']}; wrote {', '.join(res['plots'])}")
         if args.json:
             print_json({"artefact": res["plots"], "mean_abs_error": res["mean_abs_error"]})
@@ -187,15 +187,15 @@ def _run(args) -> int:
     try:
         if args.cmd == "pretrain":
             res = commands.run_pretrain(info, args.suite, args.data, args.preset, commands.parse_overrides(args.set),
-                                        Path(args.out), _train_config(args), _data_config(args),
+                                        Path(args.out_dir), _train_config(args), _data_config(args),
                                         Path(args.init_base) if args.init_base else None, args.towers)
             if info.is_main:
-                print(f"wrote {Path(args.out) / 'base.safetensors'} (fingerprint {res.get('fingerprint')})")
+                print(f"wrote {Path(args.out_dir) / 'base.safetensors'} (fingerprint {res.get('fingerprint')})")
                 if args.json:
-                    print_json({"artefact": str(Path(args.out) / "base.safetensors"), "fingerprint": res.get("fingerprint"),
+                    print_json({"artefact": str(Path(args.out_dir) / "base.safetensors"), "fingerprint": res.get("fingerprint"),
                                 "metrics": _final(res)})
         elif args.cmd == "adapt":
-            path = commands.run_adapt(info, Path(args.base), args.suite, args.method, args.data, Path(args.out),
+            path = commands.run_adapt(info, Path(args.base), args.suite, args.method, args.data, Path(args.out_dir),
                                       _train_config(args), _data_config(args),
                                       Path(args.init_from) if args.init_from else None, args.save_every,
                                       [s for s in args.replay_suites.split(",") if s.strip()], args.name)
@@ -207,10 +207,10 @@ def _run(args) -> int:
         elif args.cmd == "continual":
             from trainer.continual import ContinualConfig, run_continual
             from trainer.methods import parse_methods
-            out = Path(args.out)
+            out = Path(args.out_dir)
             base = Path(args.base) if args.base else out / "base.safetensors"
             if not base.exists():
-                raise FileNotFoundError(f"no base model at {base}: pass --base F or run tail-train pretrain --out {out}")
+                raise FileNotFoundError(f"no base model at {base}: pass --base F or run tail-train pretrain --out-dir {out}")
             suites = [s.strip() for s in args.suites.split(",") if s.strip()]
             if len(set(suites)) != len(suites) or not suites:
                 raise ValueError(f"--suites must name distinct suites, got {args.suites!r}")

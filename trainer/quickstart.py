@@ -128,7 +128,7 @@ def stage_demos(plan: Plan) -> None:
     suites = ([("kitchen", plan.kitchen_tasks)] if plan.from_scratch else []) + [(plan.suite, plan.suite_tasks)]
     for suite, tasks in suites:
         _run([_tool("tail-demos"), "generate", "--suite", suite, "--tasks", tasks, "--demos", str(plan.demos),
-              "--valid", str(max(1, plan.demos // 5)), "--out", str(plan.work / "demos"), "--workers",
+              "--valid", str(max(1, plan.demos // 5)), "--out-dir", str(plan.work / "demos"), "--workers",
               str(plan.workers), "--fast-render"], "demos")
 
 
@@ -138,7 +138,7 @@ ADAPTER_LR = "1e-3"
 
 def stage_pretrain(plan: Plan) -> None:
     _run([_tool("tail-train"), "pretrain", "--suite", "kitchen", "--data", str(plan.work / "demos"),
-          "--preset", "small", "--out", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs),
+          "--preset", "small", "--out-dir", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs),
           "--val-demos", str(max(1, plan.demos // 5)), "--lr", "5e-4", "--batch-size", "8", *TRAIN_RECIPE], "pretrain")
 
 
@@ -221,7 +221,7 @@ def stage_live(plan: Plan, cached: bool) -> dict:
             keeper.start()
             half = max(1, plan.adapt_epochs // 2)
             adapt = subprocess.Popen([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite,
-                                      "--method", "lora", "--data", str(plan.work / "demos"), "--out", str(plan.adapters),
+                                      "--method", "lora", "--data", str(plan.work / "demos"), "--out-dir", str(plan.adapters),
                                       "--epochs", str(plan.adapt_epochs), "--save-every", str(half),
                                       "--val-demos", str(max(1, plan.demos // 5)), "--batch-size", "8",
                                       "--adapter-lr", ADAPTER_LR, *TRAIN_RECIPE],
