@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 
 from policy import command_line
+from trainer.quickstart import SHIPPED_BASE
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED_BASE = ROOT / "results" / "learning" / "base.safetensors"
 
 
 def build_parser() -> argparse.ArgumentParser:

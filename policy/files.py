@@ -6,7 +6,6 @@ writers of one name never share a temporary file; a failed write leaves NAME as 
 from __future__ import annotations
 
 import os
-import shutil
 import tempfile
 from pathlib import Path
 
@@ -32,13 +31,4 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def atomic_copy(src: str | Path, dst: str | Path) -> None:
     """Copy `src` to `dst` the way a file must be dropped into a watched folder."""
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=dst.name + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(dst, Path(src).read_bytes())

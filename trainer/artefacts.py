@@ -41,11 +41,7 @@ def write_artefact(path: Path, model: nn.Module, learner, base_fingerprint: str,
 
 def artefact_metrics(path: Path) -> dict:
     """The final metrics an adapter file or checkpoint written by `write_artefact` carries."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata() or {}
-    return json.loads(meta.get("tail", "{}")).get("metrics", {})
+    return read_file(Path(path))[1].get("metrics", {})
 
 
 def write_json(path: Path, obj) -> None:

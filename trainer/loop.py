@@ -213,6 +213,21 @@ class Engine:
         """Mean NLL over a validation split (no augmentation, eval mode)."""
         return self.score(val)[0]
 
+    def _eval_batches(self, data, max_items: int | None) -> list[list[int]]:
+        """Consecutive index batches over the first `max_items` items, each with a row per rank."""
+        n = len(data) if max_items is None else min(len(data), max_items)
+        batches = [list(range(i, min(i + self.cfg.batch_size, n))) for i in range(0, n, self.cfg.batch_size)]
+        return [b for b in batches if len(b) >= self.info.world]
+
+    def _eval_pass(self, batches: list[list[int]], data):
+        """(raw, model batch) per batch, no augmentation; the model is in eval mode meanwhile."""
+        self.model.eval()
+        try:
+            for raw in self._loader(batches, data):
+                yield raw, to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
+        finally:
+            self.model.train()
+
     @torch.no_grad()
     def score(self, data, max_items: int | None = None) -> tuple[float | None, list[float] | None]:
         """(mean NLL, teacher-forced mean |action error| per action dimension) over the first
@@ -221,16 +236,12 @@ class Engine:
         The action error compares the acted mode's mean with the demonstrated action (x, y, z,
         3 rotations, gripper), every step fed the true observations of its window. Unlike the
         NLL, which near-constant dimensions dominate, it is in action units per dimension."""
-        n = len(data) if max_items is None else min(len(data), max_items)
-        batches = [list(range(i, min(i + self.cfg.batch_size, n))) for i in range(0, n, self.cfg.batch_size)]
-        batches = [b for b in batches if len(b) >= self.info.world]
+        batches = self._eval_batches(data, max_items)
         if not batches:
             return None, None
-        self.model.eval()
         nll_sum, count = torch.zeros(()), torch.zeros(())
         err_sum = torch.zeros(self.model.cfg.action_dim, dtype=torch.float64)
-        for raw in self._loader(batches, data):
-            batch = to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
+        for _, batch in self._eval_pass(batches, data):
             with self._autocast():
                 dist = self.model(batch, adapter=self.learner.adapter())
             dist = type(dist)(*(t.float() for t in dist))
@@ -241,7 +252,6 @@ class Engine:
             err_sum += err.sum(dim=(0, 1)).double().cpu()
         nll_sum, count = all_reduce_sum(self.info, nll_sum), all_reduce_sum(self.info, count)
         err_sum = all_reduce_sum(self.info, err_sum)
-        self.model.train()
         per_dim = [round(float(v), 4) for v in err_sum / max(float(count), 1.0)]
         return float(nll_sum / count.clamp_min(1.0)), per_dim
 
@@ -251,15 +261,12 @@ class Engine:
         when every camera frame of an item is replaced by its first one ("images"), and when
         the instruction is another task's ("instruction"; None with one task). A policy that
         reads only the state history scores ~0 on both (measured: 0.004 and 0.002)."""
-        n = min(len(data), max_items)
-        batches = [list(range(i, min(i + self.cfg.batch_size, n))) for i in range(0, n, self.cfg.batch_size)]
+        batches = self._eval_batches(data, max_items)
         if not batches or self.info.world > 1:
             return {"images": None, "instruction": None}
-        self.model.eval()
         sums, count, adapter = {"images": 0.0, "instruction": 0.0}, 0.0, self.learner.adapter()
         n_tasks = len(self.tokens.ids)
-        for raw in self._loader(batches, data):
-            batch = to_model_batch(raw, self.model, self.tokens, self.info.device, None, None)
+        for raw, batch in self._eval_pass(batches, data):
             m = batch["mask"].float()
             with self._autocast():
                 acted = gmm_mode_mean(self.model(batch, adapter=adapter)).float()
@@ -271,7 +278,6 @@ class Engine:
             for k, a in moved.items():
                 sums[k] += float(((a - acted).abs().mean(-1) * m).sum())
             count += float(m.sum())
-        self.model.train()
         return {k: (round(sums[k] / max(count, 1.0), 4) if (k == "images" or n_tasks > 1) else None) for k in sums}
 
     # -- resume --------------------------------------------------------------------------

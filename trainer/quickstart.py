@@ -163,11 +163,6 @@ class VersionKeeper(threading.Thread):
                 shutil.copy2(self.path, self.plan.versions / f"{self.plan.suite}.v{self.kept}.safetensors")
 
 
-def _drop(src: Path, dst: Path) -> None:
-    """What an operator does: copy next to the folder's file, then rename over it atomically."""
-    atomic_copy(src, dst)
-
-
 def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int) -> dict:
     """One tail-sim run (its own process, as an operator would start it); returns its summary."""
     summary_path = mcap_dir / f"summary_seed{seed}.json"
@@ -189,7 +184,7 @@ def _drop_as_episodes_start(plan: Plan, mcap_dir: Path, versions: list[Path]) ->
         while len(list(mcap_dir.glob("*.mcap"))) < k + 1:
             time.sleep(0.2)
         _say(f"dropping cached {v.name} into {plan.adapters} (copy + atomic rename)")
-        _drop(v, plan.adapters / f"{plan.suite}.safetensors")
+        atomic_copy(v, plan.adapters / f"{plan.suite}.safetensors")  # as an operator drops a file
 
 
 def stage_live(plan: Plan, cached: bool) -> dict:
