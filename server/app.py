@@ -65,7 +65,7 @@ class ServeConfig:
 def default_threads(model) -> int:
     """A small base gets one compute thread and leaves the other cores to Zenoh, message
     coding and co-located clients: with two, OpenMP's threads wait for each other whenever
-    anything else preempts one (README, Benchmark: 9-559 req/s from run to run beside one
+    anything else preempts one (docs/SERVING.md, Benchmark: 9-559 req/s from run to run beside one
     busy core). A base as large as the paper's gets every core."""
     cores = os.cpu_count() or 2
     n_params = sum(p.numel() for p in model.parameters())

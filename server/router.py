@@ -1,6 +1,6 @@
 """A minimal Zenoh router for machines without `zenohd`: `tail-router --listen ENDPOINT` (or `python -m server.router`).
 
-Replicas and clients run in client mode and dial it (README, "Two machines, through a router"); the router
+Replicas and clients run in client mode and dial it (docs/SERVING.md, "Two machines, through a router"); the router
 forwards each query to the replica key it names. `zenohd` from the Zenoh project does the
 same job with more features (admin space, plugins, TLS) and is the choice for production.
 """

@@ -5,7 +5,7 @@ the machine and nothing is found by accident. The server listens on
 ``tcp/127.0.0.1:<port>``; clients connect to it and to nothing else: with gossip on, a peer
 that dialed the server was announced to the clients, which then connected to it and took
 its fake replica token for a real one. A ``--zenoh-config FILE`` (json5, Zenoh's own format) replaces the default
-entirely and is how routers, TLS and access control are switched on (README, "Serving and
+entirely and is how routers, TLS and access control are switched on (docs/SERVING.md, "Serving and
 running across machines"; docs/SERVING_SECURITY.md).
 """
 from __future__ import annotations
