@@ -18,6 +18,10 @@ class PolicyConfig:
     vision_stem: str = "patch"  # "patch": CLIP's patch convolution; "conv": a small convolutional stem
     vision_pool: str = "cls"    # "cls": the class token (CLIP); "cls+keypoints": plus spatial-softmax keypoints
     keypoints: int = 32         # keypoints per view for "cls+keypoints"
+    # where "cls+keypoints" finds them: "tokens", the transformer's output grid (image_size / patch_size
+    # a side); "stem", the conv stem's stride-8 feature map (4x finer a side at patch_size 32), so a
+    # keypoint can say where the bowl is to within a few pixels rather than a quarter of the view
+    keypoint_source: str = "tokens"
     vision_width: int = 768
     vision_layers: int = 12
     vision_heads: int = 12
@@ -28,9 +32,17 @@ class PolicyConfig:
     text_layers: int = 12
     text_heads: int = 8
     embed_dim: int = 512  # CLIP's joint image/text projection width
+    # centre the task embedding on the pretraining instructions' mean and scale it by their spread
+    # (buffers of the base). A text tower trained from scratch maps one suite's instructions to
+    # embeddings that differ by 0.2-0.4%, so through FiLM the instruction moved no action
+    task_standardise: bool = False
     # low-dimensional state encoder (learned from scratch)
     state_dim: int = 9  # joint states 7 + gripper states 2
     state_width: int = 64
+    # which state the policy reads: "all" (joints + gripper, and the flange pose with state_fk) or
+    # "gripper" (the two finger positions, standardised). With the arm's joints in the state history
+    # the policy copied its own recent motion and did not look (results/learning/ABLATIONS.md)
+    state_inputs: str = "all"
     state_fk: bool = False  # append the Panda's flange pose (policy/kinematics.py) to the state features
     # with state_fk: the flange's rotation matrix too. Its entries barely vary in the demos (std down to
     # 0.001), so standardised they went 5.6 std out of range when the hand tilted a little closed loop
@@ -72,6 +84,12 @@ class PolicyConfig:
             problems.append(f"the conv stem needs a power-of-two patch_size >= 4, got {self.patch_size}")
         if self.vision_pool not in ("cls", "cls+keypoints", "tokens"):
             problems.append(f"vision_pool must be 'cls', 'cls+keypoints' or 'tokens', got {self.vision_pool!r}")
+        if self.keypoint_source not in ("tokens", "stem"):
+            problems.append(f"keypoint_source must be 'tokens' or 'stem', got {self.keypoint_source!r}")
+        elif self.keypoint_source == "stem" and (self.vision_stem != "conv" or self.patch_size < 16):
+            problems.append("keypoint_source 'stem' needs vision_stem 'conv' with patch_size >= 16")
+        if self.state_inputs not in ("all", "gripper"):
+            problems.append(f"state_inputs must be 'all' or 'gripper', got {self.state_inputs!r}")
         if self.film_layers < 1 or self.head_layers < 1:
             problems.append("film_layers and head_layers must be >= 1")
         if problems:
@@ -107,7 +125,7 @@ class PolicyConfig:
         return cls(**d)
 
 
-LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "state_fk", "fk_rotation", "state_noise", "aux_l1")
+LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "keypoint_source", "task_standardise", "state_inputs", "state_fk", "fk_rotation", "state_noise", "aux_l1")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
 
 

@@ -40,10 +40,16 @@ class ConvStem(nn.Module):
         if widths[n_down] != w:
             self.convs.append(nn.Conv2d(widths[n_down], w, 1))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.fine_width = widths[1]  # channels of the stride-8 map (after the second convolution)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> tokens (N, P, width) and the stride-8 feature map (N, fine_width, H/8, W/8)."""
+        fine = None
         for i, conv in enumerate(self.convs):
             x = conv(F.gelu(x) if i else x)
-        return x.flatten(2).transpose(1, 2)  # (N, P, width)
+            if i == 1:
+                fine = x
+        return x.flatten(2).transpose(1, 2), fine
 
 
 class VisionTower(nn.Module):
@@ -72,8 +78,16 @@ class VisionTower(nn.Module):
         if cfg.vision_pool == "tokens":  # every token, in grid order: where things are stays in the layout
             pooled = w * (cfg.n_patches + 1)
         if cfg.vision_pool == "cls+keypoints":
-            self.keypoint_logits = nn.Linear(w, cfg.keypoints)
             side = cfg.image_size // cfg.patch_size
+            if cfg.keypoint_source == "stem":
+                self.keypoint_logits = nn.Conv2d(self.stem.fine_width, cfg.keypoints, 3, padding=1)
+                with torch.no_grad():  # sharp from the start: a random conv's logits are nearly flat, which put
+                    # every keypoint at the view's centre (std 0.0006 across a demo's frames); x10, 0.006-0.08
+                    self.keypoint_logits.weight.mul_(10.0)
+                    self.keypoint_logits.bias.mul_(10.0)
+                side = cfg.image_size // 8
+            else:
+                self.keypoint_logits = nn.Linear(w, cfg.keypoints)
             ys, xs = torch.meshgrid(torch.linspace(-1, 1, side), torch.linspace(-1, 1, side), indexing="ij")
             self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), persistent=False)  # (P, 2)
             pooled += 2 * cfg.keypoints
@@ -82,7 +96,12 @@ class VisionTower(nn.Module):
             # a tower trained from scratch starts silent: at initialisation its output barely varies
             # from frame to frame (std 0.0004 against a mean of 0.57) and that constant swamped
             # the step token, so nothing was learned; zero, it grows along what predicts actions
-            nn.init.zeros_(self.visual_projection.weight)
+            nn.init.zeros_(self.visual_projection.weight[:, :w])
+            if cfg.keypoint_source == "stem":  # keypoints are centred coordinates, not a constant: read them
+                # from the start, or their conv gets no gradient and the policy learns without looking
+                nn.init.normal_(self.visual_projection.weight[:, w:], std=(2 * cfg.keypoints) ** -0.5)
+            else:
+                nn.init.zeros_(self.visual_projection.weight)
         per_patch = lambda v: torch.tensor(v).repeat_interleave(cfg.patch_size ** 2)  # noqa: E731
         self.register_buffer("patch_mean", per_patch(CLIP_MEAN), persistent=False)  # (3 p p,), _patches order
         self.register_buffer("patch_std", per_patch(CLIP_STD), persistent=False)
@@ -91,21 +110,31 @@ class VisionTower(nn.Module):
 
     def forward(self, pixels: torch.Tensor, adapter=None, normalise: bool = True) -> torch.Tensor:
         """pixels (N, 3, H, W) in [0, 1], any memory layout -> (N, embed_dim)."""
-        return self.forward_embedded(self.embed(pixels, normalise), adapter)
+        return self.forward_embedded(*self.embed(pixels, normalise), adapter=adapter)
 
-    def embed(self, pixels: torch.Tensor, normalise: bool = True) -> torch.Tensor:
-        """pixels (N, 3, H, W) in [0, 1] -> patch tokens (N, P, width), before the class token."""
+    def embed(self, pixels: torch.Tensor, normalise: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """pixels (N, 3, H, W) in [0, 1] -> patch tokens (N, P, width), before the class token,
+        and with `keypoint_source="stem"` the keypoints (N, K, 2) found on the stem's finer map."""
         if self.cfg.vision_stem == "conv":
             x = (pixels - self.pixel_mean) / self.pixel_std if normalise else pixels
-            return self.stem(x.to(self.class_embedding.dtype).contiguous())
+            tokens, fine = self.stem(x.to(self.class_embedding.dtype).contiguous())
+            if self.cfg.vision_pool == "cls+keypoints" and self.cfg.keypoint_source == "stem":
+                return tokens, self._keypoints(self.keypoint_logits(F.gelu(fine)).flatten(2).transpose(1, 2))
+            return tokens, None
         x = self._patches(pixels)  # (N, P, 3 p p)
         if normalise:  # CLIP's per-channel normalisation, applied to each patch element: the same numbers
             x = (x - self.patch_mean) / self.patch_std
         w = self.patch_embedding.weight  # (width, 3, p, p), kept in Conv2d layout for CLIP weights
-        return x.to(w.dtype) @ w.view(w.shape[0], -1).t()
+        return x.to(w.dtype) @ w.view(w.shape[0], -1).t(), None
 
-    def forward_embedded(self, x: torch.Tensor, adapter=None) -> torch.Tensor:
-        """Patch embeddings (N, P, w), before the class token and positions -> (N, embed_dim)."""
+    def _keypoints(self, logits: torch.Tensor) -> torch.Tensor:
+        """(N, P, K) logits over the grid -> (N, K, 2): each keypoint's softmax-weighted mean position."""
+        attn = torch.softmax(logits.float(), dim=1)
+        return (attn.transpose(1, 2) @ self.grid).to(logits.dtype)  # in [-1, 1]
+
+    def forward_embedded(self, x: torch.Tensor, points: torch.Tensor | None = None, adapter=None) -> torch.Tensor:
+        """Patch embeddings (N, P, w), before the class token and positions, and the stem's
+        keypoints where it makes them (`embed`) -> (N, embed_dim)."""
         cls = self.class_embedding.expand(x.shape[0], 1, -1)
         x = self.pre_layrnorm(torch.cat([cls, x], dim=1) + self.position_embedding)
         last = len(self.layers) - 1
@@ -118,8 +147,8 @@ class VisionTower(nn.Module):
             return self.visual_projection(x[:, 0])
         if self.cfg.vision_pool == "tokens":
             return self.visual_projection(x.flatten(1))
-        attn = torch.softmax(self.keypoint_logits(x[:, 1:]).float(), dim=1)  # (N, P, K): where each keypoint is
-        points = (attn.transpose(1, 2) @ self.grid).to(x.dtype)            # (N, K, 2) in [-1, 1]
+        if points is None:  # keypoints over the transformer's output tokens
+            points = self._keypoints(self.keypoint_logits(x[:, 1:]))
         return self.visual_projection(torch.cat([x[:, 0], points.flatten(1)], dim=-1))
 
     def _patches(self, x: torch.Tensor) -> torch.Tensor:
@@ -160,16 +189,22 @@ class TextTower(nn.Module):
 
 class StateEncoder(nn.Module):
     """MLP on the 9-D state (joints 7 + gripper 2); with `state_fk`, on the state and the
-    flange pose (or, without `fk_rotation`, position) the joints imply (policy/kinematics.py), standardised by per-feature
-    statistics of the pretraining data (buffers of the base: `set_statistics`). Within an
-    episode the joints move by a few hundredths of a radian; unscaled, those differences
-    were too small next to the features' means for the network to pick up."""
+    flange pose (or, without `fk_rotation`, position) the joints imply (policy/kinematics.py);
+    with `state_inputs="gripper"`, on the two finger positions alone. Standardised (with
+    `state_fk` or the gripper alone) by per-feature statistics of the pretraining data (buffers
+    of the base: `set_statistics`): within an episode the joints move by a few hundredths of a
+    radian, and unscaled those differences were too small next to the features' means."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.fk, self.fk_rotation, self.noise = cfg.state_fk, cfg.fk_rotation, cfg.state_noise
-        width = cfg.state_dim + ((FK_FEATURES if cfg.fk_rotation else FK_POSITION_FEATURES) if cfg.state_fk else 0)
-        if cfg.state_fk:
+        self.gripper_only = cfg.state_inputs == "gripper"
+        if self.gripper_only:
+            width = 2
+        else:
+            width = cfg.state_dim + ((FK_FEATURES if cfg.fk_rotation else FK_POSITION_FEATURES) if cfg.state_fk else 0)
+        self.standardised = cfg.state_fk or self.gripper_only
+        if self.standardised:
             self.register_buffer("input_mean", torch.zeros(width))
             self.register_buffer("input_std", torch.ones(width))
         self.fc1 = nn.Linear(width, cfg.state_width)
@@ -177,6 +212,8 @@ class StateEncoder(nn.Module):
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
         """(..., 9) -> (..., width) before standardisation."""
+        if self.gripper_only:
+            return state[..., 7:9]
         if not self.fk:
             return state
         return torch.cat([state, panda_fk_features(state[..., :7], self.fk_rotation)], dim=-1)
@@ -190,7 +227,7 @@ class StateEncoder(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         x = self.features(state)
-        if self.fk:
+        if self.standardised:
             x = (x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype)
         if self.training and self.noise > 0:  # the images, not the state's history, must say where things are
             x = x + self.noise * torch.randn_like(x)
@@ -285,13 +322,29 @@ class TAILPolicy(nn.Module):
         self.fusion = FiLMFusion(cfg)
         self.decoder = Decoder(cfg)
         self.head = GMMHead(cfg)
+        if cfg.task_standardise:
+            self.register_buffer("task_mean", torch.zeros(cfg.embed_dim))
+            self.register_buffer("task_scale", torch.ones(1))
+
+    @torch.no_grad()
+    def set_task_statistics(self, instructions: list[str]) -> None:
+        """Centre and scale task embeddings by these (pretraining) instructions: their mean
+        embedding, and one scale for all dimensions (the RMS distance to it), since a
+        per-dimension std over a handful of instructions would blow up the directions in
+        which they happen not to differ."""
+        emb = self.text(self.tokenize(sorted(set(instructions))).to(self.task_mean.device)).float()
+        self.task_mean.copy_(emb.mean(0))
+        self.task_scale.copy_((emb - emb.mean(0)).pow(2).sum(-1).mean().sqrt().clamp_min(1e-6))
 
     def tokenize(self, instructions: list[str]) -> torch.Tensor:
         return self.tokenizer(instructions)
 
     def encode_task(self, token_ids: torch.Tensor, adapter=None) -> torch.Tensor:
         """(B, L) ids -> (B, embed_dim); a function of the instruction (and adapter) only."""
-        return self.text(token_ids, adapter)
+        emb = self.text(token_ids, adapter)
+        if self.cfg.task_standardise:
+            emb = (emb - self.task_mean.to(emb.dtype)) / self.task_scale.to(emb.dtype)
+        return emb
 
     def encode_step(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter=None) -> torch.Tensor:
         """images (B, V, 3, H, W) in [0, 1], state (B, 9), task (B, E) -> one step token (B, n_embd)."""

@@ -171,18 +171,19 @@ class Engine:
 
         w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
         mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
-        self._patch_embed = PatchEmbedding((w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1),
-                                           -(w * (mean / std)).sum(dim=(1, 2, 3)), w.shape[-1], self.cfg.image_size,
-                                           self.dtype)
+        patch_embedding = PatchEmbedding((w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1),
+                                          -(w * (mean / std)).sum(dim=(1, 2, 3)), w.shape[-1], self.cfg.image_size,
+                                          self.dtype)
+        self._patch_embed = lambda frames: (patch_embedding(frames), None)  # noqa: E731  no stem keypoints
 
     def _encode(self, frames: list[Frame], task: torch.Tensor, adapter) -> torch.Tensor:
         """One step token per frame (R, n_embd): `TAILPolicy.encode_step` from raw uint8 frames."""
         m = self.model
         images = torch.from_numpy(np.stack([f.images for f in frames]))       # (R, V, H, W, 3) uint8
         R, V = images.shape[:2]
-        patches = self._patch_embed(images.view(R * V, *images.shape[2:]))     # (R*V, P, width)
+        patches, points = self._patch_embed(images.view(R * V, *images.shape[2:]))  # (R*V, P, width), keypoints
         vision_adapter = adapter.with_group(V) if adapter is not None else None
-        img = m.vision.forward_embedded(patches, vision_adapter)                   # (R*V, E)
+        img = m.vision.forward_embedded(patches, points, vision_adapter)            # (R*V, E)
         state = torch.from_numpy(np.stack([f.state for f in frames])).to(img.dtype)     # (R, 9)
         feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state)[:, None]], dim=-1)
         return m.decoder.wte(m.fusion(feats, task.to(img.dtype), adapter))[:, 0]

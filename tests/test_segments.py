@@ -4,6 +4,7 @@ and the teacher-forced action error is what its name says."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from policy.config import preset
@@ -139,3 +140,55 @@ def test_state_noise_acts_in_training_only():
     torch.testing.assert_close(enc(state), enc(state))
     enc.train()
     assert (enc(state) - enc(state)).abs().max() > 1e-3
+
+
+def test_stem_keypoints_read_from_the_start():
+    """`keypoint_source="stem"`: keypoints on the stem's stride-8 map, sharp and read at initialisation,
+    so the first step already sends gradient into the stem (the class token's columns start at zero)."""
+    model = tiny_model(**{**SMALL_LIKE, "patch_size": 16, "keypoint_source": "stem"}).train()
+    vision = model.vision
+    assert vision.grid.shape == (16, 2)  # (32 / 8)^2 positions, against (32 / 16)^2 for the tokens
+    w = model.cfg.vision_width
+    assert vision.visual_projection.weight[:, :w].abs().sum() == 0
+    assert vision.visual_projection.weight[:, w:].abs().min() > 0
+    g = torch.Generator().manual_seed(0)
+    pixels = torch.rand(6, 3, 32, 32, generator=g)
+    tokens, points = vision.embed(pixels)
+    assert tokens.shape == (6, 4, w) and points.shape == (6, 4, 2) and points.abs().max() <= 1
+    torch.testing.assert_close(vision(pixels), vision.forward_embedded(tokens, points))
+    vision(pixels).pow(2).sum().backward()
+    assert vision.keypoint_logits.weight.grad.abs().sum() > 0
+    assert vision.stem.convs[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoint_source 'stem' needs"):
+        preset("paper", keypoint_source="stem")
+
+
+def test_gripper_only_state_ignores_the_arm():
+    model = tiny_model(**{**SMALL_LIKE, "state_inputs": "gripper"}).eval()
+    enc = model.state_encoder
+    states = torch.randn(50, 9)
+    enc.set_statistics(states)
+    assert enc.fc1.in_features == 2 and enc.input_mean.shape == (2,)
+    moved = states.clone()
+    moved[:, :7] += 1.0
+    torch.testing.assert_close(enc(states), enc(moved))
+    assert (enc(states[:1]) - enc(states[1:2])).abs().max() > 0
+
+
+def test_task_standardisation_is_part_of_the_base(tmp_path):
+    from policy.checkpoint import load_base, save_base
+
+    model = tiny_model(task_standardise=True)
+    instructions = ["bowl to plate", "bowl to stove", "cup to plate"]  # within the tiny 16-token context
+    ids = model.tokenize(instructions)
+    raw = model.text(ids)
+    model.set_task_statistics(instructions)
+    emb = model.encode_task(ids)
+    assert emb.mean(0).abs().max() < 1e-5
+    torch.testing.assert_close(emb.pow(2).sum(-1).mean(), torch.tensor(1.0))
+    # the raw embeddings differ by a small fraction of their norm; standardised, by about one
+    spread = lambda e: float((e - e.mean(0)).norm(dim=-1).mean() / e.norm(dim=-1).mean())  # noqa: E731
+    assert spread(raw) < spread(emb)
+    save_base(tmp_path / "base.safetensors", model)
+    again, _ = load_base(tmp_path / "base.safetensors")
+    torch.testing.assert_close(again.encode_task(ids), emb)

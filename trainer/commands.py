@@ -111,7 +111,7 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
         model = build_model(preset_name, overrides, cfg.seed)
     data_cfg = data_cfg.for_context(model.cfg.context)
     train_towers = towers == "train" or (towers == "auto" and not towers_from_clip(init_base))
-    if model.cfg.state_fk:  # the state encoder's standardisation: statistics of this training data
+    if model.state_encoder.standardised:  # the state encoder's standardisation: statistics of this training data
         model.state_encoder.set_statistics(torch.cat([torch.from_numpy(t.states[d]) for t in tasks
                                                       for d in t.split["train"]]))
     model.to(info.device)
@@ -124,14 +124,19 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     log(info, f"pretrain: {len(tasks)} tasks, {len(train)} training {cfg.path}, {len(metrics.val)} validation segments, "
               f"{sum(p.numel() for p in learner.params) / 1e6:.2f}M trainable parameters "
               f"(towers {'trained' if train_towers else 'frozen, with LoRA'}), {engine.total_steps} steps")
+    instructions = [t.instruction for t in tasks]
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
+        if model.cfg.task_standardise:  # follows the text tower as it trains
+            model.set_task_statistics(instructions)
         train_loss = engine.train_epoch(epoch)
         metrics.record(engine, epoch, train_loss, time.perf_counter() - t0, "pretrain")
         if cfg.max_steps is not None and engine.step >= cfg.max_steps:
             break
     history = metrics.history
     merged = merge_lora(model, learner.aset.weights())
+    if merged and model.cfg.task_standardise:  # the towers' LoRA is now in the weights
+        model.set_task_statistics(instructions)
     result = {"suite": suite, "tasks": art.task_list(tasks), "steps": engine.step, "merged_lora_sites": merged,
               "towers": "trained" if train_towers else "frozen", "train_path": cfg.path, **history}
     if info.is_main:
