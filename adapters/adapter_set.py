@@ -13,7 +13,7 @@ import torch.nn as nn
 
 from adapters.base import Site, get_kind
 from adapters.config import AdapterConfig
-from adapters.weights import AdapterWeights
+from adapters.weights import AdapterWeights, split_name
 
 
 def tower_shapes(policy_cfg) -> dict[str, tuple[int, int]]:
@@ -43,8 +43,6 @@ def adapter_tensor_shapes(policy_cfg, cfg: AdapterConfig) -> dict[str, tuple[int
 class AdapterSet(nn.Module):
     """One adapter's trainable tensors (+ its copies of the base's fusion module and head)."""
 
-    NON_TRAINABLE = (".lora.scale",)
-
     def __init__(self, model, cfg: AdapterConfig):
         super().__init__()
         self.cfg = cfg
@@ -52,12 +50,11 @@ class AdapterSet(nn.Module):
         self.site_params = nn.ParameterDict()
         self.names: list[str] = []  # real names; ParameterDict keys cannot hold dots
         for name, shape in adapter_tensor_shapes(model.cfg, cfg).items():
-            site, kind_name, pname = name.rsplit(".", 2)[0], name.split(".")[3], name.split(".")[-1]
-            tower = site.split(".")[0]
+            site, kind_name, pname = split_name(name)
+            kind, tower = get_kind(kind_name), site.split(".")[0]
             t = torch.empty(shape)
-            get_kind(kind_name).init_tensor(pname, t, cfg.kind_config(kind_name, tower))
-            trainable = not name.endswith(self.NON_TRAINABLE)
-            self.site_params[self._key(name)] = nn.Parameter(t, requires_grad=trainable)
+            kind.init_tensor(pname, t, cfg.kind_config(kind_name, tower))
+            self.site_params[self._key(name)] = nn.Parameter(t, requires_grad=pname not in kind.frozen)
             self.names.append(name)
         # each suite's own fusion module and policy head, initialised from the base
         self.fusion = copy.deepcopy(model.fusion) if cfg.train_fusion_head else None
@@ -83,8 +80,8 @@ class AdapterSet(nn.Module):
         """Live view for the model (gradients flow into this set's parameters)."""
         return AdapterWeights.from_tensors(self.named_tensors())
 
-    def load_tensors(self, tensors: dict[str, torch.Tensor], noise_std: float = 0.0) -> None:
-        """Copy tensors in (e.g. the previous stage's adapter), plus N(0, noise_std^2) noise."""
+    def load_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Copy tensors in (e.g. the previous stage's adapter)."""
         own = self.named_tensors()
         missing = sorted(set(own) - set(tensors))
         extra = sorted(set(tensors) - set(own))
@@ -96,8 +93,6 @@ class AdapterSet(nn.Module):
                 if tuple(src.shape) != tuple(t.shape):
                     raise ValueError(f"adapter tensor {name} has shape {tuple(src.shape)}, expected {tuple(t.shape)}")
                 t.copy_(src)
-                if noise_std > 0 and t.requires_grad:
-                    t.add_(torch.randn_like(t) * noise_std)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]

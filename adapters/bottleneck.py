@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from adapters.base import AdapterKind, Site, register
+from adapters.base import SequentialKind, Site, register
 from policy.blocks import bmm_linear
 
 
@@ -30,8 +30,7 @@ class BottleneckConfig:
             raise ValueError(f"bottleneck placements must be among attn_out, ffn_out; got {sorted(bad)}")
 
 
-class _Bottleneck(AdapterKind):
-    style = "sequential"
+class _Bottleneck(SequentialKind):
     config_cls = BottleneckConfig
 
     @staticmethod
@@ -59,6 +58,10 @@ class _Bottleneck(AdapterKind):
             torch.nn.init.normal_(t, std=0.02)
         else:  # zero up-projection: the adapter starts as the identity
             torch.nn.init.zeros_(t)
+
+    @staticmethod
+    def apply(h: torch.Tensor, params: dict) -> torch.Tensor:
+        return bottleneck_apply(h, params["down_w"], params["down_b"], params["up_w"], params["up_b"])
 
 
 @register

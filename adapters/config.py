@@ -9,6 +9,8 @@ from adapters.bottleneck import BottleneckConfig, roboadapter_config
 from adapters.lora import LoRAConfig
 from adapters.prefix import PrefixConfig
 
+# The registered kinds an AdapterConfig has a field for (each field is named as its kind and
+# holds its config_cls); adding a kind: docs/INTERFACES.md, "Adding an adapter kind".
 TAIL_KINDS = ("lora", "prefix", "bottleneck", "roboadapter")
 
 
@@ -62,11 +64,10 @@ class AdapterConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "AdapterConfig":
         d = dict(d)
-        sub = {"lora": LoRAConfig, "prefix": PrefixConfig, "bottleneck": BottleneckConfig, "roboadapter": BottleneckConfig}
-        for name, kls in sub.items():
+        for name in TAIL_KINDS:
             if name in d:
                 v = {k: tuple(x) if isinstance(x, list) else x for k, x in d[name].items()}
-                d[name] = kls(**v)
+                d[name] = get_kind(name).config_cls(**v)
         for name in ("kinds", "towers"):
             if name in d:
                 d[name] = tuple(d[name])

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from adapters.base import AdapterKind, Site, register
+from adapters.base import ParallelKind, Site, register
 
 
 @dataclass(frozen=True)
@@ -25,10 +25,10 @@ class LoRAConfig:
 
 
 @register
-class LoRA(AdapterKind):
+class LoRA(ParallelKind):
     name = "lora"
-    style = "parallel"
     config_cls = LoRAConfig
+    frozen = ("scale",)  # alpha / r, fixed by the config
 
     @staticmethod
     def for_decoder(cfg: LoRAConfig, multiplier: int) -> LoRAConfig:
@@ -52,6 +52,15 @@ class LoRA(AdapterKind):
             torch.nn.init.zeros_(t)
         elif name == "scale":
             t.fill_(cfg.alpha / cfg.r)
+
+    @staticmethod
+    def delta(x: torch.Tensor, params: dict) -> torch.Tensor:
+        return lora_delta(x, params["A"], params["B"], params["scale"])
+
+    @staticmethod
+    def factors(params: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        scale = params["scale"]
+        return params["A"], params["B"] * (scale[..., None, None] if scale.dim() else scale)
 
 
 def lora_delta(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 
 import torch
 
-from adapters.bottleneck import bottleneck_apply
+from adapters.base import KINDS, kinds_of_style
 from adapters.weights import AdapterWeights, stack_adapters
 
 
@@ -77,8 +77,8 @@ class _ModuleRows(Mapping):
 
 
 class _PoolRows(AdapterWeights):
-    """A batch's per-row view of an AdapterPool. Without autograd (serving), LoRA, bottleneck
-    and fusion/head matrices are applied per run of consecutive rows that share an adapter,
+    """A batch's per-row view of an AdapterPool. Without autograd (serving), parallel (LoRA),
+    sequential (bottleneck) and fusion/head matrices are applied per run of consecutive rows that share an adapter,
     straight from the pool's slices; prefixes and vectors are gathered by slot index on first
     use. LoRA over more than MAX_SEGMENTS runs is gathered per row instead (16 rows of 8
     adapters, one vision block: 120 us against 170 us in runs). With autograd, every tensor
@@ -138,17 +138,16 @@ class _PoolRows(AdapterWeights):
         if torch.is_grad_enabled():
             return super().sequential(site, h)
         kinds = self._pool.stacked.sites.get(site, {})
-        present = [k for k in ("bottleneck", "roboadapter") if k in kinds and (site, k) in self._site_kinds]
+        present = [(name, kind) for name, kind in kinds_of_style(kinds, "sequential") if (site, name) in self._site_kinds]
         if not present:
             return h
         g, out = h.shape[0] // self._n, h.clone()
         for start, end, slot, (site_kinds, _, _) in self._runs:
             rows = slice(start * g, end * g)
             r, changed = out[rows], False
-            for kind in present:
-                if (site, kind) in site_kinds:  # zero weights are the identity: skipping is exact
-                    p = kinds[kind]
-                    r = bottleneck_apply(r, p["down_w"][slot], p["down_b"][slot], p["up_w"][slot], p["up_b"][slot])
+            for name, kind in present:
+                if (site, name) in site_kinds:  # zero weights are the identity: skipping is exact
+                    r = kind.apply(r, {param: t[slot] for param, t in kinds[name].items()})
                     changed = True
             if changed:
                 out[rows] = r
@@ -173,7 +172,7 @@ class AdapterPool:
         for k, w in zip(self.keys, weights):
             site_kinds = {(site, kind) for site, kinds in w.sites.items() for kind in kinds} if w is not None else set()
             modules = {m for m, p in w.modules.items() if p} if w is not None else set()
-            lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if kind == "lora"}
+            lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if KINDS[kind].style == "parallel"}
             self._uses[k] = (site_kinds, modules, lora)
         for site in {s for _, _, lora in self._uses.values() for s in lora}:
             self.stacked.qkv_lora(site)  # fused q/v factors once per pool, gathered per batch

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from adapters.base import AdapterKind, Site, register
+from adapters.base import PrefixKind, Site, register
 
 
 @dataclass(frozen=True)
@@ -26,9 +26,8 @@ class PrefixConfig:
 
 
 @register
-class Prefix(AdapterKind):
+class Prefix(PrefixKind):
     name = "prefix"
-    style = "prefix"
     config_cls = PrefixConfig
 
     @staticmethod
@@ -49,6 +48,10 @@ class Prefix(AdapterKind):
             torch.nn.init.normal_(t, std=1.0 / math.sqrt(t.shape[1]))
         else:  # prefix keys/values start small, so the base's attention is barely disturbed
             torch.nn.init.normal_(t, std=0.02)
+
+    @staticmethod
+    def applied(params: dict) -> dict:
+        return {"kv": materialise(params["A"], params["B"])}
 
 
 def materialise(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -22,9 +22,7 @@ from collections import defaultdict
 
 import torch
 
-from adapters.bottleneck import bottleneck_apply
-from adapters.lora import lora_delta
-from adapters.prefix import materialise
+from adapters.base import get_kind, kinds_of_style, merged_weight
 
 MODULE_PREFIXES = ("fusion.", "head.")
 
@@ -56,14 +54,18 @@ class AdapterWeights:
 
     @classmethod
     def from_tensors(cls, tensors: dict[str, torch.Tensor]) -> "AdapterWeights":
-        """Trainable/stored tensors (prefix as A, B factors) -> ready-to-apply weights."""
-        out = {}
+        """Trainable/stored tensors (prefix as A, B factors) -> ready-to-apply weights: each
+        kind's `applied` form of its tensors at each site."""
+        out, by_site_kind = {}, defaultdict(dict)
         for name, t in tensors.items():
-            if name.endswith(".prefix.A"):
-                base = name[: -len("A")]
-                out[base + "kv"] = materialise(t, tensors[base + "B"])
-            elif not name.endswith(".prefix.B"):
+            if name.startswith(MODULE_PREFIXES):
                 out[name] = t
+            else:
+                site, kind, param = split_name(name)
+                by_site_kind[(site, kind)][param] = t
+        for (site, kind), params in by_site_kind.items():
+            for param, t in get_kind(kind).applied(params).items():
+                out[f"{site}.{kind}.{param}"] = t
         return cls(out)
 
     def with_group(self, group: int) -> "AdapterWeights":
@@ -85,39 +87,37 @@ class AdapterWeights:
         return x.reshape(x.shape[0] // self.group, -1, x.shape[-1]) if self.batched else x
 
     def parallel(self, site: str, x: torch.Tensor) -> torch.Tensor | None:
+        """The parallel kinds' delta for projection `site` (e.g. 'vision.3.q'), or None."""
         kinds = self.sites.get(site)
-        if not kinds or "lora" not in kinds:
-            return None
-        p = kinds["lora"]
-        return lora_delta(self._grouped(x), p["A"], p["B"], p["scale"]).reshape(*x.shape[:-1], -1)
+        out = None
+        for name, kind in kinds_of_style(kinds or (), "parallel"):
+            d = kind.delta(self._grouped(x), kinds[name]).reshape(*x.shape[:-1], -1)
+            out = d if out is None else out + d
+        return out
 
     def qkv_lora(self, site: str) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Block `site`'s q and v LoRA as one pair of factors for a fused (.., 3C) projection.
+        """Block `site`'s q and v parallel deltas (LoRA) as one pair of factors for a fused
+        (.., 3C) projection.
 
         A = [A_q | A_v] (d, r_q + r_v); B (r_q + r_v, 3C) holds scale_q * B_q over the q
         columns and scale_v * B_v over the v columns, zeros elsewhere (k gets exactly 0):
         x A B = [dq | 0 | dv]. Leading batch dimension when batched. Built once per object."""
         if site in self._qkv:
             return self._qkv[site]
-        q = self.sites.get(f"{site}.q", {}).get("lora")
-        v = self.sites.get(f"{site}.v", {}).get("lora")
+        parts = []  # (column block, a, b): q is block 0 of the fused q/k/v output, v block 2
+        for col, point in ((0, "q"), (2, "v")):
+            kinds = self.sites.get(f"{site}.{point}", {})
+            parts += [(col, *kind.factors(kinds[name])) for name, kind in kinds_of_style(kinds, "parallel")]
         out = None
-        if q is not None or v is not None:
-            ref = q if q is not None else v
-            lead, width = ref["A"].shape[:-2], ref["B"].shape[-1]
-            parts_a, rows = [], []
-            for col, p in ((0, q), (2, v)):
-                if p is None:
-                    continue
-                scale = p["scale"][..., None, None] if p["scale"].dim() else p["scale"]
-                parts_a.append(p["A"])
-                rows.append((col, p["B"] * scale))
-            b = ref["B"].new_zeros(*lead, sum(b.shape[-2] for _, b in rows), 3 * width)
+        if parts:
+            ref_a, ref_b = parts[0][1], parts[0][2]
+            lead, width = ref_a.shape[:-2], ref_b.shape[-1]
+            b = ref_b.new_zeros(*lead, sum(bs.shape[-2] for _, _, bs in parts), 3 * width)
             r0 = 0
-            for col, bs in rows:
+            for col, _, bs in parts:
                 b[..., r0:r0 + bs.shape[-2], col * width:(col + 1) * width] = bs
                 r0 += bs.shape[-2]
-            out = (torch.cat(parts_a, dim=-1), b)
+            out = (torch.cat([a for _, a, _ in parts], dim=-1), b)
         self._qkv[site] = out
         return out
 
@@ -143,9 +143,7 @@ class AdapterWeights:
         hit = merged.get(site)
         if hit is None or hit[0] != (w.data_ptr(), w._version):
             fused = self.qkv_lora(site)
-            dense = linear.dense
-            out = None if fused is None else linear.with_weight(
-                (dense.float() + (fused[0].float() @ fused[1].float()).t()).to(dense.dtype))
+            out = None if fused is None else linear.with_weight(merged_weight(linear.dense, *fused))
             hit = merged[site] = ((w.data_ptr(), w._version), out)
         return hit[1]
 
@@ -168,20 +166,18 @@ class AdapterWeights:
 
     def sequential(self, site: str, h: torch.Tensor) -> torch.Tensor:
         kinds = self.sites.get(site)
-        if not kinds:
-            return h
-        for kind in ("bottleneck", "roboadapter"):
-            if kind in kinds:
-                p = kinds[kind]
-                h = bottleneck_apply(self._grouped(h), p["down_w"], p["down_b"], p["up_w"], p["up_b"]).reshape(h.shape)
+        for name, kind in kinds_of_style(kinds or (), "sequential"):
+            h = kind.apply(self._grouped(h), kinds[name]).reshape(h.shape)
         return h
 
     def prefix(self, site: str, rows: int) -> tuple[torch.Tensor, torch.Tensor | None] | None:
-        """-> kv (rows, n, 2d) and a keep-mask (rows, n) when batched, or None."""
+        """The prefix kind's keys and values at `site`: kv (rows, n, 2d) and a keep-mask
+        (rows, n) when batched, or None."""
         kinds = self.sites.get(site)
-        if not kinds or "prefix" not in kinds:
+        found = kinds_of_style(kinds or (), "prefix")
+        if not found:
             return None
-        p = kinds["prefix"]
+        p = kinds[found[0][0]]
         kv, mask = p["kv"], p.get("mask")
         if not self.batched:
             return kv.unsqueeze(0).expand(rows, *kv.shape), None
@@ -229,7 +225,7 @@ def stack_adapters(model, adapters: list[AdapterWeights | None]) -> AdapterWeigh
             stacked = [(_pad_to(s[param].to(dtype), full) if s is not None else torch.zeros(full, dtype=dtype, device=device))
                        for s in slices]
             out[f"{key}.{param}"] = torch.stack(stacked)
-        if kind == "prefix":
+        if get_kind(kind).style == "prefix":  # a keep-mask over the padded prefix positions
             n_max = out[f"{key}.kv"].shape[1]
             mask = torch.zeros(len(adapters), n_max, dtype=torch.bool, device=device)
             for i, s in enumerate(slices):
