@@ -14,6 +14,18 @@ from adapters.prefix import PrefixConfig
 TAIL_KINDS = ("lora", "prefix", "bottleneck", "roboadapter")
 
 
+def method_kinds(method: str) -> tuple[str, ...]:
+    """A method name as its adapter kinds: 'lora+prefix' -> ('lora', 'prefix'); 'fpf'
+    (frozen pretrained features, the adapter with no kinds) -> (). Parts are stripped and
+    kept as written (empty ones too): callers validate."""
+    return () if method == "fpf" else tuple(k.strip() for k in method.split("+"))
+
+
+def method_name(kinds) -> str:
+    """The inverse of method_kinds: ('lora', 'prefix') -> 'lora+prefix'; () -> 'fpf'."""
+    return "+".join(kinds) or "fpf"
+
+
 @dataclass(frozen=True)
 class AdapterConfig:
     """Defaults are the paper's appendix B.2; the decoder gets `decoder_multiplier` x rank/size."""
@@ -45,12 +57,11 @@ class AdapterConfig:
 
         'fpf' (frozen pretrained features) is the adapter with no kinds: only its own
         fusion module and policy head."""
-        kinds = () if method == "fpf" else tuple(k.strip() for k in method.split("+") if k.strip())
-        return cls(kinds=kinds, **overrides)
+        return cls(kinds=tuple(k for k in method_kinds(method) if k), **overrides)
 
     @property
     def method(self) -> str:
-        return "+".join(self.kinds) or "fpf"
+        return method_name(self.kinds)
 
     def kind_config(self, kind: str, tower: str):
         cfg = getattr(self, kind)

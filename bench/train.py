@@ -38,8 +38,9 @@ def _child(args) -> dict:
     from trainer.baselines.packnet import PackNet
     from trainer.data import DataConfig, collate, load_suite, training_data
     from trainer.distributed import DistInfo
-    from trainer.loop import Engine, TrainConfig, consolidate_ewc, plan_epoch
-    from trainer.methods import parse_method, stage_learner
+    from trainer.loop import TrainConfig, plan_epoch
+    from trainer.methods import parse_method
+    from trainer.stage import train_stage
     from trainer.synthetic import write_suite
 
     torch.set_num_threads(args.threads)
@@ -54,23 +55,20 @@ def _child(args) -> dict:
         write_suite(Path(tmp), "old", **shape, image_size=model.cfg.image_size, seed=1)
         tasks, old = load_suite(tmp, "bench", dcfg), load_suite(tmp, "old", dcfg)
         train = training_data(tasks, "train", dcfg, args.path)
-        replay = training_data(old, "train", dcfg, args.path, task_offset=len(tasks)) if spec.name == "er" else None
-        instr = [t.instruction for t in tasks] + ([t.instruction for t in old] if replay else [])
         cfg = TrainConfig(batch_size=args.batch_size, bf16={"auto": None, "bf16": True, "fp32": False}[args.precision],
                           progress=False, warmup_steps=1)
         ewc = OnlineEWC() if spec.name == "ewc" else None
         packnet = PackNet(model) if spec.name == "packnet" else None
-        stage = 1 if spec.name in ("ewc", "packnet") else 0  # measure the steady state: a later stage
-        gen = torch.Generator().manual_seed(0)
+        index = 1 if spec.name in ("ewc", "packnet") else 0  # measure the steady state: a later stage
         if ewc is not None:  # an earlier stage's Fisher and anchor are in memory, as in stage >= 1
-            learner0 = stage_learner(spec, model, 0, None, gen, ewc, packnet)
-            consolidate_ewc(ewc, model, train, Engine(model, learner0, train, cfg, info, instr), cfg, info, 0, n_batches=1)
+            train_stage(spec, model, 0, tasks, train, cfg, info, ewc=ewc).consolidate_ewc(n_batches=1)
         if packnet is not None:
             packnet.begin(model, 0)
             packnet.prune(model)
-        learner = stage_learner(spec, model, stage, None, gen, ewc, packnet)
-        engine = Engine(model, learner, train, cfg, info, instr, replay)
-        data = torch.utils.data.ConcatDataset([train, replay]) if replay is not None else train
+        stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=dcfg, replay_tasks=old,
+                            ewc=ewc, packnet=packnet)
+        learner, engine, replay = stage.learner, stage.engine, stage.engine.replay
+        data = engine.data
         batches = plan_epoch(len(train), cfg.batch_size, 0, 0, len(replay) if replay else 0)
         batches = [b for b in batches if len(b) == cfg.batch_size]
         raws = [collate([data[i] for i in batches[j % len(batches)]]) for j in range(args.warmup + args.steps)]

@@ -3,7 +3,7 @@ import torch
 
 from adapters import AdapterConfig, AdapterSet, AdapterWeights, stack_adapters
 from adapters.merge import merge_lora
-from adapters.views import adapter_parameters
+from trainer.methods import adapter_parameters
 from tests.policy_fixtures import tiny_batch, tiny_model
 
 METHODS = ["lora", "prefix", "bottleneck", "roboadapter", "lora+prefix+bottleneck", "fpf"]

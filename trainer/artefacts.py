@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from adapters.file import save_adapter
+from adapters.file import SUFFIX as ADAPTER_SUFFIX, save_adapter
 from policy.checkpoint import save_base
 from policy.files import atomic_write_text
 from policy.safetensors_io import FileFormatError, read_file, save_file
@@ -30,8 +30,8 @@ def write_artefact(path: Path, model: nn.Module, learner, base_fingerprint: str,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if learner.aset is not None:
-        save_adapter(path, learner.aset, base_fingerprint, adapter_id=path.name[: -len(".safetensors")],
-                     suite=suite, tasks=task_list(tasks), training=training, metrics=metrics)
+        save_adapter(path, learner.aset, base_fingerprint, suite=suite, tasks=task_list(tasks), training=training,
+                     metrics=metrics)
     else:
         save_base(path, model, extra_meta={"method": learner.method, "suite": suite, "tasks": task_list(tasks),
                                            "trained_from": base_fingerprint, "training": training,
@@ -71,4 +71,4 @@ def load_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
 def method_state_path(artefact: Path) -> Path:
     """EWC/PackNet state beside a checkpoint; the suffix keeps adapter-folder watchers away."""
     artefact = Path(artefact)
-    return artefact.with_name(artefact.name[: -len(".safetensors")] + ".method-state")
+    return artefact.with_name(artefact.name.removesuffix(ADAPTER_SUFFIX) + ".method-state")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from adapters.file import load_adapter
+from adapters.file import SUFFIX as ADAPTER_SUFFIX, load_adapter
 from adapters.merge import merge_lora
 from policy.checkpoint import FORMAT as BASE_FORMAT, FORMAT_VERSION as BASE_FORMAT_VERSION
 from policy.checkpoint import CheckpointError, load_base, save_base
@@ -20,8 +20,9 @@ from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
 from trainer.data import DataConfig, SegmentDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
-from trainer.loop import Engine, TrainConfig, consolidate_ewc
-from trainer.methods import parse_method, pretrain_learner, stage_learner
+from trainer.loop import Engine, TrainConfig
+from trainer.methods import parse_method, pretrain_learner
+from trainer.stage import train_stage
 
 
 def log(info: DistInfo, msg: str) -> None:
@@ -155,13 +156,13 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     model.to(info.device)
     data_cfg = data_cfg.for_context(model.cfg.context)
     tasks = load_suite(data, suite, data_cfg)
-    prev_adapter, stage = None, 0
+    prev_adapter, index = None, 0
     ewc = OnlineEWC() if spec.name == "ewc" else None
     packnet = PackNet(model) if spec.name == "packnet" else None
     if init_from is not None:
         if spec.uses_adapter:
             prev_adapter, meta = load_adapter(init_from, base_fingerprint=fp, policy_cfg=model.cfg)
-            stage = int(meta.get("training", {}).get("stage", 0)) + 1
+            index = int(meta.get("training", {}).get("stage", 0)) + 1
         else:
             prev_model, _ = load_base(init_from)
             model.load_state_dict(prev_model.state_dict())  # copies onto the model's device
@@ -169,55 +170,48 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             if (ewc or packnet) and state_path.exists():
                 tensors, meta = art.load_tensors(state_path)
                 (ewc or packnet).load_state_tensors(tensors)
-                stage = int(meta.get("stage", 0)) + 1
-    gen = torch.Generator().manual_seed(cfg.seed * 1009 + stage)
-    torch.manual_seed(cfg.seed * 1009 + stage)  # adapter initialisation: the same on every rank and run
-    learner = stage_learner(spec, model, stage, prev_adapter, gen, ewc, packnet)
-    replay, replay_instr = None, []
+                index = int(meta.get("stage", 0)) + 1
     if spec.name == "er" and not replay_suites:
         log(info, "adapt er: no --replay-suites given, so the replay buffer is empty (this is plain fft)")
-    if spec.name == "er" and replay_suites:
-        old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)]
-        replay = training_data(old, "train", data_cfg, cfg.path, task_offset=len(tasks))
-        replay_instr = [t.instruction for t in old]
+    old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)] if spec.name == "er" else []
     train = training_data(tasks, "train", data_cfg, cfg.path)
-    engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks] + replay_instr, replay)
+    stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=data_cfg, replay_tasks=old,
+                        prev_adapter=prev_adapter, ewc=ewc, packnet=packnet)
+    engine = stage.engine
     metrics = EpochMetrics(info, tasks, data_cfg)
-    target = Path(out) / f"{name or suite}.safetensors"
-    training = {"method": spec.name, "suite": suite, "stage": stage, "epochs": cfg.epochs,
+    target = Path(out) / f"{name or suite}{ADAPTER_SUFFIX}"
+    training = {"method": spec.name, "suite": suite, "stage": index, "epochs": cfg.epochs,
                 "batch_size": cfg.batch_size, "lr": cfg.lr, "adapter_lr": cfg.adapter_lr, "weight_decay": cfg.weight_decay,
                 "init_from": str(init_from) if init_from else None}
     log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} training {cfg.path}, "
-              f"{sum(p.numel() for p in learner.params) / 1e6:.3f}M trainable parameters -> {target}")
+              f"{sum(p.numel() for p in stage.learner.params) / 1e6:.3f}M trainable parameters -> {target}")
     history = metrics.history
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
         train_loss = engine.train_epoch(epoch)
         metrics.record(engine, epoch, train_loss, time.perf_counter() - t0, "adapt")
         if save_every and (epoch + 1) % save_every == 0 and epoch + 1 < cfg.epochs and info.is_main:
-            art.write_artefact(target, model, learner, fp, suite, tasks, training, {"epoch": epoch + 1, **metrics.last()})
+            art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
+                               {"epoch": epoch + 1, **metrics.last()})
             log(info, f"wrote {target} (epoch {epoch + 1})")
         if cfg.max_steps is not None and engine.step >= cfg.max_steps:
             break
     if packnet is not None:
-        packnet.prune(model)
-        ft_learner = type(learner)(spec.name, packnet.begin(model, stage, phase="finetune"), packnet=packnet)
         ft_epochs = max(1, cfg.epochs // 5)
-        ft = Engine(model, ft_learner, train, cfg, info, [t.instruction for t in tasks], epochs=ft_epochs)
+        ft = stage.packnet_finetune(ft_epochs)
         for e in range(ft_epochs):
             history["train_loss"].append(ft.train_epoch(cfg.epochs + e))
-        learner = ft_learner
     if ewc is not None:
-        consolidate_ewc(ewc, model, train, engine, cfg, info, stage)
+        stage.consolidate_ewc()
     if info.is_main:
         model.cpu()
-        if learner.aset is not None:
-            learner.aset.cpu()
-        art.write_artefact(target, model, learner, fp, suite, tasks, training,
+        if stage.learner.aset is not None:
+            stage.learner.aset.cpu()
+        art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
                            {"epochs_done": len(history["val_loss"]),
                             **{k: (v[-1] if v else None) for k, v in history.items()}})
         if ewc is not None or packnet is not None:
-            art.save_tensors(art.method_state_path(target), (ewc or packnet).state_tensors(), {"stage": stage})
+            art.save_tensors(art.method_state_path(target), (ewc or packnet).state_tensors(), {"stage": index})
     barrier(info)
     return target
 

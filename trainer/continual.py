@@ -17,7 +17,6 @@ eval/ (the weights under evaluation); state/ (resume state, method state per sta
 from __future__ import annotations
 
 import math
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -25,7 +24,9 @@ from pathlib import Path
 
 import torch
 
+from adapters.file import SUFFIX as ADAPTER_SUFFIX, load_adapter
 from policy.checkpoint import load_base
+from policy.files import atomic_copy
 from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
@@ -33,8 +34,9 @@ from sim_client.stats import format_rate, rate_record
 from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
-from trainer.loop import Engine, TrainConfig, consolidate_ewc
-from trainer.methods import MethodSpec, stage_learner
+from trainer.loop import TrainConfig
+from trainer.methods import MethodSpec
+from trainer.stage import Stage, train_stage
 
 
 @dataclass
@@ -123,7 +125,7 @@ class MethodRun:
             art.write_json(self.progress_path, prog)
 
     def kept_path(self, suite: str) -> Path:
-        return self.kept_dir / f"{suite}.safetensors"
+        return self.kept_dir / f"{suite}{ADAPTER_SUFFIX}"
 
     def policy_for(self, kept_stage: int, eval_suite_stage: int) -> PolicySpec:
         """The policy that stage `kept_stage`'s model uses on suite `eval_suite_stage`."""
@@ -184,18 +186,12 @@ class MethodRun:
         if packnet is not None:
             packnet.load_state_tensors(art.load_tensors(state_file)[0])
 
-    def _prev_adapter(self, k: int) -> dict | None:
+    def _prev_adapter(self, k: int, model) -> dict | None:
+        """The previous stage's kept adapter, checked against this base as tail-serve checks it."""
         if k == 0 or not self.spec.uses_adapter:
             return None
-        return art.load_tensors(self.kept_path(self.cc.suites[k - 1]))[0]
-
-    def _replay(self, k: int) -> tuple[torch.utils.data.Dataset | None, list[str]]:
-        if self.spec.name != "er" or k == 0:
-            return None, []
-        tasks = [t for s in self.cc.suites[:k] for t in self.data[s].tasks]
-        offset = len(self.data[self.cc.suites[k]].tasks)
-        return (training_data(tasks, "train", self.cc.data_cfg, self.cc.train.path, task_offset=offset),
-                [t.instruction for t in tasks])
+        path = self.kept_path(self.cc.suites[k - 1])
+        return load_adapter(path, base_fingerprint=self.base_fp, policy_cfg=model.cfg)[0]
 
     def _training_meta(self, suite: str, stage: int) -> dict:
         t = self.cc.train
@@ -205,12 +201,10 @@ class MethodRun:
 
     def _run_stage(self, k: int, suite: str, model, prog: dict, ewc, packnet) -> None:
         cc, sd = self.cc, self.data[suite]
-        gen = torch.Generator().manual_seed(cc.train.seed * 1009 + k)
-        torch.manual_seed(cc.train.seed * 1009 + k)  # adapter initialisation: reproducible on resume
-        learner = stage_learner(self.spec, model, k, self._prev_adapter(k), gen, ewc, packnet)
-        replay, replay_instr = self._replay(k)
-        engine = Engine(model, learner, sd.train, cc.train, self.info,
-                        [t.instruction for t in sd.tasks] + replay_instr, replay)
+        earlier = [t for s in cc.suites[:k] for t in self.data[s].tasks]  # ER's replay buffer
+        stage = train_stage(self.spec, model, k, sd.tasks, sd.train, cc.train, self.info, data_cfg=cc.data_cfg,
+                            replay_tasks=earlier, prev_adapter=self._prev_adapter(k, model), ewc=ewc, packnet=packnet)
+        learner, engine = stage.learner, stage.engine
         st = prog["stage"]
         if st is not None and st["index"] == k and st.get("state_file"):
             tensors, meta = art.load_tensors(self.dir / "state" / st["state_file"])
@@ -221,7 +215,7 @@ class MethodRun:
                   "val_loss": [], "best": None, "best_score": None, "phase": "train", "backward": []}
             prog["stage"] = st
         meta = self._training_meta(suite, k)
-        eval_file = self.dir / "eval" / f"current-{suite}.safetensors"
+        eval_file = self.dir / "eval" / f"current-{suite}{ADAPTER_SUFFIX}"
         if st["phase"] == "train":
             for epoch in range(st["epoch"], cc.train.epochs):
                 t0 = time.monotonic()
@@ -245,14 +239,14 @@ class MethodRun:
             st["phase"] = "finetune" if packnet is not None else "backward"
             self.save_progress(prog)
         if st["phase"] == "finetune":
-            self._packnet_finetune(k, suite, model, learner, engine, st, eval_file, meta, packnet)
-            self._end_of_stage(k, model, engine, ewc, packnet)  # owners, before the backward evals use them
+            self._packnet_finetune(stage, suite, st, eval_file, meta)
+            self._end_of_stage(stage)  # owners, before the backward evals use them
             st["method_state_saved"] = True
             st["phase"] = "backward"
             self.save_progress(prog)
         if st["phase"] == "backward":
             if not st.get("method_state_saved"):
-                self._end_of_stage(k, model, engine, ewc, packnet)
+                self._end_of_stage(stage)
                 st["method_state_saved"] = True
                 self.save_progress(prog)
             for i in range(len(st["backward"]), k):
@@ -284,11 +278,7 @@ class MethodRun:
                 self._keep(eval_file, suite)
 
     def _keep(self, eval_file: Path, suite: str) -> None:
-        dst = self.kept_path(suite)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        shutil.copyfile(eval_file, tmp)
-        tmp.replace(dst)  # atomic: a watching tail-serve sees the old file or the new one
+        atomic_copy(eval_file, self.kept_path(suite))  # a watching tail-serve sees the old file or the new one
 
     def _save_train_state(self, path: Path, learner, engine, model) -> None:
         if not self.info.is_main:
@@ -304,31 +294,30 @@ class MethodRun:
                 if f.name != keep:
                     f.unlink(missing_ok=True)
 
-    def _packnet_finetune(self, k, suite, model, learner, engine, st, eval_file, meta, packnet) -> None:
+    def _packnet_finetune(self, stage: Stage, suite: str, st, eval_file, meta) -> None:
         """Prune the stage's free weights to 25%, fine-tune what was kept, keep that model."""
         tensors, _ = art.load_tensors(self.dir / "state" / st["state_file"])  # the end of the training phase (also after a resume)
-        learner.load_trainable_state(model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
-        packnet.prune(model)
+        stage.learner.load_trainable_state(stage.model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
         epochs = self.cc.packnet_finetune_epochs or max(1, self.cc.train.epochs // 5)
-        ft_learner = type(learner)(learner.method, packnet.begin(model, k, phase="finetune"), packnet=packnet)
-        ft = Engine(model, ft_learner, engine.train, self.cc.train, self.info, [t.instruction for t in self.data[suite].tasks],
-                    epochs=epochs)
+        ft = stage.packnet_finetune(epochs)
         for e in range(epochs):
             st["train_loss"].append(ft.train_epoch(self.cc.train.epochs + e))
             st["val_loss"].append(ft.validate(self.data[suite].val))
-        self._evaluate_and_keep(k, suite, model, ft_learner, st, self.cc.train.epochs + epochs, eval_file, meta)
+        self._evaluate_and_keep(stage.index, suite, stage.model, stage.learner, st, self.cc.train.epochs + epochs,
+                                eval_file, meta)
 
-    def _end_of_stage(self, k, model, engine, ewc, packnet) -> None:
-        """Method state after stage k (EWC: Fisher at the kept model; PackNet: owners)."""
+    def _end_of_stage(self, stage: Stage) -> None:
+        """Method state after the stage (EWC: Fisher at the kept model; PackNet: owners)."""
+        k = stage.index
         state_file = self.dir / "state" / f"method_{k}.safetensors"
-        if ewc is not None:
+        if stage.ewc is not None:
             kept, _ = art.load_tensors(self.kept_path(self.cc.suites[k]))
-            model.load_state_dict(kept)
-            consolidate_ewc(ewc, model, self.data[self.cc.suites[k]].train, engine, self.cc.train, self.info, k)
+            stage.model.load_state_dict(kept)
+            stage.consolidate_ewc()
             if self.info.is_main:
-                art.save_tensors(state_file, ewc.state_tensors(), {"stage": k})
-        if packnet is not None and self.info.is_main:
-            art.save_tensors(state_file, packnet.state_tensors(), {"stage": k})
+                art.save_tensors(state_file, stage.ewc.state_tensors(), {"stage": k})
+        if stage.packnet is not None and self.info.is_main:
+            art.save_tensors(state_file, stage.packnet.state_tensors(), {"stage": k})
         barrier(self.info)
 
 

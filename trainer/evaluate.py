@@ -16,11 +16,9 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sim_client.env import EVAL_INIT  # the held-out init states, never used for demonstrations
 from sim_client.run_pool import placement_seed
 from trainer.eval_worker import PREFIX
-
-EVAL_INIT_START = 40  # sim_client.env.EVAL_INIT = range(40, 50): never used for demonstrations
-EVAL_INIT_COUNT = 10
 
 
 class EvalError(RuntimeError):
@@ -115,8 +113,9 @@ class Evaluator:
             self.streams.append(stream)
 
     def evaluate(self, policy: PolicySpec, suite: str, tasks: list[int], episodes: int) -> EvalResult:
-        if episodes < 1 or (self.placements == "held-out" and episodes > EVAL_INIT_COUNT):
-            raise EvalError(f"--eval-episodes must be 1-{EVAL_INIT_COUNT} (held-out init states 40-49); "
+        if episodes < 1 or (self.placements == "held-out" and episodes > len(EVAL_INIT)):
+            raise EvalError(f"--eval-episodes must be 1-{len(EVAL_INIT)} (held-out init states "
+                            f"{EVAL_INIT.start}-{EVAL_INIT.stop - 1}); "
                             "more need sampled placements")
         from sim_client.suites import get_suite
 
@@ -130,7 +129,7 @@ class Evaluator:
                 # fixed job -> worker assignment; every episode starts from its own init state
                 # in a freshly reset env, so the outcome does not depend on the worker anyway
                 start = ({"init_index": -1, "placement_seed": placement_seed(self.seed, t, e)}
-                         if self.placements == "sampled" else {"init_index": EVAL_INIT_START + e})
+                         if self.placements == "sampled" else {"init_index": EVAL_INIT[e]})
                 per_worker[jid % len(self.workers)].append({
                     "id": jid, "policy": policy.to_json(), "suite": suite, "task_index": t,
                     **start, "max_steps": max_steps, "fast_render": self.fast_render})

@@ -13,19 +13,19 @@ Whole-model baselines write a base-format checkpoint per stage:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 
 from adapters import AdapterConfig, AdapterSet
-from adapters.config import TAIL_KINDS
-from adapters.views import adapter_parameters, fft_parameters, pretrain_parameters
+from adapters.config import TAIL_KINDS, method_kinds, method_name
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
 
 WHOLE_MODEL = ("fft", "er", "ewc", "packnet")
 BASELINES = ("fft", "fpf", "er", "ewc", "packnet")
+CLIP_TOWERS = ("vision", "text")
 INIT_NOISE_STD = 1e-3  # paper B.2
 
 
@@ -53,14 +53,14 @@ def parse_method(name: str) -> MethodSpec:
     name = name.strip().lower()
     if name in BASELINES:
         return MethodSpec(name)
-    kinds = [k.strip() for k in name.split("+")]
+    kinds = method_kinds(name)
     bad = [k for k in kinds if k not in TAIL_KINDS]
     if not name or bad:
         raise MethodError(f"unknown method {name!r}; choose from {', '.join(TAIL_KINDS + BASELINES)} "
                           "or a '+' combination of adapter kinds (e.g. lora+prefix+bottleneck)")
     if len(set(kinds)) != len(kinds):
         raise MethodError(f"method {name!r} repeats an adapter kind")
-    return MethodSpec("+".join(kinds))
+    return MethodSpec(method_name(kinds))
 
 
 def frozen_base(method: str) -> bool:
@@ -78,6 +78,31 @@ def parse_methods(text: str) -> list[MethodSpec]:
     return specs
 
 
+# -- which parameters a method trains (the paper's table 4 counts exactly these) ----------
+def fft_parameters(model) -> list[nn.Parameter]:
+    """fft, and the whole-model baselines built on it (ER, EWC, PackNet): every base parameter."""
+    model.requires_grad_(True)
+    return list(model.parameters())
+
+
+def pretrain_parameters(model, adapter_set, train_towers: bool = False) -> list[nn.Parameter]:
+    """Pretraining: CLIP towers frozen (their adapters train), every other module learnable.
+    `train_towers`: the towers learn too (they were not initialised from CLIP: frozen random
+    towers would leave a random image encoder under every adapter)."""
+    model.requires_grad_(True)
+    for tower in CLIP_TOWERS:
+        getattr(model, tower).requires_grad_(train_towers)
+    own = [p for n, p in model.named_parameters() if p.requires_grad]
+    return own + adapter_set.trainable_parameters()
+
+
+def adapter_parameters(model, adapter_set) -> list[nn.Parameter]:
+    """TAIL adaptation and FPF: the base is frozen, the adapter set (tensors + its own fusion
+    module and head) trains."""
+    model.requires_grad_(False)
+    return adapter_set.trainable_parameters()
+
+
 def pretrain_adapter_config() -> AdapterConfig:
     """Pretraining: LoRA inside the two CLIP towers; decoder, fusion and head learn directly."""
     return AdapterConfig.from_method("lora", towers=("vision", "text"), train_fusion_head=False)
@@ -91,7 +116,6 @@ class Learner:
     aset: AdapterSet | None = None
     ewc: OnlineEWC | None = None
     packnet: PackNet | None = None
-    extra: dict = field(default_factory=dict)
 
     def adapter(self):
         return self.aset.weights() if self.aset is not None else None
