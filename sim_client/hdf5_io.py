@@ -1,4 +1,8 @@
-"""LIBERO-layout demonstration files: an atomic writer, a reader and a summariser.
+"""LIBERO-layout demonstration files: the writer, and the one reader of the format.
+
+The reader's parts (`demo_keys`, `problem_info`, `read_language`, `stored_upside_down`,
+`mask_names`, `task_name`) are what trainer/data.py reads training demos with, and what
+`tail-demos inspect` (sim_client/hdf5_summary.py) and the readers below use.
 
 Layout (the one LIBERO's own datasets use, read by LIBERO and robomimic loaders):
 
@@ -205,7 +209,7 @@ class DemoFileWriter:
         attrs = self.data.attrs
         attrs["num_demos"] = len(self.data)
         attrs["total"] = self.total
-        init_indices = [int(self.data[k].attrs["init_index"]) for k in _demo_keys(self.data)]
+        init_indices = [int(self.data[k].attrs["init_index"]) for k in demo_keys(self.data)]
         attrs["tail_init_indices"] = np.asarray(init_indices, dtype=np.int64)
         attrs["tail_report"] = json.dumps(report or {})
         attrs["tail_complete"] = True
@@ -231,8 +235,8 @@ class DemoFileWriter:
             self.abort()
 
 
-def _demo_keys(data: h5py.Group) -> list[str]:
-    """demo_* keys in numeric order (demo_2 before demo_10)."""
+def demo_keys(data: h5py.Group) -> list[str]:
+    """demo_<i> keys in numeric order (demo_2 before demo_10)."""
     keys = [k for k in data.keys() if k.startswith("demo_") and k[5:].isdigit()]
     return sorted(keys, key=lambda k: int(k[5:]))
 
@@ -262,9 +266,33 @@ def _json_attr(data: h5py.Group, name: str) -> dict:
     return value if isinstance(value, dict) else {}
 
 
+def problem_info(data: h5py.Group) -> dict:
+    """data.attrs["problem_info"] as a dict ({} when absent or not a JSON object)."""
+    return _json_attr(data, "problem_info")
+
+
 def read_language(data: h5py.Group) -> str:
     """The instruction from problem_info ('' when there is none)."""
-    return instruction_text(_json_attr(data, "problem_info").get("language_instruction", ""))
+    return instruction_text(problem_info(data).get("language_instruction", ""))
+
+
+def stored_upside_down(data: h5py.Group) -> bool:
+    """Whether the images are stored upside down: LIBERO's default "opengl" convention
+    (also when the attribute is absent), not the "opencv" one tail-demos writes."""
+    return _text(data.attrs.get("macros_image_convention", "opengl")) != "opencv"
+
+
+def mask_names(f: h5py.File, split: str) -> list[str]:
+    """The demo names listed in the robomimic-style mask/<split> ([] when there is none)."""
+    if "mask" not in f or split not in f["mask"]:
+        return []
+    return [_text(n) for n in f["mask"][split][()]]
+
+
+def task_name(path: str | Path) -> str:
+    """A file's task name: its stem without LIBERO's `_demo` suffix."""
+    stem = Path(path).stem
+    return stem[: -len("_demo")] if stem.endswith("_demo") else stem
 
 
 def is_finished_file(path: Path) -> bool:
@@ -274,7 +302,7 @@ def is_finished_file(path: Path) -> bool:
             data = f["data"]
             if "tail_complete" in data.attrs:
                 return bool(data.attrs["tail_complete"])
-            return len(_demo_keys(data)) > 0
+            return len(demo_keys(data)) > 0
     except (DemoFileError, KeyError, OSError):
         return False
 
@@ -309,10 +337,7 @@ def read_demo(path: Path, index: int, images: bool = True) -> DemoData:
 def _split_from_mask(f: h5py.File, key: str) -> str:
     if "mask" not in f:
         return ""
-    for split in f["mask"]:
-        if key.encode() in set(f["mask"][split][()].tolist()):
-            return split
-    return ""
+    return next((split for split in f["mask"] if key in mask_names(f, split)), "")
 
 
 def read_task_identity(path: Path) -> dict:
@@ -321,9 +346,8 @@ def read_task_identity(path: Path) -> dict:
     with _open(path) as f:
         data = f["data"] if "data" in f else None
         attrs = data.attrs if data is not None else {}
-        stem = Path(path).stem
         return {
-            "stem": stem[: -len("_demo")] if stem.endswith("_demo") else stem,
+            "stem": task_name(path),
             "bddl_stem": Path(_text(attrs.get("bddl_file_name", ""))).stem,
             "language": read_language(data) if data is not None else "",
             "task_index": int(attrs.get("tail_task_index", -1)),

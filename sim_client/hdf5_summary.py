@@ -7,8 +7,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from sim_client.hdf5_io import (IMAGE_KEYS, OBS_KEYS, DemoFileError, _demo_keys, _json_attr, _open, _text,
-                                read_language)
+from sim_client.hdf5_io import (IMAGE_KEYS, OBS_KEYS, DemoFileError, _json_attr, _open, _text, demo_keys,
+                                problem_info, read_language)
 
 
 @dataclass
@@ -87,7 +87,7 @@ def _summarise(path: Path) -> FileSummary:
         if "data" not in f or not isinstance(f["data"], h5py.Group):
             raise DemoFileError(f"{path}: not a LIBERO demo file (no 'data' group)")
         data = f["data"]
-        keys = _demo_keys(data)
+        keys = demo_keys(data)
         if not keys:
             raise DemoFileError(f"{path}: not a LIBERO demo file (no data/demo_<i> groups)")
         problems: list[str] = []
@@ -108,7 +108,7 @@ def _summarise(path: Path) -> FileSummary:
             problems.append(f"num_demos attribute says {int(data.attrs['num_demos'])}, file has {len(keys)}")
         if "total" in data.attrs and lengths and int(data.attrs["total"]) != sum(lengths):
             problems.append(f"total attribute says {int(data.attrs['total'])}, demos sum to {sum(lengths)}")
-        problem_name = str(_json_attr(data, "problem_info").get("problem_name", ""))
+        problem_name = str(problem_info(data).get("problem_name", ""))
         lengths = lengths or [0]
         return FileSummary(
             path=str(path), language=read_language(data), problem_name=problem_name,

@@ -8,7 +8,7 @@ import pytest
 from sim_client import demos_cli
 from sim_client.hdf5_io import (
     DemoData, DemoFileError, DemoFileWriter, TaskFileInfo, is_finished_file, read_demo,
-    read_report,
+    read_report, read_task_identity,
 )
 from sim_client.hdf5_summary import summarise
 from sim_client.hdf5_io import tmp_path as tmp_file_of
@@ -156,3 +156,21 @@ def test_non_libero_files_fail_with_one_line(tmp_path, capsys, make):
     err = capsys.readouterr().err.strip()
     assert err.startswith("tail-demos: ") and len(err.splitlines()) == 1
     assert demos_cli.main(["inspect", str(tmp_path / "missing.hdf5")]) == 2
+
+
+@pytest.mark.parametrize("stored", [list("open the top drawer"), ["open", "the", "top", "drawer"]])
+def test_training_reader_and_demo_reader_agree_on_a_list_valued_instruction(tmp_path, stored):
+    """trainer.data reads demonstrations through this module's reader: a list-valued
+    language_instruction (characters, as LIBERO's "".join reads it, or BDDL words) gives one
+    string to both, and demo order, task name and image convention agree too."""
+    from trainer.data import DataConfig, load_task
+
+    path = tmp_path / "KITCHEN_SCENE1_open_the_top_drawer_demo.hdf5"
+    _official_like(path, np.random.default_rng(0))
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["problem_info"] = json.dumps({"language_instruction": stored})
+    task = load_task(path, DataConfig())
+    identity = read_task_identity(path)
+    assert task.instruction == identity["language"] == "open the top drawer"
+    assert task.name == identity["stem"] == "KITCHEN_SCENE1_open_the_top_drawer"
+    assert task.flip and task.demo_keys == ["demo_0", "demo_1"]

@@ -8,12 +8,13 @@ One hdf5 file per task (LIBERO names them `<task_name>_demo.hdf5`):
   data/demo_i/actions (T, 7)
   mask/{train, valid}   optional robomimic-style split (arrays of demo names)
 
+The format is read through sim_client.hdf5_io (demo order, problem_info, image
+convention, masks, task name), the same reader tail-demos uses for its own files.
 Low-dimensional arrays live in memory; images are read by slices from a file handle
 opened once per process, with a bounded per-demo uint8 cache in front of it.
 """
 from __future__ import annotations
 
-import json
 import os
 from collections import OrderedDict
 import dataclasses
@@ -24,9 +25,10 @@ import h5py
 import numpy as np
 import torch
 
+from sim_client.hdf5_io import IMAGE_KEYS, demo_keys, mask_names, problem_info, stored_upside_down, task_name
 from sim_client.libero_file import instruction_text
 
-VIEWS = ("agentview_rgb", "eye_in_hand_rgb")
+VIEWS = IMAGE_KEYS  # the two cameras, in the model's view order
 
 
 class DataError(ValueError):
@@ -62,46 +64,24 @@ class TaskDemos:
     task_index: int = -1          # position in its suite when the file says so (tail-demos)
 
 
-def _demo_number(key: str) -> int:
-    try:
-        return int(key.split("_", 1)[1])
-    except (IndexError, ValueError):
-        return 1 << 30
-
-
 def _instruction(data: h5py.Group, path: str) -> str:
-    raw = data.attrs.get("problem_info")
-    if raw is None:
+    """The task's instruction; the file must state one (sim_client.hdf5_io reads the field)."""
+    if data.attrs.get("problem_info") is None:
         raise DataError(f"{path}: data.attrs['problem_info'] is missing (needs language_instruction)")
-    if isinstance(raw, bytes):
-        raw = raw.decode()
-    try:
-        text = json.loads(raw)["language_instruction"]
-    except (ValueError, KeyError, TypeError):
-        raise DataError(f"{path}: data.attrs['problem_info'] is not JSON with language_instruction") from None
-    return instruction_text(text)  # the one reader of that field (strings, char or word lists)
-
-
-def _stored_upside_down(data: h5py.Group) -> bool:
-    conv = data.attrs.get("macros_image_convention", "opengl")
-    if isinstance(conv, bytes):
-        conv = conv.decode()
-    return str(conv) != "opencv"
+    info = problem_info(data)
+    if "language_instruction" not in info:
+        raise DataError(f"{path}: data.attrs['problem_info'] is not JSON with language_instruction")
+    return instruction_text(info["language_instruction"])  # strings, char or word lists
 
 
 def _split(f: h5py.File, keys: list[str], cfg: DataConfig) -> dict[str, list[int]]:
-    pos = {k: i for i, k in enumerate(keys)}
+    pos = {k: i for i, k in enumerate(keys)}  # keys in demo order, so sorted positions are too
     if "mask" in f and "train" in f["mask"]:
-        def names(ds) -> list[int]:
-            out = []
-            for n in ds[()]:
-                n = n.decode() if isinstance(n, bytes) else str(n)
-                if n in pos:
-                    out.append(pos[n])
-            return sorted(out, key=lambda i: _demo_number(keys[i]))
-        train = names(f["mask/train"])
+        def positions(split: str) -> list[int]:
+            return sorted(pos[n] for n in mask_names(f, split) if n in pos)
+        train = positions("train")
         val_key = next((k for k in ("valid", "val", "validation") if k in f["mask"]), None)
-        val = names(f["mask"][val_key]) if val_key else []
+        val = positions(val_key) if val_key else []
         return {"train": train[: cfg.train_demos], "val": val[: cfg.val_demos]}
     n = len(keys)
     # fewer demos than the paper's 40 + 10: keep a fifth (at least one) for validation
@@ -120,7 +100,7 @@ def load_task(path: str | os.PathLike, cfg: DataConfig) -> TaskDemos:
         if "data" not in f:
             raise DataError(f"{path}: no 'data' group (not a LIBERO-layout file)")
         data = f["data"]
-        keys = sorted((k for k in data if k.startswith("demo")), key=_demo_number)
+        keys = demo_keys(data)
         if not keys:
             raise DataError(f"{path}: no demonstrations under data/")
         states, actions = [], []
@@ -134,9 +114,8 @@ def load_task(path: str | os.PathLike, cfg: DataConfig) -> TaskDemos:
                 raise DataError(f"{path}: data/{k} state is {s.shape[1]}-D, expected joint 7 + gripper 2")
             states.append(s.astype(np.float32))
             actions.append(g["actions"][()].astype(np.float32))
-        name = Path(path).stem
-        name = name[: -len("_demo")] if name.endswith("_demo") else name
-        task = TaskDemos(path, name, _instruction(data, path), _stored_upside_down(data), keys, states, actions)
+        task = TaskDemos(path, task_name(path), _instruction(data, path), stored_upside_down(data), keys, states,
+                         actions)
         task.split = _split(f, keys, cfg)
         task.task_index = int(data.attrs.get("tail_task_index", -1))
         if not bool(data.attrs.get("tail_complete", True)):
