@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import selectors
 import subprocess
 import sys
 import time
@@ -23,6 +22,7 @@ from sim_client.demo_task import (  # noqa: F401 (re-exported for callers and te
     TaskJob, TaskResult, attempt_plan, expert_report_file, render_episode, run_task, task_file,
 )
 from sim_client.hdf5_io import is_finished_file, read_report
+from sim_client.worker_pool import Worker, WorkerPool
 
 
 @dataclass
@@ -90,56 +90,44 @@ def finished_result(job: TaskJob, task_name: str) -> TaskResult | None:
     return result
 
 
-class WorkerPool:
-    """Runs TaskJobs in up to `workers` spawned processes; collects JSON-line events."""
+class TaskPool:
+    """Runs TaskJobs, each in its own spawned process, up to `workers` at a time; passes
+    their JSON-line events on (sim_client.worker_pool)."""
 
     def __init__(self, workers: int, log_dir: Path, on_event: Callable[[TaskJob, dict], None]):
         self.workers, self.log_dir, self.on_event = workers, log_dir, on_event
 
-    def _spawn(self, job: TaskJob) -> subprocess.Popen:
+    def _spawn(self, pool: WorkerPool, job: TaskJob) -> Worker:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{job.suite}_{job.task_index:02d}.log", "w")
         env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-        proc = subprocess.Popen([sys.executable, "-m", "sim_client.demos", "--worker", job.to_json()],
-                                stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, env=env)
+        worker = pool.start([sys.executable, "-m", "sim_client.demos", "--worker", job.to_json()],
+                            env=env, stderr=log, stdin=False)
         log.close()
-        return proc
+        worker.job = (job, [])  # the job, and the result its events brought
+        return worker
 
     def run(self, jobs: list[TaskJob]) -> list[TaskResult]:
-        pending, running, results = list(jobs), {}, []
-        sel = selectors.DefaultSelector()
+        pending, results, pool = list(jobs), [], WorkerPool()
         try:
-            while pending or running:
-                while pending and len(running) < self.workers:
-                    job = pending.pop(0)
-                    proc = self._spawn(job)
-                    running[proc.stdout.fileno()] = (job, proc, bytearray(), [])
-                    sel.register(proc.stdout, selectors.EVENT_READ)
-                for key, _ in sel.select(timeout=1.0):
-                    fd = key.fd
-                    job, proc, buf, found = running[fd]
-                    chunk = os.read(fd, 65536)
-                    buf.extend(chunk)
-                    while b"\n" in buf:
-                        line, _, rest = bytes(buf).partition(b"\n")
-                        buf[:] = rest
-                        self._handle(job, line, found)
-                    if not chunk:  # worker closed its pipe: it is done
-                        sel.unregister(key.fileobj)
-                        proc.wait()
-                        del running[fd]
-                        results.append(found[0] if found else self._crashed(job, proc))
+            while pending or pool.alive():
+                while pending and len(pool.alive()) < self.workers:
+                    self._spawn(pool, pending.pop(0))
+                event = pool.next_event(timeout=1.0)
+                if event is None:
+                    continue
+                worker, kind, msg = event
+                job, found = worker.job
+                if kind == "message":
+                    self._handle(job, msg, found)
+                elif kind == "exit":  # worker closed its pipe: it is done
+                    results.append(found[0] if found else self._crashed(job, worker.proc))
         except BaseException:
-            for _, proc, _, _ in running.values():
-                proc.terminate()
+            pool.terminate()
             raise
         return results
 
-    def _handle(self, job: TaskJob, line: bytes, found: list) -> None:
-        try:
-            event = json.loads(line)
-        except json.JSONDecodeError:
-            return
+    def _handle(self, job: TaskJob, event: dict, found: list) -> None:
         if event.get("event") == "result":
             found.append(TaskResult(**event["result"]))
         elif event.get("event") == "error":
@@ -262,7 +250,7 @@ def generate(cfg: GenerateConfig, task_names: Callable[[str], list[str]] = suite
 
     try:
         if runner is None:
-            fresh = WorkerPool(cfg.workers, Path(cfg.out) / "logs", on_event).run(todo)
+            fresh = TaskPool(cfg.workers, Path(cfg.out) / "logs", on_event).run(todo)
         else:
             fresh = runner(todo, on_event)
     finally:

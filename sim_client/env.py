@@ -207,9 +207,18 @@ class TaskEnv:
             raise EnvError("this TaskEnv was built without cameras (cameras=False)")
         if self._renderer is not None:
             return self._renderer.render_views()
+        self._make_render_context_current()
         s = self.camera_size
         views = [self.sim.render(width=s, height=s, camera_name=c)[::-1] for c in CAMERA_NAMES]
         return np.ascontiguousarray(np.stack(views)).astype(np.uint8, copy=False)
+
+    def _make_render_context_current(self) -> None:
+        """robosuite's offscreen render does not make its own GL context current, so with two
+        envs in one process the second env's context stays current and the first env renders
+        wrong images (measured: mean pixel difference 59 / 255). Bind this env's first."""
+        ctx = getattr(self.sim, "_render_context_offscreen", None)
+        if ctx is not None and getattr(ctx, "gl_ctx", None) is not None:
+            ctx.gl_ctx.make_current()
 
     def low_dim(self) -> dict[str, np.ndarray]:
         """LIBERO's low-dimensional observations of the current state."""

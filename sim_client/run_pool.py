@@ -1,7 +1,8 @@
 """Parallel episode workers for `tail-sim run`, their job protocol, and the run summary.
 
-Workers are separate processes (`tail-sim _worker --config JSON`), so each opens its own
-Zenoh session after it starts. They talk to the parent in JSON lines, never pickle:
+Workers are separate processes (`tail-sim _worker --config JSON`, started through
+sim_client.worker_pool), so each opens its own Zenoh session after it starts. They talk to
+the parent in JSON lines, never pickle:
   worker -> parent (stdout, prefixed RESULT_PREFIX): {"type": "ready"} once the server
       answered, {"type": "result", "report": {...}} per episode, {"type": "fatal", ...}
   parent -> worker (stdin): {"type": "job", "job": {...}} or {"type": "stop"}; EOF = stop.
@@ -13,11 +14,8 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
-import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict, dataclass
@@ -26,6 +24,7 @@ from typing import Any
 
 from sim_client.episode import EpisodeReport, percentiles
 from sim_client.stats import format_rate, rate_record
+from sim_client.worker_pool import Worker, WorkerPool
 
 RESULT_PREFIX = "@@tail-sim "  # marks a worker's protocol lines among library chatter
 
@@ -199,36 +198,6 @@ def worker_main(config: RunConfig) -> int:
 
 # ------------------------------------------------------------------ parent side
 
-class _Worker:
-    def __init__(self, index: int, config: RunConfig, events: queue.Queue):
-        self.index = index
-        cmd = [sys.executable, "-m", "sim_client.cli", "_worker", "--config", run_config_json(config)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                     bufsize=1, start_new_session=False)
-        self.job: EpisodeJob | None = None
-        self.task: int | None = None
-        self.alive = True
-        threading.Thread(target=self._read, args=(events,), daemon=True).start()
-
-    def _read(self, events: queue.Queue) -> None:
-        for line in self.proc.stdout:
-            events.put((self.index, line.rstrip("\n")))
-        events.put((self.index, None))
-
-    def send(self, msg: dict[str, Any]) -> None:
-        try:
-            self.proc.stdin.write(json.dumps(msg) + "\n")
-            self.proc.stdin.flush()
-        except (BrokenPipeError, ValueError, OSError):
-            pass
-
-    def close_stdin(self) -> None:
-        try:
-            self.proc.stdin.close()
-        except (BrokenPipeError, OSError):
-            pass
-
-
 class _Scheduler:
     """Hands a worker more episodes of the task it already has an env for."""
 
@@ -236,14 +205,22 @@ class _Scheduler:
         self.remaining: dict[int, deque[EpisodeJob]] = defaultdict(deque)
         for job in jobs:
             self.remaining[job.task_index].append(job)
+        self.task_of: dict[Worker, int] = {}  # the task each worker last ran (its env's)
 
-    def next_for(self, worker: _Worker, workers: list[_Worker]) -> EpisodeJob | None:
-        if worker.task is not None and self.remaining.get(worker.task):
-            return self.remaining[worker.task].popleft()
+    def next_for(self, worker: Worker, workers: list[Worker]) -> EpisodeJob | None:
+        job = self._pick(worker, workers)
+        if job is not None:
+            self.task_of[worker] = job.task_index
+        return job
+
+    def _pick(self, worker: Worker, workers: list[Worker]) -> EpisodeJob | None:
+        task = self.task_of.get(worker)
+        if task is not None and self.remaining.get(task):
+            return self.remaining[task].popleft()
         busy = defaultdict(int)
         for w in workers:
-            if w.alive and w.task is not None and w is not worker:
-                busy[w.task] += 1
+            if w.alive and w in self.task_of and w is not worker:
+                busy[self.task_of[w]] += 1
         open_tasks = [t for t, q in self.remaining.items() if q]
         if not open_tasks:
             return None
@@ -302,29 +279,29 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
     """Run every job; returns (reports in job order, interrupted)."""
     # a shell starts background jobs with SIGINT ignored; Ctrl-C must still finish the files
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    events: queue.Queue = queue.Queue()
-    workers = [_Worker(i, config, events) for i in range(min(n_workers, len(jobs)))]
+    pool = WorkerPool()
+    cmd = [sys.executable, "-m", "sim_client.cli", "_worker", "--config", run_config_json(config)]
+    workers = [pool.start(cmd, prefix=RESULT_PREFIX) for _ in range(min(n_workers, len(jobs)))]
     scheduler = _Scheduler(jobs)
     reports: dict[str, EpisodeReport] = {}
     last_fatal = ""
     interrupted = False
     bar = _Progress(len(jobs), f"{config.suite}/{config.adapter}")
 
-    def assign(worker: _Worker) -> None:
+    def assign(worker: Worker) -> None:
         job = None if interrupted else scheduler.next_for(worker, workers)
         worker.job = job
         if job is None:
             worker.close_stdin()
         else:
-            worker.task = job.task_index
             worker.send({"type": "job", "job": asdict(job)})
 
-    def handle(index: int, line: str | None) -> None:
+    def handle(event) -> None:
         nonlocal last_fatal
-        worker = workers[index]
-        if line is None:  # the worker's stdout closed: it exited
-            worker.alive = False
-            worker.proc.wait()
+        if event is None:  # nothing for half a second
+            return
+        worker, kind, msg = event
+        if kind == "exit":  # the worker's stdout closed: it exited (the pool reaped it)
             if worker.job is not None and worker.job.session_id not in reports:
                 if worker.proc.returncode == 130:  # it was told to stop before it took this job
                     status, reason = "interrupted", "interrupted before it started"
@@ -334,15 +311,14 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
                 reports[worker.job.session_id] = _missing_report(worker.job, config.suite, status, reason)
                 bar.done(reports[worker.job.session_id])
             return
-        if not line.startswith(RESULT_PREFIX):
-            bar.write(line)  # library chatter from the worker
+        if kind == "chatter":
+            bar.write(msg)  # library chatter from the worker
             return
-        msg = json.loads(line[len(RESULT_PREFIX):])
         if msg["type"] == "ready":
             assign(worker)
         elif msg["type"] == "fatal":
             last_fatal = msg["reason"]
-            bar.write(f"tail-sim: worker {index}: {last_fatal}")
+            bar.write(f"tail-sim: worker {worker.index}: {last_fatal}")
         elif msg["type"] == "result":
             report = EpisodeReport(**msg["report"])
             reports[msg["job"]["session_id"]] = report
@@ -351,11 +327,8 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
             assign(worker)
 
     try:
-        while any(w.alive for w in workers):
-            try:
-                handle(*events.get(timeout=0.5))
-            except queue.Empty:
-                pass
+        while pool.alive():
+            handle(pool.next_event(timeout=0.5))
     except KeyboardInterrupt:
         interrupted = True
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the workers finish their files
@@ -368,11 +341,8 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
                     pass
                 w.close_stdin()
         deadline = time.monotonic() + 60
-        while any(w.alive for w in workers) and time.monotonic() < deadline:
-            try:
-                handle(*events.get(timeout=0.5))
-            except queue.Empty:
-                pass
+        while pool.alive() and time.monotonic() < deadline:
+            handle(pool.next_event(timeout=0.5))
         for w in workers:
             if w.alive:
                 w.proc.kill()

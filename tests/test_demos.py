@@ -284,7 +284,7 @@ def test_worker_process_failure_is_reported(tmp_path):
     jobs = [TaskJob(suite=name, task_index=0, demos=1, valid=0, out=str(tmp_path), max_attempts=1)
             for name in ("no_such_suite", "other_missing_suite", "third_missing_suite")]
     events = []
-    pool = demos.WorkerPool(2, tmp_path / "logs", lambda j, e: events.append((j.suite, e["event"])))
+    pool = demos.TaskPool(2, tmp_path / "logs", lambda j, e: events.append((j.suite, e["event"])))
     results = pool.run(jobs)
     assert sorted(r.suite for r in results) == sorted(j.suite for j in jobs)
     for r in results:

@@ -64,15 +64,6 @@ def _policy_key(spec: dict) -> str:
     return json.dumps([spec, stamps], sort_keys=True)
 
 
-def _make_render_context_current(env) -> None:
-    """robosuite's offscreen render does not make its own GL context current, so with two
-    envs in one process the second env's context stays current and the first env renders
-    wrong images (measured: mean pixel difference 59 / 255). Bind the right one first."""
-    ctx = getattr(getattr(env, "sim", None), "_render_context_offscreen", None)
-    if ctx is not None and getattr(ctx, "gl_ctx", None) is not None:
-        ctx.gl_ctx.make_current()
-
-
 def _recording(act, digest):
     """Wrap policy.act so every action's bytes go into `digest`: two evaluations that
     acted identically have the same digest (how TAIL's BWT = 0 is checked, not assumed)."""
@@ -112,8 +103,7 @@ def main() -> int:
                 spec = get_task(job["suite"], job["task_index"])
                 envs[ekey] = TaskEnv(spec, cameras=True, camera_size=job.get("camera_size", 128),
                                      fast_render=job.get("fast_render", False))
-            envs.move_to_end(ekey)
-            _make_render_context_current(envs[ekey])
+            envs.move_to_end(ekey)  # (each TaskEnv binds its own GL context when it renders)
             digest = hashlib.sha256()
             policy.act = _recording(type(policy).act.__get__(policy), digest)
             report = run_episode(envs[ekey], policy, job["init_index"], job["max_steps"],

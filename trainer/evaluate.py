@@ -1,6 +1,7 @@
 """Success rates in simulation on the held-out init states (LIBERO init states 40-49).
 
-Parallel worker processes (trainer/eval_worker.py) run the episodes through
+Parallel worker processes (trainer/eval_worker.py, started through
+sim_client.worker_pool) run the episodes through
 sim_client's environment wrapper and its local policy back end; they live for the whole
 run so the LIBERO environments they build are reused. Episode e of a task always starts
 from init state 40 + e in a freshly reset env, so re-running an evaluation with the same
@@ -8,16 +9,15 @@ files reproduces it exactly (per-episode action digests show it).
 """
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from sim_client.env import EVAL_INIT  # the held-out init states, never used for demonstrations
 from sim_client.run_pool import placement_seed
+from sim_client.worker_pool import Worker, WorkerPool
 from trainer.eval_worker import PREFIX
 
 
@@ -57,33 +57,13 @@ class EvalResult:
                 "per_task_counts": counts, "episodes": self.episodes}
 
 
-class _Worker:
-    def __init__(self, index: int, log_path: Path | None = None):
-        env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1")
-        env.pop("RANK", None), env.pop("WORLD_SIZE", None), env.pop("LOCAL_RANK", None)
-        if log_path is not None:
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-        self.log = open(log_path, "a") if log_path is not None else subprocess.DEVNULL
-        self.proc = subprocess.Popen([sys.executable, "-m", "trainer.eval_worker"], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=self.log, text=True,
-                                     env=env, cwd=str(Path(__file__).resolve().parent.parent))
-        self.index = index
-
-    def messages(self):
-        for line in self.proc.stdout:
-            if line.startswith(PREFIX):
-                yield json.loads(line[len(PREFIX):])
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.proc.stdin.close()
-                self.proc.wait(timeout=30)
-            except (OSError, subprocess.TimeoutExpired):
-                self.proc.kill()
-                self.proc.wait()
-        if self.log is not subprocess.DEVNULL:
-            self.log.close()
+def _worker_env() -> dict:
+    """An evaluation worker's environment: EGL rendering unless set, one thread, and none of
+    torchrun's variables (a worker is not a rank of the training job)."""
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1")
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
+        env.pop(name, None)
+    return env
 
 
 class Evaluator:
@@ -96,21 +76,32 @@ class Evaluator:
         self.n_workers, self.max_steps, self.fast_render = workers, max_steps, fast_render
         self.placements, self.seed = placements, seed
         self.log_path = log_path
-        self.workers: list[_Worker] = []
-        self.streams: list = []
+        self.pool: WorkerPool | None = None
+        self.logs: list = []  # each worker's stderr (the log file, appended to)
+
+    @property
+    def workers(self) -> list[Worker]:
+        return self.pool.workers if self.pool is not None else []
 
     def _start(self) -> None:
-        if self.workers:
+        """The workers, one at a time, each once it said it is ready (they live until close)."""
+        if self.pool is not None:
             return
-        for i in range(self.n_workers):
-            w = _Worker(i, self.log_path)
-            stream = w.messages()
-            first = next(stream, None)
-            if not first or not first.get("ready"):
+        self.pool = WorkerPool()
+        for _ in range(self.n_workers):
+            if self.log_path is not None:
+                self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            log = open(self.log_path, "a") if self.log_path is not None else subprocess.DEVNULL
+            if log is not subprocess.DEVNULL:
+                self.logs.append(log)
+            w = self.pool.start([sys.executable, "-m", "trainer.eval_worker"], prefix=PREFIX, env=_worker_env(),
+                                stderr=log, cwd=str(Path(__file__).resolve().parent.parent))
+            kind, msg = "chatter", None
+            while kind == "chatter":
+                _, kind, msg = self.pool.next_event()
+            if kind != "message" or not msg.get("ready"):
                 where = f"; see {self.log_path}" if self.log_path else ""
                 raise EvalError(f"an evaluation worker failed to start (python -m trainer.eval_worker){where}")
-            self.workers.append(w)
-            self.streams.append(stream)
 
     def evaluate(self, policy: PolicySpec, suite: str, tasks: list[int], episodes: int) -> EvalResult:
         if episodes < 1 or (self.placements == "held-out" and episodes > len(EVAL_INIT)):
@@ -136,27 +127,25 @@ class Evaluator:
                 jid += 1
         results: dict[int, dict] = {}
         errors: list[str] = []
-
-        def run(i: int) -> None:
-            w, stream = self.workers[i], self.streams[i]
-            for job in per_worker[i]:
-                w.proc.stdin.write(json.dumps({"job": job}) + "\n")
-            w.proc.stdin.flush()
-            for _ in per_worker[i]:
-                msg = next(stream, None)
-                if msg is None:
-                    errors.append(f"evaluation worker {i} exited")
-                    return
+        waiting = {}  # worker -> how many of its jobs have not answered yet
+        for w in self.workers:
+            if not w.alive:
+                errors.append(f"evaluation worker {w.index} exited")
+                continue
+            for job in per_worker[w.index]:
+                w.send({"job": job})
+            waiting[w] = len(per_worker[w.index])
+        while any(waiting.values()):
+            worker, kind, msg = self.pool.next_event()
+            if kind == "exit" and waiting.get(worker):
+                errors.append(f"evaluation worker {worker.index} exited")
+                waiting[worker] = 0
+            elif kind == "message" and waiting.get(worker):
+                waiting[worker] -= 1
                 if "error" in msg:
                     errors.append(msg["error"])
                 else:
                     results[msg["result"]["id"]] = msg["result"]
-
-        threads = [threading.Thread(target=run, args=(i,)) for i in range(len(self.workers))]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join()
         if errors:
             raise EvalError(f"evaluation failed: {errors[0]}")
         episodes_out, per_task = [], {}
@@ -176,9 +165,11 @@ class Evaluator:
         return EvalResult(mean, per_task, episodes_out)
 
     def close(self) -> None:
-        for w in self.workers:
-            w.close()
-        self.workers, self.streams = [], []
+        if self.pool is not None:
+            self.pool.stop(timeout=30)
+        for log in self.logs:
+            log.close()
+        self.pool, self.logs = None, []
 
 
 def match_tasks(suite: str, instructions: list[str], indices: list[int]) -> list[int]:
