@@ -1,10 +1,11 @@
 """What every tail-* command line shares: `--version`, help that shows the module's usage
-examples (its docstring, kept as written), and a quiet end when stdout is a closed pipe
-(`tail-sim inspect FILE | head`)."""
+examples (its docstring, kept as written), a quiet end when stdout is a closed pipe
+(`tail-sim inspect FILE | head`), and the tool's logger (its progress lines on stderr)."""
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 from importlib.metadata import PackageNotFoundError, version
@@ -58,3 +59,29 @@ def run(main: Callable[[list[str] | None], int], argv: list[str] | None = None) 
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_CLOSED_PIPE
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is when a record comes (a test may have replaced it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
+def tool_logger(name: str, prefix: str = "") -> logging.Logger:
+    """The logger of tool `name` (tail-train, tail-sim): INFO and above to stderr as
+    `prefix + message`. Only this logger is set up, once; the root logger is left alone, so
+    library messages are not doubled. tail-serve sets up its own (text or --log-json)."""
+    logger = logging.getLogger(name)
+    if not logger.handlers:
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter(prefix + "%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+    return logger

@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import time
 from pathlib import Path
 
-from policy.command_line import parser, print_json, run, subparser
+from policy.command_line import parser, print_json, run, subparser, tool_logger
 from sim_client.run_pool import RunConfig
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -109,14 +108,7 @@ def _main(argv: list[str] | None = None) -> int:
 
 
 def _setup_logging() -> None:
-    # only our logger: the root logger is left alone so library messages are not doubled
-    logger = logging.getLogger("tail-sim")
-    if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("tail-sim: %(message)s"))
-        logger.addHandler(handler)
-        logger.setLevel(logging.INFO)
-        logger.propagate = False
+    tool_logger("tail-sim", prefix="tail-sim: ")  # what sim_client.episode logs to
 
 
 def cmd_inspect(path: str, as_json: bool = False) -> int:

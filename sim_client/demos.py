@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
+from policy.progress import Progress
 from sim_client.demo_task import (  # noqa: F401 (re-exported for callers and tests)
     TaskJob, TaskResult, attempt_plan, expert_report_file, render_episode, run_task, task_file,
 )
@@ -145,21 +146,18 @@ class TaskPool:
                           error=f"{reason} (log: {log})")
 
 
-class Progress:
-    """Progress on stderr: two tqdm bars on a terminal (expert episodes kept, or attempted
-    with --no-images; demos rendered), plain lines every 30 s in a log file."""
+class DemoProgress:
+    """Progress on stderr (policy.progress): two bars on a terminal (expert episodes kept, or
+    attempted with --no-images; demos rendered), a status line every 30 s in a log file."""
 
     def __init__(self, jobs: list[TaskJob], images: bool, enabled: bool = True):
-        from tqdm import tqdm
-
-        self.tqdm, self.images, self.enabled = tqdm, images, enabled and bool(jobs)
-        self.tty = sys.stderr.isatty()
+        self.images = images
+        self.out = Progress(enabled=enabled and bool(jobs), status=self.status_line)
         self.total, self.tasks = sum(j.demos for j in jobs), len(jobs)
         self.attempts = self.successes = self.kept = self.rendered = self.finished = 0
-        self.started = self.last_line = time.monotonic()
-        bars = dict(file=sys.stderr, disable=not (self.enabled and self.tty), dynamic_ncols=True)
-        self.expert = tqdm(total=self.total, desc="expert", unit="ep", position=0, **bars)
-        self.render = tqdm(total=self.total, desc="render", unit="demo", position=1, **bars) if images else None
+        self.started = time.monotonic()
+        self.expert = self.out.bar(self.total, "expert", unit="ep", position=0)
+        self.render = self.out.bar(self.total, "render", unit="demo", position=1) if images else None
 
     def __call__(self, job: TaskJob, event: dict) -> None:
         kind = event.get("event")
@@ -181,24 +179,19 @@ class Progress:
         elif kind == "error":
             self.finished += 1
             self._say(f"{job.suite} {job.task_index:02d}: failed: {event.get('error')}")
-        if not self.tty and time.monotonic() - self.last_line >= 30:
-            self._say(self.status_line())
+        self.out.tick()
 
     def status_line(self) -> str:
         minutes = (time.monotonic() - self.started) / 60
         render = f", rendered {self.rendered}/{self.total}" if self.images else ""
-        return (f"progress: expert {self.kept}/{self.total} ({self.successes}/{self.attempts} attempts "
-                f"succeeded){render}, {self.finished}/{self.tasks} tasks, {minutes:.1f} min")
+        return (f"tail-demos: progress: expert {self.kept}/{self.total} ({self.successes}/{self.attempts} "
+                f"attempts succeeded){render}, {self.finished}/{self.tasks} tasks, {minutes:.1f} min")
 
     def _say(self, line: str) -> None:
-        if self.enabled:
-            self.tqdm.write(f"tail-demos: {line}", file=sys.stderr)
-            self.last_line = time.monotonic()
+        self.out.say(f"tail-demos: {line}")
 
     def close(self) -> None:
-        self.expert.close()
-        if self.render is not None:
-            self.render.close()
+        self.out.close()
 
 
 def suite_task_names(suite: str) -> list[str]:
@@ -240,7 +233,7 @@ def generate(cfg: GenerateConfig, task_names: Callable[[str], list[str]] = suite
         result.task = result.task or names[job.suite][job.task_index]
         done[(job.suite, job.task_index)] = result
 
-    bars = Progress(todo, cfg.images, enabled=progress)
+    bars = DemoProgress(todo, cfg.images, enabled=progress)
 
     def on_event(job: TaskJob, event: dict) -> None:
         bars(job, event)

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from policy.progress import Progress
 from sim_client.episode import EpisodeReport, percentiles
 from sim_client.stats import format_rate, rate_record
 from sim_client.worker_pool import Worker, WorkerPool
@@ -233,22 +234,16 @@ class _Scheduler:
         return left
 
 
-class _Progress:
-    """A tqdm bar on a terminal; one plain line per finished episode otherwise (logs, pipes)."""
+class _EpisodeProgress:
+    """Finished episodes on a policy.progress bar (terminal), or a line each (logs, pipes)."""
 
     def __init__(self, total: int, label: str):
+        self.progress = Progress()
         self.total, self.finished, self.successes = total, 0, 0
-        self.bar = None
-        if sys.stderr.isatty():
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, desc=label, unit="ep", file=sys.stderr)
+        self.bar = self.progress.bar(total, label, unit="ep")
 
     def write(self, line: str) -> None:
-        if self.bar is not None:
-            self.bar.write(line, file=sys.stderr)
-        else:
-            print(line, file=sys.stderr, flush=True)
+        self.progress.say(line)
 
     def done(self, report: EpisodeReport) -> None:
         self.finished += 1
@@ -256,17 +251,13 @@ class _Progress:
         line = (f"tail-sim: [{self.finished}/{self.total}] task {report.task_index} init "
                 f"{report.init_index}: {report.status}, {report.steps} steps, {report.seconds:.1f} s"
                 + (f" ({report.failure_reason})" if report.status not in EVALUATED else ""))
-        if self.bar is None:
-            self.write(line)
-            return
-        if report.status not in EVALUATED:
+        if not self.progress.tty or report.status not in EVALUATED:
             self.write(line)
         self.bar.update(1)
         self.bar.set_postfix(success=self.successes)
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self.progress.close()
 
 
 def _missing_report(job: EpisodeJob, suite: str, status: str, reason: str) -> EpisodeReport:
@@ -286,7 +277,7 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
     reports: dict[str, EpisodeReport] = {}
     last_fatal = ""
     interrupted = False
-    bar = _Progress(len(jobs), f"{config.suite}/{config.adapter}")
+    bar = _EpisodeProgress(len(jobs), f"{config.suite}/{config.adapter}")
 
     def assign(worker: Worker) -> None:
         job = None if interrupted else scheduler.next_for(worker, workers)

@@ -218,8 +218,8 @@ def _run(args) -> int:
                                  train=_train_config(args), data_cfg=_data_config(args), eval_every=args.eval_every,
                                  eval_episodes=args.eval_episodes, packnet_finetune_epochs=args.packnet_finetune_epochs,
                                  eval_placements=args.eval_placements)
-            log = (lambda m: print(m, file=sys.stderr, flush=True)) if info.is_main else (lambda m: None)
-            results = run_continual(cc, info, args.workers, args.episode_steps, args.fast_render, log)
+            results = run_continual(cc, info, args.workers, args.episode_steps, args.fast_render,
+                                    lambda m: commands.log(info, m))
             if info.is_main:
                 print((out / "table.md").read_text())
                 print(f"wrote {out / 'results.json'}, {out / 'table.md'}, {out / 'success.png'}, {out / 'loss.png'}")

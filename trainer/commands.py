@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from adapters.file import SUFFIX as ADAPTER_SUFFIX, load_adapter
 from adapters.merge import merge_lora
 from policy.checkpoint import FORMAT as BASE_FORMAT, FORMAT_VERSION as BASE_FORMAT_VERSION
 from policy.checkpoint import CheckpointError, load_base, save_base
+from policy.command_line import tool_logger
 from policy.safetensors_io import read_tail_file
 from policy.config import preset
 from policy.model import TAILPolicy
@@ -25,9 +25,12 @@ from trainer.methods import parse_method, pretrain_learner
 from trainer.stage import train_stage
 
 
+LOG = tool_logger("tail-train")  # the progress lines of every tail-train command, on stderr
+
+
 def log(info: DistInfo, msg: str) -> None:
-    if info.is_main:
-        print(msg, file=sys.stderr, flush=True)
+    if info.is_main:  # one line per step of the job, not one per rank
+        LOG.info(msg)
 
 
 def build_model(preset_name: str, overrides: dict, seed: int) -> TAILPolicy:

@@ -17,7 +17,6 @@ eval/ (the weights under evaluation); state/ (resume state, method state per sta
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 
 from adapters.file import SUFFIX as ADAPTER_SUFFIX, load_adapter
 from policy.checkpoint import load_base
+from policy.command_line import tool_logger
 from policy.files import atomic_copy
 from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
@@ -37,6 +37,8 @@ from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import TrainConfig
 from trainer.methods import MethodSpec
 from trainer.stage import Stage, train_stage
+
+LOG = tool_logger("tail-train")  # the same logger as trainer.commands'
 
 
 @dataclass
@@ -147,8 +149,8 @@ class MethodRun:
             res = self.evaluator.evaluate(policy, suite, self.data[suite].sim_tasks, self.cc.eval_episodes)
             result = res.success
             wins = sum(e["success"] for e in res.episodes)
-            print(f"  {self.spec.name}: {policy.label} on {suite}: {format_rate(wins, len(res.episodes))} "
-                  f"episodes succeeded (Wilson 95%)", file=sys.stderr, flush=True)
+            LOG.info(f"  {self.spec.name}: {policy.label} on {suite}: {format_rate(wins, len(res.episodes))} "
+                     f"episodes succeeded (Wilson 95%)")
             if record is not None:
                 record.append({"suite": suite, "policy": policy.label, "artefact": Path(policy.artefact).name
                                if policy.artefact else None, "successes": wins, "episodes": len(res.episodes),
@@ -223,12 +225,12 @@ class MethodRun:
                 st["val_loss"].append(engine.validate(sd.val))
                 if self.info.is_main:  # one line per epoch, also when the bars are off or piped
                     val = st["val_loss"][-1]
-                    print(f"  {self.spec.name}/{suite} epoch {epoch + 1}/{cc.train.epochs}: train loss "
-                          f"{st['train_loss'][-1]:.3f}, val loss {'-' if val is None else f'{val:.3f}'}, "
-                          f"{time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+                    LOG.info(f"  {self.spec.name}/{suite} epoch {epoch + 1}/{cc.train.epochs}: train loss "
+                             f"{st['train_loss'][-1]:.3f}, val loss {'-' if val is None else f'{val:.3f}'}, "
+                             f"{time.monotonic() - t0:.0f} s")
                 if (epoch + 1) % cc.eval_every and epoch + 1 != cc.train.epochs:
                     continue
-                self._evaluate_and_keep(k, suite, model, learner, st, epoch + 1, eval_file, meta)
+                self._evaluate_and_keep(suite, model, learner, st, epoch + 1, eval_file, meta)
                 st["epoch"] = epoch + 1
                 # a new file per evaluation, named in the progress: a kill between the two
                 # writes leaves the progress pointing at the state it describes
@@ -261,7 +263,7 @@ class MethodRun:
             return success
         return -val_loss if val_loss is not None else -math.inf
 
-    def _evaluate_and_keep(self, k, suite, model, learner, st, epoch, eval_file, meta) -> None:
+    def _evaluate_and_keep(self, suite, model, learner, st, epoch, eval_file, meta) -> None:
         if self.info.is_main:
             art.write_artefact(eval_file, model, learner, self.base_fp, suite, self.data[suite].tasks, meta,
                                {"epoch": epoch})
@@ -303,8 +305,7 @@ class MethodRun:
         for e in range(epochs):
             st["train_loss"].append(ft.train_epoch(self.cc.train.epochs + e))
             st["val_loss"].append(ft.validate(self.data[suite].val))
-        self._evaluate_and_keep(stage.index, suite, stage.model, stage.learner, st, self.cc.train.epochs + epochs,
-                                eval_file, meta)
+        self._evaluate_and_keep(suite, stage.model, stage.learner, st, self.cc.train.epochs + epochs, eval_file, meta)
 
     def _end_of_stage(self, stage: Stage) -> None:
         """Method state after the stage (EWC: Fisher at the kept model; PackNet: owners)."""

@@ -9,14 +9,13 @@ augmentations and, after the gradient all-reduce, the same update.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from tqdm import tqdm
 
+from policy.progress import Progress
 from trainer.augment import AugmentConfig, augment
 from policy.gmm import gmm_mode_mean
 from trainer.data import WindowDataset, collate
@@ -169,9 +168,9 @@ class Engine:
                              len(self.replay) if self.replay is not None else 0)
         batches = [b for b in batches if len(b) >= info.world]
         loss_sum, count = torch.zeros(()), torch.zeros(())
-        bar = tqdm(total=len(batches), desc=f"epoch {epoch + 1}/{self.epochs}", leave=False, file=sys.stderr,
-                   disable=not (cfg.progress and info.is_main), dynamic_ncols=True,
-                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line per 30 s, not per step
+        progress = Progress(enabled=cfg.progress and info.is_main)
+        bar = progress.bar(len(batches), f"epoch {epoch + 1}/{self.epochs}", leave=False,
+                           in_logs=True)  # a log file gets a line per 30 s, not per step
         for i, raw in enumerate(self._loader(batches, self.data)):
             if cfg.max_steps is not None and self.step >= cfg.max_steps:
                 break
