@@ -59,7 +59,7 @@ class FrozenLinear:
         return self.weight.t() if self.transposed else self.weight
 
     def with_weight(self, weight: torch.Tensor) -> "FrozenLinear":
-        """Same bias and layout, another (out, in) weight (e.g. with a LoRA merged in)."""
+        """Same bias and layout, another (out, in) weight (e.g. with an adapter's delta merged in)."""
         return FrozenLinear(weight, self.bias, self.transposed)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -107,7 +107,7 @@ class Attention(nn.Module):
         fused = self._fused()
         if fused is not None:
             merged = adapter.merged_qkv(self.site, fused[0]) if adapter is not None else None
-            if merged is not None:  # the adapter's LoRA already in the weight
+            if merged is not None:  # the adapter's parallel deltas (LoRA) already in the weight
                 qkv = merged(x)
             else:
                 qkv = fused[0](x)  # (B, N, 3C)
