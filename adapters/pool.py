@@ -78,11 +78,11 @@ class _ModuleRows(Mapping):
 
 class _PoolRows(AdapterWeights):
     """A batch's per-row view of an AdapterPool. Without autograd (serving), parallel (LoRA),
-    sequential (bottleneck) and fusion/head matrices are applied per run of consecutive rows that share an adapter,
-    straight from the pool's slices; prefixes and vectors are gathered by slot index on first
-    use. LoRA over more than MAX_SEGMENTS runs is gathered per row instead (16 rows of 8
-    adapters, one vision block: 120 us against 170 us in runs). With autograd, every tensor
-    is gathered (the plain batched path)."""
+    sequential (bottleneck) and fusion/head matrices are applied per run of consecutive rows
+    that share an adapter, straight from the pool's slices; prefixes and vectors are gathered
+    by slot index on first use. LoRA over more than MAX_SEGMENTS runs is gathered per row
+    instead (16 rows of 8 adapters, one vision block: 120 us against 170 us in runs). With
+    autograd, every tensor is gathered (the plain batched path)."""
 
     MAX_SEGMENTS = 2
 
@@ -138,7 +138,8 @@ class _PoolRows(AdapterWeights):
         if torch.is_grad_enabled():
             return super().sequential(site, h)
         kinds = self._pool.stacked.sites.get(site, {})
-        present = [(name, kind) for name, kind in kinds_of_style(kinds, "sequential") if (site, name) in self._site_kinds]
+        present = [(name, kind) for name, kind in kinds_of_style(kinds, "sequential")
+                   if (site, name) in self._site_kinds]
         if not present:
             return h
         g, out = h.shape[0] // self._n, h.clone()
