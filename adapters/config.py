@@ -9,7 +9,21 @@ from adapters.bottleneck import BottleneckConfig, roboadapter_config
 from adapters.lora import LoRAConfig
 from adapters.prefix import PrefixConfig
 
+# The registered kinds an AdapterConfig has a field for (each field is named as its kind and
+# holds its config_cls); adding a kind: docs/INTERFACES.md, "Adding an adapter kind".
 TAIL_KINDS = ("lora", "prefix", "bottleneck", "roboadapter")
+
+
+def method_kinds(method: str) -> tuple[str, ...]:
+    """A method name as its adapter kinds: 'lora+prefix' -> ('lora', 'prefix'); 'fpf'
+    (frozen pretrained features, the adapter with no kinds) -> (). Parts are stripped and
+    kept as written (empty ones too): callers validate."""
+    return () if method == "fpf" else tuple(k.strip() for k in method.split("+"))
+
+
+def method_name(kinds) -> str:
+    """The inverse of method_kinds: ('lora', 'prefix') -> 'lora+prefix'; () -> 'fpf'."""
+    return "+".join(kinds) or "fpf"
 
 
 @dataclass(frozen=True)
@@ -43,12 +57,11 @@ class AdapterConfig:
 
         'fpf' (frozen pretrained features) is the adapter with no kinds: only its own
         fusion module and policy head."""
-        kinds = () if method == "fpf" else tuple(k.strip() for k in method.split("+") if k.strip())
-        return cls(kinds=kinds, **overrides)
+        return cls(kinds=tuple(k for k in method_kinds(method) if k), **overrides)
 
     @property
     def method(self) -> str:
-        return "+".join(self.kinds) or "fpf"
+        return method_name(self.kinds)
 
     def kind_config(self, kind: str, tower: str):
         cfg = getattr(self, kind)
@@ -62,11 +75,10 @@ class AdapterConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "AdapterConfig":
         d = dict(d)
-        sub = {"lora": LoRAConfig, "prefix": PrefixConfig, "bottleneck": BottleneckConfig, "roboadapter": BottleneckConfig}
-        for name, kls in sub.items():
+        for name in TAIL_KINDS:
             if name in d:
                 v = {k: tuple(x) if isinstance(x, list) else x for k, x in d[name].items()}
-                d[name] = kls(**v)
+                d[name] = get_kind(name).config_cls(**v)
         for name in ("kinds", "towers"):
             if name in d:
                 d[name] = tuple(d[name])
