@@ -8,6 +8,8 @@ Writers write NAME.safetensors.tmp and rename it; readers ignore every other suf
 """
 from __future__ import annotations
 
+import functools
+import json
 import time
 from pathlib import Path
 
@@ -16,7 +18,8 @@ import torch
 from adapters.adapter_set import AdapterSet, adapter_tensor_shapes, tower_shapes
 from adapters.config import AdapterConfig
 from policy.config import PolicyConfig
-from policy.safetensors_io import FileFormatError, non_finite, read_tail_file, save_file
+from policy.safetensors_io import (FileFormatError, check_format, non_finite, parse_header, read_tail_file,
+                                  save_file)
 
 FORMAT = "tail-adapter"
 FORMAT_VERSION = 1
@@ -70,47 +73,93 @@ def load_adapter(path: str | Path, base_fingerprint: str | None = None,
     data: the file's bytes, when the caller has read them (path then only names the file)."""
     name = Path(path).name
     tensors, meta = read_tail_file(Path(path), FORMAT, FORMAT_VERSION, "adapter file", AdapterFileError, data)
-    if base_fingerprint is not None and meta.get("base_fingerprint") != base_fingerprint:
-        found = str(meta.get("base_fingerprint"))[:64]
-        raise AdapterFileError(f"{name}: trained for base {found!r}, this base is {base_fingerprint!r}")
-    try:
-        cfg = AdapterConfig.from_dict(meta["config"])
-        declared = PolicyConfig.from_dict(meta["base_config"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise AdapterFileError(f"{name}: bad adapter config in metadata ({_line(exc)})") from None
-    if policy_cfg is not None and declared != policy_cfg:
-        diff = [k for k, v in policy_cfg.to_dict().items() if declared.to_dict().get(k) != v]
-        raise AdapterFileError(f"{name}: made for a base with another config ({', '.join(diff[:4])} differ) "
-                               f"than the one served")
-    try:
-        expected = expected_tensor_shapes(policy_cfg or declared, cfg)
-    except Exception as exc:  # a config the adapter kinds cannot lay out on this base
-        raise AdapterFileError(f"{name}: adapter config does not fit the base "
-                               f"({type(exc).__name__}: {_line(exc)})") from None
-    _check_sizes(name, expected, policy_cfg or declared)
-    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-    if missing:
-        raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")
-    if extra:
-        raise AdapterFileError(f"{name}: {len(extra)} unexpected tensors (first: {extra[0]})")
-    for k, shape in expected.items():
-        if tuple(tensors[k].shape) != tuple(shape):
-            raise AdapterFileError(f"{name}: tensor {k} has shape {tuple(tensors[k].shape)}, expected {tuple(shape)}")
+    check_layout(name, {k: tuple(t.shape) for k, t in tensors.items()}, meta, base_fingerprint, policy_cfg)
     bad = non_finite(tensors)
     if bad:
         raise AdapterFileError(f"{name}: tensor {bad} holds NaN or inf")
     return tensors, meta
 
 
-def _check_sizes(name: str, expected: dict[str, tuple[int, ...]], policy_cfg: PolicyConfig) -> None:
+def inspect_adapter(name: str, head: bytes, file_size: int, base_fingerprint: str | None = None,
+                    policy_cfg: PolicyConfig | None = None) -> dict:
+    """Every check of load_adapter that the header alone allows (format, fingerprint, config,
+    tensor names and shapes, byte ranges against the file's size), from the file's first
+    8 + N bytes `head`; -> the metadata. Not checked: the values (NaN/inf), read at load."""
+    try:
+        shapes, meta = parse_header(head, name, file_size)
+    except FileFormatError as exc:
+        raise AdapterFileError(str(exc)) from None
+    check_format(meta, name, FORMAT, FORMAT_VERSION, "adapter file", AdapterFileError)
+    check_layout(name, {k: shape for k, (_, shape) in shapes.items()}, meta, base_fingerprint, policy_cfg)
+    return meta
+
+
+def check_layout(name: str, shapes: dict[str, tuple[int, ...]], meta: dict, base_fingerprint: str | None,
+                 policy_cfg: PolicyConfig | None) -> None:
+    """The base fingerprint, the declared configs and every tensor's name and shape."""
+    if base_fingerprint is not None and meta.get("base_fingerprint") != base_fingerprint:
+        found = str(meta.get("base_fingerprint"))[:64]
+        raise AdapterFileError(f"{name}: trained for base {found!r}, this base is {base_fingerprint!r}")
+    try:
+        cfg_key = json.dumps(meta["config"], sort_keys=True)
+        base_key = json.dumps(meta["base_config"], sort_keys=True)
+        declared = _policy_config(base_key)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise AdapterFileError(f"{name}: bad adapter config in metadata ({_line(exc)})") from None
+    if policy_cfg is not None and declared != policy_cfg:
+        diff = [k for k, v in policy_cfg.to_dict().items() if declared.to_dict().get(k) != v]
+        raise AdapterFileError(f"{name}: made for a base with another config ({', '.join(diff[:4])} differ) "
+                               f"than the one served")
+    expected = _expected_shapes(name, json.dumps((policy_cfg or declared).to_dict(), sort_keys=True), cfg_key)
+    missing, extra = sorted(set(expected) - set(shapes)), sorted(set(shapes) - set(expected))
+    if missing:
+        raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")
+    if extra:
+        raise AdapterFileError(f"{name}: {len(extra)} unexpected tensors (first: {extra[0]})")
+    for k, shape in expected.items():
+        if tuple(shapes[k]) != tuple(shape):
+            raise AdapterFileError(f"{name}: tensor {k} has shape {tuple(shapes[k])}, expected {tuple(shape)}")
+
+
+@functools.lru_cache(maxsize=64)
+def _policy_config(base_key: str) -> PolicyConfig:
+    return PolicyConfig.from_dict(json.loads(base_key))
+
+
+# Laying out a config's shapes builds modules (on the meta device): a folder of many files
+# shares a handful of configs, so each is laid out once. Keyed by the configs' JSON.
+@functools.lru_cache(maxsize=64)
+def _layout(policy_key: str, cfg_key: str) -> tuple[dict[str, tuple[int, ...]] | None, str]:
+    """-> (expected shapes, '') or (None, the reason they cannot be laid out)."""
+    policy_cfg = PolicyConfig.from_dict(json.loads(policy_key))
+    try:
+        cfg = AdapterConfig.from_dict(json.loads(cfg_key))
+    except (KeyError, TypeError, ValueError) as exc:
+        return None, f"bad adapter config in metadata ({_line(exc)})"
+    try:
+        expected = expected_tensor_shapes(policy_cfg, cfg)
+    except Exception as exc:  # a config the adapter kinds cannot lay out on this base
+        return None, f"adapter config does not fit the base ({type(exc).__name__}: {_line(exc)})"
+    return expected, _oversized(expected, policy_cfg)
+
+
+def _expected_shapes(name: str, policy_key: str, cfg_key: str) -> dict[str, tuple[int, ...]]:
+    expected, reason = _layout(policy_key, cfg_key)
+    if reason:
+        raise AdapterFileError(f"{name}: {reason}")
+    return expected
+
+
+def _oversized(expected: dict[str, tuple[int, ...]], policy_cfg: PolicyConfig) -> str:
     """No adapter dimension (rank, prefix tokens, bottleneck) beyond 4x the base's widest layer:
     serving expands them (prefix keys/values are tokens x 2 widths), so a small file with an
-    absurd hyperparameter would make the server allocate without bound."""
+    absurd hyperparameter would make the server allocate without bound. -> the reason, or ''."""
     limit = 4 * max(width for _, width in tower_shapes(policy_cfg).values())
     for k, shape in expected.items():
         if not k.startswith(("fusion.", "head.")) and shape and max(shape) > limit:
-            raise AdapterFileError(f"{name}: tensor {k} would have shape {tuple(shape)}, a dimension over "
-                                   f"{limit} (4x the base's widest layer): not an adapter for this base")
+            return (f"tensor {k} would have shape {tuple(shape)}, a dimension over "
+                    f"{limit} (4x the base's widest layer): not an adapter for this base")
+    return ""
 
 
 def _line(exc: BaseException) -> str:

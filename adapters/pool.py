@@ -5,6 +5,12 @@ pool is built when a version it lacks arrives, and each batch takes its rows by 
 the way multi-LoRA servers (S-LoRA, Punica) gather from a resident pool instead of stacking
 each batch's adapters anew. The per-row view is an `AdapterWeights`, so the model code is
 the same as for one adapter or for training.
+
+Building a pool stacks every member (32 small-preset adapters: 150-400 ms here); an
+adapter that arrives later is written into one slot instead (`assign`, about a
+millisecond), a free one or a leaving member's, as long as the pool's layout holds it
+(its tensors exist in the pool and are no larger). `layout_of` keeps a pool's layout for
+the next build, so a layout once seen keeps taking new adapters by slot.
 """
 from __future__ import annotations
 
@@ -13,7 +19,7 @@ from collections.abc import Mapping
 import torch
 
 from adapters.bottleneck import bottleneck_apply
-from adapters.weights import AdapterWeights, stack_adapters
+from adapters.weights import MODULE_PREFIXES, AdapterWeights, stack_adapters
 
 
 class _RowsOf(Mapping):
@@ -164,19 +170,82 @@ class AdapterPool:
     (same zero padding, same base fusion/head for rows without their own), restricted to
     the sites and kinds that some row of that batch uses."""
 
-    def __init__(self, model, adapters: dict):
+    def __init__(self, model, adapters: dict, free_slots: int = 0, layout: AdapterWeights | None = None):
+        """free_slots: empty slots kept for `assign`; layout: zero weights whose tensors the
+        pool must also hold (`layout_of` an earlier pool), in one slot no row reads."""
         self.keys = list(adapters)
         self.slot = {k: i + 1 for i, k in enumerate(self.keys)}
         weights = [adapters[k] for k in self.keys]
-        self.stacked = stack_adapters(model, [None] + weights)
-        self._uses = {}
-        for k, w in zip(self.keys, weights):
-            site_kinds = {(site, kind) for site, kinds in w.sites.items() for kind in kinds} if w is not None else set()
-            modules = {m for m, p in w.modules.items() if p} if w is not None else set()
-            lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if kind == "lora"}
-            self._uses[k] = (site_kinds, modules, lora)
-        for site in {s for _, _, lora in self._uses.values() for s in lora}:
+        extra = [layout] if layout is not None else []
+        self.stacked = stack_adapters(model, [None] + weights + extra + [None] * free_slots)
+        first_free = len(weights) + len(extra) + 1
+        self._free = list(range(first_free, first_free + free_slots))
+        self._base_modules = {mod: {k: p.detach() for k, p in getattr(model, mod).named_parameters()}
+                              for mod in ("fusion", "head")}
+        self._uses = {k: _uses_of(w) for k, w in zip(self.keys, weights)}
+        for site in {s for _, _, lora in self._uses.values() for s in lora} | (_uses_of(layout)[2] if layout else set()):
             self.stacked.qkv_lora(site)  # fused q/v factors once per pool, gathered per batch
+
+    def has_free_slot(self) -> bool:
+        return bool(self._free)
+
+    def release(self, key) -> None:
+        """The slot of `key` becomes free (its contents stay until reassigned; no row reads it)."""
+        slot = self.slot.pop(key, None)
+        if slot is not None:
+            self.keys.remove(key)
+            self._uses.pop(key, None)
+            self._free.append(slot)
+
+    def fits(self, weights: AdapterWeights) -> bool:
+        """Every tensor of `weights` has a place in the pool's layout (same rank, no larger)."""
+        stacked = self.stacked.tensors
+        for name, t in weights.tensors.items():
+            s = stacked.get(name)
+            if s is None or s.dim() != t.dim() + 1 or any(a > b for a, b in zip(t.shape, s.shape[1:])):
+                return False
+        return True
+
+    def assign(self, key, weights: AdapterWeights) -> bool:
+        """Write `weights` into a free slot as member `key`; False (nothing changed) when no
+        slot is free or the layout cannot hold it. Rows already handed out must not be used
+        again (they may have gathered the old slot)."""
+        if not self._free or not self.fits(weights):
+            return False
+        slot = self._free.pop()
+        with torch.no_grad():
+            for name, s in self.stacked.tensors.items():
+                if name.endswith(".prefix.mask"):
+                    kv = weights.tensors.get(name[: -len("mask")] + "kv")
+                    s[slot] = False
+                    if kv is not None:
+                        s[slot, : kv.shape[0]] = True
+                    continue
+                t, dst = weights.tensors.get(name), s[slot]
+                if t is None and name.startswith(MODULE_PREFIXES):   # a row without its own copy: the base's
+                    mod, _, param = name.partition(".")
+                    dst.copy_(self._base_modules[mod][param])
+                elif t is None:
+                    dst.zero_()                                       # zeros are exactly "no adapter here"
+                elif tuple(t.shape) == tuple(dst.shape):
+                    dst.copy_(t)
+                else:
+                    dst.zero_()
+                    dst[tuple(slice(0, n) for n in t.shape)].copy_(t)
+            for site, fused in self.stacked._qkv.items():
+                if fused is not None:
+                    own = _slot_view(self.stacked, site, slot).qkv_lora(site)
+                    for dst, src in zip(fused, own):
+                        dst[slot].copy_(src)
+        self.keys.append(key)
+        self.slot[key] = slot
+        self._uses[key] = _uses_of(weights)
+        return True
+
+    def layout_of(self) -> AdapterWeights:
+        """Zero weights with every tensor of this pool's layout (for the next build)."""
+        return AdapterWeights({name: torch.zeros(t.shape[1:], dtype=t.dtype)
+                               for name, t in self.stacked.tensors.items() if not name.endswith(".prefix.mask")})
 
     def __contains__(self, key) -> bool:
         return key in self.slot
@@ -195,3 +264,20 @@ class AdapterPool:
             modules |= m
             lora |= q
         return _PoolRows(self, keys, idx, site_kinds, modules, lora)
+
+
+def _uses_of(w: AdapterWeights | None) -> tuple[set, set, set]:
+    """(site, kind) pairs, modules with own copies, LoRA block sites of one adapter."""
+    if w is None:
+        return set(), set(), set()
+    site_kinds = {(site, kind) for site, kinds in w.sites.items() for kind in kinds}
+    modules = {m for m, p in w.modules.items() if p}
+    lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if kind == "lora"}
+    return site_kinds, modules, lora
+
+
+def _slot_view(stacked: AdapterWeights, block_site: str, slot: int) -> AdapterWeights:
+    """One slot's q/v LoRA tensors of a block, as unbatched weights (to fuse them)."""
+    names = {n: t[slot] for n, t in stacked.tensors.items()
+             if n.startswith((f"{block_site}.q.lora.", f"{block_site}.v.lora."))}
+    return AdapterWeights(names)

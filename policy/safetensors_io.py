@@ -47,20 +47,40 @@ def read_file(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
 def parse_file(data: bytes, name: str) -> tuple[dict[str, torch.Tensor], dict]:
     """read_file on bytes already read (e.g. by a caller that checked the file first).
     Reasons never quote the bytes of a file that is not a safetensors file."""
-    if len(data) < 8:
-        raise FileFormatError(f"{name}: truncated ({len(data)} bytes, not a safetensors file)")
-    (n,) = struct.unpack("<Q", data[:8])
+    _, meta = parse_header(data, name, len(data))
+    try:
+        tensors = st_load(data)
+    except Exception as exc:  # safetensors' own errors, already narrowed by the checks above
+        raise FileFormatError(f"{name}: unreadable tensor data ({str(exc).splitlines()[0]})") from None
+    return tensors, meta
+
+
+def header_length(first8: bytes, name: str, file_size: int) -> int:
+    """The JSON header's length from a file's first 8 bytes, checked against the file's size."""
+    if len(first8) < 8 or file_size < 8:
+        raise FileFormatError(f"{name}: truncated ({file_size} bytes, not a safetensors file)")
+    (n,) = struct.unpack("<Q", first8[:8])
     if n > MAX_HEADER:
         raise FileFormatError(f"{name}: not a safetensors file (its first 8 bytes are no header length)")
-    if 8 + n > len(data):
-        raise FileFormatError(f"{name}: truncated (header needs {8 + n} bytes, file has {len(data)})")
+    if 8 + n > file_size:
+        raise FileFormatError(f"{name}: truncated (header needs {8 + n} bytes, file has {file_size})")
+    return n
+
+
+def parse_header(head: bytes, name: str, file_size: int) -> tuple[dict[str, tuple[str, tuple[int, ...]]], dict]:
+    """The checks of parse_file that need only the first 8 + N bytes (`head`) and the file's
+    size: -> ({tensor name: (dtype, shape)}, TAIL metadata). What an index of many files
+    reads without loading a tensor."""
+    n = header_length(head, name, file_size)
+    if len(head) < 8 + n:
+        raise FileFormatError(f"{name}: truncated (header needs {8 + n} bytes, {len(head)} read)")
     try:
-        header = json.loads(data[8:8 + n])
+        header = json.loads(head[8:8 + n])
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise FileFormatError(f"{name}: not a safetensors file (header is not JSON)") from None
     if not isinstance(header, dict):
         raise FileFormatError(f"{name}: not a safetensors file (header is not an object)")
-    end = 0
+    end, shapes = 0, {}
     for key, info in header.items():
         if key == "__metadata__":
             continue
@@ -70,28 +90,36 @@ def parse_file(data: bytes, name: str) -> tuple[dict[str, torch.Tensor], dict]:
             for d in info["shape"]:
                 count *= d
             width = _DTYPE_BYTES[info["dtype"]]
+            shapes[key] = (info["dtype"], tuple(int(d) for d in info["shape"]))
         except (KeyError, TypeError, ValueError):
             raise FileFormatError(f"{name}: malformed header entry for tensor {key!r}") from None
         if stop - start != count * width:
             raise FileFormatError(f"{name}: tensor {key!r} byte range does not match its shape")
         end = max(end, stop)
-    body = len(data) - 8 - n
+    body = file_size - 8 - n
     if body < end:
         raise FileFormatError(f"{name}: truncated (tensor data needs {end} bytes, file has {body})")
     if body > end:
         raise FileFormatError(f"{name}: {body - end} unexpected trailing bytes after the tensor data")
-    raw_meta = (header.get("__metadata__") or {}).get("tail")
+    metadata = header.get("__metadata__") or {}
+    raw_meta = metadata.get("tail") if isinstance(metadata, dict) else None
     if raw_meta is None:
         raise FileFormatError(f"{name}: foreign safetensors file (no TAIL metadata)")
     try:
         meta = json.loads(raw_meta)
-    except json.JSONDecodeError:
+    except (TypeError, json.JSONDecodeError):
         raise FileFormatError(f"{name}: TAIL metadata is not valid JSON") from None
-    try:
-        tensors = st_load(data)
-    except Exception as exc:  # safetensors' own errors, already narrowed by the checks above
-        raise FileFormatError(f"{name}: unreadable tensor data ({str(exc).splitlines()[0]})") from None
-    return tensors, meta
+    if not isinstance(meta, dict):
+        raise FileFormatError(f"{name}: TAIL metadata is not a JSON object")
+    return shapes, meta
+
+
+def check_format(meta: dict, name: str, fmt: str, version: int, what: str, error: type[FileFormatError]) -> None:
+    """The format name and version check every TAIL file kind shares."""
+    if meta.get("format") != fmt:
+        raise error(f"{name}: not a TAIL {what} (format {meta.get('format')!r})")
+    if meta.get("format_version") != version:
+        raise error(f"{name}: {what} format version {meta.get('format_version')!r} is not supported (expected {version})")
 
 
 def read_tail_file(path: Path, fmt: str, version: int, what: str, error: type[FileFormatError],
@@ -102,15 +130,15 @@ def read_tail_file(path: Path, fmt: str, version: int, what: str, error: type[Fi
         tensors, meta = read_file(Path(path)) if data is None else parse_file(data, name)
     except FileFormatError as exc:
         raise error(str(exc)) from None
-    if meta.get("format") != fmt:
-        raise error(f"{name}: not a TAIL {what} (format {meta.get('format')!r})")
-    if meta.get("format_version") != version:
-        raise error(f"{name}: {what} format version {meta.get('format_version')!r} is not supported (expected {version})")
+    check_format(meta, name, fmt, version, what, error)
     return tensors, meta
 
 
 def non_finite(tensors: dict[str, torch.Tensor]) -> str | None:
     """Name of the first tensor holding NaN or inf, else None."""
+    floats = [t.reshape(-1) for t in tensors.values() if t.is_floating_point() and t.numel()]
+    if floats and len({t.dtype for t in floats}) == 1 and torch.isfinite(torch.cat(floats)).all():
+        return None   # one pass over all of them (one call per tensor costs more than the check)
     for k in sorted(tensors):
         t = tensors[k]
         if t.is_floating_point() and not torch.isfinite(t).all():

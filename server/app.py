@@ -3,7 +3,9 @@
 Endpoints (namespace `tail` by default; see server.protocol for the schema):
   <ns>/replica/<id>/act       queryable: ActRequest -> ActReply | ErrorReply (what PolicyClient uses)
   <ns>/act                    the same, declared complete: a plain get reaches one replica
-  <ns>/replica/<id>/adapters, <ns>/adapters    queryable: the adapter listing (info)
+  <ns>/replica/<id>/adapters, <ns>/adapters    queryable: the adapter listing (info; paged:
+                              `?offset=N;limit=M`, at most LISTING_PAGE rows a reply)
+  <ns>/replica/<id>/metrics,  <ns>/metrics     queryable: per-adapter metrics (info)
   <ns>/replica/<id>/health,   <ns>/health      queryable: status, counters, latency (info)
   <ns>/events                 publisher: adapter loaded / replaced / rejected / removed / evicted
   <ns>/alive/<id>             liveliness token while the replica serves
@@ -48,6 +50,10 @@ class ServeConfig:
     naive: bool = False
     preload: bool = False
     summary_s: float = 10.0
+    pins: list[str] = field(default_factory=list)   # adapter ids kept resident (loaded at start)
+    load_timeout_ms: float = 2000.0      # longest a request waits for its adapter's load
+    max_load_waiters: int = 256          # requests waiting for loads at once
+    metrics_port: int = 0                # Prometheus text format on 127.0.0.1:PORT/metrics (0: off)
 
     def __post_init__(self):
         if self.dtype not in ("float32", "bfloat16"):
@@ -56,6 +62,11 @@ class ServeConfig:
             raise ValueError("--max-batch and --max-adapters must be >= 1")
         if self.max_session_mb <= 0 or self.max_adapter_file_mb <= 0 or self.max_sessions < 1:
             raise ValueError("--max-session-mb, --max-adapter-file-mb and --max-sessions must be > 0")
+        if self.load_timeout_ms <= 0 or self.max_load_waiters < 1:
+            raise ValueError("--load-timeout-ms and --max-load-waiters must be > 0")
+        if len(self.pins) > self.max_adapters:
+            raise ValueError(f"{len(self.pins)} --pin ids but --max-adapters {self.max_adapters}: "
+                             f"pinned adapters count against it")
         if not self.replica_id:
             self.replica_id = f"{os.uname().nodename.split('.')[0]}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
         if any(c in self.replica_id for c in "/*$?# "):
@@ -79,6 +90,7 @@ class StartupError(RuntimeError):
 class Server:
     SHUTDOWN_GRACE_S = 0.3
     ACT_CHANNEL_SIZE = 4096
+    LISTING_PAGE = 1000      # rows per adapters reply (~0.4 MB of JSON, under the 4 MiB message cap)
 
     def __init__(self, cfg: ServeConfig):
         self.cfg = cfg
@@ -89,6 +101,7 @@ class Server:
         self._token = None
         self._stopped = threading.Event()
         self.started_at = time.time()
+        self._prometheus = None
 
     # ---------------------------------------------------------------- start-up
     def load(self) -> None:
@@ -98,7 +111,9 @@ class Server:
         from policy.checkpoint import CheckpointError, load_base
         from server.engine import Engine, NaiveEngine
         from server.sessions import SessionTable
-        from server.store import AdapterStore, safetensors_loader
+        from server.metrics import AdapterMetrics
+        from server.store import AdapterRejected, AdapterStore, UnknownAdapter, safetensors_indexer, safetensors_loader
+        from server.waiting import WaitRoom
 
         cfg = self.cfg
         from server.zenoh_config import ZenohConfigError, make_config, server_settings
@@ -130,14 +145,22 @@ class Server:
         self.store = AdapterStore(cfg.adapters, safetensors_loader(fingerprint, self.dtype, model.cfg), fingerprint,
                                   on_event=self._on_event, max_adapters=cfg.max_adapters,
                                   max_bytes=int(cfg.max_adapter_mb * 2**20), poll_s=cfg.poll_ms / 1000,
-                                  max_file_bytes=int(cfg.max_adapter_file_mb * 2**20))
+                                  max_file_bytes=int(cfg.max_adapter_file_mb * 2**20),
+                                  indexer=safetensors_indexer(fingerprint, model.cfg), pins=tuple(cfg.pins),
+                                  max_load_queue=cfg.max_load_waiters)
         found = self.store.initial_scan()
+        for adapter_id in cfg.pins:
+            try:
+                self.store.load(adapter_id)
+            except (UnknownAdapter, AdapterRejected) as exc:
+                raise StartupError(f"--pin {adapter_id}: {exc}") from None
         if cfg.preload:
-            for adapter_id in found:
+            for adapter_id in found[: cfg.max_adapters]:
                 try:
-                    self.store.resolve(adapter_id)
+                    self.store.load(adapter_id)
                 except Exception:
                     pass  # already reported as a rejection event
+        self.metrics = AdapterMetrics(self.store)
         self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s,
                                      max_sessions=cfg.max_sessions, max_bytes=int(cfg.max_session_mb * 2**20))
         engine_cls = NaiveEngine if cfg.naive else Engine
@@ -146,7 +169,9 @@ class Server:
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
-                               max_batch=1 if cfg.naive else cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
+                               max_batch=1 if cfg.naive else cfg.max_batch, max_wait_ms=cfg.max_wait_ms,
+                               waiting=WaitRoom(cfg.max_load_waiters, cfg.load_timeout_ms / 1000),
+                               metrics=self.metrics)
         log.info("base %s fingerprint %s, image %d, %s, %d torch thread(s); %d adapter file(s) in %s%s",
                  cfg.base, fingerprint[:16], model.cfg.image_size, cfg.dtype, self.threads, len(found), cfg.adapters,
                  " (naive mode: one request at a time, weights swapped per request)" if cfg.naive else "")
@@ -176,9 +201,18 @@ class Server:
         for key, handler, complete in ((keys.replica(rid, "health"), self._on_health, False),
                                        (keys.health, self._on_health, False),
                                        (keys.replica(rid, "adapters"), self._on_adapters, False),
-                                       (keys.adapters, self._on_adapters, False)):
+                                       (keys.adapters, self._on_adapters, False),
+                                       (keys.replica(rid, "metrics"), self._on_metrics, False),
+                                       (keys.metrics, self._on_metrics, False)):
             self._declared.append(s.declare_queryable(key, handler, complete=complete))
         self.store.start()
+        if cfg.metrics_port:
+            from server.metrics import serve_prometheus
+
+            try:
+                self._prometheus = serve_prometheus(self.metrics, cfg.metrics_port, rid)
+            except OSError as exc:
+                raise StartupError(f"--metrics-port {cfg.metrics_port}: {exc.strerror or exc}") from None
         self._token = s.liveliness().declare_token(keys.alive(rid))
         where = cfg.zenoh_config or f"tcp/127.0.0.1:{cfg.port}"
         log.info("serving replica %s on %s, namespace %s", rid, where, keys.ns)
@@ -209,14 +243,31 @@ class Server:
                 "uptime_s": round(time.time() - self.started_at, 1), "queue": len(self.batcher.queue),
                 "sessions": len(self.sessions), "session_mb": round(self.sessions.nbytes / 2**20, 2),
                 "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.resident_count(),
+                "adapters": len(self.store.counts), "adapter_loads": self.store.loads,
+                "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
                 "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
 
     def _on_health(self, query) -> None:
         self._reply_info(query, self.health())
 
     def _on_adapters(self, query) -> None:
+        try:
+            params = query.parameters
+            offset = max(0, int(params.get("offset") or 0))
+            limit = min(self.LISTING_PAGE, max(1, int(params.get("limit") or self.LISTING_PAGE)))
+        except (ValueError, TypeError):
+            payload = encode(ErrorReply("bad_request", "adapters takes ?offset=N;limit=M (integers)"))
+            query.reply(query.key_expr, payload, encoding=encoding_of(payload))
+            query.drop()
+            return
+        rows, total = self.store.listing(offset, limit)
+        following = offset + len(rows)
         self._reply_info(query, {"replica_id": self.cfg.replica_id, "base_fingerprint": self.fingerprint,
-                                 "adapters": self.store.listing()})
+                                 "adapters": rows, "total": total, "offset": offset,
+                                 "next_offset": following if following < total else None})
+
+    def _on_metrics(self, query) -> None:
+        self._reply_info(query, {"replica_id": self.cfg.replica_id, **self.metrics.snapshot()})
 
     def _on_event(self, event: dict) -> None:
         event = {"time": round(time.time(), 3), "replica_id": self.cfg.replica_id, **event}
@@ -237,6 +288,7 @@ class Server:
 
         def summary() -> None:
             nonlocal last, last_served
+            self.metrics.prune()
             if time.monotonic() - last < self.cfg.summary_s:
                 return
             snap = self.batcher.stats.snapshot()
@@ -268,6 +320,9 @@ class Server:
                 self.batcher.refuse(self.SHUTDOWN_GRACE_S)
         if hasattr(self, "store"):
             self.store.stop()
+        if self._prometheus is not None:
+            self._prometheus.shutdown()
+            self._prometheus = None
         if hasattr(self, "batcher"):
             self.batcher.drain(timeout_s=0.0)   # anything that slipped in meanwhile
             self.batcher.attach([])             # the channels go with their queryables

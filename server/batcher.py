@@ -28,6 +28,11 @@ reply and nothing else's (server.isolation re-runs a failed batch apart); an act
 NaN or inf is answered `non_finite_action`, never sent. A request whose session already
 has a step in the current batch waits for the next batch (its previous step must be
 committed first).
+
+A request for an adapter that is not resident does not hold up the batch: its load is
+queued on the loader thread (server.loader) and the request waits in a bounded room
+(server.waiting) until the load ends, then joins a later batch (`adapter_loading` past
+--load-timeout-ms, `overloaded` past --max-load-waiters).
 """
 from __future__ import annotations
 
@@ -44,7 +49,8 @@ from server.engine import Engine, Work
 from server.isolation import run_isolated
 from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode, encoding_of
 from server.sessions import Frame, SessionTable, StepError
-from server.store import AdapterRejected, AdapterStore, UnknownAdapter
+from server.store import AdapterRejected, AdapterStore, LoadQueueFull, UnknownAdapter
+from server.waiting import WaitRoom
 
 log = logging.getLogger("tail-serve")
 
@@ -54,6 +60,7 @@ class Pending:
     query: object                # zenoh.Query (reply + drop)
     request: ActRequest
     received: float              # time.perf_counter() when taken off the channel
+    deadline: float | None = None  # while its adapter loads: when it stops waiting (perf_counter)
 
 
 @dataclass
@@ -108,9 +115,13 @@ class Stats:
         return out
 
 
+_PARKED = object()   # _validate's answer for a request now waiting for its adapter's load
+
+
 class Batcher:
     def __init__(self, engine: Engine, store: AdapterStore, sessions: SessionTable, replica_id: str,
-                 max_batch: int = 16, max_wait_ms: float = 5.0, queue_size: int = 1024):
+                 max_batch: int = 16, max_wait_ms: float = 5.0, queue_size: int = 1024,
+                 waiting: WaitRoom | None = None, metrics=None):
         self.engine = engine
         self.store = store
         self.sessions = sessions
@@ -128,6 +139,10 @@ class Batcher:
         self.arrivals = Arrivals()
         self._stop = threading.Event()
         self.turned = time.monotonic()            # when the serving loop last went round (health)
+        self.waiting = waiting or WaitRoom()
+        self.metrics = metrics                    # server.metrics.AdapterMetrics, or None
+        if store is not None:
+            store.on_loaded = self.waiting.wake
 
     # ---------------------------------------------------------------- intake
     POLL_BUSY_S = 0.00005
@@ -173,6 +188,8 @@ class Batcher:
     def _next(self, deadline: float) -> Pending | None:
         """The oldest queued request, polling the channels until `deadline` (perf_counter)."""
         while True:
+            if self.waiting.woken.is_set():
+                self.queue.extendleft(reversed(self.waiting.released()))   # they have waited: first
             if not self.queue:
                 self.poll()          # (what it answers at once, e.g. while stopping, is not queued)
             if self.queue:
@@ -194,6 +211,7 @@ class Batcher:
         while not until.is_set():
             self.turned = time.monotonic()
             try:
+                self._expire_waiting()
                 batch = self._collect(wait_s=0.1)
                 if batch:
                     self._process(batch)
@@ -219,6 +237,10 @@ class Batcher:
             if not batch:
                 break
             self._process(batch)
+        for pending in self.waiting.take_all():
+            self._reply_error(pending.query, ErrorReply("shutting_down", "tail-serve stopped while this "
+                                                        "request's adapter was loading", pending.request.session_id,
+                                                        pending.request.step))
         left = len(self.queue) + len(self._carry)
         while self._carry or self.queue:  # past the deadline: every request still gets its one reply
             pending = self._carry.popleft() if self._carry else self.queue.popleft()
@@ -266,8 +288,11 @@ class Batcher:
                 log.exception("validating a request failed")
                 item = self._reply_error(pending.query, ErrorReply(
                     "internal", f"validation failed: {type(exc).__name__}: {exc}", request.session_id, request.step))
+            if item is _PARKED:
+                continue
             if item is None:
                 errors += 1
+                self._count(request.adapter_id, error=True)
                 continue
             in_batch.add(request.session_id)
             ready.append(item)
@@ -288,20 +313,45 @@ class Batcher:
         except StepError as exc:
             return fail("bad_step", str(exc))
         try:
-            entry = self.store.resolve(req.adapter_id)
+            entry = self.store.resolve_resident(req.adapter_id)
         except UnknownAdapter as exc:
             return fail("unknown_adapter", str(exc))
         except AdapterRejected as exc:
             return fail("adapter_invalid", str(exc))
+        except LoadQueueFull as exc:
+            return fail("overloaded", str(exc))
+        if entry is None:   # loading on the loader thread: wait for it, off this batch
+            if pending.deadline is None:
+                pending.deadline = pending.received + self.waiting.timeout_s
+            if not self.waiting.park(req.adapter_id, pending, pending.deadline):
+                return fail("overloaded", f"{self.waiting.max_waiting} requests are waiting for adapter "
+                                          f"loads (--max-load-waiters); retry later")
+            return _PARKED
         key = (entry.adapter_id, entry.version, req.instruction)
         frames, tokens = self.sessions.history(session, key)
         frame = Frame(req.images.copy(), req.state.copy())   # not a view pinning the whole message
         return _Ready(pending, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
 
+    def _expire_waiting(self) -> None:
+        for pending in self.waiting.expired(time.perf_counter()):
+            req = pending.request
+            self._reply_error(pending.query, ErrorReply(
+                "adapter_loading", f"adapter {req.adapter_id!r} did not load within "
+                                   f"{self.waiting.timeout_s * 1000:.0f} ms (--load-timeout-ms); retry",
+                req.session_id, req.step))
+            self.stats.record([], 1, 0)
+            self._count(req.adapter_id, error=True)
+
+    def _count(self, adapter_id: str, latency_ms: float | None = None, error: bool = False) -> None:
+        if self.metrics is not None:
+            self.metrics.record(adapter_id, latency_ms, error)
+
     def _compute(self, ready: list[_Ready]) -> None:
         # rows grouped by adapter: the same mix then has the same row layout, so the
         # engine's stacked per-row weights are reused from batch to batch
         ready.sort(key=lambda r: (r.work.entry.adapter_id, r.work.entry.version))
+        while self.store.unloaded:   # what the store unloaded leaves the engine's caches too
+            self.engine.release(*self.store.unloaded.popleft())
         start = time.perf_counter()
         outcomes = run_isolated(self.engine, self.store, [r.work for r in ready])
         compute_ms = (time.perf_counter() - start) * 1000
@@ -311,6 +361,7 @@ class Batcher:
             if isinstance(outcome, ErrorReply):
                 self._reply_error(r.pending.query, outcome)
                 errors += 1
+                self._count(req.adapter_id, error=True)
                 continue
             try:
                 data = self._encode_reply(r, outcome, start, compute_ms, len(ready))
@@ -318,6 +369,7 @@ class Batcher:
                 self._reply_error(r.pending.query, ErrorReply("internal", f"cannot encode the reply: {exc}",
                                                               req.session_id, req.step))
                 errors += 1
+                self._count(req.adapter_id, error=True)
                 continue
             if data is None:
                 self._reply_error(r.pending.query, ErrorReply(
@@ -325,11 +377,13 @@ class Batcher:
                                          f"({outcome.action.tolist()}); check the state and images sent",
                     req.session_id, req.step))
                 errors += 1
+                self._count(req.adapter_id, error=True)
                 continue
             self.sessions.commit(req.session_id, req.step, r.work.key, outcome.tokens, outcome.frames)
             self._reply(r.pending.query, data)
             self.arrivals.replied(req.session_id, time.perf_counter())
             latencies.append((time.perf_counter() - r.pending.received) * 1000)
+            self._count(req.adapter_id, latencies[-1])
         self.stats.record(latencies, errors, len(ready))
 
     def _encode_reply(self, r: _Ready, result, start: float, compute_ms: float, batch: int) -> bytes | None:

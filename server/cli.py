@@ -44,7 +44,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adapter files larger than this are rejected without being read")
     p.add_argument("--poll-ms", type=float, default=150.0, help="adapter folder scan interval")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores for a base over 20M parameters, else cores - 1)")
-    p.add_argument("--preload", action="store_true", help="load every adapter at start instead of on first request")
+    p.add_argument("--preload", action="store_true",
+                   help="load adapters at start (up to --max-adapters) instead of on first request")
+    p.add_argument("--pin", action="append", default=[], metavar="NAME",
+                   help="keep adapter NAME resident: loaded at start, never unloaded (repeatable)")
+    p.add_argument("--load-timeout-ms", type=float, default=2000.0,
+                   help="longest a request waits for its adapter's tensors to load (then adapter_loading)")
+    p.add_argument("--max-load-waiters", type=int, default=256,
+                   help="requests that may wait for adapter loads at once (the next is answered overloaded)")
+    p.add_argument("--metrics-port", type=int, default=0,
+                   help="serve per-adapter metrics in the Prometheus text format on 127.0.0.1:PORT/metrics")
     p.add_argument("--naive", action="store_true",
                    help="baseline: one request at a time, its adapter copied into the model per request")
     p.add_argument("--summary-s", type=float, default=10.0, help="seconds between summary log lines")
@@ -77,7 +86,8 @@ def _main(argv: list[str] | None = None) -> int:
                           max_sessions=args.max_sessions, max_session_mb=args.max_session_mb,
                           max_adapter_file_mb=args.max_adapter_file_mb,
                           poll_ms=args.poll_ms, threads=args.threads, naive=args.naive, preload=args.preload,
-                          summary_s=args.summary_s)
+                          summary_s=args.summary_s, pins=args.pin, load_timeout_ms=args.load_timeout_ms,
+                          max_load_waiters=args.max_load_waiters, metrics_port=args.metrics_port)
     except ValueError as exc:
         print(f"tail-serve: {exc}", file=sys.stderr)
         return 2

@@ -127,8 +127,25 @@ class PolicyClient:
     def health(self, replica: str | None = None, timeout_s: float | None = None) -> dict:
         return self._info("health", replica, timeout_s)
 
-    def adapters(self, replica: str | None = None, timeout_s: float | None = None) -> dict:
-        return self._info("adapters", replica, timeout_s)
+    def adapters(self, replica: str | None = None, timeout_s: float | None = None, offset: int = 0,
+                 limit: int | None = None) -> dict:
+        """One page of the adapter listing ("adapters", "total", "next_offset": None on the last page)."""
+        query = f"adapters?offset={int(offset)}" + (f";limit={int(limit)}" if limit else "")
+        return self._info(query, replica, timeout_s)
+
+    def all_adapters(self, replica: str | None = None, timeout_s: float | None = None) -> list[dict]:
+        """Every row of the listing, page after page, from one replica."""
+        replica = replica or self.pick_replica("")
+        rows, offset = [], 0
+        while offset is not None:
+            page = self.adapters(replica, timeout_s, offset)
+            rows += page["adapters"]
+            offset = page.get("next_offset")
+        return rows
+
+    def metrics(self, replica: str | None = None, timeout_s: float | None = None) -> dict:
+        """Per-adapter requests, errors, p50/p99, loads, evictions ("adapters", "totals")."""
+        return self._info("metrics", replica, timeout_s)
 
     def subscribe_events(self, callback) -> object:
         """callback(dict) for every adapter event; keep the returned subscriber alive."""

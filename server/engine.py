@@ -77,9 +77,11 @@ class Engine:
         self._pool_capacity = pool_capacity
         self._pool_bytes = int(pool_mb * 2**20)
         self.pool_builds = 0
+        self.pool_assigns = 0
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
-        self._merge_capacity = int(merge_mb * 2**20 // max(1, qkv_bytes))
+        # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
+        self._merge_capacity = min(pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
         self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self.reencoded_frames = 0
 
@@ -127,15 +129,29 @@ class Engine:
             self._merged.move_to_end(key)
         return view
 
+    def release(self, adapter_id: str, version: int) -> None:
+        """The store unloaded this version: its pool slot and merged form are let go (the
+        stacked pool's memory is fixed; nothing here keeps the version's own tensors alive)."""
+        key = (adapter_id, version)
+        self._merged.pop(key, None)
+        if self._pool_members.pop(key, None) is not None and self._pool is not None:
+            self._pool.release(key)
+
     def _pool_for(self, needed: dict):
-        """The pool, rebuilt with `needed` ((id, version) -> weights) if it lacks any of them."""
+        """The pool, holding `needed` ((id, version) -> weights): a member it lacks takes a
+        free slot or the least recently used member's (adapters.pool: about a millisecond);
+        the pool is built anew (all members stacked) only when its layout cannot hold it."""
         from adapters.pool import AdapterPool
 
         for k in needed:
             self._pool_members[k] = needed[k]
             self._pool_members.move_to_end(k)
-        if self._pool is not None and all(k in self._pool for k in needed):
-            return self._pool
+        pool = self._pool
+        if pool is not None and all(k in pool for k in needed):
+            return pool
+        if pool is not None and self._assign(pool, needed):
+            self._stacks.clear()          # cached views may have gathered a reassigned slot
+            return pool
         newest = {}
         for adapter_id, version in self._pool_members:
             newest[adapter_id] = max(version, newest.get(adapter_id, version))
@@ -147,10 +163,34 @@ class Engine:
             oldest = next(k for k in members if k not in needed)
             total -= members.pop(oldest).nbytes
         self._pool_members = members
-        self._pool = AdapterPool(self.model, dict(members))
+        layout = pool.layout_of() if pool is not None else None
+        widest = max([w.nbytes for w in members.values()] + [1])
+        slots = min(self._pool_capacity, self._pool_bytes // widest)   # the stacked pool's size is fixed at build
+        self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
         self._stacks.clear()              # views of the old pool would keep it alive
         self.pool_builds += 1
         return self._pool
+
+    def _member_bytes(self, pool) -> int:
+        return sum(w.nbytes for k, w in self._pool_members.items() if k in pool)
+
+    def _assign(self, pool, needed: dict) -> bool:
+        """Write the needed versions the pool lacks into slots; False if one does not fit."""
+        for k, w in needed.items():
+            if k in pool:
+                continue
+            if not pool.fits(w):
+                return False
+            while not pool.has_free_slot() or self._member_bytes(pool) + w.nbytes > self._pool_bytes:
+                victim = next((m for m in self._pool_members if m in pool and m not in needed), None)
+                if victim is None:
+                    return False
+                self._pool_members.pop(victim)
+                pool.release(victim)
+            if not pool.assign(k, w):
+                return False
+            self.pool_assigns += 1
+        return True
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:

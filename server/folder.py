@@ -92,21 +92,49 @@ def scan(folder: Path, max_bytes: int) -> dict[str, FolderEntry]:
     return found
 
 
-def read_regular(path: Path, max_bytes: int, expect_key: tuple | None = None) -> tuple[bytes, tuple]:
-    """-> (the file's bytes, its stat key). Never blocks on a FIFO or reads past max_bytes;
-    raises Unreadable, FileNotFoundError, or Changed if it is not what the scan saw."""
+def read_head(path: Path, max_bytes: int, expect_key: tuple | None = None,
+              header_length=None) -> tuple[bytes, int]:
+    """-> (the file's first 8 + N bytes, its size): a safetensors header without its tensors.
+    `header_length(first8, size) -> N` checks the length (it raises for a bad one). The same
+    guarantees as read_regular: Unreadable, FileNotFoundError, or Changed."""
+    fd = _open(path)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+        before = _check_open(fd, max_bytes)
+        first = os.pread(fd, 8, 0)
+        n = header_length(first, before.st_size) if header_length is not None else 0
+        head = first + (os.pread(fd, n, 8) if n else b"")
+        after = os.fstat(fd)
+    finally:
+        os.close(fd)
+    if stat_key(after) != stat_key(before) or (expect_key is not None and stat_key(after) != expect_key):
+        raise Changed(path.name)
+    return head, after.st_size
+
+
+def _open(path: Path) -> int:
+    try:
+        return os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
     except FileNotFoundError:
         raise
     except OSError as exc:
         raise Unreadable(f"cannot open the file ({exc.strerror})") from None
+
+
+def _check_open(fd: int, max_bytes: int) -> os.stat_result:
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        raise Unreadable(f"not a regular file ({_kind(st.st_mode)})")
+    if st.st_size > max_bytes:
+        raise Unreadable(f"larger than the {max_bytes / 2**20:g} MiB cap on adapter files (--max-adapter-file-mb)")
+    return st
+
+
+def read_regular(path: Path, max_bytes: int, expect_key: tuple | None = None) -> tuple[bytes, tuple]:
+    """-> (the file's bytes, its stat key). Never blocks on a FIFO or reads past max_bytes;
+    raises Unreadable, FileNotFoundError, or Changed if it is not what the scan saw."""
+    fd = _open(path)
     try:
-        before = os.fstat(fd)
-        if not stat.S_ISREG(before.st_mode):
-            raise Unreadable(f"not a regular file ({_kind(before.st_mode)})")
-        if before.st_size > max_bytes:
-            raise Unreadable(f"larger than the {max_bytes / 2**20:g} MiB cap on adapter files (--max-adapter-file-mb)")
+        before = _check_open(fd, max_bytes)
         chunks, left = [], before.st_size + 1
         while left > 0 and (chunk := os.read(fd, min(left, 1 << 20))):
             chunks.append(chunk)

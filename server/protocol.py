@@ -80,7 +80,8 @@ ERROR_CODES = (
     "adapter_invalid",  # the adapter exists but its file cannot be served
     "bad_step",         # out-of-order or repeated step for the session
     "non_finite_action",  # the policy produced NaN or inf for this observation (never sent as an action)
-    "overloaded",       # queue full
+    "overloaded",       # queue full, or too many requests waiting for adapter loads
+    "adapter_loading",  # the adapter's tensors did not load within --load-timeout-ms; retry
     "shutting_down",    # server is draining
     "internal",         # a bug on the server side; message says what
 )
@@ -144,6 +145,7 @@ class Keys:
         self.act = f"{namespace}/act"
         self.adapters = f"{namespace}/adapters"
         self.health = f"{namespace}/health"
+        self.metrics = f"{namespace}/metrics"
         self.events = f"{namespace}/events"
         self.alive_prefix = f"{namespace}/alive"
         self.alive_any = f"{namespace}/alive/*"
@@ -152,7 +154,7 @@ class Keys:
         return f"{self.alive_prefix}/{replica_id}"
 
     def replica(self, replica_id: str, endpoint: str) -> str:
-        """Per-replica key, endpoint in {"act", "adapters", "health"}."""
+        """Per-replica key, endpoint in {"act", "adapters", "health", "metrics"}."""
         return f"{self.ns}/replica/{replica_id}/{endpoint}"
 
     def replica_from_alive(self, key: str) -> str:

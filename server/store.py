@@ -20,14 +20,21 @@
   version's weights are published again, as a new version. A removed file stops serving;
   versions never go backwards.
 - `base` is reserved: the base model with its own fusion and head, no adapter.
-- Files present at start-up load lazily on first request; resident adapters are capped
-  by count and bytes, the least recently used being unloaded (it reloads on demand).
+- Files present at start-up are indexed, not loaded: their header and metadata are read
+  and checked (server.index) and each is listed as version 1, not resident. Tensors load
+  on first request, on the loader thread (server.loader) when tail-serve asks through
+  `resolve_resident`, or on the calling thread through `resolve`. A file dropped in later
+  is validated whole at once (values too) and stays resident only if it replaces a
+  resident version, is pinned, or fits the budget without unloading another.
+- Resident adapters are capped by count and bytes, the least recently used being unloaded
+  (it reloads on demand, as the same version); pinned ids (`pins`) are never unloaded.
 """
 from __future__ import annotations
 
 import hashlib
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -72,13 +79,14 @@ class AdapterEntry:
     load_ms: float = 0.0
     requests: int = 0
     last_used: float = 0.0
+    file_key: tuple | None = None  # the stat key of the file this version was read from
 
     @property
     def resident(self) -> bool:
         return self.adapter_id == BASE_ID or self.weights is not None
 
     def describe(self) -> dict:
-        return {"id": self.adapter_id, "version": self.version, "fingerprint": self.fingerprint,
+        return {"id": self.adapter_id, "version": self.version, "fingerprint": self.fingerprint or None,
                 "kinds": self.kinds, "size_bytes": self.size_bytes, "weight_bytes": self.weight_bytes,
                 "resident": self.resident, "loaded_at": self.loaded_at, "load_ms": round(self.load_ms, 2),
                 "requests": self.requests, "suite": self.meta.get("suite"),
@@ -106,7 +114,8 @@ class AdapterStore:
     def __init__(self, folder: Path, loader: Loader, base_fingerprint: str,
                  on_event: Callable[[dict], None] = lambda e: None, max_adapters: int = 64,
                  max_bytes: int = 2 << 30, poll_s: float = 0.15, max_file_bytes: int = 256 << 20,
-                 settle_s: float | None = None):
+                 settle_s: float | None = None, indexer: "Indexer | None" = None, pins: tuple[str, ...] = (),
+                 max_load_queue: int = 256):
         self.folder = Path(folder)
         self.loader = loader
         self.base_fingerprint = base_fingerprint
@@ -116,11 +125,10 @@ class AdapterStore:
         self.poll_s = poll_s
         self.max_file_bytes = max_file_bytes
         self.settle_s = 2 * poll_s if settle_s is None else settle_s
-        self._lock = threading.RLock()          # guards _entries, _pending, counters
+        self._lock = threading.RLock()          # guards _entries, _broken, counters
         self._load_lock = threading.Lock()      # one file load at a time (watcher vs lazy loads)
         self._entries: dict[str, AdapterEntry] = {
             BASE_ID: AdapterEntry(BASE_ID, 1, base_fingerprint[:16], [], 0, loaded_at=time.time())}
-        self._pending: dict[str, Path] = {}     # present at start-up, not loaded yet
         self._broken: dict[str, str] = {}       # id -> why its file (with no good version) was rejected
         self._last_version: dict[str, int] = {}
         self._previous: dict[str, AdapterEntry] = {}   # the version each current one replaced
@@ -129,23 +137,52 @@ class AdapterStore:
         self._thread: threading.Thread | None = None
         self.rejections = 0
         self.evictions = 0
+        self.loads = 0
+        self.indexer = indexer
+        self.pins = frozenset(pins)
+        self.counts: dict[str, dict[str, int]] = {}   # id -> {"loads", "evictions"} (ids present only)
+        self.unloaded: deque[tuple[str, int]] = deque(maxlen=4096)   # (id, version) evicted, for the engine
+        self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
+        from server.loader import Loader
+
+        self._loader = Loader(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
 
     # ---------------------------------------------------------------- folder scanning
     def initial_scan(self) -> list[str]:
-        """Register the files already there, without loading them (they load on first request)."""
+        """Index the files already there (header and metadata checked, no tensor read);
+        -> the ids indexed. With no indexer, each is only registered."""
         found = folder_io.scan(self.folder, self.max_file_bytes)
-        now = time.monotonic()
-        with self._lock:
-            for adapter_id, entry in found.items():
-                self._seen[adapter_id] = _FileSeen(entry, now, True, handled=True)
-                if adapter_id != BASE_ID and not entry.problem:
-                    self._pending[adapter_id] = entry.path
+        now, indexed = time.monotonic(), []
         for adapter_id, entry in sorted(found.items()):
-            if adapter_id == BASE_ID:
-                self._reject(BASE_ID, entry.path, "the adapter id 'base' is reserved for the bare base model")
-            elif entry.problem:
-                self._reject(adapter_id, entry.path, entry.problem)
-        return sorted(self._pending)
+            seen = self._seen[adapter_id] = _FileSeen(entry, now, True, handled=True)
+            if adapter_id == BASE_ID or entry.problem:
+                self._reject(adapter_id, entry.path, entry.problem or
+                             "the adapter id 'base' is reserved for the bare base model")
+                continue
+            try:
+                meta, size = self._index(entry.path, entry.key)
+            except (folder_io.Changed, FileNotFoundError):
+                seen.handled = False        # changing already: the watcher takes it when it settles
+                continue
+            except AdapterRejected as exc:
+                self._reject(adapter_id, entry.path, str(exc))
+                continue
+            with self._lock:
+                self._entries[adapter_id] = AdapterEntry(
+                    adapter_id, self._next_version(adapter_id), "", list(meta.get("kinds", [])), size,
+                    entry.path, meta=meta, file_key=entry.key)
+                self.counts[adapter_id] = {"loads": 0, "evictions": 0}
+            indexed.append(adapter_id)
+        return indexed
+
+    def _index(self, path: Path, key: tuple) -> tuple[dict, int]:
+        """(metadata, file size) from the header alone; raises AdapterRejected, Changed."""
+        if self.indexer is None:
+            return {}, key[1]
+        try:
+            return self.indexer(path, self.max_file_bytes, key)
+        except folder_io.Unreadable as exc:
+            raise AdapterRejected(str(exc)) from None
 
     def poll_once(self) -> None:
         """One scan (stat only), then the loads it found due, each on its own: an entry
@@ -185,9 +222,11 @@ class AdapterStore:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._watch, name="adapter-watcher", daemon=True)
         self._thread.start()
+        self._loader.start()
 
     def stop(self) -> None:
         self._stop.set()
+        self._loader.stop()
         if self._thread is not None:
             self._thread.join(timeout=5)
 
@@ -206,14 +245,16 @@ class AdapterStore:
     # ---------------------------------------------------------------- loading and publishing
     def _load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False,
                           expect_key: tuple | None = None) -> AdapterEntry:
-        """Read once, validate, publish; quiet: a failure raises without a rejection event."""
+        """A new or changed file: read once, validate whole, publish; quiet: a failure raises
+        without a rejection event. It stays resident if it replaces a resident version, is
+        pinned, or fits the budget as it is (a new file does not unload one in use)."""
         with self._load_lock:
             start = time.perf_counter()
             try:
                 now = folder_io.inspect(path, self.folder, self.max_file_bytes)   # what it is by now
                 if now.problem:
                     raise folder_io.Unreadable(now.problem)
-                data, _ = folder_io.read_regular(path, self.max_file_bytes, expect_key)
+                data, key = folder_io.read_regular(path, self.max_file_bytes, expect_key)
                 loaded = self.loader(path, data)
             except (FileNotFoundError, folder_io.Unreadable, AdapterRejected) as exc:
                 reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
@@ -224,26 +265,97 @@ class AdapterStore:
             load_ms = (time.perf_counter() - start) * 1000
             with self._lock:
                 old = self._entries.get(adapter_id)
-                self._pending.pop(adapter_id, None)
                 self._broken.pop(adapter_id, None)
+                keep = (adapter_id in self.pins or (old is not None and old.weights is not None)
+                        or self._fits(loaded.weight_bytes))
+                weights = loaded.weights if keep else None
                 if old is not None and old.fingerprint == fingerprint:
-                    entry = replace(old, weights=loaded.weights, path=path, loaded_at=time.time(), load_ms=load_ms)
-                    event = None  # same bytes reloaded after eviction, or touched: same version
+                    entry = replace(old, weights=weights if weights is not None else old.weights, path=path, loaded_at=time.time(),
+                                    load_ms=load_ms, file_key=key)
+                    event = None  # same bytes, touched: same version
                 else:
                     entry = AdapterEntry(adapter_id, self._next_version(adapter_id), fingerprint,
-                                         list(loaded.meta.get("kinds", [])), len(data), path, loaded.weights,
+                                         list(loaded.meta.get("kinds", [])), len(data), path, weights,
                                          loaded.weight_bytes, loaded.meta, time.time(), load_ms,
-                                         old.requests if old else 0, time.monotonic())
+                                         old.requests if old else 0, time.monotonic(), key)
                     event = "replaced" if old is not None else "loaded"
                     if old is not None:
                         self._previous[adapter_id] = old
                 self._entries[adapter_id] = entry
+                self.counts.setdefault(adapter_id, {"loads": 0, "evictions": 0})
                 self._evict(keep=adapter_id)
         if event:
             self.on_event({"event": event, "adapter_id": adapter_id, "version": entry.version,
                            "fingerprint": fingerprint, "kinds": entry.kinds, "load_ms": round(load_ms, 1),
-                           "previous_version": old.version if old else None})
+                           "previous_version": old.version if old else None, "resident": entry.resident})
         return entry
+
+    def _fits(self, weight_bytes: int) -> bool:
+        """One more resident adapter of this size fits the caps without unloading any (lock held)."""
+        resident = [e for e in self._entries.values() if e.weights is not None]
+        return (len(resident) + 1 <= self.max_adapters
+                and sum(e.weight_bytes for e in resident) + weight_bytes <= self.max_bytes)
+
+    def load(self, adapter_id: str) -> AdapterEntry:
+        """Make the current version of an indexed or unloaded adapter resident (the same
+        version: its file must be the one it was indexed from). Raises UnknownAdapter,
+        AdapterRejected (a bad file is rejected and its id stops serving)."""
+        with self._load_lock:
+            with self._lock:
+                entry = self._entries.get(adapter_id)
+                broken = self._broken.get(adapter_id)
+            if entry is None:
+                if broken is not None:
+                    raise AdapterRejected(f"adapter {adapter_id!r} has no valid file: {broken}")
+                raise UnknownAdapter(f"unknown adapter {adapter_id!r}")
+            if entry.resident:
+                return entry
+            start = time.perf_counter()
+            try:
+                now = folder_io.inspect(entry.path, self.folder, self.max_file_bytes)   # what the name is by now
+                if now.problem:
+                    raise folder_io.Unreadable(now.problem)
+                data, _ = folder_io.read_regular(entry.path, self.max_file_bytes, entry.file_key)
+                loaded = self.loader(entry.path, data)
+            except (folder_io.Changed, FileNotFoundError):
+                raise AdapterRejected(f"adapter {adapter_id!r}: its file changed while being read; "
+                                      f"it is served once the new file settles") from None
+            except (folder_io.Unreadable, AdapterRejected) as exc:
+                raise self._drop_version(adapter_id, entry.version, entry.path, str(exc)) from None
+            fingerprint = file_fingerprint(data)
+            load_ms = (time.perf_counter() - start) * 1000
+            with self._lock:
+                current = self._entries.get(adapter_id)
+                if current is None or current.version != entry.version:
+                    raise AdapterRejected(f"adapter {adapter_id!r} was replaced while loading; retry")
+                first = not current.fingerprint
+                current = self._entries[adapter_id] = replace(
+                    current, weights=loaded.weights, weight_bytes=loaded.weight_bytes, fingerprint=fingerprint,
+                    meta=loaded.meta, kinds=list(loaded.meta.get("kinds", [])), loaded_at=time.time(),
+                    load_ms=load_ms, last_used=time.monotonic())
+                self.loads += 1
+                self.counts.setdefault(adapter_id, {"loads": 0, "evictions": 0})["loads"] += 1
+                self._evict(keep=adapter_id)
+        if first:
+            self.on_event({"event": "loaded", "adapter_id": adapter_id, "version": current.version,
+                           "fingerprint": fingerprint, "kinds": current.kinds, "load_ms": round(load_ms, 1),
+                           "previous_version": None, "resident": True})
+        return current
+
+    def _background_load(self, adapter_id: str) -> None:
+        try:
+            self.load(adapter_id)
+        except (AdapterRejected, UnknownAdapter):
+            pass   # reported (rejected event); waiting requests learn it from resolve_resident
+
+    def _drop_version(self, adapter_id: str, version: int, path: Path, reason: str) -> AdapterRejected:
+        """The file of a version that was never validated whole turned out bad: the id
+        stops serving (its previous versions were replaced by this file), with a rejection."""
+        with self._lock:
+            current = self._entries.get(adapter_id)
+            if current is not None and current.version == version:
+                del self._entries[adapter_id]
+        return self._reject(adapter_id, path, reason)
 
     def _next_version(self, adapter_id: str) -> int:
         version = self._last_version.get(adapter_id, 0) + 1
@@ -277,7 +389,6 @@ class AdapterStore:
             self.rejections += 1
             serving = self._entries.get(adapter_id)
             if serving is None:
-                self._pending.pop(adapter_id, None)
                 self._broken[adapter_id] = reason
         self.on_event({"event": "rejected", "adapter_id": adapter_id, "file": path.name, "reason": reason,
                        "serving_version": serving.version if serving else None})
@@ -285,10 +396,10 @@ class AdapterStore:
 
     def _remove(self, adapter_id: str) -> None:
         with self._lock:
-            self._pending.pop(adapter_id, None)
             self._broken.pop(adapter_id, None)
             old = self._entries.pop(adapter_id, None) if adapter_id != BASE_ID else None
             self._previous.pop(adapter_id, None)
+            self.counts.pop(adapter_id, None)
         if old is not None:
             self.on_event({"event": "removed", "adapter_id": adapter_id, "version": old.version})
 
@@ -299,32 +410,29 @@ class AdapterStore:
             used = sum(e.weight_bytes for e in resident)
             if len(resident) <= self.max_adapters and used <= self.max_bytes:
                 return
-            victims = sorted((e for e in resident if e.adapter_id != keep), key=lambda e: e.last_used)
+            victims = [e for e in resident if e.adapter_id != keep and e.adapter_id not in self.pins]
             if not victims:
                 return
-            victim = victims[0]
+            victim = min(victims, key=lambda e: e.last_used)
             self._entries[victim.adapter_id] = replace(victim, weights=None)
             self.evictions += 1
+            self.counts.setdefault(victim.adapter_id, {"loads": 0, "evictions": 0})["evictions"] += 1
+            self.unloaded.append((victim.adapter_id, victim.version))
             self.on_event({"event": "evicted", "adapter_id": victim.adapter_id, "version": victim.version})
 
     # ---------------------------------------------------------------- serving
-    def resolve(self, adapter_id: str) -> AdapterEntry:
-        """The current version of an adapter, loaded; raises UnknownAdapter or AdapterRejected."""
+    def _lookup(self, adapter_id: str) -> AdapterEntry:
         with self._lock:
             entry = self._entries.get(adapter_id)
-            pending = self._pending.get(adapter_id)
             broken = self._broken.get(adapter_id)
         if entry is None and broken is not None:
             raise AdapterRejected(f"adapter {adapter_id!r} has no valid file: {broken}")
-        if entry is None and pending is None:
+        if entry is None:
             known = ", ".join(self.ids()[:20])
             raise UnknownAdapter(f"unknown adapter {adapter_id!r}; serving: {known}")
-        if entry is None or not entry.resident:
-            try:
-                entry = self._load_and_publish(adapter_id, entry.path if entry else pending)
-            except folder_io.Changed:
-                raise AdapterRejected(f"adapter {adapter_id!r}: its file changed while being read; "
-                                      f"it is served once the new file settles") from None
+        return entry
+
+    def _used(self, adapter_id: str, entry: AdapterEntry) -> AdapterEntry:
         with self._lock:
             current = self._entries.get(adapter_id, entry)
             current.requests += 1
@@ -332,22 +440,81 @@ class AdapterStore:
             # requests counted on the entry that will answer, which may already be newer
             return current if current.resident else entry
 
+    def resolve(self, adapter_id: str) -> AdapterEntry:
+        """The current version of an adapter, loaded (on this thread if need be);
+        raises UnknownAdapter or AdapterRejected."""
+        entry = self._lookup(adapter_id)
+        if not entry.resident:
+            entry = self.load(adapter_id)
+        return self._used(adapter_id, entry)
+
+    def resolve_resident(self, adapter_id: str) -> AdapterEntry | None:
+        """The current version if resident; else None, and its load is queued on the loader
+        thread (`on_loaded(id)` follows). Raises UnknownAdapter, AdapterRejected, and
+        LoadQueueFull when the loader has too many adapters queued already."""
+        entry = self._lookup(adapter_id)
+        if entry.resident:
+            return self._used(adapter_id, entry)
+        if not self._loader.want(adapter_id):
+            raise LoadQueueFull(f"{self._loader.max_queue} adapters are queued for loading; retry later")
+        entry = self._lookup(adapter_id)   # loaded already (a loader not started loads on this thread)
+        return self._used(adapter_id, entry) if entry.resident else None
+
     def ids(self) -> list[str]:
         with self._lock:
-            return sorted(set(self._entries) | set(self._pending))
+            return sorted(self._entries)
 
-    def listing(self) -> list[dict]:
+    def listing(self, offset: int = 0, limit: int | None = None) -> tuple[list[dict], int]:
+        """Rows sorted by id, `limit` of them from `offset`; -> (rows, how many in all)."""
         with self._lock:
-            rows = [e.describe() for e in self._entries.values()]
-            rows += [{"id": a, "version": None, "resident": False, "pending": True, "file": p.name}
-                     for a, p in self._pending.items()]
-            rows += [{"id": a, "version": None, "resident": False, "rejected": reason}
-                     for a, reason in self._broken.items()]
-        return sorted(rows, key=lambda r: r["id"])
+            rows = {a: e for a, e in self._entries.items()}
+            rows.update({a: reason for a, reason in self._broken.items() if a not in rows})
+            total = len(rows)
+            ids = sorted(rows)[offset:None if limit is None else offset + limit]
+            page = [rows[a].describe() if isinstance(rows[a], AdapterEntry) else
+                    {"id": a, "version": None, "resident": False, "rejected": rows[a]} for a in ids]
+        for row, a in zip(page, ids):
+            if row.get("rejected") is None:
+                row["pinned"] = a in self.pins
+                row.update(self.counts.get(a, {}))
+        return page, total
 
     def resident_count(self) -> int:
         with self._lock:
             return sum(1 for e in self._entries.values() if e.resident)
+
+    def resident_bytes(self) -> int:
+        with self._lock:
+            return sum(e.weight_bytes for e in self._entries.values() if e.weights is not None)
+
+
+class LoadQueueFull(RuntimeError):
+    """The loader thread has too many adapters queued; str(err) is one line."""
+
+
+Indexer = Callable[[Path, int, tuple], tuple[dict, int]]   # (path, max bytes, stat key) -> (metadata, size)
+
+
+def safetensors_indexer(base_fingerprint: str, policy_cfg=None) -> Indexer:
+    """Header-only checks (adapters.file.inspect_adapter) on the first 8 + N bytes of a file."""
+    from adapters.file import AdapterFileError, inspect_adapter
+    from policy.safetensors_io import FileFormatError, header_length
+
+    def index(path: Path, max_bytes: int, key: tuple) -> tuple[dict, int]:
+        def length(first8: bytes, size: int) -> int:
+            return header_length(first8, path.name, size)
+
+        try:
+            head, size = folder_io.read_head(path, max_bytes, key, length)
+            return inspect_adapter(path.name, head, size, base_fingerprint, policy_cfg), size
+        except (AdapterFileError, FileFormatError) as exc:
+            raise AdapterRejected(str(exc)) from None
+        except (folder_io.Changed, folder_io.Unreadable, FileNotFoundError):
+            raise
+        except Exception as exc:  # whatever else a hostile header makes the checks raise
+            raise AdapterRejected(f"{path.name}: unreadable adapter header ({type(exc).__name__})") from None
+
+    return index
 
 
 def safetensors_loader(base_fingerprint: str, dtype, policy_cfg=None) -> Loader:

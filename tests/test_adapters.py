@@ -136,3 +136,37 @@ def test_config_validation():
         AdapterConfig.from_method("lora+lora")
     cfg = AdapterConfig.from_method("prefix+bottleneck")
     assert AdapterConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_pool_slots_assigned_later_equal_a_fresh_stack():
+    """Adapters written into free or released slots of a built pool (another kind in the slot
+    before, a smaller rank padded, a layout kept from an earlier pool) give each row exactly
+    what stacking them afresh gives, on the serving path (inference form, fused q/v LoRA)."""
+    from adapters.lora import LoRAConfig
+    from adapters.pool import AdapterPool
+    from policy.blocks import Block
+
+    m = tiny_model().eval()
+    for mod in m.modules():
+        if isinstance(mod, Block):
+            mod.prepare_inference()
+    w = {meth: _perturbed(m, meth, i).weights() for i, meth in enumerate(METHODS)}
+    torch.manual_seed(9)
+    small = AdapterSet(m, AdapterConfig(kinds=("lora",), lora=LoRAConfig(r=2, alpha=4)))
+    with torch.no_grad():
+        for p in small.trainable_parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    w["small"] = small.weights()
+    first = AdapterPool(m, {"lora+prefix+bottleneck": w["lora+prefix+bottleneck"]})
+    pool = AdapterPool(m, {"prefix": w["prefix"], "lora": w["lora"]}, free_slots=2, layout=first.layout_of())
+    assert pool.assign("bottleneck", w["bottleneck"]) and pool.assign("small", w["small"])
+    assert not pool.has_free_slot() and not pool.assign("roboadapter", w["roboadapter"])
+    pool.release("prefix")                       # its slot (prefix tensors in it) goes to another kind
+    assert pool.assign("lora+prefix+bottleneck", w["lora+prefix+bottleneck"])
+    keys = ["lora", None, "small", "bottleneck", "lora+prefix+bottleneck", "lora"]
+    b = tiny_batch(m, B=len(keys), T=2)
+    with torch.inference_mode():
+        pooled = m(b, adapter=pool.rows(keys))
+        fresh = m(b, adapter=stack_adapters(m, [None if k is None else w[k] for k in keys]))
+    for field in ("means", "scales", "logits"):
+        assert (getattr(pooled, field) - getattr(fresh, field)).abs().max() <= 1e-5, field

@@ -1,0 +1,72 @@
+"""Requests waiting for their adapter's tensors to load, bounded in number and in time.
+
+A request whose adapter is not resident is parked here while the loader thread loads it;
+the batches of other adapters go on meanwhile. When a load ends (`wake(id)`, from the
+loader thread) the requests for that adapter go back to the serving loop, which looks
+the adapter up again: it serves them, or answers why not (a bad file, say). At most
+`max_waiting` requests wait at once (the next is answered `overloaded`), and none waits
+longer than `timeout_s` from its arrival (it is answered `adapter_loading`).
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+
+class WaitRoom:
+    def __init__(self, max_waiting: int = 256, timeout_s: float = 2.0):
+        self.max_waiting = max_waiting
+        self.timeout_s = timeout_s
+        self._parked: OrderedDict[str, list] = OrderedDict()   # adapter id -> [(deadline, pending)]
+        self._count = 0
+        self._lock = threading.Lock()
+        self._woken: set[str] = set()
+        self.woken = threading.Event()   # some load ended since the serving loop last looked
+
+    def __len__(self) -> int:
+        return self._count
+
+    def park(self, adapter_id: str, pending, deadline: float) -> bool:
+        """Wait for `adapter_id`'s load until `deadline` (perf_counter); False when full."""
+        if self._count >= self.max_waiting:
+            return False
+        self._parked.setdefault(adapter_id, []).append((deadline, pending))
+        self._count += 1
+        return True
+
+    def wake(self, adapter_id: str) -> None:
+        """A load of `adapter_id` ended (any thread)."""
+        with self._lock:
+            self._woken.add(adapter_id)
+        self.woken.set()
+
+    def released(self) -> list:
+        """The requests whose adapter's load ended since the last call, oldest first."""
+        self.woken.clear()
+        with self._lock:
+            woken, self._woken = self._woken, set()
+        out = []
+        for adapter_id in woken:
+            out += [pending for _, pending in self._parked.pop(adapter_id, [])]
+        self._count -= len(out)
+        return sorted(out, key=lambda p: p.received)
+
+    def expired(self, now: float) -> list:
+        """The requests past their deadline, taken out."""
+        out = []
+        for adapter_id in list(self._parked):
+            rows = self._parked[adapter_id]
+            keep = [(d, p) for d, p in rows if d > now]
+            out += [p for d, p in rows if d <= now]
+            if keep:
+                self._parked[adapter_id] = keep
+            else:
+                del self._parked[adapter_id]
+        self._count -= len(out)
+        return out
+
+    def take_all(self) -> list:
+        out = [p for rows in self._parked.values() for _, p in rows]
+        self._parked.clear()
+        self._count = 0
+        return out
