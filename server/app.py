@@ -166,6 +166,7 @@ class Server:
         engine_cls = NaiveEngine if cfg.naive else Engine
         # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
         self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb)
+        self.store.prepare = self.engine.prepare
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,

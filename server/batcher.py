@@ -139,7 +139,7 @@ class Batcher:
         self.arrivals = Arrivals()
         self._stop = threading.Event()
         self.turned = time.monotonic()            # when the serving loop last went round (health)
-        self.waiting = waiting or WaitRoom()
+        self.waiting = waiting if waiting is not None else WaitRoom()
         self.metrics = metrics                    # server.metrics.AdapterMetrics, or None
         if store is not None:
             store.on_loaded = self.waiting.wake

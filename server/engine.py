@@ -83,6 +83,7 @@ class Engine:
         # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
         self._merge_capacity = min(pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
         self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
+        self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
         self.reencoded_frames = 0
 
     # ---------------------------------------------------------------- adapters per row
@@ -118,16 +119,41 @@ class Engine:
         self.task_cache.drop_version(adapter_id, version)
 
     def _single(self, key: tuple, weights):
+        """Merged from a version's second single-adapter batch on: merging costs more than
+        one step, so an adapter seen once (a cold first request, say) is not merged for it."""
         if weights is None or self._merge_capacity < 1:
             return weights
         view = self._merged.get(key)
         if view is None:
+            if key not in self._seen_single:
+                self._seen_single[key] = None
+                while len(self._seen_single) > 4 * self._merge_capacity:
+                    self._seen_single.popitem(last=False)
+                return weights
             view = self._merged[key] = weights.merged_view()
             while len(self._merged) > self._merge_capacity:
                 self._merged.popitem(last=False)
         else:
             self._merged.move_to_end(key)
         return view
+
+    def prepare(self, entry: AdapterEntry) -> None:
+        """Work for a version's first batches done ahead, on the adapter loader's thread
+        before the version is published: its fused q/v LoRA factors, and the task embeddings
+        of the instructions its metadata lists (its own tasks, what robots will send)."""
+        weights = entry.weights
+        if weights is None:
+            return
+        with torch.inference_mode():
+            for site in {name.rsplit(".", 1)[0] for name, kinds in weights.sites.items() if "lora" in kinds}:
+                weights.qkv_lora(site)
+            tasks = entry.meta.get("tasks") if isinstance(entry.meta.get("tasks"), list) else []
+            instructions = sorted({t["instruction"] for t in tasks[:16]
+                                   if isinstance(t, dict) and isinstance(t.get("instruction"), str)})
+            if instructions:
+                embs = self.model.encode_task(self.model.tokenize(instructions), adapter=weights)
+                for instruction, emb in zip(instructions, embs):
+                    self.task_cache.put((entry.adapter_id, entry.version, instruction), emb)
 
     def release(self, adapter_id: str, version: int) -> None:
         """The store unloaded this version: its pool slot and merged form are let go (the

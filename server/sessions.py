@@ -16,6 +16,7 @@ bound.
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
@@ -141,32 +142,37 @@ class SessionTable:
 
 
 class TaskCache:
-    """Instruction embeddings per (adapter id, version, instruction), least recently used evicted."""
+    """Instruction embeddings per (adapter id, version, instruction), least recently used
+    evicted. Thread-safe: the adapter loader fills it ahead for an adapter's own tasks."""
 
     def __init__(self, capacity: int = 1024):
         self.capacity = capacity
         self._items: OrderedDict[TokenKey, Any] = OrderedDict()
+        self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
 
     def get(self, key: TokenKey) -> Any | None:
-        value = self._items.get(key)
-        if value is None:
-            self.misses += 1
-            return None
-        self.hits += 1
-        self._items.move_to_end(key)
-        return value
+        with self._lock:
+            value = self._items.get(key)
+            if value is None:
+                self.misses += 1
+                return None
+            self.hits += 1
+            self._items.move_to_end(key)
+            return value
 
     def put(self, key: TokenKey, value: Any) -> None:
-        self._items[key] = value
-        self._items.move_to_end(key)
-        while len(self._items) > self.capacity:
-            self._items.popitem(last=False)
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
 
     def drop_version(self, adapter_id: str, version: int) -> None:
-        for key in [k for k in self._items if k[:2] == (adapter_id, version)]:
-            del self._items[key]
+        with self._lock:
+            for key in [k for k in self._items if k[:2] == (adapter_id, version)]:
+                del self._items[key]
 
     def __len__(self) -> int:
         return len(self._items)

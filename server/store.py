@@ -143,6 +143,7 @@ class AdapterStore:
         self.counts: dict[str, dict[str, int]] = {}   # id -> {"loads", "evictions"} (ids present only)
         self.unloaded: deque[tuple[str, int]] = deque(maxlen=4096)   # (id, version) evicted, for the engine
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
+        self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
         from server.loader import Loader
 
         self._loader = Loader(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
@@ -323,6 +324,7 @@ class AdapterStore:
             except (folder_io.Unreadable, AdapterRejected) as exc:
                 raise self._drop_version(adapter_id, entry.version, entry.path, str(exc)) from None
             fingerprint = file_fingerprint(data)
+            self._prepare(replace(entry, weights=loaded.weights, meta=loaded.meta))
             load_ms = (time.perf_counter() - start) * 1000
             with self._lock:
                 current = self._entries.get(adapter_id)
@@ -341,6 +343,14 @@ class AdapterStore:
                            "fingerprint": fingerprint, "kinds": current.kinds, "load_ms": round(load_ms, 1),
                            "previous_version": None, "resident": True})
         return current
+
+    def _prepare(self, entry: AdapterEntry) -> None:
+        if self.prepare is not None:
+            try:
+                self.prepare(entry)
+            except Exception as exc:  # serving does the same work on first use
+                self.on_event({"event": "prepare_failed", "adapter_id": entry.adapter_id,
+                               "reason": _one_line(f"{type(exc).__name__}: {exc}")})
 
     def _background_load(self, adapter_id: str) -> None:
         try:

@@ -48,6 +48,40 @@ def make_adapter(path: Path, model, base_fingerprint: str, method: str = "lora",
     return path
 
 
+FLEET_MIX = (("lora", 0.8), ("bottleneck", 0.1), ("prefix", 0.1))
+
+
+def make_adapter_files(folder: Path, model, base_fingerprint: str, n: int, mix=FLEET_MIX, prefix: str = "ad",
+                       seed: int = 0, scale: float = 0.05) -> list[str]:
+    """Write n adapter files `<prefix><i>.safetensors` quickly, kinds in the proportions of
+    `mix` (spread evenly over i); -> their ids. One adapter set per kind, fresh random
+    values per file (each file differs)."""
+    import torch
+
+    from adapters import AdapterConfig, AdapterSet
+    from adapters.file import save_adapter
+
+    gen = torch.Generator().manual_seed(seed)
+    sets = {method: AdapterSet(model, AdapterConfig.from_method(method)) for method, _ in mix}
+    bounds, total = [], 0.0
+    for method, share in mix:
+        total += share
+        bounds.append((total, method))
+    ids = []
+    for i in range(n):
+        where = (i * 0.618034) % 1.0 * total          # a low-discrepancy spread of the kinds over i
+        method = next(m for b, m in bounds if where < b)
+        aset = sets[method]
+        with torch.no_grad():
+            for t in aset.named_tensors().values():
+                if t.requires_grad:
+                    t.copy_(torch.randn(t.shape, generator=gen) * scale)
+        save_adapter(Path(folder) / f"{prefix}{i}.safetensors", aset, base_fingerprint, suite="bench",
+                     tasks=[{"name": "t0", "instruction": "pick up the bowl"}])
+        ids.append(f"{prefix}{i}")
+    return ids
+
+
 def observation(rng: np.random.Generator, image_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
     images = rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8)
     return images, rng.standard_normal(9).astype(np.float32)

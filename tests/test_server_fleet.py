@@ -1,0 +1,186 @@
+"""A folder of hundreds of adapter files behind one base: a real tail-serve over Zenoh on
+loopback, real safetensors files, a tiny LRU budget.
+
+Start-up indexes the files without loading them; cold first requests load on the loader
+thread while another adapter's client keeps stepping; a bad file dropped among them is
+rejected when dropped, before anyone asks for it. In process: requests waiting for loads
+are bounded (overloaded) and time out (adapter_loading).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policy.safetensors_io import parse_file, save_file
+from server.batcher import Batcher
+from server.client import PolicyClient, PolicyError
+from server.engine import Engine
+from server.protocol import ActReply, ErrorReply, decode, encode
+from server.sessions import SessionTable
+from server.store import AdapterStore, safetensors_indexer, safetensors_loader
+from server.testkit import FakeQuery, ServerProcess, make_adapter_files, make_base, request
+from server.waiting import WaitRoom
+from server.zenoh_config import client_settings, free_port, loopback
+
+N_FILES = 300
+BUDGET = 4
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fleet")
+    folder = root / "adapters"
+    folder.mkdir()
+    model, fp = make_base(root / "base.safetensors")
+    ids = make_adapter_files(folder, model, fp, N_FILES)
+    spare = root / "spare"
+    spare.mkdir()
+    make_adapter_files(spare, model, fp, 1, mix=(("lora", 1.0),), prefix="fresh", seed=7)
+    tensors, meta = parse_file((folder / "ad0.safetensors").read_bytes(), "ad0.safetensors")
+    name = next(k for k in sorted(tensors) if ".lora." in k)
+    tensors[name] = tensors[name].clone()
+    tensors[name].view(-1)[0] = float("nan")
+    save_file(spare / "nan.safetensors", tensors, meta)
+    port = free_port()
+    proc = ServerProcess(root / "base.safetensors", folder, port, root / "serve.log", replica_id="fleet",
+                         extra=["--max-adapters", str(BUDGET), "--pin", "ad1", "--poll-ms", "100"]).start()
+    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
+    events: list[dict] = []
+    sub = client.subscribe_events(events.append)
+    try:
+        client.wait_for_replicas(timeout_s=90)
+    except PolicyError:
+        proc.stop()
+        pytest.fail("server did not come up: " + proc.log()[-3000:])
+    yield {"root": root, "folder": folder, "spare": spare, "ids": ids, "client": client, "proc": proc,
+           "events": events, "model": model, "fp": fp}
+    sub.undeclare()
+    client.close()
+    proc.stop()
+
+
+class Stepper(threading.Thread):
+    """Episodes of 10 steps on one adapter until stopped; keeps latencies and failures."""
+
+    def __init__(self, client, adapter: str):
+        super().__init__(daemon=True)
+        self.client, self.adapter, self.rng = client, adapter, np.random.default_rng(3)
+        self.stop, self.latencies, self.failures = threading.Event(), [], []
+
+    def run(self):
+        episode = 0
+        while not self.stop.is_set():
+            for step in range(10):
+                start = time.perf_counter()
+                try:
+                    self.client.act(request(self.adapter, f"{self.adapter}-ep{episode}", step, self.rng))
+                    self.latencies.append(time.perf_counter() - start)
+                except PolicyError as exc:
+                    self.failures.append(str(exc))
+            episode += 1
+
+
+def test_listing_pages_every_file_indexed_not_loaded(fleet):
+    client = fleet["client"]
+    rows, offset = [], 0
+    while offset is not None:
+        page = client.adapters(offset=offset, limit=128)
+        assert len(page["adapters"]) <= 128 and page["total"] == N_FILES + 1     # + base
+        rows += page["adapters"]
+        offset = page["next_offset"]
+    listed = {r["id"]: r for r in rows}
+    assert set(fleet["ids"]) <= set(listed) and len(rows) == N_FILES + 1
+    assert {r["version"] for r in rows} == {1}
+    kinds = [tuple(listed[i]["kinds"]) for i in fleet["ids"]]
+    assert {("lora",), ("bottleneck",), ("prefix",)} == set(kinds)
+    assert all(listed[i]["size_bytes"] > 0 for i in fleet["ids"])
+    assert listed["ad1"]["resident"] and listed["ad1"]["pinned"]              # --pin: loaded at start
+    assert sum(1 for i in fleet["ids"] if listed[i]["resident"]) == 1         # nothing else read yet
+    assert client.all_adapters() == rows
+
+
+def test_cold_loads_beside_a_stepping_client_and_a_bad_file_rejected_at_drop(fleet):
+    client, folder, events = fleet["client"], fleet["folder"], fleet["events"]
+    rng = np.random.default_rng(0)
+    hot = Stepper(client, "ad0")
+    hot.start()
+    time.sleep(0.5)
+    cold = fleet["ids"][10:50]
+    cold_ms = []
+    for i, adapter in enumerate(cold):        # never used before: each one a cold load
+        start = time.perf_counter()
+        reply = client.act(request(adapter, f"cold{i}", 0, rng))
+        cold_ms.append((time.perf_counter() - start) * 1000)
+        assert reply.adapter_id == adapter and reply.adapter_version == 1
+        assert client.act(request(adapter, f"cold{i}", 1, rng)).adapter_id == adapter
+
+    seen = len(events)
+    dropped = time.monotonic()
+    (folder / "nan.safetensors.tmp").write_bytes((fleet["spare"] / "nan.safetensors").read_bytes())
+    (folder / "nan.safetensors.tmp").rename(folder / "nan.safetensors")
+    (folder / "fresh.safetensors.tmp").write_bytes((fleet["spare"] / "fresh0.safetensors").read_bytes())
+    (folder / "fresh.safetensors.tmp").rename(folder / "fresh.safetensors")
+    rejected = None
+    while rejected is None and time.monotonic() - dropped < 10:
+        rejected = next((e for e in events[seen:] if e["event"] == "rejected" and e["adapter_id"] == "nan"), None)
+        time.sleep(0.02)
+    assert rejected is not None and "NaN" in rejected["reason"], events[seen:]
+    with pytest.raises(PolicyError) as info:
+        client.act(request("nan", "nan-probe", 0, rng))
+    assert info.value.code == "adapter_invalid"
+    deadline = time.monotonic() + 10
+    while not any(e["event"] == "loaded" and e["adapter_id"] == "fresh" for e in events[seen:]):
+        assert time.monotonic() < deadline, events[seen:]
+        time.sleep(0.02)
+    assert client.act(request("fresh", "fresh-probe", 0, rng)).adapter_id == "fresh"
+    hot.stop.set()
+    hot.join(timeout=30)
+
+    print(f"\n{N_FILES} files, budget {BUDGET}: cold first request p50 {np.median(cold_ms):.1f} ms, "
+          f"max {max(cold_ms):.1f} ms; the stepping client: {len(hot.latencies)} ok, "
+          f"p50 {1000 * np.median(hot.latencies):.1f} ms, rejected {1000 * (time.monotonic() - dropped):.0f} ms "
+          f"after the drop (upper bound)")
+    assert not hot.failures and len(hot.latencies) > 20, hot.failures[:3]
+    health = client.health()
+    assert health["adapters_resident"] <= BUDGET + 1                          # + base
+    assert health["adapter_loads"] >= len(cold) and health["adapter_evictions"] >= len(cold) - BUDGET
+    metrics = client.metrics()
+    per = metrics["adapters"]
+    assert per["ad0"]["requests"] == len(hot.latencies) and per["ad0"]["p99_ms"] is not None
+    assert all(per[a]["requests"] == 2 and per[a]["loads"] >= 1 for a in cold)
+    assert per["ad1"]["resident"] and per["ad1"]["evictions"] == 0           # pinned
+    assert sum(per[a]["evictions"] for a in per) == metrics["totals"]["evictions"] > 0
+    assert "Traceback" not in fleet["proc"].log()
+
+
+def test_waiting_for_loads_is_bounded_in_number_and_time(tmp_path):
+    """The loader held up: the first request waits and times out (adapter_loading), the one
+    past the room's bound is refused at once (overloaded); a resident adapter is served."""
+    model, fp = make_base(tmp_path / "base.safetensors")
+    folder = tmp_path / "adapters"
+    folder.mkdir()
+    make_adapter_files(folder, model, fp, 3, mix=(("lora", 1.0),))
+    store = AdapterStore(folder, safetensors_loader(fp, torch.float32, model.cfg), fp,
+                         indexer=safetensors_indexer(fp, model.cfg))
+    store.initial_scan()
+    store.load("ad2")
+    batcher = Batcher(Engine(model, torch.float32), store, SessionTable(context=model.cfg.context), "t",
+                      waiting=WaitRoom(max_waiting=1, timeout_s=0.2))
+    store.start()
+    rng = np.random.default_rng(0)
+    queries = [FakeQuery(encode(request(a, f"s{a}", 0, rng))) for a in ("ad0", "ad1", "ad2")]
+    with store._load_lock:                   # a load that takes long (a slow disk, say)
+        for q in queries:
+            batcher.submit(q)
+        batcher._process([batcher.queue.popleft() for _ in queries])
+        time.sleep(0.25)
+        batcher._expire_waiting()
+    store.stop()
+    replies = [decode(q.data, (ActReply, ErrorReply)) for q in queries]
+    assert [getattr(r, "code", "ok") for r in replies] == ["adapter_loading", "overloaded", "ok"]
+    assert "ad0" in replies[0].message and "--max-load-waiters" in replies[1].message
