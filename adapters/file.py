@@ -110,7 +110,7 @@ def check_layout(name: str, shapes: dict[str, tuple[int, ...]], meta: dict, base
         diff = [k for k, v in policy_cfg.to_dict().items() if declared.to_dict().get(k) != v]
         raise AdapterFileError(f"{name}: made for a base with another config ({', '.join(diff[:4])} differ) "
                                f"than the one served")
-    expected = _expected_shapes(name, json.dumps((policy_cfg or declared).to_dict(), sort_keys=True), cfg_key)
+    expected = _expected_shapes(name, base_key, cfg_key)   # the declared config is the served one by now
     missing, extra = sorted(set(expected) - set(shapes)), sorted(set(shapes) - set(expected))
     if missing:
         raise AdapterFileError(f"{name}: {len(missing)} tensors missing (first: {missing[0]})")

@@ -266,6 +266,23 @@ class AdapterPool:
         return _PoolRows(self, keys, idx, site_kinds, modules, lora)
 
 
+def slot_bytes(weights: list[AdapterWeights]) -> int:
+    """Bytes one slot of a pool of these adapters takes: every tensor name of any of them,
+    at the largest shape (what stacking pads to), in the pool's dtype."""
+    shapes: dict[str, tuple[tuple[int, ...], int]] = {}
+    for w in weights:
+        for name, t in w.tensors.items():
+            old = shapes.get(name, ((0,) * t.dim(), t.element_size()))[0]
+            shapes[name] = (tuple(max(a, b) for a, b in zip(old, t.shape)), t.element_size())
+    total = 0
+    for shape, width in shapes.values():
+        n = 1
+        for d in shape:
+            n *= d
+        total += n * width
+    return total
+
+
 def _uses_of(w: AdapterWeights | None) -> tuple[set, set, set]:
     """(site, kind) pairs, modules with own copies, LoRA block sites of one adapter."""
     if w is None:

@@ -18,6 +18,7 @@ served ratio.
     tail-bench serve --preset small --json
     tail-bench serve --preset small --only latency --histogram latency.png
     tail-bench serve --preset paper --dtype bfloat16 --only latency --json
+    tail-bench serve --scale --preset small --json        (1,000 adapter files: bench/serve_scale.py)
 """
 from __future__ import annotations
 
@@ -379,6 +380,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="latency: p50/p99 per action only (with FLOPs and the bf16 matmul peak)")
     p.add_argument("--work-dir", help="keep the base, adapters and server logs here")
     p.add_argument("--histogram", metavar="PNG", help="write a histogram of the 1-client latencies to this PNG")
+    scale = p.add_argument_group("--scale: one server over a folder of many adapter files (bench/serve_scale.py)")
+    scale.add_argument("--scale", action="store_true", help="run the fleet-scale figures instead")
+    scale.add_argument("--files", type=int, default=1000, help="adapter files in the folder")
+    scale.add_argument("--max-adapters", type=int, default=32, help="the server's resident adapter budget")
+    scale.add_argument("--scale-adapter-mb", type=float, default=64.0,
+                       help="the server's --max-adapter-mb (resident adapters, and the engine's pool)")
+    scale.add_argument("--zipf-adapters", type=int, default=200, help="adapters the Zipf clients draw from")
+    scale.add_argument("--sessions", type=int, default=10000, help="distinct sessions before RSS is read")
     return p
 
 
@@ -387,8 +396,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1 or args.seconds <= 0 or args.swaps < 1:
         print("tail-bench serve: --runs, --seconds and --swaps must be positive", file=sys.stderr)
         return 2
+    if args.scale and (args.files < 300 or args.zipf_adapters > args.files - 200 or args.max_adapters < 1):
+        print("tail-bench serve --scale: needs --files >= 300, --zipf-adapters <= files - 200, --max-adapters >= 1",
+              file=sys.stderr)
+        return 2
     try:
-        result = run(args)
+        if args.scale:
+            from bench.serve_scale import run as run_scale
+
+            result = run_scale(args)
+        else:
+            result = run(args)
     except (RuntimeError, OSError) as exc:
         print(f"tail-bench serve: {exc}", file=sys.stderr)
         return 1

@@ -86,11 +86,14 @@ def parse_header(head: bytes, name: str, file_size: int) -> tuple[dict[str, tupl
             continue
         try:
             start, stop = info["data_offsets"]
+            shape = tuple(info["shape"])
             count = 1
-            for d in info["shape"]:
+            for d in shape:
+                if type(d) is not int or d < 0:
+                    raise ValueError
                 count *= d
             width = _DTYPE_BYTES[info["dtype"]]
-            shapes[key] = (info["dtype"], tuple(int(d) for d in info["shape"]))
+            shapes[key] = (info["dtype"], shape)
         except (KeyError, TypeError, ValueError):
             raise FileFormatError(f"{name}: malformed header entry for tensor {key!r}") from None
         if stop - start != count * width:

@@ -49,6 +49,8 @@ class Result:
 
 
 class Engine:
+    MAX_MERGED = 8      # merged forms kept (each a copy of every q/k/v weight it reaches)
+
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 64, pool_capacity: int = 64, pool_mb: float = 2048.0,
                  merge_mb: float = 256.0):
@@ -58,7 +60,7 @@ class Engine:
         --max-adapter-mb, so the pool never holds more than the store keeps resident).
         merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
         (single-adapter batches, e.g. one client: one matmul per projection instead of
-        three); the most recently used versions that fit are kept merged, the rest run the
+        three); the most recently used versions that fit (at most MAX_MERGED) are kept merged, the rest run the
         LoRA factors beside the base weights (same results within float rounding)."""
         from policy.blocks import Block
 
@@ -81,7 +83,7 @@ class Engine:
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
         # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
-        self._merge_capacity = min(pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
+        self._merge_capacity = min(self.MAX_MERGED, pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
         self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
         self.reencoded_frames = 0
@@ -167,7 +169,7 @@ class Engine:
         """The pool, holding `needed` ((id, version) -> weights): a member it lacks takes a
         free slot or the least recently used member's (adapters.pool: about a millisecond);
         the pool is built anew (all members stacked) only when its layout cannot hold it."""
-        from adapters.pool import AdapterPool
+        from adapters.pool import AdapterPool, slot_bytes
 
         for k in needed:
             self._pool_members[k] = needed[k]
@@ -190,8 +192,9 @@ class Engine:
             total -= members.pop(oldest).nbytes
         self._pool_members = members
         layout = pool.layout_of() if pool is not None else None
-        widest = max([w.nbytes for w in members.values()] + [1])
-        slots = min(self._pool_capacity, self._pool_bytes // widest)   # the stacked pool's size is fixed at build
+        # the stacked pool's size is fixed at build: as many slots as its MiB allow
+        per_slot = max(1, slot_bytes(list(members.values()) + ([layout] if layout is not None else [])))
+        slots = min(self._pool_capacity, self._pool_bytes // per_slot)
         self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
         self._stacks.clear()              # views of the old pool would keep it alive
         self.pool_builds += 1

@@ -1,0 +1,288 @@
+"""tail-bench serve --scale: one tail-serve over a folder of 1,000 adapter files.
+
+One server process (the small preset by default), its folder filled with `--files` adapter
+files (80% LoRA, 10% bottleneck, 10% prefix: server.testkit.make_adapter_files), resident
+adapters capped by `--max-adapters` (32). Clients are threads in this process; every
+request carries the adapter's own task instruction (from its metadata, what a robot on
+that task sends). In order:
+
+- start_to_healthy_s: from starting the process to its first `status: ok` health reply;
+  `listed`: the adapters its paged listing returns (base not counted).
+- cold: 4 clients step episodes on warm adapters (a quiet window, then the burst); one
+  thread sends first requests to 50 never-used adapters back to back (`cold_p50_ms`,
+  `cold_p99_ms`: round trips). `other_p99_ratio`: the 4 clients' p99 during the burst
+  over before it.
+- zipf: 16 closed-loop clients, each 20-step episode on an adapter drawn from `--zipf-adapters`
+  (200) with Zipf s = 1.1, against the same 16 clients all on one adapter, run by run
+  interleaved (`zipf_over_single`: median of the per-run throughput ratios), with the
+  loads and evictions the Zipf runs caused.
+- rss: 10,000 distinct sessions, one request each: the first 1,000 on every adapter in
+  the folder (all touched), the rest over 16 adapters; then the server's RSS:
+  `rss_over_budget_mb` = RSS after - RSS when healthy (the base and the runtime) - the
+  adapter budget (max-adapters x the largest adapter's weights, or --max-adapter-mb if
+  smaller). Everything else stays inside the figure: the engine's stacked pool (bounded
+  by --max-adapter-mb too), merged q/k/v forms, session frames (the server's
+  --max-session-mb, 64 here), the index of every file.
+
+    tail-bench serve --scale --preset small --json
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from server.client import PolicyClient, PolicyError
+from server.protocol import ActRequest
+from server.testkit import ServerProcess, make_adapter_files, make_base
+from server.zenoh_config import client_settings, free_port, loopback
+
+INSTRUCTION = "pick up the bowl"      # the task make_adapter_files writes into every file's metadata
+SESSION_MB = 64
+TARGETS = {"start_to_healthy_s": "<= 5", "listed": "== files", "cold_p50_ms": "<= 30", "cold_p99_ms": "<= 100",
+           "other_p99_ratio": "<= 2", "zipf_over_single": ">= 0.6", "failed": "== 0", "rss_over_budget_mb": "<= 200"}
+
+
+def say(msg: str) -> None:
+    import sys
+
+    print(f"[serve scale] {msg}", file=sys.stderr, flush=True)
+
+
+def pct(values: list[float], q: float) -> float:
+    values = sorted(values)
+    return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+class Clients:
+    """Closed-loop client threads sharing one PolicyClient; latencies and failures per phase."""
+
+    def __init__(self, client: PolicyClient, image_size: int, seed: int = 0):
+        self.client = client
+        rng = np.random.default_rng(seed)
+        self.obs = [(rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8),
+                     rng.standard_normal(9).astype(np.float32)) for _ in range(16)]
+        self.lock = threading.Lock()
+        self.failures: list[str] = []
+
+    def step(self, adapter: str, session: str, step: int) -> float | None:
+        """One request; -> its round trip in ms, or None (a failure, recorded)."""
+        images, state = self.obs[(step + len(session)) % len(self.obs)]
+        req = ActRequest(adapter, session, step, images, state, INSTRUCTION, reset=step == 0,
+                         client_time_ns=time.time_ns())
+        start = time.perf_counter()
+        try:
+            self.client.act(req, timeout_s=10.0)
+        except PolicyError as exc:
+            with self.lock:
+                self.failures.append(f"{adapter}: {exc}"[:200])
+            return None
+        return (time.perf_counter() - start) * 1000
+
+    def loop(self, pick, stop: threading.Event, out: list, episode_steps: int = 20) -> None:
+        """Episodes until `stop`, each on adapter pick(); appends (time, ms) per reply to out."""
+        while not stop.is_set():
+            adapter, session = pick(), uuid.uuid4().hex[:12]
+            for step in range(episode_steps):
+                if stop.is_set():
+                    break
+                ms = self.step(adapter, session, step)
+                if ms is None:
+                    break
+                out.append((time.perf_counter(), ms))
+
+    def run(self, picks: list, seconds: float) -> list[tuple[float, float]]:
+        out: list = []
+        stop = threading.Event()
+        threads = [threading.Thread(target=self.loop, args=(p, stop, out), daemon=True) for p in picks]
+        for t in threads:
+            t.start()
+        time.sleep(seconds)
+        stop.set()
+        for t in threads:
+            t.join(timeout=30)
+        return out
+
+
+def start(files: dict, root: Path, args: argparse.Namespace) -> tuple[ServerProcess, PolicyClient, float]:
+    port = free_port()
+    extra = ["--dtype", args.dtype, "--max-adapters", str(args.max_adapters), "--max-session-mb", str(SESSION_MB),
+             "--max-adapter-mb", str(args.scale_adapter_mb)]
+    if args.threads:
+        extra += ["--threads", str(args.threads)]
+    t0 = time.perf_counter()
+    proc = ServerProcess(files["base"], files["folder"], port, root / "scale.log", extra=extra,
+                         namespace="benchscale").start()
+    client = PolicyClient("benchscale", client_settings([loopback(port)]), timeout_s=30)
+    deadline = time.perf_counter() + 180
+    while True:
+        try:
+            if client.replicas() and client.health(timeout_s=2.0)["status"] == "ok":
+                break
+        except PolicyError:
+            pass
+        if time.perf_counter() > deadline or proc.proc.poll() is not None:
+            client.close()
+            proc.stop()
+            raise RuntimeError(f"the server did not become healthy: {proc.log()[-500:]}")
+        time.sleep(0.01)
+    return proc, client, time.perf_counter() - t0
+
+
+def cold_phase(clients: Clients, ids: list[str], warm: list[str], n_cold: int = 50) -> dict:
+    for a in warm:                           # resident and prepared before the quiet window
+        clients.step(a, uuid.uuid4().hex[:12], 0)
+    others, stop = [], threading.Event()
+    threads = [threading.Thread(target=clients.loop, args=(lambda a=a: a, stop, others), daemon=True) for a in warm]
+    for t in threads:
+        t.start()
+    time.sleep(3.0)
+    burst_start = time.perf_counter()
+    cold_ms, queue = [], list(ids[:n_cold])
+    lock = threading.Lock()
+
+    def burst() -> None:
+        while True:
+            with lock:
+                if not queue:
+                    return
+                adapter = queue.pop(0)
+            ms = clients.step(adapter, uuid.uuid4().hex[:12], 0)
+            if ms is not None:
+                with lock:
+                    cold_ms.append(ms)
+
+    senders = [threading.Thread(target=burst, daemon=True)]
+    for t in senders:
+        t.start()
+    for t in senders:
+        t.join(timeout=120)
+    burst_end = time.perf_counter()
+    time.sleep(0.2)
+    stop.set()
+    for t in threads:
+        t.join(timeout=30)
+    before = [ms for at, ms in others if burst_start - 3.0 + 0.5 <= at < burst_start]
+    during = [ms for at, ms in others if burst_start <= at <= burst_end]
+    out = {"cold_p50_ms": round(pct(cold_ms, 0.5), 1), "cold_p99_ms": round(pct(cold_ms, 0.99), 1),
+           "cold_loads": len(cold_ms), "cold_burst_s": round(burst_end - burst_start, 2),
+           "other_p99_before_ms": round(pct(before, 0.99), 1), "other_p99_during_ms": round(pct(during, 0.99), 1),
+           "other_p50_before_ms": round(pct(before, 0.5), 1), "other_p50_during_ms": round(pct(during, 0.5), 1)}
+    out["other_p99_ratio"] = round(out["other_p99_during_ms"] / out["other_p99_before_ms"], 2)
+    say(f"cold first requests: p50 {out['cold_p50_ms']} ms, p99 {out['cold_p99_ms']} ms; 4 other clients' p99 "
+        f"{out['other_p99_before_ms']} -> {out['other_p99_during_ms']} ms during the burst")
+    return out
+
+
+def zipf_phase(clients: Clients, ids: list[str], runs: int, seconds: float, seed: int = 0) -> dict:
+    ranks = np.arange(1, len(ids) + 1)
+    weights = 1.0 / ranks ** 1.1
+    weights /= weights.sum()
+    rng = np.random.default_rng(seed)
+    rng_lock = threading.Lock()
+
+    def zipf() -> str:
+        with rng_lock:
+            return ids[int(rng.choice(len(ids), p=weights))]
+
+    single = [lambda: ids[0]] * 16
+    before = clients.client.metrics()["totals"]
+    clients.run([zipf] * 16, min(2.0, seconds))          # warm-up
+    clients.run(single, min(1.0, seconds))
+    rates = {"zipf": [], "single": []}
+    for r in range(runs):
+        for name, picks in (("zipf", [zipf] * 16), ("single", single)):
+            rates[name].append(len(clients.run(picks, seconds)) / seconds)
+        say(f"run {r + 1}/{runs}: 16 clients, Zipf over {len(ids)} adapters {rates['zipf'][-1]:.1f} req/s, "
+            f"all on one adapter {rates['single'][-1]:.1f} req/s")
+    after = clients.client.metrics()["totals"]
+    return {"zipf_over_single": round(statistics.median(z / s for z, s in zip(rates["zipf"], rates["single"])), 3),
+            "throughput_zipf_16": round(statistics.median(rates["zipf"]), 1),
+            "throughput_single_16": round(statistics.median(rates["single"]), 1),
+            "zipf_loads": after["loads"] - before["loads"], "zipf_evictions": after["evictions"] - before["evictions"]}
+
+
+def rss_phase(clients: Clients, ids: list[str], sessions: int, pid: int) -> dict:
+    order, lock, start = list(range(sessions)), threading.Lock(), time.perf_counter()
+
+    def worker() -> None:
+        while True:
+            with lock:
+                if not order:
+                    return
+                i = order.pop()
+            clients.step(ids[i] if i < len(ids) else ids[i % 16], f"rss{i}", 0)
+
+    threads = [threading.Thread(target=worker, daemon=True) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=1800)
+    time.sleep(1.0)
+    return {"rss_sessions": sessions, "rss_adapters_touched": min(sessions, len(ids)),
+            "rss_phase_s": round(time.perf_counter() - start, 1), "rss_after_mb": round(rss_mb(pid), 1)}
+
+
+def run(args: argparse.Namespace) -> dict:
+    root = Path(args.work_dir or tempfile.mkdtemp(prefix="tail-bench-scale-"))
+    root.mkdir(parents=True, exist_ok=True)
+    folder = root / "adapters"
+    folder.mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    say(f"writing a {args.preset} base and {args.files} adapter files under {root}")
+    model, fp = make_base(root / "base.safetensors", args.preset)
+    ids = make_adapter_files(folder, model, fp, args.files)
+    del model
+    files = {"base": root / "base.safetensors", "folder": folder}
+    result: dict = {"preset": args.preset, "dtype": args.dtype, "files": args.files, "max_adapters": args.max_adapters,
+                    "max_adapter_mb": args.scale_adapter_mb,
+                    "max_session_mb": SESSION_MB, "cpu_count": os.cpu_count(),
+                    "load_avg_before": round(os.getloadavg()[0], 2), "files_written_s": round(time.perf_counter() - t0, 1)}
+    proc, client, healthy_s = start(files, root, args)
+    try:
+        result["start_to_healthy_s"] = round(healthy_s, 2)
+        result["rss_healthy_mb"] = round(rss_mb(proc.proc.pid), 1)
+        rows = client.all_adapters()
+        result["listed"] = sum(1 for r in rows if r["id"] != "base")
+        say(f"healthy {healthy_s:.2f} s after start, {result['listed']} adapters listed")
+        clients = Clients(client, client.health()["image_size"])
+        result.update(cold_phase(clients, ids[100:], ids[:4]))
+        zipf_ids = ids[200:200 + args.zipf_adapters]
+        result.update(zipf_phase(clients, zipf_ids, args.runs, args.seconds))
+        say(f"zipf over single: {result['zipf_over_single']} ({result['zipf_loads']} loads, "
+            f"{result['zipf_evictions']} evictions)")
+        result.update(rss_phase(clients, ids, args.sessions, proc.proc.pid))
+        widest = max(r.get("weight_bytes") or 0 for r in client.all_adapters())
+        budget_mb = min(args.max_adapters * widest / 2**20, args.scale_adapter_mb)
+        result["adapter_budget_mb"] = round(budget_mb, 1)
+        result["rss_over_budget_mb"] = round(result["rss_after_mb"] - result["rss_healthy_mb"] - budget_mb, 1)
+        totals = client.metrics()["totals"]
+        result["loads"], result["evictions"] = totals["loads"], totals["evictions"]
+        health = client.health()
+        result["sessions_kept"] = health["sessions"]
+        result["session_mb"] = health["session_mb"]
+        result["failed"] = len(clients.failures)
+        if clients.failures:
+            result["failures"] = clients.failures[:3]
+        say(f"RSS {result['rss_healthy_mb']} MB healthy -> {result['rss_after_mb']} MB after {args.sessions} "
+            f"sessions; over base + budget: {result['rss_over_budget_mb']} MB")
+    finally:
+        client.close()
+        proc.stop()
+    result["load_avg_after"] = round(os.getloadavg()[0], 2)
+    result["targets"] = TARGETS
+    return result
