@@ -7,7 +7,9 @@ request carries the adapter's own task instruction (from its metadata, what a ro
 that task sends). In order:
 
 - start_to_healthy_s: from starting the process to its first `status: ok` health reply;
-  `listed`: the adapters its paged listing returns (base not counted).
+  `start_to_healthy_empty_s` the same with an empty folder (Python, torch, the base and
+  Zenoh: what the files do not add); `listed`: the adapters its paged listing returns
+  (base not counted).
 - cold: 4 clients step episodes on warm adapters (a quiet window, then the burst); one
   thread sends first requests to 50 never-used adapters back to back (`cold_p50_ms`,
   `cold_p99_ms`: round trips). `other_p99_ratio`: the 4 clients' p99 during the burst
@@ -118,14 +120,14 @@ class Clients:
         return out
 
 
-def start(files: dict, root: Path, args: argparse.Namespace) -> tuple[ServerProcess, PolicyClient, float]:
+def start(files: dict, root: Path, args: argparse.Namespace, name: str = "scale") -> tuple[ServerProcess, PolicyClient, float]:
     port = free_port()
     extra = ["--dtype", args.dtype, "--max-adapters", str(args.max_adapters), "--max-session-mb", str(SESSION_MB),
              "--max-adapter-mb", str(args.scale_adapter_mb)]
     if args.threads:
         extra += ["--threads", str(args.threads)]
     t0 = time.perf_counter()
-    proc = ServerProcess(files["base"], files["folder"], port, root / "scale.log", extra=extra,
+    proc = ServerProcess(files["base"], files["folder"], port, root / f"{name}.log", extra=extra,
                          namespace="benchscale").start()
     client = PolicyClient("benchscale", client_settings([loopback(port)]), timeout_s=30)
     deadline = time.perf_counter() + 180
@@ -252,6 +254,13 @@ def run(args: argparse.Namespace) -> dict:
                     "max_adapter_mb": args.scale_adapter_mb,
                     "max_session_mb": SESSION_MB, "cpu_count": os.cpu_count(),
                     "load_avg_before": round(os.getloadavg()[0], 2), "files_written_s": round(time.perf_counter() - t0, 1)}
+    empty = root / "empty"
+    empty.mkdir(exist_ok=True)
+    proc, client, result["start_to_healthy_empty_s"] = start({"base": files["base"], "folder": empty}, root, args,
+                                                             "empty")
+    client.close()
+    proc.stop()
+    result["start_to_healthy_empty_s"] = round(result["start_to_healthy_empty_s"], 2)
     proc, client, healthy_s = start(files, root, args)
     try:
         result["start_to_healthy_s"] = round(healthy_s, 2)

@@ -37,6 +37,7 @@ queued on the loader thread (server.loader) and the request waits in a bounded r
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -207,6 +208,9 @@ class Batcher:
         """Run batches in the calling thread until `until` is set; `tick()` about every
         `tick_s` (housekeeping: session expiry here, the caller's summary log)."""
         _fine_sleeps()
+        # the loader and watcher threads run Python too: a 1 ms switch interval (not 5 ms)
+        # bounds how long this loop waits for the GIL when one of them holds it
+        sys.setswitchinterval(0.001)
         last_tick = time.monotonic()
         while not until.is_set():
             self.turned = time.monotonic()

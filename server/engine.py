@@ -52,7 +52,7 @@ class Engine:
     MAX_MERGED = 8      # merged forms kept (each a copy of every q/k/v weight it reaches)
 
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
-                 stack_cache_size: int = 64, pool_capacity: int = 64, pool_mb: float = 2048.0,
+                 stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
                  merge_mb: float = 256.0):
         """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
         of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;

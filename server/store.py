@@ -32,6 +32,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import threading
 import time
 from collections import deque
@@ -133,6 +134,8 @@ class AdapterStore:
         self._last_version: dict[str, int] = {}
         self._previous: dict[str, AdapterEntry] = {}   # the version each current one replaced
         self._seen: dict[str, _FileSeen] = {}
+        self._folder_key: int | None = None     # the folder's mtime at the last full scan
+        self._full_at = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.rejections = 0
@@ -185,9 +188,33 @@ class AdapterStore:
         except folder_io.Unreadable as exc:
             raise AdapterRejected(str(exc)) from None
 
+    # A large folder is stat'ed file by file only every FULL_SCAN_S (1,000 files: ~15 ms of
+    # Python holding the GIL from the serving loop); in between, a scan looks at the folder's
+    # own mtime, which any file dropped in, renamed or removed changes. A file written in
+    # place (same name, no rename) is then seen within FULL_SCAN_S instead of poll_s.
+    FULL_SCAN_FILES = 64
+    FULL_SCAN_S = 1.0
+
+    def _quiet(self) -> bool:
+        """Nothing can have changed since the last full scan that a full scan would see now."""
+        if len(self._seen) <= self.FULL_SCAN_FILES or time.monotonic() - self._full_at >= self.FULL_SCAN_S:
+            return False
+        try:
+            folder_key = os.stat(self.folder).st_mtime_ns
+        except OSError:
+            return False
+        return folder_key == self._folder_key and all(seen.handled for seen in self._seen.values())
+
     def poll_once(self) -> None:
         """One scan (stat only), then the loads it found due, each on its own: an entry
         that cannot be read is rejected once and never holds up the others."""
+        if self._quiet():
+            return
+        try:
+            self._folder_key = os.stat(self.folder).st_mtime_ns   # before listing: a change during it shows
+        except OSError:
+            self._folder_key = None
+        self._full_at = time.monotonic()
         found = folder_io.scan(self.folder, self.max_file_bytes)
         now, due = time.monotonic(), []
         for adapter_id, entry in found.items():
