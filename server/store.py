@@ -1,6 +1,7 @@
 """The adapter store: a watched folder of `.safetensors` files, versioned and hot-swapped.
 
-- A scan every `poll_s` (150 ms) looks at each `<id>.safetensors` entry (server.folder):
+- A scan every `poll_s` (150 ms; past FULL_SCAN_FILES files, a look at the folder's mtime,
+  with a full scan once a second) looks at each `<id>.safetensors` entry (server.folder):
   only regular files (or symlinks to regular files inside the folder) under the size cap
   count; any other entry with such a name is rejected once, and never opened. Other
   suffixes (`.tmp`, `.partial`, ...) and hidden files are ignored, so writers drop
