@@ -282,6 +282,8 @@ def run(args: argparse.Namespace) -> dict:
         totals = client.metrics()["totals"]
         result["loads"], result["evictions"] = totals["loads"], totals["evictions"]
         health = client.health()
+        result["rss_parts_mb"] = {"adapters": health["adapter_mb"], "engine_pool": health["engine_pool_mb"],
+                                  "engine_merged": health["engine_merged_mb"], "sessions": health["session_mb"]}
         result["sessions_kept"] = health["sessions"]
         result["session_mb"] = health["session_mb"]
         result["failed"] = len(clients.failures)

@@ -246,6 +246,8 @@ class Server:
                 "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.resident_count(),
                 "adapters": len(self.store.counts), "adapter_loads": self.store.loads,
                 "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
+                "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
+                **{f"engine_{k}": v for k, v in self.engine.cache_bytes().items()},
                 "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
 
     def _on_health(self, query) -> None:

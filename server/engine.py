@@ -139,6 +139,16 @@ class Engine:
             self._merged.move_to_end(key)
         return view
 
+    def cache_bytes(self) -> dict:
+        """What the engine holds besides the base: the stacked pool, the merged q/k/v forms."""
+        pool = sum(t.numel() * t.element_size() for t in self._pool.stacked.tensors.values()) if self._pool else 0
+        if self._pool is not None:
+            pool += sum(t.numel() * t.element_size() for f in self._pool.stacked._qkv.values() if f for t in f)
+        merged = sum(hit[1].weight.numel() * hit[1].weight.element_size()
+                     for view in list(self._merged.values()) for hit in (view._merged or {}).values()
+                     if hit[1] is not None and hasattr(hit[1], "weight"))
+        return {"pool_mb": round(pool / 2**20, 1), "merged_mb": round(merged / 2**20, 1)}
+
     def prepare(self, entry: AdapterEntry) -> None:
         """Work for a version's first batches done ahead, on the adapter loader's thread
         before the version is published: its fused q/v LoRA factors, and the task embeddings

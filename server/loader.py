@@ -16,7 +16,7 @@ from typing import Callable
 log = logging.getLogger("tail-serve")
 
 
-class Loader:
+class LoaderThread:
     def __init__(self, load: Callable[[str], None], on_done: Callable[[str], None], max_queue: int = 256):
         self.load = load
         self.on_done = on_done

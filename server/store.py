@@ -42,28 +42,16 @@ from pathlib import Path
 from typing import Any, Callable
 
 from server import folder as folder_io
+from server.adapter_files import (AdapterRejected, Indexer, LoadedFile, Loader,  # noqa: F401 (importers use store)
+                                  safetensors_indexer, safetensors_loader)
 
 BASE_ID = "base"
 SUFFIX = folder_io.SUFFIX
 
 
-class AdapterRejected(ValueError):
-    """An adapter file that cannot be served; str(err) is the one-line reason."""
-
-
 class UnknownAdapter(KeyError):
     def __str__(self) -> str:
         return str(self.args[0])
-
-
-@dataclass
-class LoadedFile:
-    weights: Any                 # adapters.AdapterWeights (already cast to the serving dtype)
-    meta: dict
-    weight_bytes: int
-
-
-Loader = Callable[[Path, bytes], LoadedFile]  # (path for its name, the file's bytes); raises AdapterRejected
 
 
 @dataclass
@@ -116,7 +104,7 @@ class AdapterStore:
     def __init__(self, folder: Path, loader: Loader, base_fingerprint: str,
                  on_event: Callable[[dict], None] = lambda e: None, max_adapters: int = 64,
                  max_bytes: int = 2 << 30, poll_s: float = 0.15, max_file_bytes: int = 256 << 20,
-                 settle_s: float | None = None, indexer: "Indexer | None" = None, pins: tuple[str, ...] = (),
+                 settle_s: float | None = None, indexer: Indexer | None = None, pins: tuple[str, ...] = (),
                  max_load_queue: int = 256):
         self.folder = Path(folder)
         self.loader = loader
@@ -148,9 +136,9 @@ class AdapterStore:
         self.unloaded: deque[tuple[str, int]] = deque(maxlen=4096)   # (id, version) evicted, for the engine
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
         self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
-        from server.loader import Loader
+        from server.loader import LoaderThread
 
-        self._loader = Loader(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
+        self._loader = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
 
     # ---------------------------------------------------------------- folder scanning
     def initial_scan(self) -> list[str]:
@@ -291,6 +279,12 @@ class AdapterStore:
                     raise AdapterRejected(reason) from None
                 raise self._reject(adapter_id, path, reason) from None
             fingerprint = file_fingerprint(data)
+            with self._lock:
+                serving = self._entries.get(adapter_id)
+            if adapter_id in self.pins or (serving is not None and serving.weights is not None):
+                # a hot swap of a version in use: its first batches' work done here, not in them
+                self._prepare(AdapterEntry(adapter_id, self._last_version.get(adapter_id, 0) + 1, fingerprint, [],
+                                           len(data), path, loaded.weights, meta=loaded.meta))
             load_ms = (time.perf_counter() - start) * 1000
             with self._lock:
                 old = self._entries.get(adapter_id)
@@ -528,47 +522,3 @@ class AdapterStore:
 
 class LoadQueueFull(RuntimeError):
     """The loader thread has too many adapters queued; str(err) is one line."""
-
-
-Indexer = Callable[[Path, int, tuple], tuple[dict, int]]   # (path, max bytes, stat key) -> (metadata, size)
-
-
-def safetensors_indexer(base_fingerprint: str, policy_cfg=None) -> Indexer:
-    """Header-only checks (adapters.file.inspect_adapter) on the first 8 + N bytes of a file."""
-    from adapters.file import AdapterFileError, inspect_adapter
-    from policy.safetensors_io import FileFormatError, header_length
-
-    def index(path: Path, max_bytes: int, key: tuple) -> tuple[dict, int]:
-        def length(first8: bytes, size: int) -> int:
-            return header_length(first8, path.name, size)
-
-        try:
-            head, size = folder_io.read_head(path, max_bytes, key, length)
-            return inspect_adapter(path.name, head, size, base_fingerprint, policy_cfg), size
-        except (AdapterFileError, FileFormatError) as exc:
-            raise AdapterRejected(str(exc)) from None
-        except (folder_io.Changed, folder_io.Unreadable, FileNotFoundError):
-            raise
-        except Exception as exc:  # whatever else a hostile header makes the checks raise
-            raise AdapterRejected(f"{path.name}: unreadable adapter header ({type(exc).__name__})") from None
-
-    return index
-
-
-def safetensors_loader(base_fingerprint: str, dtype, policy_cfg=None) -> Loader:
-    """The real loader: adapters.file's checks (format, base fingerprint, shapes on the
-    served base's config `policy_cfg`, finite values), on bytes already read."""
-    from adapters import AdapterWeights
-    from adapters.file import AdapterFileError, load_adapter
-
-    def load(path: Path, data: bytes) -> LoadedFile:
-        try:
-            tensors, meta = load_adapter(path, base_fingerprint=base_fingerprint, policy_cfg=policy_cfg, data=data)
-        except AdapterFileError as exc:
-            raise AdapterRejected(str(exc)) from None
-        except Exception as exc:  # whatever else a hostile file makes the reader raise
-            raise AdapterRejected(f"unreadable adapter file ({type(exc).__name__})") from None
-        weights = AdapterWeights.from_tensors(tensors).to(dtype)
-        return LoadedFile(weights, meta, weights.nbytes)
-
-    return load
