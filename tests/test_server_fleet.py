@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +47,10 @@ def fleet(tmp_path_factory):
     tensors[name] = tensors[name].clone()
     tensors[name].view(-1)[0] = float("nan")
     save_file(spare / "nan.safetensors", tensors, meta)
-    port = free_port()
+    port, metrics_port = free_port(), free_port()
     proc = ServerProcess(root / "base.safetensors", folder, port, root / "serve.log", replica_id="fleet",
-                         extra=["--max-adapters", str(BUDGET), "--pin", "ad1", "--poll-ms", "100"]).start()
+                         extra=["--max-adapters", str(BUDGET), "--pin", "ad1", "--poll-ms", "100",
+                                "--metrics-port", str(metrics_port)]).start()
     client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
     events: list[dict] = []
     sub = client.subscribe_events(events.append)
@@ -58,7 +60,7 @@ def fleet(tmp_path_factory):
         proc.stop()
         pytest.fail("server did not come up: " + proc.log()[-3000:])
     yield {"root": root, "folder": folder, "spare": spare, "ids": ids, "client": client, "proc": proc,
-           "events": events, "model": model, "fp": fp}
+           "events": events, "model": model, "fp": fp, "metrics_port": metrics_port}
     sub.undeclare()
     client.close()
     proc.stop()
@@ -155,6 +157,12 @@ def test_cold_loads_beside_a_stepping_client_and_a_bad_file_rejected_at_drop(fle
     assert all(per[a]["requests"] == 2 and per[a]["loads"] >= 1 for a in cold)
     assert per["ad1"]["resident"] and per["ad1"]["evictions"] == 0           # pinned
     assert sum(per[a]["evictions"] for a in per) == metrics["totals"]["evictions"] > 0
+    with urllib.request.urlopen(f"http://127.0.0.1:{fleet['metrics_port']}/metrics", timeout=10) as page:
+        text = page.read().decode()
+    served = [line for line in text.splitlines()
+              if line.startswith("tail_adapter_requests_total{") and 'adapter="ad0"' in line]
+    assert len(served) == 1 and 'replica="fleet"' in served[0]
+    assert float(served[0].split()[-1]) >= len(hot.latencies)
     assert "Traceback" not in fleet["proc"].log()
 
 
