@@ -268,15 +268,16 @@ class AdapterPool:
 
 def slot_bytes(weights: list[AdapterWeights]) -> int:
     """Bytes one slot of a pool of these adapters takes: every tensor name of any of them,
-    at the largest shape (what stacking pads to), in the pool's dtype."""
+    at the largest shape (what stacking pads to), in the pool's dtype, and the fused q/v
+    LoRA copy (A once more, B over all three q/k/v widths)."""
     shapes: dict[str, tuple[tuple[int, ...], int]] = {}
     for w in weights:
         for name, t in w.tensors.items():
             old = shapes.get(name, ((0,) * t.dim(), t.element_size()))[0]
             shapes[name] = (tuple(max(a, b) for a, b in zip(old, t.shape)), t.element_size())
     total = 0
-    for shape, width in shapes.values():
-        n = 1
+    for name, (shape, width) in shapes.items():
+        n = 2 if name.endswith(".lora.A") else 4 if name.endswith(".lora.B") else 1
         for d in shape:
             n *= d
         total += n * width

@@ -204,7 +204,7 @@ class Engine:
         layout = pool.layout_of() if pool is not None else None
         # the stacked pool's size is fixed at build: as many slots as its MiB allow
         per_slot = max(1, slot_bytes(list(members.values()) + ([layout] if layout is not None else [])))
-        slots = min(self._pool_capacity, self._pool_bytes // per_slot)
+        slots = min(self._pool_capacity, self._pool_bytes // per_slot - 2)   # - the base's slot and the layout's
         self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
         self._stacks.clear()              # views of the old pool would keep it alive
         self.pool_builds += 1

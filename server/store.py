@@ -44,6 +44,7 @@ from typing import Any, Callable
 from server import folder as folder_io
 from server.adapter_files import (AdapterRejected, Indexer, LoadedFile, Loader,  # noqa: F401 (importers use store)
                                   safetensors_indexer, safetensors_loader)
+from server.loader import LoaderThread
 
 BASE_ID = "base"
 SUFFIX = folder_io.SUFFIX
@@ -136,8 +137,6 @@ class AdapterStore:
         self.unloaded: deque[tuple[str, int]] = deque(maxlen=4096)   # (id, version) evicted, for the engine
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
         self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
-        from server.loader import LoaderThread
-
         self._loader = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
 
     # ---------------------------------------------------------------- folder scanning
