@@ -276,6 +276,11 @@ class AdapterStore:
                 reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
                 if quiet:
                     raise AdapterRejected(reason) from None
+                with self._lock:
+                    serving = self._entries.get(adapter_id)
+                    if serving is not None and serving.weights is None:
+                        # not in memory, and its file is gone: that version has nothing left to serve
+                        del self._entries[adapter_id]
                 raise self._reject(adapter_id, path, reason) from None
             fingerprint = file_fingerprint(data)
             with self._lock:
