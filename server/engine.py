@@ -49,8 +49,10 @@ class Result:
 
 
 class Engine:
+    MAX_MERGED = 8      # merged forms kept (each a copy of every q/k/v weight it reaches)
+
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
-                 stack_cache_size: int = 64, pool_capacity: int = 64, pool_mb: float = 2048.0,
+                 stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
                  merge_mb: float = 256.0):
         """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
         of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;
@@ -58,7 +60,7 @@ class Engine:
         --max-adapter-mb, so the pool never holds more than the store keeps resident).
         merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
         (single-adapter batches, e.g. one client: one matmul per projection instead of
-        three); the most recently used versions that fit are kept merged, the rest run the
+        three); the most recently used versions that fit (at most MAX_MERGED) are kept merged, the rest run the
         LoRA factors beside the base weights (same results within float rounding)."""
         from policy.blocks import Block
 
@@ -77,10 +79,13 @@ class Engine:
         self._pool_capacity = pool_capacity
         self._pool_bytes = int(pool_mb * 2**20)
         self.pool_builds = 0
+        self.pool_assigns = 0
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
-        self._merge_capacity = int(merge_mb * 2**20 // max(1, qkv_bytes))
+        # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
+        self._merge_capacity = min(self.MAX_MERGED, pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
         self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
+        self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
         self.reencoded_frames = 0
 
     # ---------------------------------------------------------------- adapters per row
@@ -116,10 +121,17 @@ class Engine:
         self.task_cache.drop_version(adapter_id, version)
 
     def _single(self, key: tuple, weights):
+        """Merged from a version's second single-adapter batch on: merging costs more than
+        one step, so an adapter seen once (a cold first request, say) is not merged for it."""
         if weights is None or self._merge_capacity < 1:
             return weights
         view = self._merged.get(key)
         if view is None:
+            if key not in self._seen_single:
+                self._seen_single[key] = None
+                while len(self._seen_single) > 4 * self._merge_capacity:
+                    self._seen_single.popitem(last=False)
+                return weights
             view = self._merged[key] = weights.merged_view()
             while len(self._merged) > self._merge_capacity:
                 self._merged.popitem(last=False)
@@ -127,15 +139,57 @@ class Engine:
             self._merged.move_to_end(key)
         return view
 
+    def cache_bytes(self) -> dict:
+        """What the engine holds besides the base: the stacked pool, the merged q/k/v forms."""
+        pool = sum(t.numel() * t.element_size() for t in self._pool.stacked.tensors.values()) if self._pool else 0
+        if self._pool is not None:
+            pool += sum(t.numel() * t.element_size() for f in self._pool.stacked._qkv.values() if f for t in f)
+        merged = sum(hit[1].weight.numel() * hit[1].weight.element_size()
+                     for view in list(self._merged.values()) for hit in (view._merged or {}).values()
+                     if hit[1] is not None and hasattr(hit[1], "weight"))
+        return {"pool_mb": round(pool / 2**20, 1), "merged_mb": round(merged / 2**20, 1)}
+
+    def prepare(self, entry: AdapterEntry) -> None:
+        """Work for a version's first batches done ahead, on the adapter loader's thread
+        before the version is published: its fused q/v LoRA factors, and the task embeddings
+        of the instructions its metadata lists (its own tasks, what robots will send)."""
+        weights = entry.weights
+        if weights is None:
+            return
+        with torch.inference_mode():
+            for site in {name.rsplit(".", 1)[0] for name, kinds in weights.sites.items() if "lora" in kinds}:
+                weights.qkv_lora(site)
+            tasks = entry.meta.get("tasks") if isinstance(entry.meta.get("tasks"), list) else []
+            instructions = sorted({t["instruction"] for t in tasks[:16]
+                                   if isinstance(t, dict) and isinstance(t.get("instruction"), str)})
+            if instructions:
+                embs = self.model.encode_task(self.model.tokenize(instructions), adapter=weights)
+                for instruction, emb in zip(instructions, embs):
+                    self.task_cache.put((entry.adapter_id, entry.version, instruction), emb)
+
+    def release(self, adapter_id: str, version: int) -> None:
+        """The store unloaded this version: its pool slot and merged form are let go (the
+        stacked pool's memory is fixed; nothing here keeps the version's own tensors alive)."""
+        key = (adapter_id, version)
+        self._merged.pop(key, None)
+        if self._pool_members.pop(key, None) is not None and self._pool is not None:
+            self._pool.release(key)
+
     def _pool_for(self, needed: dict):
-        """The pool, rebuilt with `needed` ((id, version) -> weights) if it lacks any of them."""
-        from adapters.pool import AdapterPool
+        """The pool, holding `needed` ((id, version) -> weights): a member it lacks takes a
+        free slot or the least recently used member's (adapters.pool: about a millisecond);
+        the pool is built anew (all members stacked) only when its layout cannot hold it."""
+        from adapters.pool import AdapterPool, slot_bytes
 
         for k in needed:
             self._pool_members[k] = needed[k]
             self._pool_members.move_to_end(k)
-        if self._pool is not None and all(k in self._pool for k in needed):
-            return self._pool
+        pool = self._pool
+        if pool is not None and all(k in pool for k in needed):
+            return pool
+        if pool is not None and self._assign(pool, needed):
+            self._stacks.clear()          # cached views may have gathered a reassigned slot
+            return pool
         newest = {}
         for adapter_id, version in self._pool_members:
             newest[adapter_id] = max(version, newest.get(adapter_id, version))
@@ -147,10 +201,35 @@ class Engine:
             oldest = next(k for k in members if k not in needed)
             total -= members.pop(oldest).nbytes
         self._pool_members = members
-        self._pool = AdapterPool(self.model, dict(members))
+        layout = pool.layout_of() if pool is not None else None
+        # the stacked pool's size is fixed at build: as many slots as its MiB allow
+        per_slot = max(1, slot_bytes(list(members.values()) + ([layout] if layout is not None else [])))
+        slots = min(self._pool_capacity, self._pool_bytes // per_slot - 2)   # - the base's slot and the layout's
+        self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
         self._stacks.clear()              # views of the old pool would keep it alive
         self.pool_builds += 1
         return self._pool
+
+    def _member_bytes(self, pool) -> int:
+        return sum(w.nbytes for k, w in self._pool_members.items() if k in pool)
+
+    def _assign(self, pool, needed: dict) -> bool:
+        """Write the needed versions the pool lacks into slots; False if one does not fit."""
+        for k, w in needed.items():
+            if k in pool:
+                continue
+            if not pool.fits(w):
+                return False
+            while not pool.has_free_slot() or self._member_bytes(pool) + w.nbytes > self._pool_bytes:
+                victim = next((m for m in self._pool_members if m in pool and m not in needed), None)
+                if victim is None:
+                    return False
+                self._pool_members.pop(victim)
+                pool.release(victim)
+            if not pool.assign(k, w):
+                return False
+            self.pool_assigns += 1
+        return True
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:
