@@ -145,7 +145,7 @@ def problem_text(spec) -> str:
 
 
 def test_robomimic_sequence_dataset_reads_filters_none_train_valid(tmp_path):
-    pytest.importorskip("robomimic", reason="robomimic not installed (README: robomimic check)")
+    pytest.importorskip("robomimic", reason="robomimic not installed (docs/INTEROP.md: robomimic check)")
     import robomimic.utils.obs_utils as obs_utils
     from robomimic.utils.dataset import SequenceDataset
 

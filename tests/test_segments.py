@@ -187,7 +187,7 @@ def test_task_standardisation_is_part_of_the_base(tmp_path):
     assert emb.mean(0).abs().max() < 1e-5
     torch.testing.assert_close(emb.pow(2).sum(-1).mean(), torch.tensor(1.0))
     # the raw embeddings differ by a small fraction of their norm; standardised, by about one
-    spread = lambda e: float((e - e.mean(0)).norm(dim=-1).mean() / e.norm(dim=-1).mean())  # noqa: E731
+    spread = lambda e: float((e - e.mean(0)).norm(dim=-1).mean().detach() / e.norm(dim=-1).mean().detach())  # noqa: E731
     assert spread(raw) < spread(emb)
     save_base(tmp_path / "base.safetensors", model)
     again, _ = load_base(tmp_path / "base.safetensors")
