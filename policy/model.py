@@ -96,12 +96,10 @@ class VisionTower(nn.Module):
             # a tower trained from scratch starts silent: at initialisation its output barely varies
             # from frame to frame (std 0.0004 against a mean of 0.57) and that constant swamped
             # the step token, so nothing was learned; zero, it grows along what predicts actions
-            nn.init.zeros_(self.visual_projection.weight[:, :w])
+            nn.init.zeros_(self.visual_projection.weight)
             if cfg.keypoint_source == "stem":  # keypoints are centred coordinates, not a constant: read them
                 # from the start, or their conv gets no gradient and the policy learns without looking
                 nn.init.normal_(self.visual_projection.weight[:, w:], std=(2 * cfg.keypoints) ** -0.5)
-            else:
-                nn.init.zeros_(self.visual_projection.weight)
         per_patch = lambda v: torch.tensor(v).repeat_interleave(cfg.patch_size ** 2)  # noqa: E731
         self.register_buffer("patch_mean", per_patch(CLIP_MEAN), persistent=False)  # (3 p p,), _patches order
         self.register_buffer("patch_std", per_patch(CLIP_STD), persistent=False)
