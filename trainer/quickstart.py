@@ -47,9 +47,10 @@ class Plan:
     workers: int = 2
     from_scratch: bool = False    # pretrain a base on kitchen demos instead of the shipped one
     pretrain_epochs: int = 8
-    adapt_epochs: int = 8
-    episodes: int = 3
-    max_steps: int = 220          # LIBERO-Spatial's step limit
+    adapt_epochs: int = 16        # version 1 (results/learning/ABLATIONS.md section 7)
+    refine_epochs: int = 12       # version 2: more epochs from version 1 at half the learning rate
+    episodes: int = 5             # per task in the final round
+    max_steps: int | None = None  # None: the suite's own step limit
     port: int = 7447
     namespace: str = "tail"
     timings: dict[str, float] = field(default_factory=dict)
@@ -132,14 +133,17 @@ def stage_demos(plan: Plan) -> None:
               str(plan.workers), "--fast-render"], "demos")
 
 
-TRAIN_RECIPE = ["--augment-geometry", "shift", "--threads", "2"]  # results/learning/ABLATIONS.md
-ADAPTER_LR = "1e-3"
+# results/learning/ABLATIONS.md. The adapter trains on one torch thread: tail-sim and tail-serve
+# share the two cores with it during the live stage, and a second thread then costs more than it gives.
+AUGMENT = ["--augment-geometry", "shift"]
+TRAIN_RECIPE = [*AUGMENT, "--threads", "1"]
+ADAPTER_LR = 2e-3
 
 
 def stage_pretrain(plan: Plan) -> None:
     _run([_tool("tail-train"), "pretrain", "--suite", "kitchen", "--data", str(plan.work / "demos"),
           "--preset", "small", "--out-dir", str(plan.base.parent), "--epochs", str(plan.pretrain_epochs),
-          "--val-demos", str(max(1, plan.demos // 5)), "--lr", "5e-4", "--batch-size", "8", *TRAIN_RECIPE], "pretrain")
+          "--val-demos", str(max(1, plan.demos // 5)), "--lr", "5e-4", "--batch-size", "8", *AUGMENT, "--threads", "2"], "pretrain")
 
 
 class VersionKeeper(threading.Thread):
@@ -163,12 +167,13 @@ class VersionKeeper(threading.Thread):
                 shutil.copy2(self.path, self.plan.versions / f"{self.plan.suite}.v{self.kept}.safetensors")
 
 
-def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int) -> dict:
+def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int, workers: int = 1) -> dict:
     """One tail-sim run (its own process, as an operator would start it); returns its summary."""
     summary_path = mcap_dir / f"summary_seed{seed}.json"
+    steps = ["--episode-steps", str(plan.max_steps)] if plan.max_steps else []
     proc = subprocess.Popen([_tool("tail-sim"), "run", "--suite", plan.suite, "--tasks", plan.suite_tasks,
                              "--episodes", str(episodes), "--adapter", plan.suite, "--fallback", "base",
-                             "--workers", "1", "--episode-steps", str(plan.max_steps), "--mcap-dir", str(mcap_dir),
+                             "--workers", str(workers), *steps, "--mcap-dir", str(mcap_dir),
                              "--namespace", plan.namespace, "--connect", f"tcp/127.0.0.1:{plan.port}",
                              "--server-wait", "60", "--seed", str(seed), "--summary", str(summary_path), "--fast-render"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -187,6 +192,39 @@ def _drop_as_episodes_start(plan: Plan, mcap_dir: Path, versions: list[Path]) ->
         atomic_copy(v, plan.adapters / f"{plan.suite}.safetensors")  # as an operator drops a file
 
 
+class AdapterTraining(threading.Thread):
+    """The suite's LoRA adapter in two tail-train processes, each dropping its file into the
+    served folder when it ends (versions 1 and 2): `adapt_epochs` at ADAPTER_LR, then
+    `refine_epochs` more from that file at half the rate (results/learning/ABLATIONS.md
+    section 7: the same 28 epochs as one run at the full rate were not measured)."""
+
+    def __init__(self, plan: Plan):
+        super().__init__(daemon=True)
+        self.plan, self.proc, self.failed, self._stopped = plan, None, "", False
+
+    def _stage(self, epochs: int, lr: float, init_from: Path | None) -> bool:
+        plan = self.plan
+        cmd = [_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite, "--method", "lora",
+               "--data", str(plan.work / "demos"), "--out-dir", str(plan.adapters), "--epochs", str(epochs),
+               "--val-demos", str(max(1, plan.demos // 5)), "--batch-size", "8", "--adapter-lr", f"{lr:g}",
+               *(["--init-from", str(init_from)] if init_from else []), *TRAIN_RECIPE]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        _stream(self.proc, "adapt").join()
+        if self.proc.wait() != 0 and not self._stopped:
+            self.failed = f"tail-train adapt failed (exit {self.proc.returncode}): {' '.join(cmd)}"
+        return not self.failed and not self._stopped
+
+    def run(self) -> None:
+        adapter = self.plan.adapters / f"{self.plan.suite}.safetensors"
+        if self._stage(self.plan.adapt_epochs, ADAPTER_LR, None) and self.plan.refine_epochs > 0:
+            self._stage(self.plan.refine_epochs, ADAPTER_LR / 2, adapter)
+
+    def stop(self) -> None:
+        self._stopped = True
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+
+
 def stage_live(plan: Plan, cached: bool) -> dict:
     """tail-serve up; tail-sim rounds while the adapter arrives (trained now, or replayed from cache)."""
     if plan.adapters.exists():
@@ -200,7 +238,7 @@ def stage_live(plan: Plan, cached: bool) -> dict:
     serve_log: list[str] = []
     _stream(serve, "serve", serve_log)
     rounds: list[dict] = []
-    adapt = None
+    trainer = None
     try:
         if cached:
             # one tail-sim run; each cached version is dropped in as the next episode starts
@@ -214,30 +252,24 @@ def stage_live(plan: Plan, cached: bool) -> dict:
                 old.unlink()
             keeper = VersionKeeper(plan)
             keeper.start()
-            half = max(1, plan.adapt_epochs // 2)
-            adapt = subprocess.Popen([_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite,
-                                      "--method", "lora", "--data", str(plan.work / "demos"), "--out-dir", str(plan.adapters),
-                                      "--epochs", str(plan.adapt_epochs), "--save-every", str(half),
-                                      "--val-demos", str(max(1, plan.demos // 5)), "--batch-size", "8",
-                                      "--adapter-lr", ADAPTER_LR, *TRAIN_RECIPE],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
-            pump = _stream(adapt, "adapt")
+            trainer = AdapterTraining(plan)
+            trainer.start()
             seed = 0
-            while adapt.poll() is None:  # keep the robot busy while its adapter trains
+            while trainer.is_alive():  # keep the robot busy while its adapter trains
                 rounds.append(_sim_round(plan, mcap_dir, 1, seed))
                 seed += 1
-            pump.join()
-            if adapt.returncode != 0:
-                raise SystemExit(f"tail quickstart: tail-train adapt failed (exit {adapt.returncode})")
+            trainer.join()
+            if trainer.failed:
+                raise SystemExit(f"tail quickstart: {trainer.failed}")
             time.sleep(0.5)
             keeper.stop.set()
             keeper.join()
             time.sleep(1.0)  # the server scans its folder every 150 ms
             _say(f"final round: {plan.episodes} episodes per task with the final adapter")
-            rounds.append(_sim_round(plan, mcap_dir, plan.episodes, 100))
+            rounds.append(_sim_round(plan, mcap_dir, plan.episodes, 100, workers=plan.workers))
     finally:
-        if adapt is not None and adapt.poll() is None:
-            adapt.terminate()
+        if trainer is not None:
+            trainer.stop()
         serve.send_signal(signal.SIGTERM)
         try:
             serve.wait(timeout=30)
@@ -266,9 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--from-scratch", action="store_true",
                    help="record kitchen demos and pretrain a base on them instead of using the shipped base")
     q.add_argument("--pretrain-epochs", type=int, default=Plan.pretrain_epochs, help="with --from-scratch")
-    q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs, help="epochs of the adapter's training")
+    q.add_argument("--adapt-epochs", type=int, default=Plan.adapt_epochs,
+                   help="epochs of the adapter's first training run (its file is version 1)")
+    q.add_argument("--refine-epochs", type=int, default=Plan.refine_epochs,
+                   help="epochs of the second run, from version 1 at half the learning rate (version 2; 0: none)")
     q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task in the final round (one per task per round while the adapter trains)")
-    q.add_argument("--episode-steps", type=int, default=Plan.max_steps, help="step limit per episode")
+    q.add_argument("--episode-steps", type=int, default=Plan.max_steps, help="step limit per episode (default: the suite's)")
     q.add_argument("--port", type=int, default=Plan.port, help="loopback port of tail-serve")
     q.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
     q.add_argument("--fresh", action="store_true", help="forget every cached stage first")
@@ -280,7 +315,8 @@ def _main(argv: list[str] | None = None) -> int:
     work = args.work_dir or ("work/quickstart-from-scratch" if args.from_scratch else "work/quickstart")
     plan = Plan(work=Path(work), kitchen_tasks=args.kitchen_tasks, suite=args.suite, suite_tasks=args.suite_tasks,
                 demos=args.demos, workers=args.workers, from_scratch=args.from_scratch,
-                pretrain_epochs=args.pretrain_epochs, adapt_epochs=args.adapt_epochs, episodes=args.episodes,
+                pretrain_epochs=args.pretrain_epochs, adapt_epochs=args.adapt_epochs,
+                refine_epochs=args.refine_epochs, episodes=args.episodes,
                 max_steps=args.episode_steps, port=args.port)
     if not plan.from_scratch and not plan.base.is_file():
         print(f"tail quickstart: the shipped base {plan.base} is missing; pass --from-scratch to pretrain one",
