@@ -2,18 +2,19 @@
 # Serve BASE with the adapters in ADAPTERS over Zenoh (tail-serve) and run the LIBERO episodes
 # through tail-sim, as a user would: held-out init states 40-49 plus sampled placements, with
 # the fast and the stock renderer; the training init states as the overfit check.
-#   results/learning/evaluate.sh BASE ADAPTERS OUT [TASKS] [EPISODES]
+#   [SUITE=spatial] results/learning/evaluate.sh BASE ADAPTERS OUT [TASKS] [EPISODES]
+# (the adapter asked for is the suite's: ADAPTERS/<suite>.safetensors)
 set -euo pipefail
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
 BASE=$1; ADAPTERS=$2; OUT=$3; TASKS=${4:-0,1}; EPISODES=${5:-10}
-PORT=${PORT:-7461}; NS=learn$$
+PORT=${PORT:-7461}; NS=learn$$; SUITE=${SUITE:-spatial}
 mkdir -p "$OUT"
 .venv/bin/tail-serve --base "$BASE" --adapters "$ADAPTERS" --port "$PORT" --namespace "$NS" > "$OUT/serve.log" 2>&1 &
 SERVE=$!
 trap 'kill -TERM $SERVE; wait $SERVE || true' EXIT
 run() {  # name, extra tail-sim arguments...
   local name=$1; shift
-  .venv/bin/tail-sim run --suite spatial --tasks "$TASKS" --adapter spatial --namespace "$NS" \
+  .venv/bin/tail-sim run --suite "$SUITE" --tasks "$TASKS" --adapter "$SUITE" --namespace "$NS" \
     --connect "tcp/127.0.0.1:$PORT" --server-wait 60 --workers 2 --mcap-dir "$OUT/$name" \
     --summary "$OUT/$name.json" "$@" > "$OUT/$name.txt" 2> "$OUT/$name.log" || true
   cat "$OUT/$name.txt"
