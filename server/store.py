@@ -1,16 +1,10 @@
 """The adapter store: a watched folder of `.safetensors` files, versioned and hot-swapped.
 
-- A scan every `poll_s` (150 ms; past FULL_SCAN_FILES files, a look at the folder's mtime,
-  with a full scan once a second) looks at each `<id>.safetensors` entry (server.folder):
-  only regular files (or symlinks to regular files inside the folder) under the size cap
-  count; any other entry with such a name is rejected once, and never opened. Other
-  suffixes (`.tmp`, `.partial`, ...) and hidden files are ignored, so writers drop
-  `NAME.safetensors.tmp` and rename it.
-- A renamed-in file (new inode) is loaded on the scan that first sees it. A file changed
-  in place (same inode) is loaded only once its (mtime, size) has stayed the same for
-  `settle_s`, and its bytes are read once, hashed and parsed from that one read, which
-  must match the scan's stat: a half-written or torn file is never published. A failure
-  is reported only for a file that has settled (a copy in progress is not "broken").
+- The folder is scanned by server.watcher (what counts as an adapter file, when a changed
+  file has settled, start-up indexing); residency (which versions keep their tensors, the
+  LRU under the budget) is server.residency. This module holds the versions.
+- A new or changed file's bytes are read once, hashed and parsed from that one read, which
+  must match the scan's stat: a half-written or torn file is never published.
 - A new or replaced file is validated against the served base (the adapter file loader's
   checks: format, fingerprint, the served config and shapes, finite values) and published
   as the next version of its id by swapping one dict entry under a lock. A request
@@ -18,8 +12,8 @@
   version they started with.
 - A bad file is rejected with its reason (event + log line) and the previous version,
   if any, keeps serving. A version that fails at compute time is quarantined: its previous
-  version's weights are published again, as a new version. A removed file stops serving;
-  versions never go backwards.
+  version's weights are published again, as a new version (while they are still
+  resident). A removed file stops serving; versions never go backwards.
 - `base` is reserved: the base model with its own fusion and head, no adapter.
 - Files present at start-up are indexed, not loaded: their header and metadata are read
   and checked (server.index) and each is listed as version 1, not resident. Tensors load
@@ -27,78 +21,25 @@
   `resolve_resident`, or on the calling thread through `resolve`. A file dropped in later
   is validated whole at once (values too) and stays resident only if it replaces a
   resident version, is pinned, or fits the budget without unloading another.
-- Resident adapters are capped by count and bytes, the least recently used being unloaded
-  (it reloads on demand, as the same version); pinned ids (`pins`) are never unloaded.
 """
 from __future__ import annotations
 
-import hashlib
-import os
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from server import folder as folder_io
 from server.adapter_files import (AdapterRejected, Indexer, LoadedFile, Loader,  # noqa: F401 (importers use store)
                                   safetensors_indexer, safetensors_loader)
+from server.entries import (BASE_ID, AdapterEntry, LoadQueueFull, UnknownAdapter,  # noqa: F401 (importers use store)
+                            file_fingerprint, one_line)
 from server.loader import LoaderThread
+from server.residency import Residency
+from server.watcher import FolderWatcher
 
-BASE_ID = "base"
 SUFFIX = folder_io.SUFFIX
-
-
-class UnknownAdapter(KeyError):
-    def __str__(self) -> str:
-        return str(self.args[0])
-
-
-@dataclass
-class AdapterEntry:
-    adapter_id: str
-    version: int
-    fingerprint: str             # sha256 of the file's bytes (first 16 hex digits); base: its fingerprint
-    kinds: list[str]
-    size_bytes: int
-    path: Path | None = None
-    weights: Any = None          # None for `base`, and while unloaded
-    weight_bytes: int = 0
-    meta: dict = field(default_factory=dict)
-    loaded_at: float | None = None
-    load_ms: float = 0.0
-    requests: int = 0
-    last_used: float = 0.0
-    file_key: tuple | None = None  # the stat key of the file this version was read from
-
-    @property
-    def resident(self) -> bool:
-        return self.adapter_id == BASE_ID or self.weights is not None
-
-    def describe(self) -> dict:
-        return {"id": self.adapter_id, "version": self.version, "fingerprint": self.fingerprint or None,
-                "kinds": self.kinds, "size_bytes": self.size_bytes, "weight_bytes": self.weight_bytes,
-                "resident": self.resident, "loaded_at": self.loaded_at, "load_ms": round(self.load_ms, 2),
-                "requests": self.requests, "suite": self.meta.get("suite"),
-                "base_fingerprint": self.meta.get("base_fingerprint")}
-
-
-@dataclass
-class _FileSeen:
-    entry: folder_io.FolderEntry
-    since: float                 # time.monotonic() when this stat key was first seen
-    new_inode: bool              # not the inode seen before under this name (renamed in)
-    tried: bool = False          # loaded once already for this stat key (a quiet attempt)
-    handled: bool = False        # published or rejected for this stat key
-
-
-def file_fingerprint(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()[:16]
-
-
-def _one_line(text: str, limit: int = 300) -> str:
-    return " ".join(str(text).split())[:limit]
 
 
 class AdapterStore:
@@ -111,155 +52,66 @@ class AdapterStore:
         self.loader = loader
         self.base_fingerprint = base_fingerprint
         self.on_event = on_event
-        self.max_adapters = max_adapters
-        self.max_bytes = max_bytes
-        self.poll_s = poll_s
         self.max_file_bytes = max_file_bytes
-        self.settle_s = 2 * poll_s if settle_s is None else settle_s
-        self._lock = threading.RLock()          # guards _entries, _broken, counters
+        self._lock = threading.RLock()          # guards _entries, _broken, _previous, residency
         self._load_lock = threading.Lock()      # one file load at a time (watcher vs lazy loads)
         self._entries: dict[str, AdapterEntry] = {
             BASE_ID: AdapterEntry(BASE_ID, 1, base_fingerprint[:16], [], 0, loaded_at=time.time())}
         self._broken: dict[str, str] = {}       # id -> why its file (with no good version) was rejected
         self._last_version: dict[str, int] = {}
         self._previous: dict[str, AdapterEntry] = {}   # the version each current one replaced
-        self._seen: dict[str, _FileSeen] = {}
-        self._folder_key: int | None = None     # the folder's mtime at the last full scan
-        self._full_at = 0.0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self.rejections = 0
-        self.evictions = 0
-        self.loads = 0
         self.indexer = indexer
-        self.pins = frozenset(pins)
-        self.counts: dict[str, dict[str, int]] = {}   # id -> {"loads", "evictions"} (ids present only)
-        self.unloaded: deque[tuple[str, int]] = deque(maxlen=4096)   # (id, version) evicted, for the engine
+        self.residency = Residency(max_adapters, max_bytes, pins)
+        self.watcher = FolderWatcher(self, poll_s, 2 * poll_s if settle_s is None else settle_s)
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
         self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
         self._loader = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
 
-    # ---------------------------------------------------------------- folder scanning
+    # what callers read (and, for the caps, set) of the residency (server.residency)
+    max_adapters = property(lambda self: self.residency.max_adapters,
+                            lambda self, n: setattr(self.residency, "max_adapters", n))
+    max_bytes = property(lambda self: self.residency.max_bytes, lambda self, n: setattr(self.residency, "max_bytes", n))
+    pins = property(lambda self: self.residency.pins)
+    counts = property(lambda self: self.residency.counts)
+    unloaded = property(lambda self: self.residency.unloaded)
+    loads = property(lambda self: self.residency.loads)
+    evictions = property(lambda self: self.residency.evictions)
+
+    # ---------------------------------------------------------------- the folder (server.watcher)
     def initial_scan(self) -> list[str]:
         """Index the files already there (header and metadata checked, no tensor read);
         -> the ids indexed. With no indexer, each is only registered."""
-        found = folder_io.scan(self.folder, self.max_file_bytes)
-        now, indexed = time.monotonic(), []
-        for adapter_id, entry in sorted(found.items()):
-            seen = self._seen[adapter_id] = _FileSeen(entry, now, True, handled=True)
-            if adapter_id == BASE_ID or entry.problem:
-                self._reject(adapter_id, entry.path, entry.problem or
-                             "the adapter id 'base' is reserved for the bare base model")
-                continue
-            try:
-                meta, size = self._index(entry.path, entry.key)
-            except (folder_io.Changed, FileNotFoundError):
-                seen.handled = False        # changing already: the watcher takes it when it settles
-                continue
-            except AdapterRejected as exc:
-                self._reject(adapter_id, entry.path, str(exc))
-                continue
-            with self._lock:
-                self._entries[adapter_id] = AdapterEntry(
-                    adapter_id, self._next_version(adapter_id), "", list(meta.get("kinds", [])), size,
-                    entry.path, meta=meta, file_key=entry.key)
-                self.counts[adapter_id] = {"loads": 0, "evictions": 0}
-            indexed.append(adapter_id)
-        return indexed
-
-    def _index(self, path: Path, key: tuple) -> tuple[dict, int]:
-        """(metadata, file size) from the header alone; raises AdapterRejected, Changed."""
-        if self.indexer is None:
-            return {}, key[1]
-        try:
-            return self.indexer(path, self.max_file_bytes, key)
-        except folder_io.Unreadable as exc:
-            raise AdapterRejected(str(exc)) from None
-
-    # A large folder is stat'ed file by file only every FULL_SCAN_S (1,000 files: ~15 ms of
-    # Python holding the GIL from the serving loop); in between, a scan looks at the folder's
-    # own mtime, which any file dropped in, renamed or removed changes. A file written in
-    # place (same name, no rename) is then seen within FULL_SCAN_S instead of poll_s.
-    FULL_SCAN_FILES = 64
-    FULL_SCAN_S = 1.0
-
-    def _quiet(self) -> bool:
-        """Nothing can have changed since the last full scan that a full scan would see now."""
-        if len(self._seen) <= self.FULL_SCAN_FILES or time.monotonic() - self._full_at >= self.FULL_SCAN_S:
-            return False
-        try:
-            folder_key = os.stat(self.folder).st_mtime_ns
-        except OSError:
-            return False
-        return folder_key == self._folder_key and all(seen.handled for seen in self._seen.values())
+        return self.watcher.initial_scan()
 
     def poll_once(self) -> None:
-        """One scan (stat only), then the loads it found due, each on its own: an entry
-        that cannot be read is rejected once and never holds up the others."""
-        if self._quiet():
-            return
-        try:
-            self._folder_key = os.stat(self.folder).st_mtime_ns   # before listing: a change during it shows
-        except OSError:
-            self._folder_key = None
-        self._full_at = time.monotonic()
-        found = folder_io.scan(self.folder, self.max_file_bytes)
-        now, due = time.monotonic(), []
-        for adapter_id, entry in found.items():
-            seen = self._seen.get(adapter_id)
-            if seen is None or seen.entry.key != entry.key:
-                renamed_in = seen is None or seen.entry.inode != entry.inode
-                seen = self._seen[adapter_id] = _FileSeen(entry, now, renamed_in)
-            if seen.handled:
-                continue
-            settled = now - seen.since >= self.settle_s and seen.since < now
-            if adapter_id == BASE_ID or entry.problem:
-                seen.handled = True
-                self._reject(adapter_id, entry.path, entry.problem or
-                             "the adapter id 'base' is reserved for the bare base model")
-            elif settled or (seen.new_inode and not seen.tried):
-                due.append((adapter_id, seen, settled))
-        due.sort(key=lambda d: d[1].entry.key[1])   # smallest first: a big file delays no small one
-        for adapter_id, seen, settled in due:
-            # A renamed-in file is complete: it loads at once. A failure before the file
-            # has settled may be a copy in progress, so it is only reported once settled.
-            seen.tried = True
-            try:
-                self._load_and_publish(adapter_id, seen.entry.path, quiet=not settled, expect_key=seen.entry.key)
-                seen.handled = True
-            except folder_io.Changed:
-                pass  # written to while read: a later scan sees the new stat
-            except AdapterRejected:
-                seen.handled = settled
-        for adapter_id in [a for a in self._seen if a not in found]:
-            del self._seen[adapter_id]
-            self._remove(adapter_id)
+        self.watcher.poll_once()
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._watch, name="adapter-watcher", daemon=True)
-        self._thread.start()
+        self.watcher.start()
         self._loader.start()
 
     def stop(self) -> None:
-        self._stop.set()
+        self.watcher.stop()
         self._loader.stop()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
 
-    def _watch(self) -> None:
-        last_error = ""
-        while not self._stop.wait(self.poll_s):
+    def index(self, adapter_id: str, path: Path, key: tuple) -> None:
+        """List a file found at start-up as version 1, not resident, from its header alone
+        (raises AdapterRejected, Changed)."""
+        if self.indexer is None:
+            meta, size = {}, key[1]
+        else:
             try:
-                self.poll_once()
-                last_error = ""
-            except Exception as exc:  # the watcher must outlive any one bad file system moment
-                reason = _one_line(f"{type(exc).__name__}: {exc}")
-                if reason != last_error:   # reported when it starts, not every scan
-                    self.on_event({"event": "watcher_error", "reason": reason})
-                last_error = reason
+                meta, size = self.indexer(path, self.max_file_bytes, key)
+            except folder_io.Unreadable as exc:
+                raise AdapterRejected(str(exc)) from None
+        with self._lock:
+            self._entries[adapter_id] = AdapterEntry(adapter_id, self._next_version(adapter_id), "",
+                                                     list(meta.get("kinds", [])), size, path, meta=meta, file_key=key)
+            self.residency.track(adapter_id)
 
     # ---------------------------------------------------------------- loading and publishing
-    def _load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False,
+    def load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False,
                           expect_key: tuple | None = None) -> AdapterEntry:
         """A new or changed file: read once, validate whole, publish; quiet: a failure raises
         without a rejection event. It stays resident if it replaces a resident version, is
@@ -281,7 +133,7 @@ class AdapterStore:
                     if serving is not None and serving.weights is None:
                         # not in memory, and its file is gone: that version has nothing left to serve
                         del self._entries[adapter_id]
-                raise self._reject(adapter_id, path, reason) from None
+                raise self.reject(adapter_id, path, reason) from None
             fingerprint = file_fingerprint(data)
             with self._lock:
                 serving = self._entries.get(adapter_id)
@@ -294,7 +146,7 @@ class AdapterStore:
                 old = self._entries.get(adapter_id)
                 self._broken.pop(adapter_id, None)
                 keep = (adapter_id in self.pins or (old is not None and old.weights is not None)
-                        or self._fits(loaded.weight_bytes))
+                        or self.residency.fits(self._entries, loaded.weight_bytes))
                 weights = loaded.weights if keep else None
                 if old is not None and old.fingerprint == fingerprint:
                     entry = replace(old, weights=weights if weights is not None else old.weights, path=path, loaded_at=time.time(),
@@ -309,19 +161,13 @@ class AdapterStore:
                     if old is not None:
                         self._previous[adapter_id] = old
                 self._entries[adapter_id] = entry
-                self.counts.setdefault(adapter_id, {"loads": 0, "evictions": 0})
-                self._evict(keep=adapter_id)
+                self.residency.track(adapter_id)
+                self.residency.evict(self._entries, adapter_id, self.on_event)
         if event:
             self.on_event({"event": event, "adapter_id": adapter_id, "version": entry.version,
                            "fingerprint": fingerprint, "kinds": entry.kinds, "load_ms": round(load_ms, 1),
                            "previous_version": old.version if old else None, "resident": entry.resident})
         return entry
-
-    def _fits(self, weight_bytes: int) -> bool:
-        """One more resident adapter of this size fits the caps without unloading any (lock held)."""
-        resident = [e for e in self._entries.values() if e.weights is not None]
-        return (len(resident) + 1 <= self.max_adapters
-                and sum(e.weight_bytes for e in resident) + weight_bytes <= self.max_bytes)
 
     def load(self, adapter_id: str) -> AdapterEntry:
         """Make the current version of an indexed or unloaded adapter resident (the same
@@ -361,9 +207,8 @@ class AdapterStore:
                     current, weights=loaded.weights, weight_bytes=loaded.weight_bytes, fingerprint=fingerprint,
                     meta=loaded.meta, kinds=list(loaded.meta.get("kinds", [])), loaded_at=time.time(),
                     load_ms=load_ms, last_used=time.monotonic())
-                self.loads += 1
-                self.counts.setdefault(adapter_id, {"loads": 0, "evictions": 0})["loads"] += 1
-                self._evict(keep=adapter_id)
+                self.residency.loaded(adapter_id)
+                self.residency.evict(self._entries, adapter_id, self.on_event)
         if first:
             self.on_event({"event": "loaded", "adapter_id": adapter_id, "version": current.version,
                            "fingerprint": fingerprint, "kinds": current.kinds, "load_ms": round(load_ms, 1),
@@ -376,7 +221,7 @@ class AdapterStore:
                 self.prepare(entry)
             except Exception as exc:  # serving does the same work on first use
                 self.on_event({"event": "prepare_failed", "adapter_id": entry.adapter_id,
-                               "reason": _one_line(f"{type(exc).__name__}: {exc}")})
+                               "reason": one_line(f"{type(exc).__name__}: {exc}")})
 
     def _background_load(self, adapter_id: str) -> None:
         try:
@@ -391,7 +236,7 @@ class AdapterStore:
             current = self._entries.get(adapter_id)
             if current is not None and current.version == version:
                 del self._entries[adapter_id]
-        return self._reject(adapter_id, path, reason)
+        return self.reject(adapter_id, path, reason)
 
     def _next_version(self, adapter_id: str) -> int:
         version = self._last_version.get(adapter_id, 0) + 1
@@ -419,8 +264,8 @@ class AdapterStore:
                        "serving_version": restored.version if restored else None})
         return f"adapter {adapter_id!r} version {version} {reason}; quarantined, {outcome}"
 
-    def _reject(self, adapter_id: str, path: Path, reason: str) -> AdapterRejected:
-        reason = _one_line(reason)
+    def reject(self, adapter_id: str, path: Path, reason: str) -> AdapterRejected:
+        reason = one_line(reason)
         with self._lock:
             self.rejections += 1
             serving = self._entries.get(adapter_id)
@@ -430,31 +275,41 @@ class AdapterStore:
                        "serving_version": serving.version if serving else None})
         return AdapterRejected(f"adapter {adapter_id!r} rejected: {reason}")
 
-    def _remove(self, adapter_id: str) -> None:
+    def remove(self, adapter_id: str) -> None:
         with self._lock:
             self._broken.pop(adapter_id, None)
             old = self._entries.pop(adapter_id, None) if adapter_id != BASE_ID else None
             self._previous.pop(adapter_id, None)
-            self.counts.pop(adapter_id, None)
+            self.residency.forget(adapter_id)
         if old is not None:
             self.on_event({"event": "removed", "adapter_id": adapter_id, "version": old.version})
 
-    def _evict(self, keep: str) -> None:
-        """Unload least recently used adapters beyond the count and byte caps (lock held)."""
-        while True:
-            resident = [e for e in self._entries.values() if e.weights is not None]
-            used = sum(e.weight_bytes for e in resident)
-            if len(resident) <= self.max_adapters and used <= self.max_bytes:
+    # ---------------------------------------------------------------- one copy (server.residency)
+    def adopt(self, adapter_id: str, version: int, weights, weight_bytes: int) -> None:
+        """The engine placed this version in its pool: `weights` (views of its slot) replace
+        the tensors loaded from the file, which are then freed, and the version counts the
+        slot's bytes against the budget."""
+        with self._lock:
+            for table in (self._entries, self._previous):
+                entry = table.get(adapter_id)
+                if entry is not None and entry.version == version and entry.weights is not None:
+                    table[adapter_id] = replace(entry, weights=weights, weight_bytes=weight_bytes)
+            self.residency.evict(self._entries, adapter_id, self.on_event)
+
+    def unload(self, adapter_id: str, version: int) -> None:
+        """The engine's pool is about to reuse this version's slot: the version stops being
+        resident (it reloads from its file on demand). A pinned version keeps a copy of
+        its own instead, outside the pool."""
+        with self._lock:
+            previous = self._previous.get(adapter_id)
+            if previous is not None and previous.version == version:
+                self._previous[adapter_id] = replace(previous, weights=None)   # quarantine has no fallback then
+            entry = self._entries.get(adapter_id)
+            if adapter_id in self.pins and entry is not None and entry.version == version and entry.weights is not None:
+                own = type(entry.weights)({name: t.clone() for name, t in entry.weights.tensors.items()})
+                self._entries[adapter_id] = replace(entry, weights=own, weight_bytes=own.nbytes)
                 return
-            victims = [e for e in resident if e.adapter_id != keep and e.adapter_id not in self.pins]
-            if not victims:
-                return
-            victim = min(victims, key=lambda e: e.last_used)
-            self._entries[victim.adapter_id] = replace(victim, weights=None)
-            self.evictions += 1
-            self.counts.setdefault(victim.adapter_id, {"loads": 0, "evictions": 0})["evictions"] += 1
-            self.unloaded.append((victim.adapter_id, victim.version))
-            self.on_event({"event": "evicted", "adapter_id": victim.adapter_id, "version": victim.version})
+            self.residency.unload(self._entries, adapter_id, version, self.on_event)
 
     # ---------------------------------------------------------------- serving
     def _lookup(self, adapter_id: str) -> AdapterEntry:
@@ -523,6 +378,3 @@ class AdapterStore:
         with self._lock:
             return sum(e.weight_bytes for e in self._entries.values() if e.weights is not None)
 
-
-class LoadQueueFull(RuntimeError):
-    """The loader thread has too many adapters queued; str(err) is one line."""
