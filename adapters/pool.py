@@ -183,6 +183,7 @@ class AdapterPool:
         self._base_modules = {mod: {k: p.detach() for k, p in getattr(model, mod).named_parameters()}
                               for mod in ("fusion", "head")}
         self._uses = {k: _uses_of(w) for k, w in zip(self.keys, weights)}
+        self._shapes = {k: _shapes_of(w) for k, w in zip(self.keys, weights)}
         for site in {s for _, _, lora in self._uses.values() for s in lora} | (_uses_of(layout)[2] if layout else set()):
             self.stacked.qkv_lora(site)  # fused q/v factors once per pool, gathered per batch
 
@@ -195,6 +196,7 @@ class AdapterPool:
         if slot is not None:
             self.keys.remove(key)
             self._uses.pop(key, None)
+            self._shapes.pop(key, None)
             self._free.append(slot)
 
     def fits(self, weights: AdapterWeights) -> bool:
@@ -210,6 +212,14 @@ class AdapterPool:
         """Write `weights` into a free slot as member `key`; False (nothing changed) when no
         slot is free or the layout cannot hold it. Rows already handed out must not be used
         again (they may have gathered the old slot)."""
+        own = getattr(weights, "pool_slot", None)
+        if own is not None and own[0] is self and own[1] in self._free:
+            # a view of one of this pool's free slots (a member released in the same step):
+            # its contents are still there, so the slot is taken back without a copy
+            slot = own[1]
+            self._free.remove(slot)
+            self._join(key, slot, weights)
+            return True
         if not self._free or not self.fits(weights):
             return False
         slot = self._free.pop()
@@ -234,13 +244,43 @@ class AdapterPool:
                     dst[tuple(slice(0, n) for n in t.shape)].copy_(t)
             for site, fused in self.stacked._qkv.items():
                 if fused is not None:
-                    own = _slot_view(self.stacked, site, slot).qkv_lora(site)
-                    for dst, src in zip(fused, own):
+                    own_fused = _slot_view(self.stacked, site, slot).qkv_lora(site)
+                    for dst, src in zip(fused, own_fused):
                         dst[slot].copy_(src)
+        self._join(key, slot, weights)
+        return True
+
+    def _join(self, key, slot: int, weights: AdapterWeights) -> None:
         self.keys.append(key)
         self.slot[key] = slot
         self._uses[key] = _uses_of(weights)
-        return True
+        self._shapes[key] = _shapes_of(weights)
+
+    def view(self, key) -> AdapterWeights:
+        """Member `key`'s own weights as views of its slot (no copy): its tensors at their own
+        shapes, and its fused q/v LoRA factors as the pool's (zero-padded: exactly the same
+        products). What the adapter store keeps instead of the loaded tensors, so a resident
+        version's tensors live once, here. Valid while `key` is a member: the slot is reused
+        after `release`."""
+        slot, stacked = self.slot[key], self.stacked.tensors
+        w = AdapterWeights({name: stacked[name][slot][tuple(slice(0, n) for n in shape)]
+                            for name, shape in self._shapes[key].items()})
+        for site in self._uses[key][2]:
+            fused = self.stacked._qkv.get(site)
+            if fused is not None:
+                w._qkv[site] = (fused[0][slot], fused[1][slot])
+        w.pool_slot = (self, slot)
+        return w
+
+    def slot_nbytes(self) -> int:
+        """Bytes one slot holds (every tensor of the layout and the fused q/v factors)."""
+        total = sum(t[0].numel() * t.element_size() for t in self.stacked.tensors.values())
+        return total + sum(t[0].numel() * t.element_size() for f in self.stacked._qkv.values() if f for t in f)
+
+    def nbytes(self) -> int:
+        """Bytes the whole pool holds (every slot, used or free)."""
+        total = sum(t.numel() * t.element_size() for t in self.stacked.tensors.values())
+        return total + sum(t.numel() * t.element_size() for f in self.stacked._qkv.values() if f for t in f)
 
     def layout_of(self) -> AdapterWeights:
         """Zero weights with every tensor of this pool's layout (for the next build)."""
@@ -292,6 +332,10 @@ def _uses_of(w: AdapterWeights | None) -> tuple[set, set, set]:
     modules = {m for m, p in w.modules.items() if p}
     lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if KINDS[kind].style == "parallel"}
     return site_kinds, modules, lora
+
+
+def _shapes_of(w: AdapterWeights) -> dict[str, tuple[int, ...]]:
+    return {name: tuple(t.shape) for name, t in w.tensors.items()}
 
 
 def _slot_view(stacked: AdapterWeights, block_site: str, slot: int) -> AdapterWeights:

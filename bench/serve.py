@@ -5,7 +5,7 @@ loopback: a batched server and a `--naive` one, both on the same base and the sa
 adapters. The naive server is the same program with the same model code, session token
 cache and instruction cache, minus cross-request batching and resident per-adapter
 weights: one request at a time, and before each one the request's adapter tensors are
-copied into the single adapter slot the model reads (server/engine.py, NaiveEngine).
+copied into the single adapter slot the model reads (server/naive.py, NaiveEngine).
 Clients are threads in this process stepping their own episodes (the server keeps each
 session's last 8 step tokens, so a step encodes one new frame). Latency (1 client) and
 throughput figures are medians over --runs runs (of --latency-requests steps, or of

@@ -109,7 +109,8 @@ class Server:
         import torch
 
         from policy.checkpoint import CheckpointError, load_base
-        from server.engine import Engine, NaiveEngine
+        from server.engine import Engine
+        from server.naive import NaiveEngine
         from server.sessions import SessionTable
         from server.metrics import AdapterMetrics
         from server.store import AdapterRejected, AdapterStore, UnknownAdapter, safetensors_indexer, safetensors_loader
@@ -167,6 +168,7 @@ class Server:
         # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
         self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb)
         self.store.prepare = self.engine.prepare
+        self.engine.adopt, self.engine.unpool = self.store.adopt, self.store.unload   # one copy: server.residency
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,

@@ -9,9 +9,8 @@ Windows of different lengths (a session's first steps have fewer than 8 tokens) 
 right-padded: the decoder is causal, so a step's output never sees the padding, and each
 row's action is read at its own last real step.
 
-`NaiveEngine` is the benchmark's baseline: one request at a time, its adapter's tensors
-copied into a single resident slot first (what a server that swaps adapter weights into
-the model per request does), no cross-adapter batching.
+The benchmark's baseline, one request at a time with its adapter's tensors copied into one
+slot first, is server.naive.
 """
 from __future__ import annotations
 
@@ -21,8 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from adapters.base import kinds_of_style
 from server.sessions import Frame, TaskCache, TokenKey
-from server.store import AdapterEntry
+from server.entries import AdapterEntry
 
 
 @dataclass
@@ -87,6 +87,11 @@ class Engine:
         self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
         self.reencoded_frames = 0
+        # the store's side of the pool (AdapterStore.adopt / .unload): a version placed in the
+        # pool is held as views of its slot from then on, and one whose slot is reused stops
+        # being resident, so resident tensors live once, in the pool
+        self.adopt = lambda adapter_id, version, weights, weight_bytes: None
+        self.unpool = lambda adapter_id, version: None
 
     # ---------------------------------------------------------------- adapters per row
     def adapter_for(self, entries: list[AdapterEntry]):
@@ -140,10 +145,9 @@ class Engine:
         return view
 
     def cache_bytes(self) -> dict:
-        """What the engine holds besides the base: the stacked pool, the merged q/k/v forms."""
-        pool = sum(t.numel() * t.element_size() for t in self._pool.stacked.tensors.values()) if self._pool else 0
-        if self._pool is not None:
-            pool += sum(t.numel() * t.element_size() for f in self._pool.stacked._qkv.values() if f for t in f)
+        """What the engine holds besides the base: the stacked pool (the resident adapters'
+        tensors themselves, once pooled), the merged q/k/v forms."""
+        pool = self._pool.nbytes() if self._pool is not None else 0
         merged = sum(hit[1].weight.numel() * hit[1].weight.element_size()
                      for view in list(self._merged.values()) for hit in (view._merged or {}).values()
                      if hit[1] is not None and hasattr(hit[1], "weight"))
@@ -157,7 +161,7 @@ class Engine:
         if weights is None:
             return
         with torch.inference_mode():
-            for site in {name.rsplit(".", 1)[0] for name, kinds in weights.sites.items() if "lora" in kinds}:
+            for site in fused_qkv_sites(weights):
                 weights.qkv_lora(site)
             tasks = entry.meta.get("tasks") if isinstance(entry.meta.get("tasks"), list) else []
             instructions = sorted({t["instruction"] for t in tasks[:16]
@@ -178,17 +182,21 @@ class Engine:
     def _pool_for(self, needed: dict):
         """The pool, holding `needed` ((id, version) -> weights): a member it lacks takes a
         free slot or the least recently used member's (adapters.pool: about a millisecond);
-        the pool is built anew (all members stacked) only when its layout cannot hold it."""
+        the pool is built anew (all members stacked) only when its layout cannot hold it.
+        Every needed version ends up held by the store as views of its slot (`adopt`)."""
         from adapters.pool import AdapterPool, slot_bytes
 
         for k in needed:
-            self._pool_members[k] = needed[k]
+            if k not in self._pool_members:   # a member already has its weights (views of its slot)
+                self._pool_members[k] = needed[k]
             self._pool_members.move_to_end(k)
         pool = self._pool
         if pool is not None and all(k in pool for k in needed):
+            self._adopt(pool, needed)
             return pool
         if pool is not None and self._assign(pool, needed):
             self._stacks.clear()          # cached views may have gathered a reassigned slot
+            self._adopt(pool, needed)
             return pool
         newest = {}
         for adapter_id, version in self._pool_members:
@@ -200,22 +208,45 @@ class Engine:
                and any(k not in needed for k in members)):
             oldest = next(k for k in members if k not in needed)
             total -= members.pop(oldest).nbytes
-        self._pool_members = members
+        for k in [k for k in self._pool_members if k not in members]:
+            self.unpool(*k)               # not in the new pool: no longer resident
         layout = pool.layout_of() if pool is not None else None
         # the stacked pool's size is fixed at build: as many slots as its MiB allow
         per_slot = max(1, slot_bytes(list(members.values()) + ([layout] if layout is not None else [])))
         slots = min(self._pool_capacity, self._pool_bytes // per_slot - 2)   # - the base's slot and the layout's
         self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
+        self._pool_members = OrderedDict((k, None) for k in members)
         self._stacks.clear()              # views of the old pool would keep it alive
         self.pool_builds += 1
+        self._adopt(self._pool, dict(members))   # every member now lives in the new pool only
         return self._pool
+
+    def _adopt(self, pool, versions: dict) -> None:
+        """Hand the store each version's slot views in place of what it holds (the loaded
+        tensors, or views of an older pool), and rebase its merged form on them, so that
+        nothing keeps a second copy alive."""
+        nbytes = None
+        for k, w in versions.items():
+            if getattr(w, "pool_slot", (None, None)) == (pool, pool.slot[k]) and self._pool_members.get(k) is w:
+                continue                  # held as this slot's views already
+            view = self._pool_members[k] = pool.view(k)
+            merged = self._merged.get(k)
+            if merged is not None:
+                self._merged[k] = view.merged_view()
+                self._merged[k]._merged = merged._merged      # the merged q/k/v weights themselves are kept
+            nbytes = pool.slot_nbytes() if nbytes is None else nbytes
+            self.adopt(k[0], k[1], view, nbytes)
 
     def _member_bytes(self, pool) -> int:
         return sum(w.nbytes for k, w in self._pool_members.items() if k in pool)
 
     def _assign(self, pool, needed: dict) -> bool:
-        """Write the needed versions the pool lacks into slots; False if one does not fit."""
-        for k, w in needed.items():
+        """Write the needed versions the pool lacks into slots; False if one does not fit.
+        Versions whose weights are views of one of its free slots (released in this step)
+        take their slot back first, before any copy could overwrite it."""
+        order = sorted(needed, key=lambda k: getattr(needed[k], "pool_slot", (None,))[0] is not pool)
+        for k in order:
+            w = needed[k]
             if k in pool:
                 continue
             if not pool.fits(w):
@@ -225,6 +256,8 @@ class Engine:
                 if victim is None:
                     return False
                 self._pool_members.pop(victim)
+                self._merged.pop(victim, None)
+                self.unpool(*victim)      # before its slot is written over
                 pool.release(victim)
             if not pool.assign(k, w):
                 return False
@@ -319,59 +352,8 @@ class Engine:
         return [Result(actions[i].copy(), windows[i], w.kept_frames + [w.frame]) for i, w in enumerate(works)]
 
 
-class NaiveEngine(Engine):
-    """Baseline: per request, copy the adapter's tensors into one resident slot, batch of one.
-
-    The slot holds what the forward reads: every adapter tensor, except that q/v LoRA
-    factors are read in their fused (serving) form, prepared once per adapter version
-    like materialised prefixes. The model, its fused projections, the session token
-    cache and the task cache are the batched engine's own; only cross-request batching
-    and resident per-adapter weights are missing."""
-
-    def __init__(self, *args, **kwargs):
-        kwargs["merge_mb"] = 0       # no resident per-adapter weights of any form
-        super().__init__(*args, **kwargs)
-        self._slot = None            # AdapterWeights currently "in the model"
-        self.swaps = 0
-
-    @staticmethod
-    def _serving_form(src) -> tuple[dict, dict]:
-        lora_sites = {site.rsplit(".", 1)[0] for site, kinds in src.sites.items() if "lora" in kinds}
-        fused = {site: src.qkv_lora(site) for site in sorted(lora_sites)}   # cached on the version's weights
-        plain = {k: t for k, t in src.tensors.items() if not (".lora." in k and k.split(".")[2] in ("q", "v"))}
-        return plain, fused
-
-    def _swap_in(self, entry: AdapterEntry):
-        if entry.weights is None:
-            return None
-        plain, fused = self._serving_form(entry.weights)
-        slot = self._slot
-        same_layout = (slot is not None and slot.tensors.keys() == plain.keys() and slot._qkv.keys() == fused.keys()
-                       and all(slot.tensors[k].shape == t.shape for k, t in plain.items())
-                       and all(a.shape == b.shape for s, f in fused.items() for a, b in zip(slot._qkv[s], f)))
-        if not same_layout:
-            from adapters import AdapterWeights
-
-            slot = AdapterWeights({k: t.clone() for k, t in plain.items()})
-            slot._qkv = {s: tuple(t.clone() for t in f) for s, f in fused.items()}
-            self._slot = slot
-        else:
-            for name, t in plain.items():
-                slot.tensors[name].copy_(t)
-            for site, f in fused.items():
-                for dst, t in zip(slot._qkv[site], f):
-                    dst.copy_(t)
-        self.swaps += 1
-        return slot
-
-    def run(self, works: list[Work]) -> list[Result]:
-        results = []
-        with torch.inference_mode():
-            for w in works:
-                slot = self._swap_in(w.entry)
-                # the slot's contents change per request, so the stack/task caches must not key on it
-                naive_entry = AdapterEntry(w.entry.adapter_id, w.entry.version, w.entry.fingerprint,
-                                           w.entry.kinds, w.entry.size_bytes, weights=slot)
-                one = Work(naive_entry, w.session_id, w.step, w.instruction, w.frame, w.kept_frames, w.kept_tokens)
-                results += self._run([one])
-        return results
+def fused_qkv_sites(weights) -> set[str]:
+    """Block sites whose q or v projection has a parallel-style adapter (LoRA, or any kind
+    of that style): the sites whose fused q/k/v factors `qkv_lora` builds."""
+    return {site.rsplit(".", 1)[0] for site, kinds in weights.sites.items()
+            if site.endswith((".q", ".v")) and kinds_of_style(kinds, "parallel")}

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from server.engine import Engine, NaiveEngine, Work
+from server.engine import Engine, Work
+from server.naive import NaiveEngine
 from server.sessions import Frame, SessionTable, StepError, TaskCache
 from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter, safetensors_loader
 from policy.files import atomic_copy
