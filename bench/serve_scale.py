@@ -284,6 +284,7 @@ def run(args: argparse.Namespace) -> dict:
         health = client.health()
         result["rss_parts_mb"] = {"adapters": health["adapter_mb"], "engine_pool": health["engine_pool_mb"],
                                   "engine_merged": health["engine_merged_mb"], "sessions": health["session_mb"]}
+        result["heap_trims"], result["heap_trim_ms"] = health.get("heap_trims"), health.get("heap_trim_ms")
         result["sessions_kept"] = health["sessions"]
         result["session_mb"] = health["session_mb"]
         result["failed"] = len(clients.failures)

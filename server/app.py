@@ -102,6 +102,9 @@ class Server:
         self._stopped = threading.Event()
         self.started_at = time.time()
         self._prometheus = None
+        from server.heap import HeapTrimmer
+
+        self.heap = HeapTrimmer()
 
     # ---------------------------------------------------------------- start-up
     def load(self) -> None:
@@ -250,7 +253,8 @@ class Server:
                 "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
                 "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.cache_bytes().items()},
-                "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
+                "rejections": self.store.rejections, "heap_trims": self.heap.trims,
+                "heap_trim_ms": round(self.heap.last_ms, 2), **self.batcher.stats.snapshot()}
 
     def _on_health(self, query) -> None:
         self._reply_info(query, self.health())
@@ -294,6 +298,7 @@ class Server:
         def summary() -> None:
             nonlocal last, last_served
             self.metrics.prune()
+            self.heap.maybe(self.store.loads + self.store.evictions + self.sessions.evicted + self.sessions.expired)
             if time.monotonic() - last < self.cfg.summary_s:
                 return
             snap = self.batcher.stats.snapshot()
