@@ -209,6 +209,7 @@ class Engine:
             oldest = next(k for k in members if k not in needed)
             total -= members.pop(oldest).nbytes
         for k in [k for k in self._pool_members if k not in members]:
+            self._merged.pop(k, None)     # (its views would keep the old pool alive)
             self.unpool(*k)               # not in the new pool: no longer resident
         layout = pool.layout_of() if pool is not None else None
         # the stacked pool's size is fixed at build: as many slots as its MiB allow
