@@ -102,6 +102,9 @@ class Server:
         self._stopped = threading.Event()
         self.started_at = time.time()
         self._prometheus = None
+        from server.heap import HeapTrimmer
+
+        self.heap = HeapTrimmer()
 
     # ---------------------------------------------------------------- start-up
     def load(self) -> None:
@@ -109,7 +112,8 @@ class Server:
         import torch
 
         from policy.checkpoint import CheckpointError, load_base
-        from server.engine import Engine, NaiveEngine
+        from server.engine import Engine
+        from server.naive import NaiveEngine
         from server.sessions import SessionTable
         from server.metrics import AdapterMetrics
         from server.store import AdapterRejected, AdapterStore, UnknownAdapter, safetensors_indexer, safetensors_loader
@@ -167,6 +171,7 @@ class Server:
         # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
         self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb)
         self.store.prepare = self.engine.prepare
+        self.engine.adopt, self.engine.unpool = self.store.adopt, self.store.unload   # one copy: server.residency
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
@@ -248,7 +253,8 @@ class Server:
                 "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
                 "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.cache_bytes().items()},
-                "rejections": self.store.rejections, **self.batcher.stats.snapshot()}
+                "rejections": self.store.rejections, "heap_trims": self.heap.trims,
+                "heap_trim_ms": round(self.heap.last_ms, 2), **self.batcher.stats.snapshot()}
 
     def _on_health(self, query) -> None:
         self._reply_info(query, self.health())
@@ -292,6 +298,7 @@ class Server:
         def summary() -> None:
             nonlocal last, last_served
             self.metrics.prune()
+            self.heap.maybe(self.store.loads + self.store.evictions + self.sessions.evicted + self.sessions.expired)
             if time.monotonic() - last < self.cfg.summary_s:
                 return
             snap = self.batcher.stats.snapshot()
