@@ -3,7 +3,7 @@
 Builds one real LIBERO task env, drives the arm through a few seeded motions from
 several fixed init states, and renders every recorded simulator state with both paths
 in the same process: stock (robosuite's `sim.render`, what LIBERO observations use) and
-fast (`sim_client.fast_render.FastRenderer`, simplified render meshes). A frame is one
+fast (`sim_client.render.fast_render.FastRenderer`, simplified render meshes). A frame is one
 camera image; frames/s counts rendering plus read-back, not physics. The mean absolute
 pixel difference (0-255) is over every pixel of every frame. With --json the last
 stdout line is {"stock_fps": F, "fast_fps": F, "mean_abs_diff": F}.
@@ -165,7 +165,7 @@ def write_png(path: str, m: Measurement, camera_names, title: str = "") -> None:
 def run(args) -> Measurement:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sim_client.env import CAMERA_NAMES, TaskEnv
-    from sim_client.fast_render import FastRenderConfig, FastRenderer
+    from sim_client.render.fast_render import FastRenderConfig, FastRenderer
     from sim_client.suites import get_task
 
     task = get_task(args.suite, args.task)

@@ -112,7 +112,7 @@ def _setup_logging() -> None:
 
 
 def cmd_inspect(path: str, as_json: bool = False) -> int:
-    from sim_client.mcap_inspect import format_report, inspect_mcap
+    from sim_client.recording.mcap_inspect import format_report, inspect_mcap
 
     if not Path(path).is_file():
         print(f"tail-sim inspect: no such file: {path}", file=sys.stderr)
@@ -128,8 +128,8 @@ def cmd_inspect(path: str, as_json: bool = False) -> int:
 
 
 def cmd_recover(path: str, out: str | None) -> int:
-    from sim_client.mcap_inspect import inspect_mcap
-    from sim_client.mcap_recover import recover
+    from sim_client.recording.mcap_inspect import inspect_mcap
+    from sim_client.recording.mcap_recover import recover
 
     src = Path(path)
     if not src.is_file():
@@ -148,7 +148,7 @@ def cmd_recover(path: str, out: str | None) -> int:
 
 
 def cmd_video(args) -> int:
-    from sim_client.video import VideoError, write_video
+    from sim_client.recording.video import VideoError, write_video
 
     try:
         n = write_video(args.file, args.out, fps=args.fps, scale=args.scale)

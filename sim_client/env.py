@@ -104,9 +104,9 @@ class TaskEnv:
 
     def _attach_fast_renderer(self):
         try:
-            from sim_client import fast_render
+            from sim_client.render import fast_render
         except ImportError:
-            raise EnvError("fast_render requested but sim_client.fast_render is not available") from None
+            raise EnvError("fast_render requested but sim_client.render.fast_render is not available") from None
         return fast_render.attach(self)
 
     # -- privileged access (expert, renderers) ---------------------------------------------

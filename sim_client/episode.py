@@ -24,7 +24,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from sim_client.mcap_log import EpisodeRecorder
+from sim_client.recording.mcap_log import EpisodeRecorder
 
 log = logging.getLogger("tail-sim")
 

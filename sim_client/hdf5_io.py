@@ -2,7 +2,7 @@
 
 The reader's parts (`demo_keys`, `problem_info`, `read_language`, `stored_upside_down`,
 `mask_names`, `task_name`) are what trainer/data.py reads training demos with, and what
-`tail-demos inspect` (sim_client/hdf5_summary.py) and the readers below use.
+`tail-demos inspect` (sim_client/demos/summary.py) and the readers below use.
 
 Layout (the one LIBERO's own datasets use, read by LIBERO and robomimic loaders):
 

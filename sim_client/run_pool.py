@@ -130,7 +130,7 @@ def _open_policy(config: RunConfig):
 def worker_main(config: RunConfig) -> int:
     from sim_client.env import TaskEnv
     from sim_client.episode import EpisodeInterrupted, ServerAbsent, run_episode
-    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
     from sim_client.suites import get_suite
 
     stop = {"requested": False}

@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parent.parent
 def _parsers() -> dict[str, argparse.ArgumentParser]:
     from bench import fuzz, overfit, params, render, serve, train
     from server import cli as serve_cli, router
-    from sim_client import cli as sim_cli, demos_cli
+    from sim_client import cli as sim_cli
+    from sim_client.demos import cli as demos_cli
     from trainer import cli as train_cli, quickstart
 
     return {"tail": quickstart.build_parser(), "tail-serve": serve_cli.build_parser(),

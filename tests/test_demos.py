@@ -8,11 +8,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from sim_client import demos
-from sim_client.demos import GenerateConfig, TaskJob, attempt_plan, generate, run_task, task_file
-from sim_client.demos_report import write_reports
+from sim_client.demos import generate as demos
+from sim_client.demos.generate import GenerateConfig, TaskJob, attempt_plan, generate, run_task, task_file
+from sim_client.demos.report import write_reports
 from sim_client.hdf5_io import read_demo, tmp_path as tmp_file_of
-from sim_client.hdf5_summary import summarise
+from sim_client.demos.summary import summarise
 
 FAIL_INITS = {3, 17}  # the fake expert fails the first time it meets these init states
 
@@ -268,7 +268,7 @@ def test_episode_whose_actions_do_not_replay_is_dropped(tmp_path):
 
 
 def test_bad_arguments_exit_with_one_line(tmp_path, capsys):
-    from sim_client import demos_cli
+    from sim_client.demos import cli as demos_cli
 
     for argv in (["generate", "--suite", "nope", "--out-dir", str(tmp_path)],
                  ["generate", "--suite", "spatial", "--tasks", "9", "--out-dir", str(tmp_path)],
@@ -299,12 +299,12 @@ def test_real_libero_generate_inspect_replay(tmp_path, capsys):
     """Real path: ScriptedExpert without cameras on spatial task 0, replay-rendered into an
     hdf5 by a spawned worker, read back by inspect, its actions replayed to success."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from sim_client import demos_cli
+    from sim_client.demos import cli as demos_cli
     from sim_client.suites import get_task
 
     out = tmp_path / "demos"
     # --fast-render keeps this test short (simplified meshes, ~7x cheaper frames); without
-    # sim_client.fast_render the CLI falls back to the stock renderer.
+    # sim_client.render.fast_render the CLI falls back to the stock renderer.
     argv = ["generate", "--suite", "spatial", "--tasks", "0", "--demos", "2", "--valid", "1",
             "--fast-render", "--out-dir", str(out), "--json"]
     assert demos_cli.main(argv) == 0

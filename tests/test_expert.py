@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_client.expert import ExpertEpisode, ScriptedExpert, plan_goal
-from sim_client.expert_geometry import category
-from sim_client.expert_grasp import GRASP_PARAMS_FILE, grasp_params
+from sim_client.expert.scripted import ExpertEpisode, ScriptedExpert, plan_goal
+from sim_client.expert.geometry import category
+from sim_client.expert.grasp import GRASP_PARAMS_FILE, grasp_params
 
 
 def test_plan_orders_two_step_goals():
@@ -81,7 +81,7 @@ def test_expert_solves_a_spatial_task_and_its_actions_replay():
 
 
 def test_expert_report_counts_tasks_at_target_and_lists_reasons():
-    from sim_client.expert_report import render
+    from sim_client.expert.report import render
 
     rows = [
         {"suite": "goal", "task": 3, "attempts": 3, "successes": 2, "mean_len": 250.0, "seconds": 9.0,

@@ -7,8 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_client.fast_render import FastRenderConfig, FastRenderer, attach, frustum_visible
-from sim_client.mesh_simplify import (MeshData, SimplifyConfig, cached_simplify, crease_normals, simplify_mesh,
+from sim_client.render.fast_render import FastRenderConfig, FastRenderer, attach, frustum_visible
+from sim_client.render.mesh_simplify import (MeshData, SimplifyConfig, cached_simplify, crease_normals, simplify_mesh,
                                       target_faces)
 
 MAX_MEAN_ABS_DIFF = 8.0  # issue 3 item 5: 0-255 scale

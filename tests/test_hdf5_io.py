@@ -5,12 +5,12 @@ import h5py
 import numpy as np
 import pytest
 
-from sim_client import demos_cli
+from sim_client.demos import cli as demos_cli
 from sim_client.hdf5_io import (
     DemoData, DemoFileError, DemoFileWriter, TaskFileInfo, is_finished_file, read_demo,
     read_report, read_task_identity,
 )
-from sim_client.hdf5_summary import summarise
+from sim_client.demos.summary import summarise
 from sim_client.hdf5_io import tmp_path as tmp_file_of
 
 

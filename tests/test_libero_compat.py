@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from sim_client import libero_file
-from sim_client.demo_task import _file_info
+from sim_client.demos.task import _file_info
 from sim_client.hdf5_io import DemoData, DemoFileWriter, read_language
 from sim_client.suites import get_task
 from trainer import commands

@@ -18,11 +18,11 @@ from foxglove.messages import CameraCalibration, CompressedImage, FrameTransform
 from mcap.reader import make_reader
 
 from sim_client import cli
-from sim_client.mcap_inspect import inspect_mcap
-from sim_client.mcap_log import (CALIBRATION_TOPICS, CAMERA_TOPICS, END_METADATA, LOG_TOPIC, PER_STEP_TOPICS,
+from sim_client.recording.mcap_inspect import inspect_mcap
+from sim_client.recording.mcap_log import (CALIBRATION_TOPICS, CAMERA_TOPICS, END_METADATA, LOG_TOPIC, PER_STEP_TOPICS,
                                  REQUIRED_TOPICS, RESULT_TOPIC, TF_TOPIC, EpisodeInfo, EpisodeRecorder,
                                  MessageDecoder, decode_image)
-from sim_client.video import read_frames, write_video
+from sim_client.recording.video import read_frames, write_video
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -207,7 +207,7 @@ def test_exception_inside_recorder_still_finishes_file(tmp_path):
 KILLED_WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
     info = EpisodeInfo(suite="spatial", task_index=0, task_name="t", instruction="i", adapter_id="a")
     rec = EpisodeRecorder(sys.argv[1], info, flush_every=3)
     rng = np.random.default_rng(0)
@@ -280,7 +280,7 @@ def test_inspect_flags_a_message_that_violates_its_schema(tmp_path):
 
 
 def test_committed_foxglove_layout_names_recorded_topics_and_fields():
-    from sim_client.mcap_log import FOXGLOVE_TOPICS, JSON_SCHEMAS
+    from sim_client.recording.mcap_log import FOXGLOVE_TOPICS, JSON_SCHEMAS
 
     doc = json.loads((REPO / "docs" / "foxglove_layout.json").read_text())
     panels = doc["configById"]

@@ -9,14 +9,14 @@ import textwrap
 from pathlib import Path
 
 from sim_client import cli
-from sim_client.mcap_inspect import inspect_mcap
-from sim_client.mcap_log import END_METADATA, PER_STEP_TOPICS
+from sim_client.recording.mcap_inspect import inspect_mcap
+from sim_client.recording.mcap_log import END_METADATA, PER_STEP_TOPICS
 
 REPO = Path(__file__).resolve().parent.parent
 WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
     info = EpisodeInfo(suite="spatial", task_index=0, task_name="t", instruction="i", adapter_id="a")
     rec = EpisodeRecorder(sys.argv[1], info, flush_every=3)
     rng = np.random.default_rng(0)

@@ -153,7 +153,7 @@ def _run_args(namespace: str, endpoint: str, mcap_dir: Path, max_steps: int) -> 
 
 
 def _wait_for_steps(path: Path, steps: int, timeout_s: float = 180.0) -> None:
-    from sim_client.mcap_inspect import inspect_mcap
+    from sim_client.recording.mcap_inspect import inspect_mcap
 
     deadline = time.monotonic() + timeout_s
     while not (path.is_file() and inspect_mcap(path).steps >= steps):
@@ -165,8 +165,8 @@ def _wait_for_steps(path: Path, steps: int, timeout_s: float = 180.0) -> None:
 def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, tmp_path):
     from mcap.reader import make_reader
 
-    from sim_client.mcap_inspect import inspect_mcap
-    from sim_client.mcap_log import CALIBRATION_TOPICS, LOG_TOPIC, PER_STEP_TOPICS, RESULT_TOPIC, TF_TOPIC
+    from sim_client.recording.mcap_inspect import inspect_mcap
+    from sim_client.recording.mcap_log import CALIBRATION_TOPICS, LOG_TOPIC, PER_STEP_TOPICS, RESULT_TOPIC, TF_TOPIC
 
     namespace, endpoint = cli_server
     proc = subprocess.run(_run_args(namespace, endpoint, tmp_path, 20), cwd=REPO,
@@ -202,7 +202,7 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
 @pytest.mark.slow
 def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
     """`tail-sim run` with the in-process back end (no server), interrupted mid-episode."""
-    from sim_client.mcap_inspect import inspect_mcap
+    from sim_client.recording.mcap_inspect import inspect_mcap
 
     args = TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "2", "--episode-steps", "200",
                        "--local-base", str(served.base), "--local-adapter",
@@ -228,7 +228,7 @@ def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
 
 
 def _recorder(path: Path, env):
-    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
 
     task = env.task
     return EpisodeRecorder(path, EpisodeInfo(suite=task.suite, task_index=task.index, task_name=task.name,
@@ -248,7 +248,7 @@ def _after_steps(recorder, steps: int, action) -> threading.Thread:
 @pytest.mark.slow
 def test_server_gone_mid_episode_is_recorded_as_server_gone(served, env, tmp_path):
     from sim_client.episode import RemotePolicy, RetryConfig, run_episode
-    from sim_client.mcap_inspect import inspect_mcap
+    from sim_client.recording.mcap_inspect import inspect_mcap
 
     server, namespace, endpoint = served.server("gone")
     policy = RemotePolicy("spatial", namespace, [endpoint], timeout_s=1.0,
@@ -354,7 +354,7 @@ def test_fallback_then_hot_swapped_versions_are_logged_and_recorded(served, env,
 
 
 def _episode_frames(make_reader, path: Path):
-    from sim_client.mcap_log import CAMERA_TOPICS, MessageDecoder, decode_image
+    from sim_client.recording.mcap_log import CAMERA_TOPICS, MessageDecoder, decode_image
 
     decode = MessageDecoder()
     images: dict[int, list] = {}

@@ -31,7 +31,7 @@ STEPS = 40  # replayed steps: covers the first windows shorter than 8 and full o
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("skew")
-    proc = subprocess.run([sys.executable, "-m", "sim_client.demos_cli", "generate", "--suite", "spatial",
+    proc = subprocess.run([sys.executable, "-m", "sim_client.demos.cli", "generate", "--suite", "spatial",
                            "--tasks", "0", "--demos", "1", "--valid", "0", "--fast-render", "--out-dir", str(root / "demos")],
                           cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_client.expert_geometry import Scene
-from sim_client.expert_motion import CLOSE, OPEN, Motion, rotation_error, yaw_rotation
+from sim_client.expert.geometry import Scene
+from sim_client.expert.motion import CLOSE, OPEN, Motion, rotation_error, yaw_rotation
 
 
 def fixture_of(scene: Scene, region_or_fixture: str):

@@ -1,12 +1,12 @@
 """ScriptedExpert: demonstrations from privileged simulator state and the task's BDDL goal.
 
 The goal's predicates (`on`, `in`, `open`, `close`, `turnon`, `turnoff`) become an ordered
-plan of skills (sim_client/expert_skills.py, expert_fixtures.py): fixtures are switched and
+plan of skills (sim_client/expert/skills.py, fixtures.py): fixtures are switched and
 drawers opened before objects go in, drawers are closed after. Each step of the plan is skipped if its
 predicate already holds and retried (budget permitting) if it does not hold afterwards.
 The episode ends at the first step where the whole BDDL goal holds, like LIBERO's demos.
 
-Per-object grasp parameters live in sim_client/grasp_params.json; motion style and
+Per-object grasp parameters live in sim_client/expert/grasp_params.json; motion style and
 noise are drawn from a generator seeded by (seed, init_index), so runs are repeatable
 and different demonstrations of one task differ.
 """
@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_client.env import TaskEnv
-from sim_client.expert_geometry import Scene
-from sim_client.expert_motion import EpisodeOver, Motion
-from sim_client import expert_fixtures as fixtures
-from sim_client import expert_skills as skills
-from sim_client.expert_grasp import SkillFailed, grasp_params
+from sim_client.expert.geometry import Scene
+from sim_client.expert.motion import EpisodeOver, Motion
+from sim_client.expert import fixtures
+from sim_client.expert import skills
+from sim_client.expert.grasp import SkillFailed, grasp_params
 from sim_client.suites import TaskSpec
 
 MAX_ATTEMPTS_PER_PREDICATE = 3

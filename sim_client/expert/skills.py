@@ -3,8 +3,8 @@
 pick_place: `on` / `in` / stacking (lift the object, carry, set it down or drop it in)
 push:       `on` for objects marked `push` in grasp_params.json (e.g. a plate)
 drag:       the fallback when a push has no room (pinch the object's edge and slide it)
-Fixtures (drawers, doors, knobs) are in sim_client/expert_fixtures.py, grasps in
-sim_client/expert_grasp.py. Each skill reads privileged state through Scene and acts
+Fixtures (drawers, doors, knobs) are in sim_client/expert/fixtures.py, grasps in
+sim_client/expert/grasp.py. Each skill reads privileged state through Scene and acts
 through Motion.
 """
 
@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_client.expert_geometry import Clearance, Scene, path_top
-from sim_client.expert_motion import CLOSE, OPEN, Motion, yaw_rotation
-from sim_client.expert_fixtures import open_sign
-from sim_client.expert_grasp import SkillFailed, grasp_params, grasp_pose, grasp_securely
+from sim_client.expert.geometry import Clearance, Scene, path_top
+from sim_client.expert.motion import CLOSE, OPEN, Motion, yaw_rotation
+from sim_client.expert.fixtures import open_sign
+from sim_client.expert.grasp import SkillFailed, grasp_params, grasp_pose, grasp_securely
 
 
 def _place_target(scene: Scene, obj: str, target: str, relation: str):

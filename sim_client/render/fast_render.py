@@ -3,7 +3,7 @@
 The stock path (robosuite's `sim.render`) draws every visual mesh triangle of the scene
 (~293k for a LIBERO-Spatial scene) on the CPU rasteriser, ~0.1 s per 128x128 view.
 `FastRenderer` draws each camera from a copy of the compiled model whose visible meshes
-are decimated (`sim_client.mesh_simplify`) to a level of detail chosen per camera (the
+are decimated (`sim_client.render.mesh_simplify`) to a level of detail chosen per camera (the
 agent view sees the table from ~1 m, the wrist camera sees objects from a few cm, and
 the gripper it rides on from closer still) and, by default, without multisampling. Poses come from the physics model's MjData
 (or a flat LIBERO `states` row); physics is unchanged, only the pictures get cheaper.
@@ -20,7 +20,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sim_client.mesh_simplify import (SimplifyConfig, SimplifyStats, default_cache_dir, meshes_on_subtree,
+from sim_client.render.mesh_simplify import (SimplifyConfig, SimplifyStats, default_cache_dir, meshes_on_subtree,
                                      simplified_render_model)
 
 # Same order as TaskEnv.render_views: (agentview, eye_in_hand).

@@ -31,7 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--out-dir", required=True, type=Path, help="output folder (OUT_DIR/<suite>/<task>_demo.hdf5)")
     g.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     g.add_argument("--no-images", action="store_true", help="run the expert only, report success, write no hdf5")
-    g.add_argument("--fast-render", action="store_true", help="render with sim_client.fast_render if available")
+    g.add_argument("--fast-render", action="store_true", help="render with sim_client.render.fast_render if available")
     g.add_argument("--seed", type=int, default=0, help="base seed of the expert's noise (default 0)")
     g.add_argument("--valid", type=int, default=None, help="validation demos per task (default demos // 5)")
     g.add_argument("--max-attempts", type=int, default=None, help="expert attempts per task before giving up (default 3 x demos)")
@@ -62,8 +62,8 @@ def _suites(text: str) -> list[str]:
 
 
 def cmd_generate(args, argv: list[str]) -> int:
-    from sim_client.demos import GenerateConfig, generate
-    from sim_client.demos_report import totals, write_reports
+    from sim_client.demos.generate import GenerateConfig, generate
+    from sim_client.demos.report import totals, write_reports
     from sim_client.suites import SuiteError, parse_task_list
 
     try:
@@ -74,8 +74,8 @@ def cmd_generate(args, argv: list[str]) -> int:
             for s in suites:  # the same indices must exist in every named suite
                 parse_task_list(s, ",".join(map(str, tasks)))
         fast = args.fast_render
-        if fast and importlib.util.find_spec("sim_client.fast_render") is None:
-            print("tail-demos: --fast-render: sim_client.fast_render not found, using the stock renderer",
+        if fast and importlib.util.find_spec("sim_client.render.fast_render") is None:
+            print("tail-demos: --fast-render: sim_client.render.fast_render not found, using the stock renderer",
                   file=sys.stderr)
             fast = False
         cfg = GenerateConfig(suites=suites, tasks=tasks, demos=args.demos, out=args.out_dir,
@@ -127,7 +127,7 @@ def _print_summary(s) -> None:
 
 
 def cmd_inspect(args) -> int:
-    from sim_client.hdf5_summary import DemoFileError, summarise
+    from sim_client.demos.summary import DemoFileError, summarise
 
     try:
         s = summarise(args.file)
@@ -191,7 +191,7 @@ def replay_demo(path: Path, index: int) -> dict:
 
 
 def cmd_replay(args) -> int:
-    from sim_client.hdf5_summary import DemoFileError, summarise
+    from sim_client.demos.summary import DemoFileError, summarise
 
     try:
         s = summarise(args.file)

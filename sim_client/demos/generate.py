@@ -1,7 +1,7 @@
 """tail-demos generation orchestration: jobs, resume, spawned workers, progress bars.
 
-The per-task work (expert phase, replay rendering, the hdf5) is in `sim_client.demo_task`.
-Tasks run in spawned worker processes (`python -m sim_client.demos --worker JOB_JSON`) that
+The per-task work (expert phase, replay rendering, the hdf5) is in `sim_client.demos.task`.
+Tasks run in spawned worker processes (`python -m sim_client.demos.generate --worker JOB_JSON`) that
 report progress as JSON lines on a private pipe, so no pickle crosses the process boundary
 and a crashed worker comes back as a failed task. A re-run skips tasks whose final file
 exists (a file with the final name is always whole), replaces a leftover `.tmp`, and
@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 from policy.progress import Progress
-from sim_client.demo_task import (  # noqa: F401 (re-exported for callers and tests)
+from sim_client.demos.task import (  # noqa: F401 (re-exported for callers and tests)
     TaskJob, TaskResult, attempt_plan, expert_report_file, render_episode, run_task, task_file,
 )
 from sim_client.hdf5_io import is_finished_file, read_report
@@ -102,7 +102,7 @@ class TaskPool:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{job.suite}_{job.task_index:02d}.log", "w")
         env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-        worker = pool.start([sys.executable, "-m", "sim_client.demos", "--worker", job.to_json()],
+        worker = pool.start([sys.executable, "-m", "sim_client.demos.generate", "--worker", job.to_json()],
                             env=env, stderr=log, stdin=False)
         log.close()
         worker.job = (job, [])  # the job, and the result its events brought
@@ -288,5 +288,5 @@ def worker_main(job_json: str) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":
         sys.exit(worker_main(sys.argv[2]))
-    print("usage: python -m sim_client.demos --worker JOB_JSON (internal; use tail-demos)", file=sys.stderr)
+    print("usage: python -m sim_client.demos.generate --worker JOB_JSON (internal; use tail-demos)", file=sys.stderr)
     sys.exit(2)

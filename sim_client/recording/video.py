@@ -10,7 +10,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
-from sim_client.mcap_log import CAMERA_TOPICS, DEFAULT_CONTROL_PERIOD_NS, MessageDecoder, decode_image
+from sim_client.recording.mcap_log import CAMERA_TOPICS, DEFAULT_CONTROL_PERIOD_NS, MessageDecoder, decode_image
 
 
 class VideoError(ValueError):

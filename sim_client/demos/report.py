@@ -12,7 +12,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from policy.files import atomic_write_text
-from sim_client.demos import TaskResult
+from sim_client.demos.generate import TaskResult
 from sim_client.suites import SUITES
 
 TARGET_RATE = 0.8  # issue 3: >= 80% of attempts succeed

@@ -39,7 +39,7 @@ from mcap.writer import CompressionType, Writer
 from PIL import Image
 
 from policy.command_line import package_version
-from sim_client import mcap_scene
+from sim_client.recording import mcap_scene
 
 IMAGE_SCHEMA_NAME = "foxglove.CompressedImage"
 CAMERA_TOPICS = ("/observation/images/agentview", "/observation/images/eye_in_hand")
@@ -147,7 +147,7 @@ class EpisodeInfo:
     init_index: int = 0
     backend: str = "remote"
     session_id: str = ""
-    renderer: str = "stock"  # "fast" = sim_client.fast_render's simplified meshes
+    renderer: str = "stock"  # "fast" = sim_client.render.fast_render's simplified meshes
     control_period_ns: int = DEFAULT_CONTROL_PERIOD_NS
     package_version: str = field(default_factory=package_version)
 

@@ -26,7 +26,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from sim_client.mcap_log import (CAMERA_TOPICS, END_METADATA, FOXGLOVE_TOPICS, JSON_SCHEMAS, LOG_TOPIC,
+from sim_client.recording.mcap_log import (CAMERA_TOPICS, END_METADATA, FOXGLOVE_TOPICS, JSON_SCHEMAS, LOG_TOPIC,
                                  PER_STEP_TOPICS, RESULT_TOPIC, START_METADATA, MessageDecoder, foxglove_schema)
 
 _IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}

@@ -8,7 +8,7 @@ the file's actions reproduce the file's states exactly); failures are dropped.
 `set_sim_state` + `render_views` into a one-demo part file; the parts are then copied
 into the task's LIBERO-layout hdf5 (`hdf5_io.DemoFileWriter`: NAME.tmp, renamed when
 whole). Attempts, kept episodes and parts are saved under OUT/<suite>/.work/<task>/
-(`sim_client.demo_work`), so a killed run resumes where it stopped.
+(`sim_client.demos.work`), so a killed run resumes where it stopped.
 
 Init states and seeds: attempt j starts from init state TRAIN_INIT[j % 40] with its own
 expert seed (from --seed, suite, task and j). The first 40 attempts use each training init
@@ -30,7 +30,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from policy.files import atomic_write_text
-from sim_client.demo_work import AttemptRecord, SavedEpisode, TaskWork
+from sim_client.demos.work import AttemptRecord, SavedEpisode, TaskWork
 from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo, is_finished_file
 
 Emit = Callable[[dict], None]
@@ -115,7 +115,7 @@ def _make_env(spec, cameras: bool, fast_render: bool = False):
 
 
 def _make_expert(spec, seed: int):
-    from sim_client.expert import ScriptedExpert
+    from sim_client.expert.scripted import ScriptedExpert
 
     return ScriptedExpert(spec, seed=seed)
 
@@ -212,7 +212,7 @@ def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_exp
     """Expert phase, then (images mode) render phase and the hdf5. Runs in a worker.
 
     In images mode every finished attempt, kept episode and rendered demo is saved under
-    OUT/<suite>/.work/<task>/ first (sim_client.demo_work), so a killed run resumes there."""
+    OUT/<suite>/.work/<task>/ first (sim_client.demos.work), so a killed run resumes there."""
     spec, max_steps = task_spec(job.suite, job.task_index)
     result = TaskResult(suite=job.suite, task=spec.name, index=job.task_index,
                         language=spec.language, mode="images" if job.images else "no-images")

@@ -1,8 +1,8 @@
-"""Turn expert_check JSON lines into results/demos/report.md (success per task, all suites).
+"""Turn `sim_client.expert.check` JSON lines into results/demos/report.md (success per task, all suites).
 
-    python -m sim_client.expert_report results/demos/expert_check.jsonl [--notes FILE] > results/demos/report.md
+    python -m sim_client.expert.report results/demos/expert_check.jsonl [--notes FILE] > results/demos/report.md
 
-Reads the lines `python -m sim_client.expert_check` prints (one per task) and writes the
+Reads the lines `python -m sim_client.expert.check` prints (one per task) and writes the
 markdown table, the per-suite counts and the list of tasks below the target with the
 failure reasons the expert gave. `--notes FILE` inserts a hand-written paragraph (what
 changed, what was measured separately) under the headline.
@@ -15,13 +15,13 @@ import json
 import sys
 from pathlib import Path
 
-from sim_client.demos_report import TARGET_RATE
+from sim_client.demos.report import TARGET_RATE
 
 SUITE_ORDER = ["spatial", "goal", "object", "kitchen", "living_room", "study_room", "libero_10"]
 COMMAND = """for s in spatial goal object living_room study_room libero_10 kitchen; do
-  .venv/bin/python -m sim_client.expert_check --suite $s --inits 0,17,33
+  .venv/bin/python -m sim_client.expert.check --suite $s --inits 0,17,33
 done > results/demos/expert_check.jsonl
-.venv/bin/python -m sim_client.expert_report results/demos/expert_check.jsonl \\
+.venv/bin/python -m sim_client.expert.report results/demos/expert_check.jsonl \\
   --notes results/demos/notes.md > results/demos/report.md"""
 
 

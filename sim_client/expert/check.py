@@ -1,6 +1,6 @@
 """Measure the scripted expert's success per task, camera-less (one process, no images).
 
-    python -m sim_client.expert_check --suite spatial --inits 0,17,33 [--tasks 0,3] [--json]
+    python -m sim_client.expert.check --suite spatial --inits 0,17,33 [--tasks 0,3] [--json]
 
 Prints one JSON line per task: suite, task, attempts, successes, mean_len, seconds,
 instruction and the failure reasons. (`tail-demos generate --no-images` is the full
@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from sim_client.env import TaskEnv
-    from sim_client.expert import ScriptedExpert
+    from sim_client.expert.scripted import ScriptedExpert
     from sim_client.suites import SuiteError, get_suite, parse_task_list
 
     try:

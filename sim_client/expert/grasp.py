@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_client.expert_geometry import Clearance, Scene, category
-from sim_client.expert_motion import OPEN, Motion
-from sim_client.expert_fixtures import blocking_drawer, nudge_drawer
+from sim_client.expert.geometry import Clearance, Scene, category
+from sim_client.expert.motion import OPEN, Motion
+from sim_client.expert.fixtures import blocking_drawer, nudge_drawer
 
 GRASP_PARAMS_FILE = Path(__file__).with_name("grasp_params.json")
 MAX_OPENING_HALF = 0.036  # the Panda hand opens to ~8 cm
