@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict, deque
-from dataclasses import dataclass, field
+from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from policy.context import ContextWindow
 
 TokenKey = tuple[str, int, str]  # (adapter id, version, instruction)
 
@@ -42,8 +44,8 @@ class Session:
     session_id: str
     key: TokenKey
     last_step: int
-    frames: deque = field(default_factory=deque)    # Frame, oldest first
-    tokens: deque = field(default_factory=deque)    # encoded tokens (n_embd,), same order as frames
+    frames: ContextWindow                           # Frame, oldest first
+    tokens: ContextWindow                           # encoded tokens (n_embd,), same order as frames
     last_used: float = 0.0
     nbytes: int = 0                                 # frames + tokens held
 
@@ -104,21 +106,20 @@ class SessionTable:
         tokens is None when the kept tokens were encoded with another key and the frames
         must be re-encoded with `key`.
         """
-        keep = self.context - 1
-        if session is None or keep == 0:
+        if session is None or self.context == 1:
             return [], []
-        frames = list(session.frames)[-keep:]
+        frames = session.frames.behind()
         if session.key != key:
             return frames, None
-        return frames, list(session.tokens)[-keep:]
+        return frames, session.tokens.behind()
 
     def commit(self, session_id: str, step: int, key: TokenKey, tokens: list[Any], frames: list[Frame],
                now: float | None = None) -> None:
         """Record a served step: `tokens`/`frames` are the full window that was decoded (new one last)."""
         now = time.monotonic() if now is None else now
         frames, tokens = frames[-self.context:], [_own(t) for t in tokens[-self.context:]]
-        session = Session(session_id, key, step, deque(frames, maxlen=self.context),
-                          deque(tokens, maxlen=self.context), now, _nbytes(frames, tokens))
+        session = Session(session_id, key, step, ContextWindow(self.context, frames),
+                          ContextWindow(self.context, tokens), now, _nbytes(frames, tokens))
         self.drop(session_id)
         self._sessions[session_id] = session       # most recently used last
         self.nbytes += session.nbytes

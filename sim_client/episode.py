@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from policy.context import ContextWindow
 from sim_client.recording.mcap_log import EpisodeRecorder
 
 log = logging.getLogger("tail-sim")
@@ -106,8 +106,9 @@ class RemotePolicy:
         self._last_versions: dict[str, str] = {}
         self._on_fallback = False
         self.client = PolicyClient(namespace, client_settings(connect, zenoh_config), timeout_s)
-        # the frames behind the server's window (it keeps CONTEXT steps, the new one included)
-        self._history: deque = deque(maxlen=SERVER_CONTEXT - 1)
+        # the steps sent, as the server's window holds them: a rebuilt session replays the
+        # ones behind the next step
+        self._history = ContextWindow(SERVER_CONTEXT)
         self._session_id = ""
         self._instruction = ""
 
@@ -119,8 +120,7 @@ class RemotePolicy:
             context = int(self.client.health().get("context", SERVER_CONTEXT))
         except PolicyError as e:
             raise ServerAbsent(e.message) from None
-        if context != SERVER_CONTEXT:  # keep exactly the frames behind the server's window
-            self._history = deque(self._history, maxlen=max(0, context - 1))
+        self._history.resize(max(1, context))  # exactly the server's window
         return replicas
 
     def start_episode(self, session_id: str, instruction: str) -> None:
@@ -152,7 +152,7 @@ class RemotePolicy:
                 self._on_fallback = True
             adapter_id = self.fallback_id
             reply, retries = self._send_with_retries(self._request(step, images, state, step == 0, adapter_id))
-        self._history.append((step, images, state))
+        self._history.push((step, images, state))
         if reply.adapter_id != adapter_id:
             raise ServerRejected(f"asked adapter {adapter_id!r}, reply came from {reply.adapter_id!r}")
         version = str(reply.adapter_version)
@@ -191,7 +191,7 @@ class RemotePolicy:
                 return self.client.act(request), attempt
             except PolicyError as e:
                 last = str(e)
-                if e.code == "bad_step" and self._history and not rebuilt:
+                if e.code == "bad_step" and self._history.behind() and not rebuilt:
                     rebuild = True  # once per step: a second refusal is a real error
                     continue
                 if e.code in ("unknown_adapter", "adapter_invalid"):
@@ -207,10 +207,10 @@ class RemotePolicy:
                          f"{self.retry.attempts} tries ({last})")
 
     def _replay_history(self, adapter_id: str) -> None:
-        for i, (step, images, state) in enumerate(self._history):
+        behind = self._history.behind()
+        for i, (step, images, state) in enumerate(behind):
             self.client.act(self._request(step, images, state, i == 0, adapter_id))
-        log.warning("rebuilt session %s on the server from its last %d frames",
-                    self._session_id, len(self._history))
+        log.warning("rebuilt session %s on the server from its last %d frames", self._session_id, len(behind))
 
     def close(self) -> None:
         self.client.close()
@@ -245,7 +245,7 @@ class LocalPolicy:
         self.adapter_version = adapter_version or None
         self.device = device
         self.cfg = model.cfg
-        self._window: deque = deque(maxlen=self.cfg.context)
+        self._window = ContextWindow(self.cfg.context)
         self._task = None
         self._task_cache: dict[str, Any] = {}
         self.base_fingerprint = ""
@@ -290,7 +290,7 @@ class LocalPolicy:
                                                     mode="bilinear", align_corners=False)
             s = torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device)[None]
             token = self.model.encode_step(x[None], s, self._task, adapter=self.adapter)  # (1, n_embd)
-            self._window.append(token)
+            self._window.push(token)
             tokens = torch.stack(list(self._window), dim=1)                  # (1, T<=context, n_embd)
             action = self.model.act_from(self.model.decode(tokens, adapter=self.adapter))
         return PolicyReply(action=action[0].float().cpu().numpy().astype(np.float64),
