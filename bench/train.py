@@ -67,17 +67,17 @@ def _child(args) -> dict:
             packnet.prune(model)
         stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=dcfg, replay_tasks=old,
                             ewc=ewc, packnet=packnet)
-        learner, engine, replay = stage.learner, stage.engine, stage.engine.replay
-        data = engine.data
+        learner, loop, replay = stage.learner, stage.loop, stage.loop.replay
+        data = loop.data
         batches = plan_epoch(len(train), cfg.batch_size, 0, 0, len(replay) if replay else 0)
         batches = [b for b in batches if len(b) == cfg.batch_size]
         raws = [collate([data[i] for i in batches[j % len(batches)]]) for j in range(args.warmup + args.steps)]
         model.train()
         for j in range(args.warmup):
-            engine.train_step(raws[j], 0, j, cfg.batch_size, 0)
+            loop.train_step(raws[j], 0, j, cfg.batch_size, 0)
         t0 = time.perf_counter()
         for j in range(args.warmup, args.warmup + args.steps):
-            engine.train_step(raws[j], 0, j, cfg.batch_size, 0)
+            loop.train_step(raws[j], 0, j, cfg.batch_size, 0)
         seconds = time.perf_counter() - t0
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     timed = raws[args.warmup:]

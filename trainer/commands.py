@@ -20,7 +20,7 @@ from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
 from trainer.data import DataConfig, SegmentDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
-from trainer.loop import Engine, TrainConfig
+from trainer.loop import TrainingLoop, TrainConfig
 from trainer.methods import parse_method, pretrain_learner
 from trainer.stage import train_stage
 
@@ -67,7 +67,7 @@ def towers_from_clip(base: Path | None) -> bool:
 
 class EpochMetrics:
     """Per epoch: the GMM loss (training and validation) and the teacher-forced action error
-    per dimension on training and validation demos (Engine.score), logged and kept. Scored
+    per dimension on training and validation demos (TrainingLoop.score), logged and kept. Scored
     on segments: every step once, over the window tail-serve would hold."""
 
     TRAIN_ITEMS = 40  # segments of the training split scored each epoch (~1,000 steps)
@@ -78,19 +78,19 @@ class EpochMetrics:
         self.history = {"train_loss": [], "val_loss": [], "train_action_error": [], "val_action_error": [],
                         "image_reliance": [], "instruction_reliance": [], "epoch_seconds": []}
 
-    def record(self, engine: Engine, epoch: int, train_loss: float, seconds: float, label: str) -> None:
+    def record(self, loop: TrainingLoop, epoch: int, train_loss: float, seconds: float, label: str) -> None:
         h = self.history
-        val_loss, val_error = engine.score(self.val)
+        val_loss, val_error = loop.score(self.val)
         h["train_loss"].append(train_loss)
         h["val_loss"].append(val_loss)
-        h["train_action_error"].append(engine.score(self.train, self.TRAIN_ITEMS)[1])
+        h["train_action_error"].append(loop.score(self.train, self.TRAIN_ITEMS)[1])
         h["val_action_error"].append(val_error)
-        reliance = engine.reliance(self.val)
+        reliance = loop.reliance(self.val)
         h["image_reliance"].append(reliance["images"])
         h["instruction_reliance"].append(reliance["instruction"])
         h["epoch_seconds"].append(round(seconds, 2))
         fmt = lambda e: "-" if e is None else "/".join(f"{v:.3f}" for v in e[:3]) + f" rot {max(e[3:6]):.3f} grip {e[6]:.3f}"  # noqa: E731
-        log(self.info, f"{label} epoch {epoch + 1}/{engine.epochs}: train {train_loss:.4f} "
+        log(self.info, f"{label} epoch {epoch + 1}/{loop.epochs}: train {train_loss:.4f} "
                        f"val {val_loss if val_loss is not None else float('nan'):.4f}; |action error| x/y/z "
                        f"train {fmt(h['train_action_error'][-1])}, val {fmt(h['val_action_error'][-1])}; action change "
                        f"with frozen frames {reliance['images']}, another instruction {reliance['instruction']} "
@@ -123,25 +123,25 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     learner = pretrain_learner(model, train_towers)
     learner.aset.to(info.device)
     train = training_data(tasks, "train", data_cfg, cfg.path)
-    engine = Engine(model, learner, train, cfg, info, [t.instruction for t in tasks])
+    loop = TrainingLoop(model, learner, train, cfg, info, [t.instruction for t in tasks])
     metrics = EpochMetrics(info, tasks, data_cfg)
     log(info, f"pretrain: {len(tasks)} tasks, {len(train)} training {cfg.path}, {len(metrics.val)} validation segments, "
               f"{sum(p.numel() for p in learner.params) / 1e6:.2f}M trainable parameters "
-              f"(towers {'trained' if train_towers else 'frozen, with LoRA'}), {engine.total_steps} steps")
+              f"(towers {'trained' if train_towers else 'frozen, with LoRA'}), {loop.total_steps} steps")
     instructions = [t.instruction for t in tasks]
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
         if model.cfg.task_standardise:  # follows the text tower as it trains
             model.set_task_statistics(instructions)
-        train_loss = engine.train_epoch(epoch)
-        metrics.record(engine, epoch, train_loss, time.perf_counter() - t0, "pretrain")
-        if cfg.max_steps is not None and engine.step >= cfg.max_steps:
+        train_loss = loop.train_epoch(epoch)
+        metrics.record(loop, epoch, train_loss, time.perf_counter() - t0, "pretrain")
+        if cfg.max_steps is not None and loop.step >= cfg.max_steps:
             break
     history = metrics.history
     merged = merge_lora(model, learner.aset.weights())
     if merged and model.cfg.task_standardise:  # the towers' LoRA is now in the weights
         model.set_task_statistics(instructions)
-    result = {"suite": suite, "tasks": art.task_list(tasks), "steps": engine.step, "merged_lora_sites": merged,
+    result = {"suite": suite, "tasks": art.task_list(tasks), "steps": loop.step, "merged_lora_sites": merged,
               "towers": "trained" if train_towers else "frozen", "train_path": cfg.path, **history}
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -185,7 +185,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     train = training_data(tasks, "train", data_cfg, cfg.path)
     stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=data_cfg, replay_tasks=old,
                         prev_adapter=prev_adapter, ewc=ewc, packnet=packnet)
-    engine = stage.engine
+    loop = stage.loop
     metrics = EpochMetrics(info, tasks, data_cfg)
     target = Path(out) / f"{name or suite}{ADAPTER_SUFFIX}"
     training = {"method": spec.name, "suite": suite, "stage": index, "epochs": cfg.epochs,
@@ -196,13 +196,13 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     history = metrics.history
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
-        train_loss = engine.train_epoch(epoch)
-        metrics.record(engine, epoch, train_loss, time.perf_counter() - t0, "adapt")
+        train_loss = loop.train_epoch(epoch)
+        metrics.record(loop, epoch, train_loss, time.perf_counter() - t0, "adapt")
         if save_every and (epoch + 1) % save_every == 0 and epoch + 1 < cfg.epochs and info.is_main:
             art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
                                {"epoch": epoch + 1, **metrics.last()})
             log(info, f"wrote {target} (epoch {epoch + 1})")
-        if cfg.max_steps is not None and engine.step >= cfg.max_steps:
+        if cfg.max_steps is not None and loop.step >= cfg.max_steps:
             break
     if packnet is not None:
         ft_epochs = max(1, cfg.epochs // 5)

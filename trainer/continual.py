@@ -206,12 +206,12 @@ class MethodRun:
         earlier = [t for s in cc.suites[:k] for t in self.data[s].tasks]  # ER's replay buffer
         stage = train_stage(self.spec, model, k, sd.tasks, sd.train, cc.train, self.info, data_cfg=cc.data_cfg,
                             replay_tasks=earlier, prev_adapter=self._prev_adapter(k, model), ewc=ewc, packnet=packnet)
-        learner, engine = stage.learner, stage.engine
+        learner, loop = stage.learner, stage.loop
         st = prog["stage"]
         if st is not None and st["index"] == k and st.get("state_file"):
             tensors, meta = art.load_tensors(self.dir / "state" / st["state_file"])
             learner.load_trainable_state(model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
-            engine.load_optimizer_state({k2: v for k2, v in tensors.items() if k2.startswith("opt.")}, meta["optimizer"])
+            loop.load_optimizer_state({k2: v for k2, v in tensors.items() if k2.startswith("opt.")}, meta["optimizer"])
         else:
             st = {"index": k, "suite": suite, "epoch": 0, "curve": [], "eval_epochs": [], "train_loss": [],
                   "val_loss": [], "best": None, "best_score": None, "phase": "train", "backward": []}
@@ -221,8 +221,8 @@ class MethodRun:
         if st["phase"] == "train":
             for epoch in range(st["epoch"], cc.train.epochs):
                 t0 = time.monotonic()
-                st["train_loss"].append(engine.train_epoch(epoch))
-                st["val_loss"].append(engine.validate(sd.val))
+                st["train_loss"].append(loop.train_epoch(epoch))
+                st["val_loss"].append(loop.validate(sd.val))
                 if self.info.is_main:  # one line per epoch, also when the bars are off or piped
                     val = st["val_loss"][-1]
                     LOG.info(f"  {self.spec.name}/{suite} epoch {epoch + 1}/{cc.train.epochs}: train loss "
@@ -235,7 +235,7 @@ class MethodRun:
                 # a new file per evaluation, named in the progress: a kill between the two
                 # writes leaves the progress pointing at the state it describes
                 st["state_file"] = f"train-{suite}-e{epoch + 1}.safetensors"
-                self._save_train_state(self.dir / "state" / st["state_file"], learner, engine, model)
+                self._save_train_state(self.dir / "state" / st["state_file"], learner, loop, model)
                 self.save_progress(prog)
                 self._remove_old_states(st["state_file"])
             st["phase"] = "finetune" if packnet is not None else "backward"
@@ -282,10 +282,10 @@ class MethodRun:
     def _keep(self, eval_file: Path, suite: str) -> None:
         atomic_copy(eval_file, self.kept_path(suite))  # a watching tail-serve sees the old file or the new one
 
-    def _save_train_state(self, path: Path, learner, engine, model) -> None:
+    def _save_train_state(self, path: Path, learner, loop, model) -> None:
         if not self.info.is_main:
             return
-        opt_t, opt_meta = engine.optimizer_state()
+        opt_t, opt_meta = loop.optimizer_state()
         tensors = {f"trn.{k}": v for k, v in learner.trainable_state(model).items()}
         tensors.update(opt_t)
         art.save_tensors(path, tensors, {"optimizer": opt_meta})

@@ -1,4 +1,4 @@
-"""The training engine shared by pretraining, adaptation and the curriculum.
+"""The training loop shared by pretraining, adaptation and the curriculum.
 
 AdamW (lr 1e-4, weight decay 0.1), linear warm-up then linear decay, gradient clipping,
 bf16 autocast (on CPU the bf16 matmuls run ~5x faster, AMX), GMM NLL over the valid
@@ -110,7 +110,7 @@ def linear_schedule(warmup: int, total: int):
     return factor
 
 
-class Engine:
+class TrainingLoop:
     """Trains one learner on one dataset (optionally with an ER replay dataset)."""
 
     def __init__(self, model: nn.Module, learner: Learner, train: WindowDataset, cfg: TrainConfig,
@@ -300,7 +300,7 @@ class Engine:
             group["lr"] = lr  # the scheduler's state does not carry the groups' current lr
 
 
-def consolidate_ewc(ewc, model: nn.Module, train: WindowDataset, engine: Engine, cfg: TrainConfig,
+def consolidate_ewc(ewc, model: nn.Module, train: WindowDataset, loop: TrainingLoop, cfg: TrainConfig,
                     info: DistInfo, stage: int, n_batches: int = 20) -> int:
     """Fold this stage's Fisher (squared BC-loss gradients of up to n_batches batches) into EWC."""
     gen = torch.Generator().manual_seed(cfg.seed + 17 * stage)
@@ -309,7 +309,7 @@ def consolidate_ewc(ewc, model: nn.Module, train: WindowDataset, engine: Engine,
         if len(b) < info.world:
             continue
         mine, _ = rank_slice(b, info)
-        batches.append(to_model_batch(collate([train[i] for i in mine]), model, engine.tokens, info.device, None, gen))
+        batches.append(to_model_batch(collate([train[i] for i in mine]), model, loop.tokens, info.device, None, gen))
 
     def loss_fn(batch: dict) -> torch.Tensor:
         dist = model(batch)

@@ -1,9 +1,9 @@
-"""One training stage: a method's learner and the engine that trains it on one suite.
+"""One training stage: a method's learner and the loop that trains it on one suite.
 
 `tail-train adapt` (one stage), `tail-train continual` (a stage per suite of the
 curriculum) and `tail-bench train` (timed steps) all set a stage up through
-`train_stage`, so the seeding, the learner, the ER replay data and the engine are the
-same wherever a method trains. What each caller does with the engine, epochs with
+`train_stage`, so the seeding, the learner, the ER replay data and the loop are the
+same wherever a method trains. What each caller does with the loop, epochs with
 metrics, evaluations and resume state, or timed steps, stays with the caller.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
 from trainer.data import DataConfig, TaskDemos, training_data
 from trainer.distributed import DistInfo
-from trainer.loop import Engine, TrainConfig, consolidate_ewc
+from trainer.loop import TrainingLoop, TrainConfig, consolidate_ewc
 from trainer.methods import Learner, MethodSpec, stage_learner
 
 
@@ -33,24 +33,24 @@ class Stage:
     index: int
     model: nn.Module
     learner: Learner
-    engine: Engine
+    loop: TrainingLoop
     instructions: list[str]        # the suite's own, per task index (without the replay's)
     ewc: OnlineEWC | None = None
     packnet: PackNet | None = None
 
-    def packnet_finetune(self, epochs: int) -> Engine:
+    def packnet_finetune(self, epochs: int) -> TrainingLoop:
         """PackNet's second phase: prune the stage's free weights, then train only what was
-        kept. The stage's learner and engine become the fine-tuning ones; returns the engine."""
+        kept. The stage's learner and loop become the fine-tuning ones; returns the loop."""
         self.packnet.prune(self.model)
         params = self.packnet.begin(self.model, self.index, phase="finetune")
         self.learner = Learner(self.spec.name, params, packnet=self.packnet)
-        self.engine = Engine(self.model, self.learner, self.engine.train, self.engine.cfg, self.engine.info,
+        self.loop = TrainingLoop(self.model, self.learner, self.loop.train, self.loop.cfg, self.loop.info,
                              self.instructions, epochs=epochs)
-        return self.engine
+        return self.loop
 
     def consolidate_ewc(self, n_batches: int = 20) -> int:
         """Fold this stage's Fisher, at the model's current weights, into the EWC state."""
-        e = self.engine
+        e = self.loop
         return consolidate_ewc(self.ewc, self.model, e.train, e, e.cfg, e.info, self.index, n_batches=n_batches)
 
 
@@ -74,5 +74,5 @@ def train_stage(spec: MethodSpec, model: nn.Module, index: int, tasks: list[Task
     if spec.name == "er" and replay_tasks:
         replay = training_data(list(replay_tasks), "train", data_cfg or DataConfig(), cfg.path, task_offset=len(tasks))
         replay_instructions = [t.instruction for t in replay_tasks]
-    engine = Engine(model, learner, train, cfg, info, instructions + replay_instructions, replay)
-    return Stage(spec, index, model, learner, engine, instructions, ewc, packnet)
+    loop = TrainingLoop(model, learner, train, cfg, info, instructions + replay_instructions, replay)
+    return Stage(spec, index, model, learner, loop, instructions, ewc, packnet)
