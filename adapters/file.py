@@ -30,6 +30,11 @@ class AdapterFileError(FileFormatError):
     pass
 
 
+def adapter_id_of(path: str | Path) -> str:
+    """The id an adapter file is served and reported under: its file name without SUFFIX."""
+    return Path(path).name.removesuffix(SUFFIX)
+
+
 def expected_tensor_shapes(policy_cfg: PolicyConfig, cfg: AdapterConfig) -> dict[str, tuple[int, ...]]:
     shapes = dict(adapter_tensor_shapes(policy_cfg, cfg))
     if cfg.train_fusion_head:
@@ -51,7 +56,7 @@ def save_adapter(path: str | Path, adapter: AdapterSet, base_fingerprint: str, *
     tensors = {k: v.detach().float() for k, v in adapter.named_tensors().items()}
     meta = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
-        "adapter_id": adapter_id or path.name[: -len(SUFFIX)],
+        "adapter_id": adapter_id or adapter_id_of(path),
         "kinds": list(adapter.cfg.kinds), "config": adapter.cfg.to_dict(),
         "targets": sorted({n.rsplit(".", 2)[0] for n in adapter.names}),
         "suite": suite, "tasks": tasks or [],

@@ -23,6 +23,17 @@ from server.protocol import (ActReply, ActRequest, ErrorReply, Keys, ProtocolErr
 from server.zenoh_config import ZenohSettings, client_settings, open_session
 
 
+def find_adapter(page: dict, adapter_id: str) -> dict | None:
+    """adapter_id's row in one `<ns>/adapters` reply (`{"adapters": [{"id", "version", ...}],
+    ...}`, the one shape tail-serve sends), None when the page does not list it."""
+    return next((row for row in page["adapters"] if row["id"] == adapter_id), None)
+
+
+def listed_ids(page: dict) -> list[str]:
+    """The adapter ids one `<ns>/adapters` reply lists, in its order (sorted by id)."""
+    return [row["id"] for row in page["adapters"]]
+
+
 class PolicyError(RuntimeError):
     """The server answered with an error, or nobody answered in time."""
 

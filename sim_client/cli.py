@@ -268,7 +268,7 @@ def _check_server(config: RunConfig) -> None:
         elif problem:
             raise RuntimeError(problem)
         # a file present at server start loads on first use: its version is learnt from the first reply
-        version = entry.get("version", entry.get("adapter_version"))
+        version = entry.get("version")
         config.expected_version = None if version is None else str(version)
         config.base_fingerprint = str(entry.get("base_fingerprint") or _server_base(policy) or "")
     except PolicyError as e:
@@ -283,11 +283,11 @@ def _check_server(config: RunConfig) -> None:
 
 def _served_entry(listing: dict, adapter_id: str) -> tuple[dict, str]:
     """(the listing's entry for adapter_id, "" or why it cannot be served)."""
-    from sim_client.episode import find_adapter
+    from server.client import find_adapter, listed_ids
 
     entry = find_adapter(listing, adapter_id)
     if entry is None:
-        served = ", ".join(_adapter_names(listing)) or "none"
+        served = ", ".join(listed_ids(listing)) or "none"
         return {}, f"tail-serve has no adapter {adapter_id!r} (it serves: {served})"
     if entry.get("rejected"):
         return entry, f"tail-serve rejected adapter {adapter_id!r}: {entry['rejected']}"
@@ -299,15 +299,7 @@ def _server_base(policy) -> str:
         health = policy.client.health()
     except Exception:  # health is only a nicety here; the adapter check already passed
         return ""
-    return str(health.get("base_fingerprint") or health.get("fingerprint") or "")
-
-
-def _adapter_names(listing: dict) -> list[str]:
-    entries = listing.get("adapters", listing)
-    if isinstance(entries, dict):
-        return sorted(entries)
-    return [str(e.get("adapter_id", e.get("id", "?"))) for e in entries if isinstance(e, dict)]
-
+    return str(health.get("base_fingerprint") or "")
 
 
 if __name__ == "__main__":

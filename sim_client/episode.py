@@ -216,33 +216,22 @@ class RemotePolicy:
         self.client.close()
 
 
-def find_adapter(listing: dict[str, Any], adapter_id: str) -> dict[str, Any] | None:
-    """The entry for adapter_id in a `<ns>/adapters` reply ({"adapters": [...]} or {id: {...}})."""
-    entries = listing.get("adapters", listing)
-    if isinstance(entries, dict):
-        entry = entries.get(adapter_id)
-        return entry if isinstance(entry, dict) else None
-    for entry in entries if isinstance(entries, list) else []:
-        if isinstance(entry, dict) and adapter_id in (entry.get("adapter_id"), entry.get("id"), entry.get("name")):
-            return entry
-    return None
-
-
 class LocalPolicy:
     """A TAILPolicy in-process. Same rolling window of `cfg.context` fused step tokens as
     tail-serve, deterministic action: the mean of the most probable GMM mode."""
 
     backend = "local"
 
-    def __init__(self, model: Any, adapter: Any = None, adapter_id: str = "base",
-                 adapter_version: str = "", device: str = "cpu"):
+    def __init__(self, model: Any, adapter: Any = None, adapter_id: str = "base", device: str = "cpu"):
         import torch
 
         self.torch = torch
         self.model = model.to(device).eval()
         self.adapter = adapter
         self.adapter_id = adapter_id
-        self.adapter_version = adapter_version or None
+        # tail-serve's notion of a version (1 for the first file of an id, +1 per hot swap):
+        # an in-process policy holds one set of weights and never swaps them
+        self.adapter_version = "1"
         self.device = device
         self.cfg = model.cfg
         self._window = ContextWindow(self.cfg.context)
@@ -260,13 +249,13 @@ class LocalPolicy:
         if adapter_path is None:
             policy = cls(model, None, adapter_id="base", device=device)
         else:
-            from adapters.file import load_adapter
+            from adapters.file import adapter_id_of, load_adapter
             from adapters.weights import AdapterWeights
 
-            tensors, meta = load_adapter(adapter_path, base_fingerprint=fingerprint)
+            tensors, _ = load_adapter(adapter_path, base_fingerprint=fingerprint)
             weights = AdapterWeights.from_tensors({k: v.to(device) for k, v in tensors.items()})
-            policy = cls(model, weights, adapter_id=meta.get("adapter_id", "adapter"),
-                         adapter_version=str(meta.get("created", "")), device=device)
+            # the file name, as tail-serve names it (the metadata's id may be a copy's origin)
+            policy = cls(model, weights, adapter_id=adapter_id_of(adapter_path), device=device)
         policy.base_fingerprint = fingerprint
         return policy
 

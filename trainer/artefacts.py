@@ -25,13 +25,14 @@ def task_list(tasks: list[TaskDemos]) -> list[dict]:
 
 
 def write_artefact(path: Path, model: nn.Module, learner, base_fingerprint: str, suite: str,
-                   tasks: list[TaskDemos], training: dict, metrics: dict) -> Path:
-    """Adapter methods: an adapter file; whole-model baselines: a base-format checkpoint."""
+                   tasks: list[TaskDemos], training: dict, metrics: dict, adapter_id: str | None = None) -> Path:
+    """Adapter methods: an adapter file (`adapter_id`: the name it is kept under, when that
+    is not `path`'s); whole-model baselines: a base-format checkpoint."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if learner.aset is not None:
-        save_adapter(path, learner.aset, base_fingerprint, suite=suite, tasks=task_list(tasks), training=training,
-                     metrics=metrics)
+        save_adapter(path, learner.aset, base_fingerprint, adapter_id=adapter_id, suite=suite,
+                     tasks=task_list(tasks), training=training, metrics=metrics)
     else:
         save_base(path, model, extra_meta={"method": learner.method, "suite": suite, "tasks": task_list(tasks),
                                            "trained_from": base_fingerprint, "training": training,

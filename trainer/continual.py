@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from adapters.file import SUFFIX as ADAPTER_SUFFIX, load_adapter
+from adapters.file import SUFFIX as ADAPTER_SUFFIX, adapter_id_of, load_adapter
 from policy.checkpoint import load_base
 from policy.command_line import tool_logger
 from policy.files import atomic_copy
@@ -265,8 +265,9 @@ class MethodRun:
 
     def _evaluate_and_keep(self, suite, model, learner, st, epoch, eval_file, meta) -> None:
         if self.info.is_main:
+            # named after the kept copy it may become, so `current-<suite>` never reaches a label
             art.write_artefact(eval_file, model, learner, self.base_fp, suite, self.data[suite].tasks, meta,
-                               {"epoch": epoch})
+                               {"epoch": epoch}, adapter_id=adapter_id_of(self.kept_path(suite)))
         barrier(self.info)
         spec = PolicySpec(str(self.cc.base), str(eval_file), "adapter" if self.spec.uses_adapter else "model",
                           label=f"{self.spec.name}/{suite}")
