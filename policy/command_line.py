@@ -1,6 +1,7 @@
 """What every tail-* command line shares: `--version`, help that shows the module's usage
 examples (its docstring, kept as written), a quiet end when stdout is a closed pipe
-(`tail-sim inspect FILE | head`), and the tool's logger (its progress lines on stderr)."""
+(`tail-sim inspect FILE | head`), and the tool's logger (its progress lines on stderr, as
+text or, with `--log-json`, one JSON object a line for a log collector)."""
 from __future__ import annotations
 
 import argparse
@@ -61,8 +62,29 @@ def run(main: Callable[[list[str] | None], int], argv: list[str] | None = None) 
         return EXIT_CLOSED_PIPE
 
 
+class JsonFormatter(logging.Formatter):
+    """One JSON object a record: time, level, msg, and the record's `fields`
+    (`log.info(..., extra={"fields": {...}})`)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        doc = {"time": round(record.created, 3), "level": record.levelname.lower(), "msg": record.getMessage()}
+        doc.update(getattr(record, "fields", {}))
+        return json.dumps(doc, default=str)
+
+
+def add_log_json(p: argparse.ArgumentParser) -> None:
+    """`--log-json`, the same option in every tool that runs as a service or a long job."""
+    p.add_argument("--log-json", action="store_true",
+                   help="log lines on stderr as one JSON object each (time, level, msg, ...)")
+
+
 class _StderrHandler(logging.StreamHandler):
     """Writes to whatever sys.stderr is when a record comes (a test may have replaced it)."""
+
+    def __init__(self, prefix: str = ""):
+        super().__init__()
+        self.text = logging.Formatter(prefix + "%(message)s")
+        self.setFormatter(self.text)
 
     @property
     def stream(self):
@@ -79,9 +101,16 @@ def tool_logger(name: str, prefix: str = "") -> logging.Logger:
     library messages are not doubled. tail-serve sets up its own (text or --log-json)."""
     logger = logging.getLogger(name)
     if not logger.handlers:
-        handler = _StderrHandler()
-        handler.setFormatter(logging.Formatter(prefix + "%(message)s"))
-        logger.addHandler(handler)
+        logger.addHandler(_StderrHandler(prefix))
         logger.setLevel(logging.INFO)
         logger.propagate = False
+    return logger
+
+
+def log_json(name: str, as_json: bool) -> logging.Logger:
+    """Tool `name`'s lines as JSON objects (`--log-json`) or as its prefixed text (the default)."""
+    logger = tool_logger(name)
+    for handler in logger.handlers:
+        if isinstance(handler, _StderrHandler):
+            handler.setFormatter(JsonFormatter() if as_json else handler.text)
     return logger

@@ -12,7 +12,6 @@ Endpoints (namespace `tail` by default; see server.protocol for the schema):
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
@@ -338,13 +337,6 @@ class Server:
             self.session.close()
             self.session = None
             log.info("stopped")
-
-
-class JsonFormatter(logging.Formatter):
-    def format(self, record: logging.LogRecord) -> str:
-        doc = {"time": round(record.created, 3), "level": record.levelname.lower(), "msg": record.getMessage()}
-        doc.update(getattr(record, "fields", {}))
-        return json.dumps(doc, default=str)
 
 
 class TextFormatter(logging.Formatter):

@@ -13,9 +13,9 @@ import signal
 import sys
 from pathlib import Path
 
-from policy.command_line import parser, run
+from policy.command_line import JsonFormatter, add_log_json, parser, run
 from policy.config import PRESETS
-from server.app import JsonFormatter, ServeConfig, Server, StartupError, TextFormatter, log
+from server.app import ServeConfig, Server, StartupError, TextFormatter, log
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--naive", action="store_true",
                    help="baseline: one request at a time, its adapter copied into the model per request")
     p.add_argument("--summary-s", type=float, default=10.0, help="seconds between summary log lines")
-    p.add_argument("--log-json", action="store_true", help="one JSON object per log line")
+    add_log_json(p)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from policy.command_line import parser, print_json, run, subparser, tool_logger
+from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
 from sim_client.run_pool import RunConfig
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -67,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no server: run this base.safetensors in each worker (local back end)")
     r.add_argument("--local-adapter", default=None, metavar="FILE",
                    help="with --local-base: the adapter file to apply")
+    add_log_json(r)
     i = command("inspect", "validate an episode MCAP file and print its summary")
     i.add_argument("file", help="an episode .mcap file")
     i.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
@@ -99,7 +100,10 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "_worker":
         from sim_client.run_pool import worker_main
 
-        return worker_main(RunConfig(**json.loads(args.config)))
+        config = RunConfig(**json.loads(args.config))
+        log_json("tail-sim", config.log_json)
+        return worker_main(config)
+    log_json("tail-sim", args.log_json)
     try:
         return cmd_run(args)
     except KeyboardInterrupt:  # before the workers started: nothing to finish
@@ -190,7 +194,7 @@ def cmd_run(args) -> int:
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
                        server_wait_s=args.server_wait, local_base=args.local_base,
                        local_adapter=args.local_adapter, workers=args.workers, fallback=args.fallback,
-                       fast_render=args.fast_render)
+                       fast_render=args.fast_render, log_json=args.log_json)
     try:
         if args.local_base or args.local_adapter:
             _check_local(config, args.adapter)

@@ -52,6 +52,7 @@ class RunConfig:
     local_adapter: str | None = None
     workers: int = 1
     fast_render: bool = False
+    log_json: bool = False             # the workers' log lines as JSON objects too (--log-json)
 
 
 def run_config_json(config: RunConfig) -> str:

@@ -14,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from policy.command_line import parser, print_json, run, subparser
+from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser
 from policy.config import PRESETS
 
 EXIT_USAGE = 2
@@ -67,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = subparser(sub, name, help, f"{help}\n\n  {examples[name]}" if name in examples else help)
         p.add_argument("--json", action="store_true",
                        help="print the result (artefact paths and final metrics) as one JSON object, the last stdout line")
+        add_log_json(p)
         return p
 
     p = command("init", "write a randomly initialised base, or one from real CLIP/GPT-2 weights")
@@ -240,6 +241,7 @@ def _final(history: dict) -> dict:
 
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    log_json("tail-train", args.log_json)
     from adapters.file import AdapterFileError
     from policy.checkpoint import CheckpointError
     from trainer.artefacts import StateError
