@@ -9,11 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.client import PolicyClient, PolicyError
+from server.client import PolicyError
 from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from policy.files import atomic_copy
-from server.testkit import ServerProcess, make_adapter, make_base, request
-from server.zenoh_config import client_settings, free_port, loopback
+from server.testkit import make_adapter, make_base, request, served_folder
 
 pytestmark = pytest.mark.slow
 
@@ -38,22 +37,11 @@ def files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(files):
-    port = free_port()
-    proc = ServerProcess(files["base"], files["folder"], port, files["root"] / "serve.log",
-                         extra=["--max-wait-ms", "5"], replica_id="r0").start()
-    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
-    events: list[dict] = []
-    sub = client.subscribe_events(events.append)
-    try:
-        client.wait_for_replicas(timeout_s=60)
-    except PolicyError:
-        proc.stop()
-        pytest.fail("server did not come up: " + proc.log()[-2000:])
-    yield {"client": client, "proc": proc, "events": events, "port": port}
-    sub.undeclare()
-    client.close()
-    rc = proc.stop()
-    assert rc == 0, proc.log()[-2000:]
+    with served_folder(files["base"], files["folder"], files["root"] / "serve.log",
+                       extra=["--max-wait-ms", "5"], replica_id="r0") as served:
+        yield {"client": served.client, "proc": served.proc, "events": served.events, "port": served.port}
+    proc = served.proc
+    assert proc.stop() == 0, proc.log()[-2000:]   # stopped already: its exit code
     assert "stopped" in proc.log()
 
 

@@ -18,14 +18,14 @@ import torch
 
 from policy.safetensors_io import parse_file, save_file
 from server.batcher import Batcher
-from server.client import PolicyClient, PolicyError
+from server.client import PolicyError
 from server.engine import Engine
 from server.protocol import ActReply, ErrorReply, decode, encode
 from server.sessions import SessionTable
 from server.store import AdapterStore, safetensors_indexer, safetensors_loader
-from server.testkit import FakeQuery, ServerProcess, make_adapter_files, make_base, request
+from server.testkit import FakeQuery, make_adapter_files, make_base, request, served_folder
 from server.waiting import WaitRoom
-from server.zenoh_config import client_settings, free_port, loopback
+from server.zenoh_config import free_port
 
 N_FILES = 300
 BUDGET = 4
@@ -46,23 +46,13 @@ def fleet(tmp_path_factory):
     tensors[name] = tensors[name].clone()
     tensors[name].view(-1)[0] = float("nan")
     save_file(spare / "nan.safetensors", tensors, meta)
-    port, metrics_port = free_port(), free_port()
-    proc = ServerProcess(root / "base.safetensors", folder, port, root / "serve.log", replica_id="fleet",
-                         extra=["--max-adapters", str(BUDGET), "--pin", "ad1", "--poll-ms", "100",
-                                "--metrics-port", str(metrics_port)]).start()
-    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
-    events: list[dict] = []
-    sub = client.subscribe_events(events.append)
-    try:
-        client.wait_for_replicas(timeout_s=90)
-    except PolicyError:
-        proc.stop()
-        pytest.fail("server did not come up: " + proc.log()[-3000:])
-    yield {"root": root, "folder": folder, "spare": spare, "ids": ids, "client": client, "proc": proc,
-           "events": events, "model": model, "fp": fp, "metrics_port": metrics_port}
-    sub.undeclare()
-    client.close()
-    proc.stop()
+    metrics_port = free_port()
+    with served_folder(root / "base.safetensors", folder, root / "serve.log", replica_id="fleet", wait_s=90,
+                       extra=["--max-adapters", str(BUDGET), "--pin", "ad1", "--poll-ms", "100",
+                              "--metrics-port", str(metrics_port)]) as served:
+        yield {"root": root, "folder": folder, "spare": spare, "ids": ids, "client": served.client,
+               "proc": served.proc, "events": served.events, "model": model, "fp": fp,
+               "metrics_port": metrics_port}
 
 
 class Stepper(threading.Thread):

@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.client import PolicyClient, PolicyError
+from server.client import PolicyError
 from server.store import file_fingerprint
 from policy.files import atomic_copy
-from server.testkit import ServerProcess, make_adapter, make_base, request
-from server.zenoh_config import client_settings, free_port, loopback
+from server.testkit import make_adapter, make_base, request, served_folder
 
 pytestmark = pytest.mark.slow
 CAP_MB = 8
@@ -57,22 +56,10 @@ def setup(tmp_path_factory):
     other = TAILPolicy(dataclasses.replace(model.cfg, film_hidden=2 * model.cfg.film_hidden))
     make_adapter(spare / "wrong.safetensors", other, fp, "lora", seed=6)   # real fingerprint, other config
     startup_bad = _bad_entries(folder, "0")
-    port = free_port()
-    proc = ServerProcess(root / "base.safetensors", folder, port, root / "serve.log", replica_id="f0",
-                         extra=["--max-adapter-file-mb", str(CAP_MB)]).start()
-    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
-    events: list[dict] = []
-    sub = client.subscribe_events(events.append)
-    try:
-        client.wait_for_replicas(timeout_s=60)
-    except PolicyError:
-        proc.stop()
-        pytest.fail("server did not come up: " + proc.log()[-3000:])
-    yield {"root": root, "folder": folder, "spare": spare, "client": client, "proc": proc, "events": events,
-           "startup_bad": startup_bad}
-    sub.undeclare()
-    client.close()
-    proc.stop()
+    with served_folder(root / "base.safetensors", folder, root / "serve.log", replica_id="f0",
+                       extra=["--max-adapter-file-mb", str(CAP_MB)]) as served:
+        yield {"root": root, "folder": folder, "spare": spare, "client": served.client, "proc": served.proc,
+               "events": served.events, "startup_bad": startup_bad}
 
 
 class Stepper(threading.Thread):

@@ -11,9 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from server.client import PolicyClient, PolicyError
-from server.testkit import ServerProcess, make_adapter, make_base
-from server.zenoh_config import client_settings, free_port, loopback
+from server.testkit import make_adapter, make_base, served_folder
+from server.zenoh_config import loopback
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,16 +26,9 @@ def served(tmp_path_factory):
     folder.mkdir()
     model, fp = make_base(root / "base.safetensors")
     make_adapter(folder / "spatial.safetensors", model, fp, "lora", seed=1)
-    port = free_port()
-    proc = ServerProcess(root / "base.safetensors", folder, port, root / "serve.log").start()
-    try:
-        with PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20) as client:
-            client.wait_for_replicas(timeout_s=60)
-    except PolicyError:
-        proc.stop()
-        pytest.fail("server did not come up: " + proc.log()[-2000:])
-    yield {"root": root, "endpoint": loopback(port)}
-    assert proc.stop() == 0, proc.log()[-2000:]
+    with served_folder(root / "base.safetensors", folder, root / "serve.log") as served:
+        yield {"root": root, "endpoint": loopback(served.port)}
+    assert served.proc.stop() == 0, served.proc.log()[-2000:]   # stopped already: its exit code
 
 
 def test_raw_zenoh_client_from_the_document_gets_an_action(served):
