@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from policy.command_line import parser, print_json, run, subparser, tool_logger
+from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
 from sim_client.run_pool import RunConfig
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -67,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no server: run this base.safetensors in each worker (local back end)")
     r.add_argument("--local-adapter", default=None, metavar="FILE",
                    help="with --local-base: the adapter file to apply")
+    add_log_json(r)
     i = command("inspect", "validate an episode MCAP file and print its summary")
     i.add_argument("file", help="an episode .mcap file")
     i.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
@@ -99,7 +100,10 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "_worker":
         from sim_client.run_pool import worker_main
 
-        return worker_main(RunConfig(**json.loads(args.config)))
+        config = RunConfig(**json.loads(args.config))
+        log_json("tail-sim", config.log_json)
+        return worker_main(config)
+    log_json("tail-sim", args.log_json)
     try:
         return cmd_run(args)
     except KeyboardInterrupt:  # before the workers started: nothing to finish
@@ -112,7 +116,7 @@ def _setup_logging() -> None:
 
 
 def cmd_inspect(path: str, as_json: bool = False) -> int:
-    from sim_client.mcap_inspect import format_report, inspect_mcap
+    from sim_client.recording.mcap_inspect import format_report, inspect_mcap
 
     if not Path(path).is_file():
         print(f"tail-sim inspect: no such file: {path}", file=sys.stderr)
@@ -128,8 +132,8 @@ def cmd_inspect(path: str, as_json: bool = False) -> int:
 
 
 def cmd_recover(path: str, out: str | None) -> int:
-    from sim_client.mcap_inspect import inspect_mcap
-    from sim_client.mcap_recover import recover
+    from sim_client.recording.mcap_inspect import inspect_mcap
+    from sim_client.recording.mcap_recover import recover
 
     src = Path(path)
     if not src.is_file():
@@ -148,7 +152,7 @@ def cmd_recover(path: str, out: str | None) -> int:
 
 
 def cmd_video(args) -> int:
-    from sim_client.video import VideoError, write_video
+    from sim_client.recording.video import VideoError, write_video
 
     try:
         n = write_video(args.file, args.out, fps=args.fps, scale=args.scale)
@@ -190,7 +194,7 @@ def cmd_run(args) -> int:
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
                        server_wait_s=args.server_wait, local_base=args.local_base,
                        local_adapter=args.local_adapter, workers=args.workers, fallback=args.fallback,
-                       fast_render=args.fast_render)
+                       fast_render=args.fast_render, log_json=args.log_json)
     try:
         if args.local_base or args.local_adapter:
             _check_local(config, args.adapter)
@@ -268,7 +272,7 @@ def _check_server(config: RunConfig) -> None:
         elif problem:
             raise RuntimeError(problem)
         # a file present at server start loads on first use: its version is learnt from the first reply
-        version = entry.get("version", entry.get("adapter_version"))
+        version = entry.get("version")
         config.expected_version = None if version is None else str(version)
         config.base_fingerprint = str(entry.get("base_fingerprint") or _server_base(policy) or "")
     except PolicyError as e:
@@ -283,11 +287,11 @@ def _check_server(config: RunConfig) -> None:
 
 def _served_entry(listing: dict, adapter_id: str) -> tuple[dict, str]:
     """(the listing's entry for adapter_id, "" or why it cannot be served)."""
-    from sim_client.episode import find_adapter
+    from server.client import find_adapter, listed_ids
 
     entry = find_adapter(listing, adapter_id)
     if entry is None:
-        served = ", ".join(_adapter_names(listing)) or "none"
+        served = ", ".join(listed_ids(listing)) or "none"
         return {}, f"tail-serve has no adapter {adapter_id!r} (it serves: {served})"
     if entry.get("rejected"):
         return entry, f"tail-serve rejected adapter {adapter_id!r}: {entry['rejected']}"
@@ -299,15 +303,7 @@ def _server_base(policy) -> str:
         health = policy.client.health()
     except Exception:  # health is only a nicety here; the adapter check already passed
         return ""
-    return str(health.get("base_fingerprint") or health.get("fingerprint") or "")
-
-
-def _adapter_names(listing: dict) -> list[str]:
-    entries = listing.get("adapters", listing)
-    if isinstance(entries, dict):
-        return sorted(entries)
-    return [str(e.get("adapter_id", e.get("id", "?"))) for e in entries if isinstance(e, dict)]
-
+    return str(health.get("base_fingerprint") or "")
 
 
 if __name__ == "__main__":

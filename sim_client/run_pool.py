@@ -52,6 +52,7 @@ class RunConfig:
     local_adapter: str | None = None
     workers: int = 1
     fast_render: bool = False
+    log_json: bool = False             # the workers' log lines as JSON objects too (--log-json)
 
 
 def run_config_json(config: RunConfig) -> str:
@@ -130,7 +131,7 @@ def _open_policy(config: RunConfig):
 def worker_main(config: RunConfig) -> int:
     from sim_client.env import TaskEnv
     from sim_client.episode import EpisodeInterrupted, ServerAbsent, run_episode
-    from sim_client.mcap_log import EpisodeInfo, EpisodeRecorder
+    from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
     from sim_client.suites import get_suite
 
     stop = {"requested": False}
