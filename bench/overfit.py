@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -79,7 +78,6 @@ def _train_inits(data: Path, suite: str, task: int, limit: int) -> tuple[Path, l
 
 
 def _episodes(base: Path, adapter: Path, suite: str, task: int, inits: list[int], max_steps: int | None) -> list[dict]:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from sim_client.env import TaskEnv
     from sim_client.episode import LocalPolicy, run_episode
     from sim_client.suites import get_suite, get_task

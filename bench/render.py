@@ -163,7 +163,6 @@ def write_png(path: str, m: Measurement, camera_names, title: str = "") -> None:
 
 
 def run(args) -> Measurement:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from sim_client.env import CAMERA_NAMES, TaskEnv
     from sim_client.render.fast_render import FastRenderConfig, FastRenderer
     from sim_client.suites import get_task

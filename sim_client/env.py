@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,8 +68,6 @@ class TaskEnv:
     ):
         if camera_size < 8:
             raise EnvError(f"camera_size must be >= 8, got {camera_size}")
-        if cameras:
-            os.environ.setdefault("MUJOCO_GL", "egl")
         self.task = task
         self.cameras = cameras
         self.camera_size = camera_size

@@ -75,7 +75,6 @@ def _recording(act, digest):
 
 
 def main() -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     torch.set_num_threads(1)
