@@ -144,12 +144,13 @@ class PolicyClient:
         query = f"adapters?offset={int(offset)}" + (f";limit={int(limit)}" if limit else "")
         return self._info(query, replica, timeout_s)
 
-    def all_adapters(self, replica: str | None = None, timeout_s: float | None = None) -> list[dict]:
-        """Every row of the listing, page after page, from one replica."""
+    def all_adapters(self, replica: str | None = None, timeout_s: float | None = None,
+                     page_rows: int | None = None) -> list[dict]:
+        """Every row of the listing, page after page (of `page_rows`, default the server's), from one replica."""
         replica = replica or self.pick_replica("")
         rows, offset = [], 0
         while offset is not None:
-            page = self.adapters(replica, timeout_s, offset)
+            page = self.adapters(replica, timeout_s, offset, page_rows)
             rows += page["adapters"]
             offset = page.get("next_offset")
         return rows

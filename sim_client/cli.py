@@ -261,7 +261,7 @@ def _check_server(config: RunConfig) -> None:
         raise RuntimeError(str(e)) from None
     try:
         policy.wait_for_server(config.server_wait_s)
-        listing = policy.client.adapters()
+        listing = served_listing(policy.client)
         entry, problem = _served_entry(listing, config.adapter)
         if problem and config.fallback:
             fallback, fallback_problem = _served_entry(listing, config.fallback)
@@ -285,13 +285,19 @@ def _check_server(config: RunConfig) -> None:
         policy.close()
 
 
+def served_listing(client, page_rows: int | None = None) -> dict:
+    """The whole adapter listing, every page of it: a fleet's folder lists thousands."""
+    return {"adapters": client.all_adapters(page_rows=page_rows)}
+
+
 def _served_entry(listing: dict, adapter_id: str) -> tuple[dict, str]:
     """(the listing's entry for adapter_id, "" or why it cannot be served)."""
     from server.client import find_adapter, listed_ids
 
     entry = find_adapter(listing, adapter_id)
     if entry is None:
-        served = ", ".join(listed_ids(listing)) or "none"
+        ids = listed_ids(listing)
+        served = ", ".join(ids[:10]) + (f" and {len(ids) - 10} more" if len(ids) > 10 else "") or "none"
         return {}, f"tail-serve has no adapter {adapter_id!r} (it serves: {served})"
     if entry.get("rejected"):
         return entry, f"tail-serve rejected adapter {adapter_id!r}: {entry['rejected']}"

@@ -93,6 +93,12 @@ def test_listing_pages_every_file_indexed_not_loaded(fleet):
     assert listed["ad1"]["resident"] and listed["ad1"]["pinned"]              # --pin: loaded at start
     assert sum(1 for i in fleet["ids"] if listed[i]["resident"]) == 1         # nothing else read yet
     assert client.all_adapters() == rows
+    # tail-sim's check reads every page: an adapter listed on the third page is found
+    from sim_client.cli import _served_entry, served_listing
+    last = fleet["ids"][-1]
+    entry, problem = _served_entry(served_listing(client, page_rows=128), last)
+    assert problem == "" and entry["id"] == last
+    assert "and 291 more" in _served_entry(served_listing(client, page_rows=128), "nope")[1]
 
 
 def test_cold_loads_beside_a_stepping_client_and_a_bad_file_rejected_at_drop(fleet):
