@@ -176,12 +176,17 @@ class TextTower(nn.Module):
 
     def forward(self, ids: torch.Tensor, adapter=None) -> torch.Tensor:
         """ids (B, L) -> (B, embed_dim)."""
+        end = ids.argmax(dim=-1)          # (B,) the end token: the largest id
+        # Causal attention: the padding after the last end token reaches nothing that is pooled,
+        # so it is cut (an instruction is ~10 of the 77 positions: a cold adapter's first request
+        # and every training batch encode its instruction through this tower).
+        ids = ids[:, : int(end.max()) + 1]
         L = ids.shape[1]
         x = self.token_embedding(ids) + self.position_embedding[:L]
         for block in self.layers:
             x = block(x, causal=True, adapter=adapter)
         x = self.final_layer_norm(x)
-        pooled = x[torch.arange(ids.shape[0], device=ids.device), ids.argmax(dim=-1)]  # the end token
+        pooled = x[torch.arange(ids.shape[0], device=ids.device), end]
         return self.text_projection(pooled)
 
 

@@ -170,3 +170,22 @@ def test_pool_slots_assigned_later_equal_a_fresh_stack():
         fresh = m(b, adapter=stack_adapters(m, [None if k is None else w[k] for k in keys]))
     for field in ("means", "scales", "logits"):
         assert (getattr(pooled, field) - getattr(fresh, field)).abs().max() <= 1e-5, field
+
+
+@pytest.mark.parametrize("method", [None, "lora+prefix+bottleneck"])
+def test_text_tower_cut_after_the_end_token_equals_the_padded_pass(method):
+    """The tower drops the padding after the last end token; causal attention made it dead
+    weight, so the embedding equals the pass over all 77 positions (with adapters too)."""
+    m = tiny_model()
+    adapter = _perturbed(m, method, 3).weights() if method else None
+    ids = m.tokenize(["open it", "pick up the bowl"])
+    assert ids.shape[1] > int(ids.argmax(-1).max()) + 1     # there is padding to drop
+    tower = m.text
+    with torch.no_grad():
+        x = tower.token_embedding(ids) + tower.position_embedding[: ids.shape[1]]
+        for block in tower.layers:
+            x = block(x, causal=True, adapter=adapter)
+        x = tower.final_layer_norm(x)
+        padded = tower.text_projection(x[torch.arange(2), ids.argmax(-1)])
+        cut = tower(ids, adapter)
+    assert torch.allclose(cut, padded, atol=1e-5), (cut - padded).abs().max()
