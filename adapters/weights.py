@@ -75,7 +75,12 @@ class AdapterWeights:
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in self.tensors.values())
+        # cached: a tensor's shape and dtype never change, and the serving pool asks for every
+        # member's size on each assignment (one sum over hundreds of tensors per member)
+        nbytes = getattr(self, "_nbytes", None)
+        if nbytes is None:
+            nbytes = self._nbytes = sum(t.numel() * t.element_size() for t in self.tensors.values())
+        return nbytes
 
     def to(self, dtype: torch.dtype) -> "AdapterWeights":
         cast = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in self.tensors.items()}

@@ -77,6 +77,9 @@ def test_resume_after_kill_gives_the_uninterrupted_result(setup):
     assert again.returncode == 0, again.stderr[-2000:]
     a, b = json.loads((full / "results.json").read_text()), json.loads((cut / "results.json").read_text())
     assert _strip(a) == _strip(b)
+    # each method's results say what it was trained with (kept in its progress across the kill)
+    assert a["methods"]["lora"]["recipe"] == b["methods"]["lora"]["recipe"]
+    assert b["methods"]["fft"]["recipe"] == {"epochs": 3, "batch_size": 8, "lr": 1e-4, "eval_every": 1, "eval_episodes": 0}
     ka, kb = _kept(full), _kept(cut)
     assert ka.keys() == kb.keys() and len(ka) > 0
     assert all(torch.equal(ka[k], kb[k]) for k in ka)

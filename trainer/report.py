@@ -78,6 +78,8 @@ def method_results(prog: dict, n_suites: int) -> dict:
            "curves": curves, "eval_epochs": [h["eval_epochs"] for h in hist],
            "train_loss": [h["train_loss"] for h in hist], "val_loss": [h["val_loss"] for h in hist],
            "replay_checks": replay_checks(hist, prog.get("suites", [])), "episode_counts": episode_counts(hist)}
+    if prog.get("recipe"):            # what its stages were trained with (progress written since it was kept)
+        out["recipe"] = prog["recipe"]
     if len(prog.get("suites", [])) >= len(hist):
         curve_counts, matrix = evaluation_counts(hist, prog["suites"], prog.get("method") == "packnet")
         out["curve_counts"] = curve_counts
