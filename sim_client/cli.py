@@ -170,7 +170,8 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> int:
 
 def cmd_run(args) -> int:
     from sim_client.env import EVAL_INIT
-    from sim_client.run_pool import format_table, make_jobs, run_pool, summarize
+    from sim_client.run_pool import make_jobs, run_pool
+    from sim_client.run_summary import format_table, summarize
     from sim_client.suites import SuiteError, get_suite, parse_task_list
 
     if args.episodes < 1 or args.workers < 1 or args.episode_steps < 0:

@@ -30,3 +30,23 @@ def test_sampled_placements_plan_any_number_of_distinct_episodes(tmp_path):
     assert sampled[0].mcap_path.endswith(f"spatial_t0_placement{placement_seed(7, 0, 0)}_ep0.mcap")
     other = {j.placement_seed for j in make_jobs(suite, [0, 1], 25, 8, None, "sampled")}
     assert not other & set(seeds)  # another --seed draws other layouts
+
+
+def test_run_summary_counts_policy_results_only_and_prints_their_interval():
+    from sim_client.episode import EpisodeReport
+    from sim_client.run_pool import RunConfig
+    from sim_client.run_summary import format_table, summarize
+
+    suite = get_suite("spatial")
+    reports = [EpisodeReport("spatial", 0, 40, True, 120, 9.0, "success", latencies_ms=[10.0, 12.0]),
+               EpisodeReport("spatial", 0, 41, False, 220, 17.0, "policy_failure", latencies_ms=[11.0]),
+               EpisodeReport("spatial", 1, 40, False, 3, 1.0, "server_error", "tail-serve went away")]
+    jobs = make_jobs(suite, [0, 1], 2, 0, None)
+    config = RunConfig(suite="spatial", adapter="spatial")
+    summary = summarize(config, suite, [0, 1], [jobs[0], jobs[1], jobs[2]], reports, interrupted=False)
+    task0, task1 = summary["tasks"]
+    assert (task0["successes"], task0["evaluated"], task0["success_ci95"]) == (1, 2, rate_record(1, 2)["ci95"])
+    assert task1["evaluated"] == 0 and task1["success_rate"] is None and task1["not_evaluated"] == 1
+    assert summary["overall"]["statuses"] == {"policy_failure": 1, "server_error": 1, "success": 1}
+    table = format_table(summary)
+    assert format_rate(1, 2) in table and "not evaluated: 1 server_error" in table
