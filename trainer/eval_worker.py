@@ -18,7 +18,10 @@ import sys
 from collections import OrderedDict
 
 PREFIX = "@@tail-eval "
-MAX_ENVS = 4
+# One live env per worker: a LIBERO env with its cameras holds ~1.8 GB here (a worker kept four:
+# 7.7 GB), and an evaluation runs a task's episodes back to back, so a second env would save
+# only its construction (seconds) when the next task or suite starts.
+MAX_ENVS = 1
 
 
 def _emit(msg: dict) -> None:
