@@ -180,7 +180,8 @@ class TextTower(nn.Module):
         # Causal attention: the padding after the last end token reaches nothing that is pooled,
         # so it is cut (an instruction is ~10 of the 77 positions: a cold adapter's first request
         # and every training batch encode its instruction through this tower).
-        ids = ids[:, : int(end.max()) + 1]
+        if ids.shape[0]:
+            ids = ids[:, : int(end.max()) + 1]
         L = ids.shape[1]
         x = self.token_embedding(ids) + self.position_embedding[:L]
         for block in self.layers:

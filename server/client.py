@@ -146,7 +146,8 @@ class PolicyClient:
 
     def all_adapters(self, replica: str | None = None, timeout_s: float | None = None,
                      page_rows: int | None = None) -> list[dict]:
-        """Every row of the listing, page after page (of `page_rows`, default the server's), from one replica."""
+        """Every row of the listing, page after page (`page_rows` a page, default the
+        server's), from one replica."""
         replica = replica or self.pick_replica("")
         rows, offset = [], 0
         while offset is not None:
