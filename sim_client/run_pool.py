@@ -59,8 +59,6 @@ def run_config_json(config: RunConfig) -> str:
     return json.dumps(asdict(config))
 
 
-
-
 @dataclass
 class EpisodeJob:
     task_index: int

@@ -12,6 +12,7 @@ if TYPE_CHECKING:
 
 EVALUATED = ("success", "policy_failure")  # every other status means "not a policy result"
 
+
 def _aggregate(reports: list[EpisodeReport]) -> dict[str, Any]:
     evaluated = [r for r in reports if r.status in EVALUATED]
     latencies = [x for r in reports for x in r.latencies_ms]

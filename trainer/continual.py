@@ -35,7 +35,7 @@ from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite, train
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import TrainConfig
-from trainer.methods import MethodSpec, frozen_base
+from trainer.methods import MethodSpec
 from trainer.stage import Stage, train_stage
 
 LOG = tool_logger("tail-train")  # the same logger as trainer.commands'
@@ -127,7 +127,7 @@ class MethodRun:
         of one curriculum may be run by separate invocations (in parallel, say) with their own."""
         t = self.cc.train
         return {"epochs": t.epochs, "batch_size": t.batch_size,
-                "lr": t.adapter_lr if t.adapter_lr is not None and frozen_base(self.spec.name) else t.lr,
+                "lr": t.lr_for(self.spec.name),
                 "eval_every": self.cc.eval_every, "eval_episodes": self.cc.eval_episodes}
 
     def save_progress(self, prog: dict) -> None:

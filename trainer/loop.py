@@ -41,6 +41,11 @@ class TrainConfig:
     path: str = "windows"         # "windows" (every 8-step window) or "segments" (trainer/data.py)
     augment_geometry: str = "affine"  # "affine" (the paper's) or "shift" (cheap random shifts)
 
+    def lr_for(self, method: str) -> float:
+        """The peak learning rate a learner of `method` trains at: `adapter_lr` for the
+        frozen-base methods when it is set, else `lr`."""
+        return self.adapter_lr if self.adapter_lr is not None and frozen_base(method) else self.lr
+
 
 def plan_epoch(n_new: int, batch_size: int, seed: int, epoch: int, n_replay: int = 0) -> list[list[int]]:
     """Global batches of dataset indices for one epoch.
@@ -131,7 +136,7 @@ class TrainingLoop:
         self.warmup = max(1, min(cfg.warmup_steps, self.total_steps // 5))
         decay = [p for p in learner.params if p.ndim >= 2]
         no_decay = [p for p in learner.params if p.ndim < 2]
-        self.lr = cfg.adapter_lr if cfg.adapter_lr is not None and frozen_base(learner.method) else cfg.lr
+        self.lr = cfg.lr_for(learner.method)
         self.optimizer = torch.optim.AdamW(
             [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
             lr=self.lr, betas=(0.9, 0.999))

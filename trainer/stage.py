@@ -45,7 +45,7 @@ class Stage:
         params = self.packnet.begin(self.model, self.index, phase="finetune")
         self.learner = Learner(self.spec.name, params, packnet=self.packnet)
         self.loop = TrainingLoop(self.model, self.learner, self.loop.train, self.loop.cfg, self.loop.info,
-                             self.instructions, epochs=epochs)
+                                 self.instructions, epochs=epochs)
         return self.loop
 
     def consolidate_ewc(self, n_batches: int = 20) -> int:
