@@ -218,6 +218,27 @@ def test_one_epoch_each_method_writes_a_loadable_artefact(method, demos, base, t
         assert (tmp_path / "spatial.method-state").exists()
 
 
+def test_adapt_scores_every_k_epochs_and_the_last(demos, base, tmp_path, monkeypatch):
+    from adapters.file import load_adapter
+
+    seen = []
+    record = commands.EpochMetrics.record
+
+    def spy(self, loop, epoch, train_loss, seconds, label, scored=True):
+        seen.append(scored)
+        record(self, loop, epoch, train_loss, seconds, label, scored)
+        if not scored:
+            assert self.history["val_loss"][-1] is None and self.history["train_loss"][-1] == train_loss
+
+    monkeypatch.setattr(commands.EpochMetrics, "record", spy)
+    cfg = TrainConfig(epochs=5, batch_size=16, bf16=False, progress=False, seed=0, max_steps=None)
+    out = commands.run_adapt(DistInfo(), base, "spatial", "lora", str(demos), tmp_path, cfg, DataConfig(),
+                             None, None, [], score_every=2)
+    assert seen == [False, True, False, True, True]
+    _, meta = load_adapter(out)
+    assert meta["metrics"]["epochs_done"] == 5 and meta["metrics"]["val_action_error"] is not None
+
+
 def test_pretrain_writes_base_with_merged_encoder_lora(demos, tmp_path):
     from policy.checkpoint import load_base
 

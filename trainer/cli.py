@@ -99,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="file name stem / adapter id (default: the suite)")
     p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
     p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs")
+    p.add_argument("--score-every", type=int, default=1,
+                   help="score the epoch (validation loss, action error, input reliance) every K epochs and at the last")
     p.add_argument("--replay-suites", default="", help="ER: earlier suites whose demos fill the replay buffer")
     _train_args(p, epochs=100)
 
@@ -199,7 +201,8 @@ def _run(args) -> int:
             path = commands.run_adapt(info, Path(args.base), args.suite, args.method, args.data, Path(args.out_dir),
                                       _train_config(args), _data_config(args),
                                       Path(args.init_from) if args.init_from else None, args.save_every,
-                                      [s for s in args.replay_suites.split(",") if s.strip()], args.name)
+                                      [s for s in args.replay_suites.split(",") if s.strip()], args.name,
+                                      args.score_every)
             if info.is_main:
                 print(f"wrote {path}")
                 if args.json:

@@ -78,8 +78,18 @@ class EpochMetrics:
         self.history = {"train_loss": [], "val_loss": [], "train_action_error": [], "val_action_error": [],
                         "image_reliance": [], "instruction_reliance": [], "epoch_seconds": []}
 
-    def record(self, loop: TrainingLoop, epoch: int, train_loss: float, seconds: float, label: str) -> None:
+    def record(self, loop: TrainingLoop, epoch: int, train_loss: float, seconds: float, label: str,
+               scored: bool = True) -> None:
+        """`scored=False` keeps the training loss and time only (the rest None): scoring costs about
+        a third of a small adapter epoch on 2 cores, which a short run like the quickstart's saves."""
         h = self.history
+        if not scored:
+            h["train_loss"].append(train_loss)
+            h["epoch_seconds"].append(round(seconds, 2))
+            for k in ("val_loss", "train_action_error", "val_action_error", "image_reliance", "instruction_reliance"):
+                h[k].append(None)
+            log(self.info, f"{label} epoch {epoch + 1}/{loop.epochs}: train {train_loss:.4f} (not scored; {seconds:.1f} s)")
+            return
         val_loss, val_error = loop.score(self.val)
         h["train_loss"].append(train_loss)
         h["val_loss"].append(val_loss)
@@ -157,8 +167,10 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
 
 def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, out: Path, cfg: TrainConfig,
               data_cfg: DataConfig, init_from: Path | None, save_every: int | None,
-              replay_suites: list[str], name: str | None = None) -> Path:
-    """One stage: train `method` on `suite` and write its artefact into `out` atomically."""
+              replay_suites: list[str], name: str | None = None, score_every: int = 1) -> Path:
+    """One stage: train `method` on `suite` and write its artefact into `out` atomically.
+
+    Epochs are scored (EpochMetrics) every `score_every` epochs, at every snapshot and at the last."""
     spec = parse_method(method)
     model, fp = load_base(base)
     model.to(info.device)
@@ -197,8 +209,10 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
         train_loss = loop.train_epoch(epoch)
-        metrics.record(loop, epoch, train_loss, time.perf_counter() - t0, "adapt")
-        if save_every and (epoch + 1) % save_every == 0 and epoch + 1 < cfg.epochs and info.is_main:
+        snapshot = bool(save_every) and (epoch + 1) % save_every == 0 and epoch + 1 < cfg.epochs
+        scored = snapshot or (epoch + 1) % max(1, score_every) == 0 or epoch + 1 == cfg.epochs
+        metrics.record(loop, epoch, train_loss, time.perf_counter() - t0, "adapt", scored)
+        if snapshot and info.is_main:
             art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
                                {"epoch": epoch + 1, **metrics.last()})
             log(info, f"wrote {target} (epoch {epoch + 1})")

@@ -135,8 +135,9 @@ def stage_demos(plan: Plan) -> None:
 
 # results/learning/ABLATIONS.md. The adapter trains on one torch thread: tail-sim and tail-serve
 # share the two cores with it during the live stage, and a second thread then costs more than it gives.
+# Its epochs are scored every fourth (and the last): scoring every epoch cost ~13 s of a ~54 s epoch.
 AUGMENT = ["--augment-geometry", "shift"]
-TRAIN_RECIPE = [*AUGMENT, "--threads", "1"]
+TRAIN_RECIPE = [*AUGMENT, "--threads", "1", "--score-every", "4"]
 ADAPTER_LR = 2e-3
 
 
