@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from policy import command_line
-from policy.config import PRESETS
+from policy.config import PRESETS, parse_overrides, preset
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter, make_base
@@ -165,12 +165,12 @@ def flops_per_action(base: Path) -> float:
     return float(counter.get_total_flops())
 
 
-def make_files(root: Path, preset: str, n_adapters: int = N_ADAPTERS) -> dict:
-    say(f"writing a {preset} base and {n_adapters} LoRA adapters under {root}")
+def make_files(root: Path, preset_name: str, n_adapters: int = N_ADAPTERS, overrides: dict | None = None) -> dict:
+    say(f"writing a {preset_name} base{f' with {overrides}' if overrides else ''} and {n_adapters} LoRA adapters under {root}")
     folder, spare = root / "adapters", root / "spare"
     folder.mkdir()
     spare.mkdir()
-    model, fp = make_base(root / "base.safetensors", preset)
+    model, fp = make_base(root / "base.safetensors", preset_name, overrides=overrides)
     for i in range(n_adapters):
         make_adapter(folder / f"ad{i}.safetensors", model, fp, "lora", seed=100 + i)
     for v in range(2 if n_adapters == N_ADAPTERS else 0):
@@ -302,8 +302,9 @@ def run(args: argparse.Namespace) -> dict:
     root = Path(args.work_dir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
     root.mkdir(parents=True, exist_ok=True)
     latency_only = args.only == "latency"
-    files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS)
-    result: dict = {"preset": args.preset, "dtype": args.dtype, "max_batch": args.max_batch, "runs": args.runs, "seconds_per_run": args.seconds,
+    files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS, parse_overrides(args.set))
+    result: dict = {"preset": args.preset, **({"set": args.set} if args.set else {}), "dtype": args.dtype,
+                    "max_batch": args.max_batch, "runs": args.runs, "seconds_per_run": args.seconds,
                     "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2),
                     f"{args.dtype}_matmul_gflops_before": round(matmul_gflops(args.dtype), 1)}
     servers = [start_server(files, root, "batched", args, ["--max-batch", str(args.max_batch)])]
@@ -368,6 +369,8 @@ def run(args: argparse.Namespace) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     p = command_line.parser("tail-bench serve", __doc__)
     p.add_argument("--preset", choices=sorted(PRESETS), default="small", help="model preset of the served base")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a field of the preset for the served base (repeatable), e.g. vision_stem=patch")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="the server's compute dtype")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     p.add_argument("--runs", type=int, default=3, help="runs per latency and throughput figure (median)")
@@ -395,6 +398,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.runs < 1 or args.seconds <= 0 or args.swaps < 1:
         print("tail-bench serve: --runs, --seconds and --swaps must be positive", file=sys.stderr)
+        return 2
+    try:
+        preset(args.preset, **parse_overrides(args.set))  # PolicyConfig checks its fields
+    except (ValueError, TypeError) as exc:
+        print(f"tail-bench serve: --set: {exc}", file=sys.stderr)
         return 2
     if args.scale and (args.files < 300 or args.zipf_adapters > args.files - 200 or args.max_adapters < 1):
         print("tail-bench serve --scale: needs --files >= 300, --zipf-adapters <= files - 200, --max-adapters >= 1",

@@ -162,3 +162,17 @@ def preset(name: str, **overrides) -> PolicyConfig:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     cfg = PRESETS[name]()
     return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """['n_layer=2', 'dropout=0.0'] -> {'n_layer': 2, 'dropout': 0.0} (values as JSON, else str)."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except ValueError:
+            out[k.strip()] = v
+    return out

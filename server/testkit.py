@@ -22,8 +22,9 @@ from server.protocol import ActRequest
 from server.zenoh_config import client_settings, free_port, loopback
 
 
-def make_base(path: Path, preset_name: str = "small", seed: int = 0):
-    """Write a randomly initialised base (the paper's "Random" start); -> (model, fingerprint)."""
+def make_base(path: Path, preset_name: str = "small", seed: int = 0, overrides: dict | None = None):
+    """Write a randomly initialised base (the paper's "Random" start) of the preset with
+    `overrides` (PolicyConfig fields); -> (model, fingerprint)."""
     import torch
 
     from policy.checkpoint import save_base
@@ -31,7 +32,7 @@ def make_base(path: Path, preset_name: str = "small", seed: int = 0):
     from policy.model import TAILPolicy
 
     torch.manual_seed(seed)
-    model = TAILPolicy(preset(preset_name)).eval()
+    model = TAILPolicy(preset(preset_name, **(overrides or {}))).eval()
     return model, save_base(path, model)
 
 

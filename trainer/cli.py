@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser
-from policy.config import PRESETS
+from policy.config import PRESETS, parse_overrides
 
 EXIT_USAGE = 2
 
@@ -166,7 +166,7 @@ def _run(args) -> int:
     from trainer.distributed import init_from_env, shutdown
 
     if args.cmd == "init":
-        fp = commands.run_init(args.preset, commands.parse_overrides(args.set), Path(args.out), args.seed,
+        fp = commands.run_init(args.preset, parse_overrides(args.set), Path(args.out), args.seed,
                                clip=args.clip, gpt2=args.gpt2)
         print(f"wrote {args.out} (fingerprint {fp})")
         if args.json:
@@ -189,7 +189,7 @@ def _run(args) -> int:
     info = init_from_env()
     try:
         if args.cmd == "pretrain":
-            res = commands.run_pretrain(info, args.suite, args.data, args.preset, commands.parse_overrides(args.set),
+            res = commands.run_pretrain(info, args.suite, args.data, args.preset, parse_overrides(args.set),
                                         Path(args.out_dir), _train_config(args), _data_config(args),
                                         Path(args.init_base) if args.init_base else None, args.towers)
             if info.is_main:

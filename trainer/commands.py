@@ -1,7 +1,6 @@
 """The work behind each `tail-train` subcommand (argument parsing lives in trainer/cli.py)."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -236,17 +235,3 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             art.save_tensors(art.method_state_path(target), (ewc or packnet).state_tensors(), {"stage": index})
     barrier(info)
     return target
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """['n_layer=2', 'dropout=0.0'] -> {'n_layer': 2, 'dropout': 0.0} (values as JSON, else str)."""
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except ValueError:
-            out[k.strip()] = v
-    return out
