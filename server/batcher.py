@@ -48,6 +48,7 @@ import numpy as np
 from server.arrivals import Arrivals
 from server.engine import Engine, Work
 from server.isolation import run_isolated
+from server.metrics import ServingStats
 from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode, encoding_of
 from server.sessions import Frame, SessionTable, StepError
 from server.store import AdapterRejected, AdapterStore, LoadQueueFull, UnknownAdapter
@@ -84,38 +85,6 @@ def _fine_sleeps(slack_ns: int = 10_000) -> None:
         pass
 
 
-class Stats:
-    """Counters and a window of recent latencies for the summary log and health."""
-
-    def __init__(self, window: int = 4096):
-        self.lock = threading.Lock()
-        self.served = 0
-        self.errors = 0
-        self.batches = 0
-        self.latencies_ms: deque[float] = deque(maxlen=window)
-        self.batch_sizes: deque[int] = deque(maxlen=256)
-        self.started = time.time()
-
-    def record(self, latencies: list[float], errors: int, batch: int) -> None:
-        with self.lock:
-            self.served += len(latencies)
-            self.errors += errors
-            self.latencies_ms.extend(latencies)
-            if batch:
-                self.batches += 1
-                self.batch_sizes.append(batch)
-
-    def snapshot(self) -> dict:
-        with self.lock:
-            lat = sorted(self.latencies_ms)
-            sizes = list(self.batch_sizes)
-            out = {"served": self.served, "errors": self.errors, "batches": self.batches}
-        pick = (lambda q: round(lat[min(len(lat) - 1, int(q * len(lat)))], 2)) if lat else (lambda q: None)
-        out.update(p50_ms=pick(0.5), p99_ms=pick(0.99),
-                   mean_batch=round(sum(sizes) / len(sizes), 2) if sizes else None)
-        return out
-
-
 _PARKED = object()   # _validate's answer for a request now waiting for its adapter's load
 
 
@@ -135,7 +104,7 @@ class Batcher:
         self._sources: list = []                  # objects with try_recv() -> query | None
         self._last_arrival = 0.0
         self._polled_at = 0.0                     # when the channels were last looked at
-        self.stats = Stats()
+        self.stats = ServingStats()
         self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
         self.arrivals = Arrivals()
         self._stop = threading.Event()

@@ -5,10 +5,14 @@ Per adapter id: requests served, error replies, latency p50/p99 (receive to repl
 its last WINDOW replies), loads (tensors read from its file) and evictions (unloaded by
 the LRU budget), resident or not. Rows exist only for ids the store knows, and go when
 their file goes, so the table is bounded by the folder, not by what clients send.
+
+ServingStats: the whole server's counts and recent latencies (health and the summary log).
 """
 from __future__ import annotations
 
 import threading
+import time
+from collections import deque
 
 import numpy as np
 
@@ -119,3 +123,35 @@ def serve_prometheus(metrics: AdapterMetrics, port: int, replica_id: str, host: 
     registry.register(Collector())
     server, _ = start_http_server(port, addr=host, registry=registry)
     return server
+
+
+class ServingStats:
+    """The whole server's counters and a window of recent latencies, for the summary log and health."""
+
+    def __init__(self, window: int = 4096):
+        self.lock = threading.Lock()
+        self.served = 0
+        self.errors = 0
+        self.batches = 0
+        self.latencies_ms: deque[float] = deque(maxlen=window)
+        self.batch_sizes: deque[int] = deque(maxlen=256)
+        self.started = time.time()
+
+    def record(self, latencies: list[float], errors: int, batch: int) -> None:
+        with self.lock:
+            self.served += len(latencies)
+            self.errors += errors
+            self.latencies_ms.extend(latencies)
+            if batch:
+                self.batches += 1
+                self.batch_sizes.append(batch)
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            lat = sorted(self.latencies_ms)
+            sizes = list(self.batch_sizes)
+            out = {"served": self.served, "errors": self.errors, "batches": self.batches}
+        pick = (lambda q: round(lat[min(len(lat) - 1, int(q * len(lat)))], 2)) if lat else (lambda q: None)
+        out.update(p50_ms=pick(0.5), p99_ms=pick(0.99),
+                   mean_batch=round(sum(sizes) / len(sizes), 2) if sizes else None)
+        return out
