@@ -94,7 +94,7 @@ class Evaluator:
             log = open(self.log_path, "a") if self.log_path is not None else subprocess.DEVNULL
             if log is not subprocess.DEVNULL:
                 self.logs.append(log)
-            w = self.pool.start([sys.executable, "-m", "trainer.eval_worker"], prefix=PREFIX, env=_worker_env(),
+            self.pool.start([sys.executable, "-m", "trainer.eval_worker"], prefix=PREFIX, env=_worker_env(),
                                 stderr=log, cwd=str(Path(__file__).resolve().parent.parent))
             kind, msg = "chatter", None
             while kind == "chatter":

@@ -53,6 +53,8 @@ def _stages(ax, offsets: list[int], suites: list[str], end: float) -> None:
             ax.axvspan(lo, hi, color="0.93", zorder=0)
         ax.text((lo + hi) / 2, 1.0, f"stage {k + 1}: {s}", transform=ax.get_xaxis_transform(),
                 ha="center", va="bottom", fontsize=8)
+    if suites:  # every stage on the axis, also where only its last epoch has a point
+        ax.set_xlim(bounds[0], max(bounds[len(suites)], bounds[len(suites) - 1] + 1))
 
 
 def _save(fig, ax, path: Path, title: str, ylabel: str) -> None:

@@ -3,6 +3,11 @@
 The images and trajectories are random but shaped exactly like LIBERO's datasets
 (upside-down images, problem_info JSON, demo_i groups), so the same reader handles
 both. Not for learning anything: only for exercising the pipeline.
+
+They are written here, not by sim_client.hdf5_io's writer, on purpose: that writer makes
+tail-demos files (right side up, tail_* attributes), while these stand for files LIBERO's
+own scripts wrote (the "opengl" convention, no tail attributes), so the reader's path for
+LIBERO's datasets stays under test.
 """
 from __future__ import annotations
 
