@@ -38,6 +38,7 @@ import numpy as np
 
 from policy import command_line
 from policy.config import PRESETS, parse_overrides, preset
+from policy.hardware import cpu_model, native_bf16
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter, make_base
@@ -305,7 +306,8 @@ def run(args: argparse.Namespace) -> dict:
     files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS, parse_overrides(args.set))
     result: dict = {"preset": args.preset, **({"set": args.set} if args.set else {}), "dtype": args.dtype,
                     "max_batch": args.max_batch, "runs": args.runs, "seconds_per_run": args.seconds,
-                    "cpu_count": os.cpu_count(), "load_avg_before": round(os.getloadavg()[0], 2),
+                    "cpu_count": os.cpu_count(), "cpu": cpu_model(), "native_bf16": native_bf16(),
+                    "load_avg_before": round(os.getloadavg()[0], 2),
                     f"{args.dtype}_matmul_gflops_before": round(matmul_gflops(args.dtype), 1)}
     servers = [start_server(files, root, "batched", args, ["--max-batch", str(args.max_batch)])]
     try:

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from policy.hardware import cpu_model
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter_files, make_base
@@ -252,7 +253,7 @@ def run(args: argparse.Namespace) -> dict:
     files = {"base": root / "base.safetensors", "folder": folder}
     result: dict = {"preset": args.preset, "dtype": args.dtype, "files": args.files, "max_adapters": args.max_adapters,
                     "max_adapter_mb": args.scale_adapter_mb,
-                    "max_session_mb": SESSION_MB, "cpu_count": os.cpu_count(),
+                    "max_session_mb": SESSION_MB, "cpu_count": os.cpu_count(), "cpu": cpu_model(),
                     "load_avg_before": round(os.getloadavg()[0], 2), "files_written_s": round(time.perf_counter() - t0, 1)}
     empty = root / "empty"
     empty.mkdir(exist_ok=True)

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from policy.command_line import parser
 from policy.config import PRESETS
+from policy.hardware import cpu_model
 
 DEFAULT_METHODS = "fft,lora,prefix,bottleneck,roboadapter,lora+prefix+bottleneck,fpf,er,ewc,packnet"
 
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     speedup = {m: round(by[(m, "segments")]["demo_steps_per_s"] / by[(m, "windows")]["demo_steps_per_s"], 2)
                for m in methods if (m, "segments") in by and (m, "windows") in by}
     out = {"benchmark": "train", "preset": args.preset, "batch_size": args.batch_size, "window": 8,
-           "steps": args.steps, "warmup": args.warmup, "threads": args.threads,
+           "steps": args.steps, "warmup": args.warmup, "threads": args.threads, "cpu": cpu_model(),
            "precision": args.precision,
            "baseline": "fft", "paths": paths, "segments_vs_windows_demo_steps": speedup, "methods": rows}
     if not args.json:

@@ -111,6 +111,7 @@ class Server:
         import torch
 
         from policy.checkpoint import CheckpointError, load_base
+        from policy.hardware import native_bf16
         from server.engine import Engine
         from server.naive import NaiveEngine
         from server.sessions import SessionTable
@@ -142,6 +143,9 @@ class Server:
                 raise StartupError(f"base {cfg.base} was not built with --preset {cfg.preset} "
                                    f"(its config differs); drop --preset or pass the matching one")
         self.dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
+        if self.dtype == torch.bfloat16 and not native_bf16():
+            log.warning("--dtype bfloat16 on a CPU without native bf16 (no AVX-512 BF16 / AMX): PyTorch emulates it "
+                        "here, ~100x slower than float32; serve float32")
         model = model.to(self.dtype).eval()
         model.requires_grad_(False)
         self.model, self.fingerprint = model, fingerprint

@@ -265,3 +265,14 @@ def test_cli_errors_are_one_line(demos, base, tmp_path, capsys):
     assert main(["continual", "--suites", "spatial", "--methods", "lora", "--data", str(demos),
                  "--out-dir", str(tmp_path / "cl")]) == 2
     assert "no base model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_autocast_only_where_the_cpu_has_native_bf16(native, monkeypatch):
+    from policy.config import preset
+    from trainer.loop import bf16_helps
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert bf16_helps(preset("paper"), torch.device("cpu")) is native   # emulated bf16 cost ~100x here
+    assert bf16_helps(preset("small"), torch.device("cpu")) is False    # too narrow to gain either way

@@ -15,6 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from policy.hardware import native_bf16
 from policy.progress import Progress
 from trainer.augment import AugmentConfig, augment
 from policy.gmm import gmm_mode_mean
@@ -103,8 +104,9 @@ def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, a
 
 def bf16_helps(model_cfg, device: torch.device) -> bool:
     """bf16 autocast pays off for wide matmuls (AMX / tensor cores); on the 128-wide small
-    preset the casts cost more than they save on CPU (measured: fp32 steps ~1.3x faster)."""
-    return device.type == "cuda" or min(model_cfg.vision_width, model_cfg.n_embd) >= 512
+    preset the casts cost more than they save on CPU (measured: fp32 steps ~1.3x faster),
+    and on a CPU without native bf16 (policy.hardware) it costs ~100x."""
+    return device.type == "cuda" or (min(model_cfg.vision_width, model_cfg.n_embd) >= 512 and native_bf16(device))
 
 
 def linear_schedule(warmup: int, total: int):
