@@ -145,7 +145,7 @@ class Server:
         self.dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
         if self.dtype == torch.bfloat16 and not native_bf16():
             log.warning("--dtype bfloat16 on a CPU without native bf16 (no AVX-512 BF16 / AMX): PyTorch emulates it "
-                        "here, ~100x slower than float32; serve float32")
+                        "here, several times slower than float32 (a paper-preset step: 6.6x); serve float32")
         model = model.to(self.dtype).eval()
         model.requires_grad_(False)
         self.model, self.fingerprint = model, fingerprint

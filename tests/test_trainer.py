@@ -274,5 +274,5 @@ def test_bf16_autocast_only_where_the_cpu_has_native_bf16(native, monkeypatch):
 
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-    assert bf16_helps(preset("paper"), torch.device("cpu")) is native   # emulated bf16 cost ~100x here
+    assert bf16_helps(preset("paper"), torch.device("cpu")) is native   # emulated bf16: 6.6x slower steps here
     assert bf16_helps(preset("small"), torch.device("cpu")) is False    # too narrow to gain either way
