@@ -41,7 +41,7 @@ from policy.config import PRESETS, parse_overrides, preset
 from policy.hardware import cpu_model, native_bf16
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
-from server.testkit import ServerProcess, make_adapter, make_base
+from server.testkit import ServerProcess, make_adapter, make_base, observation
 from server.zenoh_config import client_settings, free_port, loopback
 
 N_ADAPTERS = 8
@@ -74,8 +74,7 @@ class Bench:
     def __init__(self, client: PolicyClient, image_size: int, seed: int = 0):
         self.client = client
         rng = np.random.default_rng(seed)
-        self.obs = [(rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8),
-                     rng.standard_normal(9).astype(np.float32)) for _ in range(16)]
+        self.obs = [observation(rng, image_size) for _ in range(16)]
         self.version_seen: dict[tuple[str, int], float] = {}   # (adapter, version) -> first reply time
         self._lock = threading.Lock()
 

@@ -44,7 +44,7 @@ import numpy as np
 from policy.hardware import cpu_model
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
-from server.testkit import ServerProcess, make_adapter_files, make_base
+from server.testkit import ServerProcess, make_adapter_files, make_base, observation
 from server.zenoh_config import client_settings, free_port, loopback
 
 INSTRUCTION = "pick up the bowl"      # the task make_adapter_files writes into every file's metadata
@@ -77,8 +77,7 @@ class Clients:
     def __init__(self, client: PolicyClient, image_size: int, seed: int = 0):
         self.client = client
         rng = np.random.default_rng(seed)
-        self.obs = [(rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8),
-                     rng.standard_normal(9).astype(np.float32)) for _ in range(16)]
+        self.obs = [observation(rng, image_size) for _ in range(16)]
         self.lock = threading.Lock()
         self.failures: list[str] = []
 

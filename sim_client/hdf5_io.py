@@ -257,6 +257,20 @@ def _open(path: Path) -> h5py.File:
         raise DemoFileError(f"{path}: cannot open as HDF5 ({err})") from None
 
 
+def open_demos(path: str | Path) -> tuple[h5py.File, h5py.Group, list[str]]:
+    """Open a LIBERO-layout file for reading -> (the file, its data group, the demo keys in
+    order); DemoFileError with a one-line reason when it is not one. The caller closes the file."""
+    f = _open(Path(path))
+    if "data" not in f or not isinstance(f["data"], h5py.Group):
+        f.close()
+        raise DemoFileError(f"{path}: not a LIBERO demo file (no 'data' group)")
+    keys = demo_keys(f["data"])
+    if not keys:
+        f.close()
+        raise DemoFileError(f"{path}: not a LIBERO demo file (no data/demo_<i> groups)")
+    return f, f["data"], keys
+
+
 def _json_attr(data: h5py.Group, name: str) -> dict:
     """A JSON-document attribute as a dict ({} when absent or not JSON)."""
     try:

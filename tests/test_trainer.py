@@ -80,8 +80,19 @@ def test_bad_data_says_why(tmp_path):
     with pytest.raises(DataError, match="no .hdf5"):
         load_suite(tmp_path, "spatial", DataConfig())
     (tmp_path / "bad_demo.hdf5").write_bytes(b"not hdf5")
-    with pytest.raises(DataError, match="cannot open"):
+    with pytest.raises(DataError, match="not an HDF5 file"):
         load_suite(tmp_path, None, DataConfig())
+    # the trainer and tail-demos inspect read through one opener (sim_client.hdf5_io.open_demos)
+    from sim_client.demos.summary import summarise
+    from sim_client.hdf5_io import DemoFileError
+
+    with h5py.File(tmp_path / "bad_demo.hdf5", "w") as f:
+        f.create_group("other")
+    with pytest.raises(DataError, match="no 'data' group") as trainer_err:
+        load_suite(tmp_path, None, DataConfig())
+    with pytest.raises(DemoFileError) as inspect_err:
+        summarise(tmp_path / "bad_demo.hdf5")
+    assert str(trainer_err.value) == str(inspect_err.value)
 
 
 def test_bounded_image_cache(tmp_path):

@@ -25,7 +25,8 @@ import h5py
 import numpy as np
 import torch
 
-from sim_client.hdf5_io import IMAGE_KEYS, demo_keys, mask_names, problem_info, stored_upside_down, task_name
+from sim_client.hdf5_io import (IMAGE_KEYS, DemoFileError, mask_names, open_demos, problem_info, stored_upside_down,
+                                task_name)
 from sim_client.libero_file import instruction_text
 
 VIEWS = IMAGE_KEYS  # the two cameras, in the model's view order
@@ -93,16 +94,10 @@ def _split(f: h5py.File, keys: list[str], cfg: DataConfig) -> dict[str, list[int
 def load_task(path: str | os.PathLike, cfg: DataConfig) -> TaskDemos:
     path = str(path)
     try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DataError(f"{path}: cannot open as hdf5 ({exc})") from None
+        f, data, keys = open_demos(path)
+    except DemoFileError as exc:
+        raise DataError(str(exc)) from None
     with f:
-        if "data" not in f:
-            raise DataError(f"{path}: no 'data' group (not a LIBERO-layout file)")
-        data = f["data"]
-        keys = demo_keys(data)
-        if not keys:
-            raise DataError(f"{path}: no demonstrations under data/")
         states, actions = [], []
         for k in keys:
             g = data[k]

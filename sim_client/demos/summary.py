@@ -7,8 +7,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from sim_client.hdf5_io import (IMAGE_KEYS, OBS_KEYS, DemoFileError, _json_attr, _open, _text, demo_keys,
-                                problem_info, read_language)
+from sim_client.hdf5_io import (IMAGE_KEYS, OBS_KEYS, DemoFileError, _json_attr, _text, open_demos, problem_info,
+                                read_language)
 
 
 @dataclass
@@ -83,13 +83,8 @@ def summarise(path: Path) -> FileSummary:
 
 
 def _summarise(path: Path) -> FileSummary:
-    with _open(path) as f:
-        if "data" not in f or not isinstance(f["data"], h5py.Group):
-            raise DemoFileError(f"{path}: not a LIBERO demo file (no 'data' group)")
-        data = f["data"]
-        keys = demo_keys(data)
-        if not keys:
-            raise DemoFileError(f"{path}: not a LIBERO demo file (no data/demo_<i> groups)")
+    f, data, keys = open_demos(path)
+    with f:
         problems: list[str] = []
         lengths, amin, amax = [], np.inf, -np.inf
         for key in keys:
