@@ -5,28 +5,15 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 from sim_client import cli
 from sim_client.recording.mcap_inspect import inspect_mcap
 from sim_client.recording.mcap_log import END_METADATA, PER_STEP_TOPICS
+from tests.test_mcap import KILLED_WRITER
 
 REPO = Path(__file__).resolve().parent.parent
-WRITER = textwrap.dedent("""
-    import sys, time
-    import numpy as np
-    from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
-    info = EpisodeInfo(suite="spatial", task_index=0, task_name="t", instruction="i", adapter_id="a")
-    rec = EpisodeRecorder(sys.argv[1], info, flush_every=3)
-    rng = np.random.default_rng(0)
-    for step in range(10):
-        rec.log_step(step, rng.integers(0, 255, (2, 64, 64, 3), dtype=np.uint8), np.zeros(9),
-                     np.zeros(7), {"backend": "local", "client_latency_ms": 1.0,
-                                    "adapter_id": "a", "adapter_version": None})
-    print("ten steps logged", flush=True)
-    time.sleep(60)
-""")
+WRITER = KILLED_WRITER  # ten steps logged, then killed before it closes the file
 
 
 def test_killed_file_is_reported_and_recovered(tmp_path, capsys):
