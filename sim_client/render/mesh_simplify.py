@@ -17,13 +17,15 @@ angle (smooth across gentle bends, sharp at real edges). Results are cached on d
 from __future__ import annotations
 
 import hashlib
+import io
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
+
+from policy.files import atomic_write_bytes
 
 try:
     import fast_simplification
@@ -247,11 +249,9 @@ def cached_simplify(source: MeshData, cfg: SimplifyConfig, textured: bool,
     mesh = simplify_mesh(source, target, textured, cfg.weld_tol_m)
     if path is not None:
         try:
-            cache_dir.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".tmp.npz")
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **{k: getattr(mesh, k) for k in _FIELDS})
-            os.replace(tmp, path)  # atomic: parallel workers never read half a file
+            buf = io.BytesIO()
+            np.savez(buf, **{k: getattr(mesh, k) for k in _FIELDS})
+            atomic_write_bytes(path, buf.getvalue())  # parallel workers never read half a file
         except OSError:
             pass  # a read-only cache only costs time
     return mesh, False
