@@ -51,6 +51,21 @@ class ConvStem(nn.Module):
                 fine = x
         return x.flatten(2).transpose(1, 2), fine
 
+    def for_raw_pixels(self) -> "ConvStem":
+        """A copy that takes raw 0-255 pixels: /255 and CLIP's per-channel normalisation folded
+        into the first convolution's weight and bias (exact up to float rounding: that
+        convolution has no padding). tail-serve's engine uses it to skip three elementwise
+        passes over every frame (~0.5 ms of a small-preset step)."""
+        import copy
+
+        stem = copy.deepcopy(self)
+        first = stem.convs[0]
+        w = first.weight.detach().float()
+        mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
+        first.weight.data = (w / (255.0 * std)).to(first.weight.dtype)
+        first.bias.data = (first.bias.detach().float() - (w * (mean / std)).sum(dim=(1, 2, 3))).to(first.bias.dtype)
+        return stem
+
 
 class VisionTower(nn.Module):
     """CLIP ViT: patches + class token, pre-LN, blocks, post-LN on the class token, projection.
@@ -110,12 +125,17 @@ class VisionTower(nn.Module):
         """pixels (N, 3, H, W) in [0, 1], any memory layout -> (N, embed_dim)."""
         return self.forward_embedded(*self.embed(pixels, normalise), adapter=adapter)
 
-    def embed(self, pixels: torch.Tensor, normalise: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """pixels (N, 3, H, W) in [0, 1] -> patch tokens (N, P, width), before the class token,
-        and with `keypoint_source="stem"` the keypoints (N, K, 2) found on the stem's finer map."""
+    def embed(self, pixels: torch.Tensor, normalise: bool = True,
+              stem: ConvStem | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """pixels (N, 3, H, W) in [0, 1], any memory layout -> patch tokens (N, P, width), before
+        the class token, and with `keypoint_source="stem"` the keypoints (N, K, 2) found on the
+        stem's finer map. `stem`: one to run in place of self.stem (ConvStem.for_raw_pixels,
+        with raw 0-255 pixels and normalise=False)."""
         if self.cfg.vision_stem == "conv":
             x = (pixels - self.pixel_mean) / self.pixel_std if normalise else pixels
-            tokens, fine = self.stem(x.to(self.class_embedding.dtype).contiguous())
+            # channels-last frames (a permuted (N, H, W, 3) batch) go in as they are: the
+            # convolution reads that layout directly, faster than after a copy to (N, 3, H, W)
+            tokens, fine = (stem or self.stem)(x.to(self.class_embedding.dtype))
             if self.cfg.vision_pool == "cls+keypoints" and self.cfg.keypoint_source == "stem":
                 return tokens, self._keypoints(self.keypoint_logits(F.gelu(fine)).flatten(2).transpose(1, 2))
             return tokens, None

@@ -271,15 +271,16 @@ class Engine:
         times one matrix into which the /255 and CLIP's per-channel normalisation are folded,
         so no elementwise pass over the pixels is left (those passes cost more than the rest
         of a small-preset step encoding); the same affine map as `VisionTower.forward` up to
-        float rounding (~1e-6 relative). A convolutional stem has no single matrix to fold:
-        it runs as `VisionTower.embed` on the frames scaled to [0, 1]."""
+        float rounding (~1e-6 relative). A convolutional stem has no single matrix to fold: its
+        first convolution takes the fold instead (`ConvStem.for_raw_pixels`), on the frames as
+        they arrive, channels last."""
         from policy.model import CLIP_MEAN, CLIP_STD
         from server.patch_embedding import PatchEmbedding
 
         if self.cfg.vision_stem != "patch":
-            vision = self.model.vision
+            vision, stem = self.model.vision, self.model.vision.stem.for_raw_pixels()
             self._patch_embed = lambda frames: vision.embed(  # noqa: E731  (N, H, W, 3) uint8 -> (N, P, w)
-                frames.permute(0, 3, 1, 2).to(self.dtype).div_(255.0))
+                frames.permute(0, 3, 1, 2).to(self.dtype), normalise=False, stem=stem)
             return
 
         w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
