@@ -154,7 +154,7 @@ def _data_config(args):
 
 
 def _check(args) -> None:
-    for name in ("epochs", "batch_size"):
+    for name in ("epochs", "batch_size", "score_every"):
         if getattr(args, name, 1) is not None and getattr(args, name, 1) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
     if getattr(args, "eval_every", 1) < 1:
