@@ -80,7 +80,7 @@ class EpochMetrics:
     def record(self, loop: TrainingLoop, epoch: int, train_loss: float, seconds: float, label: str,
                scored: bool = True) -> None:
         """`scored=False` keeps the training loss and time only (the rest None): scoring costs about
-        a third of a small adapter epoch on 2 cores, which a short run like the quickstart's saves."""
+        a quarter of a small adapter epoch on 2 cores, which a short run like the quickstart's saves."""
         h = self.history
         if not scored:
             h["train_loss"].append(train_loss)
