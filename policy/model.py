@@ -10,6 +10,7 @@ the policy head read their parameters from it when the adapter carries its own c
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -24,6 +25,16 @@ from policy.tokenizer import CLIPTokenizer
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def fold_pixel_normalisation(weight: torch.Tensor, bias: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A linear map over pixel patches (out, 3, kh, kw) that reads raw 0-255 pixels: /255 and
+    CLIP's per-channel normalisation folded into its weight and bias (in float32), the same
+    map up to float rounding wherever no padding is involved."""
+    w = weight.detach().float()
+    mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
+    b = bias.detach().float() if bias is not None else torch.zeros(w.shape[0])
+    return w / (255.0 * std), b - (w * (mean / std)).sum(dim=(1, 2, 3))
 
 
 class ConvStem(nn.Module):
@@ -56,14 +67,10 @@ class ConvStem(nn.Module):
         into the first convolution's weight and bias (exact up to float rounding: that
         convolution has no padding). tail-serve's engine uses it to skip three elementwise
         passes over every frame (~0.5 ms of a small-preset step)."""
-        import copy
-
         stem = copy.deepcopy(self)
         first = stem.convs[0]
-        w = first.weight.detach().float()
-        mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
-        first.weight.data = (w / (255.0 * std)).to(first.weight.dtype)
-        first.bias.data = (first.bias.detach().float() - (w * (mean / std)).sum(dim=(1, 2, 3))).to(first.bias.dtype)
+        w, b = fold_pixel_normalisation(first.weight, first.bias)
+        first.weight.data, first.bias.data = w.to(first.weight.dtype), b.to(first.bias.dtype)
         return stem
 
 

@@ -274,7 +274,7 @@ class Engine:
         float rounding (~1e-6 relative). A convolutional stem has no single matrix to fold: its
         first convolution takes the fold instead (`ConvStem.for_raw_pixels`), on the frames as
         they arrive, channels last."""
-        from policy.model import CLIP_MEAN, CLIP_STD
+        from policy.model import fold_pixel_normalisation
         from server.patch_embedding import PatchEmbedding
 
         if self.cfg.vision_stem != "patch":
@@ -283,11 +283,10 @@ class Engine:
                 frames.permute(0, 3, 1, 2).to(self.dtype), normalise=False, stem=stem)
             return
 
-        w = self.model.vision.patch_embedding.weight.detach().float()          # (width, 3, p, p)
-        mean, std = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), torch.tensor(CLIP_STD).view(1, 3, 1, 1)
-        patch_embedding = PatchEmbedding((w / (255.0 * std)).permute(0, 2, 3, 1).reshape(w.shape[0], -1),
-                                          -(w * (mean / std)).sum(dim=(1, 2, 3)), w.shape[-1], self.cfg.image_size,
-                                          self.dtype)
+        conv = self.model.vision.patch_embedding                                  # weight (width, 3, p, p)
+        w, b = fold_pixel_normalisation(conv.weight, conv.bias)
+        patch_embedding = PatchEmbedding(w.permute(0, 2, 3, 1).reshape(w.shape[0], -1), b, w.shape[-1],
+                                          self.cfg.image_size, self.dtype)
         self._patch_embed = lambda frames: (patch_embedding(frames), None)  # noqa: E731  no stem keypoints
 
     def _encode(self, frames: list[Frame], task: torch.Tensor, adapter) -> torch.Tensor:

@@ -85,7 +85,7 @@ class EpochMetrics:
         if not scored:
             h["train_loss"].append(train_loss)
             h["epoch_seconds"].append(round(seconds, 2))
-            for k in ("val_loss", "train_action_error", "val_action_error", "image_reliance", "instruction_reliance"):
+            for k in h.keys() - {"train_loss", "epoch_seconds"}:
                 h[k].append(None)
             log(self.info, f"{label} epoch {epoch + 1}/{loop.epochs}: train {train_loss:.4f} (not scored; {seconds:.1f} s)")
             return
