@@ -133,6 +133,17 @@ def test_augment_probabilities():
     assert 0.84 < changed < 0.96
 
 
+def test_augment_geometry_none_leaves_every_pixel_where_it_was():
+    x = torch.zeros(64, 1, 1, 3, 16, 16)
+    x[..., 5, 9] = 1.0                       # one white pixel per image
+    for geometry, moved_expected in (("none", False), ("shift", True)):
+        cfg = AugmentConfig(geometry=geometry, affine_p=1.0, erase_p=0)
+        y = augment(x, cfg, torch.Generator().manual_seed(5))
+        brightest = y.sum(3).flatten(1).argmax(1)           # per image, the brightest pixel
+        moved = (brightest != 5 * 16 + 9).any().item()
+        assert moved == moved_expected, geometry
+
+
 # -- metrics ---------------------------------------------------------------------------------
 def test_fwt_bwt_hand_made_matrix():
     curves = [[0.2, 0.6, 0.5], [0.1, 0.4], [0.3, 0.8, 0.7]]

@@ -31,7 +31,9 @@ class AugmentConfig:
     erase_p: float = 0.1
     erase_scale: tuple[float, float] = (0.02, 0.33)
     erase_ratio: tuple[float, float] = (0.3, 3.3)
-    geometry: str = "affine"  # "affine": the paper's rotation + translation; "shift": random shifts only
+    # "affine": the paper's rotation + translation; "shift": random shifts only; "none": no warp, so
+    # a 1 cm offset of the plate (about a pixel in agentview) is not drowned in shifts of up to 6 cm
+    geometry: str = "affine"
     shift_pixels: int = 8     # "shift": up to this many pixels each way (edges replicated)
 
 
@@ -148,6 +150,7 @@ def augment(images: torch.Tensor, cfg: AugmentConfig, g: torch.Generator,
     x = color_jitter(x, cfg, g, n, rows_offset, repeat=t)
     # geometry: fold time into channels so every step gets the same warp and erase box
     flat = x.reshape(b * v, t * c, h, w)
-    flat = (random_shift if cfg.geometry == "shift" else random_affine)(flat, cfg, g, n, rows_offset)
+    if cfg.geometry != "none":
+        flat = (random_shift if cfg.geometry == "shift" else random_affine)(flat, cfg, g, n, rows_offset)
     flat = random_erase(flat, cfg, g, n, rows_offset)
     return flat.reshape(b, v, t, c, h, w).permute(0, 2, 1, 3, 4, 5).contiguous()
