@@ -184,6 +184,7 @@ class AdapterPool:
                               for mod in ("fusion", "head")}
         self._uses = {k: _uses_of(w) for k, w in zip(self.keys, weights)}
         self._shapes = {k: _shapes_of(w) for k, w in zip(self.keys, weights)}
+        self._lora_names: dict[str, list[str]] = {}   # block site -> its q/v LoRA tensor names
         for site in {s for _, _, lora in self._uses.values() for s in lora} | (_uses_of(layout)[2] if layout else set()):
             self.stacked.qkv_lora(site)  # fused q/v factors once per pool, gathered per batch
 
@@ -244,11 +245,21 @@ class AdapterPool:
                     dst[tuple(slice(0, n) for n in t.shape)].copy_(t)
             for site, fused in self.stacked._qkv.items():
                 if fused is not None:
-                    own_fused = _slot_view(self.stacked, site, slot).qkv_lora(site)
+                    own_fused = self._slot_lora(site, slot).qkv_lora(site)
                     for dst, src in zip(fused, own_fused):
                         dst[slot].copy_(src)
         self._join(key, slot, weights)
         return True
+
+    def _slot_lora(self, block_site: str, slot: int) -> AdapterWeights:
+        """One slot's q/v LoRA tensors of a block, as unbatched weights (to fuse them). The
+        names per block are found once per pool: scanning every stacked tensor for each of
+        a dozen blocks was a third of a cold adapter's first batch."""
+        names = self._lora_names.get(block_site)
+        if names is None:
+            names = self._lora_names[block_site] = [
+                n for n in self.stacked.tensors if n.startswith((f"{block_site}.q.lora.", f"{block_site}.v.lora."))]
+        return AdapterWeights({n: self.stacked.tensors[n][slot] for n in names})
 
     def _join(self, key, slot: int, weights: AdapterWeights) -> None:
         self.keys.append(key)
@@ -337,9 +348,3 @@ def _uses_of(w: AdapterWeights | None) -> tuple[set, set, set]:
 def _shapes_of(w: AdapterWeights) -> dict[str, tuple[int, ...]]:
     return {name: tuple(t.shape) for name, t in w.tensors.items()}
 
-
-def _slot_view(stacked: AdapterWeights, block_site: str, slot: int) -> AdapterWeights:
-    """One slot's q/v LoRA tensors of a block, as unbatched weights (to fuse them)."""
-    names = {n: t[slot] for n, t in stacked.tensors.items()
-             if n.startswith((f"{block_site}.q.lora.", f"{block_site}.v.lora."))}
-    return AdapterWeights(names)

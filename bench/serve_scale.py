@@ -81,18 +81,21 @@ class Clients:
         self.lock = threading.Lock()
         self.failures: list[str] = []
 
-    def step(self, adapter: str, session: str, step: int) -> float | None:
-        """One request; -> its round trip in ms, or None (a failure, recorded)."""
+    def step(self, adapter: str, session: str, step: int, replies: list | None = None) -> float | None:
+        """One request; -> its round trip in ms, or None (a failure, recorded). The reply is
+        appended to `replies` if given (its server-side queue and compute times)."""
         images, state = self.obs[(step + len(session)) % len(self.obs)]
         req = ActRequest(adapter, session, step, images, state, INSTRUCTION, reset=step == 0,
                          client_time_ns=time.time_ns())
         start = time.perf_counter()
         try:
-            self.client.act(req, timeout_s=10.0)
+            reply = self.client.act(req, timeout_s=10.0)
         except PolicyError as exc:
             with self.lock:
                 self.failures.append(f"{adapter}: {exc}"[:200])
             return None
+        if replies is not None:
+            replies.append(reply)
         return (time.perf_counter() - start) * 1000
 
     def loop(self, pick, stop: threading.Event, out: list, episode_steps: int = 20) -> None:
@@ -154,7 +157,7 @@ def cold_phase(clients: Clients, ids: list[str], warm: list[str], n_cold: int = 
         t.start()
     time.sleep(3.0)
     burst_start = time.perf_counter()
-    cold_ms, queue = [], list(ids[:n_cold])
+    cold_ms, cold_replies, queue = [], [], list(ids[:n_cold])
     lock = threading.Lock()
 
     def burst() -> None:
@@ -163,7 +166,7 @@ def cold_phase(clients: Clients, ids: list[str], warm: list[str], n_cold: int = 
                 if not queue:
                     return
                 adapter = queue.pop(0)
-            ms = clients.step(adapter, uuid.uuid4().hex[:12], 0)
+            ms = clients.step(adapter, uuid.uuid4().hex[:12], 0, cold_replies)
             if ms is not None:
                 with lock:
                     cold_ms.append(ms)
@@ -183,7 +186,11 @@ def cold_phase(clients: Clients, ids: list[str], warm: list[str], n_cold: int = 
     out = {"cold_p50_ms": round(pct(cold_ms, 0.5), 1), "cold_p99_ms": round(pct(cold_ms, 0.99), 1),
            "cold_loads": len(cold_ms), "cold_burst_s": round(burst_end - burst_start, 2),
            "other_p99_before_ms": round(pct(before, 0.99), 1), "other_p99_during_ms": round(pct(during, 0.99), 1),
-           "other_p50_before_ms": round(pct(before, 0.5), 1), "other_p50_during_ms": round(pct(during, 0.5), 1)}
+           "other_p50_before_ms": round(pct(before, 0.5), 1), "other_p50_during_ms": round(pct(during, 0.5), 1),
+           # where a cold request's time went, server-side: waiting (its load, then a batch) and its batch
+           "cold_queue_p50_ms": round(pct([r.queue_ms for r in cold_replies], 0.5), 1),
+           "cold_compute_p50_ms": round(pct([r.compute_ms for r in cold_replies], 0.5), 1),
+           "cold_batch_p50": pct([r.batch_size for r in cold_replies], 0.5)}
     out["other_p99_ratio"] = round(out["other_p99_during_ms"] / out["other_p99_before_ms"], 2)
     say(f"cold first requests: p50 {out['cold_p50_ms']} ms, p99 {out['cold_p99_ms']} ms; 4 other clients' p99 "
         f"{out['other_p99_before_ms']} -> {out['other_p99_during_ms']} ms during the burst")
@@ -270,6 +277,8 @@ def run(args: argparse.Namespace) -> dict:
         say(f"healthy {healthy_s:.2f} s after start, {result['listed']} adapters listed")
         clients = Clients(client, client.health()["image_size"])
         result.update(cold_phase(clients, ids[100:], ids[:4]))
+        loads = [r["load_ms"] for r in client.all_adapters() if r["id"] in set(ids[100:150]) and r.get("load_ms")]
+        result["cold_load_p50_ms"] = round(pct(loads, 0.5), 1)   # the loader thread's part (file to prepared)
         zipf_ids = ids[200:200 + args.zipf_adapters]
         result.update(zipf_phase(clients, zipf_ids, args.runs, args.seconds))
         say(f"zipf over single: {result['zipf_over_single']} ({result['zipf_loads']} loads, "
