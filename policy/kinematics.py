@@ -28,25 +28,32 @@ FK_FEATURES = 12  # flange position (3) + rotation matrix (9), in the robot base
 FK_POSITION_FEATURES = 3
 
 
-def _dh(q: torch.Tensor, a: float, d: float, alpha: float) -> torch.Tensor:
-    """(N,) joint angles -> (N, 4, 4) modified-DH link transforms."""
+_A = torch.tensor([a for a, _, _ in PANDA_DH], dtype=torch.float64)
+_D = torch.tensor([d for _, d, _ in PANDA_DH], dtype=torch.float64)
+_CA = torch.tensor([math.cos(alpha) for _, _, alpha in PANDA_DH], dtype=torch.float64)
+_SA = torch.tensor([math.sin(alpha) for _, _, alpha in PANDA_DH], dtype=torch.float64)
+
+
+def _links(q: torch.Tensor) -> torch.Tensor:
+    """(N, 7) joint angles -> (N, 7, 4, 4) modified-DH link transforms, all in one go (a
+    served step computes this for one state: per-link small ops cost about 1 ms of a 9 ms step)."""
     c, s = torch.cos(q), torch.sin(q)
-    ca, sa = math.cos(alpha), math.sin(alpha)
+    a, d, ca, sa = (t.to(q.dtype) for t in (_A, _D, _CA, _SA))
     zero, one = torch.zeros_like(q), torch.ones_like(q)
-    rows = [torch.stack([c, -s, zero, zero + a], -1),
-            torch.stack([s * ca, c * ca, zero - sa, zero - d * sa], -1),
-            torch.stack([s * sa, c * sa, zero + ca, zero + d * ca], -1),
-            torch.stack([zero, zero, zero, one], -1)]
-    return torch.stack(rows, -2)
+    return torch.stack([c, -s, zero, zero + a,
+                        s * ca, c * ca, zero - sa, zero - d * sa,
+                        s * sa, c * sa, zero + ca, zero + d * ca,
+                        zero, zero, zero, one], -1).view(*q.shape, 4, 4)
 
 
 def panda_flange_pose(joints: torch.Tensor) -> torch.Tensor:
     """joints (..., 7) radians -> (..., 4, 4) flange pose in the robot base frame."""
     shape = joints.shape[:-1]
     q = joints.reshape(-1, 7).to(torch.float64 if joints.dtype == torch.float64 else torch.float32)
+    links = _links(q)
     pose = torch.eye(4, dtype=q.dtype, device=q.device).expand(q.shape[0], 4, 4)
-    for i, (a, d, alpha) in enumerate(PANDA_DH):
-        pose = pose @ _dh(q[:, i], a, d, alpha)
+    for i in range(len(PANDA_DH)):
+        pose = pose @ links[:, i]
     flange = torch.eye(4, dtype=q.dtype, device=q.device)
     flange[2, 3] = FLANGE_D
     return (pose @ flange).reshape(*shape, 4, 4)
