@@ -298,3 +298,18 @@ def test_bf16_autocast_only_where_the_cpu_has_native_bf16(native, monkeypatch):
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     assert bf16_helps(preset("paper"), torch.device("cpu")) is native   # emulated bf16: 6.6x slower steps here
     assert bf16_helps(preset("small"), torch.device("cpu")) is False    # too narrow to gain either way
+
+
+def test_quickstart_report_names_only_files_that_exist(tmp_path):
+    from types import SimpleNamespace
+
+    from trainer.quickstart_report import format_report
+
+    base = tmp_path / "base" / "base.safetensors"
+    base.parent.mkdir()
+    plan = SimpleNamespace(timings={"demos": 1.0}, work=tmp_path, base=base, adapters=tmp_path / "adapters",
+                           versions=tmp_path / "versions")
+    live = {"timeline": [], "summary": None, "rounds": [], "serve_events": [], "mcap_dir": tmp_path / "episodes"}
+    assert "base's training" not in format_report(plan, live)   # a base without its training record
+    (base.parent / "pretrain.json").write_text("{}")
+    assert f"base's training  {base.parent / 'pretrain.json'}" in format_report(plan, live)

@@ -69,6 +69,8 @@ def format_report(plan, live: dict) -> str:
               f"  demonstrations   {plan.work / 'demos'}",
               f"  base             {plan.base}",
               f"  adapters         {plan.adapters} (versions kept in {plan.versions})",
-              f"  episodes (MCAP)  {live['mcap_dir']}  (tail-sim inspect FILE, tail-sim video FILE --out F.gif)",
-              f"  training plots   {plan.base.parent}"]
+              f"  episodes (MCAP)  {live['mcap_dir']}  (tail-sim inspect FILE, tail-sim video FILE --out F.gif)"]
+    record = plan.base.parent / "pretrain.json"   # the base's per-epoch losses and action errors
+    if record.is_file():
+        lines.append(f"  base's training  {record}")
     return "\n".join(lines)
