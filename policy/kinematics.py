@@ -38,7 +38,7 @@ def _links(q: torch.Tensor) -> torch.Tensor:
     """(N, 7) joint angles -> (N, 7, 4, 4) modified-DH link transforms, all in one go (a
     served step computes this for one state: per-link small ops cost about 1 ms of a 9 ms step)."""
     c, s = torch.cos(q), torch.sin(q)
-    a, d, ca, sa = (t.to(q.dtype) for t in (_A, _D, _CA, _SA))
+    a, d, ca, sa = (t.to(q) for t in (_A, _D, _CA, _SA))   # q's dtype and device (a state on the GPU)
     zero, one = torch.zeros_like(q), torch.ones_like(q)
     return torch.stack([c, -s, zero, zero + a,
                         s * ca, c * ca, zero - sa, zero - d * sa,

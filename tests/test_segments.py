@@ -113,6 +113,8 @@ def test_forward_kinematics_of_the_panda():
     q = torch.randn(5, 7, dtype=torch.float64)
     rot = panda_flange_pose(q)[:, :3, :3]
     np.testing.assert_allclose((rot @ rot.transpose(1, 2)).numpy(), np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-9)
+    # the link constants follow the joints' device (a state on the GPU; 'meta' stands in for it here)
+    assert panda_flange_pose(torch.zeros(3, 7, device="meta")).shape == (3, 4, 4)
 
 
 def test_state_features_without_the_flange_rotation():
