@@ -192,6 +192,9 @@ def cold_phase(clients: Clients, ids: list[str], warm: list[str], n_cold: int = 
            "cold_compute_p50_ms": round(pct([r.compute_ms for r in cold_replies], 0.5), 1),
            "cold_batch_p50": pct([r.batch_size for r in cold_replies], 0.5)}
     out["other_p99_ratio"] = round(out["other_p99_during_ms"] / out["other_p99_before_ms"], 2)
+    cold = set(ids[:n_cold])   # the loader thread's part of each (file read to prepared), as the server timed it
+    out["cold_load_p50_ms"] = round(pct([r["load_ms"] for r in clients.client.all_adapters()
+                                         if r["id"] in cold and r.get("load_ms")], 0.5), 1)
     say(f"cold first requests: p50 {out['cold_p50_ms']} ms, p99 {out['cold_p99_ms']} ms; 4 other clients' p99 "
         f"{out['other_p99_before_ms']} -> {out['other_p99_during_ms']} ms during the burst")
     return out
@@ -277,8 +280,6 @@ def run(args: argparse.Namespace) -> dict:
         say(f"healthy {healthy_s:.2f} s after start, {result['listed']} adapters listed")
         clients = Clients(client, client.health()["image_size"])
         result.update(cold_phase(clients, ids[100:], ids[:4]))
-        loads = [r["load_ms"] for r in client.all_adapters() if r["id"] in set(ids[100:150]) and r.get("load_ms")]
-        result["cold_load_p50_ms"] = round(pct(loads, 0.5), 1)   # the loader thread's part (file to prepared)
         zipf_ids = ids[200:200 + args.zipf_adapters]
         result.update(zipf_phase(clients, zipf_ids, args.runs, args.seconds))
         say(f"zipf over single: {result['zipf_over_single']} ({result['zipf_loads']} loads, "
