@@ -123,3 +123,28 @@ def test_continual_with_simulation_reevaluates_earlier_adapters(setup):
     best = e2 if prog["history"][0]["best_epoch"] == 2 else e1  # the evaluation that gave F_0
     assert backward[0]["actions_sha256"] == best["actions_sha256"], (backward, best)  # the re-run acted identically
     assert results["methods"]["fft"]["fwt"] is not None
+
+
+def test_er_taking_ffts_first_stage_ends_where_er_training_it_ends(setup):
+    """--share-first-stage: ER's first stage (nothing to replay yet) is FFT's; taking it from
+    OUT/fft gives the kept models of an ER run that trains it itself, and a donor trained
+    with another recipe is refused."""
+    root, base = setup
+    own, shared = root / "er-own", root / "er-shared"
+    for out, methods, extra in ((own, "fft,er", ()), (shared, "fft,er", ("--share-first-stage",))):
+        cmd = [a if a != "lora,fft" else methods for a in _continual(root, base, out, "--eval-episodes", "0", *extra)]
+        res = subprocess.run(cmd, env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+    a, b = _kept(own), _kept(shared)
+    assert a.keys() == b.keys() and any(k.startswith("er/goal/") for k in a)
+    assert all(torch.equal(a[k], b[k]) for k in a)  # stage 0 taken, stage 1 trained from it: the same weights
+    stage0 = json.loads((shared / "er" / "progress.json").read_text())["history"][0]
+    assert stage0["taken_from"] == "fft"
+    own0 = json.loads((own / "er" / "progress.json").read_text())["history"][0]
+    assert stage0["train_loss"] == own0["train_loss"] and "taken_from" not in own0
+    # a third run whose recipe differs from the FFT run already in the folder is refused, in one line
+    bad = [a if a != "lora,fft" else "er" for a in _continual(root, base, shared, "--eval-episodes", "0",
+                                                              "--share-first-stage", "--lr", "3e-4")]
+    (shared / "er" / "progress.json").unlink()
+    res = subprocess.run(bad, env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0 and "drop --share-first-stage" in res.stderr, res.stderr[-2000:]

@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "object layouts from the benchmark's placement sampler, seeded by --seed")
     p.add_argument("--packnet-finetune-epochs", type=int, default=None,
                    help="PackNet: epochs of fine-tuning after each pruning (default: a fifth of --epochs)")
+    p.add_argument("--share-first-stage", action="store_true",
+                   help="ER: take FFT's first stage (the same training: nothing to replay yet) from OUT/fft "
+                        "instead of training it again; waits for it while an FFT run beside this one trains it")
     _train_args(p, epochs=100)
     return ap
 
@@ -222,7 +225,7 @@ def _run(args) -> int:
             cc = ContinualConfig(suites=suites, methods=parse_methods(args.methods), data=args.data, out=out, base=base,
                                  train=_train_config(args), data_cfg=_data_config(args), eval_every=args.eval_every,
                                  eval_episodes=args.eval_episodes, packnet_finetune_epochs=args.packnet_finetune_epochs,
-                                 eval_placements=args.eval_placements)
+                                 eval_placements=args.eval_placements, share_first_stage=args.share_first_stage)
             results = run_continual(cc, info, args.workers, args.episode_steps, args.fast_render,
                                     lambda m: commands.log(info, m))
             if info.is_main:

@@ -16,6 +16,7 @@ eval/ (the weights under evaluation); state/ (resume state, method state per sta
 """
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite, train
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import TrainConfig
-from trainer.methods import MethodSpec
+from trainer.methods import MethodSpec, parse_method
 from trainer.stage import Stage, train_stage
 
 LOG = tool_logger("tail-train")  # the same logger as trainer.commands'
@@ -54,6 +55,14 @@ class ContinualConfig:
     eval_episodes: int = 8          # 0: no simulation; keep the lowest validation loss instead
     packnet_finetune_epochs: int | None = None
     eval_placements: str = "held-out"  # or "sampled": fresh seeded layouts (any number of episodes)
+    share_first_stage: bool = False  # ER takes FFT's first stage from OUT/fft (see FIRST_STAGE_OF)
+
+
+# ER's first stage has nothing to replay yet: it trains exactly as FFT's first stage (the same
+# seed, batches, augmentation and recipe; their logged losses match to the last digit). With
+# share_first_stage it takes FFT's kept model and evaluations instead of training them again.
+FIRST_STAGE_OF = {"er": "fft"}
+FIRST_STAGE_POLL_S = 30.0
 
 
 @dataclass
@@ -177,12 +186,47 @@ class MethodRun:
         model.to(self.info.device)
         ewc = OnlineEWC() if self.spec.name == "ewc" else None
         packnet = PackNet(model) if self.spec.name == "packnet" else None
+        if self.cc.share_first_stage and self.spec.name in FIRST_STAGE_OF and not prog["history"] \
+                and prog["stage"] is None:
+            self._take_first_stage(prog, FIRST_STAGE_OF[self.spec.name])
         for k, suite in enumerate(self.cc.suites):
             if k < len(prog["history"]):
                 continue
             self._start_of_stage(k, model, ewc, packnet)
             self._run_stage(k, suite, model, prog, ewc, packnet)
         return prog
+
+    def _take_first_stage(self, prog: dict, donor_name: str) -> None:
+        """Stage 0 from `donor_name`'s run in the same output folder: its kept model and its
+        evaluations (relabelled, marked `taken_from`). Waits while a run beside this one is
+        still training it; refuses a donor trained with another recipe."""
+        donor = MethodRun(self.cc, parse_method(donor_name), self.info, self.data, None)
+        waited = False
+        while True:
+            dprog = donor.load_progress() if donor.progress_path.exists() else None
+            if dprog is not None and dprog.get("history"):
+                break
+            if not waited:
+                LOG.info(f"  {self.spec.name}: waiting for {donor_name}'s first stage in {donor.progress_path} "
+                         f"(it trains the same; --share-first-stage)")
+                waited = True
+            time.sleep(FIRST_STAGE_POLL_S)
+        theirs, ours = dict(dprog.get("recipe") or {}), self.recipe()
+        if theirs != ours:
+            raise art.StateError(f"{donor.progress_path}: {donor_name}'s first stage was trained with {theirs}, "
+                                 f"this run's recipe is {ours}; drop --share-first-stage or use the same settings")
+        suite = self.cc.suites[0]
+        stage = copy.deepcopy(dprog["history"][0])
+        for e in stage.get("evals", []):
+            e["policy"] = e["policy"].replace(f"{donor_name}/", f"{self.spec.name}/", 1)
+        stage.update(taken_from=donor_name, state_file=None)
+        if self.info.is_main:
+            atomic_copy(donor.kept_path(suite), self.kept_path(suite))
+        prog["history"].append(stage)
+        self.save_progress(prog)
+        barrier(self.info)
+        LOG.info(f"  {self.spec.name}: first stage ({suite}) taken from {donor_name}: "
+                 f"{stage['best']} success, kept model {self.kept_path(suite)}")
 
     def _start_of_stage(self, k: int, model, ewc, packnet) -> None:
         """Whole-model methods continue from the previous stage's kept model and method state."""
@@ -348,6 +392,7 @@ def run_continual(cc: ContinualConfig, info: DistInfo, workers: int = 1, eval_ma
               "batch_size": cc.train.batch_size, "lr": cc.train.lr, "adapter_lr": cc.train.adapter_lr,
               "eval_every": cc.eval_every, "eval_episodes": cc.eval_episodes,
               "eval_max_steps": eval_max_steps, "seed": cc.train.seed, "base": str(cc.base),
+              "share_first_stage": cc.share_first_stage,
               "tasks_per_suite": {s: [t.name for t in d.tasks] for s, d in data.items()},
               "train_demos_per_task": cc.data_cfg.max_demos or cc.data_cfg.train_demos, "world_size": info.world}
     progress: dict[str, dict] = {}
