@@ -32,7 +32,7 @@ def sliding_window_actions(model, images, state, ids) -> torch.Tensor:
 
 def test_segment_batch_equals_sliding_window_serving(tmp_path):
     model = tiny_model(**SMALL_LIKE)
-    path = write_task_file(tmp_path / "s" / "t_demo.hdf5", "put the bowl on the plate", n_demos=3, steps=30,
+    write_task_file(tmp_path / "s" / "t_demo.hdf5", "put the bowl on the plate", n_demos=3, steps=30,
                            image_size=32, seed=4)
     cfg = DataConfig(train_demos=3, val_demos=0)
     tasks = load_suite(tmp_path, "s", cfg)

@@ -171,7 +171,7 @@ class Clearance:
         return int((self._distances(point, axis, opening) < 0.005).sum())
 
     def _distances(self, point: np.ndarray, axis: np.ndarray, opening: float) -> np.ndarray:
-        s, m, d = self.scene, self.scene.m, self.scene.d
+        m, d = self.scene.m, self.scene.d
         across = np.array([-axis[1], axis[0], 0.0])
         samples = []
         for side in (-1.0, 1.0):
