@@ -15,7 +15,7 @@ OUT=${1:?usage: continual.sh OUT_DIR}
 TT=${TAIL_TRAIN:-.venv/bin/tail-train}
 COMMON=(--suites goal,spatial,object --data data/learning --base results/learning/base.safetensors
         --out-dir "$OUT" --epochs 10 --eval-every 10 --eval-episodes 10 --workers 1 --fast-render
-        --lr 3e-4 --adapter-lr 2e-3 --threads 1 --augment-geometry none --val-demos 4 --no-progress)
+        --lr 3e-4 --adapter-lr 2e-3 --threads 1 --augment-geometry shift --val-demos 4 --no-progress)
 mkdir -p "$OUT"
 start=$(date +%s)
 echo "start $(date -u +%FT%TZ)"
