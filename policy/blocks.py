@@ -38,6 +38,20 @@ def bmm_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torc
     return y if b is None else y + b[:, None, :]
 
 
+def weights_key(params: list[tuple[dict, str]]) -> list[tuple]:
+    """What tells that weights are still the ones an inference form was built from: each
+    (module's parameter dict, name)'s current tensor, its storage and in-place version (an
+    optimiser step or a load bumps the version; `.data =` and a dtype cast move the storage;
+    a load with assign=True puts another tensor there). Checked on every gradient-free
+    forward, so read straight from the dicts: the serving step runs it for a dozen blocks."""
+    return [(id(t), t.data_ptr(), t._version) for t in (d[name] for d, name in params)]
+
+
+def params_of(*modules: nn.Module) -> list[tuple[dict, str]]:
+    """(parameter dict, name) of each module's weight and bias, for weights_key."""
+    return [(m._parameters, name) for m in modules for name in ("weight", "bias")]
+
+
 class FrozenLinear:
     """y = x W^T + b for gradient-free forwards, with W kept in the layout fastest for its dtype.
 
@@ -78,27 +92,25 @@ class Attention(nn.Module):
         self.k_proj = nn.Linear(width, width)
         self.v_proj = nn.Linear(width, width)
         self.out_proj = nn.Linear(width, width)
-        self._qkv: tuple | None = None  # (fused q/k/v, out projection, key) for inference, see fuse_qkv
+        self._qkv: tuple | None = None  # (fused q/k/v, out projection, params, key) for inference, see fuse_qkv
 
     # -- inference: one (3C, C) projection instead of three --------------------------------
-    def _qkv_key(self) -> tuple:
-        return tuple((p.data_ptr(), p._version, p.dtype) for m in (self.q_proj, self.k_proj, self.v_proj)
-                     for p in (m.weight, m.bias))
-
     @torch.no_grad()
     def fuse_qkv(self) -> None:
         """Keep q/k/v weights concatenated for gradient-free forwards (serving).
 
-        Used only while autograd is off and the three projections are unchanged since
-        (data pointer, version counter, dtype), so training never sees a stale copy."""
+        Used only while autograd is off and the projections are unchanged since (see
+        weights_key), so training never sees a stale copy."""
         mods = (self.q_proj, self.k_proj, self.v_proj)
         qkv = FrozenLinear(torch.cat([m.weight for m in mods]), torch.cat([m.bias for m in mods]))
-        self._qkv = (qkv, FrozenLinear(self.out_proj.weight, self.out_proj.bias), self._qkv_key())
+        params = params_of(*mods, self.out_proj)
+        self._qkv = (qkv, FrozenLinear(self.out_proj.weight, self.out_proj.bias), params, weights_key(params))
 
     def _fused(self) -> tuple | None:
-        if self._qkv is None or torch.is_grad_enabled() or self._qkv[2] != self._qkv_key():
+        fused = self._qkv
+        if fused is None or torch.is_grad_enabled() or weights_key(fused[2]) != fused[3]:
             return None
-        return self._qkv
+        return fused
 
     def forward(self, x: torch.Tensor, causal: bool, adapter=None, queries: int | None = None) -> torch.Tensor:
         """x (B, N, C) -> (B, N, C); with `queries` = n, only the first n positions' outputs
@@ -167,16 +179,13 @@ class Block(nn.Module):
         self._mlp: tuple | None = None  # inference form of the feed-forward, see prepare_inference
 
     # -- inference (serving): fused q/k/v, one-kernel activation, no module dispatch ---------
-    def _mlp_key(self) -> tuple:
-        return tuple((p.data_ptr(), p._version, p.dtype) for p in (self.fc1.weight, self.fc1.bias, self.fc2.weight))
-
     @torch.no_grad()
     def prepare_inference(self) -> None:
         """Keep gradient-free forwards' weights in a faster form (what tail-serve calls on its
         frozen base): q/k/v concatenated, and for quick_gelu the 1.702 folded into fc1 and
         fc2, so x * sigmoid(1.702 x) becomes silu(1.702 x) / 1.702, one kernel instead of
         three. Used only while autograd is off, in eval mode, and while the weights are the
-        ones prepared (data pointer, version counter, dtype); otherwise the plain path."""
+        ones prepared (weights_key); otherwise the plain path."""
         self.self_attn.fuse_qkv()
         w1, b1, w2 = self.fc1.weight, self.fc1.bias, self.fc2.weight
         if self.act_name == "quick_gelu":
@@ -185,12 +194,14 @@ class Block(nn.Module):
             act = F.silu
         else:
             act = self.act
-        self._mlp = (FrozenLinear(w1, b1), FrozenLinear(w2, self.fc2.bias), act, self._mlp_key())
+        params = params_of(self.fc1, self.fc2)
+        self._mlp = (FrozenLinear(w1, b1), FrozenLinear(w2, self.fc2.bias), act, params, weights_key(params))
 
     def _fast(self) -> tuple | None:
-        if self._mlp is None or self.training or torch.is_grad_enabled() or self._mlp[3] != self._mlp_key():
+        fast = self._mlp
+        if fast is None or self.training or torch.is_grad_enabled() or weights_key(fast[3]) != fast[4]:
             return None
-        return self._mlp
+        return fast
 
     def forward(self, x: torch.Tensor, causal: bool, adapter=None, queries: int | None = None) -> torch.Tensor:
         """queries = n: only the first n positions' outputs (B, n, C), e.g. a last block whose
@@ -217,7 +228,7 @@ class Block(nn.Module):
         if adapter is not None:
             y = adapter.sequential(f"{self.site}.attn_out", y)
         x = x + y
-        fc1, fc2, act, _ = fast
+        fc1, fc2, act = fast[:3]
         y = fc2(act(fc1(F.layer_norm(x, ln2.normalized_shape, ln2.weight, ln2.bias, ln2.eps))))
         if adapter is not None:
             y = adapter.sequential(f"{self.site}.ffn_out", y)

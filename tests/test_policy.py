@@ -55,6 +55,35 @@ def test_step_by_step_equals_whole_window():
     assert (window - steps).abs().max() < 1e-5
 
 
+@pytest.mark.parametrize("change", ["in place", "load with assign", "data replaced"])
+def test_inference_form_is_left_once_the_weights_change(change):
+    """Blocks prepared for serving (fused q/k/v, folded activation) compute with the weights
+    they were prepared from only while those are unchanged: after any way of changing them,
+    the forward equals a model that was never prepared."""
+    from policy.blocks import Block
+
+    m, plain = tiny_model(), tiny_model()
+    b = tiny_batch(m)
+    for mod in m.modules():
+        if isinstance(mod, Block):
+            mod.prepare_inference()
+    with torch.no_grad():
+        before = m(b).means
+        assert (before - plain(b).means).abs().max() < 1e-5
+        for model in (m, plain):   # the same change on both
+            block = model.decoder.h[0]
+            w = block.fc2.weight
+            if change == "in place":
+                w.mul_(3.0)
+                block.self_attn.q_proj.bias.add_(0.5)
+            elif change == "load with assign":
+                block.fc2.load_state_dict({"weight": w * 3.0, "bias": block.fc2.bias + 0.5}, assign=True)
+            else:
+                block.self_attn.v_proj.weight.data = block.self_attn.v_proj.weight.data * 3.0
+        after, reference = m(b).means, plain(b).means
+    assert (after - before).abs().max() > 1e-3          # the change reaches the output
+    assert (after - reference).abs().max() < 1e-5
+
 def test_byte_level_tokenizer_is_offline_and_stable():
     tok = CLIPTokenizer.byte_level()
     ids = tok.encode("Put the bowl on the plate.")
