@@ -18,6 +18,7 @@ prefixes are `...prefix.kv`, with `...prefix.mask` when batched), `fusion.<p>` a
 from __future__ import annotations
 
 import copy
+import functools
 from collections import defaultdict
 
 import torch
@@ -27,6 +28,7 @@ from adapters.base import get_kind, kinds_of_style, merged_weight
 MODULE_PREFIXES = ("fusion.", "head.")
 
 
+@functools.lru_cache(maxsize=8192)   # a fleet's names are few (hundreds), parsed for every view of every slot
 def split_name(name: str) -> tuple[str, str, str]:
     """'vision.3.q.lora.A' -> ('vision.3.q', 'lora', 'A')."""
     parts = name.split(".")
@@ -227,9 +229,14 @@ def stack_adapters(model, adapters: list[AdapterWeights | None]) -> AdapterWeigh
         for param in params:
             shapes = [s[param].shape for s in slices if s is not None]
             full = tuple(max(dims) for dims in zip(*shapes)) if shapes[0] else ()
-            stacked = [(_pad_to(s[param].to(dtype), full) if s is not None else torch.zeros(full, dtype=dtype, device=device))
-                       for s in slices]
-            out[f"{key}.{param}"] = torch.stack(stacked)
+            # zeros, then each present slice copied in: rows without this tensor (the base,
+            # free pool slots) and padding cost nothing (a pool of 32 small-preset adapters
+            # has ~300 tensors a slot)
+            stacked = out[f"{key}.{param}"] = torch.zeros((len(adapters), *full), dtype=dtype, device=device)
+            for i, s in enumerate(slices):
+                if s is not None:
+                    t = s[param]
+                    (stacked[i] if tuple(t.shape) == full else stacked[i][tuple(slice(0, n) for n in t.shape)]).copy_(t)
         if get_kind(kind).style == "prefix":  # a keep-mask over the padded prefix positions
             n_max = out[f"{key}.kv"].shape[1]
             mask = torch.zeros(len(adapters), n_max, dtype=torch.bool, device=device)

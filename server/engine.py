@@ -212,8 +212,10 @@ class Engine:
             self._merged.pop(k, None)     # (its views would keep the old pool alive)
             self.unpool(*k)               # not in the new pool: no longer resident
         layout = pool.layout_of() if pool is not None else None
-        # the stacked pool's size is fixed at build: as many slots as its MiB allow
-        per_slot = max(1, slot_bytes(list(members.values()) + ([layout] if layout is not None else [])))
+        # the stacked pool's size is fixed at build: as many slots as its MiB allow (the old
+        # layout already spans the shapes of the members it holds: only newcomers are read)
+        newcomers = [w for k, w in members.items() if pool is None or k not in pool]
+        per_slot = max(1, slot_bytes(newcomers + ([layout] if layout is not None else [])))
         slots = min(self._pool_capacity, self._pool_bytes // per_slot - 2)   # - the base's slot and the layout's
         self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
         self._pool_members = OrderedDict((k, None) for k in members)
