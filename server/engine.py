@@ -53,7 +53,7 @@ class Engine:
 
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
-                 merge_mb: float = 256.0):
+                 merge_mb: float = 256.0, background_builds: bool = True):
         """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
         of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;
         the least recently used leave it first (the store's own --max-adapters and
@@ -61,7 +61,10 @@ class Engine:
         merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
         (single-adapter batches, e.g. one client: one matmul per projection instead of
         three); the most recently used versions that fit (at most MAX_MERGED) are kept merged, the rest run the
-        LoRA factors beside the base weights (same results within float rounding)."""
+        LoRA factors beside the base weights (same results within float rounding).
+        background_builds: a pool rebuild (a version whose tensors the pool's layout lacks)
+        runs on a thread of its own while such versions' rows run apart (server.pool_build);
+        False: in line, the batch waiting for it."""
         from policy.blocks import Block
 
         self.model = model.eval()
@@ -80,6 +83,10 @@ class Engine:
         self._pool_bytes = int(pool_mb * 2**20)
         self.pool_builds = 0
         self.pool_assigns = 0
+        self.background_builds = background_builds
+        self._build = None                # server.pool_build.PoolBuild in flight, or None
+        self._build_worker = None         # the thread builds run on, started with the first
+        self.rows_apart = 0               # rows run apart while a build was due or in flight
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
         # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
@@ -120,6 +127,8 @@ class Engine:
         """Drop every cached form of one adapter version (it was taken out of service)."""
         key = (adapter_id, version)
         self._merged.pop(key, None)
+        if self._build is not None:
+            self._build.released.add(key)
         if self._pool_members.pop(key, None) is not None or (self._pool is not None and key in self._pool):
             self._pool = None
             self._stacks.clear()
@@ -176,6 +185,8 @@ class Engine:
         stacked pool's memory is fixed; nothing here keeps the version's own tensors alive)."""
         key = (adapter_id, version)
         self._merged.pop(key, None)
+        if self._build is not None:
+            self._build.released.add(key)
         if self._pool_members.pop(key, None) is not None and self._pool is not None:
             self._pool.release(key)
 
@@ -184,7 +195,7 @@ class Engine:
         free slot or the least recently used member's (adapters.pool: about a millisecond);
         the pool is built anew (all members stacked) only when its layout cannot hold it.
         Every needed version ends up held by the store as views of its slot (`adopt`)."""
-        from adapters.pool import AdapterPool, slot_bytes
+        from adapters.pool import AdapterPool
 
         for k in needed:
             if k not in self._pool_members:   # a member already has its weights (views of its slot)
@@ -198,31 +209,112 @@ class Engine:
             self._stacks.clear()          # cached views may have gathered a reassigned slot
             self._adopt(pool, needed)
             return pool
+        members, free_slots, layout = self._plan(self._pool_members, needed)
+        for k in [k for k in self._pool_members if k not in members]:
+            self._merged.pop(k, None)     # (its views would keep the old pool alive)
+            self.unpool(*k)               # not in the new pool: no longer resident
+        self._pool = AdapterPool(self.model, dict(members), free_slots=free_slots, layout=layout)
+        self._pool_members = OrderedDict((k, None) for k in members)
+        self._stacks.clear()              # views of the old pool would keep it alive
+        self.pool_builds += 1
+        self._adopt(self._pool, dict(members))   # every member now lives in the new pool only
+        return self._pool
+
+    def _plan(self, candidates: OrderedDict, needed) -> tuple[OrderedDict, int, object]:
+        """A new pool that holds `needed`: (members, free slots, layout). Members are the most
+        recently used of `candidates` ((id, version) -> weights, least recent first) within
+        the pool's count and MiB, older versions of an adapter left out."""
+        from adapters.pool import slot_bytes
+
         newest = {}
-        for adapter_id, version in self._pool_members:
+        for adapter_id, version in candidates:
             newest[adapter_id] = max(version, newest.get(adapter_id, version))
-        members = OrderedDict((k, w) for k, w in self._pool_members.items()
+        members = OrderedDict((k, w) for k, w in candidates.items()
                               if k in needed or k[1] == newest[k[0]])   # older versions leave the pool
         total = sum(w.nbytes for w in members.values())
         while ((len(members) > self._pool_capacity or total > self._pool_bytes)
                and any(k not in needed for k in members)):
             oldest = next(k for k in members if k not in needed)
             total -= members.pop(oldest).nbytes
-        for k in [k for k in self._pool_members if k not in members]:
-            self._merged.pop(k, None)     # (its views would keep the old pool alive)
-            self.unpool(*k)               # not in the new pool: no longer resident
+        pool = self._pool
         layout = pool.layout_of() if pool is not None else None
         # the stacked pool's size is fixed at build: as many slots as its MiB allow (the old
         # layout already spans the shapes of the members it holds: only newcomers are read)
         newcomers = [w for k, w in members.items() if pool is None or k not in pool]
         per_slot = max(1, slot_bytes(newcomers + ([layout] if layout is not None else [])))
         slots = min(self._pool_capacity, self._pool_bytes // per_slot - 2)   # - the base's slot and the layout's
-        self._pool = AdapterPool(self.model, dict(members), free_slots=max(0, slots - len(members)), layout=layout)
-        self._pool_members = OrderedDict((k, None) for k in members)
-        self._stacks.clear()              # views of the old pool would keep it alive
+        return members, max(0, slots - len(members)), layout
+
+    # ---------------------------------------------------------------- rebuilds off the loop
+    def _apart(self, works: list[Work]) -> set:
+        """Versions of this mixed batch that the pool cannot take before a rebuild (its layout
+        lacks their tensors): a build starts in the background if none is in flight, and
+        their rows run apart meanwhile. Empty when the pool takes every row (or rebuilds in
+        line: no pool yet, or background builds off)."""
+        pool = self._pool
+        if not self.background_builds or pool is None:
+            return set()
+        needed = {(w.entry.adapter_id, w.entry.version): w.entry.weights for w in works}
+        if len(needed) < 2:
+            return set()            # one adapter: no pool involved
+        unfit = {k for k, wt in needed.items() if wt is not None and k not in pool and not pool.fits(wt)}
+        if unfit and self._build is None:
+            from server.pool_build import PoolBuild, build_worker
+
+            candidates = OrderedDict(self._pool_members)
+            for k, wt in needed.items():
+                if wt is not None:
+                    candidates.setdefault(k, wt)
+                    candidates.move_to_end(k)
+            members, free_slots, layout = self._plan(candidates, {k for k, wt in needed.items() if wt is not None})
+            if self._build_worker is None:
+                self._build_worker = build_worker()
+            self._build = PoolBuild(self.model, members, free_slots, layout, {k for k in members if k not in pool},
+                                    self._build_worker)
+        return unfit
+
+    def _land_build(self) -> None:
+        """A finished background build becomes the pool. Kept from it: the members whose weights
+        are still the objects it stacked (old members untouched since, newcomers not let go);
+        the rest is released, and what joined the old pool while it ran is written into free
+        slots (most recent first) or stops being resident. Every member then lives in the new
+        pool only (`_adopt`)."""
+        build = self._build
+        if build is None or not build.done.is_set():
+            return
+        self._build = None
+        new = build.pool
+        if new is None:
+            return                        # it failed (logged): a later batch starts another
+        old = self._pool_members
+        kept = OrderedDict()
+        for k in list(new.keys):
+            w = old.get(k)
+            trusted = k not in build.released and (w is build.members[k] if w is not None else k in build.newcomers)
+            if trusted:
+                kept[k] = build.members[k]
+            else:
+                new.release(k)
+        total = sum(w.nbytes for w in kept.values())
+        for k in reversed([k for k in old if k not in kept]):
+            w = old[k]
+            if new.has_free_slot() and new.fits(w) and total + w.nbytes <= self._pool_bytes and new.assign(k, w):
+                kept[k] = w
+                total += w.nbytes
+                self.pool_assigns += 1
+            else:
+                self._merged.pop(k, None)
+                self.unpool(*k)           # (before the old pool, its only home, is let go)
+        order = [k for k in old if k in kept] + [k for k in kept if k not in old]   # newcomers most recent
+        self._pool = new
+        self._pool_members = OrderedDict((k, kept[k]) for k in order)
+        self._stacks.clear()
         self.pool_builds += 1
-        self._adopt(self._pool, dict(members))   # every member now lives in the new pool only
-        return self._pool
+        self._adopt(new, dict(self._pool_members))
+
+    def wait_for_build(self, timeout_s: float | None = None) -> bool:
+        """Wait until a background build in flight has finished (tests, benchmarks); True if none is left."""
+        return self._build is None or self._build.wait(timeout_s)
 
     def _adopt(self, pool, versions: dict) -> None:
         """Hand the store each version's slot views in place of what it holds (the loaded
@@ -320,7 +412,19 @@ class Engine:
 
     def run(self, works: list[Work]) -> list[Result]:
         with torch.inference_mode():
-            return self._run(works)
+            self._land_build()
+            apart = self._apart(works)
+            if not apart:
+                return self._run(works)
+            # rows the pool cannot take yet: one pass for the rest, one per such version
+            key = lambda w: (w.entry.adapter_id, w.entry.version)  # noqa: E731
+            groups = [[w for w in works if key(w) not in apart]] + [[w for w in works if key(w) == k] for k in sorted(apart)]
+            self.rows_apart += sum(len(g) for g in groups[1:])
+            results = {}
+            for group in groups:
+                if group:
+                    results.update(zip(map(id, group), self._run(group)))
+            return [results[id(w)] for w in works]
 
     def _run(self, works: list[Work]) -> list[Result]:
         task = self.task_embeddings(works)                                   # (B, E)

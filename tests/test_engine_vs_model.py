@@ -60,12 +60,6 @@ def files(tmp_path_factory):
     return {"root": root, "fp": fp, "spare": spare, "ref_model": ref_model}
 
 
-
-
-
-
-
-
 class InProcessServer:
     """What `tail-serve` builds in server/app.py load(), minus Zenoh; float32."""
 
@@ -281,6 +275,7 @@ def test_pool_stays_within_its_byte_budget(files, tmp_path):
     leave the pool, each batch still gets every adapter it needs, results stay exact."""
     names = [_name(m) for m in KINDS[:4]]
     server = _server(files, tmp_path, names)
+    server.engine.background_builds = False                          # each rebuild in line, before its batch
     rng = np.random.default_rng(7)
     sizes = {n: server.store.resolve(n).weights.nbytes for n in names}
     server.engine._pool_bytes = max(sizes.values()) * 2 + 1          # about two adapters
@@ -293,3 +288,70 @@ def test_pool_stays_within_its_byte_budget(files, tmp_path):
         for a, o, reply in zip(pair, obs, replies):
             assert reply.adapter_id == a
             assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL
+
+
+def test_a_new_layout_runs_apart_while_the_pool_rebuilds_in_the_background(files, tmp_path):
+    """A version whose tensors the pool's layout lacks does not hold up its batch: its rows run
+    as a pass of their own while the pool is rebuilt on another thread, and from the batch
+    after the build lands it is served from the pool. Every reply equals the plain model."""
+    names = [_name("lora"), _name("prefix"), _name("bottleneck")]
+    server = _server(files, tmp_path, names)
+    engine, rng = server.engine, np.random.default_rng(11)
+
+    def batch(adapters: list[str], tag: str) -> None:
+        obs = [observation(rng) for _ in adapters]
+        replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
+        for a, o, reply in zip(adapters, obs, replies):
+            assert reply.adapter_id == a
+            assert _diff(reply.action, _reference(files, None if a == BASE_ID else a).act(0, *o).action) <= TOL
+
+    batch([names[0], BASE_ID], "first")                 # the first pool: built in line (LoRA's layout)
+    assert engine.pool_builds == 1 and engine.rows_apart == 0
+    batch([names[0], names[1]], "new")                  # prefix tensors: not in the layout
+    assert engine.rows_apart == 1 and engine._build is not None
+    assert (names[1], 1) not in engine._pool
+    assert engine.wait_for_build(timeout_s=30.0) and engine._build.error is None
+    batch([names[0], names[1], names[2]], "landed")     # lands first; bottleneck now runs apart in turn
+    assert (names[1], 1) in engine._pool and engine.pool_builds == 2 and engine.rows_apart == 2
+    assert engine.wait_for_build(timeout_s=30.0)
+    batch([names[2], names[1], names[0]], "all")
+    assert all((n, 1) in engine._pool for n in names) and engine.pool_builds == 3 and engine.rows_apart == 2
+
+
+
+def test_a_background_build_keeps_only_members_untouched_while_it_ran(files, tmp_path, monkeypatch):
+    """While a build runs, the serving loop goes on changing the old pool: here two members
+    leave it for others (LRU victims) and one comes back into another slot, all before the
+    build copies the slots. The build lands without trusting those copies, nor a newcomer
+    let go meanwhile; every reply still equals the plain model."""
+    import threading
+
+    from server.pool_build import PoolBuild
+
+    lora, prefix, bottleneck, lora2, both = _name("lora"), _name("prefix"), _name("bottleneck"), "lora_v2", \
+        _name("lora+prefix+bottleneck")
+    server = _server(files, tmp_path, [lora, prefix, bottleneck, lora2, both])
+    engine, rng = server.engine, np.random.default_rng(13)
+    go, build = threading.Event(), PoolBuild._build
+    monkeypatch.setattr(PoolBuild, "_build", lambda self, *a: (go.wait(30.0), build(self, *a)))
+
+    def batch(adapters: list[str], tag: str) -> None:
+        obs = [observation(rng) for _ in adapters]
+        replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
+        for a, o, reply in zip(adapters, obs, replies):
+            assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL
+
+    engine._pool_capacity = 2
+    batch([lora, bottleneck], "first")                  # the first pool (in line): two slots, both taken
+    engine._pool_capacity = 4
+    batch([lora, prefix, both], "start")                # prefix tensors: a build starts, held back until `go`
+    assert engine._build is not None and {(lora, 1), (bottleneck, 1)} <= set(engine._build.members)
+    engine.release(both, 1)                             # a newcomer let go (the store unloaded it)
+    batch([lora, lora2], "during")                      # no free slot: bottleneck's goes to the other LoRA
+    batch([lora2, bottleneck], "back")                  # bottleneck comes back, into LoRA's slot
+    assert (lora, 1) not in engine._pool and (bottleneck, 1) in engine._pool
+    go.set()                                            # the build copies the slots as they are now
+    assert engine.wait_for_build(timeout_s=30.0)
+    batch([bottleneck, prefix], "landed")
+    assert engine.pool_builds == 2 and (both, 1) not in engine._pool
+    assert all((n, 1) in engine._pool for n in (prefix, bottleneck, lora2))
