@@ -19,7 +19,8 @@ that task sends). In order:
   interleaved (`zipf_over_single`: median of the per-run throughput ratios), with the
   loads and evictions the Zipf runs caused.
 - rss: 10,000 distinct sessions, one request each: the first 1,000 on every adapter in
-  the folder (all touched), the rest over 16 adapters; then the server's RSS:
+  the folder (all touched), the rest over 16 adapters; then, 3.5 s on (its heap trimmed
+  once: server.heap), the server's RSS:
   `rss_over_budget_mb` = RSS after - RSS when healthy (the base and the runtime) - the
   adapter budget (max-adapters x the largest adapter's weights, or --max-adapter-mb if
   smaller). Everything else stays inside the figure: the engine's stacked pool (bounded
@@ -49,6 +50,7 @@ from server.zenoh_config import client_settings, free_port, loopback
 
 INSTRUCTION = "pick up the bowl"      # the task make_adapter_files writes into every file's metadata
 SESSION_MB = 64
+RSS_SETTLE_S = 3.5    # after the RSS phase's last reply, before its RSS is read
 TARGETS = {"start_to_healthy_s": "<= 5", "listed": "== files", "cold_p50_ms": "<= 30", "cold_p99_ms": "<= 100",
            "other_p99_ratio": "<= 2", "zipf_over_single": ">= 0.6", "failed": "== 0", "rss_over_budget_mb": "<= 200"}
 
@@ -244,9 +246,12 @@ def rss_phase(clients: Clients, ids: list[str], sessions: int, pid: int) -> dict
         t.start()
     for t in threads:
         t.join(timeout=1800)
-    time.sleep(1.0)
+    # the server hands freed heap back at most every 2 s, in its 1-s housekeeping tick
+    # (server.heap): read what it holds once that has had its turn, not what it has just freed
+    time.sleep(RSS_SETTLE_S)
     return {"rss_sessions": sessions, "rss_adapters_touched": min(sessions, len(ids)),
-            "rss_phase_s": round(time.perf_counter() - start, 1), "rss_after_mb": round(rss_mb(pid), 1)}
+            "rss_phase_s": round(time.perf_counter() - start, 1), "rss_after_mb": round(rss_mb(pid), 1),
+            "rss_read_after_s": RSS_SETTLE_S}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -280,6 +285,7 @@ def run(args: argparse.Namespace) -> dict:
         say(f"healthy {healthy_s:.2f} s after start, {result['listed']} adapters listed")
         clients = Clients(client, client.health()["image_size"])
         result.update(cold_phase(clients, ids[100:], ids[:4]))
+        result["pool_builds_after_cold"] = client.health().get("pool_builds")
         zipf_ids = ids[200:200 + args.zipf_adapters]
         result.update(zipf_phase(clients, zipf_ids, args.runs, args.seconds))
         say(f"zipf over single: {result['zipf_over_single']} ({result['zipf_loads']} loads, "
@@ -295,6 +301,8 @@ def run(args: argparse.Namespace) -> dict:
         result["rss_parts_mb"] = {"adapters": health["adapter_mb"], "engine_pool": health["engine_pool_mb"],
                                   "engine_merged": health["engine_merged_mb"], "sessions": health["session_mb"]}
         result["heap_trims"], result["heap_trim_ms"] = health.get("heap_trims"), health.get("heap_trim_ms")
+        # pool rebuilds (in line or on the build thread) and the rows run apart while one was due
+        result["pool_builds"], result["rows_apart"] = health.get("pool_builds"), health.get("rows_apart")
         result["sessions_kept"] = health["sessions"]
         result["session_mb"] = health["session_mb"]
         result["failed"] = len(clients.failures)

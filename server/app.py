@@ -256,6 +256,7 @@ class Server:
                 "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
                 "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.cache_bytes().items()},
+                "pool_builds": self.engine.pool_builds, "rows_apart": self.engine.rows_apart,
                 "rejections": self.store.rejections, "heap_trims": self.heap.trims,
                 "heap_trim_ms": round(self.heap.last_ms, 2), **self.batcher.stats.snapshot()}
 
