@@ -25,9 +25,8 @@ log = logging.getLogger("tail-serve")
 
 
 def build_worker() -> ThreadPoolExecutor:
-    """The one thread an engine's builds run on, kept between builds: a thread started per
-    build would each get a malloc arena of its own, and the pools' memory freed in them came
-    back to the system less well (the fleet bench's RSS once ended ~65 MB higher)."""
+    """The one thread an engine's builds run on, kept between builds, so that the pools it
+    allocates come from one malloc arena (glibc may give each new thread one of its own)."""
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix="tail-pool-build")
 
 
