@@ -6,11 +6,14 @@ over the 8-step window, the GMM head on the last step. Random weights: speed doe
 depend on them. `eager_prepared_ms` is the step with the blocks in tail-serve's inference form
 (fused q/k/v, folded activation); the compiled and traced steps take the plain blocks (the
 inference form's weights check reads storage pointers, which torch.compile cannot trace
-through). Prints one JSON line.
+through). With `served`, the step is the one tail-serve runs: from the uint8 frames (the
+engine's folded stem or patch matrix) with the blocks in the inference form, eager against
+compiled only. Prints one JSON line.
 
-    PYTHONPATH=. python results/serve_paper/compile_probe.py THREADS DTYPE [REPEATS] [PRESET]
+    PYTHONPATH=. python results/serve_paper/compile_probe.py THREADS DTYPE [REPEATS] [PRESET] [served]
     e.g. PYTHONPATH=. python results/serve_paper/compile_probe.py 1 float32 15
          PYTHONPATH=. python results/serve_paper/compile_probe.py 1 float32 300 small
+         PYTHONPATH=. python results/serve_paper/compile_probe.py 1 float32 300 small served
 """
 import json
 import statistics
@@ -33,6 +36,7 @@ torch.manual_seed(0)
 cfg = preset(preset_name)
 m = TAILPolicy(cfg).to(dtype).eval().requires_grad_(False)
 V, T, P = cfg.n_views, cfg.context, (cfg.image_size // cfg.patch_size) ** 2
+served = len(sys.argv) > 5 and sys.argv[5] == "served"
 
 
 def step(patches, state, task, kept):
@@ -44,6 +48,19 @@ def step(patches, state, task, kept):
 
 inputs = (torch.randn(V, P, cfg.vision_width, dtype=dtype), torch.randn(1, cfg.state_dim, dtype=dtype),
           torch.randn(1, cfg.embed_dim, dtype=dtype), torch.randn(1, T - 1, cfg.n_embd, dtype=dtype))
+if served:
+    from server.engine import Engine
+
+    engine = Engine(m, dtype)   # prepares the blocks and folds the pixel normalisation
+
+    def step(frames, state, task, kept):
+        patches, points = engine._patch_embed(frames)                          # (V, H, W, 3) uint8 in
+        img = m.vision.forward_embedded(patches, points, None)
+        feats = torch.cat([img.view(1, 1, -1), m.state_encoder(state)[:, None]], dim=-1)
+        tokens = torch.cat([kept, m.decoder.wte(m.fusion(feats, task, None))], dim=1)
+        return m.head(m.decoder(tokens, None)[:, -1:], None)
+
+    inputs = (torch.randint(0, 256, (V, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8),) + inputs[1:]
 
 
 def median_ms(fn, warm: int = max(3, repeats // 10)) -> float:
@@ -58,8 +75,8 @@ def median_ms(fn, warm: int = max(3, repeats // 10)) -> float:
     return round(statistics.median(times), 2)
 
 
-out = {"cpu": cpu_model(), "native_bf16": native_bf16(), "preset": preset_name, "threads": threads,
-       "dtype": str(dtype), "repeats": repeats, "eager_ms": median_ms(step)}
+out = {"cpu": cpu_model(), "native_bf16": native_bf16(), "preset": preset_name, "served": served,
+       "threads": threads, "dtype": str(dtype), "repeats": repeats, "eager_ms": median_ms(step)}
 start = time.perf_counter()
 compiled = torch.compile(step)
 with torch.inference_mode():
@@ -69,6 +86,9 @@ out["compiled_ms"] = median_ms(compiled)
 out["eager_again_ms"] = median_ms(step)
 with torch.inference_mode():
     out["max_abs_diff_means"] = float((step(*inputs).means.float() - compiled(*inputs).means.float()).abs().max())
+if served:
+    print(json.dumps(out))
+    sys.exit(0)
 
 
 class Step(torch.nn.Module):
