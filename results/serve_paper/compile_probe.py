@@ -39,13 +39,14 @@ V, T, P = cfg.n_views, cfg.context, (cfg.image_size // cfg.patch_size) ** 2
 served = len(sys.argv) > 5 and sys.argv[5] == "served"
 
 
-def step(patches, state, task, kept):
+def plain_step(patches, state, task, kept):   # the plain blocks, patch embeddings in
     img = m.vision.forward_embedded(patches, None, None)                       # (V, E) (keypoints from tokens)
     feats = torch.cat([img.view(1, 1, -1), m.state_encoder(state)[:, None]], dim=-1)
     tokens = torch.cat([kept, m.decoder.wte(m.fusion(feats, task, None))], dim=1)  # (1, T, D)
     return m.head(m.decoder(tokens, None)[:, -1:], None)
 
 
+step = plain_step
 inputs = (torch.randn(V, P, cfg.vision_width, dtype=dtype), torch.randn(1, cfg.state_dim, dtype=dtype),
           torch.randn(1, cfg.embed_dim, dtype=dtype), torch.randn(1, T - 1, cfg.n_embd, dtype=dtype))
 if served:
@@ -53,13 +54,14 @@ if served:
 
     engine = Engine(m, dtype)   # prepares the blocks and folds the pixel normalisation
 
-    def step(frames, state, task, kept):
+    def served_step(frames, state, task, kept):
         patches, points = engine._patch_embed(frames)                          # (V, H, W, 3) uint8 in
         img = m.vision.forward_embedded(patches, points, None)
         feats = torch.cat([img.view(1, 1, -1), m.state_encoder(state)[:, None]], dim=-1)
         tokens = torch.cat([kept, m.decoder.wte(m.fusion(feats, task, None))], dim=1)
         return m.head(m.decoder(tokens, None)[:, -1:], None)
 
+    step = served_step
     inputs = (torch.randint(0, 256, (V, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8),) + inputs[1:]
 
 
