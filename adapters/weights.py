@@ -197,14 +197,6 @@ class AdapterWeights:
         return self.modules.get(name) or None
 
 
-def _pad_to(t: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-    if tuple(t.shape) == tuple(shape):
-        return t
-    out = t.new_zeros(shape)
-    out[tuple(slice(0, n) for n in t.shape)] = t
-    return out
-
-
 def stack_adapters(model, adapters: list[AdapterWeights | None]) -> AdapterWeights:
     """One batched AdapterWeights for a batch whose sample i uses adapters[i] (None = base).
 
