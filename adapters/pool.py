@@ -244,9 +244,17 @@ class AdapterPool:
                     dst.zero_()
                     dst[tuple(slice(0, n) for n in t.shape)].copy_(t)
             for site, fused in self.stacked._qkv.items():
-                if fused is not None:
-                    own_fused = self._slot_lora(site, slot).qkv_lora(site)
-                    for dst, src in zip(fused, own_fused):
+                if fused is None:
+                    continue
+                # the adapter's own fused factors (made on the loader thread) where they have the
+                # pool's shapes: the same products as the slot's padded ones, no rebuild here
+                own = weights.qkv_lora(site)
+                if own is None:                   # no LoRA at this site: its slot tensors were zeroed
+                    own = tuple(dst[slot].zero_() for dst in fused)
+                elif any(tuple(o.shape) != tuple(dst.shape[1:]) for o, dst in zip(own, fused)):
+                    own = self._slot_lora(site, slot).qkv_lora(site)   # padded to the pool's ranks
+                for dst, src in zip(fused, own):
+                    if src.data_ptr() != dst[slot].data_ptr():
                         dst[slot].copy_(src)
         self._join(key, slot, weights)
         return True
