@@ -184,6 +184,9 @@ class AdapterPool:
                               for mod in ("fusion", "head")}
         self._uses = {k: _uses_of(w) for k, w in zip(self.keys, weights)}
         self._shapes = {k: _shapes_of(w) for k, w in zip(self.keys, weights)}
+        # slot -> the site tensors holding something there (every other one is zero in it),
+        # so that a slot's next adapter zeroes only what the last one wrote
+        self._held = {self.slot[k]: _site_names(w) for k, w in zip(self.keys, weights)}
         self._lora_names: dict[str, list[str]] = {}   # block site -> its q/v LoRA tensor names
         for site in {s for _, _, lora in self._uses.values() for s in lora} | (_uses_of(layout)[2] if layout else set()):
             self.stacked.qkv_lora(site)  # fused q/v factors once per pool, gathered per batch
@@ -224,6 +227,7 @@ class AdapterPool:
         if not self._free or not self.fits(weights):
             return False
         slot = self._free.pop()
+        held = self._held.get(slot, ())
         with torch.no_grad():
             for name, s in self.stacked.tensors.items():
                 if name.endswith(".prefix.mask"):
@@ -237,11 +241,13 @@ class AdapterPool:
                     mod, _, param = name.partition(".")
                     dst.copy_(self._base_modules[mod][param])
                 elif t is None:
-                    dst.zero_()                                       # zeros are exactly "no adapter here"
+                    if name in held:
+                        dst.zero_()                                   # zeros are exactly "no adapter here"
                 elif tuple(t.shape) == tuple(dst.shape):
                     dst.copy_(t)
                 else:
-                    dst.zero_()
+                    if name in held:
+                        dst.zero_()                                   # the padding beyond t
                     dst[tuple(slice(0, n) for n in t.shape)].copy_(t)
             for site, fused in self.stacked._qkv.items():
                 if fused is None:
@@ -256,6 +262,7 @@ class AdapterPool:
                 for dst, src in zip(fused, own):
                     if src.data_ptr() != dst[slot].data_ptr():
                         dst[slot].copy_(src)
+        self._held[slot] = _site_names(weights)
         self._join(key, slot, weights)
         return True
 
@@ -351,6 +358,10 @@ def _uses_of(w: AdapterWeights | None) -> tuple[set, set, set]:
     modules = {m for m, p in w.modules.items() if p}
     lora = {site.rsplit(".", 1)[0] for site, kind in site_kinds if KINDS[kind].style == "parallel"}
     return site_kinds, modules, lora
+
+
+def _site_names(w: AdapterWeights) -> set[str]:
+    return {name for name in w.tensors if not name.startswith(MODULE_PREFIXES)}
 
 
 def _shapes_of(w: AdapterWeights) -> dict[str, tuple[int, ...]]:

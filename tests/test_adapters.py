@@ -141,7 +141,8 @@ def test_config_validation():
 def test_pool_slots_assigned_later_equal_a_fresh_stack():
     """Adapters written into free or released slots of a built pool (another kind in the slot
     before, a smaller rank padded, a layout kept from an earlier pool) give each row exactly
-    what stacking them afresh gives, on the serving path (inference form, fused q/v LoRA)."""
+    what stacking them afresh gives, on the serving path (inference form, fused q/v LoRA),
+    and the slots hold what a fresh stack holds (zeros for the kinds an adapter lacks)."""
     from adapters.lora import LoRAConfig
     from adapters.pool import AdapterPool
     from policy.blocks import Block
@@ -163,13 +164,39 @@ def test_pool_slots_assigned_later_equal_a_fresh_stack():
     assert not pool.has_free_slot() and not pool.assign("roboadapter", w["roboadapter"])
     pool.release("prefix")                       # its slot (prefix tensors in it) goes to another kind
     assert pool.assign("lora+prefix+bottleneck", w["lora+prefix+bottleneck"])
-    keys = ["lora", None, "small", "bottleneck", "lora+prefix+bottleneck", "lora"]
+    _same_as_fresh(m, pool, w, ["lora", None, "small", "bottleneck", "lora+prefix+bottleneck", "lora"])
+    pool.release("lora+prefix+bottleneck")       # a slot holding all three kinds: LoRA alone goes in
+    w["lora again"] = w["lora"]
+    assert pool.assign("lora again", w["lora"])
+    pool.release("small")                        # a LoRA slot: a bottleneck goes in
+    w["bottleneck again"] = w["bottleneck"]
+    assert pool.assign("bottleneck again", w["bottleneck"])
+    _same_as_fresh(m, pool, w, ["bottleneck again", "lora again", None, "bottleneck", "lora"])
+
+
+def _same_as_fresh(m, pool, w: dict, keys: list) -> None:
     b = tiny_batch(m, B=len(keys), T=2)
     with torch.inference_mode():
-        pooled = m(b, adapter=pool.rows(keys))
-        fresh = m(b, adapter=stack_adapters(m, [None if k is None else w[k] for k in keys]))
+        rows, stacked = pool.rows(keys), stack_adapters(m, [None if k is None else w[k] for k in keys])
+        pooled, fresh = m(b, adapter=rows), m(b, adapter=stacked)
     for field in ("means", "scales", "logits"):
         assert (getattr(pooled, field) - getattr(fresh, field)).abs().max() <= 1e-5, field
+    # and the slots themselves: what the serving path skips (kinds a row does not use) holds
+    # zeros too, so every other reader (autograd's plain path, a later view) sees the same
+    with torch.inference_mode():
+        for name in pool.stacked.tensors:
+            got, want = rows.tensors[name], stacked.tensors.get(name)
+            if name.endswith(".prefix.mask") or (want is None and name.startswith(("fusion.", "head."))):
+                continue
+            expected = torch.zeros_like(got)
+            if want is not None:
+                expected[tuple(slice(0, n) for n in want.shape)] = want
+            assert torch.equal(got, expected), name
+        for site in [site for site, fused in pool.stacked._qkv.items() if fused is not None]:
+            got, want = rows.qkv_lora(site), stacked.qkv_lora(site)   # per row: the q/v LoRA product
+            product = got[0] @ got[1]
+            expected = torch.zeros_like(product) if want is None else want[0] @ want[1]
+            assert (product - expected).abs().max() <= 1e-6, site
 
 
 @pytest.mark.parametrize("method", [None, "lora+prefix+bottleneck"])
