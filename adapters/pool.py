@@ -104,6 +104,7 @@ class _PoolRows(AdapterWeights):
             else:
                 runs.append([i, i + 1, k])
         self._runs = [(a, b, pool.slot.get(k, 0) if k is not None else 0, pool.uses(k)) for a, b, k in runs]
+        self.slots = {slot for _, _, slot, _ in self._runs}   # the pool slots this view reads
         segments = [(a, b, slot) for a, b, slot, _ in self._runs]
         src = pool.stacked
         self.sites = {site: {kind: _RowsOf(params, idx) for kind, params in kinds.items() if (site, kind) in site_kinds}

@@ -137,8 +137,12 @@ class AdapterForms:
         if pool is not None and all(k in pool for k in needed):
             self._adopt(pool, needed)
             return pool
-        if pool is not None and self._assign(pool, needed):
-            self._stacks.clear()          # cached views may have gathered a reassigned slot
+        written: set = set()
+        if pool is not None and self._assign(pool, needed, written):
+            # cached views that gathered a slot written just now are stale; the rest stay
+            # (a warm mix's next batch does not rebuild its view after each cold arrival)
+            for key in [key for key, rows in self._stacks.items() if written.intersection(rows.slots)]:
+                del self._stacks[key]
             self._adopt(pool, needed)
             return pool
         members, free_slots, layout = self._plan(self._pool_members, needed)
@@ -267,10 +271,10 @@ class AdapterForms:
     def _member_bytes(self, pool) -> int:
         return sum(w.nbytes for k, w in self._pool_members.items() if k in pool)
 
-    def _assign(self, pool, needed: dict) -> bool:
-        """Write the needed versions the pool lacks into slots; False if one does not fit.
-        Versions whose weights are views of one of its free slots (released in this step)
-        take their slot back first, before any copy could overwrite it."""
+    def _assign(self, pool, needed: dict, written: set) -> bool:
+        """Write the needed versions the pool lacks into slots (each slot written or let go is
+        added to `written`); False if one does not fit. Versions whose weights are views of one of its free slots
+        (released in this step) take their slot back first, before any copy could overwrite it."""
         order = sorted(needed, key=lambda k: getattr(needed[k], "pool_slot", (None,))[0] is not pool)
         for k in order:
             w = needed[k]
@@ -285,8 +289,10 @@ class AdapterForms:
                 self._pool_members.pop(victim)
                 self._merged.pop(victim, None)
                 self.unpool(*victim)      # before its slot is written over
+                written.add(pool.slot[victim])
                 pool.release(victim)
             if not pool.assign(k, w):
                 return False
+            written.add(pool.slot[k])
             self.pool_assigns += 1
         return True

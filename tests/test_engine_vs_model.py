@@ -355,3 +355,24 @@ def test_a_background_build_keeps_only_members_untouched_while_it_ran(files, tmp
     batch([bottleneck, prefix], "landed")
     assert engine.pool_builds == 2 and (both, 1) not in engine._pool
     assert all((n, 1) in engine._pool for n in (prefix, bottleneck, lora2))
+
+
+def test_a_cached_mix_is_not_served_from_a_slot_written_since(files, tmp_path):
+    """A mix's per-row view is cached; when one of its slots goes to another adapter, the next
+    batch of that mix must not read it through the cached view (views of untouched slots may
+    stay cached)."""
+    lora, bottleneck, lora2 = _name("lora"), _name("bottleneck"), "lora_v2"
+    server = _server(files, tmp_path, [lora, bottleneck, lora2])
+    engine, rng = server.engine, np.random.default_rng(17)
+    engine._pool_capacity = 2
+
+    def batch(adapters: list[str], tag: str) -> None:
+        obs = [observation(rng) for _ in adapters]
+        replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
+        for a, o, reply in zip(adapters, obs, replies):
+            assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL, a
+
+    batch([lora, bottleneck], "a")               # a pool of two slots; this mix's view is cached
+    batch([lora, lora2], "b")                    # the other LoRA takes the bottleneck's slot
+    assert (bottleneck, 1) not in engine._pool and engine.pool_builds == 1
+    batch([lora, bottleneck], "c")               # the first mix again
