@@ -114,6 +114,16 @@ def _diff(a, b) -> float:
     return float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max())
 
 
+def _batch_matches_plain(server, files, rng, adapters: list[str], tag: str) -> None:
+    """One batch, a new session per row on `adapters`; every reply is its adapter's and equals
+    the plain model's action."""
+    obs = [observation(rng) for _ in adapters]
+    replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
+    for a, o, reply in zip(adapters, obs, replies):
+        assert reply.adapter_id == a
+        assert _diff(reply.action, _reference(files, None if a == BASE_ID else a).act(0, *o).action) <= TOL, a
+
+
 def test_base_matches_plain_model(files, tmp_path):
     server = _server(files, tmp_path, [])
     rng = np.random.default_rng(0)
@@ -299,11 +309,7 @@ def test_a_new_layout_runs_apart_while_the_pool_rebuilds_in_the_background(files
     engine, rng = server.engine, np.random.default_rng(11)
 
     def batch(adapters: list[str], tag: str) -> None:
-        obs = [observation(rng) for _ in adapters]
-        replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
-        for a, o, reply in zip(adapters, obs, replies):
-            assert reply.adapter_id == a
-            assert _diff(reply.action, _reference(files, None if a == BASE_ID else a).act(0, *o).action) <= TOL
+        _batch_matches_plain(server, files, rng, adapters, tag)
 
     batch([names[0], BASE_ID], "first")                 # the first pool: built in line (LoRA's layout)
     assert engine.pool_builds == 1 and engine.rows_apart == 0
@@ -336,10 +342,7 @@ def test_a_background_build_keeps_only_members_untouched_while_it_ran(files, tmp
     monkeypatch.setattr(PoolBuild, "_build", lambda self, *a: (go.wait(30.0), build(self, *a)))
 
     def batch(adapters: list[str], tag: str) -> None:
-        obs = [observation(rng) for _ in adapters]
-        replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
-        for a, o, reply in zip(adapters, obs, replies):
-            assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL
+        _batch_matches_plain(server, files, rng, adapters, tag)
 
     engine._pool_capacity = 2
     batch([lora, bottleneck], "first")                  # the first pool (in line): two slots, both taken
@@ -367,10 +370,7 @@ def test_a_cached_mix_is_not_served_from_a_slot_written_since(files, tmp_path):
     engine._pool_capacity = 2
 
     def batch(adapters: list[str], tag: str) -> None:
-        obs = [observation(rng) for _ in adapters]
-        replies = server.act([_request(a, f"{tag}_{i}", 0, o) for i, (a, o) in enumerate(zip(adapters, obs))])
-        for a, o, reply in zip(adapters, obs, replies):
-            assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL, a
+        _batch_matches_plain(server, files, rng, adapters, tag)
 
     batch([lora, bottleneck], "a")               # a pool of two slots; this mix's view is cached
     batch([lora, lora2], "b")                    # the other LoRA takes the bottleneck's slot
