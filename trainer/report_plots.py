@@ -3,20 +3,14 @@
 and the train/validation loss, each with its stage names and a title that says what it shows."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
-Z95 = 1.959963984540054
+from sim_client.stats import wilson_interval
 
 
-def wilson(successes: int, episodes: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a success rate (95% by default); (0, 1) for no episodes."""
-    if episodes <= 0:
-        return 0.0, 1.0
-    p = successes / episodes
-    centre = (p + z * z / (2 * episodes)) / (1 + z * z / episodes)
-    half = z * math.sqrt(p * (1 - p) / episodes + z * z / (4 * episodes * episodes)) / (1 + z * z / episodes)
-    return max(0.0, centre - half), min(1.0, centre + half)
+def wilson(successes: int, episodes: int) -> tuple[float, float]:
+    """Wilson 95% interval of a success rate (sim_client.stats); (0, 1) for no episodes."""
+    return wilson_interval(successes, episodes) or (0.0, 1.0)
 
 
 def _pyplot():
