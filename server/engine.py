@@ -66,7 +66,7 @@ class Engine(AdapterForms):
         False: in line, the batch waiting for it."""
         from policy.blocks import Block
 
-        self.model = model.eval()
+        super().__init__(model.eval(), stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds)
         for module in model.modules():   # frozen base: blocks keep their weights in inference form
             if isinstance(module, Block):
                 module.prepare_inference()
@@ -74,7 +74,6 @@ class Engine(AdapterForms):
         self.cfg = model.cfg
         self._fold_patch_embedding()
         self.task_cache = task_cache or TaskCache()
-        super().__init__(model, stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds)
         self.reencoded_frames = 0
 
     # ---------------------------------------------------------------- adapters
