@@ -195,7 +195,7 @@ class AdapterForms:
             return set()            # one adapter: no pool involved
         unfit = {k for k, wt in needed.items() if wt is not None and k not in pool and not pool.fits(wt)}
         if unfit and self._build is None:
-            from server.pool_build import PoolBuild, build_worker
+            from server.pool_build import PoolBuild
 
             candidates = OrderedDict(self._pool_members)
             for k, wt in needed.items():
@@ -203,10 +203,8 @@ class AdapterForms:
                     candidates.setdefault(k, wt)
                     candidates.move_to_end(k)
             members, free_slots, layout = self._plan(candidates, {k for k, wt in needed.items() if wt is not None})
-            if self._build_worker is None:
-                self._build_worker = build_worker()
             self._build = PoolBuild(self.model, members, free_slots, layout, {k for k in members if k not in pool},
-                                    self._build_worker)
+                                    self.build_worker())
         return unfit
 
     def _land_build(self) -> None:
@@ -247,6 +245,14 @@ class AdapterForms:
         self._stacks.clear()
         self.pool_builds += 1
         self._adopt(new, dict(self._pool_members))
+
+    def build_worker(self):
+        """The one thread this engine's builds run on (server.pool_build.build_worker), started with the first."""
+        if self._build_worker is None:
+            from server.pool_build import build_worker
+
+            self._build_worker = build_worker()
+        return self._build_worker
 
     def wait_for_build(self, timeout_s: float | None = None) -> bool:
         """Wait until a background build in flight has finished (tests, benchmarks); True if none is left."""

@@ -53,6 +53,7 @@ class ServeConfig:
     load_timeout_ms: float = 2000.0      # longest a request waits for its adapter's load
     max_load_waiters: int = 256          # requests waiting for loads at once
     metrics_port: int = 0                # Prometheus text format on 127.0.0.1:PORT/metrics (0: off)
+    step_graphs: int = 8                 # traced graphs of the steady one-session step kept (0: none)
 
     def __post_init__(self):
         if self.dtype not in ("float32", "bfloat16"):
@@ -61,6 +62,8 @@ class ServeConfig:
             raise ValueError("--max-batch and --max-adapters must be >= 1")
         if self.max_session_mb <= 0 or self.max_adapter_file_mb <= 0 or self.max_sessions < 1:
             raise ValueError("--max-session-mb, --max-adapter-file-mb and --max-sessions must be > 0")
+        if self.step_graphs < 0:
+            raise ValueError(f"--step-graphs must be >= 0, got {self.step_graphs}")
         if self.load_timeout_ms <= 0 or self.max_load_waiters < 1:
             raise ValueError("--load-timeout-ms and --max-load-waiters must be > 0")
         if len(self.pins) > self.max_adapters:
@@ -172,7 +175,8 @@ class Server:
                                      max_sessions=cfg.max_sessions, max_bytes=int(cfg.max_session_mb * 2**20))
         engine_cls = NaiveEngine if cfg.naive else Engine
         # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
-        self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb)
+        self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb,
+                                 step_graphs=cfg.step_graphs)
         self.store.prepare = self.engine.prepare
         self.engine.adopt, self.engine.unpool = self.store.adopt, self.store.unload   # one copy: server.residency
         from server.batcher import Batcher
@@ -257,6 +261,7 @@ class Server:
                 "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.cache_bytes().items()},
                 "pool_builds": self.engine.pool_builds, "rows_apart": self.engine.rows_apart,
+                **self.engine.graph_stats(),
                 "rejections": self.store.rejections, "heap_trims": self.heap.trims,
                 "heap_trim_ms": round(self.heap.last_ms, 2), **self.batcher.stats.snapshot()}
 

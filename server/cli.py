@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="requests that may wait for adapter loads at once (the next is answered overloaded)")
     p.add_argument("--metrics-port", type=int, default=0,
                    help="serve per-adapter metrics in the Prometheus text format on 127.0.0.1:PORT/metrics")
+    p.add_argument("--step-graphs", type=int, default=8, metavar="N",
+                   help="traced graphs of the steady one-session step kept, one per adapter version (0: none)")
     p.add_argument("--naive", action="store_true",
                    help="baseline: one request at a time, its adapter copied into the model per request")
     p.add_argument("--summary-s", type=float, default=10.0, help="seconds between summary log lines")
@@ -87,7 +89,8 @@ def _main(argv: list[str] | None = None) -> int:
                           max_adapter_file_mb=args.max_adapter_file_mb,
                           poll_ms=args.poll_ms, threads=args.threads, naive=args.naive, preload=args.preload,
                           summary_s=args.summary_s, pins=args.pin, load_timeout_ms=args.load_timeout_ms,
-                          max_load_waiters=args.max_load_waiters, metrics_port=args.metrics_port)
+                          max_load_waiters=args.max_load_waiters, metrics_port=args.metrics_port,
+                          step_graphs=args.step_graphs)
     except ValueError as exc:
         print(f"tail-serve: {exc}", file=sys.stderr)
         return 2

@@ -10,6 +10,10 @@ Windows of different lengths (a session's first steps have fewer than 8 tokens) 
 right-padded: the decoder is causal, so a step's output never sees the padding, and each
 row's action is read at its own last real step.
 
+A batch of one session past its first steps (a robot alone on its adapter) runs, once
+its version has served a few such steps, as a traced graph of the same calls
+(server.step_graph): most of a small-preset step is Python between operator calls.
+
 The benchmark's baseline, one request at a time with its adapter's tensors copied into one
 slot first, is server.naive.
 """
@@ -52,7 +56,7 @@ class Result:
 class Engine(AdapterForms):
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
-                 merge_mb: float = 256.0, background_builds: bool = True):
+                 merge_mb: float = 256.0, background_builds: bool = True, step_graphs: int = 8):
         """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
         of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;
         the least recently used leave it first (the store's own --max-adapters and
@@ -63,8 +67,10 @@ class Engine(AdapterForms):
         LoRA factors beside the base weights (same results within float rounding).
         background_builds: a pool rebuild (a version whose tensors the pool's layout lacks)
         runs on a thread of its own while such versions' rows run apart (server.pool_build);
-        False: in line, the batch waiting for it."""
+        False: in line, the batch waiting for it.
+        step_graphs: traced graphs of the steady single-session step kept (server.step_graph), 0: none."""
         from policy.blocks import Block
+        from server.step_graph import StepGraphs
 
         super().__init__(model.eval(), stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds)
         for module in model.modules():   # frozen base: blocks keep their weights in inference form
@@ -75,6 +81,7 @@ class Engine(AdapterForms):
         self._fold_patch_embedding()
         self.task_cache = task_cache or TaskCache()
         self.reencoded_frames = 0
+        self.graphs = StepGraphs(self.steady_step, capacity=step_graphs) if step_graphs > 0 else None
 
     # ---------------------------------------------------------------- adapters
     def prepare(self, entry: AdapterEntry) -> None:
@@ -99,6 +106,21 @@ class Engine(AdapterForms):
         """Drop every cached form of one adapter version (it was taken out of service)."""
         super().forget(adapter_id, version)
         self.task_cache.drop_version(adapter_id, version)
+        if self.graphs is not None:
+            self.graphs.drop((adapter_id, version))
+
+    def release(self, adapter_id: str, version: int) -> None:
+        """The store unloaded this version: its graph goes too (it holds a copy of its tensors)."""
+        super().release(adapter_id, version)
+        if self.graphs is not None:
+            self.graphs.drop((adapter_id, version))
+
+    def graph_stats(self) -> dict:
+        """What tail/health reports of the step graphs."""
+        g = self.graphs
+        if g is None:
+            return {"step_graphs": 0, "graph_steps": 0, "graph_builds": 0, "graph_failures": 0}
+        return {"step_graphs": len(g), "graph_steps": g.graph_steps, "graph_builds": g.builds, "graph_failures": g.failed}
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:
@@ -124,17 +146,45 @@ class Engine(AdapterForms):
                                           self.cfg.image_size, self.dtype)
         self._patch_embed = lambda frames: (patch_embedding(frames), None)  # noqa: E731  no stem keypoints
 
-    def _encode(self, frames: list[Frame], task: torch.Tensor, adapter) -> torch.Tensor:
-        """One step token per frame (R, n_embd): `TAILPolicy.encode_step` from raw uint8 frames."""
+    def _step_tokens(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter) -> torch.Tensor:
+        """images (R, V, H, W, 3) uint8, state (R, 9), task (R, E) -> one step token per row
+        (R, n_embd): `TAILPolicy.encode_step` from raw frames."""
         m = self.model
-        images = torch.from_numpy(np.stack([f.images for f in frames]))       # (R, V, H, W, 3) uint8
         R, V = images.shape[:2]
         patches, points = self._patch_embed(images.view(R * V, *images.shape[2:]))  # (R*V, P, width), keypoints
         vision_adapter = adapter.with_group(V) if adapter is not None else None
         img = m.vision.forward_embedded(patches, points, vision_adapter)            # (R*V, E)
-        state = torch.from_numpy(np.stack([f.state for f in frames])).to(img.dtype)     # (R, 9)
-        feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state)[:, None]], dim=-1)
+        feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state.to(img.dtype))[:, None]], dim=-1)
         return m.decoder.wte(m.fusion(feats, task.to(img.dtype), adapter))[:, 0]
+
+    def _actions(self, tokens: torch.Tensor, last: torch.Tensor, adapter) -> torch.Tensor:
+        """tokens (B, T, D), last (B,) each row's last real step -> actions (B, 7) float32."""
+        hidden = self.model.decoder(tokens, adapter)                                 # (B, T, D)
+        # the head only where an action is read: each row's last real step (T = 1 per row)
+        dist = self.model.head(hidden[torch.arange(tokens.shape[0]), last][:, None], adapter)
+        return self.model.act_from(dist).float()
+
+    def steady_step(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, kept: torch.Tensor,
+                    adapter) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows past their first `context` steps: images, state, task as `_step_tokens`, kept
+        (B, context-1, D) -> (actions (B, 7), new tokens (B, D)). What a step graph traces."""
+        new = self._step_tokens(images, state, task, adapter)
+        tokens = torch.cat([kept, new[:, None]], dim=1)
+        return self._actions(tokens, torch.full((tokens.shape[0],), tokens.shape[1] - 1), adapter), new
+
+    def _by_graph(self, w: Work) -> Result | None:
+        """A batch of one steady step, by its version's graph once built; None: run it eagerly."""
+        if w.kept_tokens is None or len(w.kept_tokens) != self.cfg.context - 1:
+            return None
+        key = (w.entry.adapter_id, w.entry.version)
+        inputs = (torch.from_numpy(np.stack([w.frame.images])), torch.from_numpy(np.stack([w.frame.state])),
+                  self.task_embeddings([w]), torch.stack(w.kept_tokens)[None])
+        graph = self.graphs.get(key)
+        if graph is None:
+            self.graphs.note(key, w.entry.weights, inputs, self.build_worker)
+            return None
+        actions, new = graph(*inputs)
+        return Result(actions[0].numpy(), w.kept_tokens + [new[0]], w.kept_frames + [w.frame])
 
     def task_embeddings(self, works: list[Work]) -> torch.Tensor:
         """(B, E): cached per (adapter id, version, instruction); misses run in one forward."""
@@ -154,6 +204,10 @@ class Engine(AdapterForms):
     def run(self, works: list[Work]) -> list[Result]:
         with torch.inference_mode():
             self._land_build()
+            if len(works) == 1 and self.graphs is not None:
+                result = self._by_graph(works[0])
+                if result is not None:
+                    return [result]
             apart = self._apart(works)
             if not apart:
                 return self._run(works)
@@ -176,8 +230,10 @@ class Engine(AdapterForms):
             owner += [i] * len(frames)
             row_frames += frames
         self.reencoded_frames += len(row_frames) - len(works)
-        owner_t = torch.tensor(owner)
-        new_tokens = self._encode(row_frames, task[owner_t], self.adapter_for([works[i].entry for i in owner]))  # (R, D)
+        images = torch.from_numpy(np.stack([f.images for f in row_frames]))     # (R, V, H, W, 3) uint8
+        state = torch.from_numpy(np.stack([f.state for f in row_frames]))        # (R, 9)
+        new_tokens = self._step_tokens(images, state, task[torch.tensor(owner)],
+                                       self.adapter_for([works[i].entry for i in owner]))  # (R, D)
         windows, row = [], 0
         for w in works:
             if w.kept_tokens is None:
@@ -191,12 +247,7 @@ class Engine(AdapterForms):
         tokens = new_tokens.new_zeros(len(works), max(lengths), new_tokens.shape[-1])     # (B, T, D)
         for i, win in enumerate(windows):
             tokens[i, : len(win)] = torch.stack(win)
-        adapter = self.adapter_for([w.entry for w in works])
-        hidden = self.model.decoder(tokens, adapter)                                 # (B, T, D)
-        last = torch.tensor(lengths) - 1
-        # the head only where an action is read: each row's last real step (T = 1 per row)
-        dist = self.model.head(hidden[torch.arange(len(works)), last][:, None], adapter)
-        actions = self.model.act_from(dist).float().numpy()                          # (B, 7)
+        actions = self._actions(tokens, torch.tensor(lengths) - 1, self.adapter_for([w.entry for w in works])).numpy()
         return [Result(actions[i].copy(), windows[i], w.kept_frames + [w.frame]) for i, w in enumerate(works)]
 
 

@@ -209,6 +209,29 @@ def test_reset_starts_a_new_episode(server):
     assert client.act(request("b", "reset", 1, rng)).step == 1
 
 
+def test_a_session_alone_comes_to_be_served_by_its_step_graph(server, files):
+    """A robot alone on its adapter: once the version's step graph is built (server/step_graph.py,
+    on the build thread) its steps are served by it, with the plain model's actions."""
+    from sim_client.episode import LocalPolicy
+
+    client, rng = server["client"], np.random.default_rng(11)
+    ref = LocalPolicy.from_files(str(files["base"]), str(files["folder"] / "c.safetensors"))
+    ref.start_episode("ref", "pick up the bowl")
+    worst, step, landed_at = 0.0, 0, None
+    while step < 400 and (landed_at is None or step < landed_at + 5):
+        req = request("c", "graph", step, rng)
+        reply = client.act(req)
+        assert (reply.adapter_id, reply.adapter_version, reply.batch_size) == ("c", 1, 1)
+        worst = max(worst, float(np.abs(reply.action - ref.act(step, req.images, req.state).action).max()))
+        step += 1
+        if landed_at is None and step % 10 == 0 and client.health()["graph_builds"] >= 1:
+            landed_at = step
+    health = client.health()
+    assert landed_at is not None, health
+    assert health["step_graphs"] >= 1 and health["graph_steps"] >= 5 and health["graph_failures"] == 0
+    assert worst <= 1e-5, worst
+
+
 def test_refuses_to_start_on_missing_or_corrupt_base_and_taken_port(files, server, tmp_path):
     import subprocess
     import sys

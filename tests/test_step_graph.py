@@ -1,0 +1,131 @@
+"""Step graphs (server/step_graph.py): a session alone on its adapter, past its first steps,
+is served by a traced graph of the engine's step; the graph's actions are the plain
+model's, it holds tensors of its own, and it goes when its version goes.
+
+In process, with the real store, batcher and engine of tests/test_engine_vs_model.py; the
+reference is the plain model (sim_client.episode.LocalPolicy) on its own copy of the base.
+"""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from server.step_graph import StepGraphs
+from server.store import BASE_ID
+from server.testkit import observation
+from tests.test_engine_vs_model import KINDS, TOL, _diff, _name, _reference, _request, _server, files  # noqa: F401
+
+STEPS = 30   # steady from step 7 (context 8); the graph is built after 16 steady steps, so ~7 steps by graph
+
+
+def _episode(server, files, name: str, session: str, steps: int, rng, after_each=None) -> float:
+    """One session's steps 0..steps-1 alone, each built graph landed at once; -> the largest
+    |server - plain model| over its actions."""
+    ref = _reference(files, None if name == BASE_ID else name)
+    worst = 0.0
+    for step in range(steps):
+        obs = observation(rng)
+        reply = server.act([_request(name, session, step, obs)])[0]
+        assert (reply.adapter_id, reply.step) == (name, step)
+        worst = max(worst, _diff(reply.action, ref.act(step, *obs).action))
+        assert server.engine.graphs.wait(30)
+        if after_each is not None:
+            after_each(step)
+    return worst
+
+
+@pytest.mark.parametrize("name", [BASE_ID] + [_name(k) for k in KINDS])
+def test_a_session_alone_is_served_by_its_graph_with_the_plain_models_actions(files, tmp_path, name):
+    server = _server(files, tmp_path, [] if name == BASE_ID else [name])
+    worst = _episode(server, files, name, "s", STEPS, np.random.default_rng(7))
+    graphs = server.engine.graphs
+    assert (graphs.builds, graphs.failed, len(graphs)) == (1, 0, 1)
+    assert graphs.graph_steps == STEPS - 7 - graphs.after        # every steady step once its graph landed
+    assert server.engine.graph_stats()["graph_steps"] == graphs.graph_steps
+    print(f"\n{name}: max |graph - model| = {worst:.2e} over {STEPS} steps, {graphs.graph_steps} by graph")
+    assert worst <= TOL
+
+
+def test_a_graph_keeps_its_own_copy_of_the_adapters_tensors(files, tmp_path):
+    """The version's tensors are written over once its graph is built (as when the pool slot
+    they are views of is reused): the graph's actions stay the version's. The engine's
+    eager path would read the new values: the prefix and bottleneck tensors by reference."""
+    name = _name(KINDS[4])   # LoRA + prefix + bottleneck
+    server = _server(files, tmp_path, [name])
+    entry = server.store.resolve(name)
+
+    def overwrite(step: int) -> None:
+        if len(server.engine.graphs) and not getattr(overwrite, "done", False):
+            with torch.inference_mode():
+                for t in entry.weights.tensors.values():
+                    t.mul_(-3.0)
+            overwrite.done = True
+
+    worst = _episode(server, files, name, "s", STEPS, np.random.default_rng(8), overwrite)
+    assert overwrite.done and server.engine.graphs.graph_steps >= 5
+    assert worst <= TOL
+
+
+def test_a_graph_goes_with_its_version_and_the_least_recently_used_first(files, tmp_path):
+    names = ["lora", "prefix"]
+    server = _server(files, tmp_path, names)
+    server.engine.graphs.capacity = 1
+    rng = np.random.default_rng(9)
+    _episode(server, files, "lora", "a", 24, rng)
+    assert list(server.engine.graphs._graphs) == [("lora", 1)]
+    _episode(server, files, "prefix", "b", 24, rng)
+    assert list(server.engine.graphs._graphs) == [("prefix", 1)]      # capacity 1: lora's went
+    server.engine.release("prefix", 1)                                 # the store unloaded it
+    assert len(server.engine.graphs) == 0
+    worst = _episode(server, files, "lora", "c", 24, rng)               # built again, still right
+    assert (server.engine.graphs.builds, len(server.engine.graphs)) == (3, 1) and worst <= TOL
+    server.engine.forget("lora", 1)                                     # taken out of service
+    assert len(server.engine.graphs) == 0
+
+
+def _inputs():
+    return (torch.zeros(1, 2, 8, 8, 3, dtype=torch.uint8), torch.zeros(1, 9), torch.ones(1, 4), torch.ones(1, 7, 4))
+
+
+def test_a_graph_that_differs_from_the_eager_step_is_not_used():
+    """A step whose trace fixes a value that changes afterwards (here a Python float): the
+    check against the eager step catches it; the version stays eager and is not traced again."""
+    scale = [1.0]
+
+    def step(images, state, task, kept, adapter):
+        out = kept.sum(dim=1) * scale[0]
+        scale[0] += 1.0
+        return out, task
+
+    graphs = StepGraphs(step, after=2)
+    worker = graphs_worker()
+    for _ in range(4):
+        assert graphs.get(("a", 1)) is None
+        graphs.note(("a", 1), None, _inputs(), worker)
+        assert graphs.wait(10)
+    assert (graphs.builds, graphs.failed, len(graphs)) == (0, 1, 0)
+
+
+def test_a_build_whose_version_left_meanwhile_lands_as_nothing():
+    release = threading.Event()
+
+    def step(images, state, task, kept, adapter):
+        release.wait(10)
+        return kept.sum(dim=1), task
+
+    graphs = StepGraphs(step, after=1)
+    graphs.note(("a", 1), None, _inputs(), graphs_worker())
+    graphs.drop(("a", 1))
+    release.set()
+    assert graphs.wait(10)
+    assert graphs.get(("a", 1)) is None and (graphs.builds, graphs.failed, len(graphs)) == (0, 0, 0)
+
+
+def graphs_worker():
+    from server.pool_build import build_worker
+
+    pool = build_worker()
+    return lambda: pool
