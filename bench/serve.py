@@ -230,6 +230,7 @@ def latency(bench: Bench, requests: int, runs: int, samples: list[float] | None 
     """1 client: p50/p99 of each of `runs` runs of `requests` steps; the medians over runs.
     Every latency is appended to `samples` when given (the histogram)."""
     bench.load(["ad0"], 1.0)
+    graph_steps_before = bench.client.health().get("graph_steps", 0)
     per_run = []
     for _ in range(runs):
         lat = bench.load(["ad0"], 3600, count=requests)
@@ -240,6 +241,9 @@ def latency(bench: Bench, requests: int, runs: int, samples: list[float] | None 
     med = {k: round(statistics.median(r[k] for r in per_run), 2) for k in per_run[0]}
     out = {"p50_ms": med["p50"], "p99_ms": med["p99"], "server_p50_ms": med["server"],
            "compute_p50_ms": med["compute"], "p50_runs_ms": [round(r["p50"], 2) for r in per_run]}
+    # of the measured steps, how many the adapter's step graph served (server/step_graph.py)
+    out["graph_steps"] = bench.client.health().get("graph_steps", 0) - graph_steps_before
+    out["latency_steps"] = requests * runs
     say(f"1 client: p50 {out['p50_ms']} ms (runs: {out['p50_runs_ms']}), p99 {out['p99_ms']} ms "
         f"(in the server {out['server_p50_ms']} ms, forward {out['compute_p50_ms']} ms)")
     return out

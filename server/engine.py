@@ -120,7 +120,8 @@ class Engine(AdapterForms):
         g = self.graphs
         if g is None:
             return {"step_graphs": 0, "graph_steps": 0, "graph_builds": 0, "graph_failures": 0}
-        return {"step_graphs": len(g), "graph_steps": g.graph_steps, "graph_builds": g.builds, "graph_failures": g.failed}
+        return {"step_graphs": len(g), "graph_steps": g.graph_steps, "graph_builds": g.builds, "graph_failures": g.failed,
+                **({"graphs_off": g.off} if g.off else {})}
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:

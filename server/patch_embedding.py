@@ -78,9 +78,9 @@ class PatchEmbedding:
         return limbs, scales, offset
 
     def _embed_int8(self, patches: torch.Tensor) -> torch.Tensor:
-        """patches (M, K) uint8 -> (M, width) float32."""
+        """patches (M, K) int8, the pixels' bytes as copied into int8 (p - 256 from 128 up) -> (M, width) float32."""
         limbs, scales, offset = self._int8
-        x = patches.bitwise_xor_(128).view(torch.int8)                          # p - 128, exactly
+        x = patches.bitwise_xor_(-128)                                           # p - 128, exactly
         acc = torch._int_mm(x, limbs.t()).view(-1, 3, self.width).float()        # (M, 3, N)
         return torch.addcmul(offset, acc[:, 0], scales[0]).addcmul_(acc[:, 1], scales[1]).addcmul_(acc[:, 2], scales[2])
 
@@ -113,7 +113,9 @@ class PatchEmbedding:
         # gather the patches in one pass: (N, H, W, 3) -> (N, P, p*p*3), in (row, column, RGB) order
         src = images.view(N, g_h, p, g_w, p, C).permute(0, 1, 3, 2, 4, 5)
         if form == "int8":
-            patches = torch.empty(N * g_h * g_w, p * p * C, dtype=torch.uint8)
+            # copied into int8 the bytes wrap (200 -> -56); flipping the top bit then gives p - 128.
+            # (A uint8 -> int8 view would do the same, but a traced step graph cannot hold one.)
+            patches = torch.empty(N * g_h * g_w, p * p * C, dtype=torch.int8)
             patches.view(N, g_h, g_w, p, p, C).copy_(src)
             return self._embed_int8(patches).view(N, g_h * g_w, self.width)
         patches = torch.empty(N, g_h * g_w, p * p * C, dtype=self.dtype)

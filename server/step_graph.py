@@ -14,7 +14,8 @@ thread (server.pool_build.build_worker), so no batch waits for it:
 - from a private copy of the version's tensors: a trace holds the tensors it read by
   reference, and the pool slot a version's weights are views of is written over when the
   slot is reused. The base's tensors are shared; tail-serve never changes them;
-- checked against the eager step on the inputs it was traced with (else dropped, logged).
+- checked against the eager step on the inputs it was traced with (else dropped, logged);
+  a trace that raises (an operator the tracer cannot record) turns graphs off, logged.
 At most `capacity` graphs are kept, the least recently used dropped first; a version taken
 out of service or unloaded drops its graph.
 """
@@ -76,6 +77,7 @@ class StepGraphs:
         self.builds = 0
         self.failed = 0
         self.graph_steps = 0
+        self.off: str | None = None   # why no graph is built any more (a trace that raised)
 
     def __len__(self) -> int:
         return len(self._graphs)
@@ -96,7 +98,7 @@ class StepGraphs:
         self._steps[key] = n
         while len(self._steps) > 4 * self.capacity:
             self._steps.popitem(last=False)
-        if n < self.after or self._building is not None:
+        if n < self.after or self._building is not None or self.off is not None:
             return
         adapter = private_copy(weights)                  # on this thread: the slot may be reused next batch
         example = tuple(t.clone() for t in inputs)
@@ -118,9 +120,12 @@ class StepGraphs:
         self._steps.pop(key, None)
         try:
             graph, diff, seconds = future.result()
-        except Exception as exc:   # e.g. an operator the tracer cannot record: that version stays eager
-            graph, diff, seconds = None, float("nan"), 0.0
-            log.warning("step graph for %s v%d failed: %s: %s", *key, type(exc).__name__, exc)
+        except Exception as exc:   # e.g. an operator the tracer cannot record: it would fail for every version
+            self.failed += 1
+            self.off = f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+            log.warning("step graph for %s v%d could not be traced (%s); no more step graphs, every step eager",
+                        *key, self.off)
+            return
         if graph is None:
             self.failed += 1
             self._steps[key] = -(10 ** 9)                # not tried again for this version

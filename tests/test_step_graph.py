@@ -109,6 +109,56 @@ def test_a_graph_that_differs_from_the_eager_step_is_not_used():
     assert (graphs.builds, graphs.failed, len(graphs)) == (0, 1, 0)
 
 
+def test_a_trace_that_raises_turns_graphs_off():
+    def step(images, state, task, kept, adapter):
+        if torch._C._get_tracing_state() is not None:
+            raise RuntimeError("an operator the tracer cannot record")
+        return kept.sum(dim=1), task
+
+    graphs, worker = StepGraphs(step, after=1), graphs_worker()
+    graphs.note(("a", 1), None, _inputs(), worker)
+    assert graphs.wait(10) and graphs.get(("a", 1)) is None
+    assert graphs.failed == 1 and "cannot record" in graphs.off
+    graphs.note(("b", 1), None, _inputs(), worker)                 # no build for any other version
+    assert graphs._building is None and graphs.builds == 0
+
+
+def test_graphs_of_the_patch_stem_with_the_int8_patch_embedding(tmp_path, monkeypatch):
+    """The paper's patch stem, with the exact int8 patch embedding (server/patch_embedding.py)
+    forced on (the engine picks it where int8 matmuls are faster): the traced step holds it."""
+    from policy.checkpoint import load_base
+    from server.engine import Engine, Work
+    from server.patch_embedding import PatchEmbedding
+    from server.sessions import Frame
+    from server.store import AdapterStore, safetensors_loader
+    from server.testkit import make_adapter, make_base
+    from sim_client.episode import LocalPolicy
+
+    monkeypatch.setattr(PatchEmbedding, "_int8_is_faster", lambda self: True)
+    (tmp_path / "ad").mkdir()
+    base = tmp_path / "base.safetensors"
+    model, fp = make_base(base, overrides={"vision_stem": "patch", "patch_size": 16, "vision_pool": "cls",
+                                           "state_fk": False}, seed=5)
+    make_adapter(tmp_path / "ad" / "a.safetensors", model, fp, "lora+prefix+bottleneck", seed=6)
+    model, _ = load_base(base)
+    store = AdapterStore(tmp_path / "ad", safetensors_loader(fp, torch.float32), fp)
+    store.initial_scan()
+    entry = store.load("a")
+    engine = Engine(model.eval().requires_grad_(False))
+    assert engine.graphs is not None
+    ref = LocalPolicy.from_files(str(base), str(tmp_path / "ad" / "a.safetensors"))
+    ref.start_episode("ref", "pick up the bowl")
+    rng, frames, tokens, worst = np.random.default_rng(10), [], [], 0.0
+    for step in range(STEPS):
+        frame = Frame(*observation(rng))
+        result = engine.run([Work(entry, "s", step, "pick up the bowl", frame, frames, tokens)])[0]
+        worst = max(worst, _diff(result.action, ref.act(step, frame.images, frame.state).action))
+        frames, tokens = result.frames[-7:], result.tokens[-7:]
+        assert engine.graphs.wait(30)
+    assert engine.graphs.graph_steps == STEPS - 7 - engine.graphs.after and engine.graphs.failed == 0
+    assert worst <= TOL, worst
+
+
 def test_a_build_whose_version_left_meanwhile_lands_as_nothing():
     release = threading.Event()
 
