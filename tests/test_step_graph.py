@@ -16,7 +16,10 @@ import torch
 from server.step_graph import StepGraphs
 from server.store import BASE_ID
 from server.testkit import observation
-from tests.test_engine_vs_model import KINDS, TOL, _diff, _name, _reference, _request, _server, files  # noqa: F401
+from tests import test_engine_vs_model
+from tests.test_engine_vs_model import KINDS, TOL, _diff, _name, _reference, _request, _server
+
+files = test_engine_vs_model.files   # its base and adapter files, written once for this module too
 
 STEPS = 30   # steady from step 7 (context 8); the graph is built after 16 steady steps, so ~7 steps by graph
 
