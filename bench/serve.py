@@ -303,8 +303,15 @@ def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float, pids: dic
 
 
 def run(args: argparse.Namespace) -> dict:
-    root = Path(args.work_dir or tempfile.mkdtemp(prefix="tail-bench-serve-"))
-    root.mkdir(parents=True, exist_ok=True)
+    if args.work_dir:                     # kept: the base, adapters and logs
+        root = Path(args.work_dir)
+        root.mkdir(parents=True, exist_ok=True)
+        return _run(args, root)
+    with tempfile.TemporaryDirectory(prefix="tail-bench-serve-") as tmp:
+        return _run(args, Path(tmp))
+
+
+def _run(args: argparse.Namespace, root: Path) -> dict:
     latency_only = args.only == "latency"
     files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS, parse_overrides(args.set))
     result: dict = {"preset": args.preset, **({"set": args.set} if args.set else {}), "dtype": args.dtype,

@@ -255,8 +255,15 @@ def rss_phase(clients: Clients, ids: list[str], sessions: int, pid: int) -> dict
 
 
 def run(args: argparse.Namespace) -> dict:
-    root = Path(args.work_dir or tempfile.mkdtemp(prefix="tail-bench-scale-"))
-    root.mkdir(parents=True, exist_ok=True)
+    if args.work_dir:                     # kept: the base, 1,000 adapter files (~1 GB) and logs
+        root = Path(args.work_dir)
+        root.mkdir(parents=True, exist_ok=True)
+        return _run(args, root)
+    with tempfile.TemporaryDirectory(prefix="tail-bench-scale-") as tmp:
+        return _run(args, Path(tmp))
+
+
+def _run(args: argparse.Namespace, root: Path) -> dict:
     folder = root / "adapters"
     folder.mkdir(exist_ok=True)
     t0 = time.perf_counter()
