@@ -89,6 +89,29 @@ def test_a_graph_goes_with_its_version_and_the_least_recently_used_first(files, 
     assert len(server.engine.graphs) == 0
 
 
+def test_a_graph_traced_while_other_batches_run_records_only_its_own_step(files, tmp_path):
+    """The trace runs on the build thread while the serving thread goes on with other batches
+    (the tracer's state is per thread): the graph's actions are still the plain model's."""
+    server = _server(files, tmp_path, ["lora", "prefix"])
+    rng = np.random.default_rng(12)
+    ref, other = _reference(files, "lora"), _reference(files, "prefix")
+    worst, other_step = 0.0, 0
+    for step in range(STEPS):
+        obs = observation(rng)
+        reply = server.act([_request("lora", "a", step, obs)])[0]
+        worst = max(worst, _diff(reply.action, ref.act(step, *obs).action))
+        building = server.engine.graphs._building
+        while building is not None and not building[1].done() and other_step < 200:   # the build in flight
+            obs = observation(rng)
+            reply = server.act([_request("prefix", "b", other_step, obs)])[0]
+            worst = max(worst, _diff(reply.action, other.act(other_step, *obs).action))
+            other_step += 1
+    graphs = server.engine.graphs
+    assert other_step > 0 and graphs.builds == 1 and ("lora", 1) in graphs._graphs
+    assert graphs.graph_steps == STEPS - 7 - graphs.after       # every lora step once it landed
+    assert worst <= TOL, worst
+
+
 def _inputs():
     return (torch.zeros(1, 2, 8, 8, 3, dtype=torch.uint8), torch.zeros(1, 9), torch.ones(1, 4), torch.ones(1, 7, 4))
 
