@@ -96,17 +96,31 @@ def test_rejects_missing_extra_and_misshapen_tensors(saved, tmp_path):
         load_adapter(shaped)
 
 
-def test_rejects_non_finite(saved, tmp_path):
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_rejects_non_finite(saved, tmp_path, bad):
     *_, path = saved
 
     def poison(t):
         t = dict(t)
         t["head.out.bias"] = t["head.out.bias"].clone()
-        t["head.out.bias"][0] = float("nan")
+        t["head.out.bias"][0] = bad
         return t
 
-    with pytest.raises(AdapterFileError, match="NaN or inf"):
+    with pytest.raises(AdapterFileError, match="NaN or inf") as info:
         load_adapter(_rewrite(path, tmp_path / "nan.safetensors", tensors=poison))
+    assert "head.out.bias" in str(info.value)
+
+
+def test_accepts_huge_finite_values(saved, tmp_path):
+    """Values near float32's largest are finite: the check must not take their sum for inf."""
+    *_, path = saved
+
+    def huge(t):
+        t = dict(t)
+        t["head.out.bias"] = torch.full_like(t["head.out.bias"], 3.0e38)
+        return t
+
+    load_adapter(_rewrite(path, tmp_path / "huge.safetensors", tensors=huge))
 
 
 def test_errors_are_one_line(saved, tmp_path):
