@@ -310,6 +310,7 @@ def _run(args: argparse.Namespace, root: Path) -> dict:
         result["heap_trims"], result["heap_trim_ms"] = health.get("heap_trims"), health.get("heap_trim_ms")
         # pool rebuilds (in line or on the build thread) and the rows run apart while one was due
         result["pool_builds"], result["rows_apart"] = health.get("pool_builds"), health.get("rows_apart")
+        result["graph_builds"] = health.get("graph_builds")   # step graphs: batches of one session (server/step_graph.py)
         result["sessions_kept"] = health["sessions"]
         result["session_mb"] = health["session_mb"]
         result["failed"] = len(clients.failures)
