@@ -306,7 +306,8 @@ def _run(args: argparse.Namespace, root: Path) -> dict:
         result["loads"], result["evictions"] = totals["loads"], totals["evictions"]
         health = client.health()
         result["rss_parts_mb"] = {"adapters": health["adapter_mb"], "engine_pool": health["engine_pool_mb"],
-                                  "engine_merged": health["engine_merged_mb"], "sessions": health["session_mb"]}
+                                  "engine_merged": health["engine_merged_mb"], "engine_graphs": health.get("engine_graphs_mb"),
+                                  "sessions": health["session_mb"]}
         result["heap_trims"], result["heap_trim_ms"] = health.get("heap_trims"), health.get("heap_trim_ms")
         # pool rebuilds (in line or on the build thread) and the rows run apart while one was due
         result["pool_builds"], result["rows_apart"] = health.get("pool_builds"), health.get("rows_apart")

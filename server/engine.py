@@ -115,6 +115,11 @@ class Engine(AdapterForms):
         if self.graphs is not None:
             self.graphs.drop((adapter_id, version))
 
+    def cache_bytes(self) -> dict:
+        """The base's AdapterForms.cache_bytes and the step graphs' copies of adapter tensors."""
+        graphs = self.graphs.nbytes() if self.graphs is not None else 0
+        return {**super().cache_bytes(), "graphs_mb": round(graphs / 2**20, 1)}
+
     def graph_stats(self) -> dict:
         """What tail/health reports of the step graphs."""
         g = self.graphs

@@ -48,6 +48,14 @@ def private_copy(weights):
     return own.merged_view()   # LoRA merged into q/k/v: one projection per site, as the eager merged form
 
 
+def held_bytes(adapter) -> int:
+    """What a graph's private adapter copy holds: its tensors and the merged q/k/v weights made from them."""
+    if adapter is None:
+        return 0
+    merged = [hit[1].weight for hit in (adapter._merged or {}).values() if hit[1] is not None]
+    return adapter.nbytes + sum(w.numel() * w.element_size() for w in merged)
+
+
 def trace_step(step: StepFn, adapter, inputs: tuple, tolerance: float = 1e-4):
     """A traced graph of `step` with `adapter` fixed, checked against the eager step on
     `inputs`; -> (graph, max abs difference of the actions), graph None if they differ."""
@@ -71,7 +79,7 @@ class StepGraphs:
         """step: the engine's steady step (see StepFn); capacity: graphs kept; after: steady
         steps a version serves eagerly before its graph is built."""
         self.step, self.capacity, self.after = step, capacity, after
-        self._graphs: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> graph, LRU
+        self._graphs: OrderedDict[tuple, tuple] = OrderedDict()   # (id, version) -> (graph, bytes held), LRU
         self._steps: OrderedDict[tuple, int] = OrderedDict()       # eager steady steps per version
         self._building: tuple | None = None                        # (key, Future, still wanted) in flight
         self.builds = 0
@@ -85,11 +93,16 @@ class StepGraphs:
     def get(self, key: tuple):
         """The graph of version `key`, or None (a finished build lands here first)."""
         self._land()
-        graph = self._graphs.get(key)
-        if graph is not None:
-            self._graphs.move_to_end(key)
-            self.graph_steps += 1
-        return graph
+        held = self._graphs.get(key)
+        if held is None:
+            return None
+        self._graphs.move_to_end(key)
+        self.graph_steps += 1
+        return held[0]
+
+    def nbytes(self) -> int:
+        """The adapter tensors the kept graphs hold (their copies; the base's tensors are shared)."""
+        return sum(n for _, n in list(self._graphs.values()))
 
     def note(self, key: tuple, weights, inputs: tuple, worker: Callable[[], ThreadPoolExecutor]) -> None:
         """Version `key` served one steady step eagerly on `inputs`; its `after`-th starts its
@@ -107,7 +120,7 @@ class StepGraphs:
     def _build(self, adapter, inputs: tuple):
         start = time.perf_counter()
         graph, diff = trace_step(self.step, adapter, inputs)
-        return graph, diff, time.perf_counter() - start
+        return graph, diff, time.perf_counter() - start, held_bytes(adapter)
 
     def _land(self) -> None:
         building = self._building
@@ -119,7 +132,7 @@ class StepGraphs:
             return                                       # its version left service while it was built
         self._steps.pop(key, None)
         try:
-            graph, diff, seconds = future.result()
+            graph, diff, seconds, nbytes = future.result()
         except Exception as exc:   # e.g. an operator the tracer cannot record: it would fail for every version
             self.failed += 1
             self.off = f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
@@ -132,7 +145,7 @@ class StepGraphs:
             log.warning("step graph for %s v%d: actions differ from the eager step's by %.2e; kept eager", *key, diff)
             return
         self.builds += 1
-        self._graphs[key] = graph
+        self._graphs[key] = (graph, nbytes)
         while len(self._graphs) > self.capacity:
             self._graphs.popitem(last=False)
         log.info("step graph for %s v%d built in %.0f ms", *key, seconds * 1000)

@@ -48,6 +48,9 @@ def test_a_session_alone_is_served_by_its_graph_with_the_plain_models_actions(fi
     assert (graphs.builds, graphs.failed, len(graphs)) == (1, 0, 1)
     assert graphs.graph_steps == STEPS - 7 - graphs.after        # every steady step once its graph landed
     assert server.engine.graph_stats()["graph_steps"] == graphs.graph_steps
+    entry = server.store.resolve(name)
+    held = 0 if entry.weights is None else entry.weights.nbytes   # its copy, and LoRA's merged q/k/v beside it
+    assert graphs.nbytes() >= held and (graphs.nbytes() > held) == ("lora" in name)
     print(f"\n{name}: max |graph - model| = {worst:.2e} over {STEPS} steps, {graphs.graph_steps} by graph")
     assert worst <= TOL
 
