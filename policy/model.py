@@ -155,7 +155,7 @@ class VisionTower(nn.Module):
     def _keypoints(self, logits: torch.Tensor) -> torch.Tensor:
         """(N, P, K) logits over the grid -> (N, K, 2): each keypoint's softmax-weighted mean position."""
         attn = torch.softmax(logits.float(), dim=1)
-        return (attn.transpose(1, 2) @ self.grid).to(logits.dtype)  # in [-1, 1]
+        return (attn.transpose(1, 2) @ self.grid.float()).to(logits.dtype)  # in [-1, 1]; float32 in bf16 models too
 
     def forward_embedded(self, x: torch.Tensor, points: torch.Tensor | None = None, adapter=None) -> torch.Tensor:
         """Patch embeddings (N, P, w), before the class token and positions, and the stem's

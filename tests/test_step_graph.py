@@ -17,7 +17,7 @@ from server.step_graph import StepGraphs
 from server.store import BASE_ID
 from server.testkit import observation
 from tests import test_engine_vs_model
-from tests.test_engine_vs_model import KINDS, TOL, _diff, _name, _reference, _request, _server
+from tests.test_engine_vs_model import INSTRUCTION, KINDS, TOL, _diff, _name, _reference, _request, _server
 
 files = test_engine_vs_model.files   # its base and adapter files, written once for this module too
 
@@ -113,6 +113,39 @@ def test_a_graph_traced_while_other_batches_run_records_only_its_own_step(files,
     assert other_step > 0 and graphs.builds == 1 and ("lora", 1) in graphs._graphs
     assert graphs.graph_steps == STEPS - 7 - graphs.after       # every lora step once it landed
     assert worst <= TOL, worst
+
+
+def test_bfloat16_serving_of_the_small_preset_and_its_step_graph(files, tmp_path):
+    """`tail-serve --dtype bfloat16` on the small preset (its keypoint grid read in float32:
+    a bf16 grid against float32 softmax weights raised): the graph's actions are the bf16
+    eager step's, and both are the float32 plain model's to bf16 precision."""
+    from policy.checkpoint import load_base
+    from policy.files import atomic_copy
+    from server.engine import Engine, Work
+    from server.sessions import Frame
+    from server.store import AdapterStore, safetensors_loader
+
+    atomic_copy(files["spare"] / "lora.safetensors", tmp_path / "lora.safetensors")
+    model, fp = load_base(files["root"] / "base.safetensors")
+    model = model.to(torch.bfloat16).eval().requires_grad_(False)
+    store = AdapterStore(tmp_path, safetensors_loader(fp, torch.bfloat16), fp)
+    store.initial_scan()
+    entry = store.load("lora")
+    engines = {"graph": Engine(model, torch.bfloat16), "eager": Engine(model, torch.bfloat16, step_graphs=0)}
+    kept = {name: ([], []) for name in engines}
+    ref, rng, to_model, to_eager = _reference(files, "lora"), np.random.default_rng(13), 0.0, 0.0
+    for step in range(STEPS):
+        frame = Frame(*observation(rng))
+        out = {}
+        for name, engine in engines.items():
+            out[name] = engine.run([Work(entry, "s", step, INSTRUCTION, frame, *kept[name])])[0]
+            kept[name] = (out[name].frames[-7:], out[name].tokens[-7:])
+        to_eager = max(to_eager, _diff(out["graph"].action, out["eager"].action))
+        to_model = max(to_model, _diff(out["graph"].action, ref.act(step, frame.images, frame.state).action))
+        assert engines["graph"].graphs.wait(30)
+    assert engines["graph"].graphs.graph_steps == STEPS - 7 - engines["graph"].graphs.after
+    print(f"\nbf16: graph vs eager {to_eager:.1e}, vs the float32 model {to_model:.1e}")
+    assert to_eager <= 1e-6 and to_model <= 0.03
 
 
 def _inputs():
