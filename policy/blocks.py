@@ -67,6 +67,13 @@ class FrozenLinear:
         self.weight = weight.t().contiguous() if self.transposed else weight.contiguous()
         self.bias = bias
 
+    @classmethod
+    def stored(cls, weight: torch.Tensor, bias: torch.Tensor | None, transposed: bool) -> "FrozenLinear":
+        """One whose weight is given as stored ((in, out) if transposed), not copied or laid out again."""
+        linear = cls.__new__(cls)
+        linear.weight, linear.bias, linear.transposed = weight, bias, transposed
+        return linear
+
     @property
     def dense(self) -> torch.Tensor:
         """The weight as (out, in), whatever the stored layout (a view)."""

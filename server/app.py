@@ -53,7 +53,7 @@ class ServeConfig:
     load_timeout_ms: float = 2000.0      # longest a request waits for its adapter's load
     max_load_waiters: int = 256          # requests waiting for loads at once
     metrics_port: int = 0                # Prometheus text format on 127.0.0.1:PORT/metrics (0: off)
-    step_graphs: int = 8                 # traced graphs of the steady one-session step kept (0: none)
+    step_graphs: int = 4                 # traced graphs of the steady one-session step kept, one per adapter layout (0: none)
 
     def __post_init__(self):
         if self.dtype not in ("float32", "bfloat16"):

@@ -54,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="requests that may wait for adapter loads at once (the next is answered overloaded)")
     p.add_argument("--metrics-port", type=int, default=0,
                    help="serve per-adapter metrics in the Prometheus text format on 127.0.0.1:PORT/metrics")
-    p.add_argument("--step-graphs", type=int, default=8, metavar="N",
-                   help="traced graphs of the steady one-session step kept, one per adapter version (0: none)")
+    p.add_argument("--step-graphs", type=int, default=4, metavar="N",
+                   help="traced graphs of the steady one-session step kept, one per adapter layout (0: none)")
     p.add_argument("--naive", action="store_true",
                    help="baseline: one request at a time, its adapter copied into the model per request")
     p.add_argument("--summary-s", type=float, default=10.0, help="seconds between summary log lines")

@@ -11,7 +11,7 @@ right-padded: the decoder is causal, so a step's output never sees the padding, 
 row's action is read at its own last real step.
 
 A batch of one session past its first steps (a robot alone on its adapter) runs, once
-its version has served a few such steps, as a traced graph of the same calls
+adapters of its layout have served a few such steps, as a traced graph of the same calls
 (server.step_graph): most of a small-preset step is Python between operator calls.
 
 The benchmark's baseline, one request at a time with its adapter's tensors copied into one
@@ -19,6 +19,7 @@ slot first, is server.naive.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +57,7 @@ class Result:
 class Engine(AdapterForms):
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
-                 merge_mb: float = 256.0, background_builds: bool = True, step_graphs: int = 8):
+                 merge_mb: float = 256.0, background_builds: bool = True, step_graphs: int = 4):
         """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
         of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;
         the least recently used leave it first (the store's own --max-adapters and
@@ -68,7 +69,8 @@ class Engine(AdapterForms):
         background_builds: a pool rebuild (a version whose tensors the pool's layout lacks)
         runs on a thread of its own while such versions' rows run apart (server.pool_build);
         False: in line, the batch waiting for it.
-        step_graphs: traced graphs of the steady single-session step kept (server.step_graph), 0: none."""
+        step_graphs: traced graphs of the steady single-session step kept, one per adapter
+        layout (server.step_graph), 0: none."""
         from policy.blocks import Block
         from server.step_graph import StepGraphs
 
@@ -82,6 +84,7 @@ class Engine(AdapterForms):
         self.task_cache = task_cache or TaskCache()
         self.reencoded_frames = 0
         self.graphs = StepGraphs(self.steady_step, capacity=step_graphs) if step_graphs > 0 else None
+        self._layouts: OrderedDict[tuple, tuple] = OrderedDict()   # (id, version) -> its step graph layout
 
     # ---------------------------------------------------------------- adapters
     def prepare(self, entry: AdapterEntry) -> None:
@@ -106,27 +109,19 @@ class Engine(AdapterForms):
         """Drop every cached form of one adapter version (it was taken out of service)."""
         super().forget(adapter_id, version)
         self.task_cache.drop_version(adapter_id, version)
-        if self.graphs is not None:
-            self.graphs.drop((adapter_id, version))
+        self._layouts.pop((adapter_id, version), None)
 
     def release(self, adapter_id: str, version: int) -> None:
-        """The store unloaded this version: its graph goes too (it holds a copy of its tensors)."""
         super().release(adapter_id, version)
-        if self.graphs is not None:
-            self.graphs.drop((adapter_id, version))
-
-    def cache_bytes(self) -> dict:
-        """The base's AdapterForms.cache_bytes and the step graphs' copies of adapter tensors."""
-        graphs = self.graphs.nbytes() if self.graphs is not None else 0
-        return {**super().cache_bytes(), "graphs_mb": round(graphs / 2**20, 1)}
+        self._layouts.pop((adapter_id, version), None)
 
     def graph_stats(self) -> dict:
         """What tail/health reports of the step graphs."""
         g = self.graphs
         if g is None:
-            return {"step_graphs": 0, "graph_steps": 0, "graph_builds": 0, "graph_failures": 0}
-        return {"step_graphs": len(g), "graph_steps": g.graph_steps, "graph_builds": g.builds, "graph_failures": g.failed,
-                **({"graphs_off": g.off} if g.off else {})}
+            return {"step_graphs": 0, "graph_steps": 0, "graph_builds": 0, "graph_failures": 0, "graph_traces": 0}
+        return {"step_graphs": len(g), "graph_steps": g.graph_steps, "graph_builds": g.builds,
+                "graph_failures": g.failed, "graph_traces": g.traces, **({"graphs_off": g.off} if g.off else {})}
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:
@@ -179,15 +174,32 @@ class Engine(AdapterForms):
         return self._actions(tokens, torch.full((tokens.shape[0],), tokens.shape[1] - 1), adapter), new
 
     def _by_graph(self, w: Work) -> Result | None:
-        """A batch of one steady step, by its version's graph once built; None: run it eagerly."""
+        """A batch of one steady step, by the graph of its adapter's layout once built; None: run it eagerly."""
+        from server.step_graph import adapter_inputs, layout_of
+
         if w.kept_tokens is None or len(w.kept_tokens) != self.cfg.context - 1:
             return None
         key = (w.entry.adapter_id, w.entry.version)
+        weights = None
+        if w.entry.weights is not None:
+            weights = self._merged.get(key)   # the merged form every step after its first batch runs with
+            if weights is None:
+                return None
+            self._merged.move_to_end(key)
+        layout = self._layouts.get(key)
+        if layout is None:   # fixed from the first steady step on: its merged weights are all made by then
+            layout = self._layouts[key] = layout_of(weights)
+            while len(self._layouts) > 4 * self._pool_capacity:
+                self._layouts.popitem(last=False)
+        try:
+            tensors = adapter_inputs(weights, layout)
+        except KeyError:
+            return None
         inputs = (torch.from_numpy(np.stack([w.frame.images])), torch.from_numpy(np.stack([w.frame.state])),
-                  self.task_embeddings([w]), torch.stack(w.kept_tokens)[None])
-        graph = self.graphs.get(key)
+                  self.task_embeddings([w]), torch.stack(w.kept_tokens)[None], tensors)
+        graph = self.graphs.get(layout)
         if graph is None:
-            self.graphs.note(key, w.entry.weights, inputs, self.build_worker)
+            self.graphs.note(layout, weights, inputs, self.build_worker)
             return None
         actions, new = graph(*inputs)
         return Result(actions[0].numpy(), w.kept_tokens + [new[0]], w.kept_frames + [w.frame])

@@ -1,23 +1,26 @@
-"""Traced graphs of the steady step: one session, a full window, one adapter version.
+"""Traced graphs of the steady step: one session, a full window, one adapter layout.
 
 A small-preset step is ~1.5 ms of arithmetic inside ~500 operator calls, and most of its
 time is Python between them. A TorchScript trace of the same calls replays them from C++:
-a LoRA step went from 5.3-6.5 to 3.4-4.2 ms here (results/serve_small/COMMANDS.md). A trace is
-specific, as the CUDA graphs that LLM servers capture per batch size are: it holds the
-branches taken and the tensors read when it was traced. So a graph serves only the case
-it was traced for, a batch of one row past its first `context` steps on one adapter
-version, and every other batch runs eagerly. That case is what a robot alone on its
-adapter sends at every control step.
+a LoRA step went from 5.3-6.5 to 3.4-4.2 ms here (results/serve_small/COMMANDS.md). A trace
+is specific, as the CUDA graphs that LLM servers capture per batch size are: it holds the
+branches taken when it was traced. So a graph serves only the case it was traced for, a
+batch of one row past its first `context` steps, and every other batch runs eagerly. That
+case is what a robot alone on its adapter sends at every control step.
 
-A version's graph is built once it has served `after` such steps, on the engine's build
-thread (server.pool_build.build_worker), so no batch waits for it:
-- from a private copy of the version's tensors: a trace holds the tensors it read by
-  reference, and the pool slot a version's weights are views of is written over when the
-  slot is reused. The base's tensors are shared; tail-serve never changes them;
-- checked against the eager step on the inputs it was traced with (else dropped, logged);
-  a trace that raises (an operator the tracer cannot record) turns graphs off, logged.
-At most `capacity` graphs are kept, the least recently used dropped first; a version taken
-out of service or unloaded drops its graph.
+The adapter's tensors are the graph's inputs, not part of it: a graph fits every adapter
+version of one layout (`layout_of`: its tensors' names, shapes and dtypes, and the sites
+whose q/k/v weight has its LoRA merged in), and each call reads the version's tensors as
+they are then, so nothing it holds can go stale (a pool slot written over, a hot swap).
+A version of a layout already traced is served by its graph from its first steady step.
+
+A layout's graph is built once versions of it have served `after` steady steps, on the
+engine's build thread (server.pool_build.build_worker), so no batch waits for it. It is
+checked against the eager step on the inputs it was traced with (else not used, logged);
+a trace that raises (an operator the tracer cannot record) turns graphs off, logged.
+TorchScript keeps every traced function for the life of the process (~10 MB each for the
+small preset's step, measured), so at most `max_traces` are made; at most `capacity`
+graphs are kept, the least recently used dropped first.
 """
 from __future__ import annotations
 
@@ -38,33 +41,63 @@ warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
 StepFn = Callable[..., tuple]   # (images, state, task, kept, adapter) -> (actions, new tokens)
 
 
-def private_copy(weights):
-    """The adapter's weights with tensors of their own (None stays None): what a graph may hold."""
+def layout_of(weights) -> tuple:
+    """What a graph traced on this adapter (None: the base; else an AdapterWeights, merged
+    view or not) fixes: its tensors' names, shapes and dtypes, the block sites of the step
+    whose merged q/k/v weight it holds, and those it found nothing to merge at. (The text
+    tower's sites are left out: the step takes task embeddings, and whether an instruction
+    was embedded with the merged form or before it must not make another layout.)"""
     if weights is None:
+        return ()
+    merged = {site: hit for site, hit in (weights._merged or {}).items() if not site.startswith("text.")}
+    return (tuple((name, tuple(t.shape), t.dtype) for name, t in sorted(weights.tensors.items())),
+            tuple(sorted(site for site, hit in merged.items() if hit[1] is not None)),
+            tuple(sorted(site for site, hit in merged.items() if hit[1] is None)))
+
+
+def adapter_inputs(weights, layout: tuple) -> tuple:
+    """The graph inputs that carry this adapter: its tensors, then its merged q/k/v weights, in
+    the layout's order (KeyError: a merged weight the layout has is not made yet)."""
+    if not layout:
+        return ()
+    names, merged_sites, _ = layout
+    return (tuple(weights.tensors[name] for name, _, _ in names)
+            + tuple(weights._merged[site][1].weight for site in merged_sites))
+
+
+def merged_hits(weights, layout: tuple) -> dict:
+    """The layout's sites' entries of this adapter's merged form, (key, merged linear or None)
+    each: what a trace rebuilds its adapter with (their bias and key are the base's)."""
+    return {site: weights._merged[site] for site in layout[1] + layout[2]} if layout else {}
+
+
+def _rebuilt(layout: tuple, inputs: tuple, hits: dict):
+    """Inside a trace: an adapter whose tensors are the graph's inputs, merged like `hits`."""
+    if not layout:
         return None
     from adapters.weights import AdapterWeights
+    from policy.blocks import FrozenLinear
 
-    own = AdapterWeights({k: t.clone() for k, t in weights.tensors.items()})
-    return own.merged_view()   # LoRA merged into q/k/v: one projection per site, as the eager merged form
+    names, merged_sites, plain_sites = layout
+    adapter = AdapterWeights(dict(zip((name for name, _, _ in names), inputs))).merged_view()
+    for site, weight in zip(merged_sites, inputs[len(names):]):
+        key, linear = hits[site]
+        adapter._merged[site] = (key, FrozenLinear.stored(weight, linear.bias, linear.transposed))
+    for site in plain_sites:
+        adapter._merged[site] = hits[site]                  # (key, None): no LoRA at that site
+    return adapter
 
 
-def held_bytes(adapter) -> int:
-    """What a graph's private adapter copy holds: its tensors and the merged q/k/v weights made from them."""
-    if adapter is None:
-        return 0
-    merged = [hit[1].weight for hit in (adapter._merged or {}).values() if hit[1] is not None]
-    return adapter.nbytes + sum(w.numel() * w.element_size() for w in merged)
-
-
-def trace_step(step: StepFn, adapter, inputs: tuple, tolerance: float = 1e-4):
-    """A traced graph of `step` with `adapter` fixed, checked against the eager step on
-    `inputs`; -> (graph, max abs difference of the actions), graph None if they differ."""
-    def fixed(images, state, task, kept):
-        return step(images, state, task, kept, adapter)
+def trace_step(step: StepFn, layout: tuple, hits: dict, inputs: tuple, tolerance: float = 1e-4):
+    """A traced graph of `step` for adapters of `layout`; inputs: (images, state, task, kept,
+    adapter tensors). Checked against the eager step on them; -> (graph, max abs difference
+    of its outputs), graph None if they differ."""
+    def fixed(images, state, task, kept, tensors):
+        return step(images, state, task, kept, _rebuilt(layout, tensors, hits))
 
     with torch.inference_mode():
-        want = step(*inputs, adapter)   # and what the adapter makes on first use (merged q/k/v) is made
-    with torch.no_grad():               # here, so the graph reads it rather than making it every step
+        want = fixed(*inputs)
+    with torch.no_grad():
         graph = torch.jit.trace(fixed, inputs, check_trace=False)
     with torch.inference_mode():
         for _ in range(2):    # the executor profiles its first runs, then optimises
@@ -75,87 +108,79 @@ def trace_step(step: StepFn, adapter, inputs: tuple, tolerance: float = 1e-4):
 
 
 class StepGraphs:
-    def __init__(self, step: StepFn, capacity: int = 8, after: int = 16):
+    def __init__(self, step: StepFn, capacity: int = 4, after: int = 16, max_traces: int = 8):
         """step: the engine's steady step (see StepFn); capacity: graphs kept; after: steady
-        steps a version serves eagerly before its graph is built."""
-        self.step, self.capacity, self.after = step, capacity, after
-        self._graphs: OrderedDict[tuple, tuple] = OrderedDict()   # (id, version) -> (graph, bytes held), LRU
-        self._steps: OrderedDict[tuple, int] = OrderedDict()       # eager steady steps per version
-        self._building: tuple | None = None                        # (key, Future, still wanted) in flight
+        steps a layout serves eagerly before its graph is built; max_traces: traces made in all."""
+        self.step, self.capacity, self.after, self.max_traces = step, capacity, after, max_traces
+        self._graphs: OrderedDict[tuple, object] = OrderedDict()   # layout -> graph, LRU
+        self._steps: OrderedDict[tuple, int] = OrderedDict()       # eager steady steps per layout
+        self._building: tuple | None = None                        # (layout, Future) in flight
+        self.traces = 0
         self.builds = 0
         self.failed = 0
         self.graph_steps = 0
-        self.off: str | None = None   # why no graph is built any more (a trace that raised)
+        self.off: str | None = None   # why no graph is built any more
 
     def __len__(self) -> int:
         return len(self._graphs)
 
-    def get(self, key: tuple):
-        """The graph of version `key`, or None (a finished build lands here first)."""
+    def get(self, layout: tuple):
+        """The graph of adapters of `layout`, or None (a finished build lands here first)."""
         self._land()
-        held = self._graphs.get(key)
-        if held is None:
-            return None
-        self._graphs.move_to_end(key)
-        self.graph_steps += 1
-        return held[0]
+        graph = self._graphs.get(layout)
+        if graph is not None:
+            self._graphs.move_to_end(layout)
+            self.graph_steps += 1
+        return graph
 
-    def nbytes(self) -> int:
-        """The adapter tensors the kept graphs hold (their copies; the base's tensors are shared)."""
-        return sum(n for _, n in list(self._graphs.values()))
-
-    def note(self, key: tuple, weights, inputs: tuple, worker: Callable[[], ThreadPoolExecutor]) -> None:
-        """Version `key` served one steady step eagerly on `inputs`; its `after`-th starts its
-        build on worker() if no other build is in flight."""
-        n = self._steps.pop(key, 0) + 1
-        self._steps[key] = n
+    def note(self, layout: tuple, template, inputs: tuple, worker: Callable[[], ThreadPoolExecutor]) -> None:
+        """An adapter of `layout` (`template`) served one steady step eagerly on `inputs`; the
+        layout's `after`-th starts its build on worker() if no other build is in flight."""
+        n = self._steps.pop(layout, 0) + 1
+        self._steps[layout] = n
         while len(self._steps) > 4 * self.capacity:
             self._steps.popitem(last=False)
         if n < self.after or self._building is not None or self.off is not None:
             return
-        adapter = private_copy(weights)                  # on this thread: the slot may be reused next batch
-        example = tuple(t.clone() for t in inputs)
-        self._building = (key, worker().submit(self._build, adapter, example), True)
+        if self.traces >= self.max_traces:
+            self.off = f"{self.max_traces} traces made (each is kept for the life of the process)"
+            log.info("step graphs: %s; further layouts run eagerly", self.off)
+            return
+        self.traces += 1
+        # copies: the adapter's tensors may be views of a pool slot written over while it traces
+        example = tuple(t.clone() for t in inputs[:4]) + (tuple(t.clone() for t in inputs[4]),)
+        self._building = (layout, worker().submit(self._build, layout, merged_hits(template, layout), example))
 
-    def _build(self, adapter, inputs: tuple):
+    def _build(self, layout: tuple, hits: dict, inputs: tuple):
         start = time.perf_counter()
-        graph, diff = trace_step(self.step, adapter, inputs)
-        return graph, diff, time.perf_counter() - start, held_bytes(adapter)
+        graph, diff = trace_step(self.step, layout, hits, inputs)
+        return graph, diff, time.perf_counter() - start
 
     def _land(self) -> None:
         building = self._building
         if building is None or not building[1].done():
             return
         self._building = None
-        key, future, live = building
-        if not live:
-            return                                       # its version left service while it was built
-        self._steps.pop(key, None)
+        layout, future = building
+        self._steps.pop(layout, None)
+        name = describe(layout)
         try:
-            graph, diff, seconds, nbytes = future.result()
-        except Exception as exc:   # e.g. an operator the tracer cannot record: it would fail for every version
+            graph, diff, seconds = future.result()
+        except Exception as exc:   # e.g. an operator the tracer cannot record: it would fail for every layout
             self.failed += 1
             self.off = f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
-            log.warning("step graph for %s v%d could not be traced (%s); no more step graphs, every step eager",
-                        *key, self.off)
+            log.warning("step graph for %s could not be traced (%s); no more step graphs, every step eager", name, self.off)
             return
         if graph is None:
             self.failed += 1
-            self._steps[key] = -(10 ** 9)                # not tried again for this version
-            log.warning("step graph for %s v%d: actions differ from the eager step's by %.2e; kept eager", *key, diff)
+            self._steps[layout] = -(10 ** 9)             # not traced again
+            log.warning("step graph for %s: its outputs differ from the eager step's by %.2e; kept eager", name, diff)
             return
         self.builds += 1
-        self._graphs[key] = (graph, nbytes)
+        self._graphs[layout] = graph
         while len(self._graphs) > self.capacity:
             self._graphs.popitem(last=False)
-        log.info("step graph for %s v%d built in %.0f ms", *key, seconds * 1000)
-
-    def drop(self, key: tuple) -> None:
-        """Version `key` left service: its graph, its count and any build of it in flight go."""
-        self._graphs.pop(key, None)
-        self._steps.pop(key, None)
-        if self._building is not None and self._building[0] == key:
-            self._building = (key, self._building[1], False)
+        log.info("step graph for %s built in %.0f ms", name, seconds * 1000)
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Wait for a build in flight and land it (tests, benchmarks); True if none is left."""
@@ -163,3 +188,11 @@ class StepGraphs:
             futures.wait([self._building[1]], timeout_s)
             self._land()
         return self._building is None
+
+
+def describe(layout: tuple) -> str:
+    """A layout in a log line."""
+    if not layout:
+        return "the base"
+    names, merged_sites, _ = layout
+    return f"adapters of {len(names)} tensors and {len(merged_sites)} merged q/k/v weights"

@@ -1,13 +1,12 @@
 """Step graphs (server/step_graph.py): a session alone on its adapter, past its first steps,
 is served by a traced graph of the engine's step; the graph's actions are the plain
-model's, it holds tensors of its own, and it goes when its version goes.
+model's, it reads each version's tensors when called (a new version of a traced layout is
+served by it at once, with its own weights), and traces are bounded.
 
 In process, with the real store, batcher and engine of tests/test_engine_vs_model.py; the
 reference is the plain model (sim_client.episode.LocalPolicy) on its own copy of the base.
 """
 from __future__ import annotations
-
-import threading
 
 import numpy as np
 import pytest
@@ -24,19 +23,19 @@ files = test_engine_vs_model.files   # its base and adapter files, written once 
 STEPS = 30   # steady from step 7 (context 8); the graph is built after 16 steady steps, so ~7 steps by graph
 
 
-def _episode(server, files, name: str, session: str, steps: int, rng, after_each=None) -> float:
-    """One session's steps 0..steps-1 alone, each built graph landed at once; -> the largest
+def _episode(server, files, name: str, session: str, steps: int, rng, name_served: str | None = None) -> float:
+    """One session's steps 0..steps-1 alone on adapter `name_served` (default: `name`, the
+    spare file it was copied from), each built graph landed at once; -> the largest
     |server - plain model| over its actions."""
+    served = name_served or name
     ref = _reference(files, None if name == BASE_ID else name)
     worst = 0.0
     for step in range(steps):
         obs = observation(rng)
-        reply = server.act([_request(name, session, step, obs)])[0]
-        assert (reply.adapter_id, reply.step) == (name, step)
+        reply = server.act([_request(served, session, step, obs)])[0]
+        assert (reply.adapter_id, reply.step) == (served, step)
         worst = max(worst, _diff(reply.action, ref.act(step, *obs).action))
         assert server.engine.graphs.wait(30)
-        if after_each is not None:
-            after_each(step)
     return worst
 
 
@@ -48,48 +47,43 @@ def test_a_session_alone_is_served_by_its_graph_with_the_plain_models_actions(fi
     assert (graphs.builds, graphs.failed, len(graphs)) == (1, 0, 1)
     assert graphs.graph_steps == STEPS - 7 - graphs.after        # every steady step once its graph landed
     assert server.engine.graph_stats()["graph_steps"] == graphs.graph_steps
-    entry = server.store.resolve(name)
-    held = 0 if entry.weights is None else entry.weights.nbytes   # its copy, and LoRA's merged q/k/v beside it
-    assert graphs.nbytes() >= held and (graphs.nbytes() > held) == ("lora" in name)
+    assert graphs.traces == 1
     print(f"\n{name}: max |graph - model| = {worst:.2e} over {STEPS} steps, {graphs.graph_steps} by graph")
     assert worst <= TOL
 
 
-def test_a_graph_keeps_its_own_copy_of_the_adapters_tensors(files, tmp_path):
-    """The version's tensors are written over once its graph is built (as when the pool slot
-    they are views of is reused): the graph's actions stay the version's. The engine's
-    eager path would read the new values: the prefix and bottleneck tensors by reference."""
-    name = _name(KINDS[4])   # LoRA + prefix + bottleneck
-    server = _server(files, tmp_path, [name])
-    entry = server.store.resolve(name)
+def test_a_new_version_of_a_traced_layout_is_served_by_its_graph_at_once_with_its_own_weights(files, tmp_path):
+    """The graph takes the adapter's tensors as inputs: a hot-swapped version of the same
+    layout is served by the graph traced on the old one from its first steady step, and its
+    actions are the new version's (a graph that held the old tensors would answer with those)."""
+    from policy.files import atomic_copy
 
-    def overwrite(step: int) -> None:
-        if len(server.engine.graphs) and not getattr(overwrite, "done", False):
-            with torch.inference_mode():
-                for t in entry.weights.tensors.values():
-                    t.mul_(-3.0)
-            overwrite.done = True
+    atomic_copy(files["spare"] / "lora.safetensors", tmp_path / "a.safetensors")
+    server = _server(files, tmp_path, [])
+    rng = np.random.default_rng(8)
+    _episode(server, files, "lora", "v1", STEPS, rng, name_served="a")
+    graphs = server.engine.graphs
+    assert (graphs.traces, graphs.graph_steps) == (1, STEPS - 7 - graphs.after)
+    atomic_copy(files["spare"] / "lora_v2.safetensors", tmp_path / "a.safetensors")
+    server.store.poll_once()
+    assert server.store.resolve("a").version == 2
+    before = graphs.graph_steps
+    worst = _episode(server, files, "lora_v2", "v2", 20, rng, name_served="a")
+    assert graphs.traces == 1 and graphs.graph_steps - before == 20 - 7   # every steady step, no new trace
+    assert worst <= TOL, worst
 
-    worst = _episode(server, files, name, "s", STEPS, np.random.default_rng(8), overwrite)
-    assert overwrite.done and server.engine.graphs.graph_steps >= 5
-    assert worst <= TOL
 
-
-def test_a_graph_goes_with_its_version_and_the_least_recently_used_first(files, tmp_path):
-    names = ["lora", "prefix"]
-    server = _server(files, tmp_path, names)
-    server.engine.graphs.capacity = 1
+def test_graphs_are_kept_per_layout_least_recently_used_first_and_traces_are_bounded(files, tmp_path):
+    server = _server(files, tmp_path, ["lora", "prefix"])
+    graphs = server.engine.graphs
+    graphs.capacity, graphs.max_traces = 1, 2
     rng = np.random.default_rng(9)
     _episode(server, files, "lora", "a", 24, rng)
-    assert list(server.engine.graphs._graphs) == [("lora", 1)]
     _episode(server, files, "prefix", "b", 24, rng)
-    assert list(server.engine.graphs._graphs) == [("prefix", 1)]      # capacity 1: lora's went
-    server.engine.release("prefix", 1)                                 # the store unloaded it
-    assert len(server.engine.graphs) == 0
-    worst = _episode(server, files, "lora", "c", 24, rng)               # built again, still right
-    assert (server.engine.graphs.builds, len(server.engine.graphs)) == (3, 1) and worst <= TOL
-    server.engine.forget("lora", 1)                                     # taken out of service
-    assert len(server.engine.graphs) == 0
+    assert (graphs.traces, graphs.builds, len(graphs)) == (2, 2, 1)   # capacity 1: lora's graph went
+    worst = _episode(server, files, "lora", "c", 24, rng)              # no third trace: eager, still right
+    assert (graphs.traces, len(graphs)) == (2, 1) and "2 traces made" in graphs.off
+    assert server.engine.graph_stats()["graphs_off"] == graphs.off and worst <= TOL
 
 
 def test_a_graph_traced_while_other_batches_run_records_only_its_own_step(files, tmp_path):
@@ -110,7 +104,7 @@ def test_a_graph_traced_while_other_batches_run_records_only_its_own_step(files,
             worst = max(worst, _diff(reply.action, other.act(other_step, *obs).action))
             other_step += 1
     graphs = server.engine.graphs
-    assert other_step > 0 and graphs.builds == 1 and ("lora", 1) in graphs._graphs
+    assert other_step > 0 and graphs.builds == 1 and len(graphs) == 1
     assert graphs.graph_steps == STEPS - 7 - graphs.after       # every lora step once it landed
     assert worst <= TOL, worst
 
@@ -149,7 +143,7 @@ def test_bfloat16_serving_of_the_small_preset_and_its_step_graph(files, tmp_path
 
 
 def _inputs():
-    return (torch.zeros(1, 2, 8, 8, 3, dtype=torch.uint8), torch.zeros(1, 9), torch.ones(1, 4), torch.ones(1, 7, 4))
+    return (torch.zeros(1, 2, 8, 8, 3, dtype=torch.uint8), torch.zeros(1, 9), torch.ones(1, 4), torch.ones(1, 7, 4), ())
 
 
 def test_a_graph_that_differs_from_the_eager_step_is_not_used():
@@ -165,8 +159,8 @@ def test_a_graph_that_differs_from_the_eager_step_is_not_used():
     graphs = StepGraphs(step, after=2)
     worker = graphs_worker()
     for _ in range(4):
-        assert graphs.get(("a", 1)) is None
-        graphs.note(("a", 1), None, _inputs(), worker)
+        assert graphs.get(()) is None
+        graphs.note((), None, _inputs(), worker)
         assert graphs.wait(10)
     assert (graphs.builds, graphs.failed, len(graphs)) == (0, 1, 0)
 
@@ -178,11 +172,12 @@ def test_a_trace_that_raises_turns_graphs_off():
         return kept.sum(dim=1), task
 
     graphs, worker = StepGraphs(step, after=1), graphs_worker()
-    graphs.note(("a", 1), None, _inputs(), worker)
-    assert graphs.wait(10) and graphs.get(("a", 1)) is None
+    graphs.note((), None, _inputs(), worker)
+    assert graphs.wait(10) and graphs.get(()) is None
     assert graphs.failed == 1 and "cannot record" in graphs.off
-    graphs.note(("b", 1), None, _inputs(), worker)                 # no build for any other version
-    assert graphs._building is None and graphs.builds == 0
+    graphs._steps.clear()
+    graphs.note((), None, _inputs(), worker)                        # not traced again
+    assert graphs._building is None and (graphs.builds, graphs.traces) == (0, 1)
 
 
 def test_graphs_of_the_patch_stem_with_the_int8_patch_embedding(tmp_path, monkeypatch):
@@ -219,21 +214,6 @@ def test_graphs_of_the_patch_stem_with_the_int8_patch_embedding(tmp_path, monkey
         assert engine.graphs.wait(30)
     assert engine.graphs.graph_steps == STEPS - 7 - engine.graphs.after and engine.graphs.failed == 0
     assert worst <= TOL, worst
-
-
-def test_a_build_whose_version_left_meanwhile_lands_as_nothing():
-    release = threading.Event()
-
-    def step(images, state, task, kept, adapter):
-        release.wait(10)
-        return kept.sum(dim=1), task
-
-    graphs = StepGraphs(step, after=1)
-    graphs.note(("a", 1), None, _inputs(), graphs_worker())
-    graphs.drop(("a", 1))
-    release.set()
-    assert graphs.wait(10)
-    assert graphs.get(("a", 1)) is None and (graphs.builds, graphs.failed, len(graphs)) == (0, 0, 0)
 
 
 def graphs_worker():
