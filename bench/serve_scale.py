@@ -306,12 +306,12 @@ def _run(args: argparse.Namespace, root: Path) -> dict:
         result["loads"], result["evictions"] = totals["loads"], totals["evictions"]
         health = client.health()
         result["rss_parts_mb"] = {"adapters": health["adapter_mb"], "engine_pool": health["engine_pool_mb"],
-                                  "engine_merged": health["engine_merged_mb"], "engine_graphs": health.get("engine_graphs_mb"),
-                                  "sessions": health["session_mb"]}
+                                  "engine_merged": health["engine_merged_mb"], "sessions": health["session_mb"]}
         result["heap_trims"], result["heap_trim_ms"] = health.get("heap_trims"), health.get("heap_trim_ms")
         # pool rebuilds (in line or on the build thread) and the rows run apart while one was due
         result["pool_builds"], result["rows_apart"] = health.get("pool_builds"), health.get("rows_apart")
-        result["graph_builds"] = health.get("graph_builds")   # step graphs: batches of one session (server/step_graph.py)
+        # step graphs (server/step_graph.py): batches of one session; each trace is kept for the process's life
+        result["graph_builds"], result["graph_traces"] = health.get("graph_builds"), health.get("graph_traces")
         result["sessions_kept"] = health["sessions"]
         result["session_mb"] = health["session_mb"]
         result["failed"] = len(clients.failures)
