@@ -302,16 +302,18 @@ def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float, pids: dic
             "speedup_vs_naive": round(ratio("hetero", "naive"), 2)}
 
 
-def run(args: argparse.Namespace) -> dict:
-    if args.work_dir:                     # kept: the base, adapters and logs
+def in_work_dir(args: argparse.Namespace, run_in) -> dict:
+    """run_in(args, root) in --work-dir, kept (the base, adapter files, server logs), or in a
+    temporary folder removed afterwards (a --scale run writes ~1 GB of adapter files)."""
+    if args.work_dir:
         root = Path(args.work_dir)
         root.mkdir(parents=True, exist_ok=True)
-        return _run(args, root)
+        return run_in(args, root)
     with tempfile.TemporaryDirectory(prefix="tail-bench-serve-") as tmp:
-        return _run(args, Path(tmp))
+        return run_in(args, Path(tmp))
 
 
-def _run(args: argparse.Namespace, root: Path) -> dict:
+def run(args: argparse.Namespace, root: Path) -> dict:
     latency_only = args.only == "latency"
     files = make_files(root, args.preset, 1 if latency_only else N_ADAPTERS, parse_overrides(args.set))
     result: dict = {"preset": args.preset, **({"set": args.set} if args.set else {}), "dtype": args.dtype,
@@ -424,9 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.scale:
             from bench.serve_scale import run as run_scale
 
-            result = run_scale(args)
+            result = in_work_dir(args, run_scale)
         else:
-            result = run(args)
+            result = in_work_dir(args, run)
     except (RuntimeError, OSError) as exc:
         print(f"tail-bench serve: {exc}", file=sys.stderr)
         return 1

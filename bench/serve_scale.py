@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import tempfile
 import threading
 import time
 import uuid
@@ -254,16 +253,8 @@ def rss_phase(clients: Clients, ids: list[str], sessions: int, pid: int) -> dict
             "rss_read_after_s": RSS_SETTLE_S}
 
 
-def run(args: argparse.Namespace) -> dict:
-    if args.work_dir:                     # kept: the base, 1,000 adapter files (~1 GB) and logs
-        root = Path(args.work_dir)
-        root.mkdir(parents=True, exist_ok=True)
-        return _run(args, root)
-    with tempfile.TemporaryDirectory(prefix="tail-bench-scale-") as tmp:
-        return _run(args, Path(tmp))
-
-
-def _run(args: argparse.Namespace, root: Path) -> dict:
+def run(args: argparse.Namespace, root: Path) -> dict:
+    """Every figure, with its files under `root` (bench.serve.in_work_dir)."""
     folder = root / "adapters"
     folder.mkdir(exist_ok=True)
     t0 = time.perf_counter()
