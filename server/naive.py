@@ -23,7 +23,7 @@ class NaiveEngine(Engine):
 
     def __init__(self, *args, **kwargs):
         kwargs["merge_mb"] = 0       # no resident per-adapter weights of any form
-        kwargs["step_graphs"] = 0    # (graphs hold a copy of their version's tensors)
+        kwargs["step_graphs"] = 0    # (its run() serves each request through _run: no graph would be used)
         super().__init__(*args, **kwargs)
         self._slot = None            # AdapterWeights currently "in the model"
         self.swaps = 0

@@ -217,18 +217,19 @@ def test_a_session_alone_comes_to_be_served_by_its_step_graph(server, files):
     client, rng = server["client"], np.random.default_rng(11)
     ref = LocalPolicy.from_files(str(files["base"]), str(files["folder"] / "c.safetensors"))
     ref.start_episode("ref", "pick up the bowl")
-    worst, step, landed_at = 0.0, 0, None
-    while step < 400 and (landed_at is None or step < landed_at + 5):
+    before = client.health()["graph_steps"]     # (this session is the only one running now)
+    worst, step, by_graph = 0.0, 0, 0
+    while step < 400 and by_graph < 10:
         req = request("c", "graph", step, rng)
         reply = client.act(req)
         assert (reply.adapter_id, reply.adapter_version, reply.batch_size) == ("c", 1, 1)
         worst = max(worst, float(np.abs(reply.action - ref.act(step, req.images, req.state).action).max()))
         step += 1
-        if landed_at is None and step % 10 == 0 and client.health()["graph_builds"] >= 1:
-            landed_at = step
+        if step % 10 == 0:
+            by_graph = client.health()["graph_steps"] - before
     health = client.health()
-    assert landed_at is not None, health
-    assert health["step_graphs"] >= 1 and health["graph_steps"] >= 5 and health["graph_failures"] == 0
+    assert by_graph >= 10, health
+    assert health["step_graphs"] >= 1 and health["graph_builds"] >= 1 and health["graph_failures"] == 0
     assert worst <= 1e-5, worst
 
 
