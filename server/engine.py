@@ -195,13 +195,15 @@ class Engine(AdapterForms):
             tensors = adapter_inputs(weights, layout)
         except KeyError:
             return None
-        inputs = (torch.from_numpy(np.stack([w.frame.images])), torch.from_numpy(np.stack([w.frame.state])),
-                  self.task_embeddings([w]), torch.stack(w.kept_tokens)[None], tensors)
+
+        def inputs() -> tuple:
+            return (*_frame_tensors([w.frame]), self.task_embeddings([w]), torch.stack(w.kept_tokens)[None], tensors)
+
         graph = self.graphs.get(layout)
         if graph is None:
             self.graphs.note(layout, weights, inputs, self.build_worker)
             return None
-        actions, new = graph(*inputs)
+        actions, new = graph(*inputs())
         return Result(actions[0].numpy(), w.kept_tokens + [new[0]], w.kept_frames + [w.frame])
 
     def task_embeddings(self, works: list[Work]) -> torch.Tensor:
@@ -248,8 +250,7 @@ class Engine(AdapterForms):
             owner += [i] * len(frames)
             row_frames += frames
         self.reencoded_frames += len(row_frames) - len(works)
-        images = torch.from_numpy(np.stack([f.images for f in row_frames]))     # (R, V, H, W, 3) uint8
-        state = torch.from_numpy(np.stack([f.state for f in row_frames]))        # (R, 9)
+        images, state = _frame_tensors(row_frames)
         new_tokens = self._step_tokens(images, state, task[torch.tensor(owner)],
                                        self.adapter_for([works[i].entry for i in owner]))  # (R, D)
         windows, row = [], 0
@@ -267,6 +268,11 @@ class Engine(AdapterForms):
             tokens[i, : len(win)] = torch.stack(win)
         actions = self._actions(tokens, torch.tensor(lengths) - 1, self.adapter_for([w.entry for w in works])).numpy()
         return [Result(actions[i].copy(), windows[i], w.kept_frames + [w.frame]) for i, w in enumerate(works)]
+
+
+def _frame_tensors(frames: list[Frame]) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> images (R, V, H, W, 3) uint8 and states (R, 9), one row per frame (copies, not views of the requests)."""
+    return torch.from_numpy(np.stack([f.images for f in frames])), torch.from_numpy(np.stack([f.state for f in frames]))
 
 
 def fused_qkv_sites(weights) -> set[str]:

@@ -133,9 +133,11 @@ class StepGraphs:
             self.graph_steps += 1
         return graph
 
-    def note(self, layout: tuple, template, inputs: tuple, worker: Callable[[], ThreadPoolExecutor]) -> None:
-        """An adapter of `layout` (`template`) served one steady step eagerly on `inputs`; the
-        layout's `after`-th starts its build on worker() if no other build is in flight."""
+    def note(self, layout: tuple, template, inputs: Callable[[], tuple],
+             worker: Callable[[], ThreadPoolExecutor]) -> None:
+        """An adapter of `layout` (`template`) served one steady step eagerly; the layout's
+        `after`-th starts its build on worker(), if no other build is in flight, on inputs()
+        (the step's graph inputs, made only then: the eager step makes its own)."""
         n = self._steps.pop(layout, 0) + 1
         self._steps[layout] = n
         while len(self._steps) > 4 * self.capacity:
@@ -148,7 +150,8 @@ class StepGraphs:
             return
         self.traces += 1
         # copies: the adapter's tensors may be views of a pool slot written over while it traces
-        example = tuple(t.clone() for t in inputs[:4]) + (tuple(t.clone() for t in inputs[4]),)
+        example = inputs()
+        example = tuple(t.clone() for t in example[:4]) + (tuple(t.clone() for t in example[4]),)
         self._building = (layout, worker().submit(self._build, layout, merged_hits(template, layout), example))
 
     def _build(self, layout: tuple, hits: dict, inputs: tuple):

@@ -160,7 +160,7 @@ def test_a_graph_that_differs_from_the_eager_step_is_not_used():
     worker = graphs_worker()
     for _ in range(4):
         assert graphs.get(()) is None
-        graphs.note((), None, _inputs(), worker)
+        graphs.note((), None, _inputs, worker)
         assert graphs.wait(10)
     assert (graphs.builds, graphs.failed, len(graphs)) == (0, 1, 0)
 
@@ -172,11 +172,11 @@ def test_a_trace_that_raises_turns_graphs_off():
         return kept.sum(dim=1), task
 
     graphs, worker = StepGraphs(step, after=1), graphs_worker()
-    graphs.note((), None, _inputs(), worker)
+    graphs.note((), None, _inputs, worker)
     assert graphs.wait(10) and graphs.get(()) is None
     assert graphs.failed == 1 and "cannot record" in graphs.off
     graphs._steps.clear()
-    graphs.note((), None, _inputs(), worker)                        # not traced again
+    graphs.note((), None, _inputs, worker)                        # not traced again
     assert graphs._building is None and (graphs.builds, graphs.traces) == (0, 1)
 
 
