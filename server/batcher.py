@@ -30,9 +30,14 @@ has a step in the current batch waits for the next batch (its previous step must
 committed first).
 
 A request for an adapter that is not resident does not hold up the batch: its load is
-queued on the loader thread (server.loader) and the request waits in a bounded room
-(server.waiting) until the load ends, then joins a later batch (`adapter_loading` past
---load-timeout-ms, `overloaded` past --max-load-waiters).
+queued on the loader thread (server.loader) as soon as the request is taken in, and the
+request waits in a bounded room (server.waiting) until the load ends (`adapter_loading`
+past --load-timeout-ms, `overloaded` past --max-load-waiters). The loop takes requests in
+between batches and also between the stages of one (Engine.between_stages), so a load
+starts within a few milliseconds of its request's arrival, while the batch in flight runs
+on. Requests whose load has ended are older than anything queued: they are served next,
+in a batch of their own (one such row takes ~6 ms on the small preset here, where joining
+the next mixed batch of 4 made it wait for all of that batch's ~19).
 """
 from __future__ import annotations
 
@@ -106,6 +111,7 @@ class Batcher:
         self._polled_at = 0.0                     # when the channels were last looked at
         self.stats = ServingStats()
         self._carry: deque[Pending] = deque()    # deferred to the next batch (same session twice)
+        self._released: deque[Pending] = deque()  # their adapter's load ended: served next
         self.arrivals = Arrivals()
         self._stop = threading.Event()
         self.turned = time.monotonic()            # when the serving loop last went round (health)
@@ -113,6 +119,7 @@ class Batcher:
         self.metrics = metrics                    # server.metrics.AdapterMetrics, or None
         if store is not None:
             store.on_loaded = self.waiting.wake
+        engine.between_stages = self._take_in
 
     # ---------------------------------------------------------------- intake
     POLL_BUSY_S = 0.00005
@@ -143,7 +150,19 @@ class Batcher:
         elif len(self.queue) >= self.queue_size:
             self._reply_error(query, ErrorReply("overloaded", f"request queue full ({self.queue_size}); retry later"))
         else:
-            self.queue.append(Pending(query, request, now))
+            pending = Pending(query, request, now)
+            if self.store is not None and self.store.prefetch(request.adapter_id):
+                pending.deadline = now + self.waiting.timeout_s
+                if self.waiting.park(request.adapter_id, pending, pending.deadline):
+                    return
+            self.queue.append(pending)   # (a full waiting room: its validation answers `overloaded`)
+
+    def _take_in(self) -> None:
+        """Between a batch's stages: what arrived meanwhile is queued, its loads started."""
+        try:
+            self.poll()
+        except Exception:  # intake must not fail the batch in flight
+            log.exception("taking in requests during a batch failed")
 
     def poll(self) -> int:
         """Move every query waiting in the channels to the queue; -> how many arrived."""
@@ -155,11 +174,14 @@ class Batcher:
                 n += 1
         return n
 
-    def _next(self, deadline: float) -> Pending | None:
-        """The oldest queued request, polling the channels until `deadline` (perf_counter)."""
+    def _next(self, deadline: float, released: bool = True) -> Pending | None:
+        """The next request (one whose adapter's load ended first, unless not `released`, then
+        the oldest queued), polling the channels until `deadline` (perf_counter)."""
         while True:
             if self.waiting.woken.is_set():
-                self.queue.extendleft(reversed(self.waiting.released()))   # they have waited: first
+                self._released.extend(self.waiting.released())
+            if released and self._released:
+                return self._released.popleft()
             if not self.queue:
                 self.poll()          # (what it answers at once, e.g. while stopping, is not queued)
             if self.queue:
@@ -214,6 +236,8 @@ class Batcher:
             self._reply_error(pending.query, ErrorReply("shutting_down", "tail-serve stopped while this "
                                                         "request's adapter was loading", pending.request.session_id,
                                                         pending.request.step))
+        self.queue.extendleft(reversed(self._released))
+        self._released.clear()
         left = len(self.queue) + len(self._carry)
         while self._carry or self.queue:  # past the deadline: every request still gets its one reply
             pending = self._carry.popleft() if self._carry else self.queue.popleft()
@@ -234,6 +258,10 @@ class Batcher:
             if first is None:
                 return []
             batch.append(first)
+            if first.deadline is not None:   # it waited for its load: a batch of such requests only
+                while len(batch) < self.max_batch and self._released:
+                    batch.append(self._released.popleft())
+                return batch
         self.poll()
         while len(batch) < self.max_batch and self.queue:
             batch.append(self.queue.popleft())
@@ -241,7 +269,7 @@ class Batcher:
         wait_until = time.perf_counter() + self.max_wait_s
         while (len(batch) < self.max_batch and not self._stop.is_set()
                and self.arrivals.awaited(time.perf_counter())):
-            pending = self._next(min(wait_until, time.perf_counter() + self.POLL_BUSY_S))
+            pending = self._next(min(wait_until, time.perf_counter() + self.POLL_BUSY_S), released=False)
             if pending is not None:
                 batch.append(pending)
             elif time.perf_counter() >= wait_until:

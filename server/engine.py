@@ -10,6 +10,12 @@ Windows of different lengths (a session's first steps have fewer than 8 tokens) 
 right-padded: the decoder is causal, so a step's output never sees the padding, and each
 row's action is read at its own last real step.
 
+Between the stages of a batch (the patch embedding, the vision blocks, the decoder) the
+engine calls `between_stages()` when set: tail-serve's loop takes in the requests that
+arrived meanwhile there, so a request for an adapter that is not resident has its load
+started within a stage (at most ~6 ms of a small-preset batch of 4 here), not a batch, of
+its arrival (server.batcher).
+
 A batch of one session past its first steps (a robot alone on its adapter) runs, once
 adapters of its layout have served a few such steps, as a traced graph of the same calls
 (server.step_graph): most of a small-preset step is Python between operator calls.
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -85,6 +92,7 @@ class Engine(AdapterForms):
         self.reencoded_frames = 0
         self.graphs = StepGraphs(self.steady_step, capacity=step_graphs) if step_graphs > 0 else None
         self._layouts: OrderedDict[tuple, tuple] = OrderedDict()   # (id, version) -> its step graph layout
+        self.between_stages: Callable[[], None] | None = None      # called on this thread between stages
 
     # ---------------------------------------------------------------- adapters
     def prepare(self, entry: AdapterEntry) -> None:
@@ -147,14 +155,17 @@ class Engine(AdapterForms):
                                           self.cfg.image_size, self.dtype)
         self._patch_embed = lambda frames: (patch_embedding(frames), None)  # noqa: E731  no stem keypoints
 
-    def _step_tokens(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter) -> torch.Tensor:
+    def _step_tokens(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter,
+                     pause: Callable[[], None] = lambda: None) -> torch.Tensor:
         """images (R, V, H, W, 3) uint8, state (R, 9), task (R, E) -> one step token per row
-        (R, n_embd): `TAILPolicy.encode_step` from raw frames."""
+        (R, n_embd): `TAILPolicy.encode_step` from raw frames. pause(): between its stages."""
         m = self.model
         R, V = images.shape[:2]
         patches, points = self._patch_embed(images.view(R * V, *images.shape[2:]))  # (R*V, P, width), keypoints
+        pause()
         vision_adapter = adapter.with_group(V) if adapter is not None else None
         img = m.vision.forward_embedded(patches, points, vision_adapter)            # (R*V, E)
+        pause()
         feats = torch.cat([img.view(R, 1, V * img.shape[-1]), m.state_encoder(state.to(img.dtype))[:, None]], dim=-1)
         return m.decoder.wte(m.fusion(feats, task.to(img.dtype), adapter))[:, 0]
 
@@ -251,8 +262,9 @@ class Engine(AdapterForms):
             row_frames += frames
         self.reencoded_frames += len(row_frames) - len(works)
         images, state = _frame_tensors(row_frames)
+        pause = self.between_stages or (lambda: None)
         new_tokens = self._step_tokens(images, state, task[torch.tensor(owner)],
-                                       self.adapter_for([works[i].entry for i in owner]))  # (R, D)
+                                       self.adapter_for([works[i].entry for i in owner]), pause)  # (R, D)
         windows, row = [], 0
         for w in works:
             if w.kept_tokens is None:

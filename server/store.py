@@ -351,6 +351,18 @@ class AdapterStore:
         entry = self._lookup(adapter_id)   # loaded already (a loader not started loads on this thread)
         return self._used(adapter_id, entry) if entry.resident else None
 
+    def prefetch(self, adapter_id: str) -> bool:
+        """Queue the load of an indexed adapter that is not resident; -> True when it is
+        loading now (queued or in flight). False for anything else (resident, unknown,
+        broken, the load queue full): the request's validation answers those. Nothing counted."""
+        with self._lock:
+            entry = self._entries.get(adapter_id)
+        if entry is None or entry.resident or not self._loader.want(adapter_id):
+            return False
+        with self._lock:   # (a loader not started loads on the calling thread, within want)
+            entry = self._entries.get(adapter_id)
+        return entry is not None and not entry.resident
+
     def ids(self) -> list[str]:
         with self._lock:
             return sorted(self._entries)

@@ -180,10 +180,63 @@ def test_waiting_for_loads_is_bounded_in_number_and_time(tmp_path):
     with store._load_lock:                   # a load that takes long (a slow disk, say)
         for q in queries:
             batcher.submit(q)
-        batcher._process([batcher.queue.popleft() for _ in queries])
+        # ad0 waits from its intake on (its load queued then); ad1 finds the room full
+        assert len(batcher.waiting) == 1 and [p.request.adapter_id for p in batcher.queue] == ["ad1", "ad2"]
+        batcher._process([batcher.queue.popleft() for _ in range(2)])
         time.sleep(0.25)
         batcher._expire_waiting()
     store.stop()
     replies = [decode(q.data, (ActReply, ErrorReply)) for q in queries]
     assert [getattr(r, "code", "ok") for r in replies] == ["adapter_loading", "overloaded", "ok"]
     assert "ad0" in replies[0].message and "--max-load-waiters" in replies[1].message
+
+
+class _Channel:
+    """Stands in for a queryable's FIFO channel: try_recv() -> the next query or None."""
+
+    def __init__(self):
+        self.queries: list = []
+
+    def try_recv(self):
+        return self.queries.pop(0) if self.queries else None
+
+
+def test_a_cold_request_arriving_mid_batch_starts_its_load_then_and_is_served_next_alone(tmp_path):
+    """A request for a non-resident adapter that arrives while a batch computes is taken in
+    between that batch's stages, its load queued at once; once loaded it is served before
+    the queued requests of resident adapters, in a batch of its own."""
+    model, fp = make_base(tmp_path / "base.safetensors")
+    folder = tmp_path / "adapters"
+    folder.mkdir()
+    make_adapter_files(folder, model, fp, 3, mix=(("lora", 1.0),))
+    store = AdapterStore(folder, safetensors_loader(fp, torch.float32, model.cfg), fp,
+                         indexer=safetensors_indexer(fp, model.cfg))
+    store.initial_scan()
+    store.load("ad2")
+    batcher = Batcher(Engine(model, torch.float32), store, SessionTable(context=model.cfg.context), "t")
+    channel = _Channel()
+    batcher.attach([channel])
+    store.start()
+    rng = np.random.default_rng(0)
+    try:
+        warm = [FakeQuery(encode(request("ad2", "warm", step, rng))) for step in range(2)]
+        cold = FakeQuery(encode(request("ad0", "cold", 0, rng)))
+        stages = []
+        inner = batcher.engine.between_stages
+        batcher.engine.between_stages = lambda: (stages.append(len(stages)), inner())
+        with store._load_lock:                    # the load cannot finish while the batch runs
+            batcher.submit(warm[0])
+            channel.queries.append(cold)           # arrives once the batch has started
+            batcher._process(batcher._collect(wait_s=0.0))
+            assert stages and warm[0].data is not None and cold.data is None
+            assert len(batcher.waiting) == 1 and store._loader.queued() == 1   # parked, its load queued
+        batcher.submit(warm[1])                    # a resident adapter's next step, queued first
+        assert batcher.waiting.woken.wait(10)
+        first = batcher._collect(wait_s=0.0)
+        assert [p.request.adapter_id for p in first] == ["ad0"]
+        batcher._process(first)
+        reply = decode(cold.data, (ActReply, ErrorReply))
+        assert isinstance(reply, ActReply) and reply.batch_size == 1 and reply.queue_ms > 0
+        assert [p.request.adapter_id for p in batcher._collect(wait_s=0.0)] == ["ad2"]
+    finally:
+        store.stop()
