@@ -254,6 +254,7 @@ class Batcher:
     def _collect(self, wait_s: float) -> list[Pending]:
         batch = [self._carry.popleft() for _ in range(min(len(self._carry), self.max_batch))]
         if not batch:
+            self._await_load()
             first = self._next(time.perf_counter() + wait_s)
             if first is None:
                 return []
@@ -275,6 +276,24 @@ class Batcher:
             elif time.perf_counter() >= wait_until:
                 break
         return batch
+
+    def _await_load(self) -> None:
+        """When the oldest request is one waiting for the load in flight, give that load up to
+        --max-wait-ms to end before a batch of younger requests starts (and makes it wait for
+        that whole batch): the request that came first is served first."""
+        loading = self.store.loading_now() if self.store is not None else None
+        since = self.waiting.oldest(loading) if loading is not None and not (self._released or self._stop.is_set()) \
+            else None
+        if since is None:
+            return
+        self.poll()
+        if self.queue and self.queue[0].received < since:
+            return
+        deadline = time.perf_counter() + self.max_wait_s
+        while not self.waiting.woken.is_set() and self.store.loading_now() == loading \
+                and time.perf_counter() < deadline:
+            time.sleep(self.POLL_BUSY_S)
+            self.poll()
 
     def _process(self, batch: list[Pending]) -> None:
         ready, errors, in_batch = [], 0, set()

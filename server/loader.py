@@ -40,6 +40,10 @@ class LoaderThread:
             self._run_one()
         return True
 
+    def current(self) -> str | None:
+        """The id being loaded now, if any."""
+        return self._current
+
     def queued(self) -> int:
         with self._cond:
             return len(self._queue) + (self._current is not None)

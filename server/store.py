@@ -363,6 +363,10 @@ class AdapterStore:
             entry = self._entries.get(adapter_id)
         return entry is not None and not entry.resident
 
+    def loading_now(self) -> str | None:
+        """The adapter the loader thread is loading at this moment, if any."""
+        return self._loader.current()
+
     def ids(self) -> list[str]:
         with self._lock:
             return sorted(self._entries)

@@ -34,6 +34,11 @@ class WaitRoom:
         self._count += 1
         return True
 
+    def oldest(self, adapter_id: str) -> float | None:
+        """When the oldest request waiting for `adapter_id` was taken in (perf_counter), or None."""
+        rows = self._parked.get(adapter_id)
+        return min(p.received for _, p in rows) if rows else None
+
     def wake(self, adapter_id: str) -> None:
         """A load of `adapter_id` ended (any thread)."""
         with self._lock:
