@@ -240,3 +240,38 @@ def test_a_cold_request_arriving_mid_batch_starts_its_load_then_and_is_served_ne
         assert [p.request.adapter_id for p in batcher._collect(wait_s=0.0)] == ["ad2"]
     finally:
         store.stop()
+
+
+def test_a_batch_of_younger_requests_waits_briefly_for_the_load_of_an_older_one(tmp_path):
+    """The oldest request waits for the load in flight: the loop gives that load up to
+    --max-wait-ms before starting a batch of requests that arrived after it."""
+    model, fp = make_base(tmp_path / "base.safetensors")
+    folder = tmp_path / "adapters"
+    folder.mkdir()
+    make_adapter_files(folder, model, fp, 2, mix=(("lora", 1.0),))
+    store = AdapterStore(folder, safetensors_loader(fp, torch.float32, model.cfg), fp,
+                         indexer=safetensors_indexer(fp, model.cfg))
+    store.initial_scan()
+    store.load("ad1")
+    batcher = Batcher(Engine(model, torch.float32), store, SessionTable(context=model.cfg.context), "t",
+                      max_wait_ms=2000)
+    store.start()
+    rng = np.random.default_rng(0)
+    try:
+        cold = FakeQuery(encode(request("ad0", "cold", 0, rng)))
+        warm = FakeQuery(encode(request("ad1", "warm", 0, rng)))
+        store._load_lock.acquire()             # the load is in flight, and slow
+        batcher.submit(cold)
+        batcher.submit(warm)
+        deadline = time.monotonic() + 10
+        while store.loading_now() != "ad0" and time.monotonic() < deadline:
+            time.sleep(0.001)
+        threading.Timer(0.05, store._load_lock.release).start()
+        start = time.perf_counter()
+        first = batcher._collect(wait_s=0.0)
+        waited = time.perf_counter() - start
+        assert [p.request.adapter_id for p in first] == ["ad0"] and 0.04 < waited < 1.5
+        batcher._process(first)
+        assert [p.request.adapter_id for p in batcher._collect(wait_s=0.0)] == ["ad1"]
+    finally:
+        store.stop()
