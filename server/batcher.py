@@ -37,7 +37,9 @@ between batches and also between the stages of one (Engine.between_stages), so a
 starts within a few milliseconds of its request's arrival, while the batch in flight runs
 on. Requests whose load has ended are older than anything queued: they are served next,
 in a batch of their own (one such row takes ~6 ms on the small preset here, where joining
-the next mixed batch of 4 made it wait for all of that batch's ~19).
+the next mixed batch of 4 made it wait for all of that batch's ~19), and a batch of
+younger requests gives the load in flight for the oldest one up to --max-wait-ms to end
+first (`_await_load`).
 """
 from __future__ import annotations
 
@@ -152,8 +154,9 @@ class Batcher:
         else:
             pending = Pending(query, request, now)
             if self.store is not None and self.store.prefetch(request.adapter_id):
-                pending.deadline = now + self.waiting.timeout_s
-                if self.waiting.park(request.adapter_id, pending, pending.deadline):
+                deadline = now + self.waiting.timeout_s
+                if self.waiting.park(request.adapter_id, pending, deadline):
+                    pending.deadline = deadline
                     return
             self.queue.append(pending)   # (a full waiting room: its validation answers `overloaded`)
 
