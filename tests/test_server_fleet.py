@@ -4,7 +4,8 @@ loopback, real safetensors files, a tiny LRU budget.
 Start-up indexes the files without loading them; cold first requests load on the loader
 thread while another adapter's client keeps stepping; a bad file dropped among them is
 rejected when dropped, before anyone asks for it. In process: requests waiting for loads
-are bounded (overloaded) and time out (adapter_loading).
+are bounded (overloaded) and time out (adapter_loading); a cold request arriving mid-batch
+has its load started then, and is served next, alone and before younger requests.
 """
 from __future__ import annotations
 
@@ -161,20 +162,27 @@ def test_cold_loads_beside_a_stepping_client_and_a_bad_file_rejected_at_drop(fle
     assert "Traceback" not in fleet["proc"].log()
 
 
-def test_waiting_for_loads_is_bounded_in_number_and_time(tmp_path):
-    """The loader held up: the first request waits and times out (adapter_loading), the one
-    past the room's bound is refused at once (overloaded); a resident adapter is served."""
+def _in_process(tmp_path, files: int, resident: str, **batcher_args) -> tuple[AdapterStore, Batcher]:
+    """`files` LoRA files indexed (ad0, ad1, ...), `resident` loaded, and a batcher over
+    them; the store's loader thread started (stop it)."""
     model, fp = make_base(tmp_path / "base.safetensors")
     folder = tmp_path / "adapters"
     folder.mkdir()
-    make_adapter_files(folder, model, fp, 3, mix=(("lora", 1.0),))
+    make_adapter_files(folder, model, fp, files, mix=(("lora", 1.0),))
     store = AdapterStore(folder, safetensors_loader(fp, torch.float32, model.cfg), fp,
                          indexer=safetensors_indexer(fp, model.cfg))
     store.initial_scan()
-    store.load("ad2")
+    store.load(resident)
     batcher = Batcher(Engine(model, torch.float32), store, SessionTable(context=model.cfg.context), "t",
-                      waiting=WaitRoom(max_waiting=1, timeout_s=0.2))
+                      **batcher_args)
     store.start()
+    return store, batcher
+
+
+def test_waiting_for_loads_is_bounded_in_number_and_time(tmp_path):
+    """The loader held up: the first request waits and times out (adapter_loading), the one
+    past the room's bound is refused at once (overloaded); a resident adapter is served."""
+    store, batcher = _in_process(tmp_path, 3, "ad2", waiting=WaitRoom(max_waiting=1, timeout_s=0.2))
     rng = np.random.default_rng(0)
     queries = [FakeQuery(encode(request(a, f"s{a}", 0, rng))) for a in ("ad0", "ad1", "ad2")]
     with store._load_lock:                   # a load that takes long (a slow disk, say)
@@ -205,18 +213,9 @@ def test_a_cold_request_arriving_mid_batch_starts_its_load_then_and_is_served_ne
     """A request for a non-resident adapter that arrives while a batch computes is taken in
     between that batch's stages, its load queued at once; once loaded it is served before
     the queued requests of resident adapters, in a batch of its own."""
-    model, fp = make_base(tmp_path / "base.safetensors")
-    folder = tmp_path / "adapters"
-    folder.mkdir()
-    make_adapter_files(folder, model, fp, 3, mix=(("lora", 1.0),))
-    store = AdapterStore(folder, safetensors_loader(fp, torch.float32, model.cfg), fp,
-                         indexer=safetensors_indexer(fp, model.cfg))
-    store.initial_scan()
-    store.load("ad2")
-    batcher = Batcher(Engine(model, torch.float32), store, SessionTable(context=model.cfg.context), "t")
+    store, batcher = _in_process(tmp_path, 3, "ad2")
     channel = _Channel()
     batcher.attach([channel])
-    store.start()
     rng = np.random.default_rng(0)
     try:
         warm = [FakeQuery(encode(request("ad2", "warm", step, rng))) for step in range(2)]
@@ -245,17 +244,7 @@ def test_a_cold_request_arriving_mid_batch_starts_its_load_then_and_is_served_ne
 def test_a_batch_of_younger_requests_waits_briefly_for_the_load_of_an_older_one(tmp_path):
     """The oldest request waits for the load in flight: the loop gives that load up to
     --max-wait-ms before starting a batch of requests that arrived after it."""
-    model, fp = make_base(tmp_path / "base.safetensors")
-    folder = tmp_path / "adapters"
-    folder.mkdir()
-    make_adapter_files(folder, model, fp, 2, mix=(("lora", 1.0),))
-    store = AdapterStore(folder, safetensors_loader(fp, torch.float32, model.cfg), fp,
-                         indexer=safetensors_indexer(fp, model.cfg))
-    store.initial_scan()
-    store.load("ad1")
-    batcher = Batcher(Engine(model, torch.float32), store, SessionTable(context=model.cfg.context), "t",
-                      max_wait_ms=2000)
-    store.start()
+    store, batcher = _in_process(tmp_path, 2, "ad1", max_wait_ms=2000)
     rng = np.random.default_rng(0)
     try:
         cold = FakeQuery(encode(request("ad0", "cold", 0, rng)))
