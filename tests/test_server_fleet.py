@@ -115,6 +115,7 @@ def test_cold_loads_beside_a_stepping_client_and_a_bad_file_rejected_at_drop(fle
         reply = client.act(request(adapter, f"cold{i}", 0, rng))
         cold_ms.append((time.perf_counter() - start) * 1000)
         assert reply.adapter_id == adapter and reply.adapter_version == 1
+        assert reply.batch_size == 1          # served alone once loaded, not in the stepping client's next batch
         assert client.act(request(adapter, f"cold{i}", 1, rng)).adapter_id == adapter
 
     seen = len(events)
