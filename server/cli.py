@@ -34,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-adapters", type=int, default=64, help="resident adapters before LRU unloading")
     p.add_argument("--max-adapter-mb", type=float, default=2048, help="resident adapter bytes before LRU unloading")
     p.add_argument("--max-batch", type=int, default=16, help="requests per forward pass")
-    p.add_argument("--max-wait-ms", type=float, default=5.0, help="longest a batch waits for sessions whose next step is due")
+    p.add_argument("--max-wait-ms", type=float, default=5.0,
+                   help="longest a batch waits for sessions whose next step is due, or for an older request's load")
     p.add_argument("--session-ttl", type=float, default=300.0, help="seconds before an idle session is dropped")
     p.add_argument("--max-sessions", type=int, default=1024,
                    help="episodes kept at once (least recently used dropped; ~0.8 MB each at 128 px)")
