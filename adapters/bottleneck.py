@@ -28,6 +28,13 @@ class BottleneckConfig:
         bad = set(self.placements) - {"attn_out", "ffn_out"}
         if bad:
             raise ValueError(f"bottleneck placements must be among attn_out, ffn_out; got {sorted(bad)}")
+        if self.layers is not None:
+            # a negative or repeated index would name a site no block asks for: tensors saved, never applied
+            if not self.layers or any(type(i) is not int or i < 0 for i in self.layers):
+                raise ValueError(f"bottleneck layers must be layer indices >= 0 (or None for every layer); "
+                                 f"got {list(self.layers)}")
+            if len(set(self.layers)) != len(self.layers):
+                raise ValueError(f"bottleneck layers repeat: {list(self.layers)}")
 
 
 class _Bottleneck(SequentialKind):

@@ -6,7 +6,7 @@ import torch
 from safetensors.torch import save_file as raw_save
 
 from adapters import AdapterConfig, AdapterSet, AdapterWeights
-from adapters.file import AdapterFileError, load_adapter, save_adapter
+from adapters.file import DIGEST_KEY, AdapterFileError, load_adapter, save_adapter
 from policy.checkpoint import fingerprint
 from policy.safetensors_io import save_file
 from tests.policy_fixtures import tiny_batch, tiny_model
@@ -28,7 +28,9 @@ def saved(tmp_path):
 
 
 def _rewrite(path, out, tensors=None, meta=None):
+    """A file edited by a writer that keeps the metadata but computes no digest (unsigned)."""
     t, m = load_adapter(path)
+    m = {k: v for k, v in m.items() if k != DIGEST_KEY}
     save_file(out, tensors(t) if tensors else t, meta(m) if meta else m)
     return out
 
@@ -136,3 +138,101 @@ def test_metadata_is_plain_json(saved):
     n = struct.unpack("<Q", path.read_bytes()[:8])[0]
     header = json.loads(path.read_bytes()[8:8 + n])
     json.loads(header["__metadata__"]["tail"])  # no pickle, no code: JSON all the way down
+
+
+# -- what a file declares must be what it holds ------------------------------------------------
+def _lora_file(tmp_path, name="l.safetensors", cfg=None):
+    m = tiny_model()
+    fp = fingerprint(m)
+    aset = AdapterSet(m, cfg or AdapterConfig.from_method("lora"))
+    path = tmp_path / name
+    save_adapter(path, aset, fp)
+    return m, fp, path
+
+
+@pytest.mark.parametrize("layers", [(-1,), (-9,), (0, 0)])
+def test_bottleneck_layers_that_name_no_site_cannot_be_written(tmp_path, layers):
+    from adapters.bottleneck import BottleneckConfig
+
+    with pytest.raises(ValueError, match="bottleneck layers"):
+        AdapterConfig(kinds=("bottleneck",), bottleneck=BottleneckConfig(layers=layers))
+
+
+@pytest.mark.parametrize("layer", [-1, -9])
+def test_bottleneck_file_with_a_negative_layer_is_refused(tmp_path, layer):
+    """The file the old writer made: its tensors at vision.-1.* were served, never applied."""
+    from adapters.bottleneck import BottleneckConfig
+
+    m, fp, path = _lora_file(tmp_path, cfg=AdapterConfig(kinds=("bottleneck",), bottleneck=BottleneckConfig(layers=(1,))))
+
+    def neg(name):
+        parts = name.split(".")
+        return ".".join([parts[0], str(layer), *parts[2:]]) if parts[0] in ("vision", "text", "decoder") else name
+
+    def meta(mm):
+        mm["config"]["bottleneck"]["layers"] = [layer]
+        mm["targets"] = sorted({neg(t) for t in mm["targets"]})
+        return mm
+
+    bad = _rewrite(path, tmp_path / "neg.safetensors", tensors=lambda t: {neg(k): v for k, v in t.items()}, meta=meta)
+    with pytest.raises(AdapterFileError, match="bottleneck layers must be layer indices >= 0") as info:
+        load_adapter(bad, policy_cfg=m.cfg)
+    assert "\n" not in str(info.value)
+
+
+def test_kind_with_no_site_on_the_base_is_refused(tmp_path):
+    from adapters.bottleneck import BottleneckConfig
+
+    m = tiny_model()
+    aset = AdapterSet(m, AdapterConfig(kinds=("lora", "bottleneck"), bottleneck=BottleneckConfig(layers=(99,))))
+    with pytest.raises(AdapterFileError, match="bottleneck has no site on this base"):
+        save_adapter(tmp_path / "far.safetensors", aset, fingerprint(m))   # refused by the writer too
+    assert not (tmp_path / "far.safetensors").exists()
+
+
+def test_derived_scale_must_equal_alpha_over_r(tmp_path):
+    m, fp, path = _lora_file(tmp_path)
+    tensors, _ = load_adapter(path)
+    assert float(tensors["vision.0.q.lora.scale"]) == 1.0
+    bad = _rewrite(path, tmp_path / "s.safetensors",
+                   tensors=lambda t: {**t, "vision.0.q.lora.scale": torch.tensor(50.0)})
+    with pytest.raises(AdapterFileError, match=r"vision.0.q.lora.scale holds 50.0, its config gives 1.0"):
+        load_adapter(bad, fp, policy_cfg=m.cfg)
+
+
+def test_metadata_targets_and_kinds_must_be_the_configs(tmp_path):
+    m, fp, path = _lora_file(tmp_path)
+    far = _rewrite(path, tmp_path / "t.safetensors", meta=lambda mm: {**mm, "targets": ["vision.99.q"]})
+    with pytest.raises(AdapterFileError, match="metadata targets"):
+        load_adapter(far, fp, policy_cfg=m.cfg)
+    kinds = _rewrite(path, tmp_path / "k.safetensors", meta=lambda mm: {**mm, "kinds": ["prefix"]})
+    with pytest.raises(AdapterFileError, match=r"metadata kinds \[\"prefix\"\] are not its config's \['lora'\]"):
+        load_adapter(kinds, fp, policy_cfg=m.cfg)
+
+
+# -- the content digest: a torn file is never taken for an adapter -------------------------------
+def test_digest_refuses_torn_flipped_and_edited_files(tmp_path):
+    m, fp, old = _lora_file(tmp_path, "old.safetensors")
+    torch.manual_seed(5)
+    aset = AdapterSet(m, AdapterConfig.from_method("lora"))
+    with torch.no_grad():
+        for p in aset.trainable_parameters():
+            p.add_(torch.randn_like(p))
+    new = tmp_path / "new.safetensors"
+    save_adapter(new, aset, fp)
+    a, b = old.read_bytes(), new.read_bytes()
+    assert len(a) == len(b) and load_adapter(new, fp, m.cfg)[1][DIGEST_KEY]
+    for cut in (len(a) // 4, len(a) // 2, len(a) - 100):
+        torn = tmp_path / "torn.safetensors"
+        torn.write_bytes(b[:cut] + a[cut:])          # an in-place overwrite caught half way
+        with pytest.raises(AdapterFileError, match="content does not match"):
+            load_adapter(torn, fp, m.cfg)
+    flipped = bytearray(b)
+    flipped[len(b) // 2] ^= 0x01                      # one bit of a value: still finite, still the shapes
+    (tmp_path / "flip.safetensors").write_bytes(bytes(flipped))
+    with pytest.raises(AdapterFileError, match="content does not match"):
+        load_adapter(tmp_path / "flip.safetensors", fp, m.cfg)
+    t, meta = load_adapter(new)
+    save_file(tmp_path / "edit.safetensors", t, {**meta, "suite": "other"})   # metadata edited, digest kept
+    with pytest.raises(AdapterFileError, match="content does not match"):
+        load_adapter(tmp_path / "edit.safetensors", fp, m.cfg)
