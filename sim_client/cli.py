@@ -4,6 +4,7 @@
   tail-sim inspect runs/sim/.../spatial_t0_init40_ep0.mcap
   tail-sim recover FILE.mcap [--out FIXED.mcap]     # a file whose writer was killed
   tail-sim video FILE.mcap --out episode.gif
+  tail-sim follow runs/sim/summary.json --expert    # does the hand follow the objects?
 
 `run` spawns W worker processes (`tail-sim _worker`, one Zenoh session each, opened after
 the spawn). Jobs and results travel as JSON lines over the workers' stdin/stdout (no
@@ -26,7 +27,7 @@ EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2
 
 def build_parser() -> argparse.ArgumentParser:
     p = parser("tail-sim", __doc__)
-    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,recover,video}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,recover,video,follow}")
     examples = {line.split()[1]: line.strip() for line in __doc__.splitlines() if line.startswith("  tail-sim ")}
 
     def command(name: str, help: str) -> argparse.ArgumentParser:
@@ -79,6 +80,14 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", required=True, help="output file, .gif or .mp4")
     v.add_argument("--fps", type=float, default=None, help="frames per second (default: control rate, 20)")
     v.add_argument("--scale", type=int, default=2, help="integer upscale factor")
+    f = command("follow", "fit the hand's grasp and release positions against the objects' positions, per task")
+    f.add_argument("summaries", nargs="+", metavar="SUMMARY.json", help="summary files of tail-sim run")
+    f.add_argument("--json", action="store_true", help="print the figures as one JSON object, the last stdout line")
+    f.add_argument("--expert", action="store_true",
+                   help="also run the scripted expert on the same layouts (camera-less) and fit its events")
+    f.add_argument("--expert-seed", type=int, default=0, help="the scripted expert's seed")
+    f.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples for the slopes' intervals")
+    f.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     w = sub.add_parser("_worker")  # internal: one worker process of `run`
     w.add_argument("--config", required=True, help="the worker's RunConfig as JSON")
     return p
@@ -97,6 +106,8 @@ def _main(argv: list[str] | None = None) -> int:
         return cmd_recover(args.file, args.out)
     if args.command == "video":
         return cmd_video(args)
+    if args.command == "follow":
+        return cmd_follow(args)
     if args.command == "_worker":
         from sim_client.run_pool import worker_main
 
@@ -161,6 +172,24 @@ def cmd_video(args) -> int:
         return EXIT_USAGE
     print(f"wrote {args.out}: {n} frames")
     return 0
+
+
+def cmd_follow(args) -> int:
+    from sim_client.follow import FollowError, follow_report, format_table
+
+    def say(line: str) -> None:
+        print(f"tail-sim follow: {line}", file=sys.stderr, flush=True)
+
+    try:
+        report = follow_report(args.summaries, expert=args.expert, resamples=args.resamples, seed=args.seed,
+                               expert_seed=args.expert_seed, say=say)
+    except FollowError as e:
+        print(f"tail-sim follow: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    print(format_table(report), flush=True)
+    if args.json:
+        print_json(report)
+    return EXIT_OK
 
 
 def _fail(msg: str, code: int = EXIT_USAGE) -> int:

@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from policy.context import ContextWindow
+from sim_client.events import EventTracker
 from sim_client.recording.mcap_log import EpisodeRecorder
 
 log = logging.getLogger("tail-sim")
@@ -308,6 +309,7 @@ class EpisodeReport:
     mcap_path: str = ""
     latencies_ms: list[float] = field(default_factory=list, repr=False)
     placement_seed: int | None = None  # a sampled object layout (init_index is then -1)
+    events: dict[str, Any] | None = None  # grasp/release against the goal's objects (sim_client.events)
 
     def to_dict(self, with_latencies: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -343,9 +345,11 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
     latencies: list[float] = []
     answered_by: list[str] = []  # "adapter vN" in the order they first answered
     steps, success, status, reason, version, retries = 0, False, "policy_failure", "", None, 0
+    events = None  # an EventTracker reads the simulator only: the policy's inputs are untouched
     start = time.perf_counter()
     try:
         obs = env.reset(init_index) if placement_seed is None else env.reset_sampled(placement_seed)
+        events = EventTracker.attach(env)
         policy.start_episode(session_id, task.language)
         while steps < max_steps:
             if should_stop is not None and should_stop():
@@ -367,6 +371,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                     "adapter_version": version, "expected_adapter_version": expected,
                     "version_mismatch": expected is not None and version != expected,
                     "retries": reply.retries, **{f"server_{k}": v for k, v in reply.server.items()}})
+            if events is not None:
+                events.before_step(steps, reply.action)
             obs, success = env.step(reply.action)
             steps += 1
             if success:
@@ -390,8 +396,10 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
         version_mismatches=getattr(policy, "version_mismatches", 0), retries=retries,
         answered_by=answered_by,
         mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies,
-        placement_seed=placement_seed)
+        placement_seed=placement_seed, events=events.to_dict() if events is not None else None)
     if recorder is not None:
+        if report.events is not None:
+            recorder.log_events(report.events)
         if version is not None:
             recorder.info.adapter_version = version
         recorder.finish(report.result_message())

@@ -19,9 +19,9 @@ from mcap.reader import make_reader
 
 from sim_client import cli
 from sim_client.recording.mcap_inspect import inspect_mcap
-from sim_client.recording.mcap_log import (CALIBRATION_TOPICS, CAMERA_TOPICS, END_METADATA, LOG_TOPIC, PER_STEP_TOPICS,
-                                 REQUIRED_TOPICS, RESULT_TOPIC, TF_TOPIC, EpisodeInfo, EpisodeRecorder,
-                                 MessageDecoder, decode_image)
+from sim_client.recording.mcap_log import (CALIBRATION_TOPICS, CAMERA_TOPICS, END_METADATA, EVENTS_TOPIC, LOG_TOPIC,
+                                 PER_STEP_TOPICS, REQUIRED_TOPICS, RESULT_TOPIC, TF_TOPIC, EpisodeInfo,
+                                 EpisodeRecorder, MessageDecoder, decode_image)
 from sim_client.recording.video import read_frames, write_video
 
 REPO = Path(__file__).resolve().parents[1]
@@ -233,7 +233,7 @@ def test_killed_writer_leaves_file_readable_up_to_last_chunk(tmp_path):
     report = inspect_mcap(path)
     assert report.truncated and not report.valid
     assert report.chunks == 3
-    assert report.counts == {t: 9 for t in PER_STEP_TOPICS} | {RESULT_TOPIC: 0, LOG_TOPIC: 2}
+    assert report.counts == {t: 9 for t in PER_STEP_TOPICS} | {RESULT_TOPIC: 0, EVENTS_TOPIC: 0, LOG_TOPIC: 2}
     assert report.images_checked == 18 and report.metadata["tail.episode_start"]["suite"] == "spatial"
     assert len(read_frames(path)) == 9
     assert cli.main(["inspect", str(path)]) == 1

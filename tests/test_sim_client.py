@@ -166,7 +166,8 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
     from mcap.reader import make_reader
 
     from sim_client.recording.mcap_inspect import inspect_mcap
-    from sim_client.recording.mcap_log import CALIBRATION_TOPICS, LOG_TOPIC, PER_STEP_TOPICS, RESULT_TOPIC, TF_TOPIC
+    from sim_client.recording.mcap_log import (CALIBRATION_TOPICS, EVENTS_TOPIC, LOG_TOPIC, PER_STEP_TOPICS,
+                                               RESULT_TOPIC, TF_TOPIC)
 
     namespace, endpoint = cli_server
     proc = subprocess.run(_run_args(namespace, endpoint, tmp_path, 20), cwd=REPO,
@@ -192,7 +193,8 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
                 assert timing["server_latency_ms"] > 0 and timing["client_latency_ms"] >= timing["server_latency_ms"]
         meta = {m.name: m.metadata for m in reader.iter_metadata()}["tail.episode"]
     assert counts == {**{t: steps for t in PER_STEP_TOPICS}, RESULT_TOPIC: 1, TF_TOPIC: steps, LOG_TOPIC: 3,
-                      **{t: 1 for t in CALIBRATION_TOPICS}}
+                      EVENTS_TOPIC: 1, **{t: 1 for t in CALIBRATION_TOPICS}}
+    assert episode["events"]["target"] == "akita_black_bowl_1" and len(episode["events"]["target_start"]) == 3
     assert meta["base_fingerprint"] == served.fingerprint and meta["adapter_version"] == "1"
     assert meta["init_index"] == "40" and meta["suite"] == "spatial"
     assert inspect_mcap(path).valid

@@ -26,8 +26,9 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema, Statistics
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from sim_client.recording.mcap_log import (CAMERA_TOPICS, END_METADATA, FOXGLOVE_TOPICS, JSON_SCHEMAS, LOG_TOPIC,
-                                 PER_STEP_TOPICS, RESULT_TOPIC, START_METADATA, MessageDecoder, foxglove_schema)
+from sim_client.recording.mcap_log import (CAMERA_TOPICS, END_METADATA, EVENTS_TOPIC, FOXGLOVE_TOPICS, JSON_SCHEMAS,
+                                           LOG_TOPIC, PER_STEP_TOPICS, RESULT_TOPIC, START_METADATA, MessageDecoder,
+                                           foxglove_schema)
 
 _IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 _FOOTER_BODY = 8 + 8 + 4  # summary_start, summary_offset_start, summary_crc
@@ -45,6 +46,7 @@ class McapReport:
     schemas: dict[str, str] = field(default_factory=dict)  # topic -> schema name
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     result: dict[str, Any] | None = None
+    events: dict[str, Any] | None = None  # /episode/events (sim_client.events), if recorded
     images_checked: int = 0
     schema_validated: bool = False  # messages checked against their registered JSON schemas
     encodings: dict[str, str] = field(default_factory=dict)  # topic -> message encoding
@@ -168,7 +170,8 @@ def _check_topics(reading: _Reading, report: McapReport) -> dict[str, int]:
     by_topic = {c.topic: cid for cid, c in reading.channels.items()}
     expected = {t: (foxglove_schema(cls)[0], "protobuf", "protobuf") for t, cls in FOXGLOVE_TOPICS.items()}
     expected.update({t: (name, "jsonschema", "json") for t, (name, _) in JSON_SCHEMAS.items()})
-    required = {*CAMERA_TOPICS, LOG_TOPIC, *JSON_SCHEMAS}  # /tf and calibrations need a scene
+    # /tf and calibrations need a scene; files written before /episode/events existed lack it
+    required = {*CAMERA_TOPICS, LOG_TOPIC, *JSON_SCHEMAS} - {EVENTS_TOPIC}
     for topic, (schema_name, schema_encoding, message_encoding) in expected.items():
         if topic not in by_topic:
             if topic in required:
@@ -197,6 +200,11 @@ def _check_steps(reading: _Reading, by_topic: dict[str, int], report: McapReport
             report.result = json.loads(results[0])
         elif not report.truncated:
             report.errors.append(f"{RESULT_TOPIC} has {len(results)} messages, expected 1")
+    events = reading.messages.get(by_topic[EVENTS_TOPIC], []) if EVENTS_TOPIC in by_topic else []
+    if len(events) > 1:
+        report.errors.append(f"{EVENTS_TOPIC} has {len(events)} messages, expected at most 1")
+    elif events:
+        report.events = json.loads(events[0])
     steps = int(report.result["steps"]) if report.result else None
     step_times = None
     for topic in PER_STEP_TOPICS:
@@ -289,6 +297,25 @@ def inspect_mcap(path: str | Path) -> McapReport:
     return report
 
 
+def format_events(events: dict[str, Any]) -> list[str]:
+    """The /episode/events message in a few lines."""
+    def xyz(p):
+        return "-" if p is None else "(" + ", ".join(f"{v:.3f}" for v in p) + ")"
+
+    e = events
+    lines = [f"events ({' '.join(e.get('predicate') or [])}): target {e.get('target')} starts at "
+             f"{xyz(e.get('target_start'))}"
+             + (f", destination {e['destination']} at {xyz(e.get('destination_start'))}" if e.get("destination") else "")]
+    for name in ("grasp", "release"):
+        ev = e.get(name)
+        if ev is None:
+            lines.append(f"  {name}: none")
+            continue
+        where = f", destination at {xyz(ev.get('destination'))}" if ev.get("destination") else ""
+        lines.append(f"  {name} at step {ev['step']}: hand {xyz(ev['hand'])}, target {xyz(ev['target'])}{where}")
+    return lines
+
+
 def format_report(report: McapReport) -> str:
     meta = report.metadata.get(END_METADATA) or report.metadata.get(START_METADATA) or {}
     lines = [f"file: {report.path}"]
@@ -313,6 +340,8 @@ def format_report(report: McapReport) -> str:
             lines.append(f"failure reason: {r['failure_reason']}")
     else:
         lines.append(f"result: none ({report.steps} complete steps readable)")
+    if report.events:
+        lines.extend(format_events(report.events))
     lines.append(f"chunks: {report.chunks}, images checked: {report.images_checked}"
                  f"{', every message decoded with its schema' if report.schema_validated else ''}")
     for topic, n in sorted(report.counts.items()):

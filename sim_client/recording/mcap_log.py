@@ -18,6 +18,9 @@ and our own messages are JSON with a JSON schema:
   /action                                    tail.Action
   /policy/timing                             tail.PolicyTiming
   /episode/result                            tail.EpisodeResult (one message, at the end)
+  /episode/events                            tail.EpisodeEvents (one message, just before the
+                                             result: target, destination, grasp and release
+                                             positions from the simulator; sim_client.events)
 /tf and the calibrations need the scene (`EpisodeRecorder(..., scene=task_env)`).
 Metadata records: "tail.episode_start" when the file opens (so a killed file still says
 what it was) and "tail.episode" when it is finished (the same fields plus the outcome).
@@ -55,6 +58,7 @@ STATE_TOPIC = "/observation/state"
 ACTION_TOPIC = "/action"
 TIMING_TOPIC = "/policy/timing"
 RESULT_TOPIC = "/episode/result"
+EVENTS_TOPIC = "/episode/events"
 PER_STEP_TOPICS = (*CAMERA_TOPICS, STATE_TOPIC, ACTION_TOPIC, TIMING_TOPIC)
 REQUIRED_TOPICS = (*PER_STEP_TOPICS, RESULT_TOPIC, LOG_TOPIC)
 START_METADATA = "tail.episode_start"
@@ -64,6 +68,15 @@ DEFAULT_CONTROL_PERIOD_NS = 50_000_000
 
 _NUMBER_ARRAY = {"type": "array", "items": {"type": "number"}}
 _NULLABLE_NUMBER = {"type": ["number", "null"]}
+_POINT = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+_NULLABLE_POINT = {"oneOf": [_POINT, {"type": "null"}]}
+
+
+def _event(description: str, *extra: str) -> dict[str, Any]:
+    props = {"step": {"type": "integer", "minimum": 0}, "hand": _POINT, "target": _POINT,
+             **{k: _NULLABLE_POINT for k in extra}}
+    return {"oneOf": [{"type": "object", "properties": props, "required": ["step", "hand", "target", *extra]},
+                      {"type": "null"}], "description": description}
 JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     STATE_TOPIC: ("tail.ObservationState", {
         "title": "tail.ObservationState",
@@ -123,6 +136,24 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
                             "description": "adapter id and version, in the order they first answered"},
         },
         "required": ["success", "steps", "status", "failure_reason"],
+    }),
+    EVENTS_TOPIC: ("tail.EpisodeEvents", {
+        "title": "tail.EpisodeEvents",
+        "description": "world-frame positions (m) from the simulator's state, read before the step's action",
+        "type": "object",
+        "properties": {
+            "predicate": {"type": "array", "items": {"type": "string"},
+                          "description": "the goal's first plan step, e.g. on akita_black_bowl_1 plate_1"},
+            "kind": {"type": "string", "description": "place | articulate | switch"},
+            "target": {"type": "string"},
+            "destination": {"type": ["string", "null"]},
+            "target_start": _POINT,
+            "destination_start": _NULLABLE_POINT,
+            "grasp": _event("first step commanding the gripper closed; null if it never closed"),
+            "release": _event("first step after the grasp commanding it open; null if never", "destination"),
+        },
+        "required": ["predicate", "kind", "target", "destination", "target_start", "destination_start",
+                     "grasp", "release"],
     }),
 }
 
@@ -307,6 +338,12 @@ class EpisodeRecorder:
             text += f", expected version {timing.get('expected_adapter_version')}"
         self.log_line(t, text, LogLevel.Warning if mismatch else LogLevel.Info)
         self._answered = who
+
+    def log_events(self, events: dict[str, Any]) -> None:
+        """The episode's /episode/events message (sim_client.events.EventTracker.to_dict())."""
+        if self.finished:
+            raise RuntimeError("episode recorder already finished")
+        self._add(EVENTS_TOPIC, self.now_ns(), events)
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS, so a kill loses at most this chunk."""
