@@ -18,11 +18,17 @@ class AdapterRejected(ValueError):
     """An adapter file that cannot be served; str(err) is the one-line reason."""
 
 
+class Unsigned(Exception):
+    """A file without a content digest changed in place, not yet still for the interval such
+    files need (server.watcher): nothing proves it is not a write in progress."""
+
+
 @dataclass
 class LoadedFile:
     weights: Any                 # adapters.AdapterWeights (already cast to the serving dtype)
     meta: dict
     weight_bytes: int
+    signed: bool = False         # its content digest was checked (adapters.file.DIGEST_KEY)
 
 
 Loader = Callable[[Path, bytes], LoadedFile]  # (path for its name, the file's bytes); raises AdapterRejected
@@ -31,12 +37,16 @@ Indexer = Callable[[Path, int, tuple], tuple[dict, int]]   # (path, max bytes, s
 
 def safetensors_indexer(base_fingerprint: str, policy_cfg=None) -> Indexer:
     """Header-only checks (adapters.file.inspect_adapter) on the first 8 + N bytes of a file."""
-    from adapters.file import AdapterFileError, inspect_adapter
+    from adapters.file import MAX_HEADER_BYTES, AdapterFileError, inspect_adapter
     from policy.safetensors_io import FileFormatError, header_length
 
     def index(path: Path, max_bytes: int, key: tuple) -> tuple[dict, int]:
         def length(first8: bytes, size: int) -> int:
-            return header_length(first8, path.name, size)
+            n = header_length(first8, path.name, size)
+            if n > MAX_HEADER_BYTES:   # refused before those bytes are read
+                raise FileFormatError(f"{path.name}: not an adapter file (its header would be {n} bytes, "
+                                      f"over {MAX_HEADER_BYTES >> 20} MiB)")
+            return n
 
         try:
             head, size = folder_io.read_head(path, max_bytes, key, length)
@@ -53,9 +63,10 @@ def safetensors_indexer(base_fingerprint: str, policy_cfg=None) -> Indexer:
 
 def safetensors_loader(base_fingerprint: str, dtype, policy_cfg=None) -> Loader:
     """The real loader: adapters.file's checks (format, base fingerprint, shapes on the
-    served base's config `policy_cfg`, finite values), on bytes already read."""
+    served base's config `policy_cfg`, finite values, the content digest when the file has
+    one), on bytes already read."""
     from adapters import AdapterWeights
-    from adapters.file import AdapterFileError, load_adapter
+    from adapters.file import DIGEST_KEY, AdapterFileError, load_adapter
 
     def load(path: Path, data: bytes) -> LoadedFile:
         try:
@@ -65,6 +76,6 @@ def safetensors_loader(base_fingerprint: str, dtype, policy_cfg=None) -> Loader:
         except Exception as exc:  # whatever else a hostile file makes the reader raise
             raise AdapterRejected(f"unreadable adapter file ({type(exc).__name__})") from None
         weights = AdapterWeights.from_tensors(tensors).to(dtype)
-        return LoadedFile(weights, meta, weights.nbytes)
+        return LoadedFile(weights, meta, weights.nbytes, signed=DIGEST_KEY in meta)
 
     return load

@@ -3,8 +3,11 @@
 - The folder is scanned by server.watcher (what counts as an adapter file, when a changed
   file has settled, start-up indexing); residency (which versions keep their tensors, the
   LRU under the budget) is server.residency. This module holds the versions.
-- A new or changed file's bytes are read once, hashed and parsed from that one read, which
-  must match the scan's stat: a half-written or torn file is never published.
+- A new or changed file's header is read and checked first (a large junk file is refused
+  without being read whole); then its bytes are read once, hashed and parsed from that one
+  read, which must match the scan's stat. A file written by save_adapter carries a digest
+  of its content, checked there: a torn file is never published. One without a digest that
+  changed in place waits longer (server.watcher) before it is read.
 - A new or replaced file is validated against the served base (the adapter file loader's
   checks: format, fingerprint, the served config and shapes, finite values) and published
   as the next version of its id by swapping one dict entry under a lock. A request
@@ -32,7 +35,7 @@ from typing import Callable
 
 from server import folder as folder_io
 from server.adapter_files import (AdapterRejected, Indexer, LoadedFile, Loader,  # noqa: F401 (importers use store)
-                                  safetensors_indexer, safetensors_loader)
+                                  Unsigned, safetensors_indexer, safetensors_loader)
 from server.entries import (BASE_ID, AdapterEntry, LoadQueueFull, UnknownAdapter,  # noqa: F401 (importers use store)
                             file_fingerprint, one_line)
 from server.loader import LoaderThread
@@ -47,7 +50,7 @@ class AdapterStore:
                  on_event: Callable[[dict], None] = lambda e: None, max_adapters: int = 64,
                  max_bytes: int = 2 << 30, poll_s: float = 0.15, max_file_bytes: int = 256 << 20,
                  settle_s: float | None = None, indexer: Indexer | None = None, pins: tuple[str, ...] = (),
-                 max_load_queue: int = 256):
+                 max_load_queue: int = 256, unsigned_settle_s: float | None = None):
         self.folder = Path(folder)
         self.loader = loader
         self.base_fingerprint = base_fingerprint
@@ -63,7 +66,8 @@ class AdapterStore:
         self.rejections = 0
         self.indexer = indexer
         self.residency = Residency(max_adapters, max_bytes, pins)
-        self.watcher = FolderWatcher(self, poll_s, 2 * poll_s if settle_s is None else settle_s)
+        self.watcher = FolderWatcher(self, poll_s, 2 * poll_s if settle_s is None else settle_s,
+                                     FolderWatcher.UNSIGNED_SETTLE_S if unsigned_settle_s is None else unsigned_settle_s)
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
         self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
         self._loader = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
@@ -112,18 +116,23 @@ class AdapterStore:
 
     # ---------------------------------------------------------------- loading and publishing
     def load_and_publish(self, adapter_id: str, path: Path, quiet: bool = False,
-                          expect_key: tuple | None = None) -> AdapterEntry:
-        """A new or changed file: read once, validate whole, publish; quiet: a failure raises
-        without a rejection event. It stays resident if it replaces a resident version, is
-        pinned, or fits the budget as it is (a new file does not unload one in use)."""
+                          expect_key: tuple | None = None, unsigned_ok: bool = True) -> AdapterEntry:
+        """A new or changed file: header checked, then read once, validated whole, published;
+        quiet: a failure raises without a rejection event; not unsigned_ok: a file without a
+        content digest raises Unsigned. It stays resident if it replaces a resident version,
+        is pinned, or fits the budget as it is (a new file does not unload one in use)."""
         with self._load_lock:
             start = time.perf_counter()
             try:
                 now = folder_io.inspect(path, self.folder, self.max_file_bytes)   # what it is by now
                 if now.problem:
                     raise folder_io.Unreadable(now.problem)
+                if self.indexer is not None:   # the header alone refuses junk before the whole file is read
+                    self.indexer(path, self.max_file_bytes, expect_key or now.key)
                 data, key = folder_io.read_regular(path, self.max_file_bytes, expect_key)
                 loaded = self.loader(path, data)
+                if not (unsigned_ok or loaded.signed):
+                    raise Unsigned(path.name)
             except (FileNotFoundError, folder_io.Unreadable, AdapterRejected) as exc:
                 reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
                 if quiet:

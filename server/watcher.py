@@ -8,8 +8,11 @@
   `NAME.safetensors.tmp` and rename it.
 - A renamed-in file (new inode) is loaded on the scan that first sees it. A file changed
   in place (same inode) is loaded only once its (mtime, size) has stayed the same for
-  `settle_s`. A failure is reported only for a file that has settled (a copy in progress
-  is not "broken"). A file that leaves the folder stops serving.
+  `settle_s`, and then only if it carries a content digest (save_adapter's, checked at
+  load: a torn file never matches it). One without a digest is loaded only once its
+  (mtime, size) has stayed the same for `unsigned_settle_s` (UNSIGNED_SETTLE_S, 3 s).
+  A failure is reported only for a file that has settled (a copy in progress is not
+  "broken"). A file that leaves the folder stops serving.
 - Files present at start-up are indexed, not loaded (`initial_scan`).
 """
 from __future__ import annotations
@@ -20,7 +23,7 @@ import time
 from dataclasses import dataclass
 
 from server import folder as folder_io
-from server.adapter_files import AdapterRejected
+from server.adapter_files import AdapterRejected, Unsigned
 from server.entries import BASE_ID, one_line
 
 RESERVED = "the adapter id 'base' is reserved for the bare base model"
@@ -33,6 +36,7 @@ class _FileSeen:
     new_inode: bool              # not the inode seen before under this name (renamed in)
     tried: bool = False          # loaded once already for this stat key (a quiet attempt)
     handled: bool = False        # published or rejected for this stat key
+    unsigned: bool = False       # changed in place and has no content digest: waits unsigned_settle_s
 
 
 class FolderWatcher:
@@ -45,11 +49,16 @@ class FolderWatcher:
     # place (same name, no rename) is then seen within FULL_SCAN_S instead of poll_s.
     FULL_SCAN_FILES = 64
     FULL_SCAN_S = 1.0
+    # A file without a content digest cannot prove it is whole: changed in place, it is read
+    # only once its (mtime, size) held this long. A writer pausing longer mid-write can still
+    # get a torn unsigned file published; save_adapter's files, or a rename, are never torn.
+    UNSIGNED_SETTLE_S = 3.0
 
-    def __init__(self, store, poll_s: float, settle_s: float):
+    def __init__(self, store, poll_s: float, settle_s: float, unsigned_settle_s: float = UNSIGNED_SETTLE_S):
         self.store = store
         self.poll_s = poll_s
         self.settle_s = settle_s
+        self.unsigned_settle_s = max(settle_s, unsigned_settle_s)
         self._seen: dict[str, _FileSeen] = {}
         self._folder_key: int | None = None     # the folder's mtime at the last full scan
         self._full_at = 0.0
@@ -109,21 +118,27 @@ class FolderWatcher:
             if seen.handled:
                 continue
             settled = now - seen.since >= self.settle_s and seen.since < now
+            still = now - seen.since >= self.unsigned_settle_s and seen.since < now
             if adapter_id == BASE_ID or entry.problem:
                 seen.handled = True
                 store.reject(adapter_id, entry.path, entry.problem or RESERVED)
+            elif seen.unsigned and not still:
+                continue    # an unsigned in-place write: not read again before it has held still
             elif settled or (seen.new_inode and not seen.tried):
-                due.append((adapter_id, seen, settled))
+                due.append((adapter_id, seen, settled, seen.new_inode or still))
         due.sort(key=lambda d: d[1].entry.key[1])   # smallest first: a big file delays no small one
-        for adapter_id, seen, settled in due:
+        for adapter_id, seen, settled, unsigned_ok in due:
             # A renamed-in file is complete: it loads at once. A failure before the file
             # has settled may be a copy in progress, so it is only reported once settled.
             seen.tried = True
             try:
-                store.load_and_publish(adapter_id, seen.entry.path, quiet=not settled, expect_key=seen.entry.key)
+                store.load_and_publish(adapter_id, seen.entry.path, quiet=not settled, expect_key=seen.entry.key,
+                                       unsigned_ok=unsigned_ok)
                 seen.handled = True
             except folder_io.Changed:
                 pass  # written to while read: a later scan sees the new stat
+            except Unsigned:
+                seen.unsigned = True
             except AdapterRejected:
                 seen.handled = settled
         for adapter_id in [a for a in self._seen if a not in found]:

@@ -205,10 +205,20 @@ def test_absurd_adapter_hyperparameters_are_refused(files, tmp_path):
     from adapters import AdapterConfig, AdapterSet
     from adapters.file import save_adapter
 
+    from adapters.file import AdapterFileError, FORMAT, FORMAT_VERSION
+    from policy.safetensors_io import save_file
+
     cfg = AdapterConfig.from_method("prefix")
     cfg = dataclasses.replace(cfg, prefix=dataclasses.replace(cfg.prefix, n_tokens=4096, rank=1))
     path = tmp_path / "wide.safetensors"
-    save_adapter(path, AdapterSet(files["model"], cfg), files["fp"])
+    aset = AdapterSet(files["model"], cfg)
+    with pytest.raises(AdapterFileError, match="widest layer"):   # the project's writer refuses it
+        save_adapter(path, aset, files["fp"])
+    tensors = {k: v.detach() for k, v in aset.named_tensors().items()}
+    save_file(path, tensors, {"format": FORMAT, "format_version": FORMAT_VERSION, "kinds": ["prefix"],
+                              "config": cfg.to_dict(), "base_fingerprint": files["fp"],
+                              "base_config": files["model"].cfg.to_dict(),
+                              "targets": sorted({k.rsplit(".", 2)[0] for k in aset.names})})
     load = safetensors_loader(files["fp"], torch.float32, files["model"].cfg)
     with pytest.raises(AdapterRejected, match="widest layer"):
         load(path, path.read_bytes())
