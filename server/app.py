@@ -66,6 +66,17 @@ class ServeConfig:
             raise ValueError(f"--step-graphs must be >= 0, got {self.step_graphs}")
         if self.load_timeout_ms <= 0 or self.max_load_waiters < 1:
             raise ValueError("--load-timeout-ms and --max-load-waiters must be > 0")
+        if not 1 <= self.port <= 65535 or not 0 <= self.metrics_port <= 65535:
+            raise ValueError(f"--port {self.port} / --metrics-port {self.metrics_port}: TCP ports are 1-65535 "
+                             f"(--metrics-port 0: none)")
+        if self.metrics_port == self.port and not self.zenoh_config:
+            raise ValueError(f"--metrics-port {self.metrics_port} is --port too: give it another port")
+        if self.threads < 0 or not self.poll_ms >= 10:
+            raise ValueError(f"--threads must be >= 0 and --poll-ms >= 10, got {self.threads} and {self.poll_ms}")
+        try:
+            Keys(self.namespace)
+        except ValueError as exc:
+            raise ValueError(f"--namespace: {exc}") from None
         if len(self.pins) > self.max_adapters:
             raise ValueError(f"{len(self.pins)} --pin ids but --max-adapters {self.max_adapters}: "
                              f"pinned adapters count against it")
@@ -131,8 +142,10 @@ class Server:
             raise StartupError(str(exc)) from None
         if not cfg.adapters.is_dir():
             raise StartupError(f"adapter folder {cfg.adapters} does not exist (create it, or pass --adapters DIR)")
-        if not cfg.base.is_file():
+        if not cfg.base.exists():
             raise StartupError(f"base checkpoint {cfg.base} does not exist (make one with `tail-train init`)")
+        if not cfg.base.is_file():
+            raise StartupError(f"base checkpoint {cfg.base} is not a regular file (pass a base.safetensors)")
         try:
             model, fingerprint = load_base(cfg.base)
         except CheckpointError as exc:
@@ -198,6 +211,14 @@ class Server:
         if not cfg.zenoh_config and not port_is_free(cfg.port):
             raise StartupError(f"port {cfg.port} on 127.0.0.1 is already in use (another tail-serve?); "
                                f"pass --port N or stop the other process")
+        if cfg.metrics_port:   # bound first: if it cannot be, nothing else is open yet
+            from server.metrics import serve_prometheus
+
+            try:
+                self._prometheus = serve_prometheus(self.metrics, cfg.metrics_port, cfg.replica_id)
+            except (OSError, OverflowError) as exc:
+                raise StartupError(f"--metrics-port {cfg.metrics_port}: {getattr(exc, 'strerror', None) or exc}; "
+                                   f"pass another port") from None
         try:
             self.session = open_session(server_settings(cfg.port, cfg.connect, cfg.zenoh_config))
         except ZenohConfigError as exc:
@@ -219,13 +240,6 @@ class Server:
                                        (keys.metrics, self._on_metrics, False)):
             self._declared.append(s.declare_queryable(key, handler, complete=complete))
         self.store.start()
-        if cfg.metrics_port:
-            from server.metrics import serve_prometheus
-
-            try:
-                self._prometheus = serve_prometheus(self.metrics, cfg.metrics_port, rid)
-            except OSError as exc:
-                raise StartupError(f"--metrics-port {cfg.metrics_port}: {exc.strerror or exc}") from None
         self._token = s.liveliness().declare_token(keys.alive(rid))
         where = cfg.zenoh_config or f"tcp/127.0.0.1:{cfg.port}"
         log.info("serving replica %s on %s, namespace %s", rid, where, keys.ns)

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import signal
+import stat
 import sys
 from pathlib import Path
 
@@ -18,48 +21,110 @@ from policy.config import PRESETS
 from server.app import ServeConfig, Server, StartupError, TextFormatter, log
 
 
+# Types of the options: each refuses a bad value with one line before anything starts (exit 2).
+def _int(low: int, high: int | None = None, what: str = ""):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"{value} is out of range ({what or f'{low} or more'})")
+        return value
+    return parse
+
+
+def _float(low: float, inclusive: bool = False, what: str = ""):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value) or value < low or (value == low and not inclusive):
+            raise argparse.ArgumentTypeError(f"{text} is out of range ({what or f'over {low:g}'})")
+        return value
+    return parse
+
+
+def _namespace(text: str) -> str:
+    chunks = text.strip("/").split("/")
+    if not text.strip("/") or any(not c or any(x in c for x in "*$?# ") for c in chunks):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a plain key prefix (chunks like 'tail' or 'lab/robot1': "
+                                         f"no empty chunk, no * $ ? # or spaces)")
+    return text.strip("/")
+
+
+def _kind(mode: int) -> str:
+    return ("a directory" if stat.S_ISDIR(mode) else "a character device" if stat.S_ISCHR(mode) else
+            "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a regular file")
+
+
+def _path(want_dir: bool):
+    def parse(text: str) -> Path:
+        try:
+            mode = os.stat(text).st_mode
+        except FileNotFoundError:
+            raise argparse.ArgumentTypeError(f"{text} does not exist") from None
+        except OSError as exc:
+            raise argparse.ArgumentTypeError(f"{text}: {exc.strerror}") from None
+        if want_dir and not stat.S_ISDIR(mode):
+            raise argparse.ArgumentTypeError(f"{text} is not a folder ({_kind(mode)})")
+        if not want_dir and not stat.S_ISREG(mode):
+            raise argparse.ArgumentTypeError(f"{text} is not a regular file ({_kind(mode)})")
+        return Path(text)
+    return parse
+
+
+PORT = _int(1, 65535, "a TCP port, 1-65535")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = parser("tail-serve", __doc__)
-    p.add_argument("--base", required=True, type=Path, help="base checkpoint (base.safetensors)")
-    p.add_argument("--adapters", required=True, type=Path, help="folder of NAME.safetensors adapter files, watched")
+    # one line, not argparse's usage block: the reason and where to look
+    p.error = lambda message: p.exit(2, f"tail-serve: {message} (tail-serve --help lists the options)\n")
+    p.add_argument("--base", required=True, type=_path(False), help="base checkpoint (base.safetensors)")
+    p.add_argument("--adapters", required=True, type=_path(True), help="folder of NAME.safetensors adapter files, watched")
     p.add_argument("--preset", choices=sorted(PRESETS), help="refuse a base not built with this preset")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
-    p.add_argument("--namespace", default="tail", help="Zenoh key prefix")
-    p.add_argument("--port", type=int, default=7447, help="loopback TCP port to listen on, with the built-in Zenoh config")
+    p.add_argument("--namespace", type=_namespace, default="tail", help="Zenoh key prefix")
+    p.add_argument("--port", type=PORT, default=7447, help="loopback TCP port to listen on, with the built-in Zenoh config")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="also dial this Zenoh endpoint, e.g. tcp/127.0.0.1:7446 (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE", help="json5 Zenoh config (routers, TLS, access control); "
                                                           "replaces --port/--connect")
     p.add_argument("--replica-id", default="", help="this replica's key chunk (default: host-pid-random)")
-    p.add_argument("--max-adapters", type=int, default=64, help="resident adapters before LRU unloading")
-    p.add_argument("--max-adapter-mb", type=float, default=2048, help="resident adapter bytes before LRU unloading")
-    p.add_argument("--max-batch", type=int, default=16, help="requests per forward pass")
-    p.add_argument("--max-wait-ms", type=float, default=5.0,
+    p.add_argument("--max-adapters", type=_int(1), default=64, help="resident adapters before LRU unloading")
+    p.add_argument("--max-adapter-mb", type=_float(0), default=2048, help="resident adapter bytes before LRU unloading")
+    p.add_argument("--max-batch", type=_int(1), default=16, help="requests per forward pass")
+    p.add_argument("--max-wait-ms", type=_float(0, inclusive=True, what="0 or more"), default=5.0,
                    help="longest a batch waits for sessions whose next step is due, or for an older request's load")
-    p.add_argument("--session-ttl", type=float, default=300.0, help="seconds before an idle session is dropped")
-    p.add_argument("--max-sessions", type=int, default=1024,
+    p.add_argument("--session-ttl", type=_float(0), default=300.0, help="seconds before an idle session is dropped")
+    p.add_argument("--max-sessions", type=_int(1), default=1024,
                    help="episodes kept at once (least recently used dropped; ~0.8 MB each at 128 px)")
-    p.add_argument("--max-session-mb", type=float, default=256.0,
+    p.add_argument("--max-session-mb", type=_float(0), default=256.0,
                    help="memory for all sessions' kept frames and tokens (idle sessions dropped first)")
-    p.add_argument("--max-adapter-file-mb", type=float, default=256.0,
+    p.add_argument("--max-adapter-file-mb", type=_float(0), default=256.0,
                    help="adapter files larger than this are rejected without being read")
-    p.add_argument("--poll-ms", type=float, default=150.0, help="adapter folder scan interval")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores for a base over 20M parameters, else cores - 1)")
+    # under 10 ms an idle server spends a core scanning the folder
+    p.add_argument("--poll-ms", type=_float(10, inclusive=True, what="10 ms or more"), default=150.0,
+                   help="adapter folder scan interval")
+    p.add_argument("--threads", type=_int(0, 4096, "0-4096"), default=0,
+                   help="torch threads (0: all cores for a base over 20M parameters, else cores - 1)")
     p.add_argument("--preload", action="store_true",
                    help="load adapters at start (up to --max-adapters) instead of on first request")
     p.add_argument("--pin", action="append", default=[], metavar="NAME",
                    help="keep adapter NAME resident: loaded at start, never unloaded (repeatable)")
-    p.add_argument("--load-timeout-ms", type=float, default=2000.0,
+    p.add_argument("--load-timeout-ms", type=_float(0), default=2000.0,
                    help="longest a request waits for its adapter's tensors to load (then adapter_loading)")
-    p.add_argument("--max-load-waiters", type=int, default=256,
+    p.add_argument("--max-load-waiters", type=_int(1), default=256,
                    help="requests that may wait for adapter loads at once (the next is answered overloaded)")
-    p.add_argument("--metrics-port", type=int, default=0,
+    p.add_argument("--metrics-port", type=_int(0, 65535, "a TCP port, 1-65535, or 0 for none"), default=0,
                    help="serve per-adapter metrics in the Prometheus text format on 127.0.0.1:PORT/metrics")
-    p.add_argument("--step-graphs", type=int, default=4, metavar="N",
+    p.add_argument("--step-graphs", type=_int(0), default=4, metavar="N",
                    help="traced graphs of the steady one-session step kept, one per adapter layout (0: none)")
     p.add_argument("--naive", action="store_true",
                    help="baseline: one request at a time, its adapter copied into the model per request")
-    p.add_argument("--summary-s", type=float, default=10.0, help="seconds between summary log lines")
+    p.add_argument("--summary-s", type=_float(0), default=10.0, help="seconds between summary log lines")
     add_log_json(p)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
@@ -101,8 +166,9 @@ def _main(argv: list[str] | None = None) -> int:
     try:
         server.load()
         server.open()
-    except StartupError as exc:
-        print(f"tail-serve: {exc}", file=sys.stderr)
+    except Exception as exc:  # whatever fails at start-up: one line, and nothing left open or bound
+        reason = str(exc) if isinstance(exc, StartupError) else f"cannot start ({type(exc).__name__}: {exc})"
+        print(f"tail-serve: {' '.join(reason.split())}", file=sys.stderr)
         server.close()
         return 1
     try:

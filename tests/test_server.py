@@ -241,7 +241,7 @@ def test_refuses_to_start_on_missing_or_corrupt_base_and_taken_port(files, serve
         return subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=120)
 
     out = start("--base", str(tmp_path / "nope.safetensors"), "--adapters", str(files["folder"]))
-    assert out.returncode == 1 and "does not exist" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 2 and "does not exist" in out.stderr and "Traceback" not in out.stderr
     corrupt = tmp_path / "corrupt.safetensors"
     corrupt.write_bytes(files["base"].read_bytes()[:1000])
     out = start("--base", str(corrupt), "--adapters", str(files["folder"]))
