@@ -72,6 +72,9 @@ class SessionTable:
         self.max_sessions = max_sessions
         self.max_bytes = max_bytes
         self._sessions: OrderedDict[str, Session] = OrderedDict()  # least recently used first
+        # why recently dropped sessions went (id -> reason), so their next step says so;
+        # bounded like the table (ids are at most 2,048 characters)
+        self._gone: OrderedDict[str, str] = OrderedDict()
         self.nbytes = 0
         self.expired = 0         # dropped after ttl_s idle
         self.evicted = 0         # dropped for the count or byte bound
@@ -87,6 +90,9 @@ class SessionTable:
         if reset or step == 0:
             return None
         session = self._sessions.get(session_id)
+        if session is None and session_id in self._gone:
+            raise StepError(f"session {session_id!r} {self._gone[session_id]}, so step {step} has nothing to "
+                            f"continue; send step 0 or reset=true")
         if session is None:
             raise StepError(f"session {session_id!r} is unknown at step {step} (never started, expired after "
                             f"{self.ttl_s:.0f} s idle, or served by another replica); send step 0 or reset=true")
@@ -121,12 +127,22 @@ class SessionTable:
         session = Session(session_id, key, step, ContextWindow(self.context, frames),
                           ContextWindow(self.context, tokens), now, _nbytes(frames, tokens))
         self.drop(session_id)
+        self._gone.pop(session_id, None)
         self._sessions[session_id] = session       # most recently used last
         self.nbytes += session.nbytes
         while len(self._sessions) > 1 and (len(self._sessions) > self.max_sessions or self.nbytes > self.max_bytes):
-            _, old = self._sessions.popitem(last=False)
+            bound = (f"the table holds {self.max_sessions} sessions" if len(self._sessions) > self.max_sessions
+                     else f"all sessions' frames may take {self.max_bytes / 2**20:g} MiB")
+            old_id, old = self._sessions.popitem(last=False)
             self.nbytes -= old.nbytes
             self.evicted += 1
+            self._went(old_id, f"was evicted after step {old.last_step} (least recently used: {bound}, "
+                               f"--max-sessions / --max-session-mb)")
+
+    def _went(self, session_id: str, reason: str) -> None:
+        self._gone[session_id] = reason
+        while len(self._gone) > self.max_sessions:
+            self._gone.popitem(last=False)
 
     def drop(self, session_id: str) -> None:
         old = self._sessions.pop(session_id, None)
@@ -137,6 +153,7 @@ class SessionTable:
         now = time.monotonic() if now is None else now
         stale = [sid for sid, s in self._sessions.items() if now - s.last_used > self.ttl_s]
         for sid in stale:
+            self._went(sid, f"expired after {self.ttl_s:g} s idle (at step {self._sessions[sid].last_step})")
             self.drop(sid)
         self.expired += len(stale)
         return len(stale)

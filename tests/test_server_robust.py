@@ -238,3 +238,21 @@ def test_an_evicted_adapter_whose_file_became_a_link_out_is_not_read(files, tmp_
     with pytest.raises(AdapterRejected, match="outside the adapter folder") as info:
         store.resolve("a")
     assert "root" not in str(info.value)
+
+
+def test_an_evicted_or_expired_session_says_so(files, tmp_path):
+    b = _batcher(files, tmp_path)
+    b.sessions = SessionTable(context=files["model"].cfg.context, max_sessions=2, ttl_s=60)
+    rng = np.random.default_rng(0)
+    for sid in ("s0", "s1", "s2"):                                        # s0 is pushed out by s2
+        assert isinstance(_run(b, [request("base", sid, 0, rng)])[0], ActReply)
+    err = _run(b, [request("base", "s0", 1, rng)])[0]
+    assert isinstance(err, ErrorReply) and err.code == "bad_step", err
+    assert "was evicted after step 0" in err.message and "holds 2 sessions" in err.message and "\n" not in err.message
+    assert isinstance(_run(b, [request("base", "s0", 0, rng)])[0], ActReply)   # restarted: served again
+    assert isinstance(_run(b, [request("base", "s0", 1, rng)])[0], ActReply)
+    b.sessions.expire(now=1e12)
+    err = _run(b, [request("base", "s0", 2, rng)])[0]
+    assert err.code == "bad_step" and "expired after 60 s idle (at step 1)" in err.message, err.message
+    err = _run(b, [request("base", "never", 3, rng)])[0]
+    assert "unknown at step 3" in err.message
