@@ -128,14 +128,21 @@ class TaskEnv:
             )
         return self.reset_to_state(self._init_states[init_index], layout_seed=init_index)
 
-    def reset_sampled(self, seed: int) -> Observation:
-        """A fresh object layout from the task's placement samplers (seeded), then settle."""
+    def reset_sampled(self, seed: int, scale: float = 1.0) -> Observation:
+        """A fresh object layout from the task's placement samplers (seeded), then settle.
+
+        scale > 1: every movable object's region widened about its centre by that factor
+        (sim_client.placements.widen; the sampler's own collision checks still apply)."""
+        from sim_client.placements import widen
+
         if seed < 0:
             raise EnvError(f"placement seed must be >= 0, got {seed}")
+        if not 1.0 <= scale <= 10.0:
+            raise EnvError(f"placement scale must be in 1-10, got {scale}")
         saved = np.random.get_state()
         try:
             np.random.seed((PLACEMENT_SEED_BASE + int(seed)) % 2**32)
-            with contextlib.redirect_stdout(io.StringIO()):
+            with contextlib.redirect_stdout(io.StringIO()), widen(self.libero_env, scale):
                 raw = self._env.reset()
         finally:
             np.random.set_state(saved)
@@ -145,6 +152,12 @@ class TaskEnv:
             raw, _, _, _ = self._env.step(SETTLE_ACTION)
         self.steps = 0
         return self._observation(raw)
+
+    def reset_start(self, start) -> Observation:
+        """Reset to a `sim_client.placements.Start`: a fixed init state or a sampled layout."""
+        if start.placement_seed is None:
+            return self.reset(start.init_index)
+        return self.reset_sampled(start.placement_seed, start.placement_scale)
 
     def reset_to_state(self, flat_state: np.ndarray, layout_seed: int = 0) -> Observation:
         """Reset to any flattened MuJoCo state (e.g. a randomised extra start), then settle.

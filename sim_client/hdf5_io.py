@@ -79,6 +79,8 @@ class DemoData:
     init_index: int = -1  # index into the task's 50 fixed init states, -1 if unknown
     expert_seed: int = -1
     split: str = "train"
+    placement_seed: int = -1  # a sampled layout (init_index -1): its seed and region scale
+    placement_scale: float = 0.0
     model_file: str = ""  # MuJoCo XML of the model the demo ran in (LIBERO's per-demo attribute)
 
     @property
@@ -185,6 +187,9 @@ class DemoFileWriter:
         grp.attrs["init_state"] = np.asarray(demo.states[0], dtype=np.float64)
         grp.attrs["init_index"] = int(demo.init_index)
         grp.attrs["expert_seed"] = int(demo.expert_seed)
+        if demo.placement_seed >= 0:
+            grp.attrs["placement_seed"] = int(demo.placement_seed)
+            grp.attrs["placement_scale"] = float(demo.placement_scale)
         grp.attrs["split"] = demo.split
         self.splits[demo.split].append(key)
         self.total += length
@@ -344,6 +349,8 @@ def read_demo(path: Path, index: int, images: bool = True) -> DemoData:
             actions=grp["actions"][()], states=states, obs=obs, rewards=rewards, dones=dones,
             init_index=int(grp.attrs.get("init_index", -1)),
             expert_seed=int(grp.attrs.get("expert_seed", -1)),
+            placement_seed=int(grp.attrs.get("placement_seed", -1)),
+            placement_scale=float(grp.attrs.get("placement_scale", 0.0)),
             split=_text(grp.attrs.get("split", "")) or _split_from_mask(f, f"demo_{index}"),
         )
 

@@ -47,6 +47,7 @@ class RunConfig:
     server_wait_s: float = 10.0
     expected_version: str | None = None
     base_fingerprint: str = ""
+    adapter_fingerprint: str = ""      # the served file's (listing) or the local file's sha256 prefix
     fallback: str | None = None        # adapter to ask while `adapter` is not served (e.g. "base")
     local_base: str | None = None      # run the policy in each worker instead of asking tail-serve
     local_adapter: str | None = None
@@ -67,26 +68,35 @@ class EpisodeJob:
     mcap_path: str | None
     session_id: str
     placement_seed: int | None = None  # a sampled layout (TaskEnv.reset_sampled) instead of init_index
+    placement_scale: float = 1.0       # its regions widened this much (placements "wide")
+
+
+MAX_RUN_SEED = 2999  # placement seeds stay below the demonstrations' (DEMO_PLACEMENT_BASE, 3e9)
 
 
 def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str | None,
-              placements: str = "held-out") -> list[EpisodeJob]:
+              placements: str = "held-out", placement_scale: float = 2.0) -> list[EpisodeJob]:
     """Episode e of task t starts from held-out init state 40 + (seed + e) % 10, or with
     placements="sampled" from the fresh layout of placement seed (seed, t, e): any number
-    of episodes, none of them a layout a demonstration started from. placements="train"
-    starts from the training init states 0-39 the demonstrations came from: an overfit
-    check, never an evaluation."""
+    of episodes, none of them a layout a demonstration started from. placements="wide" is
+    "sampled" with every object's region widened `placement_scale` times about its centre
+    (sim_client.placements). placements="train" starts from the training init states 0-39
+    the demonstrations came from: an overfit check, never an evaluation."""
     from sim_client.env import EVAL_INIT, TRAIN_INIT
 
+    if not 0 <= seed <= MAX_RUN_SEED:
+        raise ValueError(f"--seed must be in 0-{MAX_RUN_SEED} (higher placement seeds are the demonstrations')")
     run_id = f"{os.getpid()}-{time.time_ns() % 10**9}"
     jobs = []
     for t in tasks:
         for e in range(episodes):
-            if placements == "sampled":
+            if placements in ("sampled", "wide"):
                 placement = placement_seed(seed, t, e)
-                name = f"{suite.name}_t{t}_placement{placement}_ep{e}.mcap"
+                scale = placement_scale if placements == "wide" else 1.0
+                suffix = "" if scale == 1.0 else f"x{scale:g}"
+                name = f"{suite.name}_t{t}_placement{placement}{suffix}_ep{e}.mcap"
                 jobs.append(EpisodeJob(t, e, -1, str(Path(mcap_dir) / name) if mcap_dir else None,
-                                       f"{suite.name}-{t}-{e}-{run_id}", placement))
+                                       f"{suite.name}-{t}-{e}-{run_id}", placement, scale))
                 continue
             starts = TRAIN_INIT if placements == "train" else EVAL_INIT
             init = starts[(seed + e) % len(starts)]
@@ -178,7 +188,7 @@ def worker_main(config: RunConfig) -> int:
                     recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format, scene=env)
                 report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
                                      session_id=job.session_id, should_stop=lambda: stop["requested"],
-                                     placement_seed=job.placement_seed)
+                                     placement_seed=job.placement_seed, placement_scale=job.placement_scale)
             except EpisodeInterrupted as e:
                 report = e.report
             except Exception as e:  # env construction or file errors: report, keep serving jobs

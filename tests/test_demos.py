@@ -27,6 +27,9 @@ class FakeEnv:
     def reset(self, init_index):
         self.state = np.array([init_index, 0.0, 0.0, 0.0])
 
+    def reset_start(self, start):
+        self.reset(start.init_index if start.placement_seed is None else 1000 + start.placement_seed % 1000)
+
     def step(self, action):
         self.state[1] += 1
         self.state[2] += float(action[0])
@@ -60,12 +63,13 @@ class FakeExpert:
     def __init__(self, spec, seed):
         self.rng = np.random.default_rng(seed)
 
-    def run(self, env, init_index, max_steps):
+    def run(self, env, start, max_steps):
         assert not env.cameras, "the expert must run without cameras"
+        init_index = start.init_index
         if init_index in FAIL_INITS and init_index not in FakeExpert.failed:
             FakeExpert.failed.add(init_index)
             return SimpleNamespace(success=False, steps=3, reason="dropped the bowl")
-        env.reset(init_index)
+        env.reset_start(start)
         states, actions, low, success = [], [], [], False
         while not success:
             states.append(env.get_sim_state())
@@ -117,8 +121,8 @@ def test_attempt_plan_uses_only_training_init_states():
     job = TaskJob(suite="spatial", task_index=0, demos=50, valid=10, out="x", max_attempts=150)
     plan = list(attempt_plan(job))
     assert len(plan) == 150
-    assert {i for i, _ in plan} == set(range(40))
-    assert [i for i, _ in plan[:40]] == list(range(40))
+    assert {st.init_index for st, _ in plan} == set(range(40))
+    assert [st.init_index for st, _ in plan[:40]] == list(range(40))
     assert len({s for _, s in plan}) == 150  # every attempt has its own expert seed
     other = list(attempt_plan(TaskJob(suite="spatial", task_index=1, demos=50, valid=10, out="x",
                                       max_attempts=150)))
@@ -176,11 +180,11 @@ def test_killed_task_resumes_from_saved_attempts_and_parts(tmp_path):
     limits = {"expert": 3, "render": 5 + 6 + 2}  # 3 attempts; then 2 whole demos + a bit
 
     class CountingExpert(FakeExpert):
-        def run(self, env, init_index, max_steps):
+        def run(self, env, start, max_steps):
             calls["expert"] += 1
             if calls["expert"] > limits["expert"]:
                 raise KeyboardInterrupt  # like a kill: not caught as a failed attempt
-            return super().run(env, init_index, max_steps)
+            return super().run(env, start, max_steps)
 
     class CountingEnv(FakeEnv):
         def render_views(self):
@@ -235,7 +239,7 @@ def test_no_images_reports_success_rate_and_writes_no_hdf5(tmp_path):
 
 def test_task_with_no_success_is_failed_and_has_no_file(tmp_path):
     class NeverExpert(FakeExpert):
-        def run(self, env, init_index, max_steps):
+        def run(self, env, start, max_steps):
             return SimpleNamespace(success=False, steps=100, reason="timeout")
 
     job = TaskJob(suite="spatial", task_index=0, demos=2, valid=0, out=str(tmp_path), max_attempts=6)
@@ -246,10 +250,10 @@ def test_task_with_no_success_is_failed_and_has_no_file(tmp_path):
 
 def test_expert_exception_counts_as_failed_attempt(tmp_path):
     class FlakyExpert(FakeExpert):
-        def run(self, env, init_index, max_steps):
-            if init_index == 1:
+        def run(self, env, start, max_steps):
+            if start.init_index == 1:
                 raise RuntimeError("no grasp found for the bowl")
-            return super().run(env, init_index, max_steps)
+            return super().run(env, start, max_steps)
 
     job = TaskJob(suite="spatial", task_index=0, demos=3, valid=0, out=str(tmp_path), max_attempts=9)
     r = run_task(job, lambda e: None, make_env=FakeEnv, make_expert=FlakyExpert, task_spec=fake_spec)

@@ -271,7 +271,7 @@ def test_pretrain_writes_base_with_merged_encoder_lora(demos, tmp_path):
     meta = json.loads((tmp_path / "pretrain.json").read_text())
     assert meta["steps"] == 2 and len(meta["train_loss"]) == 1
     # how far actions move with frozen frames / another instruction: measured every epoch
-    assert len(meta["image_reliance"]) == len(meta["instruction_reliance"]) == 1
+    assert len(meta["image_reliance"]) == len(meta["layout_reliance"]) == len(meta["instruction_reliance"]) == 1
     assert meta["image_reliance"][0] >= 0 and meta["instruction_reliance"][0] >= 0
 
 

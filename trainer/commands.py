@@ -75,7 +75,8 @@ class EpochMetrics:
         self.info = info
         self.train, self.val = SegmentDataset(tasks, "train", data_cfg), SegmentDataset(tasks, "val", data_cfg)
         self.history = {"train_loss": [], "val_loss": [], "train_action_error": [], "val_action_error": [],
-                        "image_reliance": [], "instruction_reliance": [], "epoch_seconds": []}
+                        "image_reliance": [], "layout_reliance": [], "instruction_reliance": [],
+                        "epoch_seconds": []}
 
     def record(self, loop: TrainingLoop, epoch: int, train_loss: float, seconds: float, label: str,
                scored: bool = True) -> None:
@@ -96,13 +97,14 @@ class EpochMetrics:
         h["val_action_error"].append(val_error)
         reliance = loop.reliance(self.val)
         h["image_reliance"].append(reliance["images"])
+        h["layout_reliance"].append(reliance["layout"])
         h["instruction_reliance"].append(reliance["instruction"])
         h["epoch_seconds"].append(round(seconds, 2))
         fmt = lambda e: "-" if e is None else "/".join(f"{v:.3f}" for v in e[:3]) + f" rot {max(e[3:6]):.3f} grip {e[6]:.3f}"  # noqa: E731
         log(self.info, f"{label} epoch {epoch + 1}/{loop.epochs}: train {train_loss:.4f} "
                        f"val {val_loss if val_loss is not None else float('nan'):.4f}; |action error| x/y/z "
                        f"train {fmt(h['train_action_error'][-1])}, val {fmt(h['val_action_error'][-1])}; action change "
-                       f"with frozen frames {reliance['images']}, another instruction {reliance['instruction']} "
+                       f"with frozen frames {reliance['images']}, another layout's frames {reliance['layout']}, another instruction {reliance['instruction']} "
                        f"({seconds:.1f} s)")
 
     def last(self) -> dict:

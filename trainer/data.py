@@ -211,6 +211,23 @@ class _DemoSteps(torch.utils.data.Dataset):
     def demos(self) -> list[tuple[int, int]]:
         return sorted({(int(t), int(d)) for t, d, _ in self.index})
 
+    def __getitem__(self, i: int) -> dict:
+        ti, d, start = (int(x) for x in self.index[i])
+        return self.item_at(ti, d, start)
+
+    def other_layout(self, i: int) -> dict | None:
+        """Item i's steps cut from another demonstration of the same task and split (another
+        layout, the same task and time), or None when the task has one demo in the split."""
+        ti, d, start = (int(x) for x in self.index[i])
+        demos = self.tasks[ti].split[self.split]
+        if len(demos) < 2:
+            return None
+        other = demos[(demos.index(d) + 1) % len(demos)]
+        return self.item_at(ti, other, min(start, len(self.tasks[ti].actions[other]) - 1))
+
+    def item_at(self, ti: int, d: int, start: int) -> dict:
+        raise NotImplementedError
+
     def _item(self, ti: int, mask: np.ndarray, **arrays: np.ndarray) -> dict:
         item = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
         return {**item, "mask": torch.from_numpy(mask), "task": torch.tensor(ti + self.task_offset)}
@@ -228,8 +245,7 @@ class WindowDataset(_DemoSteps):
     def __init__(self, tasks: list[TaskDemos], split: str, cfg: DataConfig, task_offset: int = 0):
         super().__init__(tasks, split, cfg, task_offset, max(1, cfg.stride))
 
-    def __getitem__(self, i: int) -> dict:
-        ti, d, start = (int(x) for x in self.index[i])
+    def item_at(self, ti: int, d: int, start: int) -> dict:
         task = self.tasks[ti]
         n, w = len(task.actions[d]), self.cfg.window
         stop = min(start + w, n)
@@ -259,8 +275,7 @@ class SegmentDataset(_DemoSteps):
         """Target steps in the split (each is one supervised step per epoch)."""
         return int(sum(min(self.segment, len(self.tasks[t].actions[d]) - s) for t, d, s in self.index))
 
-    def __getitem__(self, i: int) -> dict:
-        ti, d, start = (int(x) for x in self.index[i])
+    def item_at(self, ti: int, d: int, start: int) -> dict:
         task, C, L = self.tasks[ti], self.cfg.window, self.segment
         n = len(task.actions[d])
         first, stop = max(0, start - (C - 1)), min(n, start + L)

@@ -264,27 +264,49 @@ class TrainingLoop:
     @torch.no_grad()
     def reliance(self, data, max_items: int = 16) -> dict[str, float | None]:
         """How much the acted mode's mean moves (mean |change| over dimensions and valid steps)
-        when every camera frame of an item is replaced by its first one ("images"), and when
-        the instruction is another task's ("instruction"; None with one task). A policy that
-        reads only the state history scores ~0 on both (measured: 0.004 and 0.002)."""
+        when every camera frame of an item is replaced by its first one ("images"), when the
+        frames are another demonstration's at the same steps ("layout": the same task and
+        time in another layout, so only where things are differs), and when the instruction
+        is another task's ("instruction"; None with one task). A policy that reads only the
+        state history scores ~0 on all (measured: 0.004 and 0.002); frozen frames measure the
+        use of *changing* frames, another layout the use of where the objects are."""
         batches = self._eval_batches(data, max_items)
+        none = {"images": None, "layout": None, "instruction": None}
         if not batches or self.info.world > 1:
-            return {"images": None, "instruction": None}
-        sums, count, adapter = {"images": 0.0, "instruction": 0.0}, 0.0, self.learner.adapter()
+            return none
+        sums, counts, adapter = dict.fromkeys(none, 0.0), dict.fromkeys(none, 0.0), self.learner.adapter()
         n_tasks = len(self.tokens.ids)
-        for raw, batch in self._eval_pass(batches, data):
+        for rows, (raw, batch) in zip(batches, self._eval_pass(batches, data)):
             m = batch["mask"].float()
             with self._autocast():
                 acted = gmm_mode_mean(self.model(batch, adapter=adapter)).float()
                 frozen = dict(batch, images=batch["images"][:, :1].expand_as(batch["images"]))
-                moved = {"images": gmm_mode_mean(self.model(frozen, adapter=adapter)).float()}
+                moved = {"images": (gmm_mode_mean(self.model(frozen, adapter=adapter)).float(), m)}
+                swapped = self._other_layouts(data, rows, raw)
+                if swapped is not None:
+                    other_raw, other_mask = swapped
+                    other = to_model_batch(other_raw, self.model, self.tokens, self.info.device, None, None)
+                    moved["layout"] = (gmm_mode_mean(self.model(dict(batch, images=other["images"]),
+                                                                adapter=adapter)).float(), m * other_mask)
                 if n_tasks > 1:
                     other = dict(batch, token_ids=self.tokens((raw["task"] + 1) % n_tasks))
-                    moved["instruction"] = gmm_mode_mean(self.model(other, adapter=adapter)).float()
-            for k, a in moved.items():
-                sums[k] += float(((a - acted).abs().mean(-1) * m).sum())
-            count += float(m.sum())
-        return {k: (round(sums[k] / max(count, 1.0), 4) if (k == "images" or n_tasks > 1) else None) for k in sums}
+                    moved["instruction"] = (gmm_mode_mean(self.model(other, adapter=adapter)).float(), m)
+            for k, (a, mk) in moved.items():
+                sums[k] += float(((a - acted).abs().mean(-1) * mk).sum())
+                counts[k] += float(mk.sum())
+        return {k: (round(sums[k] / counts[k], 4) if counts[k] else None) for k in none}
+
+    @staticmethod
+    def _other_layouts(data, rows: list[int], raw: dict) -> tuple[dict, torch.Tensor] | None:
+        """`raw` with each row's frames taken from another demo of its task at the same steps,
+        and the mask of steps valid in both; None if the data has no other demo to take."""
+        if not hasattr(data, "other_layout"):
+            return None
+        others = [data.other_layout(i) for i in rows]
+        if any(o is None for o in others):
+            return None
+        images = torch.stack([o["images"] for o in others])
+        return dict(raw, images=images), torch.stack([o["mask"] for o in others]).float()
 
     # -- resume --------------------------------------------------------------------------
     def optimizer_state(self) -> tuple[dict[str, torch.Tensor], dict]:

@@ -36,6 +36,11 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--valid", type=int, default=None, help="validation demos per task (default demos // 5)")
     g.add_argument("--max-attempts", type=int, default=None, help="expert attempts per task before giving up (default 3 x demos)")
     g.add_argument("--force", action="store_true", help="regenerate tasks that are already finished")
+    g.add_argument("--placements", choices=("init", "wide"), default="init",
+                   help="init: start from the training init states 0-39 (default); wide: from fresh layouts "
+                        "of the benchmark's sampler with its regions widened --placement-scale times")
+    g.add_argument("--placement-scale", type=float, default=2.0,
+                   help="how much --placements wide widens each object's region about its centre (default 2)")
     g.add_argument("--json", action="store_true", help='print {"tasks": [...]} as the last stdout line')
     i = subparser(sub, "inspect", "summarise and check a LIBERO hdf5 (ours or the official datasets)")
     i.add_argument("file", type=Path, help="a LIBERO-layout .hdf5 file")
@@ -73,6 +78,8 @@ def cmd_generate(args, argv: list[str]) -> int:
             tasks = sorted(set().union(*(parse_task_list(s, args.tasks) for s in suites)))
             for s in suites:  # the same indices must exist in every named suite
                 parse_task_list(s, ",".join(map(str, tasks)))
+        if args.placements == "wide" and not 1.0 <= args.placement_scale <= 10.0:
+            raise ValueError(f"--placement-scale must be in 1-10, got {args.placement_scale}")
         fast = args.fast_render
         if fast and importlib.util.find_spec("sim_client.render.fast_render") is None:
             print("tail-demos: --fast-render: sim_client.render.fast_render not found, using the stock renderer",
@@ -81,7 +88,8 @@ def cmd_generate(args, argv: list[str]) -> int:
         cfg = GenerateConfig(suites=suites, tasks=tasks, demos=args.demos, out=args.out_dir,
                              workers=args.workers, images=not args.no_images, seed=args.seed,
                              fast_render=fast, valid=args.valid, max_attempts=args.max_attempts,
-                             force=args.force)
+                             force=args.force,
+                             placement_scale=args.placement_scale if args.placements == "wide" else 0.0)
     except (SuiteError, ValueError) as err:
         return _fail(str(err))
     command = "tail-demos " + shlex.join(argv)

@@ -39,6 +39,7 @@ class GenerateConfig:
     valid: int | None = None  # default: demos // 5 (50 -> 40 train + 10 valid)
     max_attempts: int | None = None  # default: 3 * demos
     force: bool = False
+    placement_scale: float = 0.0  # > 0: sampled layouts with the regions widened (--placements wide)
 
     def __post_init__(self) -> None:
         if self.demos < 1:
@@ -65,7 +66,7 @@ class GenerateConfig:
                 jobs.append(TaskJob(suite=suite, task_index=i, demos=self.demos, valid=self.valid,
                                     out=str(self.out), images=self.images, seed=self.seed,
                                     fast_render=self.fast_render, max_attempts=self.max_attempts,
-                                    fresh=self.force))
+                                    fresh=self.force, placement_scale=self.placement_scale))
         return jobs
 
 

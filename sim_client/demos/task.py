@@ -14,7 +14,10 @@ Init states and seeds: attempt j starts from init state TRAIN_INIT[j % 40] with 
 expert seed (from --seed, suite, task and j). The first 40 attempts use each training init
 state once; later attempts ("extra randomised starts") reuse init states 0-39 with a
 different expert seed, so the noisy expert takes a different path. The held-out
-evaluation init states 40-49 are never used. The first `demos - valid` kept episodes (in
+evaluation init states 40-49 are never used. With `placement_scale` (tail-demos
+--placements wide), attempt j instead starts from a fresh layout drawn by the benchmark's
+sampler with its regions widened (sim_client.placements), placement seed
+`demo_placement_seed(task, j)`: a range that no `tail-sim` run draws from. The first `demos - valid` kept episodes (in
 attempt order) are the training split, the rest validation (`mask/train`, `mask/valid`).
 """
 from __future__ import annotations
@@ -32,6 +35,7 @@ import numpy as np
 from policy.files import atomic_write_text
 from sim_client.demos.work import AttemptRecord, SavedEpisode, TaskWork
 from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo, is_finished_file
+from sim_client.placements import Start
 
 Emit = Callable[[dict], None]
 N_TRAIN_INIT = 40  # TRAIN_INIT = range(0, 40) in sim_client.env
@@ -51,6 +55,7 @@ class TaskJob:
     fast_render: bool = False
     max_attempts: int = 0  # images mode: give up after this many attempts
     fresh: bool = False  # discard saved progress of a killed run (--force)
+    placement_scale: float = 0.0  # > 0: start from sampled layouts with regions widened this much
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -101,11 +106,23 @@ def expert_seed(seed: int, suite: str, task_index: int, attempt: int) -> int:
     return int(seq.generate_state(1)[0])
 
 
-def attempt_plan(job: TaskJob) -> Iterator[tuple[int, int]]:
-    """(init_index, expert_seed) per attempt; only training init states 0-39."""
+DEMO_PLACEMENT_BASE = 3_000_000_000  # demonstrations' layouts; tail-sim's seeds stay below it
+
+
+def demo_placement_seed(task_index: int, attempt: int) -> int:
+    return DEMO_PLACEMENT_BASE + task_index * 100_000 + attempt
+
+
+def attempt_plan(job: TaskJob) -> Iterator[tuple[Start, int]]:
+    """(start, expert_seed) per attempt: training init states 0-39, or sampled layouts."""
     limit = job.demos if not job.images else job.max_attempts
     for attempt in range(limit):
-        yield attempt % N_TRAIN_INIT, expert_seed(job.seed, job.suite, job.task_index, attempt)
+        if job.placement_scale > 0:
+            start = Start(placement_seed=demo_placement_seed(job.task_index, attempt),
+                          placement_scale=job.placement_scale)
+        else:
+            start = Start(init_index=attempt % N_TRAIN_INIT)
+        yield start, expert_seed(job.seed, job.suite, job.task_index, attempt)
 
 
 def _make_env(spec, cameras: bool, fast_render: bool = False):
@@ -169,14 +186,14 @@ class _FailedAttempt:
     success: bool = False
 
 
-def verify_by_replay(env, init_index: int, episode) -> SavedEpisode | _FailedAttempt:
+def verify_by_replay(env, start: Start, episode) -> SavedEpisode | _FailedAttempt:
     """Re-run the recorded actions from the same reset and keep what they reproduce.
 
     The file then holds states and low-dim observations that the stored actions produce
     exactly, cut at the first success; an episode whose replay misses the goal is dropped.
     This costs one camera-less pass (~1-2 s) and protects against recorders that store
     rounded actions or states that drift from what the actions do."""
-    env.reset(init_index)
+    env.reset_start(start)
     states, low = [], {"joint_states": [], "gripper_states": [], "ee_states": []}
     actions = np.asarray(episode.actions)
     for t, action in enumerate(actions):
@@ -195,11 +212,11 @@ def verify_by_replay(env, init_index: int, episode) -> SavedEpisode | _FailedAtt
     return _FailedAttempt(reason="replaying the recorded actions did not reach the goal", steps=len(actions))
 
 
-def _attempt(make_expert, spec, seed: int, env, init_index: int, max_steps: int):
+def _attempt(make_expert, spec, seed: int, env, start: Start, max_steps: int):
     """One expert episode; an exception inside the expert counts as a failed attempt (the
     next attempt resets the env), so one bad start cannot sink a whole task."""
     try:
-        return make_expert(spec, seed).run(env, init_index, max_steps)
+        return make_expert(spec, seed).run(env, start, max_steps)
     except Exception as err:  # noqa: BLE001 (reported in the task's failure reasons)
         import traceback
 
@@ -219,7 +236,8 @@ def run_task(job: TaskJob, emit: Emit, make_env=_make_env, make_expert=_make_exp
     work = None
     if job.images:
         work = TaskWork(Path(job.out), job.suite, spec.name,
-                        {"seed": job.seed, "fast_render": job.fast_render, "version": 1})
+                        {"seed": job.seed, "fast_render": job.fast_render, "version": 1,
+                         **({"placement_scale": job.placement_scale} if job.placement_scale else {})})
         if job.fresh:
             work.clear()
             work = TaskWork(Path(job.out), job.suite, spec.name, work.params)
@@ -255,14 +273,15 @@ def _expert_phase(job: TaskJob, spec, max_steps: int, previous: list[AttemptReco
         return records
     env = make_env(spec, cameras=False)
     try:
-        for offset, (init_index, seed) in enumerate(plan):
+        for offset, (begin, seed) in enumerate(plan):
             if job.images and n_kept >= job.demos:
                 break
             t0 = time.monotonic()
-            episode = _attempt(make_expert, spec, seed, env, init_index, max_steps)
+            episode = _attempt(make_expert, spec, seed, env, begin, max_steps)
             if episode.success and job.images:
-                episode = verify_by_replay(env, init_index, episode)
-            rec = AttemptRecord(attempt=start + offset, init_index=init_index, seed=seed,
+                episode = verify_by_replay(env, begin, episode)
+            rec = AttemptRecord(attempt=start + offset, init_index=begin.init_index, seed=seed,
+                                placement_seed=begin.placement_seed, placement_scale=begin.placement_scale,
                                 success=bool(episode.success), steps=int(episode.steps),
                                 reason="" if episode.success else (episode.reason or "no success"),
                                 seconds=round(time.monotonic() - t0, 3))
@@ -293,7 +312,7 @@ def _render_and_write(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskW
             # The demo's own reset: LIBERO re-draws fixture positions (model body_pos, not in
             # the states) per reset, seeded by the init index. A reset also turns robosuite's
             # visualisation sites (the green grip cylinder) off.
-            env.reset(rec.init_index)
+            env.reset_start(rec.start())
             t0 = time.monotonic()
             model_file = _model_xml(env)
             ep = work.load_episode(k)
@@ -303,6 +322,8 @@ def _render_and_write(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskW
             with writer:
                 writer.add_demo(DemoData(actions=ep.actions, states=ep.sim_states, obs=obs,
                                          rewards=ep.rewards, dones=ep.dones, init_index=rec.init_index,
+                                         placement_seed=-1 if rec.placement_seed is None else rec.placement_seed,
+                                         placement_scale=rec.placement_scale if rec.placement_seed is not None else 0.0,
                                          expert_seed=rec.seed, model_file=model_file))
                 seconds = time.monotonic() - t0
                 writer.finish({"seconds": seconds})

@@ -34,6 +34,15 @@ class AttemptRecord:
     steps: int
     reason: str
     seconds: float
+    placement_seed: int | None = None  # a sampled layout (init_index -1) instead of a fixed state
+    placement_scale: float = 1.0
+
+    def start(self):
+        from sim_client.placements import Start
+
+        if self.placement_seed is None:
+            return Start(init_index=self.init_index)
+        return Start(placement_seed=self.placement_seed, placement_scale=self.placement_scale)
 
 
 @dataclass

@@ -7,7 +7,7 @@ predicate already holds and retried (budget permitting) if it does not hold afte
 The episode ends at the first step where the whole BDDL goal holds, like LIBERO's demos.
 
 Per-object grasp parameters live in sim_client/expert/grasp_params.json; motion style and
-noise are drawn from a generator seeded by (seed, init_index), so runs are repeatable
+noise are drawn from a generator seeded by (seed, init index or placement seed), so runs are repeatable
 and different demonstrations of one task differ.
 """
 
@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_client.env import TaskEnv
+from sim_client.placements import Start
 from sim_client.expert.geometry import Scene
 from sim_client.expert.motion import EpisodeOver, Motion
 from sim_client.expert import fixtures
@@ -139,9 +140,13 @@ class ScriptedExpert:
         self.task = task_spec
         self.seed = int(seed)
 
-    def run(self, env: TaskEnv, init_index: int, max_steps: int) -> ExpertEpisode:
-        env.reset(init_index)
-        rng = np.random.default_rng([self.seed, int(init_index)])
+    def run(self, env: TaskEnv, start: "int | Start", max_steps: int) -> ExpertEpisode:
+        """One episode from `start`: an init index, or a sim_client.placements.Start."""
+        if not isinstance(start, Start):
+            start = Start(init_index=int(start))
+        env.reset_start(start)
+        key = start.init_index if start.placement_seed is None else (1 << 40) + start.placement_seed
+        rng = np.random.default_rng([self.seed, int(key)])
         motion = Motion(env, rng, max_steps)
         scene = Scene(env.libero_env)
         plan = plan_goal(env.libero_env.parsed_problem["goal_state"], _articulated_regions(scene))
@@ -172,7 +177,7 @@ class ScriptedExpert:
         except EpisodeOver as e:
             if not motion.success:
                 reason = reason or str(e)
-        return self._episode(motion, init_index, reason)
+        return self._episode(motion, start.init_index, reason)
 
     @staticmethod
     def _episode(motion: Motion, init_index: int, reason: str) -> ExpertEpisode:

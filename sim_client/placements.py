@@ -1,0 +1,130 @@
+"""Wide placements: the benchmark's own object regions, widened about their centres.
+
+LIBERO draws each movable object's start from a small BDDL region (a few centimetres:
+the bowl of spatial task 1 varies by a std of 0.9 cm). A policy that replays the mean path
+of its demonstrations succeeds there without looking. `widen(env, scale)` scales every
+movable object's sampling interval about its centre by `scale` (fixtures stay where the
+benchmark puts them), so the same sampler, with its own collision checks between objects
+(robosuite's ObjectPositionSampler retries a draw until no two objects' horizontal radii
+overlap), draws layouts that vary `scale` times as much.
+
+The interval widened is the one the sampler actually draws from: LIBERO's regions are
+narrower than the objects' radii, and with `ensure_object_boundary_in_range` the draw is
+uniform between (lo + r, hi - r) in whichever order they fall. A widened interval is clipped
+so that the object stays on the table (its centre at least its radius inside the edge);
+`clipped` in the report names the objects where that happened.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+
+PLACEMENT_MODES = ("held-out", "sampled", "wide", "train")
+
+
+@dataclass(frozen=True)
+class Start:
+    """Where an episode starts: a fixed LIBERO init state, or a sampled layout.
+
+    init_index >= 0: that fixed state (placement_seed None). Otherwise the layout of
+    placement seed `placement_seed` drawn by the benchmark's sampler with its regions
+    widened `placement_scale` times (1.0: the benchmark's own regions)."""
+    init_index: int = -1
+    placement_seed: int | None = None
+    placement_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if (self.init_index >= 0) == (self.placement_seed is not None):
+            raise ValueError("a Start is either an init index or a placement seed")
+        if not 1.0 <= self.placement_scale <= 10.0:
+            raise ValueError(f"placement scale must be in 1-10, got {self.placement_scale}")
+
+    @property
+    def mode(self) -> str:
+        if self.placement_seed is None:
+            return "init"
+        return "sampled" if self.placement_scale == 1.0 else "wide"
+
+    def label(self) -> str:
+        if self.placement_seed is None:
+            return f"init{self.init_index}"
+        suffix = "" if self.placement_scale == 1.0 else f"x{self.placement_scale:g}"
+        return f"placement{self.placement_seed}{suffix}"
+
+
+def _is_movable(libero_env, sampler) -> bool:
+    names = [o.name for o in getattr(sampler, "mujoco_objects", [])]
+    fixtures = getattr(libero_env, "fixtures_dict", {})
+    return bool(names) and not any(n in fixtures for n in names) and hasattr(sampler, "x_ranges")
+
+
+def _drawn_interval(lo: float, hi: float, radius: float, inside: bool) -> tuple[float, float]:
+    """The interval the sampler's uniform draw covers (see the module docstring)."""
+    if inside:
+        lo, hi = lo + radius, hi - radius
+    return min(lo, hi), max(lo, hi)
+
+
+@dataclass
+class Region:
+    """One movable object's widened sampling interval, in the sampler's reference frame."""
+    object: str
+    x: tuple[float, float]
+    y: tuple[float, float]
+    default_x: tuple[float, float]
+    default_y: tuple[float, float]
+    clipped: bool
+
+
+def widened_regions(libero_env, scale: float) -> list[Region]:
+    """Every movable object's interval under `scale`, clipped to the table."""
+    half = np.asarray(getattr(libero_env, "table_full_size", (1.0, 1.2, 0.05))[:2], dtype=float) / 2
+    regions = []
+    for sampler in libero_env.placement_initializer.samplers.values():
+        if not _is_movable(libero_env, sampler):
+            continue
+        obj = sampler.mujoco_objects[0]
+        r = float(obj.horizontal_radius)
+        inside = bool(sampler.ensure_object_boundary_in_range)
+        # Regions are given relative to the sampler's reference position, the table's centre
+        # in LIBERO's table scenes (workspace_offset); the table edge is +-half from it.
+        ref = np.asarray(getattr(libero_env, "workspace_offset", (0, 0, 0)), dtype=float)[:2]
+        ref_s = np.asarray(sampler.reference_pos, dtype=float)[:2]
+        out, default, clipped = [], [], False
+        for axis, ranges in ((0, sampler.x_ranges), (1, sampler.y_ranges)):
+            lo, hi = _drawn_interval(float(ranges[0][0]), float(ranges[0][1]), r, inside)
+            c, h = (lo + hi) / 2, (hi - lo) / 2 * scale
+            edge_lo = ref[axis] - ref_s[axis] - half[axis] + r
+            edge_hi = ref[axis] - ref_s[axis] + half[axis] - r
+            wlo, whi = max(c - h, edge_lo), min(c + h, edge_hi)
+            clipped |= (wlo, whi) != (c - h, c + h)
+            out.append((wlo, whi))
+            default.append((lo, hi))
+        regions.append(Region(obj.name, out[0], out[1], default[0], default[1], clipped))
+    return regions
+
+
+@contextlib.contextmanager
+def widen(libero_env, scale: float):
+    """Within the block, the env's placement sampler draws movable objects from their regions
+    widened `scale` times (multi-region samplers: the first region, as the spatial, goal
+    and object suites use). scale 1.0 changes nothing."""
+    if scale == 1.0:
+        yield []
+        return
+    samplers = [s for s in libero_env.placement_initializer.samplers.values() if _is_movable(libero_env, s)]
+    regions = widened_regions(libero_env, scale)
+    patched = []
+    try:
+        for sampler, region in zip(samplers, regions):
+            # Instance attributes shadow the class's draw; the sampler's retry loop, rotation and
+            # collision check are untouched.
+            sampler._sample_x = lambda _r, lo_hi=region.x: np.random.uniform(*lo_hi)
+            sampler._sample_y = lambda _r, lo_hi=region.y: np.random.uniform(*lo_hi)
+            patched.append(sampler)
+        yield regions
+    finally:
+        for sampler in patched:
+            del sampler._sample_x, sampler._sample_y
