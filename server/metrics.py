@@ -2,14 +2,17 @@
 in the Prometheus text format.
 
 Per adapter id: requests served, error replies, latency p50/p99 (receive to reply, over
-its last WINDOW replies), loads (tensors read from its file) and evictions (unloaded by
-the LRU budget), resident or not. Rows exist only for ids the store knows, and go when
+its last WINDOW replies) and a latency histogram over every reply (BUCKETS_MS; Prometheus
+`tail_adapter_latency_ms_bucket`, which replicas' series can be summed), loads (tensors
+read from its file: on first request, when dropped in, at each hot swap) and evictions
+(unloaded by the LRU budget), resident or not. Rows exist only for ids the store knows, and go when
 their file goes, so the table is bounded by the folder, not by what clients send.
 
 ServingStats: the whole server's counts and recent latencies (health and the summary log).
 """
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from collections import deque
@@ -17,10 +20,11 @@ from collections import deque
 import numpy as np
 
 WINDOW = 512
+BUCKETS_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000)   # upper bounds; +Inf past the last
 
 
 class _Row:
-    __slots__ = ("requests", "errors", "ring", "filled", "at")
+    __slots__ = ("requests", "errors", "ring", "filled", "at", "buckets", "total_ms")
 
     def __init__(self):
         self.requests = 0
@@ -28,11 +32,23 @@ class _Row:
         self.ring = np.zeros(WINDOW, dtype=np.float32)
         self.filled = 0
         self.at = 0
+        self.buckets = [0] * (len(BUCKETS_MS) + 1)   # per bucket, not cumulative; the last is +Inf
+        self.total_ms = 0.0
 
     def add(self, latency_ms: float) -> None:
         self.ring[self.at] = latency_ms
         self.at = (self.at + 1) % WINDOW
         self.filled = min(WINDOW, self.filled + 1)
+        self.buckets[bisect.bisect_left(BUCKETS_MS, latency_ms)] += 1   # le: a bound counts what equals it
+        self.total_ms += latency_ms
+
+    def histogram(self) -> tuple[list[tuple[str, int]], float]:
+        """-> ([(le, cumulative count), ..., ("+Inf", all)], sum of latencies in ms)."""
+        out, running = [], 0
+        for bound, n in zip([*map(str, map(float, BUCKETS_MS)), "+Inf"], list(self.buckets)):
+            running += n
+            out.append((bound, running))
+        return out, self.total_ms
 
     def percentiles(self) -> tuple[float | None, float | None]:
         if not self.filled:
@@ -69,6 +85,12 @@ class AdapterMetrics:
             for adapter_id in [a for a in self._rows if a != "base" and a not in self.store.counts]:
                 del self._rows[adapter_id]
 
+    def histograms(self) -> dict[str, tuple[list[tuple[str, int]], float]]:
+        """id -> its latency histogram (_Row.histogram), for ids that have a row."""
+        with self._lock:
+            mine = dict(self._rows)
+        return {a: row.histogram() for a, row in mine.items()}
+
     def snapshot(self) -> dict:
         """{"adapters": {id: {requests, errors, p50_ms, p99_ms, loads, evictions, resident}}, "totals": {...}}"""
         rows, _ = self.store.listing()
@@ -94,7 +116,7 @@ def serve_prometheus(metrics: AdapterMetrics, port: int, replica_id: str, host: 
     """Serve `metrics` at http://host:port/metrics in the Prometheus text format
     (prometheus-client's own server, on its own daemon thread); -> the server, to shut down."""
     from prometheus_client import CollectorRegistry, start_http_server
-    from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+    from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
     class Collector:
         def collect(self):
@@ -115,6 +137,11 @@ def serve_prometheus(metrics: AdapterMetrics, port: int, replica_id: str, host: 
                     if value is not None:
                         family.add_metric([replica_id, adapter_id], float(value))
             yield from families.values()
+            latency = HistogramMetricFamily("tail_adapter_latency_ms", "latency, receive to reply (ms)", labels=labels)
+            for adapter_id, (buckets, total) in metrics.histograms().items():
+                if adapter_id in snap["adapters"]:
+                    latency.add_metric([replica_id, adapter_id], buckets, sum_value=total)
+            yield latency
             totals = GaugeMetricFamily("tail_adapters_resident_mb", "resident adapter tensors (MiB)", labels=["replica"])
             totals.add_metric([replica_id], snap["totals"]["resident_mb"])
             yield totals

@@ -170,7 +170,7 @@ class AdapterStore:
                     if old is not None:
                         self._previous[adapter_id] = old
                 self._entries[adapter_id] = entry
-                self.residency.track(adapter_id)
+                self.residency.loaded(adapter_id)   # tensors read from the file: counted like an on-demand load
                 self.residency.evict(self._entries, adapter_id, self.on_event)
         if event:
             self.on_event({"event": event, "adapter_id": adapter_id, "version": entry.version,

@@ -157,3 +157,34 @@ def test_session_rules_and_version_change():
     for k in ("a", "b", "c"):
         cache.put((k, 1, ""), k)
     assert cache.get(("a", 1, "")) is None and cache.get(("c", 1, "")) == "c"
+
+
+def test_loads_at_drop_and_hot_swap_are_counted_and_latency_is_a_histogram(setup, tmp_path):
+    import urllib.request
+
+    from server.metrics import AdapterMetrics, serve_prometheus
+    from server.zenoh_config import free_port
+
+    store, _ = _store(setup, tmp_path)
+    store.initial_scan()
+    atomic_copy(setup["spare"] / "lora.safetensors", tmp_path / "a.safetensors")      # dropped in: loaded
+    _scan(store)
+    atomic_copy(setup["spare"] / "prefix.safetensors", tmp_path / "a.safetensors")    # hot swap: loaded again
+    _scan(store)
+    metrics = AdapterMetrics(store)
+    for ms in (0.5, 3.0, 3.0, 40.0, 9000.0):
+        metrics.record("a", ms)
+    assert metrics.snapshot()["adapters"]["a"]["loads"] == 2 and store.loads == 2
+    port = free_port()
+    server = serve_prometheus(metrics, port, "r0")
+    try:
+        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    finally:
+        server.shutdown()
+    lines = {line.rsplit(" ", 1)[0]: float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+             if line and not line.startswith("#")}
+    assert lines['tail_adapter_loads_total{adapter="a",replica="r0"}'] == 2
+    bucket = 'tail_adapter_latency_ms_bucket{adapter="a",le="%s",replica="r0"}'
+    assert [lines[bucket % le] for le in ("1.0", "5.0", "50.0", "5000.0", "+Inf")] == [1, 3, 4, 4, 5]
+    assert lines['tail_adapter_latency_ms_count{adapter="a",replica="r0"}'] == 5
+    assert lines['tail_adapter_latency_ms_sum{adapter="a",replica="r0"}'] == pytest.approx(9046.5)
