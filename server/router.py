@@ -25,6 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7446 (repeatable; default tcp/127.0.0.1:7446)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to dial")
+    p.add_argument("--json", action="store_true",
+                   help='once listening, print {"listening": [ENDPOINT, ...]} as one JSON line on stdout '
+                        '(on failure {"error": REASON})')
     return p
 
 
@@ -32,18 +35,24 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import zenoh
 
+    from policy.command_line import print_json
     from server.zenoh_config import _one_line
 
     listen = args.listen or ["tcp/127.0.0.1:7446"]
     try:
         session = zenoh.open(zenoh.Config.from_json5(router_json5(listen, args.connect)))
     except Exception as exc:
-        print(f"server.router: cannot start on {', '.join(listen)}: {_one_line(exc)}", file=sys.stderr)
+        reason = f"cannot start on {', '.join(listen)}: {_one_line(exc)}"
+        print(f"tail-router: {reason}", file=sys.stderr)
+        if args.json:
+            print_json({"error": reason})
         return 1
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     print(f"zenoh router listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+    if args.json:
+        print_json({"listening": listen})
     stop.wait()
     session.close()
     return 0
