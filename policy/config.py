@@ -141,10 +141,12 @@ def small() -> PolicyConfig:
     # what each departure from `paper` gave): a convolutional stem in front of the vision
     # transformer (a 4 x 4 token grid at 128 px: an 8 x 8 grid cost 3.5x more per image
     # for a step dominated by image encodings), the class token plus spatial-softmax
-    # keypoints per view, the flange pose from forward kinematics beside the 9-D state,
+    # keypoints per view on the conv stem's stride-8 map, task embeddings standardised over the
+    # pretraining instructions, the flange pose from forward kinematics beside the 9-D state,
     # and an L1 term on the acted mode's mean beside the GMM NLL.
     return PolicyConfig(
         patch_size=32, vision_stem="conv", vision_pool="cls+keypoints", keypoints=32,
+        keypoint_source="stem", task_standardise=True,
         state_fk=True, fk_rotation=False, state_noise=0.2, min_std=0.1, aux_l1=5.0,
         vision_width=128, vision_layers=4, vision_heads=4,
         vocab_size=514,  # the offline byte-level tokenizer's vocabulary (no BPE merges)

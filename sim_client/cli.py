@@ -5,6 +5,7 @@
   tail-sim recover FILE.mcap [--out FIXED.mcap]     # a file whose writer was killed
   tail-sim video FILE.mcap --out episode.gif
   tail-sim follow runs/sim/summary.json --expert    # does the hand follow the objects?
+  tail-sim placements --suite spatial --tasks 0,1 --scale 2 --expert   # how wide is --placements wide?
 
 `run` spawns W worker processes (`tail-sim _worker`, one Zenoh session each, opened after
 the spawn). Jobs and results travel as JSON lines over the workers' stdin/stdout (no
@@ -27,7 +28,7 @@ EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2
 
 def build_parser() -> argparse.ArgumentParser:
     p = parser("tail-sim", __doc__)
-    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,recover,video,follow}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{run,inspect,recover,video,follow,placements}")
     examples = {line.split()[1]: line.strip() for line in __doc__.splitlines() if line.startswith("  tail-sim ")}
 
     def command(name: str, help: str) -> argparse.ArgumentParser:
@@ -38,10 +39,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--tasks", default=None, help="task indices, e.g. 0,2 or 0-3 (default: all)")
     r.add_argument("--episodes", type=int, default=1,
                    help="episodes per task (held-out init states 40-49, or any number with --placements sampled)")
-    r.add_argument("--placements", choices=("held-out", "sampled", "train"), default="held-out",
+    r.add_argument("--placements", choices=("held-out", "sampled", "wide", "train"), default="held-out",
                    help="held-out: the 10 init states no demonstration uses (default); sampled: fresh object "
-                        "layouts from the benchmark's placement sampler, seeded by --seed; train: the 40 init "
+                        "layouts from the benchmark's placement sampler, seeded by --seed; wide: the same with "
+                        "every object's region widened --placement-scale times; train: the 40 init "
                         "states demonstrations start from (an overfit check, not an evaluation)")
+    r.add_argument("--placement-scale", type=float, default=2.0,
+                   help="with --placements wide: how much each object's region widens about its centre (default 2)")
     r.add_argument("--adapter", default=None, help="adapter id to ask for (default: the suite name)")
     r.add_argument("--fallback", default=None, metavar="ID",
                    help="adapter to ask while --adapter is not served yet (e.g. base); "
@@ -88,6 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--expert-seed", type=int, default=0, help="the scripted expert's seed")
     f.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples for the slopes' intervals")
     f.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    pl = command("placements", "how far --placements wide moves each task's target, and the expert's rate there")
+    pl.add_argument("--suite", required=True, help="TAIL suite, e.g. spatial")
+    pl.add_argument("--tasks", default=None, help="task indices (default: all)")
+    pl.add_argument("--scale", type=float, default=2.0, help="region widening factor (default 2)")
+    pl.add_argument("--layouts", type=int, default=20, help="layouts per task and sampler (default 20)")
+    pl.add_argument("--seed", type=int, default=0, help="run seed of the placement seeds, as tail-sim run --seed")
+    pl.add_argument("--expert", action="store_true", help="also run the scripted expert on the wide layouts")
+    pl.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
     w = sub.add_parser("_worker")  # internal: one worker process of `run`
     w.add_argument("--config", required=True, help="the worker's RunConfig as JSON")
     return p
@@ -108,6 +120,8 @@ def _main(argv: list[str] | None = None) -> int:
         return cmd_video(args)
     if args.command == "follow":
         return cmd_follow(args)
+    if args.command == "placements":
+        return cmd_placements(args)
     if args.command == "_worker":
         from sim_client.run_pool import worker_main
 
@@ -192,6 +206,27 @@ def cmd_follow(args) -> int:
     return EXIT_OK
 
 
+def cmd_placements(args) -> int:
+    from sim_client.placement_report import format_table, placement_report
+    from sim_client.suites import SuiteError, get_suite, parse_task_list
+
+    try:
+        suite = get_suite(args.suite)
+        tasks = parse_task_list(args.suite, args.tasks)
+    except SuiteError as e:
+        print(f"tail-sim placements: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.layouts < 2 or not 1.0 <= args.scale <= 10.0:
+        print("tail-sim placements: --layouts must be >= 2 and --scale in 1-10", file=sys.stderr)
+        return EXIT_USAGE
+    report = placement_report(suite, tasks, args.layouts, args.scale, args.seed, args.expert,
+                              say=lambda line: print(f"tail-sim placements: {line}", file=sys.stderr, flush=True))
+    print(format_table(report), flush=True)
+    if args.json:
+        print_json(report)
+    return EXIT_OK
+
+
 def _fail(msg: str, code: int = EXIT_USAGE) -> int:
     print(f"tail-sim run: {msg}", file=sys.stderr)
     return code
@@ -199,7 +234,7 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> int:
 
 def cmd_run(args) -> int:
     from sim_client.env import EVAL_INIT
-    from sim_client.run_pool import make_jobs, run_pool
+    from sim_client.run_pool import MAX_RUN_SEED, make_jobs, run_pool
     from sim_client.run_summary import format_table, summarize
     from sim_client.suites import SuiteError, get_suite, parse_task_list
 
@@ -212,6 +247,10 @@ def cmd_run(args) -> int:
         tasks = parse_task_list(args.suite, args.tasks)
     except SuiteError as e:
         return _fail(str(e))
+    if not 0 <= args.seed <= MAX_RUN_SEED:
+        return _fail(f"--seed must be in 0-{MAX_RUN_SEED} (higher placement seeds are the demonstrations')")
+    if args.placements == "wide" and not 1.0 <= args.placement_scale <= 10.0:
+        return _fail(f"--placement-scale must be in 1-10, got {args.placement_scale}")
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         return _fail(f"zenoh config file {args.zenoh_config} does not exist")
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -238,10 +277,12 @@ def cmd_run(args) -> int:
         print(f"tail-sim run: only {len(EVAL_INIT)} held-out init states per task; episodes beyond "
               f"{len(EVAL_INIT)} repeat them (the policy is deterministic; --placements sampled draws "
               f"fresh layouts)", file=sys.stderr)
-    jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir, args.placements)
+    jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir, args.placements, args.placement_scale)
     reports, interrupted = run_pool(config, jobs, args.workers)
     summary = summarize(config, suite, tasks, jobs, reports, interrupted)
     summary["placements"] = args.placements
+    if args.placements == "wide":
+        summary["placement_scale"] = args.placement_scale
     print(format_table(summary))
     summary_path = Path(args.summary or (Path(mcap_dir) / "summary.json" if mcap_dir
                                          else f"runs/sim/summary-{stamp}.json"))
@@ -277,6 +318,10 @@ def _check_local(config: RunConfig, adapter_arg: str | None) -> None:
         config.adapter = policy.adapter_id
     config.expected_version = policy.adapter_version
     config.base_fingerprint = policy.base_fingerprint
+    if config.local_adapter:
+        import hashlib  # the same digest tail-serve lists as an adapter's fingerprint
+
+        config.adapter_fingerprint = hashlib.sha256(Path(config.local_adapter).read_bytes()).hexdigest()[:16]
 
 
 def _check_server(config: RunConfig) -> None:
@@ -305,6 +350,7 @@ def _check_server(config: RunConfig) -> None:
         version = entry.get("version")
         config.expected_version = None if version is None else str(version)
         config.base_fingerprint = str(entry.get("base_fingerprint") or _server_base(policy) or "")
+        config.adapter_fingerprint = str(entry.get("fingerprint") or "")
     except PolicyError as e:
         raise _NoServer(f"tail-serve did not list its adapters: {e}") from None
     except ServerAbsent as e:

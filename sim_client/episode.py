@@ -309,6 +309,7 @@ class EpisodeReport:
     mcap_path: str = ""
     latencies_ms: list[float] = field(default_factory=list, repr=False)
     placement_seed: int | None = None  # a sampled object layout (init_index is then -1)
+    placement_scale: float | None = None  # its sampler's regions widened this much (1.0: the benchmark's)
     events: dict[str, Any] | None = None  # grasp/release against the goal's objects (sim_client.events)
 
     def to_dict(self, with_latencies: bool = False) -> dict[str, Any]:
@@ -333,9 +334,11 @@ def percentiles(latencies_ms: list[float]) -> tuple[float | None, float | None]:
 
 def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                 recorder: EpisodeRecorder | None = None, session_id: str = "",
-                should_stop: Callable[[], bool] | None = None, placement_seed: int | None = None) -> EpisodeReport:
+                should_stop: Callable[[], bool] | None = None, placement_seed: int | None = None,
+                placement_scale: float = 1.0) -> EpisodeReport:
     """Reset `env` to init state `init_index` (or, with `placement_seed`, to that sampled
-    object layout: TaskEnv.reset_sampled), act until success or `max_steps`.
+    object layout, its regions widened `placement_scale` times: TaskEnv.reset_sampled), act
+    until success or `max_steps`.
 
     `should_stop` is polled before each step (workers set it from their SIGINT handler so
     a step and its MCAP records are never cut in half); an in-process Ctrl-C works too.
@@ -348,7 +351,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
     events = None  # an EventTracker reads the simulator only: the policy's inputs are untouched
     start = time.perf_counter()
     try:
-        obs = env.reset(init_index) if placement_seed is None else env.reset_sampled(placement_seed)
+        obs = (env.reset(init_index) if placement_seed is None
+               else env.reset_sampled(placement_seed, placement_scale))
         events = EventTracker.attach(env)
         policy.start_episode(session_id, task.language)
         while steps < max_steps:
@@ -396,7 +400,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
         version_mismatches=getattr(policy, "version_mismatches", 0), retries=retries,
         answered_by=answered_by,
         mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies,
-        placement_seed=placement_seed, events=events.to_dict() if events is not None else None)
+        placement_seed=placement_seed,
+        placement_scale=None if placement_seed is None else placement_scale, events=events.to_dict() if events is not None else None)
     if recorder is not None:
         if report.events is not None:
             recorder.log_events(report.events)
