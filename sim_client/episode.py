@@ -401,7 +401,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
         answered_by=answered_by,
         mcap_path=str(recorder.path) if recorder is not None else "", latencies_ms=latencies,
         placement_seed=placement_seed,
-        placement_scale=None if placement_seed is None else placement_scale, events=events.to_dict() if events is not None else None)
+        placement_scale=None if placement_seed is None else placement_scale,
+        events=events.to_dict() if events is not None else None)
     if recorder is not None:
         if report.events is not None:
             recorder.log_events(report.events)

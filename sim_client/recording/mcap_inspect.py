@@ -303,9 +303,9 @@ def format_events(events: dict[str, Any]) -> list[str]:
         return "-" if p is None else "(" + ", ".join(f"{v:.3f}" for v in p) + ")"
 
     e = events
+    where = f", destination {e['destination']} at {xyz(e.get('destination_start'))}" if e.get("destination") else ""
     lines = [f"events ({' '.join(e.get('predicate') or [])}): target {e.get('target')} starts at "
-             f"{xyz(e.get('target_start'))}"
-             + (f", destination {e['destination']} at {xyz(e.get('destination_start'))}" if e.get("destination") else "")]
+             f"{xyz(e.get('target_start'))}{where}"]
     for name in ("grasp", "release"):
         ev = e.get(name)
         if ev is None:
