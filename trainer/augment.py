@@ -31,10 +31,12 @@ class AugmentConfig:
     erase_p: float = 0.1
     erase_scale: tuple[float, float] = (0.02, 0.33)
     erase_ratio: tuple[float, float] = (0.3, 3.3)
-    # "affine": the paper's rotation + translation; "shift": random shifts only; "none": no warp, so
-    # a 1 cm offset of the plate (about a pixel in agentview) is not drowned in shifts of up to 6 cm
+    # "affine": the paper's rotation + translation; "shift": random shifts only; "crop": shifts of a
+    # few pixels (robomimic's random crop, about 2 cm at the plate); "none": no warp, so a 1 cm offset
+    # of the plate (about a pixel in agentview) is not drowned in shifts of up to 6 cm
     geometry: str = "affine"
     shift_pixels: int = 8     # "shift": up to this many pixels each way (edges replicated)
+    crop_pixels: int = 3      # "crop": up to this many
 
 
 def _uniform(n: int, lo: float, hi: float, g: torch.Generator) -> torch.Tensor:
@@ -104,7 +106,7 @@ def random_shift(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator, n: int
     """Integer translations of up to shift_pixels (DrQ's pad-and-crop): a copy per image
     instead of a bilinear resampling, ~10x cheaper than random_affine on CPU."""
     sl = slice(offset, offset + x.shape[0])
-    p = cfg.shift_pixels
+    p = cfg.crop_pixels if cfg.geometry == "crop" else cfg.shift_pixels
     dy = torch.randint(0, 2 * p + 1, (n,), generator=g)[sl]
     dx = torch.randint(0, 2 * p + 1, (n,), generator=g)[sl]
     h, w = x.shape[-2:]
@@ -151,6 +153,6 @@ def augment(images: torch.Tensor, cfg: AugmentConfig, g: torch.Generator,
     # geometry: fold time into channels so every step gets the same warp and erase box
     flat = x.reshape(b * v, t * c, h, w)
     if cfg.geometry != "none":
-        flat = (random_shift if cfg.geometry == "shift" else random_affine)(flat, cfg, g, n, rows_offset)
+        flat = (random_shift if cfg.geometry in ("shift", "crop") else random_affine)(flat, cfg, g, n, rows_offset)
     flat = random_erase(flat, cfg, g, n, rows_offset)
     return flat.reshape(b, v, t, c, h, w).permute(0, 2, 1, 3, 4, 5).contiguous()

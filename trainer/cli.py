@@ -36,10 +36,10 @@ def _train_args(p: argparse.ArgumentParser, epochs: int) -> None:
     g.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
                    help="bf16 autocast or fp32; auto = bf16 for wide models (paper preset, GPU), fp32 for small")
     g.add_argument("--no-augment", action="store_true", help="turn off the image augmentations")
-    g.add_argument("--augment-geometry", choices=("affine", "shift", "none"), default="affine",
+    g.add_argument("--augment-geometry", choices=("affine", "shift", "crop", "none"), default="affine",
                    help="affine: the paper's rotation (15 deg) + translation (10%%); shift: random shifts of up to "
-                        "8 px, about a tenth of the cost on CPU; none: colour jitter and erasing only, every "
-                        "object left where the camera saw it")
+                        "8 px, about a tenth of the cost on CPU; crop: shifts of up to 3 px (a random crop, as "
+                        "robomimic's); none: colour jitter and erasing only, every object left where the camera saw it")
     g.add_argument("--train-path", choices=("segments", "windows"), default="segments",
                    help="segments: consecutive targets, each frame encoded once per epoch and every target "
                         "decoded over the window tail-serve holds (default); windows: every 8-step window, "

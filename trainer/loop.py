@@ -40,7 +40,7 @@ class TrainConfig:
     augment: bool = True
     progress: bool = True
     path: str = "windows"         # "windows" (every 8-step window) or "segments" (trainer/data.py)
-    augment_geometry: str = "affine"  # "affine" (the paper's), "shift" (cheap random shifts) or "none"
+    augment_geometry: str = "affine"  # "affine" (the paper's), "shift" (cheap random shifts), "crop" (small ones) or "none"
 
     def lr_for(self, method: str) -> float:
         """The peak learning rate a learner of `method` trains at: `adapter_lr` for the
