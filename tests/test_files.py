@@ -25,3 +25,16 @@ def test_a_failed_write_keeps_the_old_file(tmp_path):
     with pytest.raises(FileNotFoundError):
         atomic_copy(tmp_path / "missing", target)
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_written_files_honour_the_umask_not_mkstemps_0600(tmp_path):
+    import os
+    old = os.umask(0o022)
+    try:
+        atomic_write_bytes(tmp_path / "a.safetensors", b"x")
+        os.umask(0o077)
+        atomic_write_text(tmp_path / "b.json", "{}")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.safetensors").stat().st_mode & 0o777 == 0o644  # another user can read it
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o600  # a strict umask is kept
