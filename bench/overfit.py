@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> dict:
              "--data", str(data), "--out-dir", str(adapters), "--epochs", str(args.epochs),
              "--adapter-lr", str(args.adapter_lr), "--batch-size", str(args.batch_size),
              "--max-demos", str(args.demos), "--val-demos", "1", "--augment-geometry", "shift", "--no-progress",
-             "--json"]
+             "--json", "--force"]  # a re-run with the same --work-dir retrains its own adapter
     train += ["--max-steps", str(args.max_steps)] if args.max_steps else []
     train += ["--threads", str(args.threads)] if args.threads else []
     t1 = time.perf_counter()

@@ -313,3 +313,39 @@ def test_quickstart_report_names_only_files_that_exist(tmp_path):
     assert "base's training" not in format_report(plan, live)   # a base without its training record
     (base.parent / "pretrain.json").write_text("{}")
     assert f"base's training  {base.parent / 'pretrain.json'}" in format_report(plan, live)
+
+
+def test_adapt_refuses_to_replace_an_adapter_without_force_and_says_what_it_wrote(demos, base, tmp_path, capsys):
+    from adapters.file import load_adapter
+    from trainer.cli import main
+
+    shipped = tmp_path / "spatial.safetensors"
+    shipped.write_bytes(b"the shipped adapter")
+    args = ["adapt", "--base", str(base), "--suite", "spatial", "--method", "lora", "--data", str(demos),
+            "--out-dir", str(tmp_path), "--epochs", "1", "--max-steps", "1", "--batch-size", "4", "--no-progress"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"tail-train adapt: {shipped} already exists; pass --force") and "\n" not in err
+    assert shipped.read_bytes() == b"the shipped adapter"  # refused before any training
+    assert main([*args, "--force"]) == 0
+    err = capsys.readouterr().err
+    assert f"wrote {shipped} (replaced the file that was there: --force)" in err
+    assert load_adapter(shipped)[1]["suite"] == "spatial"
+
+
+def test_an_empty_validation_split_warns_once_and_never_prints_nan(demos, base, tmp_path, capsys):
+    from adapters.file import load_adapter
+    from trainer.cli import main
+
+    assert main(["adapt", "--base", str(base), "--suite", "spatial", "--method", "lora", "--data", str(demos),
+                 "--out-dir", str(tmp_path), "--epochs", "2", "--max-steps", "2", "--batch-size", "4",
+                 "--no-progress", "--val-demos", "0"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("no validation demos") == 1 and "nan" not in err.lower()
+    assert "val -;" in err
+    assert load_adapter(tmp_path / "spatial.safetensors")[1]["metrics"]["val_loss"] is None
+    # the curriculum without simulation has nothing else to choose its kept epoch by: refused
+    assert main(["continual", "--suites", "spatial", "--methods", "lora", "--data", str(demos), "--base", str(base),
+                 "--out-dir", str(tmp_path / "cl"), "--eval-episodes", "0", "--val-demos", "0", "--epochs", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tail-train continual: spatial: no validation demos") and "\n" not in err

@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5 (or DIR/*.hdf5)")
     p.add_argument("--out-dir", required=True, help="adapter folder; writes <suite>.safetensors atomically")
     p.add_argument("--name", default=None, help="file name stem / adapter id (default: the suite)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing OUT_DIR/NAME.safetensors (without it, an existing file is an error "
+                        "before any training: a tail-serve watching the folder would swap to the new file)")
     p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
     p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs")
     p.add_argument("--score-every", type=int, default=1,
@@ -206,7 +209,7 @@ def _run(args) -> int:
                                       _train_config(args), _data_config(args),
                                       Path(args.init_from) if args.init_from else None, args.save_every,
                                       [s for s in args.replay_suites.split(",") if s.strip()], args.name,
-                                      args.score_every)
+                                      args.score_every, force=args.force)
             if info.is_main:
                 print(f"wrote {path}")
                 if args.json:
@@ -259,7 +262,7 @@ def _main(argv: list[str] | None = None) -> int:
     try:
         return _run(args)
     except (DataError, MethodError, CheckpointError, AdapterFileError, StateError, EvalError,
-            FileNotFoundError, ValueError) as exc:
+            FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"tail-train {args.cmd}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

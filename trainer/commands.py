@@ -74,6 +74,11 @@ class EpochMetrics:
     def __init__(self, info: DistInfo, tasks, data_cfg: DataConfig):
         self.info = info
         self.train, self.val = SegmentDataset(tasks, "train", data_cfg), SegmentDataset(tasks, "val", data_cfg)
+        if len(self.val) == 0:  # once per run: every epoch's validation figures are then "-" (None in the file)
+            if info.is_main:
+                LOG.warning(f"no validation demos in {len(tasks)} task file(s) (--val-demos {data_cfg.val_demos}): "
+                            "validation loss, action error and input reliance are not measured (shown as -); "
+                            "keep some for validation (tail-demos generate --valid N, or --val-demos N >= 1)")
         self.history = {"train_loss": [], "val_loss": [], "train_action_error": [], "val_action_error": [],
                         "image_reliance": [], "layout_reliance": [], "instruction_reliance": [],
                         "epoch_seconds": []}
@@ -102,7 +107,7 @@ class EpochMetrics:
         h["epoch_seconds"].append(round(seconds, 2))
         fmt = lambda e: "-" if e is None else "/".join(f"{v:.3f}" for v in e[:3]) + f" rot {max(e[3:6]):.3f} grip {e[6]:.3f}"  # noqa: E731
         log(self.info, f"{label} epoch {epoch + 1}/{loop.epochs}: train {train_loss:.4f} "
-                       f"val {val_loss if val_loss is not None else float('nan'):.4f}; |action error| x/y/z "
+                       f"val {'-' if val_loss is None else f'{val_loss:.4f}'}; |action error| x/y/z "
                        f"train {fmt(h['train_action_error'][-1])}, val {fmt(h['val_action_error'][-1])}; action change "
                        f"with frozen frames {reliance['images']}, another layout's frames {reliance['layout']}, another instruction {reliance['instruction']} "
                        f"({seconds:.1f} s)")
@@ -168,11 +173,19 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
 
 def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, out: Path, cfg: TrainConfig,
               data_cfg: DataConfig, init_from: Path | None, save_every: int | None,
-              replay_suites: list[str], name: str | None = None, score_every: int = 1) -> Path:
+              replay_suites: list[str], name: str | None = None, score_every: int = 1,
+              force: bool = False) -> Path:
     """One stage: train `method` on `suite` and write its artefact into `out` atomically.
 
-    Epochs are scored (EpochMetrics) every `score_every` epochs, at every snapshot and at the last."""
+    Epochs are scored (EpochMetrics) every `score_every` epochs, at every snapshot and at the last.
+    An existing artefact of that name is replaced only with `force` (a watching tail-serve would
+    swap to whatever this run writes, a 1-epoch smoke run included), checked before any training."""
     spec = parse_method(method)
+    target = Path(out) / f"{name or suite}{ADAPTER_SUFFIX}"
+    replacing = target.exists()
+    if replacing and not force:
+        raise FileExistsError(f"{target} already exists; pass --force to replace it, or --name N / --out-dir D "
+                              f"to write beside it")
     model, fp = load_base(base)
     model.to(info.device)
     data_cfg = data_cfg.for_context(model.cfg.context)
@@ -200,7 +213,6 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
                         prev_adapter=prev_adapter, ewc=ewc, packnet=packnet)
     loop = stage.loop
     metrics = EpochMetrics(info, tasks, data_cfg)
-    target = Path(out) / f"{name or suite}{ADAPTER_SUFFIX}"
     training = {"method": spec.name, "suite": suite, "stage": index, "epochs": cfg.epochs,
                 "batch_size": cfg.batch_size, "lr": cfg.lr, "adapter_lr": cfg.adapter_lr, "weight_decay": cfg.weight_decay,
                 "init_from": str(init_from) if init_from else None}
@@ -235,5 +247,6 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
                             **{k: (v[-1] if v else None) for k, v in history.items()}})
         if ewc is not None or packnet is not None:
             art.save_tensors(art.method_state_path(target), (ewc or packnet).state_tensors(), {"stage": index})
+        log(info, f"wrote {target}" + (" (replaced the file that was there: --force)" if replacing else ""))
     barrier(info)
     return target

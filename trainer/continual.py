@@ -32,7 +32,7 @@ from trainer import artefacts as art
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
 from sim_client.stats import format_rate, rate_record
-from trainer.data import DataConfig, TaskDemos, WindowDataset, load_suite, training_data
+from trainer.data import DataConfig, DataError, TaskDemos, WindowDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import TrainConfig
@@ -80,6 +80,12 @@ def load_suites(cc: ContinualConfig, need_sim: bool) -> dict[str, SuiteData]:
         sim = match_files_to_tasks(suite, tasks) if need_sim else list(range(len(tasks)))
         out[suite] = SuiteData(tasks, sim, training_data(tasks, "train", cc.data_cfg, cc.train.path),
                                WindowDataset(tasks, "val", cc.data_cfg))
+        if len(out[suite].val) == 0:
+            if not need_sim:  # the validation loss is then the only score that picks the kept epoch
+                raise DataError(f"{suite}: no validation demos and --eval-episodes 0, so nothing would score "
+                                "the epochs: keep some for validation (--val-demos N >= 1) or evaluate in simulation")
+            LOG.warning(f"{suite}: no validation demos (--val-demos {cc.data_cfg.val_demos}): the validation "
+                        "loss is not measured (shown as -); the kept epoch is chosen by simulation")
     return out
 
 

@@ -208,7 +208,7 @@ class AdapterTraining(threading.Thread):
         cmd = [_tool("tail-train"), "adapt", "--base", str(plan.base), "--suite", plan.suite, "--method", "lora",
                "--data", str(plan.work / "demos"), "--out-dir", str(plan.adapters), "--epochs", str(epochs),
                "--val-demos", str(max(1, plan.demos // 5)), "--batch-size", "8", "--adapter-lr", f"{lr:g}",
-               *(["--init-from", str(init_from)] if init_from else []), *TRAIN_RECIPE]
+               *(["--init-from", str(init_from), "--force"] if init_from else []), *TRAIN_RECIPE]  # refines in place
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
         _stream(self.proc, "adapt").join()
         if self.proc.wait() != 0 and not self._stopped:
