@@ -79,11 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
     c = command("recover", "rewrite a file cut by a killed writer into a valid indexed one")
     c.add_argument("file", help="the cut .mcap file")
     c.add_argument("--out", default=None, help="output file (default: FILE with .recovered.mcap)")
+    c.add_argument("--json", action="store_true",
+                   help="print what was recovered (or the error) as one JSON object, the last stdout line")
     v = command("video", "render both camera views side by side")
     v.add_argument("file", help="an episode .mcap file")
     v.add_argument("--out", required=True, help="output file, .gif or .mp4")
     v.add_argument("--fps", type=float, default=None, help="frames per second (default: control rate, 20)")
     v.add_argument("--scale", type=int, default=2, help="integer upscale factor")
+    v.add_argument("--json", action="store_true",
+                   help="print the written file and its frame count (or the error) as one JSON object, the last stdout line")
     f = command("follow", "fit the hand's grasp and release positions against the objects' positions, per task")
     f.add_argument("summaries", nargs="+", metavar="SUMMARY.json", help="summary files of tail-sim run")
     f.add_argument("--json", action="store_true", help="print the figures as one JSON object, the last stdout line")
@@ -115,7 +119,7 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "inspect":
         return cmd_inspect(args.file, args.json)
     if args.command == "recover":
-        return cmd_recover(args.file, args.out)
+        return cmd_recover(args.file, args.out, args.json)
     if args.command == "video":
         return cmd_video(args)
     if args.command == "follow":
@@ -140,12 +144,25 @@ def _setup_logging() -> None:
     tool_logger("tail-sim", prefix="tail-sim: ")  # what sim_client.episode logs to
 
 
+def _refuse(command: str, reason: str, as_json: bool) -> int:
+    """Bad input (no such file, not MCAP): one line on stderr, exit 2, as tail-demos does."""
+    print(f"tail-sim {command}: {reason}", file=sys.stderr)
+    if as_json:
+        print_json({"error": reason})
+    return EXIT_USAGE
+
+
 def cmd_inspect(path: str, as_json: bool = False) -> int:
+    """Exit 2 for input that is not an MCAP file at all (as tail-demos inspect for a non-hdf5
+    file), 1 for an MCAP file with problems (truncated, CRC, missing steps), 0 for a valid one."""
     from sim_client.recording.mcap_inspect import format_report, inspect_mcap
+    from sim_client.recording.mcap_recover import not_mcap
 
     if not Path(path).is_file():
-        print(f"tail-sim inspect: no such file: {path}", file=sys.stderr)
-        return EXIT_USAGE
+        return _refuse("inspect", f"no such file: {path}", as_json)
+    why = not_mcap(path)
+    if why:
+        return _refuse("inspect", f"{path} {why}", as_json)
     report = inspect_mcap(path)
     print(format_report(report), flush=True)
     if as_json:
@@ -156,23 +173,26 @@ def cmd_inspect(path: str, as_json: bool = False) -> int:
     return 0
 
 
-def cmd_recover(path: str, out: str | None) -> int:
+def cmd_recover(path: str, out: str | None, as_json: bool = False) -> int:
     from sim_client.recording.mcap_inspect import inspect_mcap
-    from sim_client.recording.mcap_recover import recover
+    from sim_client.recording.mcap_recover import RecoverError, recover
 
     src = Path(path)
     if not src.is_file():
-        print(f"tail-sim recover: no such file: {path}", file=sys.stderr)
-        return EXIT_USAGE
+        return _refuse("recover", f"no such file: {path}", as_json)
     dst = Path(out) if out else src.with_name(src.stem + ".recovered.mcap")
     try:
         got = recover(src, dst)
+    except RecoverError as exc:
+        return _refuse("recover", str(exc), as_json)
     except (OSError, ValueError) as exc:
-        print(f"tail-sim recover: {path}: {exc}", file=sys.stderr)
-        return 1
+        return _refuse("recover", f"{path}: {exc}", as_json)
     report = inspect_mcap(dst)
     print(f"{dst}: {got.messages} messages on {got.channels} channels, {got.metadata} metadata record(s), "
           f"{report.steps} complete steps" + (f"; the original stopped early: {got.cut}" if got.cut else ""))
+    if as_json:
+        print_json({"file": str(src), "recovered": str(dst), "messages": got.messages, "channels": got.channels,
+                    "metadata": got.metadata, "steps": report.steps, "cut": got.cut or None})
     return 0
 
 
@@ -182,9 +202,10 @@ def cmd_video(args) -> int:
     try:
         n = write_video(args.file, args.out, fps=args.fps, scale=args.scale)
     except (VideoError, FileNotFoundError) as e:
-        print(f"tail-sim video: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return _refuse("video", str(e), args.json)
     print(f"wrote {args.out}: {n} frames")
+    if args.json:
+        print_json({"file": str(args.file), "video": str(args.out), "frames": n})
     return 0
 
 

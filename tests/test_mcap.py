@@ -251,6 +251,16 @@ def test_gif_side_by_side(tmp_path):
     assert cli.main(["video", str(path), "--out", str(tmp_path / "x.avi")]) == 2
 
 
+def test_video_json_names_the_file_and_its_frames(tmp_path, capsys):
+    path = tmp_path / "ep.mcap"
+    write_episode(path, 2)
+    assert cli.main(["video", str(path), "--out", str(tmp_path / "ep.gif"), "--scale", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {
+        "file": str(path), "video": str(tmp_path / "ep.gif"), "frames": 2}
+    assert cli.main(["video", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "x.gif"), "--json"]) == 2
+    assert "error" in json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
 def test_required_topics_constant_matches_recorder():
     assert set(REQUIRED_TOPICS) == set(PER_STEP_TOPICS) | {RESULT_TOPIC, LOG_TOPIC}
 

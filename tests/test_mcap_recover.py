@@ -39,3 +39,27 @@ def test_killed_file_is_reported_and_recovered(tmp_path, capsys):
     # what is missing is the episode's end, nothing else
     assert all(END_METADATA in e or "result" in e for e in again.errors), again.errors
     assert cli.main(["recover", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_files_with_nothing_to_recover_are_one_line_errors_with_exit_2_and_no_leftovers(tmp_path, capsys):
+    import json
+
+    from tests.test_mcap import write_episode
+
+    whole = tmp_path / "ep.mcap"
+    write_episode(whole, 3)
+    bad = {"empty": b"", "other": b"hello, not an MCAP file at all", "cut": whole.read_bytes()[:100]}
+    for name, data in bad.items():
+        path = tmp_path / f"{name}.mcap"
+        path.write_bytes(data)
+        assert cli.main(["recover", str(path), "--json"]) == 2, name
+        got = capsys.readouterr()
+        err = got.err.strip()
+        assert err.startswith(f"tail-sim recover: {path} ") and "nothing to recover" in err and "\n" not in err
+        assert json.loads(got.out.strip().splitlines()[-1])["error"] in err
+        assert cli.main(["inspect", str(path)]) == (1 if name == "cut" else 2), name  # as tail-demos inspect
+        capsys.readouterr()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap", "empty.mcap", "ep.mcap", "other.mcap"]
+    assert cli.main(["recover", str(whole), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert doc["messages"] > 0 and doc["steps"] == 3 and doc["recovered"] == str(tmp_path / "ep.recovered.mcap")

@@ -6,7 +6,8 @@ profile, every schema, channel, message and metadata record that was complete in
 file written by mcap's Writer (chunked, zstd, with a summary, indexes and statistics), as
 `dst.tmp` renamed to `dst`. What was lost (the partial last chunk, the result message and
 the end-of-episode metadata) stays lost: `tail-sim inspect` on the new file says the
-episode has no result.
+episode has no result. A file that is not MCAP (empty, other magic) or holds no complete
+message raises RecoverError and leaves neither `dst` nor `dst.tmp`.
 """
 from __future__ import annotations
 
@@ -19,6 +20,23 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
+
+MAGIC = b"\x89MCAP0\r\n"  # the 8 bytes every MCAP file starts with (version 0)
+
+
+class RecoverError(ValueError):
+    """One-line reason nothing could be recovered."""
+
+
+def not_mcap(path: str | Path) -> str | None:
+    """Why `path` is not an MCAP file at all (empty, or other leading bytes), else None."""
+    with open(path, "rb") as f:
+        head = f.read(len(MAGIC))
+    if not head:
+        return "is empty (0 bytes), not an MCAP file"
+    if head != MAGIC:
+        return f"is not an MCAP file (it starts with {head[:8]!r}, not the MCAP magic)"
+    return None
 
 
 @dataclass
@@ -61,12 +79,31 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
     if src.resolve() == dst.resolve():
         raise ValueError("write the recovered file next to the original, not over it")
     out = Recovered()
+    why = not_mcap(src)
+    if why:
+        raise RecoverError(f"{src} {why}: nothing to recover")
     tmp = dst.with_name(dst.name + ".tmp")
+    try:
+        _copy(src, tmp, out)
+        if out.messages == 0:  # a "recovered" file with no step in it helps no one
+            raise RecoverError(f"{src} holds no complete message ({src.stat().st_size} bytes; {out.cut or 'no data'}): "
+                               "nothing to recover")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, dst)
+    return out
+
+
+def _copy(src: Path, tmp: Path, out: Recovered) -> None:
     with open(src, "rb") as f, open(tmp, "wb") as g:
         records = StreamReader(f, validate_crcs=True).records
-        first = next(records, None)
+        try:
+            first = next(records, None)
+        except (McapError, ValueError, struct.error) as e:
+            raise RecoverError(f"{src} has no readable MCAP header ({type(e).__name__}): nothing to recover") from None
         if not isinstance(first, Header):
-            raise ValueError(f"{src.name} does not start with an MCAP header")
+            raise RecoverError(f"{src} does not start with an MCAP header: nothing to recover")
         writer = Writer(g, chunk_size=64 * 1024 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
         writer.start(profile=first.profile, library=f"{first.library} (recovered by tail-sim)")
         copier = _Copier(writer, out)
@@ -84,5 +121,3 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
         writer.finish()
         g.flush()
         os.fsync(g.fileno())
-    os.replace(tmp, dst)
-    return out
