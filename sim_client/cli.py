@@ -21,7 +21,10 @@ import time
 from pathlib import Path
 
 from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
+from sim_client.episode import RetryConfig
 from sim_client.run_pool import RunConfig
+
+RETRY = RetryConfig()  # the default retries, said in --help
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_USAGE, EXIT_NO_SERVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
@@ -64,7 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--summary", default=None, help="summary JSON path (default <mcap-dir>/summary.json)")
     r.add_argument("--server-wait", type=float, default=10.0, help="seconds to wait for tail-serve at start")
     r.add_argument("--request-timeout", type=float, default=5.0, help="seconds per action request")
-    r.add_argument("--retries", type=int, default=6, help="tries per step when the server is gone")
+    r.add_argument("--retries", type=int, default=RETRY.attempts,
+                   help=f"tries per step when the server is gone or busy, waiting 0.25 s, then twice as long each "
+                        f"time up to 2 s (default {RETRY.attempts}: {RETRY.total_wait_s():g} s of waits, longer than "
+                        f"a tail-serve restart, ~5 s plus loading the base)")
     r.add_argument("--image-format", choices=("png", "jpeg"), default="png", help="how camera frames are stored in the MCAP")
     r.add_argument("--fast-render", action="store_true",
                    help="render with simplified meshes (faster; images differ slightly from stock)")

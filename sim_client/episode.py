@@ -80,9 +80,15 @@ class Policy(Protocol):
 
 @dataclass
 class RetryConfig:
-    attempts: int = 6          # tries per step, the first one included
+    # tries per step, the first one included; the default's waits (15.75 s) outlast a tail-serve
+    # restart (~5 s to start + loading the base): 6 tries (5.75 s) lost episodes that 12 kept
+    attempts: int = 11
     backoff_s: float = 0.25    # wait before the first retry, doubled each time
     max_backoff_s: float = 2.0
+
+    def total_wait_s(self) -> float:
+        """Seconds slept between the tries of one step (each try's own timeout comes on top)."""
+        return sum(min(self.backoff_s * 2 ** k, self.max_backoff_s) for k in range(self.attempts - 1))
 
 
 class RemotePolicy:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from policy.progress import Progress
-from sim_client.episode import EpisodeReport
+from sim_client.episode import EpisodeReport, RetryConfig
 from sim_client.run_summary import EVALUATED
 from sim_client.worker_pool import Worker, WorkerPool
 
@@ -43,7 +43,7 @@ class RunConfig:
     mcap_dir: str | None = None
     image_format: str = "png"
     request_timeout_s: float = 5.0
-    retries: int = 6
+    retries: int = RetryConfig.attempts
     server_wait_s: float = 10.0
     expected_version: str | None = None
     base_fingerprint: str = ""

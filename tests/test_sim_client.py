@@ -374,3 +374,39 @@ def _episode_frames(make_reader, path: Path):
     views = [np.stack([img for _, img in sorted(v, key=lambda x: "eye_in_hand" in x[0])])
              for _, v in sorted(images.items())]
     return list(zip(views, states)), actions
+
+
+def test_default_retries_outlast_a_server_restart(monkeypatch):
+    """A restart (~5 s to start + loading the base) takes ~12 s on 2 cores: the default tries
+    of one step must still be waiting when it is back."""
+    from server.client import PolicyError
+    from sim_client import episode
+    from sim_client.run_pool import RunConfig
+
+    clock = {"now": 0.0}
+    monkeypatch.setattr(episode.time, "sleep", lambda s: clock.__setitem__("now", clock["now"] + s))
+    monkeypatch.setattr(episode.log, "warning", lambda *a, **k: None)
+
+    class Restarting:  # answers no_replica until the new server is up, 12 s later
+        def act(self, request):
+            if clock["now"] < 12.0:
+                raise PolicyError("no_replica", "nobody answered")
+            return "action"
+
+    policy = object.__new__(episode.RemotePolicy)  # no Zenoh session: only the retry loop runs
+    policy.retry, policy.client = episode.RetryConfig(), Restarting()
+    policy._history = episode.ContextWindow(episode.SERVER_CONTEXT)
+    reply, tries = policy._send_with_retries(type("Request", (), {"step": 3, "adapter_id": "spatial"})())
+    assert reply == "action" and tries > 5
+    assert episode.RetryConfig().total_wait_s() >= 15.0 and RunConfig(suite="s", adapter="a").retries == \
+        episode.RetryConfig().attempts
+    assert f"(default {episode.RetryConfig().attempts}: 15.75 s of waits, longer than a tail-serve restart" \
+        in _run_help("--retries")  # --help says what the default outlasts
+
+
+def _run_help(option: str) -> str:
+    """The help text of one `tail-sim run` option, as written (not wrapped to a terminal)."""
+    from sim_client import cli
+
+    sub = next(a for a in cli.build_parser()._actions if isinstance(getattr(a, "choices", None), dict))
+    return next(a.help for a in sub.choices["run"]._actions if option in a.option_strings)
