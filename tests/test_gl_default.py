@@ -21,3 +21,13 @@ def test_tail_sim_runs_without_mujoco_gl(tmp_path):
     report = json.loads(summary.read_text())
     statuses = [e["status"] for e in report["episodes"]]
     assert statuses == ["policy_failure"] or statuses == ["success"], (statuses, proc.stdout[-2000:], proc.stderr[-2000:])
+
+
+def test_robosuite_private_macro_notice_is_silenced_and_its_other_warnings_are_not():
+    code = ("import sim_client, robosuite\n"
+            "from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as log\n"
+            "log.warning('a robosuite warning that matters')\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "private macro file" not in proc.stderr and "setup_macros.py" not in proc.stderr, proc.stderr
+    assert "a robosuite warning that matters" in proc.stderr
