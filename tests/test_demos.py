@@ -373,3 +373,15 @@ def test_finished_file_with_fewer_demos_is_kept_and_named(tmp_path, capsys):
     assert again.ran == [] and r.status == "skipped" and r.demos == 3
     assert os.stat(path).st_mtime_ns == stamp
     assert "finished with 3 demos, fewer than the 5 asked" in capsys.readouterr().err
+
+
+def test_progress_shows_the_env_build_and_the_first_attempt_before_any_result(tmp_path, capsys):
+    cfg = GenerateConfig(suites=["spatial"], tasks=[0], demos=2, out=tmp_path)
+    generate(cfg, task_names=fake_names, runner=InlineRunner(), progress=True)
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("tail-demos: ")]
+    assert lines[0] == "tail-demos: 1 task(s) to run, 1 at a time; each starts by building its LIBERO env"
+    assert lines[1] == "tail-demos: spatial 00 task0: building its LIBERO env (camera-less, for the expert)"
+    assert lines[2].startswith("tail-demos: spatial 00 task0: env built in ") and \
+        lines[2].endswith("s; expert attempt 1 of up to 6 started")
+    assert lines[3] == "tail-demos: spatial 00 task0: building its LIBERO env (cameras, to render)"
+    assert "succeeded" in lines[4]  # the task's result comes after

@@ -162,7 +162,14 @@ class DemoProgress:
 
     def __call__(self, job: TaskJob, event: dict) -> None:
         kind = event.get("event")
-        if kind == "attempt":
+        name = f"{job.suite} {job.task_index:02d} {event.get('task', '')}".rstrip()
+        if kind == "building":  # the first minute of a task, silent otherwise
+            self._say(f"{name}: building its LIBERO env " +
+                      ("(camera-less, for the expert)" if event.get("env") == "expert" else "(cameras, to render)"))
+        elif kind == "attempt_started":
+            self._say(f"{name}: env built in {event.get('build_seconds', 0):.0f} s; expert attempt "
+                      f"{event.get('attempt')} of up to {event.get('of')} started")
+        elif kind == "attempt":
             self.attempts += 1
             self.successes += bool(event["success"])
             if event["success"] or not self.images:
@@ -235,6 +242,9 @@ def generate(cfg: GenerateConfig, task_names: Callable[[str], list[str]] = suite
         done[(job.suite, job.task_index)] = result
 
     bars = DemoProgress(todo, cfg.images, enabled=progress)
+    if todo:
+        bars._say(f"{len(todo)} task(s) to run, {min(cfg.workers, len(todo))} at a time; each starts by "
+                  "building its LIBERO env")
 
     def on_event(job: TaskJob, event: dict) -> None:
         bars(job, event)

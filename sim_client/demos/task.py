@@ -271,11 +271,16 @@ def _expert_phase(job: TaskJob, spec, max_steps: int, previous: list[AttemptReco
     records: list[AttemptRecord] = []
     if not plan or (job.images and n_kept >= job.demos):
         return records
+    emit({"event": "building", "env": "expert", "task": spec.name})  # the env takes tens of seconds to build
+    built = time.monotonic()
     env = make_env(spec, cameras=False)
     try:
         for offset, (begin, seed) in enumerate(plan):
             if job.images and n_kept >= job.demos:
                 break
+            if offset == 0:
+                emit({"event": "attempt_started", "task": spec.name, "attempt": start + 1, "of": start + len(plan),
+                      "build_seconds": round(time.monotonic() - built, 1)})
             t0 = time.monotonic()
             episode = _attempt(make_expert, spec, seed, env, begin, max_steps)
             if episode.success and job.images:
@@ -308,6 +313,7 @@ def _render_and_write(job: TaskJob, spec, kept: list[AttemptRecord], work: TaskW
                 emit({"event": "rendered", "steps": rec.steps, "resumed": True})
                 continue
             if env is None:
+                emit({"event": "building", "env": "render", "task": spec.name})
                 env = make_env(spec, cameras=True, fast_render=job.fast_render)
             # The demo's own reset: LIBERO re-draws fixture positions (model body_pos, not in
             # the states) per reset, seeded by the init index. A reset also turns robosuite's
