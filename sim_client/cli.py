@@ -55,7 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--adapter is tried again every step")
     r.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     r.add_argument("--mcap-dir", default=None, help="where episode MCAP files go (default runs/sim/<run>)")
-    r.add_argument("--no-mcap", action="store_true", help="record nothing")
+    r.add_argument("--no-mcap", action="store_true",
+                   help="write no episode MCAP files (the summary JSON is still written: --summary, default "
+                        "runs/sim/summary-<time>.json)")
     r.add_argument("--episode-steps", type=int, default=0, help="step limit per episode (default: the suite's)")
     r.add_argument("--namespace", default="tail", help="Zenoh key namespace of tail-serve")
     r.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (routers, TLS, ...)")

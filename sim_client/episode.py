@@ -341,14 +341,15 @@ def percentiles(latencies_ms: list[float]) -> tuple[float | None, float | None]:
 def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                 recorder: EpisodeRecorder | None = None, session_id: str = "",
                 should_stop: Callable[[], bool] | None = None, placement_seed: int | None = None,
-                placement_scale: float = 1.0) -> EpisodeReport:
+                placement_scale: float = 1.0, on_step: Callable[[int], None] | None = None) -> EpisodeReport:
     """Reset `env` to init state `init_index` (or, with `placement_seed`, to that sampled
     object layout, its regions widened `placement_scale` times: TaskEnv.reset_sampled), act
     until success or `max_steps`.
 
     `should_stop` is polled before each step (workers set it from their SIGINT handler so
     a step and its MCAP records are never cut in half); an in-process Ctrl-C works too.
-    Either way the file is finished and EpisodeInterrupted carries the report."""
+    Either way the file is finished and EpisodeInterrupted carries the report.
+    `on_step(steps done)` is called after each step (a worker's progress inside the episode)."""
     task = env.task
     session_id = session_id or f"{task.suite}-{task.index}-{init_index}-{time.time_ns()}"
     latencies: list[float] = []
@@ -385,6 +386,8 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                 events.before_step(steps, reply.action)
             obs, success = env.step(reply.action)
             steps += 1
+            if on_step is not None:
+                on_step(steps)
             if success:
                 status = "success"
                 break

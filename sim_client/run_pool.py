@@ -4,10 +4,13 @@ Workers are separate processes (`tail-sim _worker --config JSON`, started throug
 sim_client.worker_pool), so each opens its own Zenoh session after it starts. They talk to
 the parent in JSON lines, never pickle:
   worker -> parent (stdout, prefixed RESULT_PREFIX): {"type": "ready"} once the server
-      answered, {"type": "result", "report": {...}} per episode, {"type": "fatal", ...}
+      answered, {"type": "building", ...} before it builds a task's env, {"type": "step", ...}
+      inside an episode (at most every STEP_EVERY_S), {"type": "result", "report": {...}} per
+      episode, {"type": "fatal", ...}
   parent -> worker (stdin): {"type": "job", "job": {...}} or {"type": "stop"}; EOF = stop.
-Ctrl-C: workers set a flag, finish the step and the MCAP file, report the episode as
-interrupted and exit; the parent collects what came back and prints the partial table.
+Ctrl-C: workers set a flag, stop their episode after the step in progress, finish its MCAP
+file, report the episode as interrupted and exit; the parent collects what came back and
+prints the partial table.
 """
 
 from __future__ import annotations
@@ -71,6 +74,7 @@ class EpisodeJob:
     placement_scale: float = 1.0       # its regions widened this much (placements "wide")
 
 
+STEP_EVERY_S = 10.0  # a worker's progress inside an episode (~50 s on the stock renderer), at most this often
 MAX_RUN_SEED = 2999  # placement seeds stay below the demonstrations' (DEMO_PLACEMENT_BASE, 3e9)
 
 
@@ -112,6 +116,22 @@ def placement_seed(seed: int, task: int, episode: int) -> int:
 
 
 # ------------------------------------------------------------------ worker side
+
+class StepReporter:
+    """run_episode's on_step in a worker: {"type": "step", ...} at most every `every_s`."""
+
+    def __init__(self, emit, job: EpisodeJob, max_steps: int, every_s: float = STEP_EVERY_S,
+                 clock=time.monotonic):
+        self.emit, self.job, self.max_steps, self.every_s, self.clock = emit, job, max_steps, every_s, clock
+        self.started = self.last = clock()
+
+    def __call__(self, steps: int) -> None:
+        now = self.clock()
+        if now - self.last >= self.every_s:
+            self.last = now
+            self.emit({"type": "step", "session_id": self.job.session_id, "step": steps,
+                       "max_steps": self.max_steps, "seconds": round(now - self.started, 1)})
+
 
 def _open_policy(config: RunConfig):
     from sim_client.episode import LocalPolicy, RemotePolicy, ServerAbsent
@@ -173,6 +193,7 @@ def worker_main(config: RunConfig) -> int:
                     if env is not None:
                         env.close()
                     env, env_task = None, None
+                    emit({"type": "building", "task_index": job.task_index})  # tens of seconds, silent otherwise
                     env = TaskEnv(task, cameras=True, camera_size=128, fast_render=config.fast_render)
                     env_task = job.task_index
                 recorder = None
@@ -188,7 +209,8 @@ def worker_main(config: RunConfig) -> int:
                     recorder = EpisodeRecorder(job.mcap_path, info, image_format=config.image_format, scene=env)
                 report = run_episode(env, policy, job.init_index, config.max_steps, recorder,
                                      session_id=job.session_id, should_stop=lambda: stop["requested"],
-                                     placement_seed=job.placement_seed, placement_scale=job.placement_scale)
+                                     placement_seed=job.placement_seed, placement_scale=job.placement_scale,
+                                     on_step=StepReporter(emit, job, config.max_steps))
             except EpisodeInterrupted as e:
                 report = e.report
             except Exception as e:  # env construction or file errors: report, keep serving jobs
@@ -248,12 +270,25 @@ class _EpisodeProgress:
     def __init__(self, total: int, label: str):
         self.progress = Progress()
         self.total, self.finished, self.successes = total, 0, 0
+        self.running: dict[int, str] = {}  # worker index -> "step/max" of its episode (terminal)
         self.bar = self.progress.bar(total, label, unit="ep")
 
     def write(self, line: str) -> None:
         self.progress.say(line)
 
-    def done(self, report: EpisodeReport) -> None:
+    def step(self, worker: int, job: EpisodeJob | None, msg: dict[str, Any]) -> None:
+        """Inside an episode: the bar's postfix on a terminal, a line elsewhere (already rate-limited)."""
+        where = "" if job is None else f"task {job.task_index} " + (
+            f"init {job.init_index}" if job.placement_seed is None else f"placement {job.placement_seed}") + ": "
+        if self.progress.tty:
+            self.running[worker] = f"{msg['step']}/{msg['max_steps']}"
+            self.bar.set_postfix(success=self.successes, steps=" ".join(self.running.values()))
+        else:
+            self.write(f"tail-sim: worker {worker}: {where}step {msg['step']}/{msg['max_steps']}, "
+                       f"{msg['seconds']:.0f} s")
+
+    def done(self, report: EpisodeReport, worker: int | None = None) -> None:
+        self.running.pop(worker, None)
         self.finished += 1
         self.successes += report.success
         line = (f"tail-sim: [{self.finished}/{self.total}] task {report.task_index} init "
@@ -315,13 +350,17 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
             return
         if msg["type"] == "ready":
             assign(worker)
+        elif msg["type"] == "building":
+            bar.write(f"tail-sim: worker {worker.index}: building the LIBERO env of task {msg['task_index']}")
+        elif msg["type"] == "step":
+            bar.step(worker.index, worker.job, msg)
         elif msg["type"] == "fatal":
             last_fatal = msg["reason"]
             bar.write(f"tail-sim: worker {worker.index}: {last_fatal}")
         elif msg["type"] == "result":
             report = EpisodeReport(**msg["report"])
             reports[msg["job"]["session_id"]] = report
-            bar.done(report)
+            bar.done(report, worker.index)
             worker.job = None
             assign(worker)
 
@@ -331,7 +370,8 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
     except KeyboardInterrupt:
         interrupted = True
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # let the workers finish their files
-        bar.write("tail-sim: interrupted; finishing the episodes in progress")
+        bar.write("tail-sim: interrupted; each running episode stops after its current step (its MCAP file is "
+                  "finished and kept), the rest are skipped; all are listed as interrupted, not evaluated")
         for w in workers:
             if w.alive:
                 try:

@@ -72,7 +72,10 @@ def format_table(summary: dict[str, Any]) -> str:
                      f"{num(r['mean_steps'], '.1f'):>10} {num(r['latency_p50_ms'], '.2f'):>8} "
                      f"{num(r['latency_p99_ms'], '.2f'):>8} {r['not_evaluated']:>8}")
     other = {s: n for s, n in summary["overall"]["statuses"].items() if s not in EVALUATED}
-    if other:
-        lines.append("not evaluated: " + ", ".join(f"{n} {s}" for s, n in other.items())
-                     + " (server or run problems, not policy failures)")
+    stopped = other.pop("interrupted", 0)  # Ctrl-C is the operator's, not a server or run problem
+    parts = [", ".join(f"{n} {s}" for s, n in other.items()) + " (server or run problems, not policy failures)"
+             ] if other else []
+    parts += [f"{stopped} interrupted (stopped by Ctrl-C, not policy failures)"] if stopped else []
+    if parts:
+        lines.append("not evaluated: " + "; ".join(parts))
     return "\n".join(lines)

@@ -50,3 +50,21 @@ def test_run_summary_counts_policy_results_only_and_prints_their_interval():
     assert summary["overall"]["statuses"] == {"policy_failure": 1, "server_error": 1, "success": 1}
     table = format_table(summary)
     assert format_rate(1, 2) in table and "not evaluated: 1 server_error" in table
+
+
+def test_interrupted_episodes_are_filed_as_interrupted_not_as_server_problems():
+    from sim_client.episode import EpisodeReport
+    from sim_client.run_pool import RunConfig
+    from sim_client.run_summary import format_table, summarize
+
+    suite = get_suite("spatial")
+    reports = [EpisodeReport("spatial", 0, 40, False, 7, 3.0, "interrupted", "interrupted (Ctrl-C) at step 7"),
+               EpisodeReport("spatial", 0, 41, False, 0, 0.0, "interrupted", "interrupted before it started"),
+               EpisodeReport("spatial", 0, 42, False, 3, 1.0, "server_gone", "tail-serve stopped answering")]
+    jobs = make_jobs(suite, [0], 3, 0, None)
+    table = format_table(summarize(RunConfig(suite="spatial", adapter="spatial"), suite, [0], jobs, reports, True))
+    last = table.splitlines()[-1]
+    assert last == ("not evaluated: 1 server_gone (server or run problems, not policy failures); "
+                    "2 interrupted (stopped by Ctrl-C, not policy failures)")
+    only = format_table(summarize(RunConfig(suite="spatial", adapter="spatial"), suite, [0], jobs[:1], reports[:1], True))
+    assert only.splitlines()[-1] == "not evaluated: 1 interrupted (stopped by Ctrl-C, not policy failures)"

@@ -218,6 +218,11 @@ def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, err[-2000:]
+    # what it says is what it does: the running episode stops after its step, none is "finished"
+    assert "each running episode stops after its current step" in err and "finishing the episodes" not in err
+    assert "tail-sim: worker 0: building the LIBERO env of task 0" in err
+    assert "not evaluated: 2 interrupted (stopped by Ctrl-C, not policy failures)" in out
+    assert "server or run problems" not in out
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["interrupted"] and summary["base_fingerprint"] == served.fingerprint
     assert [e["status"] for e in summary["episodes"]] == ["interrupted", "interrupted"]
@@ -410,3 +415,42 @@ def _run_help(option: str) -> str:
 
     sub = next(a for a in cli.build_parser()._actions if isinstance(getattr(a, "choices", None), dict))
     return next(a.help for a in sub.choices["run"]._actions if option in a.option_strings)
+
+
+def test_progress_inside_an_episode_is_rate_limited_and_said_per_worker(capsys):
+    from sim_client.run_pool import EpisodeJob, StepReporter, _EpisodeProgress
+
+    clock, sent = {"now": 100.0}, []
+    job = EpisodeJob(task_index=1, episode=0, init_index=42, mcap_path=None, session_id="s")
+    report = StepReporter(sent.append, job, 220, every_s=10.0, clock=lambda: clock["now"])
+    for step in range(1, 101):  # 100 steps at 0.25 s each: 25 s, so two reports
+        clock["now"] += 0.25
+        report(step)
+    assert [(m["step"], m["seconds"]) for m in sent] == [(40, 10.0), (80, 20.0)]
+    assert all(m["type"] == "step" and m["max_steps"] == 220 for m in sent)
+    bar = _EpisodeProgress(4, "spatial/spatial")  # stderr is captured: not a terminal, so a line
+    bar.step(0, job, sent[0])
+    bar.close()
+    assert "tail-sim: worker 0: task 1 init 42: step 40/220, 10 s" in capsys.readouterr().err
+
+
+def test_run_episode_reports_each_step_to_on_step():
+    from types import SimpleNamespace
+
+    from sim_client.episode import PolicyReply, run_episode
+
+    obs = SimpleNamespace(images=np.zeros((2, 8, 8, 3), np.uint8), state=np.zeros(9))
+
+    class Env:  # no libero_env: no episode events
+        task = SimpleNamespace(suite="spatial", index=0, language="x")
+        reset = staticmethod(lambda init: obs)
+        step = staticmethod(lambda action: (obs, False))
+
+    class Policy:
+        backend, adapter_id = "local", "a"
+        start_episode = staticmethod(lambda session, instruction: None)
+        act = staticmethod(lambda step, images, state: PolicyReply(np.zeros(7), "a", None))
+
+    seen = []
+    report = run_episode(Env(), Policy(), 40, 5, on_step=seen.append)
+    assert seen == [1, 2, 3, 4, 5] and report.status == "policy_failure"
