@@ -1,4 +1,8 @@
-"""tail-bench params: trainable parameters per method and adapter file sizes (paper table 4)."""
+"""tail-bench params: trainable parameters per method and adapter file sizes (paper table 4).
+
+  tail-bench params                         # the small preset, as a table
+  tail-bench params --preset paper --json   # the paper's model; the last stdout line is JSON
+"""
 from __future__ import annotations
 
 import argparse

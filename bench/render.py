@@ -1,5 +1,8 @@
 """tail-bench render: stock vs fast rendering of LIBERO's two camera views.
 
+  tail-bench render --json
+  tail-bench render --suite goal --task 3 --frames 96 --png render.png   # and a side-by-side picture
+
 Builds one real LIBERO task env, drives the arm through a few seeded motions from
 several fixed init states, and renders every recorded simulator state with both paths
 in the same process: stock (robosuite's `sim.render`, what LIBERO observations use) and

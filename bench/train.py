@@ -1,5 +1,8 @@
 """tail-bench train: training throughput and peak memory per method at one batch size.
 
+  tail-bench train --preset small --json
+  tail-bench train --methods lora,fft --paths segments --steps 10 --threads 1   # two methods, one path
+
 Each method runs in its own fresh process (so its peak resident memory is its own), on
 the same synthetic LIBERO-layout demos (128 x 128 views), with the same optimizer,
 augmentations and autocast setting as `tail-train`, once per training path:

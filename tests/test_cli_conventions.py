@@ -75,7 +75,8 @@ def test_one_meaning_per_flag_and_presets_from_one_place():
 
 
 def test_result_printing_commands_have_json():
-    want = {"tail quickstart", "tail-sim inspect", "tail-sim run", "tail-demos generate", "tail-demos inspect",
+    want = {"tail quickstart", "tail-sim inspect", "tail-sim run", "tail-sim recover", "tail-sim video",
+            "tail-demos generate", "tail-demos inspect",
             "tail-bench fuzz", "tail-bench overfit", "tail-bench params", "tail-bench render", "tail-bench serve", "tail-bench train"}
     want |= {cmd for cmd, _ in ALL if cmd.startswith("tail-train ")}
     have = {cmd for cmd, p in ALL if any("--json" in a.option_strings for a in _options(p))}
@@ -87,6 +88,24 @@ def test_help_shows_the_module_examples():
 
     text = train_cli.build_parser().format_help()
     assert "tail-train adapt     --base runs/base/base.safetensors" in text  # as written, not re-wrapped
+
+
+def test_every_help_shows_an_example():
+    """docs/TOOLS.md: every tail* command's --help has examples: an indented line that runs it
+    (or, in running text, `COMMAND ...` in backquotes)."""
+    def has_example(cmd: str, p: argparse.ArgumentParser) -> bool:
+        text = f"{p.description or ''}\n{p.epilog or ''}"
+        return any(x.startswith(" ") and (x.strip() + " ").startswith(cmd + " ") for x in text.splitlines()) \
+            or f"`{cmd} " in text
+    assert not [cmd for cmd, p in ALL if not has_example(cmd, p)]
+
+
+def test_no_mcap_help_says_the_summary_is_still_written():
+    from sim_client import cli as sim_cli
+
+    run = next(a for a in sim_cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices["run"]
+    text = next(a.help for a in run._actions if "--no-mcap" in a.option_strings)
+    assert "record nothing" not in text and "summary JSON is still written" in text
 
 
 @pytest.mark.parametrize("module,argv,code", [("trainer.cli", ["init", "--out", "{tmp}/base.safetensors", "--json"], 141),

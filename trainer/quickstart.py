@@ -1,6 +1,9 @@
 """tail quickstart: the whole system on the embedded default, from demonstrations to a
 served, hot-swapped, recorded policy, in one command.
 
+  tail quickstart                              # the shipped base; everything under work/quickstart/
+  tail quickstart --from-scratch --fresh       # record kitchen demos and pretrain a base first
+
   1. demos     tail-demos generates demonstrations for the adaptation suite's tasks
   2. base      the shipped small base (results/learning/base.safetensors, pretrained on
                LIBERO-Spatial tasks 2-7); with --from-scratch, tail-demos also records a
@@ -285,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = parser("tail", __doc__.split("\n\n")[0])
+    ap = parser("tail", "\n\n".join(__doc__.split("\n\n")[:2]))  # what it is, and the examples
     sub = ap.add_subparsers(dest="command", required=True)
     q = subparser(sub, "quickstart", "demos -> base -> tail-serve + tail-sim with a hot-swapped adapter", __doc__)
     q.add_argument("--work-dir", default=None,

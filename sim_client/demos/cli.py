@@ -1,9 +1,9 @@
 """tail-demos: generate LIBERO-layout demonstrations with the scripted expert, inspect and replay them.
 
-  tail-demos generate --suite spatial --demos 50 --out-dir data/demos [--tasks 0,3] [--workers 2]
-                      [--no-images] [--fast-render] [--seed 0] [--json]
-  tail-demos inspect FILE [--json]
-  tail-demos replay FILE --demo 0 [--json]
+  tail-demos generate --suite spatial --demos 50 --workers 2 --fast-render --out-dir data/demos
+  tail-demos generate --suite all --no-images --demos 5 --json        # expert success only, fast
+  tail-demos inspect data/demos/spatial/<task>_demo.hdf5              # any LIBERO hdf5
+  tail-demos replay data/demos/spatial/<task>_demo.hdf5 --demo 0      # actions reproduce success
 """
 from __future__ import annotations
 
@@ -23,7 +23,12 @@ from policy.command_line import parser, run, subparser
 def _parser() -> argparse.ArgumentParser:
     p = parser("tail-demos", __doc__)
     sub = p.add_subparsers(dest="command", required=True)
-    g = subparser(sub, "generate", "run the scripted expert and write one hdf5 per task")
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:  # its --help shows its examples above
+        lines = [x for x in __doc__.splitlines() if x.startswith(f"  tail-demos {name} ")]
+        return subparser(sub, name, help, "\n".join([help, "", *lines]))
+
+    g = command("generate", "run the scripted expert and write one hdf5 per task")
     g.add_argument("--suite", required=True, help="suite name, comma list, or 'all'")
     g.add_argument("--tasks", default=None, help="task indices within each suite, e.g. 0,3,5-7 (default all)")
     g.add_argument("--demos", type=int, default=50,
@@ -42,10 +47,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--placement-scale", type=float, default=2.0,
                    help="how much --placements wide widens each object's region about its centre (default 2)")
     g.add_argument("--json", action="store_true", help='print {"tasks": [...]} as the last stdout line')
-    i = subparser(sub, "inspect", "summarise and check a LIBERO hdf5 (ours or the official datasets)")
+    i = command("inspect", "summarise and check a LIBERO hdf5 (ours or the official datasets)")
     i.add_argument("file", type=Path, help="a LIBERO-layout .hdf5 file")
     i.add_argument("--json", action="store_true", help="print the summary as one JSON line")
-    r = subparser(sub, "replay", "replay a demo's actions from its init state and check success")
+    r = command("replay", "replay a demo's actions from its init state and check success")
     r.add_argument("file", type=Path, help="a LIBERO-layout .hdf5 file")
     r.add_argument("--demo", type=int, default=0, help="demo index i of data/demo_i (default 0)")
     r.add_argument("--json", action="store_true", help="print the result as one JSON line")
