@@ -349,3 +349,25 @@ def test_an_empty_validation_split_warns_once_and_never_prints_nan(demos, base, 
                  "--out-dir", str(tmp_path / "cl"), "--eval-episodes", "0", "--val-demos", "0", "--epochs", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("tail-train continual: spatial: no validation demos") and "\n" not in err
+
+
+def test_the_quickstarts_refine_run_replaces_its_own_first_file_and_only_that_run(tmp_path, monkeypatch):
+    from trainer import quickstart
+
+    runs = []
+
+    class Finished:  # a tail-train process that printed nothing and exited 0
+        stdout, returncode = iter(()), 0
+
+        def __init__(self, cmd, **kwargs):
+            runs.append(cmd)
+
+        def wait(self):
+            return 0
+
+    monkeypatch.setattr(quickstart.subprocess, "Popen", Finished)
+    plan = quickstart.Plan(work=tmp_path)
+    quickstart.AdapterTraining(plan).run()
+    first, refine = runs
+    assert "--force" not in first  # the first run writes into a fresh folder
+    assert refine[refine.index("--init-from") + 1] == str(plan.adapters / "spatial.safetensors") and "--force" in refine
