@@ -124,12 +124,10 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging()
-    if args.command == "inspect":
-        return cmd_inspect(args.file, args.json)
-    if args.command == "recover":
-        return cmd_recover(args.file, args.out, args.json)
-    if args.command == "video":
-        return cmd_video(args)
+    if args.command in ("inspect", "recover", "video"):
+        from sim_client.recording import file_commands
+
+        return file_commands.run(args)
     if args.command == "follow":
         return cmd_follow(args)
     if args.command == "placements":
@@ -150,71 +148,6 @@ def _main(argv: list[str] | None = None) -> int:
 
 def _setup_logging() -> None:
     tool_logger("tail-sim", prefix="tail-sim: ")  # what sim_client.episode logs to
-
-
-def _refuse(command: str, reason: str, as_json: bool) -> int:
-    """Bad input (no such file, not MCAP): one line on stderr, exit 2, as tail-demos does."""
-    print(f"tail-sim {command}: {reason}", file=sys.stderr)
-    if as_json:
-        print_json({"error": reason})
-    return EXIT_USAGE
-
-
-def cmd_inspect(path: str, as_json: bool = False) -> int:
-    """Exit 2 for input that is not an MCAP file at all (as tail-demos inspect for a non-hdf5
-    file), 1 for an MCAP file with problems (truncated, CRC, missing steps), 0 for a valid one."""
-    from sim_client.recording.mcap_inspect import format_report, inspect_mcap
-    from sim_client.recording.mcap_recover import not_mcap
-
-    if not Path(path).is_file():
-        return _refuse("inspect", f"no such file: {path}", as_json)
-    why = not_mcap(path)
-    if why:
-        return _refuse("inspect", f"{path} {why}", as_json)
-    report = inspect_mcap(path)
-    print(format_report(report), flush=True)
-    if as_json:
-        print_json(report.to_json())
-    if not report.valid:
-        print(f"tail-sim inspect: {path} is invalid: {report.errors[0]}", file=sys.stderr)
-        return 1
-    return 0
-
-
-def cmd_recover(path: str, out: str | None, as_json: bool = False) -> int:
-    from sim_client.recording.mcap_inspect import inspect_mcap
-    from sim_client.recording.mcap_recover import RecoverError, recover
-
-    src = Path(path)
-    if not src.is_file():
-        return _refuse("recover", f"no such file: {path}", as_json)
-    dst = Path(out) if out else src.with_name(src.stem + ".recovered.mcap")
-    try:
-        got = recover(src, dst)
-    except RecoverError as exc:
-        return _refuse("recover", str(exc), as_json)
-    except (OSError, ValueError) as exc:
-        return _refuse("recover", f"{path}: {exc}", as_json)
-    report = inspect_mcap(dst)
-    print(f"{dst}: {got.messages} messages on {got.channels} channels, {got.metadata} metadata record(s), "
-          f"{report.steps} complete steps" + (f"; the original stopped early: {got.cut}" if got.cut else ""))
-    if as_json:
-        print_json({"file": str(src), "recovered": str(dst), "messages": got.messages, "channels": got.channels,
-                    "metadata": got.metadata, "steps": report.steps, "cut": got.cut or None})
-    return 0
-
-
-def cmd_video(args) -> int:
-    from sim_client.recording.video import VideoError, write_video
-
-    try:
-        n = write_video(args.file, args.out, fps=args.fps, scale=args.scale)
-    except (VideoError, FileNotFoundError) as e:
-        return _refuse("video", str(e), args.json)
-    print(f"wrote {args.out}: {n} frames")
-    if args.json:
-        print_json({"file": str(args.file), "video": str(args.out), "frames": n})
-    return 0
 
 
 def cmd_follow(args) -> int:
