@@ -385,3 +385,17 @@ def test_progress_shows_the_env_build_and_the_first_attempt_before_any_result(tm
         lines[2].endswith("s; expert attempt 1 of up to 6 started")
     assert lines[3] == "tail-demos: spatial 00 task0: building its LIBERO env (cameras, to render)"
     assert "succeeded" in lines[4]  # the task's result comes after
+
+
+def test_few_demos_say_that_none_is_kept_for_validation(tmp_path, monkeypatch, capsys):
+    from sim_client.demos import cli as demos_cli
+
+    monkeypatch.setattr(demos, "generate", lambda cfg, on_update=None: [])  # no workers: the note comes first
+    args = ["generate", "--suite", "spatial", "--tasks", "0", "--out-dir", str(tmp_path)]
+    assert demos_cli.main([*args, "--demos", "2"]) == 0
+    notes = [x for x in capsys.readouterr().err.splitlines() if "validation" in x]
+    assert notes == ["tail-demos: --demos 2 keeps no validation demos (--valid defaults to demos // 5 = 0); "
+                     "pass --valid 1 or more for tail-train's validation figures"]
+    assert demos_cli.main([*args, "--demos", "2", "--valid", "0"]) == 0  # asked for: no note
+    assert demos_cli.main([*args, "--demos", "5"]) == 0
+    assert "validation" not in capsys.readouterr().err

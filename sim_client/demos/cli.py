@@ -97,6 +97,9 @@ def cmd_generate(args, argv: list[str]) -> int:
                              placement_scale=args.placement_scale if args.placements == "wide" else 0.0)
     except (SuiteError, ValueError) as err:
         return _fail(str(err))
+    if args.valid is None and cfg.valid == 0 and cfg.images and cfg.demos > 1:  # tail-train would validate on none
+        print(f"tail-demos: --demos {cfg.demos} keeps no validation demos (--valid defaults to demos // 5 = 0); "
+              "pass --valid 1 or more for tail-train's validation figures", file=sys.stderr)
     command = "tail-demos " + shlex.join(argv)
     try:
         results = generate(cfg, on_update=lambda so_far: write_reports(cfg.out, so_far, command))
