@@ -122,12 +122,14 @@ class FakeQuery:
 
 
 class ServerProcess:
-    """`tail-serve` as a child process; stop() sends SIGTERM and waits (the real shutdown path)."""
+    """`tail-serve` as a child process; stop() sends SIGTERM and waits (the real shutdown path).
+    port 0: none given (a --zenoh-config in `extra` says where it listens)."""
 
     def __init__(self, base: Path, adapters: Path, port: int, log_path: Path, extra: list[str] | None = None,
                  namespace: str = "tail", replica_id: str = ""):
         self.args = [sys.executable, "-m", "server.cli", "--base", str(base), "--adapters", str(adapters),
-                     "--port", str(port), "--namespace", namespace, "--summary-s", "5", *(extra or [])]
+                     *(["--port", str(port)] if port else []), "--namespace", namespace, "--summary-s", "5",
+                     *(extra or [])]
         if replica_id:
             self.args += ["--replica-id", replica_id]
         self.log_path = Path(log_path)

@@ -18,11 +18,13 @@ def test_a_tool_logger_switches_between_json_lines_and_its_text(capsys):
     assert capsys.readouterr().err.strip() == "tail-test: plain again"
 
 
-def test_service_and_long_job_tools_take_log_json():
+def test_service_and_long_job_tools_take_log_json(tmp_path):
     from server import cli as serve_cli
     from sim_client import cli as sim_cli
     from trainer import cli as train_cli
 
-    assert serve_cli.build_parser().parse_args(["--base", "b", "--adapters", "a", "--log-json"]).log_json
+    (tmp_path / "b").write_bytes(b"")   # tail-serve checks that --base is a file and --adapters a folder
+    assert serve_cli.build_parser().parse_args(["--base", str(tmp_path / "b"), "--adapters", str(tmp_path),
+                                                "--log-json"]).log_json
     assert sim_cli.build_parser().parse_args(["run", "--suite", "spatial", "--adapter", "x", "--log-json"]).log_json
     assert train_cli.build_parser().parse_args(["init", "--out", "b.safetensors", "--log-json"]).log_json
