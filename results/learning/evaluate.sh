@@ -2,7 +2,7 @@
 # Serve BASE with the adapters in ADAPTERS over Zenoh (tail-serve) and run the LIBERO episodes
 # through tail-sim, as a user would: held-out init states 40-49 plus sampled placements, with
 # the fast and the stock renderer; the training init states as the overfit check.
-#   [SUITE=spatial] [SEED=0] results/learning/evaluate.sh BASE ADAPTERS OUT [TASKS] [EPISODES]
+#   [SUITE=spatial] [SEED=0] [WORKERS=2] results/learning/evaluate.sh BASE ADAPTERS OUT [TASKS] [EPISODES]
 # (the adapter asked for is the suite's: ADAPTERS/<suite>.safetensors)
 set -euo pipefail
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
@@ -15,7 +15,7 @@ trap 'kill -TERM $SERVE; wait $SERVE || true' EXIT
 run() {  # name, extra tail-sim arguments...
   local name=$1; shift
   .venv/bin/tail-sim run --suite "$SUITE" --tasks "$TASKS" --adapter "$SUITE" --namespace "$NS" \
-    --connect "tcp/127.0.0.1:$PORT" --server-wait 60 --workers 2 --mcap-dir "$OUT/$name" \
+    --connect "tcp/127.0.0.1:$PORT" --server-wait 120 --workers "${WORKERS:-2}" --mcap-dir "$OUT/$name" \
     --summary "$OUT/$name.json" "$@" > "$OUT/$name.txt" 2> "$OUT/$name.log" || true
   cat "$OUT/$name.txt"
 }
