@@ -86,7 +86,9 @@ class PolicyConfig:
             problems.append(f"vision_pool must be 'cls', 'cls+keypoints' or 'tokens', got {self.vision_pool!r}")
         if self.keypoint_source not in ("tokens", "stem"):
             problems.append(f"keypoint_source must be 'tokens' or 'stem', got {self.keypoint_source!r}")
-        elif self.keypoint_source == "stem" and (self.vision_stem != "conv" or self.patch_size < 16):
+        elif (self.keypoint_source == "stem" and self.vision_pool == "cls+keypoints"
+              and (self.vision_stem != "conv" or self.patch_size < 16)):
+            # (only read with keypoints pooled: a "cls" override of the small preset leaves it unused)
             problems.append("keypoint_source 'stem' needs vision_stem 'conv' with patch_size >= 16")
         if self.state_inputs not in ("all", "gripper"):
             problems.append(f"state_inputs must be 'all' or 'gripper', got {self.state_inputs!r}")

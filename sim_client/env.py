@@ -43,6 +43,7 @@ LAYOUT_SEED_BASE = 7919  # fixture-layout seed = base + init index (see reset_to
 PLACEMENT_SEED_BASE = 1_000_003  # sampled placements: numpy seed = base + placement seed
 CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
+MAX_LAYOUT_DRAWS = 20  # wide placements: draws per seed until no object was thrown from its region
 
 
 class EnvError(ValueError):
@@ -78,6 +79,7 @@ class TaskEnv:
         if self.fast_render:
             self._renderer = self._attach_fast_renderer()
         self.steps = 0
+        self.layout_draws = 0  # draws the last wide reset_sampled needed (sim_client.placements.displaced)
 
     # -- construction -------------------------------------------------------------------
     def _make_libero_env(self, with_renderer: bool):
@@ -133,23 +135,36 @@ class TaskEnv:
 
         scale > 1: every movable object's region widened about its centre by that factor
         (sim_client.placements.widen; the sampler's own collision checks still apply)."""
-        from sim_client.placements import widen
+        from sim_client.placements import displaced, widen
 
         if seed < 0:
             raise EnvError(f"placement seed must be >= 0, got {seed}")
         if not 1.0 <= scale <= 10.0:
             raise EnvError(f"placement scale must be in 1-10, got {scale}")
-        saved = np.random.get_state()
-        try:
-            np.random.seed((PLACEMENT_SEED_BASE + int(seed)) % 2**32)
-            with contextlib.redirect_stdout(io.StringIO()), widen(self.libero_env, scale):
-                raw = self._env.reset()
-        finally:
-            np.random.set_state(saved)
-        for robot in self.libero_env.robots:
-            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-        for _ in range(SETTLE_STEPS):
-            raw, _, _, _ = self._env.step(SETTLE_ACTION)
+        # The sampler's collision check takes every object as a 2.5 cm disc; the benchmark's
+        # regions lie far enough apart for that not to matter, widened ones do not (a bowl drawn
+        # against the ramekin was thrown 13 cm when the contacts resolved). So a wide layout whose
+        # objects did not stay where they were drawn is drawn again, from the next stream of
+        # the same seed: still a pure function of (seed, scale).
+        for draw in range(MAX_LAYOUT_DRAWS if scale > 1.0 else 1):
+            saved = np.random.get_state()
+            try:
+                np.random.seed((PLACEMENT_SEED_BASE + int(seed)) % 2**32 if draw == 0
+                               else [(PLACEMENT_SEED_BASE + int(seed)) % 2**32, draw])
+                with contextlib.redirect_stdout(io.StringIO()), widen(self.libero_env, scale) as regions:
+                    raw = self._env.reset()
+            finally:
+                np.random.set_state(saved)
+            for robot in self.libero_env.robots:
+                robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+            for _ in range(SETTLE_STEPS):
+                raw, _, _, _ = self._env.step(SETTLE_ACTION)
+            self.layout_draws = draw + 1
+            if not displaced(self.libero_env, regions):
+                break
+        else:
+            raise EnvError(f"placement seed {seed} x{scale:g}: no layout in {MAX_LAYOUT_DRAWS} draws kept "
+                           f"its objects where they were drawn")
         self.steps = 0
         return self._observation(raw)
 

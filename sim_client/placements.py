@@ -13,6 +13,11 @@ narrower than the objects' radii, and with `ensure_object_boundary_in_range` the
 uniform between (lo + r, hi - r) in whichever order they fall. A widened interval is clipped
 so that the object stays on the table (its centre at least its radius inside the edge);
 `clipped` in the report names the objects where that happened.
+
+The sampler's collision check takes every object as a disc of its `horizontal_radius`
+(2.5 cm for the spatial suite's bowls, whose rims are wider); in widened regions two objects
+can be drawn into each other and thrown apart when the contacts resolve. `displaced` finds
+such layouts after the reset's settling, and TaskEnv.reset_sampled draws again.
 """
 from __future__ import annotations
 
@@ -104,6 +109,26 @@ def widened_regions(libero_env, scale: float) -> list[Region]:
             default.append((lo, hi))
         regions.append(Region(obj.name, out[0], out[1], default[0], default[1], clipped))
     return regions
+
+
+DISPLACED_TOLERANCE_M = 0.01
+
+
+def displaced(libero_env, regions: list[Region], tolerance: float = DISPLACED_TOLERANCE_M) -> list[str]:
+    """Objects that, after the reset's settling, lie farther than `tolerance` outside the
+    interval they were drawn from: thrown by an overlap the sampler's disc check missed."""
+    out = []
+    samplers = {s.mujoco_objects[0].name: s for s in libero_env.placement_initializer.samplers.values()
+                if _is_movable(libero_env, s)}
+    for r in regions:
+        body = libero_env.obj_body_id.get(r.object)
+        if body is None:
+            continue
+        ref = np.asarray(samplers[r.object].reference_pos, dtype=float)[:2]
+        xy = np.asarray(libero_env.sim.data.body_xpos[body][:2]) - ref
+        if not (r.x[0] - tolerance <= xy[0] <= r.x[1] + tolerance and r.y[0] - tolerance <= xy[1] <= r.y[1] + tolerance):
+            out.append(r.object)
+    return out
 
 
 @contextlib.contextmanager

@@ -94,3 +94,27 @@ def test_wide_layouts_are_seeded_on_the_table_and_wider(env):
     assert (np.abs(wide) < [0.5, 0.6]).all()  # on the table
     assert np.ptp(wide, axis=0).max() > np.ptp(default, axis=0).max()
     assert np.ptp(default[:, 0]) <= r.default_x[1] - r.default_x[0] + 0.005
+
+
+def test_a_draw_that_throws_an_object_is_drawn_again(monkeypatch):
+    """Spatial task 0, wide: the first draw of this seed puts the target bowl against the ramekin,
+    the contacts throw it out of its region; the reset draws again and every object stays put."""
+    import sim_client.env as env_module
+    from sim_client.env import EnvError, TaskEnv
+    from sim_client.placements import displaced
+    from sim_client.suites import get_suite
+
+    e = TaskEnv(get_suite("spatial").tasks[0], cameras=False)
+    try:
+        seed = 3_000_000_001  # a demonstration seed whose first wide draw was thrown (measured)
+        e.reset_sampled(seed, 2.0)
+        assert e.layout_draws == 2
+        assert displaced(e.libero_env, widened_regions(e.libero_env, 2.0)) == []
+        first = np.array(e.sim.data.body_xpos[e.libero_env.obj_body_id["akita_black_bowl_1"]])
+        e.reset_sampled(seed, 2.0)
+        np.testing.assert_array_equal(first, e.sim.data.body_xpos[e.libero_env.obj_body_id["akita_black_bowl_1"]])
+        monkeypatch.setattr(env_module, "MAX_LAYOUT_DRAWS", 1)
+        with pytest.raises(EnvError, match="no layout in 1 draws"):
+            e.reset_sampled(seed, 2.0)
+    finally:
+        e.close()

@@ -5,6 +5,7 @@
   tail-train adapt     --base runs/base/base.safetensors --suite spatial --method lora --data DEMOS --out-dir adapters/
   tail-train continual --suites spatial,goal --methods lora,fft --data DEMOS --out-dir runs/cl --base runs/base/base.safetensors
   tail-train plot-actions --base B --adapter adapters/spatial.safetensors --demos FILE.hdf5 --demo 45 --out-dir plots/
+  tail-train probe-layout --base B --data data/wide --suite spatial --tasks 0,1
 
 Data parallel: torchrun --nproc_per_node=2 -m trainer <subcommand> ... (gloo on CPU, NCCL on GPU).
 """
@@ -115,6 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", type=int, default=0, help="demo number (the i of data/demo_i; default 0)")
     p.add_argument("--out-dir", required=True, help="folder for actions_{translation,rotation,gripper}.png and actions.json")
 
+    p = command("probe-layout", "can the base's image features tell where each task's target object starts?")
+    p.add_argument("--base", required=True, help="the base (base.safetensors)")
+    p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5 (wide placements vary most)")
+    p.add_argument("--suite", required=True, help="the suite of the demonstrations")
+    p.add_argument("--tasks", default=None, help="task indices (default: every file's)")
+
     p = command("continual", "the curriculum: sequential suites, evaluation, FWT/BWT, report")
     p.add_argument("--suites", required=True, help="comma-separated, in curriculum order")
     p.add_argument("--methods", required=True, help="comma-separated methods")
@@ -186,6 +193,15 @@ def _run(args) -> int:
         print(f"mean |error| {res['mean_abs_error']}; wrote {', '.join(res['plots'])}")
         if args.json:
             print_json({"artefact": res["plots"], "mean_abs_error": res["mean_abs_error"]})
+        return 0
+    if args.cmd == "probe-layout":
+        from sim_client.suites import parse_task_list
+        from trainer.layout_probe import format_table, probe
+        tasks = parse_task_list(args.suite, args.tasks) if args.tasks else None
+        report = probe(args.base, args.data, args.suite, tasks, say=lambda line: print(line, file=sys.stderr, flush=True))
+        print(format_table(report))
+        if args.json:
+            print_json(report)
         return 0
     _check(args)
     if args.threads is not None:
