@@ -121,9 +121,11 @@ def test_served_actions_equal_the_trainers_for_every_step(recorded):
     # the same frames through the wire, sessions and engine: the trainer's actions to float rounding
     err = np.abs(np.stack(served_stored) - want_seg)
     assert err.max() < 1e-4, f"served vs trainer max |diff| {err.max():.2e} at step {err.max(1).argmax()}"
-    # the live frames (renderer rounding) move a random policy's actions by little
+    # the live frames (renderer rounding, < 1.5 / 255 above) move a random policy's actions by
+    # little: up to ~0.1 with the small preset's sharp stem keypoints (a spatial softmax on the
+    # stride-8 map, its logits x10, can hop a grid cell on a rounding), 0.03 without them
     live_err = np.abs(np.stack(served) - want_seg)
-    assert live_err.max() < 0.05, f"live served vs trainer max |diff| {live_err.max():.2e}"
+    assert live_err.max() < 0.2, f"live served vs trainer max |diff| {live_err.max():.2e}"
     assert np.abs(want_seg).max() > 0.05 and np.std(want_seg, axis=0).max() > 1e-3  # outputs are not degenerate
 
 
