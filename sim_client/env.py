@@ -103,10 +103,11 @@ class TaskEnv:
 
     def _attach_fast_renderer(self):
         try:
-            from sim_client.render import fast_render
+            from sim_client.render.fast_render import FastRenderer
         except ImportError:
             raise EnvError("fast_render requested but sim_client.render.fast_render is not available") from None
-        return fast_render.attach(self)
+        # The robosuite env, not its MjSim: a hard reset swaps the MjSim, the env stays.
+        return FastRenderer(self.libero_env, camera_names=CAMERA_NAMES, size=self.camera_size)
 
     # -- privileged access (expert, renderers) ---------------------------------------------
     @property

@@ -28,6 +28,7 @@ from sim_client.events import EventTracker
 from sim_client.recording.mcap_log import EpisodeRecorder
 
 log = logging.getLogger("tail-sim")
+EVALUATED = ("success", "policy_failure")  # every other status means "not a policy result"
 
 # PolicyError codes worth retrying: nobody answered, or the replica is busy or draining.
 RETRYABLE_CODES = ("timeout", "no_replica", "overloaded", "shutting_down")

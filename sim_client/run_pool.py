@@ -26,8 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from policy.progress import Progress
-from sim_client.episode import EpisodeReport, RetryConfig
-from sim_client.run_summary import EVALUATED
+from sim_client.episode import EVALUATED, EpisodeReport, RetryConfig
 from sim_client.worker_pool import Worker, WorkerPool
 
 RESULT_PREFIX = "@@tail-sim "  # marks a worker's protocol lines among library chatter

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from sim_client.episode import EpisodeReport, percentiles
+from sim_client.episode import EVALUATED, EpisodeReport, percentiles
 from sim_client.stats import format_rate, rate_record
 
 if TYPE_CHECKING:
     from sim_client.run_pool import EpisodeJob, RunConfig
-
-EVALUATED = ("success", "policy_failure")  # every other status means "not a policy result"
 
 
 def _aggregate(reports: list[EpisodeReport]) -> dict[str, Any]:

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_client.render.fast_render import FastRenderConfig, FastRenderer, attach, frustum_visible
+from sim_client.render.fast_render import FastRenderConfig, FastRenderer, frustum_visible
 from sim_client.render.mesh_simplify import (MeshData, SimplifyConfig, cached_simplify, crease_normals, simplify_mesh,
                                       target_faces)
 
@@ -160,11 +160,11 @@ def test_fast_views_match_stock_on_real_states(libero_env, render_cache):
 
 
 @pytest.mark.slow
-def test_attach_hook_for_taskenv(libero_env, render_cache, monkeypatch):
+def test_taskenv_fast_renderer(libero_env, render_cache, monkeypatch):
     env = libero_env
     monkeypatch.setenv("TAIL_RENDER_CACHE", str(render_cache))  # keep the test out of ~/.cache
     env.reset(1)
-    renderer = attach(env)
+    renderer = env._attach_fast_renderer()  # what TaskEnv(fast_render=True) renders with
     try:
         views = renderer.render_views()
         assert views.shape == (2, env.camera_size, env.camera_size, 3) and views.dtype == np.uint8

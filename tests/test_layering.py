@@ -1,6 +1,7 @@
 """The packages' layering (docs/INTERFACES.md, "Layering"), checked on every import statement:
 policy <- adapters <- {server, trainer, sim_client}; sim_client reaches the server only
-through its client side; trainer uses sim_client for evaluation; bench sits on top."""
+through its client side; trainer uses sim_client for evaluation; bench sits on top. And no
+two project modules import each other, directly or through others, even lazily."""
 from __future__ import annotations
 
 import ast
@@ -21,11 +22,15 @@ ALLOWED = {
 
 
 def _imports(path: Path):
+    """Every module name an import statement in `path` names, lazy ones inside functions and
+    TYPE_CHECKING ones included: `from a import b` names a.b (a submodule or a name in a)."""
+    here = path.relative_to(ROOT).parent.parts  # the package a relative import starts from
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            yield node.module
+        elif isinstance(node, ast.ImportFrom):
+            base = [*here[:len(here) - node.level + 1], node.module] if node.level else [node.module]
+            yield from (".".join(filter(None, [*base, a.name])) for a in node.names)
 
 
 def _allowed(package: str, module: str) -> bool:
@@ -46,3 +51,47 @@ def test_the_rule_is_checked_on_something():
     assert sum(1 for p in PACKAGES for _ in (ROOT / p).rglob("*.py")) > 60
     assert not _allowed("policy", "adapters.bottleneck") and not _allowed("sim_client", "server.engine")
     assert _allowed("sim_client", "server.client") and _allowed("trainer", "sim_client.env")
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports (a name resolves to its longest prefix that is one)."""
+    files = {}
+    for path in (p for package in PACKAGES for p in (ROOT / package).rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+
+    def resolve(name: str) -> str:
+        while name and name not in files:
+            name = name.rpartition(".")[0]
+        return name
+
+    return {m: {r for r in map(resolve, _imports(path)) if r and r != m} for m, path in files.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The groups of modules that import each other, directly or through others."""
+    def reachable(start):
+        seen, todo = set(), [start]
+        while todo:
+            for n in graph.get(todo.pop(), set()) - seen:
+                seen.add(n)
+                todo.append(n)
+        return seen
+
+    reach = {m: reachable(m) for m in graph}
+    groups = {frozenset({m, *(n for n in reach[m] if m in reach[n])}) for m in graph}
+    return sorted(sorted(g) for g in groups if len(g) > 1)
+
+
+def test_no_two_project_modules_import_each_other():
+    graph = _module_graph()
+    bad = [f"{a} imports {b}" for group in _cycles(graph) for a in group for b in sorted(graph[a] & set(group))]
+    assert not bad, "import cycle:\n" + "\n".join(bad)
+
+
+def test_the_cycle_check_sees_lazy_imports_and_finds_cycles():
+    graph = _module_graph()
+    assert "sim_client.run_pool" in graph["sim_client.run_summary"]    # under TYPE_CHECKING
+    assert "sim_client.render.fast_render" in graph["sim_client.env"]  # inside a method
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []

@@ -331,13 +331,5 @@ class FastRenderer:
             pass
 
 
-def attach(task_env) -> FastRenderer:
-    """TaskEnv(fast_render=True) calls this: a FastRenderer on the env's sim."""
-    from sim_client.env import CAMERA_NAMES
-
-    # The robosuite env, not its MjSim: a hard reset swaps the MjSim, the env stays.
-    return FastRenderer(task_env.libero_env, camera_names=CAMERA_NAMES, size=task_env.camera_size)
-
-
-__all__ = ["DEFAULT_CAMERAS", "FastRenderConfig", "FastRenderer", "SimplifyConfig", "attach", "frustum_visible",
+__all__ = ["DEFAULT_CAMERAS", "FastRenderConfig", "FastRenderer", "SimplifyConfig", "frustum_visible",
            "physics_of"]
