@@ -36,3 +36,39 @@ def latency_histogram(path: str | Path, latencies_ms: list[float], what: str) ->
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def capacity_plot(path: str | Path, result: dict) -> None:
+    """p99 latency against robot count (tail-bench serve --capacity), the 50 ms bound and
+    robots_at_rate marked; levels that broke the rule drawn hollow."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted((int(n), r) for n, r in result["levels"].items())
+    if not rows:
+        raise ValueError("no levels to plot")
+    fig, ax = plt.subplots(figsize=(8, 4))
+    xs = [n for n, _ in rows]
+    ax.plot(xs, [r["p99_ms"] for _, r in rows], color="#4c72b0", lw=1)
+    for n, r in rows:
+        ax.scatter([n], [r["p99_ms"]], s=30, color="#4c72b0", facecolors="#4c72b0" if r["held"] else "none", zorder=3)
+    bound = float(result["rule"]["p99_ms"].split()[-1])
+    ax.axhline(bound, color="black", ls="--", lw=1)
+    ax.text(xs[0], bound, f" p99 bound {bound:g} ms", va="bottom", fontsize=8)
+    if result.get("robots_at_rate"):
+        ax.axvline(result["robots_at_rate"], color="#55a868", lw=1)
+        ax.text(result["robots_at_rate"], 0.98, f" robots_at_rate {result['robots_at_rate']}",
+                transform=ax.get_xaxis_transform(), va="top", fontsize=8)
+    ax.set_yscale("log")
+    ax.set_xlabel(f"robots, each stepping at {result['rate_hz']:g} Hz (open loop)")
+    ax.set_ylabel("p99 per reply (ms, from when due)")
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    ax.set_title(f"tail-serve capacity, {result['preset']} preset, {result['dtype']}, {result['adapters']} adapters "
+                 f"(Zipf {result['zipf_s']:g}); hollow: broke p99/failed/on-time\n{when}, load "
+                 f"{result.get('load_avg_after', float('nan'))} on {result['cpu_count']} cores", fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -19,6 +19,8 @@ served ratio.
     tail-bench serve --preset small --only latency --histogram latency.png
     tail-bench serve --preset paper --dtype bfloat16 --only latency --json
     tail-bench serve --scale --preset small --json        (1,000 adapter files: bench/serve_scale.py)
+    tail-bench serve --capacity --preset small --json     (robots at 10 Hz, open loop: bench/capacity.py)
+    tail-bench serve --capacity --rate 20 --robots 4,8,16 --plot capacity.png
 """
 from __future__ import annotations
 
@@ -405,6 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the server's --max-adapter-mb (resident adapters, and the engine's pool)")
     scale.add_argument("--zipf-adapters", type=int, default=200, help="adapters the Zipf clients draw from")
     scale.add_argument("--sessions", type=int, default=10000, help="distinct sessions before RSS is read")
+    from bench.capacity import add_arguments
+
+    add_arguments(p)
     return p
 
 
@@ -422,8 +427,19 @@ def main(argv: list[str] | None = None) -> int:
         print("tail-bench serve --scale: needs --files >= 300, --zipf-adapters <= files - 200, --max-adapters >= 1",
               file=sys.stderr)
         return 2
+    if args.capacity:
+        from bench.capacity import check_arguments
+
+        problem = check_arguments(args)
+        if problem:
+            print(f"tail-bench serve --capacity: {problem}", file=sys.stderr)
+            return 2
     try:
-        if args.scale:
+        if args.capacity:
+            from bench.capacity import run as run_capacity
+
+            result = in_work_dir(args, run_capacity)
+        elif args.scale:
             from bench.serve_scale import run as run_scale
 
             result = in_work_dir(args, run_scale)
