@@ -51,7 +51,10 @@ def _child(args) -> dict:
     torch.manual_seed(0)
     spec = parse_method(args.child)
     model = TAILPolicy(preset(args.preset))
-    info, dcfg = DistInfo(), DataConfig()
+    device = torch.device(args.device)
+    model.to(device)
+    info, dcfg = DistInfo(device=device), DataConfig()
+    cuda = device.type == "cuda"
     segments = args.path == "segments"
     with tempfile.TemporaryDirectory() as tmp:
         shape = dict(n_tasks=2, n_demos=6, steps=48) if segments else dict(n_tasks=2, n_demos=3, steps=24)
@@ -79,9 +82,13 @@ def _child(args) -> dict:
         model.train()
         for j in range(args.warmup):
             loop.train_step(raws[j], 0, j, cfg.batch_size, 0)
+        if cuda:   # kernels run asynchronously: time what they did, not what was queued
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
         for j in range(args.warmup, args.warmup + args.steps):
             loop.train_step(raws[j], 0, j, cfg.batch_size, 0)
+        if cuda:
+            torch.cuda.synchronize()
         seconds = time.perf_counter() - t0
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     timed = raws[args.warmup:]
@@ -92,6 +99,7 @@ def _child(args) -> dict:
             "supervised_steps_per_s": round(targets / seconds, 2), "demo_steps_per_s": round(demo_steps / seconds, 2),
             "frames_per_s": round(frames / seconds, 1),
             "step_s": round(seconds / args.steps, 4), "peak_rss_mib": round(peak_kib / 1024, 1),
+            "device": str(device), **({"peak_cuda_mib": round(torch.cuda.max_memory_allocated() / 2**20, 1)} if cuda else {}),
             "trainable_params": sum(p.numel() for p in learner.params),
             "total_params": sum(p.numel() for p in model.parameters()) + (
                 sum(p.numel() for p in learner.aset.parameters()) if learner.aset is not None else 0)}
@@ -110,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=None, help="torch threads per run (default: all cores)")
     ap.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto",
                     help="as tail-train's --precision: auto = bf16 for wide models on a GPU, fp32 for small")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                    help="where to train (cuda: peak GPU memory is reported as peak_cuda_mib)")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--path", default="windows", help=argparse.SUPPRESS)
@@ -146,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in methods:
             cmd = [sys.executable, "-m", "bench.train", "--child", m, "--path", path, "--preset", args.preset,
                    "--batch-size", str(batch), "--steps", str(args.steps), "--warmup", str(args.warmup),
-                   "--threads", str(args.threads), "--precision", args.precision]
+                   "--threads", str(args.threads), "--precision", args.precision, "--device", args.device]
             res = subprocess.run(cmd, capture_output=True, text=True, cwd=str(Path(__file__).resolve().parent.parent))
             if res.returncode != 0:
                 reason = (res.stderr.strip().splitlines() or ["no output"])[-1]
@@ -164,12 +174,15 @@ def main(argv: list[str] | None = None) -> int:
             r["throughput_vs_fft"] = round(r["demo_steps_per_s"] / fft["demo_steps_per_s"], 3)
             r["memory_vs_fft"] = round(r["peak_rss_mib"] / fft["peak_rss_mib"], 3)
             r["memory_saving_vs_fft_pct"] = round(100 * (1 - r["memory_vs_fft"]), 1)
+            if "peak_cuda_mib" in r and fft.get("peak_cuda_mib"):
+                r["cuda_memory_vs_fft"] = round(r["peak_cuda_mib"] / fft["peak_cuda_mib"], 3)
+                r["cuda_memory_saving_vs_fft_pct"] = round(100 * (1 - r["cuda_memory_vs_fft"]), 1)
     by = {(r["method"], r["path"]): r for r in rows}
     speedup = {m: round(by[(m, "segments")]["demo_steps_per_s"] / by[(m, "windows")]["demo_steps_per_s"], 2)
                for m in methods if (m, "segments") in by and (m, "windows") in by}
     out = {"benchmark": "train", "preset": args.preset, "batch_size": args.batch_size, "window": 8,
            "steps": args.steps, "warmup": args.warmup, "threads": args.threads, "cpu": cpu_model(),
-           "precision": args.precision,
+           "precision": args.precision, "device": args.device,
            "baseline": "fft", "paths": paths, "segments_vs_windows_demo_steps": speedup, "methods": rows}
     if not args.json:
         print(f"{'method':>24} {'path':>8} {'demo steps/s':>12} {'supervised/s':>12} {'x FFT':>7} {'peak MiB':>9} {'x FFT':>7}")
