@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "train": "training samples/s and peak memory per method",
     "fuzz": "hostile requests against tail-serve: answered, error codes, crashes, RSS",
     "overfit": "one task's adapter, closed loop from its own demonstrations' init states",
+    "gpu": "the CUDA figures in one JSON (scripts/gpu-check.sh); refuses without CUDA",
 }
 
 
