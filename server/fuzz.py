@@ -21,7 +21,7 @@ from typing import Iterator
 import numpy as np
 
 from server.protocol import (MAX_HEADER_BYTES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, ActReply, ActRequest,
-                             ErrorReply, ProtocolError, decode, encode)
+                             ErrorReply, ProtocolError, decode)
 
 _PREFIX = struct.Struct("<4sHI")
 
@@ -260,7 +260,3 @@ def probe_request(image_size: int = 128, adapter_id: str = "base", session_id: s
     images = rng.integers(0, 256, (2, image_size, image_size, 3), dtype=np.uint8)
     return ActRequest(adapter_id, session_id, 0, images, rng.standard_normal(9).astype(np.float32),
                       "pick up the bowl", reset=True)
-
-
-def probe_bytes(image_size: int = 128, adapter_id: str = "base") -> bytes:
-    return encode(probe_request(image_size, adapter_id))

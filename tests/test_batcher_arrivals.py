@@ -6,7 +6,7 @@ import numpy as np
 
 from server.batcher import Arrivals, Batcher
 from server.protocol import ActRequest, ErrorReply, decode, encode
-from server.testkit import FakeQuery
+from tests.server_fixtures import FakeQuery
 
 
 class _Channel:

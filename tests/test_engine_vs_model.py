@@ -29,7 +29,8 @@ from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from server.sessions import SessionTable
 from server.store import BASE_ID, AdapterStore, safetensors_loader
 from policy.files import atomic_copy
-from server.testkit import FakeQuery, make_adapter, make_base, observation
+from server.testkit import make_adapter, make_base, observation
+from tests.server_fixtures import FakeQuery
 from sim_client.episode import LocalPolicy
 
 TOL = 1e-5        # float32: server path vs plain model

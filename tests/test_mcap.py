@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from sim_client import cli
 from sim_client.recording.mcap_inspect import inspect_mcap
 from sim_client.recording.mcap_log import (CALIBRATION_TOPICS, CAMERA_TOPICS, END_METADATA, EVENTS_TOPIC, LOG_TOPIC,
-                                 PER_STEP_TOPICS, REQUIRED_TOPICS, RESULT_TOPIC, TF_TOPIC, EpisodeInfo,
+                                 PER_STEP_TOPICS, RESULT_TOPIC, TF_TOPIC, EpisodeInfo,
                                  EpisodeRecorder, MessageDecoder, decode_image)
 from sim_client.recording.video import read_frames, write_video
 
@@ -259,10 +259,6 @@ def test_video_json_names_the_file_and_its_frames(tmp_path, capsys):
         "file": str(path), "video": str(tmp_path / "ep.gif"), "frames": 2}
     assert cli.main(["video", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "x.gif"), "--json"]) == 2
     assert "error" in json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-
-
-def test_required_topics_constant_matches_recorder():
-    assert set(REQUIRED_TOPICS) == set(PER_STEP_TOPICS) | {RESULT_TOPIC, LOG_TOPIC}
 
 
 def test_mp4_when_a_writer_is_installed(tmp_path):

@@ -12,7 +12,8 @@ import pytest
 from server.client import PolicyError
 from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from policy.files import atomic_copy
-from server.testkit import make_adapter, make_base, request, served_folder
+from server.testkit import make_adapter, make_base
+from tests.server_fixtures import request, served_folder
 
 pytestmark = pytest.mark.slow
 

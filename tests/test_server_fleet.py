@@ -24,7 +24,8 @@ from server.engine import Engine
 from server.protocol import ActReply, ErrorReply, decode, encode
 from server.sessions import SessionTable
 from server.store import AdapterStore, safetensors_indexer, safetensors_loader
-from server.testkit import FakeQuery, make_adapter_files, make_base, request, served_folder
+from server.testkit import make_adapter_files, make_base
+from tests.server_fixtures import FakeQuery, request, served_folder
 from server.waiting import WaitRoom
 from server.zenoh_config import free_port
 

@@ -20,7 +20,8 @@ from server.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from server.sessions import Frame, SessionTable
 from server.store import AdapterRejected, AdapterStore, safetensors_loader
 from policy.files import atomic_copy
-from server.testkit import FakeQuery, make_adapter, make_base, request
+from server.testkit import make_adapter, make_base
+from tests.server_fixtures import FakeQuery, request
 
 REPO = Path(__file__).resolve().parent.parent
 

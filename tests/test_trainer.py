@@ -180,7 +180,7 @@ def test_replay_checks_compare_backward_evaluations_with_the_kept_ones():
 
 # -- methods -----------------------------------------------------------------------------------
 def test_method_names():
-    assert parse_method("LoRA+prefix").name == "lora+prefix" and parse_method("lora").is_tail
+    assert parse_method("LoRA+prefix").name == "lora+prefix"
     assert parse_method("fpf").uses_adapter and not parse_method("fft").uses_adapter
     for bad in ("lora+lora", "dora", ""):
         with pytest.raises(MethodError):

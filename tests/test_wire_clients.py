@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from server.testkit import make_adapter, make_base, served_folder
+from server.testkit import make_adapter, make_base
+from tests.server_fixtures import served_folder
 from server.zenoh_config import loopback
 
 pytestmark = pytest.mark.slow

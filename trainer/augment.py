@@ -43,10 +43,6 @@ def _uniform(n: int, lo: float, hi: float, g: torch.Generator) -> torch.Tensor:
     return lo + (hi - lo) * torch.rand(n, generator=g)
 
 
-def _gray(x: torch.Tensor) -> torch.Tensor:
-    return (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]).unsqueeze(1)
-
-
 # Hue: rotation of the chroma plane in YIQ space. It is the linear counterpart of the
 # HSV hue shift torchvision uses, and ~30x cheaper on CPU (one 3x3 matrix per image).
 _RGB_TO_YIQ = torch.tensor([[0.299, 0.587, 0.114],

@@ -171,20 +171,3 @@ class Evaluator:
             log.close()
         self.pool, self.logs = None, []
 
-
-def match_tasks(suite: str, instructions: list[str], indices: list[int]) -> list[int]:
-    """Suite task index of each demonstration file (its own tail_task_index, else by instruction)."""
-    from sim_client.suites import get_suite
-
-    s = get_suite(suite)
-    norm = lambda x: " ".join(x.lower().replace(",", " ").split())  # noqa: E731
-    by_text = {norm(t.language): t.index for t in s.tasks}
-    out = []
-    for text, idx in zip(instructions, indices):
-        if 0 <= idx < len(s.tasks):
-            out.append(idx)
-        elif norm(text) in by_text:
-            out.append(by_text[norm(text)])
-        else:
-            raise EvalError(f"no task of suite {suite!r} has the instruction {text!r}")
-    return out

@@ -41,10 +41,6 @@ class MethodSpec:
     def uses_adapter(self) -> bool:  # TAIL kinds and FPF: an adapter file per suite
         return self.name not in WHOLE_MODEL
 
-    @property
-    def is_tail(self) -> bool:
-        return self.name not in BASELINES
-
     def adapter_config(self) -> AdapterConfig:
         return AdapterConfig.from_method(self.name)
 

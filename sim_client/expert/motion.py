@@ -14,7 +14,6 @@ import numpy as np
 
 from sim_client.env import TaskEnv
 
-POS_SCALE = 0.05   # metres per unit action (robosuite OSC_POSE default output_max)
 ROT_SCALE = 0.5    # radians per unit action
 OPEN, CLOSE = -1.0, 1.0
 STALL_STEPS, STALL_DIST = 8, 0.003  # move_to gives up when the hand moved < 3 mm in 8 steps

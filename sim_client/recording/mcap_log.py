@@ -44,7 +44,6 @@ from PIL import Image
 from policy.command_line import package_version
 from sim_client.recording import mcap_scene
 
-IMAGE_SCHEMA_NAME = "foxglove.CompressedImage"
 CAMERA_TOPICS = ("/observation/images/agentview", "/observation/images/eye_in_hand")
 CAMERA_FRAMES = ("agentview", "eye_in_hand")
 CALIBRATION_TOPICS = tuple(f"{t}/calibration" for t in CAMERA_TOPICS)
@@ -60,7 +59,6 @@ TIMING_TOPIC = "/policy/timing"
 RESULT_TOPIC = "/episode/result"
 EVENTS_TOPIC = "/episode/events"
 PER_STEP_TOPICS = (*CAMERA_TOPICS, STATE_TOPIC, ACTION_TOPIC, TIMING_TOPIC)
-REQUIRED_TOPICS = (*PER_STEP_TOPICS, RESULT_TOPIC, LOG_TOPIC)
 START_METADATA = "tail.episode_start"
 END_METADATA = "tail.episode"
 # robosuite / LIBERO run the controller at 20 Hz.

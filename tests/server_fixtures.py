@@ -1,0 +1,80 @@
+"""tail-serve for in-process and end-to-end server tests: a stand-in for zenoh.Query, a
+random request, and a served folder with a client that has seen the replica come up (the
+files and the process come from server.testkit, which the bench shares)."""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from server.client import PolicyClient, PolicyError
+from server.protocol import ActRequest
+from server.testkit import ServerProcess, observation
+from server.zenoh_config import client_settings, free_port, loopback
+
+
+def request(adapter_id: str, session_id: str, step: int, rng: np.random.Generator, image_size: int = 128,
+            instruction: str = "pick up the bowl") -> ActRequest:
+    images, state = observation(rng, image_size)
+    return ActRequest(adapter_id, session_id, step, images, state, instruction, client_time_ns=time.time_ns())
+
+
+class FakeQuery:
+    """Stands in for zenoh.Query in in-process tests: carries a payload, keeps the one reply
+    (and the encoding it was sent with)."""
+    key_expr = "tail/act"
+
+    def __init__(self, data: bytes = b""):
+        self._request = bytes(data)
+        self.payload = self  # zenoh's query.payload.to_bytes()
+        self.data: bytes | None = None
+        self.encoding: str | None = None
+
+    def to_bytes(self) -> bytes:
+        return self._request
+
+    def reply(self, key_expr, data: bytes, encoding=None) -> None:
+        assert self.data is None, "two replies to one query"
+        self.data, self.encoding = bytes(data), None if encoding is None else str(encoding)
+
+    def drop(self) -> None:
+        pass
+
+
+class ServerDidNotStart(RuntimeError):
+    """tail-serve did not answer in time; the message ends with its log."""
+
+
+@dataclass
+class ServedFolder:
+    proc: ServerProcess
+    client: PolicyClient          # has seen the replica come up
+    port: int
+    events: list[dict] = field(default_factory=list)   # every <ns>/events sample, in order
+
+
+@contextmanager
+def served_folder(base: Path, folder: Path, log_path: Path, *, extra: list[str] | None = None,
+                  replica_id: str = "", wait_s: float = 60.0) -> Iterator[ServedFolder]:
+    """tail-serve on `folder` at a free loopback port, with a client subscribed to its events
+    once it answers; on exit the client closes and the server is stopped (SIGTERM) unless the
+    caller stopped it already (to check its exit code)."""
+    port = free_port()
+    proc = ServerProcess(base, folder, port, log_path, extra=extra, replica_id=replica_id).start()
+    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
+    served = ServedFolder(proc, client, port)
+    sub = client.subscribe_events(served.events.append)
+    try:
+        try:
+            client.wait_for_replicas(timeout_s=wait_s)
+        except PolicyError:
+            raise ServerDidNotStart("server did not come up: " + proc.log()[-3000:]) from None
+        yield served
+    finally:
+        sub.undeclare()
+        client.close()
+        proc.stop()
