@@ -134,12 +134,16 @@ def continual_part(root: Path, timeout_s: float) -> dict:
             "losses_finite": bool(flat) and all(math.isfinite(v) for v in flat), "train_loss": losses}
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser():
     p = command_line.parser("tail-bench gpu", __doc__)
     p.add_argument("--out", default=None, help="the JSON file (default results/gpu/gpu-check-<UTC time>.json)")
-    p.add_argument("--budget-s", type=float, default=420.0, help="seconds for all parts together (default 420)")
+    p.add_argument("--budget-s", type=float, default=420.0, help="seconds for all parts together")
     p.add_argument("--work-dir", help="keep the bases, adapters and logs here (default: a temporary folder)")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     import torch
 
     if not torch.cuda.is_available():

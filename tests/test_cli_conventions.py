@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _parsers() -> dict[str, argparse.ArgumentParser]:
-    from bench import fuzz, overfit, params, render, serve, train
+    from bench import fuzz, gpu, overfit, params, render, serve, train
     from server import cli as serve_cli, router
     from sim_client import cli as sim_cli
     from sim_client.demos import cli as demos_cli
@@ -28,7 +28,7 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
             "tail-bench fuzz": fuzz.build_parser(), "tail-bench params": params.build_parser(),
             "tail-bench overfit": overfit.build_parser(),
             "tail-bench render": render.build_parser(), "tail-bench serve": serve.build_parser(),
-            "tail-bench train": train.build_parser()}
+            "tail-bench train": train.build_parser(), "tail-bench gpu": gpu.build_parser()}
 
 
 def _commands(name: str, p: argparse.ArgumentParser):
