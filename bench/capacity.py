@@ -27,7 +27,6 @@ busy core carries at that level's cost per reply.
 from __future__ import annotations
 
 import argparse
-import heapq
 import json
 import os
 import struct
@@ -72,12 +71,12 @@ def zipf_weights(n: int, s: float) -> np.ndarray:
 def schedule(robots: int, rate: float, seconds: float, adapters: list[str], seed: int = 0, jitter: float = 0.1,
              episode_steps: int = 100, zipf: float = 1.1, tag: str = "") -> list[Step]:
     """Every step N robots send in `seconds`, in time order. Robot r's step k is due at
-    phase_r + (k + u) / rate, phase_r uniform in one period, u uniform in +-jitter/2 (so
-    a robot's steps stay in order for jitter < 1). Each episode lasts 0.5-1.5x episode_steps
+    phase_r + (k + jitter/2 + u) / rate, phase_r uniform in one period, u uniform in
+    +-jitter/2 (so a robot's steps stay in order for jitter < 1). Each episode lasts 0.5-1.5x episode_steps
     steps on one adapter drawn with Zipf(zipf) popularity; then a new session starts at step 0."""
     rng = np.random.default_rng(seed)
     period, weights = 1.0 / rate, zipf_weights(len(adapters), zipf)
-    heap: list[Step] = []
+    out: list[Step] = []
     for r in range(robots):
         phase, k, episode = rng.uniform(0, period), 0, 0
         offset = int(rng.integers(FRAMES))               # its own frame sequence
@@ -86,17 +85,17 @@ def schedule(robots: int, rate: float, seconds: float, adapters: list[str], seed
             adapter = adapters[int(rng.choice(len(adapters), p=weights))]
             session = f"{tag}r{r}e{episode}"
             for step in range(length):
-                at = phase + (k + rng.uniform(-jitter / 2, jitter / 2)) * period
+                at = phase + (k + jitter / 2 + rng.uniform(-jitter / 2, jitter / 2)) * period   # never < 0
                 if at >= seconds:
                     break
-                heap.append(Step(max(0.0, at), r, session, step, adapter, (offset + 3 * k) % FRAMES))
+                out.append(Step(at, r, session, step, adapter, (offset + 3 * k) % FRAMES))
                 k += 1
             else:
                 episode += 1
                 continue
             break
-    heap.sort(key=lambda s: (s.at, s.robot))
-    return heap
+    out.sort(key=lambda s: (s.at, s.robot))
+    return out
 
 
 class Payloads:

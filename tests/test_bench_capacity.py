@@ -23,9 +23,10 @@ def by_robot(steps):
     return out
 
 
-def test_each_robot_steps_at_the_rate_with_its_own_phase_and_bounded_jitter():
+@pytest.mark.parametrize("seed", [3, 11])
+def test_each_robot_steps_at_the_rate_with_its_own_phase_and_bounded_jitter(seed):
     rate, seconds, jitter = 10.0, 20.0, 0.2
-    steps = schedule(30, rate, seconds, IDS, seed=3, jitter=jitter)
+    steps = schedule(30, rate, seconds, IDS, seed=seed, jitter=jitter)
     assert [s.at for s in steps] == sorted(s.at for s in steps)
     robots = by_robot(steps)
     assert set(robots) == set(range(30))
@@ -36,7 +37,7 @@ def test_each_robot_steps_at_the_rate_with_its_own_phase_and_bounded_jitter():
         assert gaps.min() >= period * (1 - jitter) - 1e-9 and gaps.max() <= period * (1 + jitter) + 1e-9
         assert abs(gaps.mean() - period) < 0.01 * period
     phases = sorted(mine[0].at for mine in robots.values())
-    assert phases[-1] <= period * (1 + jitter / 2) and len(set(np.round(phases, 6))) == 30   # spread, each its own
+    assert phases[0] >= 0 and phases[-1] <= period * (1 + jitter) and len(set(np.round(phases, 6))) == 30   # spread, each its own
     assert len(steps) / seconds == pytest.approx(30 * rate, rel=0.01)
 
 
