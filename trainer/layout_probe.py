@@ -5,8 +5,9 @@ This fits, per task, ridge regressions from the features of each demonstration's
 frame (before anything moved) to the target object's start (x, y, from the simulator state
 stored in the demo), and reports the cross-validated R² per axis for each feature set:
 each view's spatial-softmax keypoints, each view's projected embedding, and both views'
-embeddings together. R² ~0: the features do not say where the target is (an adapter on
-this base cannot learn to look at it); ~1: they do. With layouts that barely vary (the
+embeddings together, and as the control the agentview picture itself (32 x 32, grey).
+R² ~0: the features do not say where the target is (an adapter on this base cannot learn
+to look at it); ~1: they do. With layouts that barely vary (the
 benchmark's 0.8 cm), R² is noisy: probe on demonstrations from wide placements.
 
 The ridge penalty is chosen per feature set from a small grid by the same K-fold split,
@@ -62,6 +63,9 @@ def first_frame_features(model, task, reader, ti: int) -> dict[str, np.ndarray]:
             feats[f"{view}_keypoints"] = points.flatten(1).numpy()
         feats[f"{view}_embedding"] = model.vision(x).numpy()
     feats["both_embeddings"] = np.concatenate([feats["agentview_embedding"], feats["eye_in_hand_embedding"]], 1)
+    # the control: what the picture itself holds (agentview at 32 x 32, grey), whatever the model
+    grey = pixels[:, 0].mean(1, keepdim=True)
+    feats["agentview_pixels_32"] = torch.nn.functional.adaptive_avg_pool2d(grey, 32).flatten(1).numpy()
     return feats
 
 
