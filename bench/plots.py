@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policy.percentile import p50_p99, percentile
+
 
 def latency_histogram(path: str | Path, latencies_ms: list[float], what: str) -> None:
     """Histogram of per-action latencies with p50 and p99 marked; the title says what was
@@ -19,9 +21,9 @@ def latency_histogram(path: str | Path, latencies_ms: list[float], what: str) ->
     values = np.asarray(latencies_ms, dtype=np.float64)
     if values.size == 0:
         raise ValueError("no latencies to plot")
-    p50, p99 = np.percentile(values, [50, 99])
+    p50, p99 = p50_p99(values)
     fig, ax = plt.subplots(figsize=(8, 4))
-    hi = max(float(np.percentile(values, 99.9)), p99) * 1.1
+    hi = max(percentile(values, 99.9), p99) * 1.1
     ax.hist(np.clip(values, 0, hi), bins=60, range=(0, hi), color="#4c72b0")
     for q, v, style in (("p50", p50, "-"), ("p99", p99, "--")):
         ax.axvline(v, color="black", ls=style, lw=1)

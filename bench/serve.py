@@ -41,6 +41,7 @@ import numpy as np
 from policy import command_line
 from policy.config import PRESETS, parse_overrides, preset
 from policy.hardware import cpu_model, native_bf16
+from policy.percentile import percentile
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter, make_base, observation
@@ -124,8 +125,9 @@ class Bench:
 
 
 def pct(values: list[float], q: float) -> float:
-    values = sorted(values)
-    return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
+    """policy.percentile at the fraction q; NaN, which arithmetic carries, where there are no values."""
+    value = percentile(values, 100 * q)
+    return float("nan") if value is None else value
 
 
 def median_throughput(bench: Bench, adapters: list[str], seconds: float, runs: int) -> tuple[float, list[Load]]:

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.hardware import cpu_model
+from policy.percentile import percentile
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter_files, make_base, observation
@@ -58,11 +59,6 @@ def say(msg: str) -> None:
     import sys
 
     print(f"[serve scale] {msg}", file=sys.stderr, flush=True)
-
-
-def pct(values: list[float], q: float) -> float:
-    values = sorted(values)
-    return values[min(len(values) - 1, int(q * len(values)))] if values else float("nan")
 
 
 def rss_mb(pid: int) -> float:
@@ -184,18 +180,19 @@ def cold_phase(clients: Clients, ids: list[str], warm: list[str], n_cold: int = 
         t.join(timeout=30)
     before = [ms for at, ms in others if burst_start - 3.0 + 0.5 <= at < burst_start]
     during = [ms for at, ms in others if burst_start <= at <= burst_end]
-    out = {"cold_p50_ms": round(pct(cold_ms, 0.5), 1), "cold_p99_ms": round(pct(cold_ms, 0.99), 1),
+    out = {"cold_p50_ms": percentile(cold_ms, 50, 1), "cold_p99_ms": percentile(cold_ms, 99, 1),
            "cold_loads": len(cold_ms), "cold_burst_s": round(burst_end - burst_start, 2),
-           "other_p99_before_ms": round(pct(before, 0.99), 1), "other_p99_during_ms": round(pct(during, 0.99), 1),
-           "other_p50_before_ms": round(pct(before, 0.5), 1), "other_p50_during_ms": round(pct(during, 0.5), 1),
+           "other_p99_before_ms": percentile(before, 99, 1), "other_p99_during_ms": percentile(during, 99, 1),
+           "other_p50_before_ms": percentile(before, 50, 1), "other_p50_during_ms": percentile(during, 50, 1),
            # where a cold request's time went, server-side: waiting (its load, then a batch) and its batch
-           "cold_queue_p50_ms": round(pct([r.queue_ms for r in cold_replies], 0.5), 1),
-           "cold_compute_p50_ms": round(pct([r.compute_ms for r in cold_replies], 0.5), 1),
-           "cold_batch_p50": pct([r.batch_size for r in cold_replies], 0.5)}
-    out["other_p99_ratio"] = round(out["other_p99_during_ms"] / out["other_p99_before_ms"], 2)
+           "cold_queue_p50_ms": percentile([r.queue_ms for r in cold_replies], 50, 1),
+           "cold_compute_p50_ms": percentile([r.compute_ms for r in cold_replies], 50, 1),
+           "cold_batch_p50": percentile([r.batch_size for r in cold_replies], 50)}
+    before_p99, during_p99 = out["other_p99_before_ms"], out["other_p99_during_ms"]
+    out["other_p99_ratio"] = round(during_p99 / before_p99, 2) if before_p99 and during_p99 is not None else None
     cold = set(ids[:n_cold])   # the loader thread's part of each (file read to prepared), as the server timed it
-    out["cold_load_p50_ms"] = round(pct([r["load_ms"] for r in clients.client.all_adapters()
-                                         if r["id"] in cold and r.get("load_ms")], 0.5), 1)
+    out["cold_load_p50_ms"] = percentile([r["load_ms"] for r in clients.client.all_adapters()
+                                          if r["id"] in cold and r.get("load_ms")], 50, 1)
     say(f"cold first requests: p50 {out['cold_p50_ms']} ms, p99 {out['cold_p99_ms']} ms; 4 other clients' p99 "
         f"{out['other_p99_before_ms']} -> {out['other_p99_during_ms']} ms during the burst")
     return out

@@ -19,6 +19,8 @@ from collections import deque
 
 import numpy as np
 
+from policy.percentile import p50_p99
+
 WINDOW = 512
 BUCKETS_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000)   # upper bounds; +Inf past the last
 
@@ -51,11 +53,7 @@ class _Row:
         return out, self.total_ms
 
     def percentiles(self) -> tuple[float | None, float | None]:
-        if not self.filled:
-            return None, None
-        lat = np.sort(self.ring[: self.filled])
-        pick = lambda q: round(float(lat[min(len(lat) - 1, int(q * len(lat)))]), 2)  # noqa: E731
-        return pick(0.5), pick(0.99)
+        return p50_p99(self.ring[: self.filled], 2)
 
 
 class AdapterMetrics:
@@ -175,10 +173,10 @@ class ServingStats:
 
     def snapshot(self) -> dict:
         with self.lock:
-            lat = sorted(self.latencies_ms)
+            lat = list(self.latencies_ms)
             sizes = list(self.batch_sizes)
             out = {"served": self.served, "errors": self.errors, "batches": self.batches}
-        pick = (lambda q: round(lat[min(len(lat) - 1, int(q * len(lat)))], 2)) if lat else (lambda q: None)
-        out.update(p50_ms=pick(0.5), p99_ms=pick(0.99),
+        p50, p99 = p50_p99(lat, 2)
+        out.update(p50_ms=p50, p99_ms=p99,
                    mean_batch=round(sum(sizes) / len(sizes), 2) if sizes else None)
         return out

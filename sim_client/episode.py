@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from policy.context import ContextWindow
+from policy.percentile import p50_p99
 from sim_client.events import EventTracker
 from sim_client.recording.mcap_log import EpisodeRecorder
 
@@ -332,13 +333,6 @@ class EpisodeReport:
         return {k: getattr(self, k) for k in keys}
 
 
-def percentiles(latencies_ms: list[float]) -> tuple[float | None, float | None]:
-    if not latencies_ms:
-        return None, None
-    p50, p99 = np.percentile(np.asarray(latencies_ms), [50, 99])
-    return round(float(p50), 3), round(float(p99), 3)
-
-
 def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
                 recorder: EpisodeRecorder | None = None, session_id: str = "",
                 should_stop: Callable[[], bool] | None = None, placement_seed: int | None = None,
@@ -402,7 +396,7 @@ def run_episode(env: Any, policy: Policy, init_index: int, max_steps: int,
         status, reason = "interrupted", f"interrupted (Ctrl-C) at step {steps}"
     except Exception as e:  # a bug or a broken env must not lose the file or the report
         status, reason = "error", f"{type(e).__name__}: {e}"
-    p50, p99 = percentiles(latencies)
+    p50, p99 = p50_p99(latencies, 3)
     report = EpisodeReport(
         suite=task.suite, task_index=task.index, init_index=init_index, success=success,
         steps=steps, seconds=round(time.perf_counter() - start, 3), status=status,

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from sim_client.episode import EVALUATED, EpisodeReport, percentiles
+from policy.percentile import p50_p99
+from sim_client.episode import EVALUATED, EpisodeReport
 from sim_client.stats import format_rate, rate_record
 
 if TYPE_CHECKING:
@@ -14,7 +15,7 @@ if TYPE_CHECKING:
 def _aggregate(reports: list[EpisodeReport]) -> dict[str, Any]:
     evaluated = [r for r in reports if r.status in EVALUATED]
     latencies = [x for r in reports for x in r.latencies_ms]
-    p50, p99 = percentiles(latencies)
+    p50, p99 = p50_p99(latencies, 3)
     n = len(evaluated)
     wins = sum(r.success for r in evaluated)
     return {
