@@ -1,6 +1,6 @@
 """The seven task suites of the TAIL paper, mapped onto LIBERO's own task lists.
 
-Mapping (DESIGN.md, checked against the paper's appendix tables in tests/test_suites.py):
+Mapping (checked against the paper's appendix tables in tests/test_suites.py):
   kitchen     = LIBERO-90 tasks 0-39  (KITCHEN_SCENE10, KITCHEN_SCENE1..8)
   living_room = LIBERO-90 tasks 50-57 (LIVING_ROOM_SCENE2, 3)
   study_room  = LIBERO-90 tasks 80-87 (STUDY_SCENE2, 3, 4)

@@ -11,7 +11,7 @@ from sim_client.render.fast_render import FastRenderConfig, FastRenderer, frustu
 from sim_client.render.mesh_simplify import (MeshData, SimplifyConfig, cached_simplify, crease_normals, simplify_mesh,
                                       target_faces)
 
-MAX_MEAN_ABS_DIFF = 8.0  # issue 3 item 5: 0-255 scale
+MAX_MEAN_ABS_DIFF = 8.0  # fast against stock views, mean |difference| per pixel channel, 0-255 scale
 
 
 def uv_sphere(n: int = 40, radius: float = 0.05) -> tuple[np.ndarray, np.ndarray]:

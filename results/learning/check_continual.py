@@ -1,4 +1,4 @@
-"""The continual experiment's four requirements (issue text: LoRA BWT 0 with the replay check, FFT mean
+"""The continual experiment's four requirements (LoRA BWT 0 with the replay check, FFT mean
 BWT < 0, LoRA FWT >= FFT FWT per suite, LoRA mean FWT >= 0.5), read from a results.json.
 
     PYTHONPATH=. python results/learning/check_continual.py results/learning/continual/results.json

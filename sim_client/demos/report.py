@@ -15,7 +15,7 @@ from policy.files import atomic_write_text
 from sim_client.demos.generate import TaskResult
 from sim_client.suites import SUITES
 
-TARGET_RATE = 0.8  # issue 3: >= 80% of attempts succeed
+TARGET_RATE = 0.8  # a task is at target when >= 80% of its attempts succeed
 
 
 def report_rows(results: list[TaskResult]) -> list[dict]:
