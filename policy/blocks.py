@@ -55,10 +55,9 @@ def params_of(*modules: nn.Module) -> list[tuple[dict, str]]:
 class FrozenLinear:
     """y = x W^T + b for gradient-free forwards, with W kept in the layout fastest for its dtype.
 
-    float32 GEMMs on this CPU ran 1.3-2.3x faster with W stored transposed, (in, out)
-    contiguous, through addmm than through F.linear on the (out, in) weight (e.g. a
-    (34, 512) x (512, 128) projection: 32 vs 58 us, the patch embedding 169 vs 392 us);
-    bfloat16 (oneDNN) was as fast or faster untransposed, so it keeps (out, in)."""
+    float32 GEMMs on CPU run faster with W stored transposed, (in, out) contiguous, through
+    addmm than through F.linear on the (out, in) weight; bfloat16 (oneDNN) is as fast or
+    faster untransposed, so it keeps (out, in)."""
 
     __slots__ = ("weight", "bias", "transposed")
 

@@ -1,10 +1,8 @@
 """What the CPU can compute quickly: whether bfloat16 is native here.
 
-bf16 matmuls are fast only where the hardware has them: AVX-512 BF16 or AMX on x86 CPUs
-(on one such machine a 2048^2 bf16 matmul ran at ~1.6 TFLOP/s, 5.7x fp32), and CUDA
-devices. On an AVX2-only CPU PyTorch emulates them: on an AMD EPYC (Zen 2) here a
-1024^2 bf16 matmul ran at 0.64 GFLOP/s against float32's 60, and a paper-preset served step
-took 2.9 s against 0.44 s in float32 (results/serve_paper). Choices that default to bf16 ask
+bf16 matmuls are fast only where the hardware has them: AVX-512 BF16 or AMX on x86 CPUs,
+and CUDA devices. On an AVX2-only CPU PyTorch emulates them, many times slower than
+float32 (a paper-preset served step: results/serve_paper). Choices that default to bf16 ask
 this first.
 """
 from __future__ import annotations

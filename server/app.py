@@ -89,8 +89,8 @@ class ServeConfig:
 def default_threads(model) -> int:
     """A small base gets one compute thread and leaves the other cores to Zenoh, message
     coding and co-located clients: with two, OpenMP's threads wait for each other whenever
-    anything else preempts one (docs/SERVING.md, Benchmark: 9-559 req/s from run to run beside one
-    busy core). A base as large as the paper's gets every core."""
+    anything else preempts one, and throughput swings from run to run beside other work
+    (docs/SERVING.md, Benchmark). A base as large as the paper's gets every core."""
     cores = os.cpu_count() or 2
     n_params = sum(p.numel() for p in model.parameters())
     return cores if n_params > 20e6 else max(1, cores - 1)

@@ -3,24 +3,23 @@
 Act queries wait in Zenoh's own FIFO channels (one per act key) until this loop, on
 tail-serve's main thread, takes them: no Python callback runs per request. Callbacks would
 take the GIL from the compute thread for every arrival, and each handoff costs the forward
-pass a thread wake-up (16 clients, small base: 7-15% more throughput without them). torch's
-OpenMP regions entered from a second Python thread also ran 1.5-1.8x slower here (paper
-base, bf16: 50 ms a step on the main thread, 75-95 ms on another), so compute stays on the
-main thread too.
+pass a thread wake-up. torch's OpenMP regions entered from a second Python thread also run
+slower than from the main thread, so compute stays on the main thread too (the figures:
+docs/SERVING.md, Benchmark).
 
 Between batches the loop polls the channels: every 50 us while requests are coming (the
-thread's timer slack is cut to 10 us so such sleeps are that short; as fast as a callback
-here, 0.83 against 0.85-0.89 ms round trip for a 98 KB request), every 1 ms after
-IDLE_AFTER_S without any (a 10 Hz robot's steps are seen within 1 ms), every 5 ms after
-ASLEEP_AFTER_S (the first request after a quiet second waits up to 5 ms to be seen). An
-idle tail-serve used 2% of a core here (polling every 1 ms: 5%; with callbacks: 0.8%).
+thread's timer slack is cut to 10 us so such sleeps are that short, and a request is seen
+as soon as a callback would see it), every 1 ms after IDLE_AFTER_S without any (a 10 Hz
+robot's steps are seen within 1 ms), every 5 ms after ASLEEP_AFTER_S (the first request
+after a quiet second waits up to 5 ms to be seen), so that an idle tail-serve costs little
+CPU.
 
 A batch takes whatever is already queued (up to --max-batch), then waits (at most
 --max-wait-ms) only for sessions whose next step is due any moment: clients that answered
 their previous reply within Arrivals.PROMPT_S. A lone client, or robots stepping at 10 Hz,
-pay no batching delay; 16 closed-loop clients made batches of 13.9-14.4 on average with
-a 5 ms bound, against 11.6-11.8 with the fixed 2 ms wait this replaced. `server_ms` and
-`queue_ms` in replies count from when the loop took the request off its channel.
+pay no batching delay, while closed-loop clients fill larger batches than a fixed wait
+gives. `server_ms` and `queue_ms` in replies count from when the loop took the request off
+its channel.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
 wrong. A failure decoding, validating or computing one request is that request's error

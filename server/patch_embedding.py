@@ -11,8 +11,7 @@ CLIP's per-channel normalisation are folded (with a bias): the same affine map a
   the three limbs side by side accumulates exactly in int32 (|sum| <= K * 128 * 128 < 2**31),
   and the result is float32's to within float32 rounding (checked at build: the limbs must
   reproduce the matrix to 2**-22 of each column's largest entry). It runs at the int8 rate
-  (VNNI / AMX): a 16-request small-preset batch's patch embedding took 0.86 ms instead of
-  2.7 ms here.
+  (VNNI / AMX), several times the float32 GEMM's (docs/SERVING.md).
 
 `PatchEmbedding` times both forms once at start and keeps the faster (the int8 one needs
 `torch._int_mm` and gains only where the CPU has int8 dot-product instructions).

@@ -1,8 +1,8 @@
 """Traced graphs of the steady step: one session, a full window, one adapter layout.
 
 A small-preset step is ~1.5 ms of arithmetic inside ~500 operator calls, and most of its
-time is Python between them. A TorchScript trace of the same calls replays them from C++:
-a LoRA step went from 5.3-6.5 to 3.4-4.2 ms here (results/serve_small/COMMANDS.md). A trace
+time is Python between them. A TorchScript trace of the same calls replays them from C++,
+without that Python (the figures: results/serve_small/COMMANDS.md). A trace
 is specific, as the CUDA graphs that LLM servers capture per batch size are: it holds the
 branches taken when it was traced. So a graph serves only the case it was traced for, a
 batch of one row past its first `context` steps, and every other batch runs eagerly. That
