@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.serve import pct, process_cpu_s, start_server
+from bench.server_run import pct, process_cpu_s, start_server
 from policy.hardware import cpu_model
 from server.protocol import MAGIC, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode
 from server.testkit import make_adapter_files, make_base, observation

@@ -41,11 +41,10 @@ import numpy as np
 from policy import command_line
 from policy.config import PRESETS, parse_overrides, preset
 from policy.hardware import cpu_model, native_bf16
-from policy.percentile import percentile
 from server.client import PolicyClient, PolicyError
 from server.protocol import ActRequest
-from server.testkit import ServerProcess, make_adapter, make_base, observation
-from server.zenoh_config import client_settings, free_port, loopback
+from bench.server_run import pct, process_cpu_s, start_server  # noqa: F401 (the benches import them from here too)
+from server.testkit import make_adapter, make_base, observation
 
 N_ADAPTERS = 8
 TARGETS = {"p50_ms": "<= 5", "hetero_over_homo": ">= 0.8", "speedup_vs_naive": ">= 3",
@@ -124,10 +123,6 @@ class Bench:
         return out
 
 
-def pct(values: list[float], q: float) -> float:
-    """policy.percentile at the fraction q; NaN, which arithmetic carries, where there are no values."""
-    value = percentile(values, 100 * q)
-    return float("nan") if value is None else value
 
 
 def median_throughput(bench: Bench, adapters: list[str], seconds: float, runs: int) -> tuple[float, list[Load]]:
@@ -182,21 +177,6 @@ def make_files(root: Path, preset_name: str, n_adapters: int = N_ADAPTERS, overr
     return {"base": root / "base.safetensors", "folder": folder, "spare": spare}
 
 
-def start_server(files: dict, root: Path, name: str, args: argparse.Namespace, extra: list[str]) -> tuple:
-    port = free_port()
-    server_args = ["--dtype", args.dtype, "--preload", *extra]
-    if args.threads:
-        server_args += ["--threads", str(args.threads)]
-    proc = ServerProcess(files["base"], files["folder"], port, root / f"{name}.log", extra=server_args,
-                         namespace=f"bench{name}").start()
-    client = PolicyClient(f"bench{name}", client_settings([loopback(port)]), timeout_s=30)
-    try:
-        client.wait_for_replicas(timeout_s=180)
-    except PolicyError:
-        client.close()
-        proc.stop()
-        raise RuntimeError(f"{name} server did not start: {proc.log()[-500:]}") from None
-    return proc, client
 
 
 def swap_phase(bench: Bench, files: dict, adapters: list[str], swaps: int) -> tuple[list[float], Load]:
@@ -253,16 +233,6 @@ def latency(bench: Bench, requests: int, runs: int, samples: list[float] | None 
     return out
 
 
-def process_cpu_s(pid: int | None = None) -> float:
-    """CPU seconds (user + system) used so far by process `pid` (None: this one), all threads."""
-    if pid is None:
-        t = os.times()
-        return t.user + t.system
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return float("nan")
 
 
 def paired_runs(bench: Bench, naive: Bench, runs: int, seconds: float, pids: dict | None = None) -> dict:
