@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from server.client import PolicyClient
-from server.testkit import ServerProcess, make_adapter, make_base, request
+from server.testkit import ServerProcess, make_adapter, make_base
+from tests.server_fixtures import request
 from server.zenoh_config import client_settings, free_port, loopback
 
 pytestmark = pytest.mark.slow

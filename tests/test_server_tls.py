@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from server.client import PolicyClient, PolicyError
-from server.testkit import ServerProcess, make_base, request
+from server.testkit import ServerProcess, make_base
+from tests.server_fixtures import request
 from server.zenoh_config import client_settings, free_port
 
 pytestmark = [pytest.mark.slow,
