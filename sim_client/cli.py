@@ -241,6 +241,8 @@ def cmd_run(args) -> int:
               f"fresh layouts)", file=sys.stderr)
     jobs = make_jobs(suite, tasks, args.episodes, args.seed, mcap_dir, args.placements, args.placement_scale)
     reports, interrupted = run_pool(config, jobs, args.workers)
+    if not config.local_base:
+        _served_fingerprint(config)
     summary = summarize(config, suite, tasks, jobs, reports, interrupted)
     summary["placements"] = args.placements
     if args.placements == "wide":
@@ -319,6 +321,29 @@ def _check_server(config: RunConfig) -> None:
         where = config.zenoh_config or ", ".join(config.connect or ["tcp/127.0.0.1:7447"])
         raise _NoServer(f"no tail-serve reachable (namespace {config.namespace!r}, {where}, waited "
                         f"{config.server_wait_s:g} s): {e}") from None
+    finally:
+        policy.close()
+
+
+def _served_fingerprint(config: RunConfig) -> None:
+    """The served file's fingerprint, from the listing after the run: a file present when
+    tail-serve started is read (and fingerprinted) at its first request, so before the run
+    the listing may not have it yet. Left as it was if the server cannot say."""
+    from server.client import PolicyError
+    from sim_client.episode import RemotePolicy, ServerAbsent
+
+    try:
+        policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
+                              timeout_s=config.request_timeout_s)
+    except ValueError:
+        return
+    try:
+        policy.wait_for_server(min(config.server_wait_s, 5.0))
+        entry, problem = _served_entry(served_listing(policy.client), config.adapter)
+        if not problem and entry.get("fingerprint"):
+            config.adapter_fingerprint = str(entry["fingerprint"])
+    except (PolicyError, ServerAbsent):
+        pass
     finally:
         policy.close()
 

@@ -162,7 +162,8 @@ def test_stem_keypoints_read_from_the_start():
     assert vision.keypoint_logits.weight.grad.abs().sum() > 0
     assert vision.stem.convs[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="keypoint_source 'stem' needs"):
-        preset("paper", keypoint_source="stem")
+        preset("paper", keypoint_source="stem", vision_pool="cls+keypoints")  # CLIP's patch stem has no stride-8 map
+    assert preset("paper", keypoint_source="stem").vision_pool == "cls"  # unread without pooled keypoints
 
 
 def test_gripper_only_state_ignores_the_arm():

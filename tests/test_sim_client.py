@@ -6,6 +6,7 @@ off) with a small random base and an adapter file made here, and run real LIBERO
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -176,6 +177,9 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["overall"]["episodes"] == 1 and summary["overall"]["not_evaluated"] == 0
     assert summary["base_fingerprint"] == served.fingerprint
+    # the served file's sha256 prefix, for an auditor (read after the run: it loads on first use)
+    digest = hashlib.sha256((served.adapters / "spatial.safetensors").read_bytes()).hexdigest()[:16]
+    assert summary["adapter_fingerprint"] == digest
     assert "task" in proc.stdout and "p99 ms" in proc.stdout
     (episode,) = summary["episodes"]
     assert episode["status"] in ("success", "policy_failure") and episode["adapter_version"] == "1"
