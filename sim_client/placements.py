@@ -26,9 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PLACEMENT_MODES = ("held-out", "sampled", "wide", "train")
-
-
 @dataclass(frozen=True)
 class Start:
     """Where an episode starts: a fixed LIBERO init state, or a sampled layout.

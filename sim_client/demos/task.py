@@ -17,8 +17,9 @@ different expert seed, so the noisy expert takes a different path. The held-out
 evaluation init states 40-49 are never used. With `placement_scale` (tail-demos
 --placements wide), attempt j instead starts from a fresh layout drawn by the benchmark's
 sampler with its regions widened (sim_client.placements), placement seed
-`demo_placement_seed(task, j)`: a range that no `tail-sim` run draws from. The first `demos - valid` kept episodes (in
-attempt order) are the training split, the rest validation (`mask/train`, `mask/valid`).
+`demo_placement_seed(task, j)`: a range that no `tail-sim` run draws from. The first
+`demos - valid` kept episodes (in attempt order) are the training split, the rest
+validation (`mask/train`, `mask/valid`).
 """
 from __future__ import annotations
 
