@@ -11,7 +11,7 @@ import torch
 
 from trainer import commands
 from trainer.augment import AugmentConfig, augment
-from trainer.data import DataConfig, DataError, WindowDataset, load_suite
+from trainer.data import DataConfig, DataError, SegmentDataset, WindowDataset, load_suite
 from trainer.distributed import DistInfo
 from trainer.loop import TrainConfig, plan_epoch
 from trainer.methods import MethodError, parse_method
@@ -67,6 +67,21 @@ def test_windows_split_flip_and_padding(tmp_path):
     assert last["mask"].tolist() == [True] + [False] * 7
     assert np.allclose(last["actions"][0].numpy(), act0[-1])
     assert len(ds) == sum(len(t.actions[d]) for d in t.split["train"])
+
+
+def test_other_layout_is_another_demo_of_the_task_at_the_same_steps(tmp_path):
+    """The layout reliance's counterfactual: the same task and time, another demonstration."""
+    write_task_file(tmp_path / "s" / "t_demo.hdf5", "put the bowl on the plate", n_demos=6, steps=10,
+                    image_size=16, seed=1)
+    tasks = load_suite(tmp_path, "s", DataConfig(train_demos=4, val_demos=2))
+    ds = SegmentDataset(tasks, "val", DataConfig(window=8))
+    for i in range(len(ds)):
+        ti, d, start = (int(x) for x in ds.index[i])
+        other = ds.other_layout(i)
+        expected = ds.item_at(ti, 5 if d == 4 else 4, start)  # the split's other demo
+        assert torch.equal(other["images"], expected["images"]) and not torch.equal(other["images"], ds[i]["images"])
+    alone = SegmentDataset(load_suite(tmp_path, "s", DataConfig(train_demos=5, val_demos=1)), "val", DataConfig())
+    assert alone.other_layout(0) is None  # one demo: no other layout to swap in
 
 
 def test_mask_split_and_opencv(tmp_path):
