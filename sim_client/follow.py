@@ -20,10 +20,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from sim_client.episode import EVALUATED  # the statuses that are policy results
+
 RESAMPLES = 2000
 AXES = ("x", "y")
 EVENTS = ("grasp", "release")
-EVALUATED = ("success", "policy_failure")  # other statuses are not policy results (run_summary)
 
 
 class FollowError(ValueError):
