@@ -399,3 +399,22 @@ def test_few_demos_say_that_none_is_kept_for_validation(tmp_path, monkeypatch, c
     assert demos_cli.main([*args, "--demos", "2", "--valid", "0"]) == 0  # asked for: no note
     assert demos_cli.main([*args, "--demos", "5"]) == 0
     assert "validation" not in capsys.readouterr().err
+
+
+def test_progress_says_how_long_the_rest_will_take(monkeypatch):
+    """The status line's time left comes from this run's own pace; a resumed run's saved demos
+    (reported at once) do not make it look faster."""
+    from sim_client.demos import generate as gen
+
+    clock = [1000.0]
+    monkeypatch.setattr(gen.time, "monotonic", lambda: clock[0])
+    job = TaskJob(suite="spatial", task_index=0, demos=10, valid=2, out="x", max_attempts=30)
+    p = gen.DemoProgress([job], images=True, enabled=False)
+    for _ in range(4):  # resumed: no time passed, no pace yet
+        p(job, {"event": "attempt", "success": True, "resumed": True})
+    assert "left" not in p.status_line()
+    for _ in range(4):  # 4 new demos kept, 60 s each
+        clock[0] += 60
+        p(job, {"event": "attempt", "success": True})
+    # 8 of 10 kept, 0 of 10 rendered: 12 demo-steps left at 4 minutes per 4 fresh ones
+    assert p.status_line().endswith("about 12 min left")

@@ -156,6 +156,7 @@ class DemoProgress:
         self.out = Progress(enabled=enabled and bool(jobs), status=self.status_line)
         self.total, self.tasks = sum(j.demos for j in jobs), len(jobs)
         self.attempts = self.successes = self.kept = self.rendered = self.finished = 0
+        self.fresh = 0  # demos kept or rendered by this run (a resumed run's saved ones come back at once)
         self.started = time.monotonic()
         self.expert = self.out.bar(self.total, "expert", unit="ep", position=0)
         self.render = self.out.bar(self.total, "render", unit="demo", position=1) if images else None
@@ -174,10 +175,12 @@ class DemoProgress:
             self.successes += bool(event["success"])
             if event["success"] or not self.images:
                 self.kept += 1
+                self.fresh += not event.get("resumed")
                 self.expert.update(1)
             self.expert.set_postfix(attempts=self.attempts, ok=self.successes, refresh=False)
         elif kind == "rendered" and self.render is not None:
             self.rendered += 1
+            self.fresh += not event.get("resumed")
             self.render.update(1)
         elif kind == "result":
             self.finished += 1
@@ -193,7 +196,16 @@ class DemoProgress:
         minutes = (time.monotonic() - self.started) / 60
         render = f", rendered {self.rendered}/{self.total}" if self.images else ""
         return (f"tail-demos: progress: expert {self.kept}/{self.total} ({self.successes}/{self.attempts} "
-                f"attempts succeeded){render}, {self.finished}/{self.tasks} tasks, {minutes:.1f} min")
+                f"attempts succeeded){render}, {self.finished}/{self.tasks} tasks, {minutes:.1f} min"
+                f"{self.time_left()}")
+
+    def time_left(self) -> str:
+        """', about N min left' at this run's own pace (failed attempts included), once it has one."""
+        left = (self.total - self.kept) + ((self.total - self.rendered) if self.images else 0)
+        if self.fresh < 3 or left <= 0:
+            return ""
+        minutes = (time.monotonic() - self.started) / 60 / self.fresh * left
+        return f", about {minutes:.0f} min left" if minutes >= 1 else ", under a minute left"
 
     def _say(self, line: str) -> None:
         self.out.say(f"tail-demos: {line}")
