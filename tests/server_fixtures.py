@@ -3,6 +3,7 @@ random request, and a served folder with a client that has seen the replica come
 files and the process come from server.testkit, which the bench shares)."""
 from __future__ import annotations
 
+import os
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -78,3 +79,16 @@ def served_folder(base: Path, folder: Path, log_path: Path, *, extra: list[str] 
         sub.undeclare()
         client.close()
         proc.stop()
+
+
+def overwrite_in_place(path: Path, data: bytes, chunks: int, pause_s: float) -> None:
+    """New bytes over the old file, same size, no truncation, no rename, a chunk at a time
+    with a pause after each: a torn file while it runs."""
+    step = -(-len(data) // chunks)
+    with open(path, "r+b") as f:
+        for i in range(0, len(data), step):
+            f.seek(i)
+            f.write(data[i:i + step])
+            f.flush()
+            os.fsync(f.fileno())
+            time.sleep(pause_s)

@@ -20,7 +20,7 @@ from server.client import PolicyError
 from server.store import file_fingerprint
 from policy.files import atomic_copy
 from server.testkit import make_adapter, make_base
-from tests.server_fixtures import request, served_folder
+from tests.server_fixtures import overwrite_in_place, request, served_folder
 
 pytestmark = pytest.mark.slow
 CAP_MB = 8
@@ -90,18 +90,6 @@ def _rejections(events, adapter_id):
     return [e for e in list(events) if e["event"] == "rejected" and e.get("adapter_id") == adapter_id]
 
 
-def _slow_overwrite_in_place(path: Path, data: bytes, chunks: int = 8, pause_s: float = 0.06) -> None:
-    """Overwrite without truncating (same size), a chunk at a time: a torn file while it runs."""
-    step = -(-len(data) // chunks)
-    with open(path, "r+b") as f:
-        for i in range(0, len(data), step):
-            f.seek(i)
-            f.write(data[i:i + step])
-            f.flush()
-            os.fsync(f.fileno())
-            time.sleep(pause_s)
-
-
 def _slow_write(path: Path, data: bytes, chunks: int = 8, pause_s: float = 0.06) -> None:
     """A new file written under its final name a chunk at a time (a slow copy, no rename)."""
     step = -(-len(data) // chunks)
@@ -127,7 +115,7 @@ def test_messy_folder_under_load(setup):
     atomic_copy(spare / "wrong.safetensors", folder / "b.safetensors")     # replaces b: must be refused
     c_old, c_new = (folder / "c.safetensors").read_bytes(), (spare / "v2" / "c.safetensors").read_bytes()
     assert len(c_old) == len(c_new)
-    _slow_overwrite_in_place(folder / "c.safetensors", c_new)
+    overwrite_in_place(folder / "c.safetensors", c_new, chunks=8, pause_s=0.06)
     _slow_write(folder / "e.safetensors", (spare / "d.safetensors").read_bytes())   # a slow cp, no rename
     time.sleep(0.2)
     dropped = time.monotonic()

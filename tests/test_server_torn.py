@@ -21,6 +21,7 @@ from policy.safetensors_io import save_file
 from server import folder as folder_io
 from server.store import AdapterStore, file_fingerprint, safetensors_indexer, safetensors_loader
 from server.testkit import make_adapter, make_base
+from tests.server_fixtures import overwrite_in_place
 
 pytestmark = pytest.mark.slow
 
@@ -47,18 +48,6 @@ def _unsigned(path: Path, out: Path) -> bytes:
     return out.read_bytes()
 
 
-def _overwrite_in_place(path: Path, data: bytes, chunks: int = 6, pause_s: float = 0.6) -> None:
-    """New bytes over the old, same size, no truncation, no rename: torn while it runs."""
-    step = -(-len(data) // chunks)
-    with open(path, "r+b") as f:
-        for i in range(0, len(data), step):
-            f.seek(i)
-            f.write(data[i:i + step])
-            f.flush()
-            os.fsync(f.fileno())
-            time.sleep(pause_s)
-
-
 def _watch_overwrite(setup, tmp_path, old: bytes, new: bytes, **kw) -> tuple[list[dict], set[str]]:
     """Serve `old` as c, overwrite it in place with `new` while a reader resolves c every
     20 ms; -> (events, fingerprints of every version the reader was handed)."""
@@ -81,7 +70,7 @@ def _watch_overwrite(setup, tmp_path, old: bytes, new: bytes, **kw) -> tuple[lis
     thread = threading.Thread(target=reader, daemon=True)
     thread.start()
     try:
-        _overwrite_in_place(tmp_path / "c.safetensors", new)
+        overwrite_in_place(tmp_path / "c.safetensors", new, chunks=6, pause_s=0.6)
         deadline = time.monotonic() + 10
         while store.resolve("c").fingerprint != file_fingerprint(new) and time.monotonic() < deadline:
             time.sleep(0.05)
