@@ -56,10 +56,15 @@ class Start:
         return f"placement{self.placement_seed}{suffix}"
 
 
-def _is_movable(libero_env, sampler) -> bool:
-    names = [o.name for o in getattr(sampler, "mujoco_objects", [])]
+def _movable_samplers(libero_env) -> list:
+    """The placement samplers of movable objects (fixtures stay where the benchmark puts them)."""
     fixtures = getattr(libero_env, "fixtures_dict", {})
-    return bool(names) and not any(n in fixtures for n in names) and hasattr(sampler, "x_ranges")
+    out = []
+    for sampler in libero_env.placement_initializer.samplers.values():
+        names = [o.name for o in getattr(sampler, "mujoco_objects", [])]
+        if names and not any(n in fixtures for n in names) and hasattr(sampler, "x_ranges"):
+            out.append(sampler)
+    return out
 
 
 def _drawn_interval(lo: float, hi: float, radius: float, inside: bool) -> tuple[float, float]:
@@ -78,15 +83,14 @@ class Region:
     default_x: tuple[float, float]
     default_y: tuple[float, float]
     clipped: bool
+    reference: tuple[float, float]  # the sampler's reference position (x, y), world frame
 
 
 def widened_regions(libero_env, scale: float) -> list[Region]:
     """Every movable object's interval under `scale`, clipped to the table."""
     half = np.asarray(getattr(libero_env, "table_full_size", (1.0, 1.2, 0.05))[:2], dtype=float) / 2
     regions = []
-    for sampler in libero_env.placement_initializer.samplers.values():
-        if not _is_movable(libero_env, sampler):
-            continue
+    for sampler in _movable_samplers(libero_env):
         obj = sampler.mujoco_objects[0]
         r = float(obj.horizontal_radius)
         inside = bool(sampler.ensure_object_boundary_in_range)
@@ -104,7 +108,8 @@ def widened_regions(libero_env, scale: float) -> list[Region]:
             clipped |= (wlo, whi) != (c - h, c + h)
             out.append((wlo, whi))
             default.append((lo, hi))
-        regions.append(Region(obj.name, out[0], out[1], default[0], default[1], clipped))
+        regions.append(Region(obj.name, out[0], out[1], default[0], default[1], clipped,
+                              (float(ref_s[0]), float(ref_s[1]))))
     return regions
 
 
@@ -115,14 +120,11 @@ def displaced(libero_env, regions: list[Region], tolerance: float = DISPLACED_TO
     """Objects that, after the reset's settling, lie farther than `tolerance` outside the
     interval they were drawn from: thrown by an overlap the sampler's disc check missed."""
     out = []
-    samplers = {s.mujoco_objects[0].name: s for s in libero_env.placement_initializer.samplers.values()
-                if _is_movable(libero_env, s)}
     for r in regions:
         body = libero_env.obj_body_id.get(r.object)
         if body is None:
             continue
-        ref = np.asarray(samplers[r.object].reference_pos, dtype=float)[:2]
-        xy = np.asarray(libero_env.sim.data.body_xpos[body][:2]) - ref
+        xy = np.asarray(libero_env.sim.data.body_xpos[body][:2]) - r.reference
         if not (r.x[0] - tolerance <= xy[0] <= r.x[1] + tolerance and r.y[0] - tolerance <= xy[1] <= r.y[1] + tolerance):
             out.append(r.object)
     return out
@@ -136,7 +138,7 @@ def widen(libero_env, scale: float):
     if scale == 1.0:
         yield []
         return
-    samplers = [s for s in libero_env.placement_initializer.samplers.values() if _is_movable(libero_env, s)]
+    samplers = _movable_samplers(libero_env)
     regions = widened_regions(libero_env, scale)
     patched = []
     try:

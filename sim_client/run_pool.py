@@ -27,6 +27,7 @@ from typing import Any
 
 from policy.progress import Progress
 from sim_client.episode import EVALUATED, EpisodeReport, RetryConfig
+from sim_client.placements import Start
 from sim_client.worker_pool import Worker, WorkerPool
 
 RESULT_PREFIX = "@@tail-sim "  # marks a worker's protocol lines among library chatter
@@ -94,18 +95,14 @@ def make_jobs(suite, tasks: list[int], episodes: int, seed: int, mcap_dir: str |
     for t in tasks:
         for e in range(episodes):
             if placements in ("sampled", "wide"):
-                placement = placement_seed(seed, t, e)
-                scale = placement_scale if placements == "wide" else 1.0
-                suffix = "" if scale == 1.0 else f"x{scale:g}"
-                name = f"{suite.name}_t{t}_placement{placement}{suffix}_ep{e}.mcap"
-                jobs.append(EpisodeJob(t, e, -1, str(Path(mcap_dir) / name) if mcap_dir else None,
-                                       f"{suite.name}-{t}-{e}-{run_id}", placement, scale))
-                continue
-            starts = TRAIN_INIT if placements == "train" else EVAL_INIT
-            init = starts[(seed + e) % len(starts)]
-            name = f"{suite.name}_t{t}_init{init}_ep{e}.mcap"
-            jobs.append(EpisodeJob(t, e, init, str(Path(mcap_dir) / name) if mcap_dir else None,
-                                   f"{suite.name}-{t}-{e}-{run_id}"))
+                start = Start(placement_seed=placement_seed(seed, t, e),
+                              placement_scale=placement_scale if placements == "wide" else 1.0)
+            else:
+                starts = TRAIN_INIT if placements == "train" else EVAL_INIT
+                start = Start(init_index=starts[(seed + e) % len(starts)])
+            name = f"{suite.name}_t{t}_{start.label()}_ep{e}.mcap"
+            jobs.append(EpisodeJob(t, e, start.init_index, str(Path(mcap_dir) / name) if mcap_dir else None,
+                                   f"{suite.name}-{t}-{e}-{run_id}", start.placement_seed, start.placement_scale))
     return jobs
 
 
