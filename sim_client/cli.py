@@ -170,6 +170,7 @@ def cmd_follow(args) -> int:
 
 def cmd_placements(args) -> int:
     from sim_client.placement_report import format_table, placement_report
+    from sim_client.placements import scale_problem
     from sim_client.suites import SuiteError, get_suite, parse_task_list
 
     try:
@@ -178,8 +179,9 @@ def cmd_placements(args) -> int:
     except SuiteError as e:
         print(f"tail-sim placements: {e}", file=sys.stderr)
         return EXIT_USAGE
-    if args.layouts < 2 or not 1.0 <= args.scale <= 10.0:
-        print("tail-sim placements: --layouts must be >= 2 and --scale in 1-10", file=sys.stderr)
+    problem = scale_problem(args.scale, "--scale") or ("--layouts must be >= 2" if args.layouts < 2 else None)
+    if problem:
+        print(f"tail-sim placements: {problem}", file=sys.stderr)
         return EXIT_USAGE
     report = placement_report(suite, tasks, args.layouts, args.scale, args.seed, args.expert,
                               say=lambda line: print(f"tail-sim placements: {line}", file=sys.stderr, flush=True))
@@ -196,6 +198,7 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> int:
 
 def cmd_run(args) -> int:
     from sim_client.env import EVAL_INIT
+    from sim_client.placements import scale_problem
     from sim_client.run_pool import MAX_RUN_SEED, make_jobs, run_pool
     from sim_client.run_summary import format_table, summarize
     from sim_client.suites import SuiteError, get_suite, parse_task_list
@@ -211,8 +214,8 @@ def cmd_run(args) -> int:
         return _fail(str(e))
     if not 0 <= args.seed <= MAX_RUN_SEED:
         return _fail(f"--seed must be in 0-{MAX_RUN_SEED} (higher placement seeds are the demonstrations')")
-    if args.placements == "wide" and not 1.0 <= args.placement_scale <= 10.0:
-        return _fail(f"--placement-scale must be in 1-10, got {args.placement_scale}")
+    if args.placements == "wide" and (problem := scale_problem(args.placement_scale, "--placement-scale")):
+        return _fail(problem)
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         return _fail(f"zenoh config file {args.zenoh_config} does not exist")
     stamp = time.strftime("%Y%m%d-%H%M%S")

@@ -136,12 +136,12 @@ class TaskEnv:
 
         scale > 1: every movable object's region widened about its centre by that factor
         (sim_client.placements.widen; the sampler's own collision checks still apply)."""
-        from sim_client.placements import displaced, widen
+        from sim_client.placements import displaced, scale_problem, widen
 
         if seed < 0:
             raise EnvError(f"placement seed must be >= 0, got {seed}")
-        if not 1.0 <= scale <= 10.0:
-            raise EnvError(f"placement scale must be in 1-10, got {scale}")
+        if problem := scale_problem(scale):
+            raise EnvError(problem)
         # The sampler's collision check takes every object as a 2.5 cm disc; the benchmark's
         # regions lie far enough apart for that not to matter, widened ones do not (a bowl drawn
         # against the ramekin was thrown 13 cm when the contacts resolved). So a wide layout whose

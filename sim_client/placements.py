@@ -26,6 +26,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MAX_SCALE = 10.0
+
+
+def scale_problem(scale: float, name: str = "placement scale") -> str | None:
+    """One line saying why `scale` is no widening factor to draw with, or None."""
+    if not 1.0 <= scale <= MAX_SCALE:
+        return f"{name} must be in 1-{MAX_SCALE:g}, got {scale:g}"
+    return None
+
+
 @dataclass(frozen=True)
 class Start:
     """Where an episode starts: a fixed LIBERO init state, or a sampled layout.
@@ -40,8 +50,9 @@ class Start:
     def __post_init__(self) -> None:
         if (self.init_index >= 0) == (self.placement_seed is not None):
             raise ValueError("a Start is either an init index or a placement seed")
-        if not 1.0 <= self.placement_scale <= 10.0:
-            raise ValueError(f"placement scale must be in 1-10, got {self.placement_scale}")
+        problem = scale_problem(self.placement_scale)
+        if problem:
+            raise ValueError(problem)
 
     @property
     def mode(self) -> str:

@@ -73,6 +73,7 @@ def _suites(text: str) -> list[str]:
 
 def cmd_generate(args, argv: list[str]) -> int:
     from sim_client.demos.generate import GenerateConfig, generate
+    from sim_client.placements import scale_problem
     from sim_client.demos.report import totals, write_reports
     from sim_client.suites import SuiteError, parse_task_list
 
@@ -83,8 +84,8 @@ def cmd_generate(args, argv: list[str]) -> int:
             tasks = sorted(set().union(*(parse_task_list(s, args.tasks) for s in suites)))
             for s in suites:  # the same indices must exist in every named suite
                 parse_task_list(s, ",".join(map(str, tasks)))
-        if args.placements == "wide" and not 1.0 <= args.placement_scale <= 10.0:
-            raise ValueError(f"--placement-scale must be in 1-10, got {args.placement_scale}")
+        if args.placements == "wide" and (problem := scale_problem(args.placement_scale, "--placement-scale")):
+            raise ValueError(problem)
         fast = args.fast_render
         if fast and importlib.util.find_spec("sim_client.render.fast_render") is None:
             print("tail-demos: --fast-render: sim_client.render.fast_render not found, using the stock renderer",
