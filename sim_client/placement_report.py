@@ -17,7 +17,7 @@ from sim_client.run_pool import placement_seed
 from sim_client.stats import rate_record
 
 
-def _target_starts(env, task_index: int, seeds: list[int], scale: float) -> np.ndarray:
+def _target_starts(env, seeds: list[int], scale: float) -> np.ndarray:
     from sim_client.events import goal_target, position
     from sim_client.expert.geometry import Scene
 
@@ -38,8 +38,8 @@ def task_report(suite, task_index: int, layouts: int, scale: float, seed: int, e
     seeds = [placement_seed(seed, task_index, e) for e in range(layouts)]
     env = TaskEnv(task, cameras=False)
     try:
-        default = _target_starts(env, task_index, seeds, 1.0)
-        wide = _target_starts(env, task_index, seeds, scale)
+        default = _target_starts(env, seeds, 1.0)
+        wide = _target_starts(env, seeds, scale)
         row = {
             "task_index": task_index, "name": task.name, "layouts": layouts, "scale": scale,
             "placement_seeds": [seeds[0], seeds[-1]],
