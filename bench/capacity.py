@@ -9,7 +9,7 @@ from `--adapters` files with Zipf popularity (s = --zipf), the fleet bench's mix
 (server.testkit.make_adapter_files: 80% LoRA, 10% bottleneck, 10% prefix).
 
 The load generator is one thread of this process: payloads are assembled from frames
-encoded once (server/protocol.py's layout, checked byte for byte against `encode`), sent
+encoded once (tail_client/protocol.py's layout, checked byte for byte against `encode`), sent
 as asynchronous Zenoh queries whose replies arrive on Zenoh's callback. Latency is from
 when the step was due (not when it went out) to its reply. Per robot count N: achieved
 replies/s, p50/p99/max, late replies (later than one period), failed (error replies and
@@ -39,7 +39,8 @@ import numpy as np
 
 from bench.server_run import pct, process_cpu_s, start_server
 from policy.hardware import cpu_model
-from server.protocol import MAGIC, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode
+from tail_client.protocol import (MAGIC, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError, decode,
+                                  encode)
 from server.testkit import make_adapter_files, make_base, observation
 
 P99_MS, ON_TIME = 50.0, 0.99          # what a level must hold

@@ -26,9 +26,9 @@ import numpy as np
 from policy import command_line
 from policy.config import PRESETS
 from server import fuzz
-from server.client import PolicyClient, PolicyError
 from server.testkit import ServerProcess, make_adapter, make_base
-from server.zenoh_config import client_settings, free_port, loopback
+from tail_client.client import PolicyClient, PolicyError
+from tail_client.zenoh_config import client_settings, free_port, loopback
 
 
 def say(msg: str) -> None:

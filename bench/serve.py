@@ -41,8 +41,8 @@ import numpy as np
 from policy import command_line
 from policy.config import PRESETS, parse_overrides, preset
 from policy.hardware import cpu_model, native_bf16
-from server.client import PolicyClient, PolicyError
-from server.protocol import ActRequest
+from tail_client.client import PolicyClient, PolicyError
+from tail_client.protocol import ActRequest
 from bench.server_run import pct, process_cpu_s, start_server  # noqa: F401 (the benches import them from here too)
 from server.testkit import make_adapter, make_base, observation
 

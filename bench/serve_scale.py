@@ -43,10 +43,10 @@ import numpy as np
 
 from policy.hardware import cpu_model
 from policy.percentile import percentile
-from server.client import PolicyClient, PolicyError
-from server.protocol import ActRequest
 from server.testkit import ServerProcess, make_adapter_files, make_base, observation
-from server.zenoh_config import client_settings, free_port, loopback
+from tail_client.client import PolicyClient, PolicyError
+from tail_client.protocol import ActRequest
+from tail_client.zenoh_config import client_settings, free_port, loopback
 
 INSTRUCTION = "pick up the bowl"      # the task make_adapter_files writes into every file's metadata
 SESSION_MB = 64

@@ -8,9 +8,9 @@ import os
 from pathlib import Path
 
 from policy.percentile import percentile
-from server.client import PolicyClient, PolicyError
 from server.testkit import ServerProcess
-from server.zenoh_config import client_settings, free_port, loopback
+from tail_client.client import PolicyClient, PolicyError
+from tail_client.zenoh_config import client_settings, free_port, loopback
 
 
 def pct(values: list[float], q: float) -> float:

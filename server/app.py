@@ -1,6 +1,6 @@
 """tail-serve's process: one resident base, the adapter store, the batcher, the Zenoh endpoints.
 
-Endpoints (namespace `tail` by default; see server.protocol for the schema):
+Endpoints (namespace `tail` by default; see tail_client.protocol for the schema):
   <ns>/replica/<id>/act       queryable: ActRequest -> ActReply | ErrorReply (what PolicyClient uses)
   <ns>/act                    the same, declared complete: a plain get reaches one replica
   <ns>/replica/<id>/adapters, <ns>/adapters    queryable: the adapter listing (info; paged:
@@ -20,7 +20,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from server.protocol import ErrorReply, Keys, encode, encode_info, encoding_of
+from tail_client.protocol import ErrorReply, Keys, encode, encode_info, encoding_of
 
 log = logging.getLogger("tail-serve")
 
@@ -134,7 +134,7 @@ class Server:
         from server.waiting import WaitRoom
 
         cfg = self.cfg
-        from server.zenoh_config import ZenohConfigError, make_config, server_settings
+        from tail_client.zenoh_config import ZenohConfigError, make_config, server_settings
 
         try:  # a bad Zenoh config file fails before the (slow) model load
             make_config(server_settings(cfg.port, cfg.connect, cfg.zenoh_config))
@@ -205,7 +205,7 @@ class Server:
     def open(self) -> None:
         import zenoh
 
-        from server.zenoh_config import ZenohConfigError, open_session, port_is_free, server_settings
+        from tail_client.zenoh_config import ZenohConfigError, open_session, port_is_free, server_settings
 
         cfg = self.cfg
         if not cfg.zenoh_config and not port_is_free(cfg.port):

@@ -55,10 +55,10 @@ from server.arrivals import Arrivals
 from server.engine import Engine, Work
 from server.isolation import run_isolated
 from server.metrics import ServingStats
-from server.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode, encoding_of
 from server.sessions import Frame, SessionTable, StepError
 from server.store import AdapterRejected, AdapterStore, LoadQueueFull, UnknownAdapter
 from server.waiting import WaitRoom
+from tail_client.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode, encoding_of
 
 log = logging.getLogger("tail-serve")
 

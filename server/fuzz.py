@@ -20,8 +20,8 @@ from typing import Iterator
 
 import numpy as np
 
-from server.protocol import (MAX_HEADER_BYTES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, ActReply, ActRequest,
-                             ErrorReply, ProtocolError, decode)
+from tail_client.protocol import (MAX_HEADER_BYTES, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, ActReply, ActRequest,
+                                  ErrorReply, ProtocolError, decode)
 
 _PREFIX = struct.Struct("<4sHI")
 
@@ -226,7 +226,7 @@ def classify(data: bytes) -> str:
 
 def run(client, replica: str, payloads, timeout_s: float = 10.0, tally: Tally | None = None) -> Tally:
     """Send each (kind, payload) to the replica's act key; count what comes back."""
-    from server.client import PolicyError
+    from tail_client.client import PolicyError
 
     tally = tally or Tally()
     start = time.perf_counter()

@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from policy.command_line import print_json
-    from server.zenoh_config import _one_line
+    from tail_client.zenoh_config import _one_line
 
     listen = args.listen or ["tcp/127.0.0.1:7446"]
     try:

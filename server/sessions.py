@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from policy.context import ContextWindow
+from tail_client.context import ContextWindow
 
 TokenKey = tuple[str, int, str]  # (adapter id, version, instruction)
 

@@ -293,8 +293,8 @@ def _check_local(config: RunConfig, adapter_arg: str | None) -> None:
 
 def _check_server(config: RunConfig) -> None:
     """Bounded wait for a live tail-serve that has the adapter; fills in version and base."""
-    from server.client import PolicyError
     from sim_client.episode import RemotePolicy, ServerAbsent
+    from tail_client.client import PolicyError
 
     try:
         policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
@@ -332,8 +332,8 @@ def _served_fingerprint(config: RunConfig) -> None:
     """The served file's fingerprint, from the listing after the run: a file present when
     tail-serve started is read (and fingerprinted) at its first request, so before the run
     the listing may not have it yet. Left as it was if the server cannot say."""
-    from server.client import PolicyError
     from sim_client.episode import RemotePolicy, ServerAbsent
+    from tail_client.client import PolicyError
 
     try:
         policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
@@ -358,7 +358,7 @@ def served_listing(client, page_rows: int | None = None) -> dict:
 
 def _served_entry(listing: dict, adapter_id: str) -> tuple[dict, str]:
     """(the listing's entry for adapter_id, "" or why it cannot be served)."""
-    from server.client import find_adapter, listed_ids
+    from tail_client.client import find_adapter, listed_ids
 
     entry = find_adapter(listing, adapter_id)
     if entry is None:

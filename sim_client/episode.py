@@ -1,6 +1,6 @@
 """One LIBERO episode against a policy, with two back ends.
 
-RemotePolicy asks `tail-serve` over Zenoh (server.protocol / server.client); LocalPolicy
+RemotePolicy asks `tail-serve` over Zenoh (tail_client.protocol / tail_client.client); LocalPolicy
 runs a TAILPolicy (+ optional adapter) in-process, the way the trainer's evaluation does,
 keeping the same 8-step context window the server keeps and acting with the mean of the
 most probable GMM mode.
@@ -23,10 +23,10 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from policy.context import ContextWindow
 from policy.percentile import p50_p99
 from sim_client.events import EventTracker
 from sim_client.recording.mcap_log import EpisodeRecorder
+from tail_client.context import ContextWindow
 
 log = logging.getLogger("tail-sim")
 EVALUATED = ("success", "policy_failure")  # every other status means "not a policy result"
@@ -102,8 +102,8 @@ class RemotePolicy:
                  zenoh_config: str | None = None, timeout_s: float = 5.0,
                  retry: RetryConfig | None = None, expected_version: str | None = None,
                  fallback_id: str | None = None):
-        from server.client import PolicyClient
-        from server.zenoh_config import client_settings
+        from tail_client.client import PolicyClient
+        from tail_client.zenoh_config import client_settings
 
         self.adapter_id = adapter_id
         # asked for a step while adapter_id is not served (e.g. "base" until training drops a file);
@@ -122,7 +122,7 @@ class RemotePolicy:
         self._instruction = ""
 
     def wait_for_server(self, timeout_s: float = 10.0) -> list[str]:
-        from server.client import PolicyError
+        from tail_client.client import PolicyError
 
         try:
             replicas = self.client.wait_for_replicas(1, timeout_s)
@@ -179,7 +179,7 @@ class RemotePolicy:
                                    "compute_ms": round(reply.compute_ms, 3), "batch_size": reply.batch_size})
 
     def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool, adapter_id: str):
-        from server.protocol import ActRequest
+        from tail_client.protocol import ActRequest
 
         return ActRequest(adapter_id=adapter_id, session_id=self._session_id, step=step,
                           images=images, state=state, instruction=self._instruction, reset=reset,
@@ -189,7 +189,7 @@ class RemotePolicy:
         """Backoff on silence or overload. A server that came back (restarted, or the reply
         to a served step was lost) refuses the step with bad_step: then the session's window
         is rebuilt by replaying the kept frames, so the next action sees the same context."""
-        from server.client import PolicyError
+        from tail_client.client import PolicyError
 
         wait, last, rebuild, rebuilt = self.retry.backoff_s, "", False, False
         for attempt in range(self.retry.attempts):

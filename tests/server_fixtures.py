@@ -12,10 +12,10 @@ from typing import Iterator
 
 import numpy as np
 
-from server.client import PolicyClient, PolicyError
-from server.protocol import ActRequest
 from server.testkit import ServerProcess, observation
-from server.zenoh_config import client_settings, free_port, loopback
+from tail_client.client import PolicyClient, PolicyError
+from tail_client.protocol import ActRequest
+from tail_client.zenoh_config import client_settings, free_port, loopback
 
 
 def request(adapter_id: str, session_id: str, step: int, rng: np.random.Generator, image_size: int = 128,

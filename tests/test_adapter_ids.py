@@ -4,9 +4,9 @@ tail-serve sends."""
 from __future__ import annotations
 
 from policy.files import atomic_copy
-from server.client import find_adapter, listed_ids
 from server.testkit import make_adapter, make_base
 from sim_client.episode import LocalPolicy
+from tail_client.client import find_adapter, listed_ids
 
 
 def test_a_kept_copy_is_reported_under_its_own_name_and_version_1(tmp_path):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from bench.capacity import FRAMES, Payloads, pace, robot_counts, schedule, zipf_weights
-from server.protocol import ActRequest, decode, encode
+from tail_client.protocol import ActRequest, decode, encode
 
 IDS = [f"ad{i}" for i in range(20)]
 

@@ -1,10 +1,10 @@
-"""The one rolling context window (policy/context.py) that tail-serve's sessions,
-LocalPolicy and RemotePolicy keep their steps in."""
+"""The one rolling context window (tail_client/context.py) that tail-serve's sessions,
+LocalPolicy and the client's session replay keep their steps in."""
 from __future__ import annotations
 
 import pytest
 
-from policy.context import ContextWindow
+from tail_client.context import ContextWindow
 
 
 def test_keeps_the_newest_steps_and_says_what_the_next_step_sees_behind_it():

@@ -23,15 +23,15 @@ from adapters import AdapterWeights
 from adapters.file import load_adapter
 from policy.blocks import Block
 from policy.checkpoint import load_base
+from policy.files import atomic_copy
 from server.batcher import Batcher
 from server.engine import Engine
-from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from server.sessions import SessionTable
 from server.store import BASE_ID, AdapterStore, safetensors_loader
-from policy.files import atomic_copy
 from server.testkit import make_adapter, make_base, observation
-from tests.server_fixtures import FakeQuery
 from sim_client.episode import LocalPolicy
+from tail_client.protocol import ActReply, ActRequest, ErrorReply, decode, encode
+from tests.server_fixtures import FakeQuery
 
 TOL = 1e-5        # float32: server path vs plain model
 EFFECT = 1e-3     # an adapter (or a new version) must move the action at least this much

@@ -1,24 +1,30 @@
 """The packages' layering (docs/INTERFACES.md, "Layering"), checked on every import statement:
-policy <- adapters <- {server, trainer, sim_client}; sim_client reaches the server only
-through its client side; trainer uses sim_client for evaluation; bench sits on top. And no
-two project modules import each other, directly or through others, even lazily."""
+tail_client (the wire schema and the client, what a robot installs) <- policy <- adapters <-
+{server, trainer, sim_client}; sim_client reaches the server only through tail_client;
+trainer uses sim_client for evaluation; bench sits on top. tail_client imports only the
+standard library, numpy and zenoh. And no two project modules import each other, directly or
+through others, even lazily."""
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("policy", "adapters", "server", "trainer", "sim_client", "bench")
-# what each package may import from the others (a module prefix: "server.client" allows
-# server.client and nothing else of server)
+PACKAGES = ("tail_client", "policy", "adapters", "server", "trainer", "sim_client", "bench")
+# what each package may import from the others (a module prefix: "server.testkit" would allow
+# server.testkit and nothing else of server)
 ALLOWED = {
-    "policy": (),
-    "adapters": ("policy",),
-    "server": ("policy", "adapters"),
-    "sim_client": ("policy", "adapters", "server.protocol", "server.client", "server.zenoh_config"),
-    "trainer": ("policy", "adapters", "sim_client"),
-    "bench": ("policy", "adapters", "server", "trainer", "sim_client"),
+    "tail_client": (),
+    "policy": ("tail_client",),
+    "adapters": ("tail_client", "policy"),
+    "server": ("tail_client", "policy", "adapters"),
+    "sim_client": ("tail_client", "policy", "adapters"),
+    "trainer": ("tail_client", "policy", "adapters", "sim_client"),
+    "bench": ("tail_client", "policy", "adapters", "server", "trainer", "sim_client"),
 }
+# everything tail_client may import from outside the project: a robot installs it with these alone
+CLIENT_DEPENDENCIES = ("numpy", "zenoh")
 
 
 def _imports(path: Path):
@@ -50,7 +56,16 @@ def test_no_import_runs_against_the_layering():
 def test_the_rule_is_checked_on_something():
     assert sum(1 for p in PACKAGES for _ in (ROOT / p).rglob("*.py")) > 60
     assert not _allowed("policy", "adapters.bottleneck") and not _allowed("sim_client", "server.engine")
-    assert _allowed("sim_client", "server.client") and _allowed("trainer", "sim_client.env")
+    assert not _allowed("tail_client", "policy.config") and not _allowed("tail_client", "server.testkit")
+    assert _allowed("sim_client", "tail_client.client") and _allowed("trainer", "sim_client.env")
+
+
+def test_tail_client_imports_only_the_standard_library_numpy_and_zenoh():
+    paths = sorted((ROOT / "tail_client").rglob("*.py"))
+    bad = [f"{path.relative_to(ROOT)} imports {module}" for path in paths for module in _imports(path)
+           if module.split(".")[0] not in (*sys.stdlib_module_names, *CLIENT_DEPENDENCIES, "tail_client")]
+    assert not bad, "\n".join(bad)
+    assert {"client", "protocol", "zenoh_config"} <= {p.stem for p in paths}
 
 
 def _module_graph() -> dict[str, set[str]]:

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from server import protocol as P
+from tail_client import protocol as P
 
 
 def _request(**overrides):
@@ -172,8 +172,9 @@ def test_keys():
         P.Keys("a/*")
 
 
-def test_protocol_imports_without_torch():
-    code = "import sys; import server.protocol; assert 'torch' not in sys.modules; print('ok')"
+def test_tail_client_imports_without_torch():
+    code = ("import sys; import tail_client.client, tail_client.context, tail_client.protocol, "
+            "tail_client.zenoh_config; assert 'torch' not in sys.modules; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
 

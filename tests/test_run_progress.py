@@ -8,9 +8,9 @@ import numpy as np
 def test_default_retries_outlast_a_server_restart(monkeypatch):
     """A restart (~5 s to start + loading the base) takes ~12 s on 2 cores: the default tries
     of one step must still be waiting when it is back."""
-    from server.client import PolicyError
     from sim_client import episode
     from sim_client.run_pool import RunConfig
+    from tail_client.client import PolicyError
 
     clock = {"now": 0.0}
     monkeypatch.setattr(episode.time, "sleep", lambda s: clock.__setitem__("now", clock["now"] + s))

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.client import PolicyError
-from server.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from policy.files import atomic_copy
 from server.testkit import make_adapter, make_base
+from tail_client.client import PolicyError
+from tail_client.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from tests.server_fixtures import request, served_folder
 
 pytestmark = pytest.mark.slow

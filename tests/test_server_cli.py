@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from server.cli import build_parser
-from server.zenoh_config import free_port, port_is_free
+from tail_client.zenoh_config import free_port, port_is_free
 
 ROOT = Path(__file__).resolve().parent.parent
 

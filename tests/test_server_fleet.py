@@ -19,15 +19,15 @@ import torch
 
 from policy.safetensors_io import parse_file, save_file
 from server.batcher import Batcher
-from server.client import PolicyError
 from server.engine import Engine
-from server.protocol import ActReply, ErrorReply, decode, encode
 from server.sessions import SessionTable
 from server.store import AdapterStore, safetensors_indexer, safetensors_loader
 from server.testkit import make_adapter_files, make_base
-from tests.server_fixtures import FakeQuery, request, served_folder
 from server.waiting import WaitRoom
-from server.zenoh_config import free_port
+from tail_client.client import PolicyError
+from tail_client.protocol import ActReply, ErrorReply, decode, encode
+from tail_client.zenoh_config import free_port
+from tests.server_fixtures import FakeQuery, request, served_folder
 
 N_FILES = 300
 BUDGET = 4

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.client import PolicyError
-from server.store import file_fingerprint
 from policy.files import atomic_copy
+from server.store import file_fingerprint
 from server.testkit import make_adapter, make_base
+from tail_client.client import PolicyError
 from tests.server_fixtures import overwrite_in_place, request, served_folder
 
 pytestmark = pytest.mark.slow

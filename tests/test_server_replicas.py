@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from server.client import PolicyClient
 from server.testkit import ServerProcess, make_adapter, make_base
+from tail_client.client import PolicyClient
+from tail_client.zenoh_config import client_settings, free_port, loopback
 from tests.server_fixtures import request
-from server.zenoh_config import client_settings, free_port, loopback
 
 pytestmark = pytest.mark.slow
 

@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 import torch
 
+from policy.files import atomic_copy
 from server import fuzz
 from server.arrivals import Arrivals
 from server.batcher import Batcher
 from server.engine import Engine
-from server.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from server.sessions import Frame, SessionTable
 from server.store import AdapterRejected, AdapterStore, safetensors_loader
-from policy.files import atomic_copy
 from server.testkit import make_adapter, make_base
+from tail_client.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from tests.server_fixtures import FakeQuery, request
 
 REPO = Path(__file__).resolve().parent.parent
@@ -187,8 +187,8 @@ def test_metadata_cannot_make_the_loader_allocate(files, tmp_path):
 
 def test_zenoh_error_reply_is_a_retryable_timeout_not_bad_reply():
     """Zenoh answers a get whose queryable did not reply in time with its own error reply."""
-    from server.client import PolicyClient, PolicyError
-    from server.protocol import Keys
+    from tail_client.client import PolicyClient, PolicyError
+    from tail_client.protocol import Keys
 
     class _Err:
         ok, err = None, type("E", (), {"payload": type("P", (), {"to_bytes": lambda _s: b"Timeout"})()})()

@@ -163,7 +163,7 @@ def test_loads_at_drop_and_hot_swap_are_counted_and_latency_is_a_histogram(setup
     import urllib.request
 
     from server.metrics import AdapterMetrics, serve_prometheus
-    from server.zenoh_config import free_port
+    from tail_client.zenoh_config import free_port
 
     store, _ = _store(setup, tmp_path)
     store.initial_scan()

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.client import PolicyClient, PolicyError
 from server.testkit import ServerProcess, make_base
+from tail_client.client import PolicyClient, PolicyError
+from tail_client.zenoh_config import client_settings, free_port
 from tests.server_fixtures import request
-from server.zenoh_config import client_settings, free_port
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")]

@@ -68,7 +68,7 @@ def test_local_policy_keeps_the_server_window_and_acts_with_the_top_mode():
 
 
 def test_run_without_server_fails_fast_with_a_clear_message(tmp_path):
-    from server.zenoh_config import free_port
+    from tail_client.zenoh_config import free_port
 
     port = free_port()
     start = time.monotonic()
@@ -110,7 +110,7 @@ class Served:
 
     def server(self, tag: str, adapters: Path | None = None) -> tuple[ServerProcess, str, str]:
         """A fresh tail-serve on a free loopback port; -> (process, namespace, endpoint)."""
-        from server.zenoh_config import free_port
+        from tail_client.zenoh_config import free_port
 
         port = free_port()
         namespace = f"tsim{os.getpid()}{tag}"

@@ -78,7 +78,7 @@ def test_served_actions_equal_the_trainers_for_every_step(recorded):
     from sim_client.episode import RemotePolicy
     from sim_client.hdf5_io import read_demo
     from sim_client.suites import get_task
-    from server.zenoh_config import free_port
+    from tail_client.zenoh_config import free_port
 
     want_seg, task_demos = trainer_actions(recorded, "segments")
     want_win, _ = trainer_actions(recorded, "windows")
@@ -133,7 +133,7 @@ def test_the_env_executes_the_served_action_unchanged(recorded):
     from sim_client.env import TaskEnv
     from sim_client.episode import RemotePolicy, run_episode
     from sim_client.suites import get_task
-    from server.zenoh_config import free_port
+    from tail_client.zenoh_config import free_port
 
     class RecordingEnv(TaskEnv):
         executed: list = []

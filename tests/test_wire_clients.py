@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from server.testkit import make_adapter, make_base
+from tail_client.zenoh_config import loopback
 from tests.server_fixtures import served_folder
-from server.zenoh_config import loopback
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parent.parent
@@ -90,8 +90,10 @@ def test_generic_zenoh_tools_read_health_adapters_errors_and_events_as_json(serv
 
 
 def test_tail_client_installs_into_a_bare_venv_and_acts(served, tmp_path):
-    src = tmp_path / "robot_client"
-    shutil.copytree(ROOT / "robot_client", src, symlinks=False)  # the links become the files they name
+    # a copy, as a fresh clone has it (git's files only): the install must leave it as it was
+    src = tmp_path / "tail_client"
+    shutil.copytree(ROOT / "tail_client", src, ignore=shutil.ignore_patterns("__pycache__"))
+    before = sorted(p.relative_to(src) for p in src.rglob("*"))
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
@@ -99,6 +101,7 @@ def test_tail_client_installs_into_a_bare_venv_and_acts(served, tmp_path):
                           "-c", str(ROOT / "constraints.txt"), str(src)],
                          capture_output=True, text=True, timeout=600)
     assert pip.returncode == 0, pip.stderr[-2000:]
+    assert sorted(p.relative_to(src) for p in src.rglob("*")) == before  # no build/, no egg-info
     listed = subprocess.run([str(py), "-m", "pip", "list", "--format", "json"], capture_output=True, text=True,
                             check=True).stdout
     names = {p["name"].lower() for p in json.loads(listed)}
@@ -107,6 +110,7 @@ def test_tail_client_installs_into_a_bare_venv_and_acts(served, tmp_path):
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert out["server_package"].startswith(str(venv)), out
+    assert out["client_package"].startswith(str(venv)), out
+    assert out["modules"] == ["__init__.py", "client.py", "context.py", "protocol.py", "zenoh_config.py"], out
     assert out["adapter_id"] == "spatial" and out["adapter_version"] == 1 and out["steps"] == [0, 1, 2]
     assert len(out["action"]) == 7

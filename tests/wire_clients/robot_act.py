@@ -3,17 +3,19 @@ running tail-serve. Usage: python -I robot_act.py tcp/127.0.0.1:PORT ADAPTER"""
 import importlib.util
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from server.client import PolicyClient
-from server.protocol import ActRequest
-from server.zenoh_config import client_settings
+from tail_client.client import PolicyClient
+from tail_client.protocol import ActRequest
+from tail_client.zenoh_config import client_settings
 
 
 def main() -> None:
     endpoint, adapter = sys.argv[1], sys.argv[2]
-    absent = [m for m in ("torch", "mujoco", "libero", "robosuite", "h5py") if importlib.util.find_spec(m)]
+    # nor tail-serve's own package: the client installs as tail_client alone
+    absent = [m for m in ("torch", "mujoco", "libero", "robosuite", "h5py", "server") if importlib.util.find_spec(m)]
     assert not absent, f"the bare venv has {absent}"
     with PolicyClient("tail", client_settings([endpoint]), timeout_s=30) as client:
         client.wait_for_replicas(timeout_s=30)
@@ -25,8 +27,10 @@ def main() -> None:
             state = rng.standard_normal(9).astype(np.float32)
             replies.append(client.act(ActRequest(adapter, "robot-0", step, images, state, "pick up the bowl",
                                                  reset=step == 0)))
-    import server
-    print(json.dumps({"server_package": server.__file__, "adapter_id": replies[-1].adapter_id,
+    import tail_client
+    package = Path(tail_client.__file__).parent
+    print(json.dumps({"client_package": str(package), "modules": sorted(p.name for p in package.glob("*.py")),
+                      "adapter_id": replies[-1].adapter_id,
                       "adapter_version": replies[-1].adapter_version, "steps": [r.step for r in replies],
                       "action": replies[-1].action.tolist()}))
 

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 
 from server.testkit import ServerProcess, make_adapter_files, make_base  # noqa: E402
-from server.zenoh_config import free_port  # noqa: E402
+from tail_client.zenoh_config import free_port  # noqa: E402
 
 
 def latency_p50() -> float:

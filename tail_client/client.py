@@ -18,9 +18,9 @@ import hashlib
 import threading
 import time
 
-from server.protocol import (ActReply, ActRequest, ErrorReply, Keys, ProtocolError, decode, decode_info, encode,
-                             encoding_of)
-from server.zenoh_config import ZenohSettings, client_settings, open_session
+from tail_client.protocol import (ActReply, ActRequest, ErrorReply, Keys, ProtocolError, decode, decode_info,
+                                  encode, encoding_of)
+from tail_client.zenoh_config import ZenohSettings, client_settings, open_session
 
 
 def find_adapter(page: dict, adapter_id: str) -> dict | None:

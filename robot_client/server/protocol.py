@@ -1,1 +1,0 @@
-../../server/protocol.py

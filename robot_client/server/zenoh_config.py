@@ -1,1 +1,0 @@
-../../server/zenoh_config.py
