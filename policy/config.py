@@ -66,6 +66,12 @@ class PolicyConfig:
     gmm_modes: int = 5
     min_std: float = 1e-4
     aux_l1: float = 0.0  # weight of an L1 term on the acted mode's mean, added to the NLL (0: the paper's loss)
+    # training only: a second head on the decoder's output predicts the next `future_steps` actions
+    # (L1, weight `future_weight`); the policy still acts from the GMM. The next action is
+    # predictable from the hand's own recent motion, the rest of the approach is not: where it
+    # slows down and closes depends on where the bowl is, so the image features must carry it
+    future_steps: int = 0
+    future_weight: float = 1.0
     action_dim: int = 7
     n_views: int = 2  # agentview, eye-in-hand
 
@@ -92,6 +98,8 @@ class PolicyConfig:
             problems.append("keypoint_source 'stem' needs vision_stem 'conv' with patch_size >= 16")
         if self.state_inputs not in ("all", "gripper"):
             problems.append(f"state_inputs must be 'all' or 'gripper', got {self.state_inputs!r}")
+        if self.future_steps < 0 or self.future_weight < 0:
+            problems.append("future_steps and future_weight must be >= 0")
         if self.film_layers < 1 or self.head_layers < 1:
             problems.append("film_layers and head_layers must be >= 1")
         if problems:
@@ -127,7 +135,8 @@ class PolicyConfig:
         return cls(**d)
 
 
-LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "keypoint_source", "task_standardise", "state_inputs", "state_fk", "fk_rotation", "state_noise", "aux_l1")
+LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "keypoint_source", "task_standardise", "state_inputs", "state_fk", "fk_rotation", "state_noise", "aux_l1",
+               "future_steps", "future_weight")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
 
 

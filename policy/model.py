@@ -321,6 +321,21 @@ class GMMHead(nn.Module):
         return GMMParams(means, scales, o[..., 2 * K * A:])
 
 
+class FutureHead(nn.Module):
+    """Training only: the next `future_steps` actions from the decoder's output at a step,
+    h (..., n_embd) -> (..., future_steps, action_dim) in [-1, 1]. Base weights, never adapted
+    and never served: it exists to make the features say where the approach goes."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, cfg.head_hidden), nn.ReLU(),
+                                 nn.Linear(cfg.head_hidden, cfg.future_steps * cfg.action_dim))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.mlp(h.float())).view(*h.shape[:-1], self.cfg.future_steps, self.cfg.action_dim)
+
+
 class Decoder(nn.Module):
     """GPT-2: input projection of the fused step features (in place of token embeddings), wpe, blocks, ln_f."""
 
@@ -353,6 +368,7 @@ class TAILPolicy(nn.Module):
         self.fusion = FiLMFusion(cfg)
         self.decoder = Decoder(cfg)
         self.head = GMMHead(cfg)
+        self.future = FutureHead(cfg) if cfg.future_steps else None
         if cfg.task_standardise:
             self.register_buffer("task_mean", torch.zeros(cfg.embed_dim))
             self.register_buffer("task_scale", torch.ones(1))
@@ -390,11 +406,14 @@ class TAILPolicy(nn.Module):
                            self.state_encoder(state.to(img.dtype))], dim=-1)  # (B, T, F)
         return self.decoder.wte(self.fusion(feats, task.to(img.dtype), adapter))
 
-    def decode(self, tokens: torch.Tensor, adapter=None) -> GMMParams:
-        """tokens (B, T, n_embd), T <= context -> GMM parameters for every step."""
-        return self.head(self.decoder(tokens, adapter), adapter)
+    def decode(self, tokens: torch.Tensor, adapter=None, future: bool = False):
+        """tokens (B, T, n_embd), T <= context -> GMM parameters for every step (and with
+        `future`, the FutureHead's (B, T, future_steps, A) beside them)."""
+        hidden = self.decoder(tokens, adapter)
+        dist = self.head(hidden, adapter)
+        return (dist, self.future(hidden)) if future else dist
 
-    def forward(self, batch: dict, adapter=None) -> GMMParams:
+    def forward(self, batch: dict, adapter=None, future: bool = False):
         ids = batch["token_ids"]
         if adapter is None or not adapter.batched:
             # a training batch holds a few instructions many times: encode each once
@@ -405,10 +424,11 @@ class TAILPolicy(nn.Module):
             task = self.encode_task(ids, adapter)
         tokens = self.encode_steps(batch["images"], batch["state"], task, adapter)  # (B, F, n_embd)
         if "window_index" not in batch:
-            return self.decode(tokens, adapter)
-        return self.decode_windows(tokens, batch["window_index"], batch["window_last"], adapter)
+            return self.decode(tokens, adapter, future)
+        return self.decode_windows(tokens, batch["window_index"], batch["window_last"], adapter, future)
 
-    def decode_windows(self, tokens: torch.Tensor, index: torch.Tensor, last: torch.Tensor, adapter=None) -> GMMParams:
+    def decode_windows(self, tokens: torch.Tensor, index: torch.Tensor, last: torch.Tensor, adapter=None,
+                       future: bool = False):
         """Segments: each frame encoded once, then every target step decoded over exactly the
         context window tail-serve would hold at that step.
 
@@ -419,13 +439,25 @@ class TAILPolicy(nn.Module):
         windows = tokens[torch.arange(B, device=tokens.device)[:, None, None], index]  # (B, L, C, D)
         hidden = self.decoder(windows.flatten(0, 1), adapter)                         # (B*L, C, D)
         read = hidden[torch.arange(B * L, device=tokens.device), last.flatten()]      # (B*L, D)
-        dist = self.head(read[:, None], adapter)
-        return GMMParams(*(t.view(B, L, *t.shape[2:]) for t in dist))
+        dist = GMMParams(*(t.view(B, L, *t.shape[2:]) for t in self.head(read[:, None], adapter)))
+        return (dist, self.future(read).unflatten(0, (B, L))) if future else dist  # (B, L, future_steps, A)
 
     @staticmethod
     def act_from(dist: GMMParams) -> torch.Tensor:
         """(B, 7): the mean of the most probable mode at the last step (deterministic)."""
         return gmm_mode_mean(dist)[:, -1]
+
+    def objective(self, batch: dict, adapter=None) -> tuple[torch.Tensor, GMMParams]:
+        """The training loss of a batch (`loss`, plus `future_weight` times the FutureHead's L1
+        error on the next actions where the batch carries them) and the action distribution."""
+        if self.future is None or "future" not in batch:
+            dist = self(batch, adapter)
+            return self.loss(dist, batch["actions"], batch["mask"]), dist
+        dist, future = self(batch, adapter, future=True)
+        err = (future - batch["future"].float()).abs().mean(-1)  # (B, L, future_steps)
+        m = batch["future_mask"].to(err.dtype)
+        return self.loss(dist, batch["actions"], batch["mask"]) + self.cfg.future_weight * (
+            (err * m).sum() / m.sum().clamp_min(1.0)), dist
 
     def loss(self, dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """The GMM's NLL (the paper's loss), plus `aux_l1` times the acted mode's L1 error."""

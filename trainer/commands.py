@@ -1,6 +1,7 @@
 """The work behind each `tail-train` subcommand (argument parsing lives in trainer/cli.py)."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -35,6 +36,24 @@ def log(info: DistInfo, msg: str) -> None:
 def build_model(preset_name: str, overrides: dict, seed: int) -> TAILPolicy:
     torch.manual_seed(seed)
     return TAILPolicy(preset(preset_name, **overrides))
+
+
+# what a base's weights do not fix: training-time settings, and the FutureHead (trained only)
+RETRAINABLE = ("state_noise", "aux_l1", "dropout", "future_steps", "future_weight")
+
+
+def with_overrides(model: TAILPolicy, overrides: dict) -> TAILPolicy:
+    """`model` with these PolicyConfig fields changed and every weight kept (a FutureHead that
+    the base lacked starts fresh; one that `future_steps=0` removes is dropped)."""
+    fixed = sorted(set(overrides) - set(RETRAINABLE))
+    if fixed:
+        raise ValueError(f"--set {', '.join(fixed)}: fixed by the --init-base's weights; on a base only "
+                         f"{', '.join(RETRAINABLE)} can change")
+    new = TAILPolicy(dataclasses.replace(model.cfg, **overrides), model.tokenizer)
+    missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
+    left = [k for k in missing + unexpected if not k.startswith("future.")]
+    assert not left, f"weights that do not carry over: {left}"  # only the FutureHead may differ
+    return new.train(model.training)
 
 
 def run_init(preset_name: str, overrides: dict, out: Path, seed: int, clip: str | None = None,
@@ -126,10 +145,10 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     """
     tasks = load_suite(data, suite, data_cfg)
     if init_base is not None:
-        model, _ = load_base(init_base)
+        model = with_overrides(load_base(init_base)[0], overrides)
     else:
         model = build_model(preset_name, overrides, cfg.seed)
-    data_cfg = data_cfg.for_context(model.cfg.context)
+    data_cfg = data_cfg.for_model(model.cfg)
     train_towers = towers == "train" or (towers == "auto" and not towers_from_clip(init_base))
     if model.state_encoder.standardised:  # the state encoder's standardisation: statistics of this training data
         model.state_encoder.set_statistics(torch.cat([torch.from_numpy(t.states[d]) for t in tasks
@@ -188,7 +207,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
                               f"to write beside it")
     model, fp = load_base(base)
     model.to(info.device)
-    data_cfg = data_cfg.for_context(model.cfg.context)
+    data_cfg = data_cfg.for_model(model.cfg)
     tasks = load_suite(data, suite, data_cfg)
     prev_adapter, index = None, 0
     ewc = OnlineEWC() if spec.name == "ewc" else None

@@ -389,7 +389,7 @@ def run_continual(cc: ContinualConfig, info: DistInfo, workers: int = 1, eval_ma
 
     need_sim = cc.eval_episodes > 0
     if Path(cc.base).is_file():  # windows as long as the base's decoder context
-        cc.data_cfg = cc.data_cfg.for_context(load_base(cc.base, verify=False)[0].cfg.context)
+        cc.data_cfg = cc.data_cfg.for_model(load_base(cc.base, verify=False)[0].cfg)
     data = load_suites(cc, need_sim)
     evaluator = (Evaluator(workers, eval_max_steps, fast_render, log_path=Path(cc.out) / "eval_workers.log",
                            placements=cc.eval_placements, seed=cc.train.seed)

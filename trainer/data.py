@@ -45,10 +45,12 @@ class DataConfig:
     max_tasks: int | None = None  # keep only the first N tasks (small experiments)
     max_demos: int | None = None  # keep only the first N training demos per task
     stride: int = 1               # start a window every `stride` steps (1: every step, the default)
+    future: int = 0               # with each target, the next `future` actions (a FutureHead's targets)
 
-    def for_context(self, context: int) -> "DataConfig":
-        """The same data, windowed as a model with this decoder context reads it."""
-        return dataclasses.replace(self, window=context)
+    def for_model(self, model_cfg) -> "DataConfig":
+        """The same data, windowed as a model with this config reads it (its decoder context,
+        and the next actions its FutureHead predicts)."""
+        return dataclasses.replace(self, window=model_cfg.context, future=model_cfg.future_steps)
 
 
 @dataclass
@@ -228,8 +230,17 @@ class _DemoSteps(torch.utils.data.Dataset):
     def item_at(self, ti: int, d: int, start: int) -> dict:
         raise NotImplementedError
 
-    def _item(self, ti: int, mask: np.ndarray, **arrays: np.ndarray) -> dict:
+    def _item(self, ti: int, d: int, steps: np.ndarray, mask: np.ndarray, **arrays: np.ndarray) -> dict:
+        """The arrays as tensors, with the mask and task; with cfg.future, also the next actions of
+        each target step (`steps`, its step in demo d): future (L, k, A) and future_mask (L, k),
+        false past the demo's end and on padded targets."""
         item = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        k = self.cfg.future
+        if k:
+            actions = self.tasks[ti].actions[d]
+            ahead = steps[:, None] + 1 + np.arange(k)  # (L, k)
+            item["future"] = torch.from_numpy(actions[np.minimum(ahead, len(actions) - 1)])
+            item["future_mask"] = torch.from_numpy((ahead < len(actions)) & mask[:, None])
         return {**item, "mask": torch.from_numpy(mask), "task": torch.tensor(ti + self.task_offset)}
 
 
@@ -252,7 +263,9 @@ class WindowDataset(_DemoSteps):
         imgs = self.reader.window(ti, task, d, start, stop)
         mask = np.zeros(w, dtype=bool)
         mask[:stop - start] = True  # padded steps are masked in the loss
-        return self._item(ti, mask, images=_repeat_last(imgs, w), state=_repeat_last(task.states[d][start:stop], w),
+        steps = np.minimum(start + np.arange(w), stop - 1)
+        return self._item(ti, d, steps, mask, images=_repeat_last(imgs, w),
+                          state=_repeat_last(task.states[d][start:stop], w),
                           actions=_repeat_last(task.actions[d][start:stop], w))
 
 
@@ -286,7 +299,7 @@ class SegmentDataset(_DemoSteps):
         index = np.minimum(window_first[:, None] - first + np.arange(C), frames - 1)
         mask = np.zeros(L, dtype=bool)
         mask[:stop - start] = True
-        return self._item(ti, mask, images=_repeat_last(imgs, frames),
+        return self._item(ti, d, steps, mask, images=_repeat_last(imgs, frames),
                           state=_repeat_last(task.states[d][first:stop], frames),
                           actions=_repeat_last(task.actions[d][start:stop], L),
                           window_index=index.astype(np.int64), window_last=(steps - window_first).astype(np.int64))

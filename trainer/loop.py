@@ -96,7 +96,7 @@ def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, a
         imgs = augment(imgs, aug, generator, global_batch=global_batch, offset=offset)
     batch = {"images": imgs, "state": raw["state"].to(device), "actions": raw["actions"].to(device),
              "mask": raw["mask"].to(device), "token_ids": tokens(raw["task"])}
-    for key in ("window_index", "window_last"):  # segments (trainer/data.py SegmentDataset)
+    for key in ("window_index", "window_last", "future", "future_mask"):  # segments; FutureHead targets
         if key in raw:
             batch[key] = raw[key].to(device)
     return batch
@@ -161,10 +161,9 @@ class TrainingLoop:
     def _loss_terms(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(sum of NLL over valid steps, number of valid steps) for this rank's slice."""
         with self._autocast():
-            dist = self.model(batch, adapter=self.learner.adapter())
-        dist = type(dist)(*(t.float() for t in dist))
+            loss, _ = self.model.objective(batch, adapter=self.learner.adapter())
         n = batch["mask"].sum().float()
-        return self.model.loss(dist, batch["actions"], batch["mask"]) * n, n
+        return loss.float() * n, n
 
     def train_epoch(self, epoch: int) -> float:
         """One pass over the training data; returns the mean training loss (global)."""
