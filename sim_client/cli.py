@@ -21,8 +21,8 @@ import time
 from pathlib import Path
 
 from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
-from sim_client.episode import RetryConfig
 from sim_client.run_pool import RunConfig
+from tail_client.client import RetryConfig
 
 RETRY = RetryConfig()  # the default retries, said in --help
 
@@ -293,8 +293,8 @@ def _check_local(config: RunConfig, adapter_arg: str | None) -> None:
 
 def _check_server(config: RunConfig) -> None:
     """Bounded wait for a live tail-serve that has the adapter; fills in version and base."""
-    from sim_client.episode import RemotePolicy, ServerAbsent
-    from tail_client.client import PolicyError
+    from sim_client.episode import RemotePolicy
+    from tail_client.client import PolicyError, ServerAbsent
 
     try:
         policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
@@ -332,8 +332,8 @@ def _served_fingerprint(config: RunConfig) -> None:
     """The served file's fingerprint, from the listing after the run: a file present when
     tail-serve started is read (and fingerprinted) at its first request, so before the run
     the listing may not have it yet. Left as it was if the server cannot say."""
-    from sim_client.episode import RemotePolicy, ServerAbsent
-    from tail_client.client import PolicyError
+    from sim_client.episode import RemotePolicy
+    from tail_client.client import PolicyError, ServerAbsent
 
     try:
         policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,

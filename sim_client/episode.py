@@ -1,9 +1,9 @@
 """One LIBERO episode against a policy, with two back ends.
 
-RemotePolicy asks `tail-serve` over Zenoh (tail_client.protocol / tail_client.client); LocalPolicy
-runs a TAILPolicy (+ optional adapter) in-process, the way the trainer's evaluation does,
-keeping the same 8-step context window the server keeps and acting with the mean of the
-most probable GMM mode.
+RemotePolicy asks `tail-serve` over Zenoh through tail_client.client's PolicySession
+(retries, session replay, fallback adapter); LocalPolicy runs a TAILPolicy (+ optional
+adapter) in-process, the way the trainer's evaluation does, keeping the same 8-step context
+window the server keeps and acting with the mean of the most probable GMM mode.
 
 Outcomes (EpisodeReport.status), so a broken server is never counted as a bad policy:
   success         the BDDL goal held within the step limit
@@ -26,30 +26,12 @@ import numpy as np
 from policy.percentile import p50_p99
 from sim_client.events import EventTracker
 from sim_client.recording.mcap_log import EpisodeRecorder
+from tail_client.client import PolicyClient, PolicySession, RetryConfig, ServerGone, ServerRejected
 from tail_client.context import ContextWindow
+from tail_client.zenoh_config import client_settings
 
 log = logging.getLogger("tail-sim")
 EVALUATED = ("success", "policy_failure")  # every other status means "not a policy result"
-
-# PolicyError codes worth retrying: nobody answered, or the replica is busy or draining.
-RETRYABLE_CODES = ("timeout", "no_replica", "overloaded", "shutting_down")
-SERVER_CONTEXT = 8  # steps of context tail-serve keeps per session (PolicyConfig.context)
-
-
-class ServerAbsent(RuntimeError):
-    """No tail-serve answered at start (one-line message)."""
-
-
-class ServerGone(RuntimeError):
-    """The server stopped answering mid-episode and retries ran out."""
-
-
-class ServerRejected(RuntimeError):
-    """The server answered with an error reply."""
-
-
-class AdapterUnavailable(ServerRejected):
-    """The server does not serve the adapter (unknown id, or its file was rejected)."""
 
 
 class EpisodeInterrupted(KeyboardInterrupt):
@@ -80,21 +62,10 @@ class Policy(Protocol):
     def close(self) -> None: ...
 
 
-@dataclass
-class RetryConfig:
-    # tries per step, the first one included; the default's waits (15.75 s) outlast a tail-serve
-    # restart (~5 s to start + loading the base): 6 tries (5.75 s) lost episodes that 12 kept
-    attempts: int = 11
-    backoff_s: float = 0.25    # wait before the first retry, doubled each time
-    max_backoff_s: float = 2.0
-
-    def total_wait_s(self) -> float:
-        """Seconds slept between the tries of one step (each try's own timeout comes on top)."""
-        return sum(min(self.backoff_s * 2 ** k, self.max_backoff_s) for k in range(self.attempts - 1))
-
-
 class RemotePolicy:
-    """tail-serve over Zenoh. Opens its own session: create it after spawning workers."""
+    """tail-serve over Zenoh: a PolicySession (tail_client.client: retries, session replay,
+    fallback, versions) whose answers become PolicyReply. Opens its own Zenoh session:
+    create it after spawning workers."""
 
     backend = "remote"
 
@@ -102,124 +73,35 @@ class RemotePolicy:
                  zenoh_config: str | None = None, timeout_s: float = 5.0,
                  retry: RetryConfig | None = None, expected_version: str | None = None,
                  fallback_id: str | None = None):
-        from tail_client.client import PolicyClient
-        from tail_client.zenoh_config import client_settings
-
-        self.adapter_id = adapter_id
-        # asked for a step while adapter_id is not served (e.g. "base" until training drops a file);
-        # adapter_id is tried again at every step, so the switch happens as soon as it is served
-        self.fallback_id = fallback_id
-        self.retry = retry or RetryConfig()
-        self.expected_versions: dict[str, str] = {adapter_id: expected_version} if expected_version else {}
-        self.version_mismatches = 0
-        self._last_versions: dict[str, str] = {}
-        self._on_fallback = False
         self.client = PolicyClient(namespace, client_settings(connect, zenoh_config), timeout_s)
-        # the steps sent, as the server's window holds them: a rebuilt session replays the
-        # ones behind the next step
-        self._history = ContextWindow(SERVER_CONTEXT)
-        self._session_id = ""
-        self._instruction = ""
+        self.session = PolicySession(self.client, adapter_id, retry, fallback_id, expected_version, log=log)
 
-    def wait_for_server(self, timeout_s: float = 10.0) -> list[str]:
-        from tail_client.client import PolicyError
-
-        try:
-            replicas = self.client.wait_for_replicas(1, timeout_s)
-            context = int(self.client.health().get("context", SERVER_CONTEXT))
-        except PolicyError as e:
-            raise ServerAbsent(e.message) from None
-        self._history.resize(max(1, context))  # exactly the server's window
-        return replicas
-
-    def start_episode(self, session_id: str, instruction: str) -> None:
-        self._session_id = session_id
-        self._instruction = instruction
-        self.version_mismatches = 0
-        self._last_versions: dict[str, str] = {}
-        self._history.clear()
+    @property
+    def adapter_id(self) -> str:
+        return self.session.adapter_id
 
     @property
     def expected_version(self) -> str | None:
-        return self.expected_versions.get(self.adapter_id)
+        return self.session.expected_version
+
+    @property
+    def version_mismatches(self) -> int:
+        return self.session.version_mismatches
+
+    def wait_for_server(self, timeout_s: float = 10.0) -> list[str]:
+        return self.session.wait_for_server(timeout_s)
+
+    def start_episode(self, session_id: str, instruction: str) -> None:
+        self.session.start_episode(session_id, instruction)
 
     def act(self, step: int, images: np.ndarray, state: np.ndarray) -> PolicyReply:
-        images = np.ascontiguousarray(images, dtype=np.uint8)
-        state = np.asarray(state, dtype=np.float32)
-        adapter_id = self.adapter_id
-        try:
-            reply, retries = self._send_with_retries(self._request(step, images, state, step == 0, adapter_id))
-            if self._on_fallback:
-                log.warning("step %d: adapter %s is served now; leaving fallback %s", step, adapter_id,
-                            self.fallback_id)
-                self._on_fallback = False
-        except AdapterUnavailable as e:
-            if not self.fallback_id:
-                raise
-            if not self._on_fallback:
-                log.warning("step %d: %s; asking %s until it is served", step, e, self.fallback_id)
-                self._on_fallback = True
-            adapter_id = self.fallback_id
-            reply, retries = self._send_with_retries(self._request(step, images, state, step == 0, adapter_id))
-        self._history.push((step, images, state))
-        if reply.adapter_id != adapter_id:
-            raise ServerRejected(f"asked adapter {adapter_id!r}, reply came from {reply.adapter_id!r}")
-        version = str(reply.adapter_version)
-        expected = self.expected_versions.setdefault(adapter_id, version)
-        if version != expected:
-            self.version_mismatches += 1
-            if version != self._last_versions.get(adapter_id):  # log each new version once
-                log.warning("step %d: adapter %s answered with version %s, expected %s", step,
-                            adapter_id, version, expected)
-        self._last_versions[adapter_id] = version
+        answer = self.session.act(step, images, state)
+        reply = answer.reply
         return PolicyReply(action=np.asarray(reply.action, dtype=np.float64), adapter_id=reply.adapter_id,
-                           adapter_version=version, server_ms=round(float(reply.server_ms), 3),
-                           retries=retries, expected_version=expected,
+                           adapter_version=answer.version, server_ms=round(float(reply.server_ms), 3),
+                           retries=answer.retries, expected_version=answer.expected_version,
                            server={"replica_id": reply.replica_id, "queue_ms": round(reply.queue_ms, 3),
                                    "compute_ms": round(reply.compute_ms, 3), "batch_size": reply.batch_size})
-
-    def _request(self, step: int, images: np.ndarray, state: np.ndarray, reset: bool, adapter_id: str):
-        from tail_client.protocol import ActRequest
-
-        return ActRequest(adapter_id=adapter_id, session_id=self._session_id, step=step,
-                          images=images, state=state, instruction=self._instruction, reset=reset,
-                          client_time_ns=time.time_ns())
-
-    def _send_with_retries(self, request) -> tuple[Any, int]:
-        """Backoff on silence or overload. A server that came back (restarted, or the reply
-        to a served step was lost) refuses the step with bad_step: then the session's window
-        is rebuilt by replaying the kept frames, so the next action sees the same context."""
-        from tail_client.client import PolicyError
-
-        wait, last, rebuild, rebuilt = self.retry.backoff_s, "", False, False
-        for attempt in range(self.retry.attempts):
-            try:
-                if rebuild:
-                    self._replay_history(request.adapter_id)
-                    rebuild, rebuilt = False, True
-                return self.client.act(request), attempt
-            except PolicyError as e:
-                last = str(e)
-                if e.code == "bad_step" and self._history.behind() and not rebuilt:
-                    rebuild = True  # once per step: a second refusal is a real error
-                    continue
-                if e.code in ("unknown_adapter", "adapter_invalid"):
-                    raise AdapterUnavailable(f"tail-serve refused step {request.step}: {e}") from None
-                if e.code not in RETRYABLE_CODES:
-                    raise ServerRejected(f"tail-serve refused step {request.step}: {e}") from None
-                if attempt + 1 < self.retry.attempts:
-                    log.warning("step %d: %s; retry %d/%d in %.2f s", request.step, e, attempt + 1,
-                                self.retry.attempts - 1, wait)
-                    time.sleep(wait)
-                    wait = min(wait * 2, self.retry.max_backoff_s)
-        raise ServerGone(f"tail-serve stopped answering at step {request.step} after "
-                         f"{self.retry.attempts} tries ({last})")
-
-    def _replay_history(self, adapter_id: str) -> None:
-        behind = self._history.behind()
-        for i, (step, images, state) in enumerate(behind):
-            self.client.act(self._request(step, images, state, i == 0, adapter_id))
-        log.warning("rebuilt session %s on the server from its last %d frames", self._session_id, len(behind))
 
     def close(self) -> None:
         self.client.close()

@@ -26,9 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from policy.progress import Progress
-from sim_client.episode import EVALUATED, EpisodeReport, RetryConfig
+from sim_client.episode import EVALUATED, EpisodeReport
 from sim_client.placements import Start
 from sim_client.worker_pool import Worker, WorkerPool
+from tail_client.client import RetryConfig, ServerAbsent
 
 RESULT_PREFIX = "@@tail-sim "  # marks a worker's protocol lines among library chatter
 
@@ -130,7 +131,7 @@ class StepReporter:
 
 
 def _open_policy(config: RunConfig):
-    from sim_client.episode import LocalPolicy, RemotePolicy, ServerAbsent
+    from sim_client.episode import LocalPolicy, RemotePolicy
 
     if config.local_base:
         import torch
@@ -140,9 +141,8 @@ def _open_policy(config: RunConfig):
         policy.adapter_id = config.adapter
         return policy
     policy = RemotePolicy(config.adapter, config.namespace, config.connect, config.zenoh_config,
-                          timeout_s=config.request_timeout_s, expected_version=config.expected_version,
-                          fallback_id=config.fallback)
-    policy.retry.attempts = config.retries
+                          timeout_s=config.request_timeout_s, retry=RetryConfig(attempts=config.retries),
+                          expected_version=config.expected_version, fallback_id=config.fallback)
     try:
         policy.wait_for_server(config.server_wait_s)
     except ServerAbsent as e:
@@ -153,7 +153,7 @@ def _open_policy(config: RunConfig):
 
 def worker_main(config: RunConfig) -> int:
     from sim_client.env import TaskEnv
-    from sim_client.episode import EpisodeInterrupted, ServerAbsent, run_episode
+    from sim_client.episode import EpisodeInterrupted, run_episode
     from sim_client.recording.mcap_log import EpisodeInfo, EpisodeRecorder
     from sim_client.suites import get_suite
 

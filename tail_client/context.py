@@ -2,9 +2,9 @@
 
 The base decodes each step from the fused tokens of at most `PolicyConfig.context` steps,
 the new one included. tail-serve's sessions (frames and tokens), the in-process
-`LocalPolicy` (tokens) and `RemotePolicy` (the frames it replays to rebuild a session on a
-restarted server) all keep their steps in one of these, so the three agree on what a step
-sees behind it.
+`LocalPolicy` (tokens) and the client's `PolicySession` (the frames it replays to rebuild a
+session on a restarted server) all keep their steps in one of these, so the three agree on
+what a step sees behind it.
 """
 from __future__ import annotations
 

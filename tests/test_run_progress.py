@@ -8,28 +8,25 @@ import numpy as np
 def test_default_retries_outlast_a_server_restart(monkeypatch):
     """A restart (~5 s to start + loading the base) takes ~12 s on 2 cores: the default tries
     of one step must still be waiting when it is back."""
-    from sim_client import episode
     from sim_client.run_pool import RunConfig
-    from tail_client.client import PolicyError
+    from tail_client import client as tc
 
     clock = {"now": 0.0}
-    monkeypatch.setattr(episode.time, "sleep", lambda s: clock.__setitem__("now", clock["now"] + s))
-    monkeypatch.setattr(episode.log, "warning", lambda *a, **k: None)
+    monkeypatch.setattr(tc.time, "sleep", lambda s: clock.__setitem__("now", clock["now"] + s))
 
     class Restarting:  # answers no_replica until the new server is up, 12 s later
         def act(self, request):
             if clock["now"] < 12.0:
-                raise PolicyError("no_replica", "nobody answered")
+                raise tc.PolicyError("no_replica", "nobody answered")
             return "action"
 
-    policy = object.__new__(episode.RemotePolicy)  # no Zenoh session: only the retry loop runs
-    policy.retry, policy.client = episode.RetryConfig(), Restarting()
-    policy._history = episode.ContextWindow(episode.SERVER_CONTEXT)
-    reply, tries = policy._send_with_retries(type("Request", (), {"step": 3, "adapter_id": "spatial"})())
+    session = tc.PolicySession(Restarting(), "spatial")  # no Zenoh session: only the retry loop runs
+    monkeypatch.setattr(session.log, "warning", lambda *a, **k: None)
+    reply, tries = session._send_with_retries(type("Request", (), {"step": 3, "adapter_id": "spatial"})())
     assert reply == "action" and tries > 5
-    assert episode.RetryConfig().total_wait_s() >= 15.0 and RunConfig(suite="s", adapter="a").retries == \
-        episode.RetryConfig().attempts
-    assert f"(default {episode.RetryConfig().attempts}: 15.75 s of waits, longer than a tail-serve restart" \
+    assert tc.RetryConfig().total_wait_s() >= 15.0 and RunConfig(suite="s", adapter="a").retries == \
+        tc.RetryConfig().attempts
+    assert f"(default {tc.RetryConfig().attempts}: 15.75 s of waits, longer than a tail-serve restart" \
         in _run_help("--retries")  # --help says what the default outlasts
 
 

@@ -258,8 +258,9 @@ def _after_steps(recorder, steps: int, action) -> threading.Thread:
 
 @pytest.mark.slow
 def test_server_gone_mid_episode_is_recorded_as_server_gone(served, env, tmp_path):
-    from sim_client.episode import RemotePolicy, RetryConfig, run_episode
+    from sim_client.episode import RemotePolicy, run_episode
     from sim_client.recording.mcap_inspect import inspect_mcap
+    from tail_client.client import RetryConfig
 
     server, namespace, endpoint = served.server("gone")
     policy = RemotePolicy("spatial", namespace, [endpoint], timeout_s=1.0,
@@ -288,7 +289,8 @@ def test_restarted_server_resumes_the_episode_with_the_same_window(served, env, 
     what the local back end computes from the same observations (same 8-step window)."""
     from mcap.reader import make_reader
 
-    from sim_client.episode import LocalPolicy, RemotePolicy, RetryConfig, run_episode
+    from sim_client.episode import LocalPolicy, RemotePolicy, run_episode
+    from tail_client.client import RetryConfig
 
     server, namespace, endpoint = served.server("restart")
     policy = RemotePolicy("spatial", namespace, [endpoint], timeout_s=2.0,
