@@ -51,6 +51,10 @@ class PolicyConfig:
     # the standardised state at every step. Without it the policy read its own recent motion from the
     # state history and ignored images and instruction (actions moved 0.004 when every frame was replaced)
     state_noise: float = 0.0
+    # training only (modality dropout): the probability that an item's whole state window is
+    # replaced by the training data's mean state, so that on those items the camera frames alone
+    # must say where the hand and the objects are (the policy always sees the state when it acts)
+    state_dropout: float = 0.0
     # FiLM fusion: task embedding -> (gamma, beta) for image and state features
     film_layers: int = 2
     film_hidden: int = 64
@@ -98,6 +102,10 @@ class PolicyConfig:
             problems.append("keypoint_source 'stem' needs vision_stem 'conv' with patch_size >= 16")
         if self.state_inputs not in ("all", "gripper"):
             problems.append(f"state_inputs must be 'all' or 'gripper', got {self.state_inputs!r}")
+        if not 0.0 <= self.state_dropout < 1.0:
+            problems.append(f"state_dropout must be in [0, 1), got {self.state_dropout}")
+        if self.state_dropout and not (self.state_fk or self.state_inputs == "gripper"):
+            problems.append("state_dropout needs a standardised state (state_fk or state_inputs 'gripper')")
         if self.future_steps < 0 or self.future_weight < 0:
             problems.append("future_steps and future_weight must be >= 0")
         if self.film_layers < 1 or self.head_layers < 1:
@@ -135,7 +143,7 @@ class PolicyConfig:
         return cls(**d)
 
 
-LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "keypoint_source", "task_standardise", "state_inputs", "state_fk", "fk_rotation", "state_noise", "aux_l1",
+LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "keypoint_source", "task_standardise", "state_inputs", "state_fk", "fk_rotation", "state_noise", "aux_l1", "state_dropout",
                "future_steps", "future_weight")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
 

@@ -229,6 +229,7 @@ class StateEncoder(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.fk, self.fk_rotation, self.noise = cfg.state_fk, cfg.fk_rotation, cfg.state_noise
+        self.dropout = cfg.state_dropout
         self.gripper_only = cfg.state_inputs == "gripper"
         if self.gripper_only:
             width = 2
@@ -262,6 +263,9 @@ class StateEncoder(nn.Module):
             x = (x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype)
         if self.training and self.noise > 0:  # the images, not the state's history, must say where things are
             x = x + self.noise * torch.randn_like(x)
+        if self.training and self.dropout > 0 and x.dim() == 3:  # (B, T, width): one draw per item's window
+            # standardised, 0 is the training data's mean state
+            x = x * (torch.rand(x.shape[0], 1, 1, device=x.device) >= self.dropout).to(x.dtype)
         return self.fc2(F.relu(self.fc1(x)))
 
 

@@ -103,3 +103,19 @@ def test_pretraining_further_adds_the_head_and_keeps_every_weight():
     assert with_overrides(grown, {"future_steps": 0}).future is None
     with pytest.raises(ValueError, match="n_embd"):
         with_overrides(model, {"n_embd": 64})
+
+
+def test_state_dropout_blanks_whole_windows_in_training_only():
+    model = tiny_model(**SMALL_LIKE, state_dropout=0.5)
+    enc = model.state_encoder
+    state = torch.randn(64, 5, 9)
+    blank = enc.fc2(torch.relu(enc.fc1(torch.zeros(enc.fc1.in_features))))  # the mean state's features
+    enc.train()
+    torch.manual_seed(0)
+    out = enc(state)
+    dropped = (out - blank).abs().amax(dim=(1, 2)) < 1e-6  # (64,): every step of the window, or none
+    assert 16 < int(dropped.sum()) < 48
+    kept = ~dropped
+    assert ((out[kept] - blank).abs().amax(-1) > 1e-4).all()
+    enc.eval()
+    assert not ((enc(state) - blank).abs().amax(dim=(1, 2)) < 1e-6).any()

@@ -39,7 +39,7 @@ def build_model(preset_name: str, overrides: dict, seed: int) -> TAILPolicy:
 
 
 # what a base's weights do not fix: training-time settings, and the FutureHead (trained only)
-RETRAINABLE = ("state_noise", "aux_l1", "dropout", "future_steps", "future_weight")
+RETRAINABLE = ("state_noise", "state_dropout", "aux_l1", "dropout", "future_steps", "future_weight")
 
 
 def with_overrides(model: TAILPolicy, overrides: dict) -> TAILPolicy:
