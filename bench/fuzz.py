@@ -28,7 +28,7 @@ from policy.config import PRESETS
 from server import fuzz
 from server.testkit import ServerProcess, make_adapter, make_base
 from tail_client.client import PolicyClient, PolicyError
-from tail_client.zenoh_config import client_settings, free_port, loopback
+from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 
 def say(msg: str) -> None:
@@ -88,7 +88,7 @@ def run(args, root: Path) -> dict:
     make_adapter(root / "adapters" / "a.safetensors", model, fp, "lora")
     target = Target(root, free_port())
     target.start()
-    client = PolicyClient("tail", client_settings([loopback(target.port)]), timeout_s=args.timeout)
+    client = PolicyClient("tail", client_settings([local_endpoint(target.port)]), timeout_s=args.timeout)
     try:
         client.wait_for_replicas(timeout_s=120)
         size = model.cfg.image_size

@@ -46,7 +46,7 @@ from policy.percentile import percentile
 from server.testkit import ServerProcess, make_adapter_files, make_base, observation
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
-from tail_client.zenoh_config import client_settings, free_port, loopback
+from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 INSTRUCTION = "pick up the bowl"      # the task make_adapter_files writes into every file's metadata
 SESSION_MB = 64
@@ -129,7 +129,7 @@ def start(files: dict, root: Path, args: argparse.Namespace, name: str = "scale"
     t0 = time.perf_counter()
     proc = ServerProcess(files["base"], files["folder"], port, root / f"{name}.log", extra=extra,
                          namespace="benchscale").start()
-    client = PolicyClient("benchscale", client_settings([loopback(port)]), timeout_s=30)
+    client = PolicyClient("benchscale", client_settings([local_endpoint(port)]), timeout_s=30)
     deadline = time.perf_counter() + 180
     while True:
         try:

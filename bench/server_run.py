@@ -10,7 +10,7 @@ from pathlib import Path
 from policy.percentile import percentile
 from server.testkit import ServerProcess
 from tail_client.client import PolicyClient, PolicyError
-from tail_client.zenoh_config import client_settings, free_port, loopback
+from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 
 def pct(values: list[float], q: float) -> float:
@@ -26,7 +26,7 @@ def start_server(files: dict, root: Path, name: str, args: argparse.Namespace, e
         server_args += ["--threads", str(args.threads)]
     proc = ServerProcess(files["base"], files["folder"], port, root / f"{name}.log", extra=server_args,
                          namespace=f"bench{name}").start()
-    client = PolicyClient(f"bench{name}", client_settings([loopback(port)]), timeout_s=30)
+    client = PolicyClient(f"bench{name}", client_settings([local_endpoint(port)]), timeout_s=30)
     try:
         client.wait_for_replicas(timeout_s=180)
     except PolicyError:

@@ -32,7 +32,7 @@ class ServeConfig:
     preset: str | None = None            # when given, the base's config must match this preset
     dtype: str = "float32"               # "float32" | "bfloat16"
     namespace: str = "tail"
-    port: int = 7447
+    port: int = 7447                     # names the socket: <run dir>/<port>.sock (tail_client.zenoh_config)
     connect: list[str] = field(default_factory=list)
     zenoh_config: str | None = None
     replica_id: str = ""
@@ -67,10 +67,8 @@ class ServeConfig:
         if self.load_timeout_ms <= 0 or self.max_load_waiters < 1:
             raise ValueError("--load-timeout-ms and --max-load-waiters must be > 0")
         if not 1 <= self.port <= 65535 or not 0 <= self.metrics_port <= 65535:
-            raise ValueError(f"--port {self.port} / --metrics-port {self.metrics_port}: TCP ports are 1-65535 "
+            raise ValueError(f"--port {self.port} / --metrics-port {self.metrics_port}: both are 1-65535 "
                              f"(--metrics-port 0: none)")
-        if self.metrics_port == self.port and not self.zenoh_config:
-            raise ValueError(f"--metrics-port {self.metrics_port} is --port too: give it another port")
         if self.threads < 0 or not self.poll_ms >= 10:
             raise ValueError(f"--threads must be >= 0 and --poll-ms >= 10, got {self.threads} and {self.poll_ms}")
         try:
@@ -134,10 +132,13 @@ class Server:
         from server.waiting import WaitRoom
 
         cfg = self.cfg
-        from tail_client.zenoh_config import ZenohConfigError, make_config, server_settings
+        from tail_client.zenoh_config import ZenohConfigError, check_sockets, make_config, server_settings
 
-        try:  # a bad Zenoh config file fails before the (slow) model load
-            make_config(server_settings(cfg.port, cfg.connect, cfg.zenoh_config))
+        try:  # a bad Zenoh config file, or a socket folder not ours alone, fails before the (slow) model load
+            settings = server_settings(cfg.port, cfg.connect, cfg.zenoh_config)
+            make_config(settings)
+            if not cfg.zenoh_config:
+                check_sockets(settings.listen, settings.connect)
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
         if not cfg.adapters.is_dir():
@@ -205,11 +206,13 @@ class Server:
     def open(self) -> None:
         import zenoh
 
-        from tail_client.zenoh_config import ZenohConfigError, open_session, port_is_free, server_settings
+        from tail_client.zenoh_config import ZenohConfigError, open_session, server_settings, socket_in_use, socket_path
 
         cfg = self.cfg
-        if not cfg.zenoh_config and not port_is_free(cfg.port):
-            raise StartupError(f"port {cfg.port} on 127.0.0.1 is already in use (another tail-serve?); "
+        settings = server_settings(cfg.port, cfg.connect, cfg.zenoh_config)
+        sock = socket_path(settings.listen[0])
+        if not cfg.zenoh_config and socket_in_use(sock):
+            raise StartupError(f"socket {sock} is already in use (another tail-serve with --port {cfg.port}?); "
                                f"pass --port N or stop the other process")
         if cfg.metrics_port:   # bound first: if it cannot be, nothing else is open yet
             from server.metrics import serve_prometheus
@@ -220,7 +223,7 @@ class Server:
                 raise StartupError(f"--metrics-port {cfg.metrics_port}: {getattr(exc, 'strerror', None) or exc}; "
                                    f"pass another port") from None
         try:
-            self.session = open_session(server_settings(cfg.port, cfg.connect, cfg.zenoh_config))
+            self.session = open_session(settings)
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
         rid, keys, s = cfg.replica_id, self.keys, self.session
@@ -241,7 +244,7 @@ class Server:
             self._declared.append(s.declare_queryable(key, handler, complete=complete))
         self.store.start()
         self._token = s.liveliness().declare_token(keys.alive(rid))
-        where = cfg.zenoh_config or f"tcp/127.0.0.1:{cfg.port}"
+        where = cfg.zenoh_config or settings.listen[0]
         log.info("serving replica %s on %s, namespace %s", rid, where, keys.ns)
 
     # ---------------------------------------------------------------- handlers (Zenoh threads: no blocking)

@@ -76,6 +76,7 @@ def _path(want_dir: bool):
 
 
 PORT = _int(1, 65535, "a TCP port, 1-65535")
+SOCKET = _int(1, 65535, "1-65535")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,7 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(PRESETS), help="refuse a base not built with this preset")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="compute dtype")
     p.add_argument("--namespace", type=_namespace, default="tail", help="Zenoh key prefix")
-    p.add_argument("--port", type=PORT, default=7447, help="loopback TCP port to listen on, with the built-in Zenoh config")
+    p.add_argument("--port", type=SOCKET, default=7447,
+                   help="with the built-in Zenoh config, listen on the Unix socket <run dir>/PORT.sock, "
+                        "which only this user can open (docs/SERVING_SECURITY.md)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="also dial this Zenoh endpoint, e.g. tcp/127.0.0.1:7446 (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE", help="json5 Zenoh config (routers, TLS, access control); "

@@ -1,7 +1,9 @@
 """A minimal Zenoh router for machines without `zenohd`: `tail-router --listen ENDPOINT` (or `python -m server.router`).
 
 Replicas and clients run in client mode and dial it (docs/SERVING.md, "Two machines, through a router"); the router
-forwards each query to the replica key it names. `zenohd` from the Zenoh project does the
+forwards each query to the replica key it names, and any session that reaches it may declare a replica: by default it
+listens on the Unix socket <run dir>/7446.sock, which only this user can open (tail_client.zenoh_config); a TCP `--listen`
+admits whoever reaches that address (docs/SERVING_SECURITY.md). `zenohd` from the Zenoh project does the
 same job with more features (admin space, plugins, TLS) and is the choice for production.
 """
 from __future__ import annotations
@@ -23,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = parser("tail-router", __doc__)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7446 (repeatable; default tcp/127.0.0.1:7446)")
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7446 (repeatable; default the Unix socket "
+                        "<run dir>/7446.sock, this user's alone)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="another router to dial")
     p.add_argument("--json", action="store_true",
                    help='once listening, print {"listening": [ENDPOINT, ...]} as one JSON line on stdout '
@@ -36,10 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from policy.command_line import print_json
-    from tail_client.zenoh_config import _one_line
+    from tail_client.zenoh_config import _one_line, check_sockets, local_endpoint
 
-    listen = args.listen or ["tcp/127.0.0.1:7446"]
+    listen = args.listen or [local_endpoint(7446)]
     try:
+        check_sockets(listen, args.connect)
         session = zenoh.open(zenoh.Config.from_json5(router_json5(listen, args.connect)))
     except Exception as exc:
         reason = f"cannot start on {', '.join(listen)}: {_one_line(exc)}"

@@ -23,6 +23,7 @@ from pathlib import Path
 from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
 from sim_client.run_pool import RunConfig
 from tail_client.client import RetryConfig
+from tail_client.zenoh_config import local_endpoint
 
 RETRY = RetryConfig()  # the default retries, said in --help
 
@@ -61,8 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episode-steps", type=int, default=0, help="step limit per episode (default: the suite's)")
     r.add_argument("--namespace", default="tail", help="Zenoh key namespace of tail-serve")
     r.add_argument("--zenoh-config", default=None, help="json5 Zenoh config (routers, TLS, ...)")
+    r.add_argument("--port", type=int, default=7447,
+                   help="dial the tail-serve started with this --port on this machine (its Unix socket)")
     r.add_argument("--connect", action="append", default=None,
-                   help="endpoint to dial (repeatable; default tcp/127.0.0.1:7447)")
+                   help="endpoint to dial instead of --port's, e.g. tcp/HOST:7446 (repeatable)")
     r.add_argument("--seed", type=int, default=0,
                    help="offsets which held-out init states are used; seeds the sampled placements")
     r.add_argument("--json", action="store_true", help="print the summary JSON as the last stdout line")
@@ -222,7 +225,7 @@ def cmd_run(args) -> int:
     adapter = args.adapter or args.suite
     mcap_dir = None if args.no_mcap else (args.mcap_dir or f"runs/sim/{args.suite}-{adapter}-{stamp}")
     config = RunConfig(suite=args.suite, adapter=adapter, namespace=args.namespace,
-                       connect=args.connect, zenoh_config=args.zenoh_config,
+                       connect=args.connect or [local_endpoint(args.port)], zenoh_config=args.zenoh_config,
                        max_steps=args.episode_steps or suite.max_steps, seed=args.seed,
                        mcap_dir=mcap_dir, image_format=args.image_format,
                        request_timeout_s=args.request_timeout, retries=max(1, args.retries),
@@ -321,7 +324,7 @@ def _check_server(config: RunConfig) -> None:
     except PolicyError as e:
         raise _NoServer(f"tail-serve did not list its adapters: {e}") from None
     except ServerAbsent as e:
-        where = config.zenoh_config or ", ".join(config.connect or ["tcp/127.0.0.1:7447"])
+        where = config.zenoh_config or ", ".join(config.connect or [local_endpoint()])
         raise _NoServer(f"no tail-serve reachable (namespace {config.namespace!r}, {where}, waited "
                         f"{config.server_wait_s:g} s): {e}") from None
     finally:

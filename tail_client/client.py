@@ -6,7 +6,7 @@ PolicyClient sends one request at a time. It watches the replicas' liveliness to
 request. A session id always maps to the same replica while that replica lives (rendezvous
 hashing), because the server keeps per-session frame history.
 
-    with PolicyClient("tail") as client:            # dials tcp/127.0.0.1:7447 by default
+    with PolicyClient("tail") as client:            # dials tail-serve's socket (tail_client.zenoh_config.local_endpoint)
         client.wait_for_replicas()
         reply = client.act(ActRequest(adapter_id="spatial", session_id="ep0", step=0, ...))
         reply.action, reply.adapter_version

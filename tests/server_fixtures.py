@@ -1,9 +1,11 @@
 """tail-serve for in-process and end-to-end server tests: a stand-in for zenoh.Query, a
-random request, and a served folder with a client that has seen the replica come up (the
-files and the process come from server.testkit, which the bench shares)."""
+random request, a served folder with a client that has seen the replica come up, and a
+tail-router (the files and the process come from server.testkit, which the bench shares)."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -15,7 +17,7 @@ import numpy as np
 from server.testkit import ServerProcess, observation
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
-from tail_client.zenoh_config import client_settings, free_port, loopback
+from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 
 def request(adapter_id: str, session_id: str, step: int, rng: np.random.Generator, image_size: int = 128,
@@ -66,7 +68,7 @@ def served_folder(base: Path, folder: Path, log_path: Path, *, extra: list[str] 
     caller stopped it already (to check its exit code)."""
     port = free_port()
     proc = ServerProcess(base, folder, port, log_path, extra=extra, replica_id=replica_id).start()
-    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
+    client = PolicyClient("tail", client_settings([local_endpoint(port)]), timeout_s=20)
     served = ServedFolder(proc, client, port)
     sub = client.subscribe_events(served.events.append)
     try:
@@ -92,3 +94,26 @@ def overwrite_in_place(path: Path, data: bytes, chunks: int, pause_s: float) -> 
             f.flush()
             os.fsync(f.fileno())
             time.sleep(pause_s)
+
+
+def start_router(log_path, attempts: int = 3, timeout_s: float = 60.0):
+    """A router that is listening before anything dials it: replicas in Zenoh client mode
+    fail at once (no retry) when the router is not up yet, which a loaded machine makes
+    possible. It listens on a socket of its own (local_endpoint of a free port's number;
+    -> (process, that number)), its stderr goes to a file (an unread pipe could fill and
+    stall it), and a start that fails is retried with another number."""
+    for _ in range(attempts):
+        port = free_port()
+        log = open(log_path, "w")
+        router = subprocess.Popen([sys.executable, "-m", "server.router", "--listen", local_endpoint(port)],
+                                  stdout=subprocess.DEVNULL, stderr=log, text=True)
+        router.log = log
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and router.poll() is None:
+            if "listening" in log_path.read_text():
+                return router, port
+            time.sleep(0.05)
+        router.kill()
+        router.wait()
+        log.close()
+    raise RuntimeError(f"the Zenoh router did not start: {log_path.read_text()[-500:]}")

@@ -1,5 +1,5 @@
 """tail-serve's command line: a bad value is refused in one line, exit 2, before anything starts;
-a start-up that fails after that exits 1 in one line and leaves no port bound."""
+a start-up that fails after that exits 1 in one line and leaves no socket behind."""
 from __future__ import annotations
 
 import socket
@@ -11,15 +11,15 @@ from pathlib import Path
 import pytest
 
 from server.cli import build_parser
-from tail_client.zenoh_config import free_port, port_is_free
+from tail_client.zenoh_config import free_port, local_endpoint, socket_path
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("args,reason", [
     (["--metrics-port", "70000"], "out of range (a TCP port, 1-65535, or 0 for none)"),
-    (["--port", "-1"], "out of range (a TCP port, 1-65535)"),
-    (["--port", "99999"], "out of range (a TCP port, 1-65535)"),
+    (["--port", "-1"], "out of range (1-65535)"),
+    (["--port", "99999"], "out of range (1-65535)"),
     (["--port", "http"], "'http' is not an integer"),
     (["--threads", "-2"], "out of range (0-4096)"),
     (["--namespace", "a/*"], "not a plain key prefix"),
@@ -52,7 +52,7 @@ def test_the_command_exits_2_at_once(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_taken_metrics_port_exits_1_and_leaves_the_act_port_free(tmp_path):
+def test_a_taken_metrics_port_exits_1_and_leaves_no_socket(tmp_path):
     from server.testkit import make_base
 
     make_base(tmp_path / "base.safetensors")
@@ -71,4 +71,4 @@ def test_a_taken_metrics_port_exits_1_and_leaves_the_act_port_free(tmp_path):
         taken.close()
     assert out.returncode == 1 and "--metrics-port" in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert [line for line in out.stderr.splitlines() if line.startswith("tail-serve: ")][-1].count("--metrics-port")
-    assert time.monotonic() - start < 60 and port_is_free(port)
+    assert time.monotonic() - start < 60 and not socket_path(local_endpoint(port)).exists()

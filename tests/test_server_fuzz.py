@@ -7,7 +7,7 @@ import pytest
 from server import fuzz
 from server.testkit import ServerProcess, make_adapter, make_base
 from tail_client.client import PolicyClient, PolicyError
-from tail_client.zenoh_config import client_settings, free_port, loopback
+from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 pytestmark = pytest.mark.slow
 CASES = 2500
@@ -22,13 +22,13 @@ def server(tmp_path_factory):
     port = free_port()
     proc = ServerProcess(root / "base.safetensors", root / "adapters", port, root / "serve.log",
                          replica_id="fz").start()
-    client = PolicyClient("tail", client_settings([loopback(port)]), timeout_s=20)
+    client = PolicyClient("tail", client_settings([local_endpoint(port)]), timeout_s=20)
     try:
         client.wait_for_replicas(timeout_s=60)
     except PolicyError:
         proc.stop()
         pytest.fail("server did not come up: " + proc.log()[-2000:])
-    yield {"client": client, "proc": proc, "size": model.cfg.image_size, "endpoint": loopback(port)}
+    yield {"client": client, "proc": proc, "size": model.cfg.image_size, "endpoint": local_endpoint(port)}
     client.close()
     assert proc.stop() == 0, proc.log()[-2000:]
 

@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -11,32 +9,10 @@ import pytest
 
 from server.testkit import ServerProcess, make_adapter, make_base
 from tail_client.client import PolicyClient
-from tail_client.zenoh_config import client_settings, free_port, loopback
-from tests.server_fixtures import request
+from tail_client.zenoh_config import client_settings, local_endpoint
+from tests.server_fixtures import request, start_router
 
 pytestmark = pytest.mark.slow
-
-
-def _start_router(log_path, attempts: int = 3, timeout_s: float = 60.0):
-    """A router that is listening before anything dials it: replicas in Zenoh client mode
-    fail at once (no retry) when the router is not up yet, which a loaded machine makes
-    possible. Its stderr goes to a file (an unread pipe could fill and stall it), and a
-    port taken between free_port() and the router's bind is retried with another one."""
-    for _ in range(attempts):
-        port = free_port()
-        log = open(log_path, "w")
-        router = subprocess.Popen([sys.executable, "-m", "server.router", "--listen", loopback(port)],
-                                  stdout=subprocess.DEVNULL, stderr=log, text=True)
-        router.log = log
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and router.poll() is None:
-            if "listening" in log_path.read_text():
-                return router, port
-            time.sleep(0.05)
-        router.kill()
-        router.wait()
-        log.close()
-    raise RuntimeError(f"the Zenoh router did not start: {log_path.read_text()[-500:]}")
 
 
 def _served(client) -> dict[str, int]:
@@ -50,14 +26,14 @@ def cluster(tmp_path_factory):
     folder.mkdir()
     model, fp = make_base(root / "base.safetensors")
     make_adapter(folder / "a.safetensors", model, fp, "lora", seed=1)
-    router, router_port = _start_router(root / "router.log")
+    router, router_port = start_router(root / "router.log")
     config = root / "replica.json5"
-    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [loopback(router_port)]},
+    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [local_endpoint(router_port)]},
                                   "scouting": {"multicast": {"enabled": False}}}))
     replicas = [ServerProcess(root / "base.safetensors", folder, 0, root / f"{rid}.log", replica_id=rid,
                               extra=["--zenoh-config", str(config), "--threads", "1", *extra]).start()
                 for rid, extra in (("r1", []), ("r2", ["--log-json"]))]
-    client = PolicyClient("tail", client_settings([loopback(router_port)]), timeout_s=20)
+    client = PolicyClient("tail", client_settings([local_endpoint(router_port)]), timeout_s=20)
     try:
         client.wait_for_replicas(2, timeout_s=90)
         yield {"client": client, "replicas": replicas}

@@ -73,13 +73,13 @@ def test_run_without_server_fails_fast_with_a_clear_message(tmp_path):
     port = free_port()
     start = time.monotonic()
     proc = subprocess.run(TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "1",
-                                      "--connect", f"tcp/127.0.0.1:{port}", "--server-wait", "1.5",
+                                      "--port", str(port), "--server-wait", "1.5",
                                       "--mcap-dir", str(tmp_path)],
                           cwd=REPO, capture_output=True, text=True, timeout=120)
     elapsed = time.monotonic() - start
     assert proc.returncode == 3, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
-    assert last.startswith("tail-sim run: no tail-serve reachable") and f"127.0.0.1:{port}" in last
+    assert last.startswith("tail-sim run: no tail-serve reachable") and f"/{port}.sock" in last
     assert "Traceback" not in proc.stderr
     assert elapsed < 60
     assert not list(tmp_path.glob("*.mcap"))
@@ -109,14 +109,14 @@ class Served:
     root: Path
 
     def server(self, tag: str, adapters: Path | None = None) -> tuple[ServerProcess, str, str]:
-        """A fresh tail-serve on a free loopback port; -> (process, namespace, endpoint)."""
-        from tail_client.zenoh_config import free_port
+        """A fresh tail-serve on a socket of its own; -> (process, namespace, endpoint)."""
+        from tail_client.zenoh_config import free_port, local_endpoint
 
         port = free_port()
         namespace = f"tsim{os.getpid()}{tag}"
         proc = ServerProcess(self.base, adapters or self.adapters, port, self.root / f"serve-{tag}.log",
                              namespace=namespace).start()
-        return proc, namespace, f"tcp/127.0.0.1:{port}"
+        return proc, namespace, local_endpoint(port)
 
 
 @pytest.fixture(scope="module")
@@ -284,13 +284,14 @@ def test_server_gone_mid_episode_is_recorded_as_server_gone(served, env, tmp_pat
 
 @pytest.mark.slow
 def test_restarted_server_resumes_the_episode_with_the_same_window(served, env, tmp_path):
-    """Kill the server after 4 steps and start a new one on the same port: the client
+    """Kill the server after 4 steps and start a new one on the same socket: the client
     retries, rebuilds the session by replaying its last frames, and every action equals
     what the local back end computes from the same observations (same 8-step window)."""
     from mcap.reader import make_reader
 
     from sim_client.episode import LocalPolicy, RemotePolicy, run_episode
     from tail_client.client import RetryConfig
+    from tail_client.zenoh_config import socket_path
 
     server, namespace, endpoint = served.server("restart")
     policy = RemotePolicy("spatial", namespace, [endpoint], timeout_s=2.0,
@@ -300,7 +301,7 @@ def test_restarted_server_resumes_the_episode_with_the_same_window(served, env, 
     def restart():
         server.proc.kill()
         server.proc.wait()
-        holder["server"] = ServerProcess(served.base, served.adapters, int(endpoint.rsplit(":", 1)[1]),
+        holder["server"] = ServerProcess(served.base, served.adapters, int(socket_path(endpoint).stem),
                                          served.root / "serve-restart2.log", namespace=namespace).start()
     try:
         policy.wait_for_server(60)

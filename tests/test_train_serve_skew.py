@@ -78,7 +78,7 @@ def test_served_actions_equal_the_trainers_for_every_step(recorded):
     from sim_client.episode import RemotePolicy
     from sim_client.hdf5_io import read_demo
     from sim_client.suites import get_task
-    from tail_client.zenoh_config import free_port
+    from tail_client.zenoh_config import free_port, local_endpoint
 
     want_seg, task_demos = trainer_actions(recorded, "segments")
     want_win, _ = trainer_actions(recorded, "windows")
@@ -96,7 +96,7 @@ def test_served_actions_equal_the_trainers_for_every_step(recorded):
     env = TaskEnv(spec, fast_render=True)
     try:
         # two sessions: one sent the live simulation's observations, one the recorded frames
-        live, stored = (RemotePolicy("spatial", namespace=f"skew{os.getpid()}", connect=[f"tcp/127.0.0.1:{port}"])
+        live, stored = (RemotePolicy("spatial", namespace=f"skew{os.getpid()}", connect=[local_endpoint(port)])
                         for _ in range(2))
         live.wait_for_server(60)
         stored.wait_for_server(60)
@@ -133,7 +133,7 @@ def test_the_env_executes_the_served_action_unchanged(recorded):
     from sim_client.env import TaskEnv
     from sim_client.episode import RemotePolicy, run_episode
     from sim_client.suites import get_task
-    from tail_client.zenoh_config import free_port
+    from tail_client.zenoh_config import free_port, local_endpoint
 
     class RecordingEnv(TaskEnv):
         executed: list = []
@@ -155,7 +155,7 @@ def test_the_env_executes_the_served_action_unchanged(recorded):
                            namespace=f"skewx{os.getpid()}").start()
     env = RecordingEnv(get_task("spatial", 0), fast_render=True)
     try:
-        policy = RecordingPolicy("spatial", namespace=f"skewx{os.getpid()}", connect=[f"tcp/127.0.0.1:{port}"])
+        policy = RecordingPolicy("spatial", namespace=f"skewx{os.getpid()}", connect=[local_endpoint(port)])
         policy.wait_for_server(60)
         report = run_episode(env, policy, 40, max_steps=12)
         policy.close()

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from server.testkit import make_adapter, make_base
-from tail_client.zenoh_config import loopback
+from tail_client.zenoh_config import local_endpoint
 from tests.server_fixtures import served_folder
 
 pytestmark = pytest.mark.slow
@@ -28,7 +28,7 @@ def served(tmp_path_factory):
     model, fp = make_base(root / "base.safetensors")
     make_adapter(folder / "spatial.safetensors", model, fp, "lora", seed=1)
     with served_folder(root / "base.safetensors", folder, root / "serve.log") as served:
-        yield {"root": root, "endpoint": loopback(served.port)}
+        yield {"root": root, "endpoint": local_endpoint(served.port)}
     assert served.proc.stop() == 0, served.proc.log()[-2000:]   # stopped already: its exit code
 
 

@@ -8,7 +8,7 @@ served, hot-swapped, recorded policy, in one command.
   2. base      the shipped small base (results/learning/base.safetensors, pretrained on
                LIBERO-Spatial tasks 2-7); with --from-scratch, tail-demos also records a
                few kitchen tasks and tail-train pretrains a base on them
-  3. serve     tail-serve starts with an empty adapter folder (peer-to-peer Zenoh on loopback)
+  3. serve     tail-serve starts with an empty adapter folder (peer-to-peer Zenoh on a Unix socket)
   4. live      tail-sim runs episodes against it while a separate tail-train process trains
                the suite's LoRA adapter and drops its file into the folder twice (part-way
                and final): the client's steps are answered by `base`, then version 1, then 2
@@ -178,7 +178,7 @@ def _sim_round(plan: Plan, mcap_dir: Path, episodes: int, seed: int, workers: in
     proc = subprocess.Popen([_tool("tail-sim"), "run", "--suite", plan.suite, "--tasks", plan.suite_tasks,
                              "--episodes", str(episodes), "--adapter", plan.suite, "--fallback", "base",
                              "--workers", str(workers), *steps, "--mcap-dir", str(mcap_dir),
-                             "--namespace", plan.namespace, "--connect", f"tcp/127.0.0.1:{plan.port}",
+                             "--namespace", plan.namespace, "--port", str(plan.port),
                              "--server-wait", "60", "--seed", str(seed), "--summary", str(summary_path), "--fast-render"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
     _stream(proc, "sim").join()
@@ -308,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="epochs of the second run, from version 1 at half the learning rate (version 2; 0: none)")
     q.add_argument("--episodes", type=int, default=Plan.episodes, help="episodes per task in the final round (one per task per round while the adapter trains)")
     q.add_argument("--episode-steps", type=int, default=Plan.max_steps, help="step limit per episode (default: the suite's)")
-    q.add_argument("--port", type=int, default=Plan.port, help="loopback port of tail-serve")
+    q.add_argument("--port", type=int, default=Plan.port, help="tail-serve's --port (the name of its Unix socket)")
     q.add_argument("--json", action="store_true", help="print the report as one JSON object, the last stdout line")
     q.add_argument("--fresh", action="store_true", help="forget every cached stage first")
     return ap

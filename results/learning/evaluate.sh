@@ -15,7 +15,7 @@ trap 'kill -TERM $SERVE; wait $SERVE || true' EXIT
 run() {  # name, extra tail-sim arguments...
   local name=$1; shift
   .venv/bin/tail-sim run --suite "$SUITE" --tasks "$TASKS" --adapter "$SUITE" --namespace "$NS" \
-    --connect "tcp/127.0.0.1:$PORT" --server-wait 120 --workers "${WORKERS:-2}" --mcap-dir "$OUT/$name" \
+    --port "$PORT" --server-wait 120 --workers "${WORKERS:-2}" --mcap-dir "$OUT/$name" \
     --summary "$OUT/$name.json" "$@" > "$OUT/$name.txt" 2> "$OUT/$name.log" || true
   cat "$OUT/$name.txt"
 }

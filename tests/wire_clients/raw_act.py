@@ -1,5 +1,6 @@
 """An act request built from docs/INTERFACES.md alone: raw zenoh calls, struct and json, no
-project import (not even numpy). Usage: python -I raw_act.py tcp/127.0.0.1:PORT [NAMESPACE]
+project import (not even numpy). Usage: python -I raw_act.py ENDPOINT [NAMESPACE]
+(ENDPOINT: tail-serve's socket, unixsock-stream/<run dir>/<port>.sock, or any Zenoh endpoint)
 
 Prints one JSON line: the health it read, the reply's type and fields, and the action.
 """

@@ -1,5 +1,6 @@
 """Runs in a bare venv holding only the tail-client distribution: PolicyClient acts against a
-running tail-serve. Usage: python -I robot_act.py tcp/127.0.0.1:PORT ADAPTER"""
+running tail-serve. Usage: python -I robot_act.py ENDPOINT ADAPTER
+(ENDPOINT: tail-serve's socket, unixsock-stream/<run dir>/<port>.sock)"""
 import importlib.util
 import json
 import sys
