@@ -76,6 +76,11 @@ class PolicyConfig:
     # slows down and closes depends on where the bowl is, so the image features must carry it
     future_steps: int = 0
     future_weight: float = 1.0
+    # training only: a head on each frame's image features alone (no state, no history) predicts
+    # where the hand will be when the gripper next closes and next opens (flange positions from
+    # the demo's own joint states, in decimetres; L1, this weight). The images must then carry
+    # where the grasp and the release happen: with the state beside them they never had to
+    waypoint_weight: float = 0.0
     action_dim: int = 7
     n_views: int = 2  # agentview, eye-in-hand
 
@@ -106,8 +111,8 @@ class PolicyConfig:
             problems.append(f"state_dropout must be in [0, 1), got {self.state_dropout}")
         if self.state_dropout and not (self.state_fk or self.state_inputs == "gripper"):
             problems.append("state_dropout needs a standardised state (state_fk or state_inputs 'gripper')")
-        if self.future_steps < 0 or self.future_weight < 0:
-            problems.append("future_steps and future_weight must be >= 0")
+        if self.future_steps < 0 or self.future_weight < 0 or self.waypoint_weight < 0:
+            problems.append("future_steps, future_weight and waypoint_weight must be >= 0")
         if self.film_layers < 1 or self.head_layers < 1:
             problems.append("film_layers and head_layers must be >= 1")
         if problems:
@@ -144,7 +149,7 @@ class PolicyConfig:
 
 
 LATER_FIELDS = ("vision_stem", "vision_pool", "keypoints", "keypoint_source", "task_standardise", "state_inputs", "state_fk", "fk_rotation", "state_noise", "aux_l1", "state_dropout",
-               "future_steps", "future_weight")
+               "future_steps", "future_weight", "waypoint_weight")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(PolicyConfig)}
 
 

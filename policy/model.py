@@ -361,6 +361,20 @@ class Decoder(nn.Module):
         return self.ln_f(x)
 
 
+class WaypointHead(nn.Module):
+    """Training only: from one frame's image features (every view, no state), where the hand
+    will be at the next grasp and the next release: (..., n_views * embed_dim) -> (..., 6),
+    two flange positions in decimetres. Base weights, never adapted and never served."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(cfg.n_views * cfg.embed_dim, cfg.head_hidden), nn.ReLU(),
+                                 nn.Linear(cfg.head_hidden, 6))
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return self.mlp(img.float())
+
+
 class TAILPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig, tokenizer: CLIPTokenizer | None = None):
         super().__init__()
@@ -373,6 +387,7 @@ class TAILPolicy(nn.Module):
         self.decoder = Decoder(cfg)
         self.head = GMMHead(cfg)
         self.future = FutureHead(cfg) if cfg.future_steps else None
+        self.waypoints = WaypointHead(cfg) if cfg.waypoint_weight else None
         if cfg.task_standardise:
             self.register_buffer("task_mean", torch.zeros(cfg.embed_dim))
             self.register_buffer("task_scale", torch.ones(1))
@@ -401,14 +416,17 @@ class TAILPolicy(nn.Module):
         """images (B, V, 3, H, W) in [0, 1], state (B, 9), task (B, E) -> one step token (B, n_embd)."""
         return self.encode_steps(images[:, None], state[:, None], task, adapter)[:, 0]
 
-    def encode_steps(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter=None) -> torch.Tensor:
-        """images (B, T, V, 3, H, W), state (B, T, 9), task (B, E) -> step tokens (B, T, n_embd)."""
+    def encode_steps(self, images: torch.Tensor, state: torch.Tensor, task: torch.Tensor, adapter=None,
+                     with_images: bool = False):
+        """images (B, T, V, 3, H, W), state (B, T, 9), task (B, E) -> step tokens (B, T, n_embd)
+        (and with `with_images`, the views' image features (B, T, V * E) they were fused from)."""
         B, T, V = images.shape[:3]
         vision_adapter = adapter.with_group(T * V) if adapter is not None else None
         img = self.vision(images.reshape(B * T * V, *images.shape[3:]), vision_adapter)  # (B*T*V, E)
-        feats = torch.cat([img.view(B, T, V * img.shape[-1]),
-                           self.state_encoder(state.to(img.dtype))], dim=-1)  # (B, T, F)
-        return self.decoder.wte(self.fusion(feats, task.to(img.dtype), adapter))
+        img = img.view(B, T, V * img.shape[-1])
+        feats = torch.cat([img, self.state_encoder(state.to(img.dtype))], dim=-1)  # (B, T, F)
+        tokens = self.decoder.wte(self.fusion(feats, task.to(img.dtype), adapter))
+        return (tokens, img) if with_images else tokens
 
     def decode(self, tokens: torch.Tensor, adapter=None, future: bool = False):
         """tokens (B, T, n_embd), T <= context -> GMM parameters for every step (and with
@@ -417,7 +435,15 @@ class TAILPolicy(nn.Module):
         dist = self.head(hidden, adapter)
         return (dist, self.future(hidden)) if future else dist
 
-    def forward(self, batch: dict, adapter=None, future: bool = False):
+    def forward(self, batch: dict, adapter=None, future: bool = False, waypoints: bool = False):
+        """The GMM for every target of the batch; with `future` / `waypoints` also the training-only
+        heads' outputs: (dist, future (B, L, k, A) or None, waypoints (B, F, 6) or None)."""
+        dist, fut, img = self._forward(batch, adapter, future)
+        if not (future or waypoints):
+            return dist
+        return dist, fut, (self.waypoints(img) if waypoints else None)
+
+    def _forward(self, batch: dict, adapter, future: bool):
         ids = batch["token_ids"]
         if adapter is None or not adapter.batched:
             # a training batch holds a few instructions many times: encode each once
@@ -426,10 +452,13 @@ class TAILPolicy(nn.Module):
             task = self.encode_task(unique, adapter)[inverse]
         else:
             task = self.encode_task(ids, adapter)
-        tokens = self.encode_steps(batch["images"], batch["state"], task, adapter)  # (B, F, n_embd)
+        tokens, img = self.encode_steps(batch["images"], batch["state"], task, adapter, with_images=True)  # (B, F, .)
         if "window_index" not in batch:
-            return self.decode(tokens, adapter, future)
-        return self.decode_windows(tokens, batch["window_index"], batch["window_last"], adapter, future)
+            out = self.decode(tokens, adapter, future)
+        else:
+            out = self.decode_windows(tokens, batch["window_index"], batch["window_last"], adapter, future)
+        dist, fut = out if future else (out, None)
+        return dist, fut, img
 
     def decode_windows(self, tokens: torch.Tensor, index: torch.Tensor, last: torch.Tensor, adapter=None,
                        future: bool = False):
@@ -452,18 +481,30 @@ class TAILPolicy(nn.Module):
         return gmm_mode_mean(dist)[:, -1]
 
     def objective(self, batch: dict, adapter=None) -> tuple[torch.Tensor, GMMParams]:
-        """The training loss of a batch (`loss`, plus `future_weight` times the FutureHead's L1
-        error on the next actions where the batch carries them) and the action distribution."""
-        if self.future is None or "future" not in batch:
+        """The training loss of a batch (`loss`, plus each training-only head's weighted L1 error
+        where the batch carries its targets) and the action distribution."""
+        future = self.future is not None and "future" in batch
+        waypoints = self.waypoints is not None and "waypoints" in batch
+        if not (future or waypoints):
             dist = self(batch, adapter)
             return self.loss(dist, batch["actions"], batch["mask"]), dist
-        dist, future = self(batch, adapter, future=True)
-        err = (future - batch["future"].float()).abs().mean(-1)  # (B, L, future_steps)
-        m = batch["future_mask"].to(err.dtype)
-        return self.loss(dist, batch["actions"], batch["mask"]) + self.cfg.future_weight * (
-            (err * m).sum() / m.sum().clamp_min(1.0)), dist
+        dist, fut, way = self(batch, adapter, future=future, waypoints=waypoints)
+        loss = self.loss(dist, batch["actions"], batch["mask"])
+        if future:
+            loss = loss + self.cfg.future_weight * _masked_l1(fut, batch["future"], batch["future_mask"])
+        if waypoints:
+            way = way.view(*way.shape[:-1], 2, 3)  # (B, F, event, xyz)
+            loss = loss + self.cfg.waypoint_weight * _masked_l1(way, batch["waypoints"], batch["waypoint_mask"])
+        return loss, dist
 
     def loss(self, dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """The GMM's NLL (the paper's loss), plus `aux_l1` times the acted mode's L1 error."""
         nll = gmm_nll(dist, actions, mask)
         return nll + self.cfg.aux_l1 * gmm_mode_l1(dist, actions, mask) if self.cfg.aux_l1 else nll
+
+
+def _masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean |pred - target| over the last axis, averaged over the places `mask` (pred.shape[:-1]) marks."""
+    err = (pred.float() - target.float()).abs().mean(-1)
+    m = mask.to(err.dtype)
+    return (err * m).sum() / m.sum().clamp_min(1.0)

@@ -1,5 +1,6 @@
-"""The FutureHead: each target's next actions as training targets, their L1 term in the
-objective, and a base that carries the head still acts (and serves) from its GMM alone."""
+"""The training-only heads (FutureHead: each target's next actions; WaypointHead: each frame's
+next grasp and release) and state dropout: their targets, their terms in the objective, and a
+base that carries them still acts (and serves) from its GMM alone."""
 from __future__ import annotations
 
 import numpy as np
@@ -56,7 +57,7 @@ def test_objective_adds_the_weighted_future_l1_and_it_reaches_the_image_pathway(
     torch.manual_seed(0)
     loss, dist = model.objective(batch)
     torch.manual_seed(0)
-    _, future = model(batch, future=True)
+    _, future, _ = model(batch, future=True)
     m = batch["future_mask"].float()
     l1 = ((future - batch["future"]).abs().mean(-1) * m).sum() / m.sum()
     torch.manual_seed(0)
@@ -119,3 +120,66 @@ def test_state_dropout_blanks_whole_windows_in_training_only():
     assert ((out[kept] - blank).abs().amax(-1) > 1e-4).all()
     enc.eval()
     assert not ((enc(state) - blank).abs().amax(dim=(1, 2)) < 1e-6).any()
+
+
+def test_hand_waypoints_are_the_flange_at_the_next_close_and_open():
+    from policy.kinematics import panda_flange_pose
+    from trainer.data import hand_waypoints
+
+    T = 12
+    states = np.random.default_rng(0).normal(size=(T, 9)).astype(np.float32) * 0.3
+    actions = np.zeros((T, 7), np.float32)
+    actions[:, 6] = -1
+    actions[4:9, 6] = 1  # closes at step 4, opens at step 9
+    way, there = hand_waypoints(states, actions)
+    pos = panda_flange_pose(torch.from_numpy(states[:, :7]).double())[:, :3, 3].numpy() * 10
+    for t in range(T):
+        assert there[t, 0] == (t <= 4) and there[t, 1] == (t <= 9)
+        if t <= 4:
+            np.testing.assert_allclose(way[t, 0], pos[4], rtol=1e-5)
+        if t <= 9:
+            np.testing.assert_allclose(way[t, 1], pos[9], rtol=1e-5)
+
+
+def test_each_frame_carries_its_waypoints(tmp_path):
+    from trainer.data import hand_waypoints
+
+    write_task_file(tmp_path / "s" / "t_demo.hdf5", "x", n_demos=2, steps=13, image_size=8, seed=5)
+    cfg = DataConfig(train_demos=2, val_demos=0, waypoints=True)
+    tasks = load_suite(tmp_path, "s", cfg)
+    for data in (SegmentDataset(tasks, "train", cfg, segment=5), WindowDataset(tasks, "train", cfg)):
+        for i in range(len(data)):
+            t, d, start = (int(v) for v in data.index[i])
+            item = data[i]
+            way, there = hand_waypoints(tasks[t].states[d], tasks[t].actions[d])
+            n = len(tasks[t].actions[d])
+            first = max(0, start - 7) if isinstance(data, SegmentDataset) else start
+            assert item["waypoints"].shape == (len(item["images"]), 2, 3)
+            for f in range(len(item["images"])):
+                step = first + f
+                if step < min(n, start + len(item["mask"])):
+                    np.testing.assert_array_equal(item["waypoints"][f].numpy(), way[step])
+                    assert item["waypoint_mask"][f].tolist() == there[step].tolist()
+                else:  # padding: never a target
+                    assert not item["waypoint_mask"][f].any()
+
+
+def test_the_waypoint_term_reaches_the_image_pathway_without_the_state():
+    model = tiny_model(**SMALL_LIKE, waypoint_weight=3.0).train()
+    batch = _batch(model)
+    g = torch.Generator().manual_seed(2)
+    batch = {k: v for k, v in batch.items() if not k.startswith("future")}
+    batch["waypoints"] = torch.randn(2, 3, 2, 3, generator=g)
+    batch["waypoint_mask"] = torch.rand(2, 3, 2, generator=g) > 0.3
+    torch.manual_seed(0)
+    loss, _ = model.objective(batch)
+    torch.manual_seed(0)
+    dist, _, way = model(batch, waypoints=True)
+    bc = model.loss(dist, batch["actions"], batch["mask"])
+    m = batch["waypoint_mask"].float()
+    l1 = ((way.view(2, 3, 2, 3) - batch["waypoints"]).abs().mean(-1) * m).sum() / m.sum()
+    assert torch.allclose(loss, bc + 3.0 * l1, atol=1e-5)
+    model.zero_grad()
+    l1.backward()
+    assert model.vision.keypoint_logits.weight.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.state_encoder.parameters())

@@ -39,20 +39,21 @@ def build_model(preset_name: str, overrides: dict, seed: int) -> TAILPolicy:
 
 
 # what a base's weights do not fix: training-time settings, and the FutureHead (trained only)
-RETRAINABLE = ("state_noise", "state_dropout", "aux_l1", "dropout", "future_steps", "future_weight")
+RETRAINABLE = ("state_noise", "state_dropout", "aux_l1", "dropout", "future_steps", "future_weight",
+               "waypoint_weight")
 
 
 def with_overrides(model: TAILPolicy, overrides: dict) -> TAILPolicy:
-    """`model` with these PolicyConfig fields changed and every weight kept (a FutureHead that
-    the base lacked starts fresh; one that `future_steps=0` removes is dropped)."""
+    """`model` with these PolicyConfig fields changed and every weight kept (a training-only
+    head the base lacked starts fresh; one that a zero setting removes is dropped)."""
     fixed = sorted(set(overrides) - set(RETRAINABLE))
     if fixed:
         raise ValueError(f"--set {', '.join(fixed)}: fixed by the --init-base's weights; on a base only "
                          f"{', '.join(RETRAINABLE)} can change")
     new = TAILPolicy(dataclasses.replace(model.cfg, **overrides), model.tokenizer)
     missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
-    left = [k for k in missing + unexpected if not k.startswith("future.")]
-    assert not left, f"weights that do not carry over: {left}"  # only the FutureHead may differ
+    left = [k for k in missing + unexpected if not k.startswith(("future.", "waypoints."))]
+    assert not left, f"weights that do not carry over: {left}"  # only the training-only heads may differ
     return new.train(model.training)
 
 

@@ -46,11 +46,13 @@ class DataConfig:
     max_demos: int | None = None  # keep only the first N training demos per task
     stride: int = 1               # start a window every `stride` steps (1: every step, the default)
     future: int = 0               # with each target, the next `future` actions (a FutureHead's targets)
+    waypoints: bool = False       # with each frame, the hand's next grasp and release (a WaypointHead's targets)
 
     def for_model(self, model_cfg) -> "DataConfig":
         """The same data, windowed as a model with this config reads it (its decoder context,
-        and the next actions its FutureHead predicts)."""
-        return dataclasses.replace(self, window=model_cfg.context, future=model_cfg.future_steps)
+        and the targets of its training-only heads)."""
+        return dataclasses.replace(self, window=model_cfg.context, future=model_cfg.future_steps,
+                                   waypoints=model_cfg.waypoint_weight > 0)
 
 
 @dataclass
@@ -192,6 +194,25 @@ class _ImageReader:
         self.files.clear()
 
 
+def hand_waypoints(states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per step of a demo, where the hand (the flange, from the joint states) is when the gripper
+    next starts to close and next starts to open: (T, 2, 3) in decimetres, robot base frame, and
+    (T, 2) whether that event still comes. The robot's own record, no object state."""
+    from policy.kinematics import panda_flange_pose
+
+    pos = panda_flange_pose(torch.from_numpy(states[:, :7]).double())[:, :3, 3].numpy() * 10.0  # (T, 3)
+    closed = actions[:, 6] > 0
+    before = np.r_[False, closed[:-1]]
+    out, there = np.zeros((len(states), 2, 3), np.float32), np.zeros((len(states), 2), bool)
+    for e, onset in enumerate((closed & ~before, ~closed & before)):
+        nxt = -1
+        for t in range(len(states) - 1, -1, -1):
+            nxt = t if onset[t] else nxt
+            if nxt >= 0:
+                out[t, e], there[t, e] = pos[nxt], True
+    return out, there
+
+
 def _repeat_last(a: np.ndarray, n: int) -> np.ndarray:
     """`a` padded to n rows by repeating its last row (padded inputs stay in-distribution)."""
     return a if len(a) >= n else np.concatenate([a, np.repeat(a[-1:], n - len(a), 0)])
@@ -206,6 +227,8 @@ class _DemoSteps(torch.utils.data.Dataset):
                  for s in range(0, len(t.actions[d]), every)]
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
         self.reader = _ImageReader(cfg.image_cache_bytes)
+        self.waypoints = {(ti, d): hand_waypoints(t.states[d], t.actions[d]) for ti, t in enumerate(tasks)
+                          for d in t.split[split]} if cfg.waypoints else {}
 
     def __len__(self) -> int:
         return len(self.index)
@@ -230,11 +253,17 @@ class _DemoSteps(torch.utils.data.Dataset):
     def item_at(self, ti: int, d: int, start: int) -> dict:
         raise NotImplementedError
 
-    def _item(self, ti: int, d: int, steps: np.ndarray, mask: np.ndarray, **arrays: np.ndarray) -> dict:
+    def _item(self, ti: int, d: int, steps: np.ndarray, mask: np.ndarray, frames: np.ndarray,
+              **arrays: np.ndarray) -> dict:
         """The arrays as tensors, with the mask and task; with cfg.future, also the next actions of
         each target step (`steps`, its step in demo d): future (L, k, A) and future_mask (L, k),
-        false past the demo's end and on padded targets."""
+        false past the demo's end and on padded targets; with cfg.waypoints, each frame's
+        (`frames`: its step, -1 for padding) hand_waypoints: waypoints (F, 2, 3), waypoint_mask (F, 2)."""
         item = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        if self.cfg.waypoints:
+            way, there = self.waypoints[(ti, d)]
+            item["waypoints"] = torch.from_numpy(way[np.maximum(frames, 0)])
+            item["waypoint_mask"] = torch.from_numpy(there[np.maximum(frames, 0)] & (frames >= 0)[:, None])
         k = self.cfg.future
         if k:
             actions = self.tasks[ti].actions[d]
@@ -264,7 +293,8 @@ class WindowDataset(_DemoSteps):
         mask = np.zeros(w, dtype=bool)
         mask[:stop - start] = True  # padded steps are masked in the loss
         steps = np.minimum(start + np.arange(w), stop - 1)
-        return self._item(ti, d, steps, mask, images=_repeat_last(imgs, w),
+        frames = np.where(mask, steps, -1)
+        return self._item(ti, d, steps, mask, frames, images=_repeat_last(imgs, w),
                           state=_repeat_last(task.states[d][start:stop], w),
                           actions=_repeat_last(task.actions[d][start:stop], w))
 
@@ -299,7 +329,8 @@ class SegmentDataset(_DemoSteps):
         index = np.minimum(window_first[:, None] - first + np.arange(C), frames - 1)
         mask = np.zeros(L, dtype=bool)
         mask[:stop - start] = True
-        return self._item(ti, d, steps, mask, images=_repeat_last(imgs, frames),
+        read = np.arange(first, first + frames)
+        return self._item(ti, d, steps, mask, np.where(read < stop, read, -1), images=_repeat_last(imgs, frames),
                           state=_repeat_last(task.states[d][first:stop], frames),
                           actions=_repeat_last(task.actions[d][start:stop], L),
                           window_index=index.astype(np.int64), window_last=(steps - window_first).astype(np.int64))

@@ -96,7 +96,8 @@ def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, a
         imgs = augment(imgs, aug, generator, global_batch=global_batch, offset=offset)
     batch = {"images": imgs, "state": raw["state"].to(device), "actions": raw["actions"].to(device),
              "mask": raw["mask"].to(device), "token_ids": tokens(raw["task"])}
-    for key in ("window_index", "window_last", "future", "future_mask"):  # segments; FutureHead targets
+    # segments (trainer/data.py SegmentDataset), and the training-only heads' targets
+    for key in ("window_index", "window_last", "future", "future_mask", "waypoints", "waypoint_mask"):
         if key in raw:
             batch[key] = raw[key].to(device)
     return batch
