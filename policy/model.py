@@ -362,17 +362,18 @@ class Decoder(nn.Module):
 
 
 class WaypointHead(nn.Module):
-    """Training only: from one frame's image features (every view, no state), where the hand
-    will be at the next grasp and the next release: (..., n_views * embed_dim) -> (..., 6),
-    two flange positions in decimetres. Base weights, never adapted and never served."""
+    """Training only: from one frame's image features (every view, no state) and the task
+    embedding (which of two alike bowls is meant), where the hand will be at the next grasp and
+    the next release: img (..., n_views * embed_dim), task (..., embed_dim) -> (..., 6), two
+    flange positions in decimetres. Base weights, never adapted and never served."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(cfg.n_views * cfg.embed_dim, cfg.head_hidden), nn.ReLU(),
+        self.mlp = nn.Sequential(nn.Linear((cfg.n_views + 1) * cfg.embed_dim, cfg.head_hidden), nn.ReLU(),
                                  nn.Linear(cfg.head_hidden, 6))
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
-        return self.mlp(img.float())
+    def forward(self, img: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([img.float(), task.float().expand(*img.shape[:-1], -1)], dim=-1))
 
 
 class TAILPolicy(nn.Module):
@@ -438,10 +439,10 @@ class TAILPolicy(nn.Module):
     def forward(self, batch: dict, adapter=None, future: bool = False, waypoints: bool = False):
         """The GMM for every target of the batch; with `future` / `waypoints` also the training-only
         heads' outputs: (dist, future (B, L, k, A) or None, waypoints (B, F, 6) or None)."""
-        dist, fut, img = self._forward(batch, adapter, future)
+        dist, fut, img, task = self._forward(batch, adapter, future)
         if not (future or waypoints):
             return dist
-        return dist, fut, (self.waypoints(img) if waypoints else None)
+        return dist, fut, (self.waypoints(img, task[:, None]) if waypoints else None)
 
     def _forward(self, batch: dict, adapter, future: bool):
         ids = batch["token_ids"]
@@ -458,7 +459,7 @@ class TAILPolicy(nn.Module):
         else:
             out = self.decode_windows(tokens, batch["window_index"], batch["window_last"], adapter, future)
         dist, fut = out if future else (out, None)
-        return dist, fut, img
+        return dist, fut, img, task
 
     def decode_windows(self, tokens: torch.Tensor, index: torch.Tensor, last: torch.Tensor, adapter=None,
                        future: bool = False):

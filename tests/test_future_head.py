@@ -182,4 +182,5 @@ def test_the_waypoint_term_reaches_the_image_pathway_without_the_state():
     model.zero_grad()
     l1.backward()
     assert model.vision.keypoint_logits.weight.grad.abs().sum() > 0
+    assert model.text.token_embedding.weight.grad.abs().sum() > 0  # it hears which bowl is meant
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.state_encoder.parameters())

@@ -6,6 +6,7 @@
   tail-train continual --suites spatial,goal --methods lora,fft --data DEMOS --out-dir runs/cl --base runs/base/base.safetensors
   tail-train plot-actions --base B --adapter adapters/spatial.safetensors --demos FILE.hdf5 --demo 45 --out-dir plots/
   tail-train probe-layout --base B --data data/wide --suite spatial --tasks 0,1
+  tail-train pretrain-vision --init-base B --set waypoint_weight=2 --suite spatial --data data/wide --out-dir runs/v
 
 Data parallel: torchrun --nproc_per_node=2 -m trainer <subcommand> ... (gloo on CPU, NCCL on GPU).
 """
@@ -122,6 +123,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", required=True, help="the suite of the demonstrations")
     p.add_argument("--tasks", default=None, help="task indices (default: every file's)")
 
+    p = command("pretrain-vision", "the base's image tower taught, on single frames, where the hand will grasp "
+                                   "and release (trainer/vision_stage.py); the rest of the base is kept")
+    p.add_argument("--init-base", required=True, help="the base to start from (base.safetensors)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a training-time PolicyConfig field, e.g. waypoint_weight=2 to give the base a WaypointHead")
+    p.add_argument("--suite", required=True, help="suite of the demonstrations")
+    p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5")
+    p.add_argument("--out-dir", required=True, help="writes base.safetensors and vision_history.json")
+    p.add_argument("--steps", type=int, default=2000, help="optimizer steps (default 2000)")
+    p.add_argument("--batch-frames", type=int, default=64, help="frames per step (default 64)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--augment-geometry", choices=("affine", "shift", "crop", "none"), default="crop",
+                   help="warp of the augmentation (default crop: shifts of up to 3 px)")
+    p.add_argument("--eval-every", type=int, default=250, help="validation every K steps (default 250)")
+    p.add_argument("--val-demos", type=int, default=10, help="validation demos per task (default 10)")
+    p.add_argument("--cache-mb", type=int, default=3000, help="in-memory image cache (default 3000 MiB)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--seed", type=int, default=0, help="frame order and augmentation seed")
+
     p = command("continual", "the curriculum: sequential suites, evaluation, FWT/BWT, report")
     p.add_argument("--suites", required=True, help="comma-separated, in curriculum order")
     p.add_argument("--methods", required=True, help="comma-separated methods")
@@ -167,6 +187,37 @@ def _data_config(args):
                       stride=args.window_stride, val_demos=args.val_demos)
 
 
+def _pretrain_vision(args) -> int:
+    import torch
+
+    from policy.checkpoint import load_base, save_base
+    from trainer.commands import with_overrides
+    from trainer.data import DataConfig
+    from trainer.vision_stage import VisionStageConfig, run_vision_stage, save_history
+
+    for name in ("steps", "batch_frames", "eval_every"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError("--threads must be >= 1")
+        torch.set_num_threads(args.threads)
+    out = Path(args.out_dir)
+    model = with_overrides(load_base(args.init_base)[0], parse_overrides(args.set))
+    cfg = VisionStageConfig(steps=args.steps, batch_frames=args.batch_frames, lr=args.lr,
+                            augment_geometry=args.augment_geometry, eval_every=args.eval_every, seed=args.seed)
+    history = run_vision_stage(model, args.data, args.suite,
+                               DataConfig(val_demos=args.val_demos, image_cache_bytes=args.cache_mb << 20), cfg,
+                               say=lambda line: print(line, file=sys.stderr, flush=True))
+    out.mkdir(parents=True, exist_ok=True)
+    fp = save_base(out / "base.safetensors", model)
+    save_history(history, out / "vision_history.json")
+    print(f"wrote {out / 'base.safetensors'} (fingerprint {fp})")
+    if args.json:
+        print_json({"artefact": str(out / "base.safetensors"), "fingerprint": fp, "history": history})
+    return 0
+
+
 def _check(args) -> None:
     for name in ("epochs", "batch_size", "score_every"):
         if getattr(args, name, 1) is not None and getattr(args, name, 1) < 1:
@@ -203,6 +254,8 @@ def _run(args) -> int:
         if args.json:
             print_json(report)
         return 0
+    if args.cmd == "pretrain-vision":
+        return _pretrain_vision(args)
     _check(args)
     if args.threads is not None:
         if args.threads < 1:
