@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# a-vb trained 8 more epochs at 1e-3 (the shipped adapter's second stage), wide layouts of spatial 0-1
+set -euo pipefail
+export MUJOCO_GL=egl PYOPENGL_PLATFORM=egl
+.venv/bin/tail-train adapt --base runs/looks2/base-vb/base.safetensors --suite spatial --method lora --data data/wide \
+  --init-from runs/looks2/a-vb/spatial.safetensors --out-dir runs/looks2/a-vb2 --epochs 8 --score-every 2 --batch-size 8 \
+  --adapter-lr 1e-3 --val-demos 10 --threads 1 --cache-mb 3000 --augment-geometry crop --no-progress
