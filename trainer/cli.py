@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a training-time PolicyConfig field, e.g. waypoint_weight=2 to give the base a WaypointHead")
     p.add_argument("--suite", required=True, help="suite of the demonstrations")
     p.add_argument("--data", required=True, help="demonstrations: DIR/<suite>/*.hdf5")
-    p.add_argument("--out-dir", required=True, help="writes base.safetensors and vision_history.json")
+    p.add_argument("--out-dir", required=True, help="output folder: base.safetensors and vision_history.json")
     p.add_argument("--steps", type=int, default=2000, help="optimizer steps (default 2000)")
     p.add_argument("--batch-frames", type=int, default=64, help="frames per step (default 64)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
