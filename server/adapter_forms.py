@@ -10,6 +10,9 @@ that version's rows run apart.
 
 Resident tensors live once: a version placed in the pool is handed to the store as views of
 its slot (`adopt`), and one whose slot is reused stops being resident (`unpool`).
+
+The engine (server.engine) holds one of these and asks it for each batch's forms; it reads
+nothing of it but what is public here.
 """
 from __future__ import annotations
 
@@ -23,27 +26,29 @@ class AdapterForms:
 
     def __init__(self, model, stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
                  merge_mb: float = 256.0, background_builds: bool = True):
-        """See Engine: the same arguments."""
+        """See Engine: the same arguments. What tests and tail/health read is public: the pool
+        (`pool`, None until the first mixed batch), its members and caps (`members`,
+        `pool_capacity`, `pool_bytes`), the merged forms (`merged`), the build in flight
+        (`building`)."""
         from policy.blocks import Block
 
         self.model = model
         self._stacks: OrderedDict[tuple, object] = OrderedDict()   # row layout -> per-row pool view
         self._stack_cache_size = stack_cache_size
-        self._pool = None
-        self._pool_members: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> weights, LRU
-        self._pool_capacity = pool_capacity
-        self._pool_bytes = int(pool_mb * 2**20)
+        self.pool = None
+        self.members: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> weights, LRU
+        self.pool_capacity = pool_capacity
+        self.pool_bytes = int(pool_mb * 2**20)
         self.pool_builds = 0
         self.pool_assigns = 0
         self.background_builds = background_builds
-        self._build = None                # server.pool_build.PoolBuild in flight, or None
+        self.building = None              # server.pool_build.PoolBuild in flight, or None
         self._build_worker = None         # the thread builds run on, started with the first
-        self.rows_apart = 0               # rows run apart while a build was due or in flight
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
         # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
         self._merge_capacity = min(self.MAX_MERGED, pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
-        self._merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
+        self.merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
         # the store's side of the pool (AdapterStore.adopt / .unload): a version placed in the
         # pool is held as views of its slot from then on, and one whose slot is reused stops
@@ -77,38 +82,45 @@ class AdapterForms:
     def forget(self, adapter_id: str, version: int) -> None:
         """Drop every cached form of one adapter version (it was taken out of service)."""
         key = (adapter_id, version)
-        self._merged.pop(key, None)
-        if self._build is not None:
-            self._build.released.add(key)
-        if self._pool_members.pop(key, None) is not None or (self._pool is not None and key in self._pool):
-            self._pool = None
+        self.merged.pop(key, None)
+        if self.building is not None:
+            self.building.released.add(key)
+        if self.members.pop(key, None) is not None or (self.pool is not None and key in self.pool):
+            self.pool = None
             self._stacks.clear()
+
+    def merged_form(self, key: tuple):
+        """The merged form of one version ((id, version)), marked used; None if it has none yet."""
+        view = self.merged.get(key)
+        if view is not None:
+            self.merged.move_to_end(key)
+        return view
 
     def _single(self, key: tuple, weights):
         """Merged from a version's second single-adapter batch on: merging costs more than
         one step, so an adapter seen once (a cold first request, say) is not merged for it."""
         if weights is None or self._merge_capacity < 1:
             return weights
-        view = self._merged.get(key)
+        view = self.merged.get(key)
         if view is None:
             if key not in self._seen_single:
                 self._seen_single[key] = None
                 while len(self._seen_single) > 4 * self._merge_capacity:
                     self._seen_single.popitem(last=False)
                 return weights
-            view = self._merged[key] = weights.merged_view()
-            while len(self._merged) > self._merge_capacity:
-                self._merged.popitem(last=False)
+            view = self.merged[key] = weights.merged_view()
+            while len(self.merged) > self._merge_capacity:
+                self.merged.popitem(last=False)
         else:
-            self._merged.move_to_end(key)
+            self.merged.move_to_end(key)
         return view
 
     def cache_bytes(self) -> dict:
         """What the engine holds besides the base: the stacked pool (the resident adapters'
         tensors themselves, once pooled), the merged q/k/v forms."""
-        pool = self._pool.nbytes() if self._pool is not None else 0
+        pool = self.pool.nbytes() if self.pool is not None else 0
         merged = sum(hit[1].weight.numel() * hit[1].weight.element_size()
-                     for view in list(self._merged.values()) for hit in (view._merged or {}).values()
+                     for view in list(self.merged.values()) for hit in (view._merged or {}).values()
                      if hit[1] is not None and hasattr(hit[1], "weight"))
         return {"pool_mb": round(pool / 2**20, 1), "merged_mb": round(merged / 2**20, 1)}
 
@@ -116,11 +128,11 @@ class AdapterForms:
         """The store unloaded this version: its pool slot and merged form are let go (the
         stacked pool's memory is fixed; nothing here keeps the version's own tensors alive)."""
         key = (adapter_id, version)
-        self._merged.pop(key, None)
-        if self._build is not None:
-            self._build.released.add(key)
-        if self._pool_members.pop(key, None) is not None and self._pool is not None:
-            self._pool.release(key)
+        self.merged.pop(key, None)
+        if self.building is not None:
+            self.building.released.add(key)
+        if self.members.pop(key, None) is not None and self.pool is not None:
+            self.pool.release(key)
 
     def _pool_for(self, needed: dict):
         """The pool, holding `needed` ((id, version) -> weights): a member it lacks takes a
@@ -130,10 +142,10 @@ class AdapterForms:
         from adapters.pool import AdapterPool
 
         for k in needed:
-            if k not in self._pool_members:   # a member already has its weights (views of its slot)
-                self._pool_members[k] = needed[k]
-            self._pool_members.move_to_end(k)
-        pool = self._pool
+            if k not in self.members:   # a member already has its weights (views of its slot)
+                self.members[k] = needed[k]
+            self.members.move_to_end(k)
+        pool = self.pool
         if pool is not None and all(k in pool for k in needed):
             self._adopt(pool, needed)
             return pool
@@ -145,16 +157,16 @@ class AdapterForms:
                 del self._stacks[key]
             self._adopt(pool, needed)
             return pool
-        members, free_slots, layout = self._plan(self._pool_members, needed)
-        for k in [k for k in self._pool_members if k not in members]:
-            self._merged.pop(k, None)     # (its views would keep the old pool alive)
+        members, free_slots, layout = self._plan(self.members, needed)
+        for k in [k for k in self.members if k not in members]:
+            self.merged.pop(k, None)     # (its views would keep the old pool alive)
             self.unpool(*k)               # not in the new pool: no longer resident
-        self._pool = AdapterPool(self.model, dict(members), free_slots=free_slots, layout=layout)
-        self._pool_members = OrderedDict((k, None) for k in members)
+        self.pool = AdapterPool(self.model, dict(members), free_slots=free_slots, layout=layout)
+        self.members = OrderedDict((k, None) for k in members)
         self._stacks.clear()              # views of the old pool would keep it alive
         self.pool_builds += 1
-        self._adopt(self._pool, dict(members))   # every member now lives in the new pool only
-        return self._pool
+        self._adopt(self.pool, dict(members))   # every member now lives in the new pool only
+        return self.pool
 
     def _plan(self, candidates: OrderedDict, needed) -> tuple[OrderedDict, int, object]:
         """A new pool that holds `needed`: (members, free slots, layout). Members are the most
@@ -168,59 +180,59 @@ class AdapterForms:
         members = OrderedDict((k, w) for k, w in candidates.items()
                               if k in needed or k[1] == newest[k[0]])   # older versions leave the pool
         total = sum(w.nbytes for w in members.values())
-        while ((len(members) > self._pool_capacity or total > self._pool_bytes)
+        while ((len(members) > self.pool_capacity or total > self.pool_bytes)
                and any(k not in needed for k in members)):
             oldest = next(k for k in members if k not in needed)
             total -= members.pop(oldest).nbytes
-        pool = self._pool
+        pool = self.pool
         layout = pool.layout_of() if pool is not None else None
         # the stacked pool's size is fixed at build: as many slots as its MiB allow (the old
         # layout already spans the shapes of the members it holds: only newcomers are read)
         newcomers = [w for k, w in members.items() if pool is None or k not in pool]
         per_slot = max(1, slot_bytes(newcomers + ([layout] if layout is not None else [])))
-        slots = min(self._pool_capacity, self._pool_bytes // per_slot - 2)   # - the base's slot and the layout's
+        slots = min(self.pool_capacity, self.pool_bytes // per_slot - 2)   # - the base's slot and the layout's
         return members, max(0, slots - len(members)), layout
 
     # ---------------------------------------------------------------- rebuilds off the loop
-    def _apart(self, works: list) -> set:
+    def apart(self, entries: list[AdapterEntry]) -> set:
         """Versions of this mixed batch that the pool cannot take before a rebuild (its layout
         lacks their tensors): a build starts in the background if none is in flight, and
         their rows run apart meanwhile. Empty when the pool takes every row (or rebuilds in
         line: no pool yet, or background builds off)."""
-        pool = self._pool
+        pool = self.pool
         if not self.background_builds or pool is None:
             return set()
-        needed = {(w.entry.adapter_id, w.entry.version): w.entry.weights for w in works}
+        needed = {(e.adapter_id, e.version): e.weights for e in entries}
         if len(needed) < 2:
             return set()            # one adapter: no pool involved
         unfit = {k for k, wt in needed.items() if wt is not None and k not in pool and not pool.fits(wt)}
-        if unfit and self._build is None:
+        if unfit and self.building is None:
             from server.pool_build import PoolBuild
 
-            candidates = OrderedDict(self._pool_members)
+            candidates = OrderedDict(self.members)
             for k, wt in needed.items():
                 if wt is not None:
                     candidates.setdefault(k, wt)
                     candidates.move_to_end(k)
             members, free_slots, layout = self._plan(candidates, {k for k, wt in needed.items() if wt is not None})
-            self._build = PoolBuild(self.model, members, free_slots, layout, {k for k in members if k not in pool},
+            self.building = PoolBuild(self.model, members, free_slots, layout, {k for k in members if k not in pool},
                                     self.build_worker())
         return unfit
 
-    def _land_build(self) -> None:
+    def land_build(self) -> None:
         """A finished background build becomes the pool. Kept from it: the members whose weights
         are still the objects it stacked (old members untouched since, newcomers not let go);
         the rest is released, and what joined the old pool while it ran is written into free
         slots (most recent first) or stops being resident. Every member then lives in the new
         pool only (`_adopt`)."""
-        build = self._build
+        build = self.building
         if build is None or not build.done.is_set():
             return
-        self._build = None
+        self.building = None
         new = build.pool
         if new is None:
             return                        # it failed (logged): a later batch starts another
-        old = self._pool_members
+        old = self.members
         kept = OrderedDict()
         for k in list(new.keys):
             w = old.get(k)
@@ -232,19 +244,19 @@ class AdapterForms:
         total = sum(w.nbytes for w in kept.values())
         for k in reversed([k for k in old if k not in kept]):
             w = old[k]
-            if new.has_free_slot() and new.fits(w) and total + w.nbytes <= self._pool_bytes and new.assign(k, w):
+            if new.has_free_slot() and new.fits(w) and total + w.nbytes <= self.pool_bytes and new.assign(k, w):
                 kept[k] = w
                 total += w.nbytes
                 self.pool_assigns += 1
             else:
-                self._merged.pop(k, None)
+                self.merged.pop(k, None)
                 self.unpool(*k)           # (before the old pool, its only home, is let go)
         order = [k for k in old if k in kept] + [k for k in kept if k not in old]   # newcomers most recent
-        self._pool = new
-        self._pool_members = OrderedDict((k, kept[k]) for k in order)
+        self.pool = new
+        self.members = OrderedDict((k, kept[k]) for k in order)
         self._stacks.clear()
         self.pool_builds += 1
-        self._adopt(new, dict(self._pool_members))
+        self._adopt(new, dict(self.members))
 
     def build_worker(self):
         """The one thread this engine's builds run on (server.pool_build.build_worker), started with the first."""
@@ -256,7 +268,7 @@ class AdapterForms:
 
     def wait_for_build(self, timeout_s: float | None = None) -> bool:
         """Wait until a background build in flight has finished (tests, benchmarks); True if none is left."""
-        return self._build is None or self._build.wait(timeout_s)
+        return self.building is None or self.building.wait(timeout_s)
 
     def _adopt(self, pool, versions: dict) -> None:
         """Hand the store each version's slot views in place of what it holds (the loaded
@@ -264,18 +276,18 @@ class AdapterForms:
         nothing keeps a second copy alive."""
         nbytes = None
         for k, w in versions.items():
-            if getattr(w, "pool_slot", (None, None)) == (pool, pool.slot[k]) and self._pool_members.get(k) is w:
+            if getattr(w, "pool_slot", (None, None)) == (pool, pool.slot[k]) and self.members.get(k) is w:
                 continue                  # held as this slot's views already
-            view = self._pool_members[k] = pool.view(k)
-            merged = self._merged.get(k)
+            view = self.members[k] = pool.view(k)
+            merged = self.merged.get(k)
             if merged is not None:
-                self._merged[k] = view.merged_view()
-                self._merged[k]._merged = merged._merged      # the merged q/k/v weights themselves are kept
+                self.merged[k] = view.merged_view()
+                self.merged[k]._merged = merged._merged      # the merged q/k/v weights themselves are kept
             nbytes = pool.slot_nbytes() if nbytes is None else nbytes
             self.adopt(k[0], k[1], view, nbytes)
 
     def _member_bytes(self, pool) -> int:
-        return sum(w.nbytes for k, w in self._pool_members.items() if k in pool)
+        return sum(w.nbytes for k, w in self.members.items() if k in pool)
 
     def _assign(self, pool, needed: dict, written: set) -> bool:
         """Write the needed versions the pool lacks into slots (each slot written or let go is
@@ -288,12 +300,12 @@ class AdapterForms:
                 continue
             if not pool.fits(w):
                 return False
-            while not pool.has_free_slot() or self._member_bytes(pool) + w.nbytes > self._pool_bytes:
-                victim = next((m for m in self._pool_members if m in pool and m not in needed), None)
+            while not pool.has_free_slot() or self._member_bytes(pool) + w.nbytes > self.pool_bytes:
+                victim = next((m for m in self.members if m in pool and m not in needed), None)
                 if victim is None:
                     return False
-                self._pool_members.pop(victim)
-                self._merged.pop(victim, None)
+                self.members.pop(victim)
+                self.merged.pop(victim, None)
                 self.unpool(*victim)      # before its slot is written over
                 written.add(pool.slot[victim])
                 pool.release(victim)

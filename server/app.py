@@ -192,7 +192,7 @@ class Server:
         self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb,
                                  step_graphs=cfg.step_graphs)
         self.store.prepare = self.engine.prepare
-        self.engine.adopt, self.engine.unpool = self.store.adopt, self.store.unload   # one copy: server.residency
+        self.engine.forms.adopt, self.engine.forms.unpool = self.store.adopt, self.store.unload   # one copy: server.residency
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
@@ -276,8 +276,8 @@ class Server:
                 "adapters": len(self.store.counts), "adapter_loads": self.store.loads,
                 "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
                 "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
-                **{f"engine_{k}": v for k, v in self.engine.cache_bytes().items()},
-                "pool_builds": self.engine.pool_builds, "rows_apart": self.engine.rows_apart,
+                **{f"engine_{k}": v for k, v in self.engine.forms.cache_bytes().items()},
+                "pool_builds": self.engine.forms.pool_builds, "rows_apart": self.engine.rows_apart,
                 **self.engine.graph_stats(),
                 "rejections": self.store.rejections, "heap_trims": self.heap.trims,
                 "heap_trim_ms": round(self.heap.last_ms, 2), **self.batcher.stats.snapshot()}

@@ -4,7 +4,8 @@ A batch may mix adapters (and kinds): the per-row adapter weights are views of o
 `AdapterPool` of the recently used versions (adapters.pool), so each of the three stages
 is one forward pass whatever the mix. A batch with a single adapter uses that adapter's
 weights directly, with its LoRA merged into the base's q/k/v while it fits `merge_mb`.
-Those forms, and the pool's upkeep, are server.adapter_forms (the Engine's base class).
+Those forms, and the pool's upkeep, are server.adapter_forms (`Engine.forms`, one object the
+engine holds and asks through its public methods).
 
 Windows of different lengths (a session's first steps have fewer than 8 tokens) are
 right-padded: the decoder is causal, so a step's output never sees the padding, and each
@@ -61,7 +62,7 @@ class Result:
     frames: list[Frame]          # the matching frames
 
 
-class Engine(AdapterForms):
+class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
                  merge_mb: float = 256.0, background_builds: bool = True, step_graphs: int = 4):
@@ -81,7 +82,9 @@ class Engine(AdapterForms):
         from policy.blocks import Block
         from server.step_graph import StepGraphs
 
-        super().__init__(model.eval(), stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds)
+        self.model = model.eval()
+        self.forms = AdapterForms(model, stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds)
+        self.rows_apart = 0               # rows run apart while a pool build was due or in flight
         for module in model.modules():   # frozen base: blocks keep their weights in inference form
             if isinstance(module, Block):
                 module.prepare_inference()
@@ -115,12 +118,13 @@ class Engine(AdapterForms):
 
     def forget(self, adapter_id: str, version: int) -> None:
         """Drop every cached form of one adapter version (it was taken out of service)."""
-        super().forget(adapter_id, version)
+        self.forms.forget(adapter_id, version)
         self.task_cache.drop_version(adapter_id, version)
         self._layouts.pop((adapter_id, version), None)
 
     def release(self, adapter_id: str, version: int) -> None:
-        super().release(adapter_id, version)
+        """The store unloaded this version: its cached forms go (server.adapter_forms.release)."""
+        self.forms.release(adapter_id, version)
         self._layouts.pop((adapter_id, version), None)
 
     def graph_stats(self) -> dict:
@@ -193,14 +197,13 @@ class Engine(AdapterForms):
         key = (w.entry.adapter_id, w.entry.version)
         weights = None
         if w.entry.weights is not None:
-            weights = self._merged.get(key)   # the merged form every step after its first batch runs with
+            weights = self.forms.merged_form(key)   # the form every step after its first batch runs with
             if weights is None:
                 return None
-            self._merged.move_to_end(key)
         layout = self._layouts.get(key)
         if layout is None:   # fixed from the first steady step on: its merged weights are all made by then
             layout = self._layouts[key] = layout_of(weights)
-            while len(self._layouts) > 4 * self._pool_capacity:
+            while len(self._layouts) > 4 * self.forms.pool_capacity:
                 self._layouts.popitem(last=False)
         try:
             tensors = adapter_inputs(weights, layout)
@@ -212,7 +215,7 @@ class Engine(AdapterForms):
 
         graph = self.graphs.get(layout)
         if graph is None:
-            self.graphs.note(layout, weights, inputs, self.build_worker)
+            self.graphs.note(layout, weights, inputs, self.forms.build_worker)
             return None
         actions, new = graph(*inputs())
         return Result(actions[0].numpy(), w.kept_tokens + [new[0]], w.kept_frames + [w.frame])
@@ -227,19 +230,19 @@ class Engine(AdapterForms):
         if missing:
             todo = list(missing.values())
             ids = self.model.tokenize([w.instruction for w in todo])
-            embs = self.model.encode_task(ids, adapter=self.adapter_for([w.entry for w in todo]))
+            embs = self.model.encode_task(ids, adapter=self.forms.adapter_for([w.entry for w in todo]))
             for w, emb in zip(todo, embs):
                 self.task_cache.put(w.key, emb)
         return torch.stack([self.task_cache.get(w.key) if emb is None else emb for w, emb in zip(works, found)])
 
     def run(self, works: list[Work]) -> list[Result]:
         with torch.inference_mode():
-            self._land_build()
+            self.forms.land_build()
             if len(works) == 1 and self.graphs is not None:
                 result = self._by_graph(works[0])
                 if result is not None:
                     return [result]
-            apart = self._apart(works)
+            apart = self.forms.apart([w.entry for w in works])
             if not apart:
                 return self._run(works)
             # rows the pool cannot take yet: one pass for the rest, one per such version
@@ -264,7 +267,7 @@ class Engine(AdapterForms):
         images, state = _frame_tensors(row_frames)
         pause = self.between_stages or (lambda: None)
         new_tokens = self._step_tokens(images, state, task[torch.tensor(owner)],
-                                       self.adapter_for([works[i].entry for i in owner]), pause)  # (R, D)
+                                       self.forms.adapter_for([works[i].entry for i in owner]), pause)  # (R, D)
         windows, row = [], 0
         for w in works:
             if w.kept_tokens is None:
@@ -278,7 +281,7 @@ class Engine(AdapterForms):
         tokens = new_tokens.new_zeros(len(works), max(lengths), new_tokens.shape[-1])     # (B, T, D)
         for i, win in enumerate(windows):
             tokens[i, : len(win)] = torch.stack(win)
-        actions = self._actions(tokens, torch.tensor(lengths) - 1, self.adapter_for([w.entry for w in works])).numpy()
+        actions = self._actions(tokens, torch.tensor(lengths) - 1, self.forms.adapter_for([w.entry for w in works])).numpy()
         return [Result(actions[i].copy(), windows[i], w.kept_frames + [w.frame]) for i, w in enumerate(works)]
 
 

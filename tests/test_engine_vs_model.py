@@ -144,7 +144,7 @@ def test_single_lora_merged_path_matches_plain_model(files, tmp_path):
     rng = np.random.default_rng(1)
     obs = [observation(rng) for _ in range(3)]
     replies = server.act([_request("lora", f"l{i}", 0, o) for i, o in enumerate(obs)])
-    assert len(server.engine._merged) == 1 and server.engine._pool is None   # the merged-LoRA path ran
+    assert len(server.engine.forms.merged) == 1 and server.engine.forms.pool is None   # the merged-LoRA path ran
     worst, effect = 0.0, np.inf
     for o, reply in zip(obs, replies):
         assert (reply.adapter_id, reply.adapter_version) == ("lora", 1)
@@ -164,7 +164,7 @@ def test_mixed_batch_pool_path_matches_plain_model(files, tmp_path):
     ids = [names[4], BASE_ID, names[0], names[2], names[1], names[3], names[0], BASE_ID, names[4]]
     obs = [observation(rng) for _ in ids]
     replies = server.act([_request(a, f"m{i}", 0, o) for i, (a, o) in enumerate(zip(ids, obs))])
-    assert server.engine.pool_builds == 1 and not server.engine._merged     # the AdapterPool path ran
+    assert server.engine.forms.pool_builds == 1 and not server.engine.forms.merged     # the AdapterPool path ran
     worst, per_kind = 0.0, {}
     for a, o, reply in zip(ids, obs, replies):
         assert reply.adapter_id == a and reply.batch_size == len(ids)
@@ -204,9 +204,9 @@ def test_consecutive_steps_rolling_window_match_local_policy(files, tmp_path, mi
         worst_per_step.append(worst)
     assert server.engine.reencoded_frames == 0           # every step reused its session's kept tokens
     if mixed:
-        assert server.engine.pool_builds > 0                          # the AdapterPool path ran
+        assert server.engine.forms.pool_builds > 0                          # the AdapterPool path ran
     else:
-        assert server.engine._pool is None and server.engine._merged  # the merged-LoRA path only
+        assert server.engine.forms.pool is None and server.engine.forms.merged  # the merged-LoRA path only
     print(f"\nsteps ({'mixed' if mixed else 'one adapter'}): max |server - model| per batch = "
           + " ".join(f"{w:.1e}" for w in worst_per_step))
     assert max(worst_per_step) <= TOL
@@ -242,7 +242,7 @@ def test_hot_swapped_version_serves_its_own_weights(files, tmp_path):
 
     out = {"long": []}
     got = {1: serve_all(1, 0, 4)}
-    assert ("a", 1) in server.engine._merged and ("a", 1) in server.engine._pool
+    assert ("a", 1) in server.engine.forms.merged and ("a", 1) in server.engine.forms.pool
     want = {1: expected("lora", 4)}
     worst = max(_diff(got[1][k], want[1][k]) for k in ("single", "mixed"))
     worst = max([worst] + [_diff(a, b) for a, b in zip(out["long"], want[1]["long"])])
@@ -286,16 +286,16 @@ def test_pool_stays_within_its_byte_budget(files, tmp_path):
     leave the pool, each batch still gets every adapter it needs, results stay exact."""
     names = [_name(m) for m in KINDS[:4]]
     server = _server(files, tmp_path, names)
-    server.engine.background_builds = False                          # each rebuild in line, before its batch
+    server.engine.forms.background_builds = False                          # each rebuild in line, before its batch
     rng = np.random.default_rng(7)
     sizes = {n: server.store.resolve(n).weights.nbytes for n in names}
-    server.engine._pool_bytes = max(sizes.values()) * 2 + 1          # about two adapters
+    server.engine.forms.pool_bytes = max(sizes.values()) * 2 + 1          # about two adapters
     for step, pair in enumerate([names[:2], names[2:], names[1:3], names[:2]]):
         obs = [observation(rng) for _ in pair]
         replies = server.act([_request(a, f"p{step}_{i}", 0, o) for i, (a, o) in enumerate(zip(pair, obs))])
-        members = server.engine._pool_members
+        members = server.engine.forms.members
         assert set(pair) <= {k[0] for k in members}
-        assert sum(w.nbytes for w in members.values()) <= server.engine._pool_bytes
+        assert sum(w.nbytes for w in members.values()) <= server.engine.forms.pool_bytes
         for a, o, reply in zip(pair, obs, replies):
             assert reply.adapter_id == a
             assert _diff(reply.action, _reference(files, a).act(0, *o).action) <= TOL
@@ -313,16 +313,16 @@ def test_a_new_layout_runs_apart_while_the_pool_rebuilds_in_the_background(files
         _batch_matches_plain(server, files, rng, adapters, tag)
 
     batch([names[0], BASE_ID], "first")                 # the first pool: built in line (LoRA's layout)
-    assert engine.pool_builds == 1 and engine.rows_apart == 0
+    assert engine.forms.pool_builds == 1 and engine.rows_apart == 0
     batch([names[0], names[1]], "new")                  # prefix tensors: not in the layout
-    assert engine.rows_apart == 1 and engine._build is not None
-    assert (names[1], 1) not in engine._pool
-    assert engine.wait_for_build(timeout_s=30.0) and engine._build.error is None
+    assert engine.rows_apart == 1 and engine.forms.building is not None
+    assert (names[1], 1) not in engine.forms.pool
+    assert engine.forms.wait_for_build(timeout_s=30.0) and engine.forms.building.error is None
     batch([names[0], names[1], names[2]], "landed")     # lands first; bottleneck now runs apart in turn
-    assert (names[1], 1) in engine._pool and engine.pool_builds == 2 and engine.rows_apart == 2
-    assert engine.wait_for_build(timeout_s=30.0)
+    assert (names[1], 1) in engine.forms.pool and engine.forms.pool_builds == 2 and engine.rows_apart == 2
+    assert engine.forms.wait_for_build(timeout_s=30.0)
     batch([names[2], names[1], names[0]], "all")
-    assert all((n, 1) in engine._pool for n in names) and engine.pool_builds == 3 and engine.rows_apart == 2
+    assert all((n, 1) in engine.forms.pool for n in names) and engine.forms.pool_builds == 3 and engine.rows_apart == 2
 
 
 
@@ -345,20 +345,20 @@ def test_a_background_build_keeps_only_members_untouched_while_it_ran(files, tmp
     def batch(adapters: list[str], tag: str) -> None:
         _batch_matches_plain(server, files, rng, adapters, tag)
 
-    engine._pool_capacity = 2
+    engine.forms.pool_capacity = 2
     batch([lora, bottleneck], "first")                  # the first pool (in line): two slots, both taken
-    engine._pool_capacity = 4
+    engine.forms.pool_capacity = 4
     batch([lora, prefix, both], "start")                # prefix tensors: a build starts, held back until `go`
-    assert engine._build is not None and {(lora, 1), (bottleneck, 1)} <= set(engine._build.members)
+    assert engine.forms.building is not None and {(lora, 1), (bottleneck, 1)} <= set(engine.forms.building.members)
     engine.release(both, 1)                             # a newcomer let go (the store unloaded it)
     batch([lora, lora2], "during")                      # no free slot: bottleneck's goes to the other LoRA
     batch([lora2, bottleneck], "back")                  # bottleneck comes back, into LoRA's slot
-    assert (lora, 1) not in engine._pool and (bottleneck, 1) in engine._pool
+    assert (lora, 1) not in engine.forms.pool and (bottleneck, 1) in engine.forms.pool
     go.set()                                            # the build copies the slots as they are now
-    assert engine.wait_for_build(timeout_s=30.0)
+    assert engine.forms.wait_for_build(timeout_s=30.0)
     batch([bottleneck, prefix], "landed")
-    assert engine.pool_builds == 2 and (both, 1) not in engine._pool
-    assert all((n, 1) in engine._pool for n in (prefix, bottleneck, lora2))
+    assert engine.forms.pool_builds == 2 and (both, 1) not in engine.forms.pool
+    assert all((n, 1) in engine.forms.pool for n in (prefix, bottleneck, lora2))
 
 
 def test_a_cached_mix_is_not_served_from_a_slot_written_since(files, tmp_path):
@@ -368,12 +368,12 @@ def test_a_cached_mix_is_not_served_from_a_slot_written_since(files, tmp_path):
     lora, bottleneck, lora2 = _name("lora"), _name("bottleneck"), "lora_v2"
     server = _server(files, tmp_path, [lora, bottleneck, lora2])
     engine, rng = server.engine, np.random.default_rng(17)
-    engine._pool_capacity = 2
+    engine.forms.pool_capacity = 2
 
     def batch(adapters: list[str], tag: str) -> None:
         _batch_matches_plain(server, files, rng, adapters, tag)
 
     batch([lora, bottleneck], "a")               # a pool of two slots; this mix's view is cached
     batch([lora, lora2], "b")                    # the other LoRA takes the bottleneck's slot
-    assert (bottleneck, 1) not in engine._pool and engine.pool_builds == 1
+    assert (bottleneck, 1) not in engine.forms.pool and engine.forms.pool_builds == 1
     batch([lora, bottleneck], "c")               # the first mix again

@@ -33,7 +33,7 @@ def _wired(setup, **kw) -> tuple[AdapterStore, Engine, list[dict]]:
                          setup["fp"], on_event=events.append, **kw)
     store.initial_scan()
     engine = Engine(setup["model"], pool_capacity=store.max_adapters, pool_mb=store.max_bytes / 2**20)
-    engine.adopt, engine.unpool = store.adopt, store.unload
+    engine.forms.adopt, engine.forms.unpool = store.adopt, store.unload
     return store, engine, events
 
 
@@ -51,7 +51,7 @@ def _batch(store: AdapterStore, engine: Engine, picks: list[str], frames: list[F
 
 
 def _pool_storages(engine: Engine) -> set[int]:
-    pool = engine._pool
+    pool = engine.forms.pool
     tensors = list(pool.stacked.tensors.values()) + [t for f in pool.stacked._qkv.values() if f for t in f]
     return {t.untyped_storage().data_ptr() for t in tensors}
 
@@ -59,7 +59,7 @@ def _pool_storages(engine: Engine) -> set[int]:
 def test_resident_tensors_live_once_in_the_pool(setup):
     store, engine, events = _wired(setup, max_adapters=4)
     reference, ref_engine, _ = _wired(setup, max_adapters=16)
-    ref_engine.adopt = ref_engine.unpool = lambda *a: None   # keeps its own loaded copies
+    ref_engine.forms.adopt = ref_engine.forms.unpool = lambda *a: None   # keeps its own loaded copies
     rng, ids = np.random.default_rng(0), setup["ids"]
     for b in range(10):
         picks = [ids[int(i)] for i in rng.choice(len(ids), 6)] + [BASE_ID]
@@ -67,12 +67,12 @@ def test_resident_tensors_live_once_in_the_pool(setup):
                         rng.standard_normal(9).astype(np.float32)) for _ in picks]
         got, want = _batch(store, engine, picks, frames), _batch(reference, ref_engine, picks, frames)
         assert float(np.abs(got - want).max()) <= 1e-5, f"batch {b}"
-        pool_storages, slot = _pool_storages(engine), engine._pool.slot_nbytes()
+        pool_storages, slot = _pool_storages(engine), engine.forms.pool.slot_nbytes()
         resident = [e for e in store._entries.values() if e.weights is not None]
         assert len(resident) <= 4
         for e in resident:                     # views of the pool, nothing of their own
-            if (e.adapter_id, e.version) in engine._pool:
-                assert e.weights.pool_slot[0] is engine._pool and e.weight_bytes == slot
+            if (e.adapter_id, e.version) in engine.forms.pool:
+                assert e.weights.pool_slot[0] is engine.forms.pool and e.weight_bytes == slot
                 assert {t.untyped_storage().data_ptr() for t in e.weights.tensors.values()} <= pool_storages
         assert store.resident_bytes() == sum(e.weight_bytes for e in resident) <= store.max_bytes
     assert store.evictions > 0 and store.loads > 4
@@ -85,7 +85,7 @@ def test_a_pinned_version_keeps_its_tensors_when_the_pool_reuses_its_slot(setup)
     store.load(ids[0])
     frames = [Frame(np.zeros((2, 128, 128, 3), np.uint8), np.zeros(9, np.float32)) for _ in range(2)]
     first = _batch(store, engine, [ids[0], ids[1]], frames)
-    assert store.resolve(ids[0]).weights.pool_slot[0] is engine._pool
+    assert store.resolve(ids[0]).weights.pool_slot[0] is engine.forms.pool
     store.unload(ids[0], store.resolve(ids[0]).version)      # as the pool does before reusing the slot
     kept = store.resolve(ids[0])
     assert kept.resident and not hasattr(kept.weights, "pool_slot")
