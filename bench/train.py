@@ -38,8 +38,6 @@ def _child(args) -> dict:
 
     from policy.config import preset
     from policy.model import TAILPolicy
-    from trainer.baselines.ewc import OnlineEWC
-    from trainer.baselines.packnet import PackNet
     from trainer.data import DataConfig, collate, load_suite, training_data
     from trainer.distributed import DistInfo
     from trainer.loop import TrainConfig, plan_epoch
@@ -64,16 +62,17 @@ def _child(args) -> dict:
         train = training_data(tasks, "train", dcfg, args.path)
         cfg = TrainConfig(batch_size=args.batch_size, bf16={"auto": None, "bf16": True, "fp32": False}[args.precision],
                           progress=False, warmup_steps=1)
-        ewc = OnlineEWC() if spec.name == "ewc" else None
-        packnet = PackNet(model) if spec.name == "packnet" else None
-        index = 1 if spec.name in ("ewc", "packnet") else 0  # measure the steady state: a later stage
-        if ewc is not None:  # an earlier stage's Fisher and anchor are in memory, as in stage >= 1
-            train_stage(spec, model, 0, tasks, train, cfg, info, ewc=ewc).consolidate_ewc(n_batches=1)
-        if packnet is not None:
-            packnet.begin(model, 0)
-            packnet.prune(model)
+        state = spec.new_state(model)
+        # measure the steady state: with a method state, a later stage, after an earlier one's
+        # end (untrained) put its state in memory (EWC: a Fisher and anchor; PackNet: owners)
+        index = 1 if state is not None else 0
+        if state is not None:
+            first = train_stage(spec, model, 0, tasks, train, cfg, info, state=state)
+            if spec.finetune_epochs(cfg.epochs):
+                first.begin_finetune(0)  # PackNet: the prune
+            first.finish(n_batches=1)
         stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=dcfg, replay_tasks=old,
-                            ewc=ewc, packnet=packnet)
+                            state=state)
         learner, loop, replay = stage.learner, stage.loop, stage.loop.replay
         data = loop.data
         batches = plan_epoch(len(train), cfg.batch_size, 0, 0, len(replay) if replay else 0)

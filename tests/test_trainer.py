@@ -205,7 +205,6 @@ def test_method_names():
 def test_adapter_lr_applies_to_frozen_base_methods_only(demos, base):
     from policy.checkpoint import load_base
     from trainer.loop import TrainingLoop
-    from trainer.methods import stage_learner
 
     cfg = TrainConfig(epochs=1, lr=1e-4, adapter_lr=1e-3, progress=False)
     tasks = load_suite(demos, "spatial", DataConfig())
@@ -213,7 +212,7 @@ def test_adapter_lr_applies_to_frozen_base_methods_only(demos, base):
     lrs = {}
     for name in ("lora", "fpf", "fft", "ewc"):
         model, _ = load_base(base)
-        learner = stage_learner(parse_method(name), model, 0, None, torch.Generator().manual_seed(0))
+        learner = parse_method(name).learner(model, 0, None, torch.Generator().manual_seed(0))
         loop = TrainingLoop(model, learner, train, cfg, DistInfo(), [t.instruction for t in tasks])
         lrs[name] = loop.lr
     assert lrs == {"lora": 1e-3, "fpf": 1e-3, "fft": 1e-4, "ewc": 1e-4}

@@ -34,7 +34,7 @@ def write_artefact(path: Path, model: nn.Module, learner, base_fingerprint: str,
         save_adapter(path, learner.aset, base_fingerprint, adapter_id=adapter_id, suite=suite,
                      tasks=task_list(tasks), training=training, metrics=metrics)
     else:
-        save_base(path, model, extra_meta={"method": learner.method, "suite": suite, "tasks": task_list(tasks),
+        save_base(path, model, extra_meta={"method": learner.method.name, "suite": suite, "tasks": task_list(tasks),
                                            "trained_from": base_fingerprint, "training": training,
                                            "metrics": metrics})
     return path

@@ -16,8 +16,6 @@ from policy.safetensors_io import read_tail_file
 from policy.config import preset
 from policy.model import TAILPolicy
 from trainer import artefacts as art
-from trainer.baselines.ewc import OnlineEWC
-from trainer.baselines.packnet import PackNet
 from trainer.data import DataConfig, SegmentDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.loop import TrainingLoop, TrainConfig
@@ -211,8 +209,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     data_cfg = data_cfg.for_model(model.cfg)
     tasks = load_suite(data, suite, data_cfg)
     prev_adapter, index = None, 0
-    ewc = OnlineEWC() if spec.name == "ewc" else None
-    packnet = PackNet(model) if spec.name == "packnet" else None
+    state = spec.new_state(model)  # EWC's Fisher and anchor, PackNet's owners; None for the others
     if init_from is not None:
         if spec.uses_adapter:
             prev_adapter, meta = load_adapter(init_from, base_fingerprint=fp, policy_cfg=model.cfg)
@@ -221,16 +218,16 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             prev_model, _ = load_base(init_from)
             model.load_state_dict(prev_model.state_dict())  # copies onto the model's device
             state_path = art.method_state_path(init_from)
-            if (ewc or packnet) and state_path.exists():
+            if state is not None and state_path.exists():
                 tensors, meta = art.load_tensors(state_path)
-                (ewc or packnet).load_state_tensors(tensors)
+                state.load_state_tensors(tensors)
                 index = int(meta.get("stage", 0)) + 1
-    if spec.name == "er" and not replay_suites:
+    if spec.replays and not replay_suites:
         log(info, "adapt er: no --replay-suites given, so the replay buffer is empty (this is plain fft)")
-    old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)] if spec.name == "er" else []
+    old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)] if spec.replays else []
     train = training_data(tasks, "train", data_cfg, cfg.path)
     stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=data_cfg, replay_tasks=old,
-                        prev_adapter=prev_adapter, ewc=ewc, packnet=packnet)
+                        prev_adapter=prev_adapter, state=state)
     loop = stage.loop
     metrics = EpochMetrics(info, tasks, data_cfg)
     training = {"method": spec.name, "suite": suite, "stage": index, "epochs": cfg.epochs,
@@ -251,13 +248,12 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             log(info, f"wrote {target} (epoch {epoch + 1})")
         if cfg.max_steps is not None and loop.step >= cfg.max_steps:
             break
-    if packnet is not None:
-        ft_epochs = max(1, cfg.epochs // 5)
-        ft = stage.packnet_finetune(ft_epochs)
+    ft_epochs = spec.finetune_epochs(cfg.epochs)
+    if ft_epochs:
+        ft = stage.begin_finetune(ft_epochs)
         for e in range(ft_epochs):
             history["train_loss"].append(ft.train_epoch(cfg.epochs + e))
-    if ewc is not None:
-        stage.consolidate_ewc()
+    stage.finish()
     if info.is_main:
         model.cpu()
         if stage.learner.aset is not None:
@@ -265,8 +261,8 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
         art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
                            {"epochs_done": len(history["val_loss"]),
                             **{k: (v[-1] if v else None) for k, v in history.items()}})
-        if ewc is not None or packnet is not None:
-            art.save_tensors(art.method_state_path(target), (ewc or packnet).state_tensors(), {"stage": index})
+        if state is not None:
+            art.save_tensors(art.method_state_path(target), state.state_tensors(), {"stage": index})
         log(info, f"wrote {target}" + (" (replaced the file that was there: --force)" if replacing else ""))
     barrier(info)
     return target

@@ -29,14 +29,12 @@ from policy.checkpoint import load_base
 from policy.command_line import tool_logger
 from policy.files import atomic_copy
 from trainer import artefacts as art
-from trainer.baselines.ewc import OnlineEWC
-from trainer.baselines.packnet import PackNet
 from sim_client.stats import format_rate, rate_record
 from trainer.data import DataConfig, DataError, TaskDemos, WindowDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import TrainConfig
-from trainer.methods import MethodSpec, parse_method
+from trainer.methods import Method, parse_method
 from trainer.stage import Stage, train_stage
 
 LOG = tool_logger("tail-train")  # the same logger as trainer.commands'
@@ -45,7 +43,7 @@ LOG = tool_logger("tail-train")  # the same logger as trainer.commands'
 @dataclass
 class ContinualConfig:
     suites: list[str]
-    methods: list[MethodSpec]
+    methods: list[Method]
     data: str
     out: Path
     base: Path
@@ -55,13 +53,11 @@ class ContinualConfig:
     eval_episodes: int = 8          # 0: no simulation; keep the lowest validation loss instead
     packnet_finetune_epochs: int | None = None
     eval_placements: str = "held-out"  # or "sampled": fresh seeded layouts (any number of episodes)
-    share_first_stage: bool = False  # ER takes FFT's first stage from OUT/fft (see FIRST_STAGE_OF)
+    share_first_stage: bool = False  # ER takes FFT's first stage from OUT/fft (Method.first_stage_of)
 
 
-# ER's first stage has nothing to replay yet: it trains exactly as FFT's first stage (the same
-# seed, batches, augmentation and recipe; their logged losses match to the last digit). With
-# share_first_stage it takes FFT's kept model and evaluations instead of training them again.
-FIRST_STAGE_OF = {"er": "fft"}
+# A method whose first stage trains exactly as another's (ER's as FFT's: nothing to replay
+# yet) takes, with share_first_stage, that one's kept model and evaluations instead.
 FIRST_STAGE_POLL_S = 30.0
 
 
@@ -118,7 +114,7 @@ def match_files_to_tasks(suite: str, tasks: list[TaskDemos]) -> list[int]:
 
 
 class MethodRun:
-    def __init__(self, cc: ContinualConfig, spec: MethodSpec, info: DistInfo, data: dict[str, SuiteData],
+    def __init__(self, cc: ContinualConfig, spec: Method, info: DistInfo, data: dict[str, SuiteData],
                  evaluator: Evaluator | None):
         self.cc, self.spec, self.info, self.data, self.evaluator = cc, spec, info, data, evaluator
         self.dir = Path(cc.out) / spec.name
@@ -142,7 +138,7 @@ class MethodRun:
         of one curriculum may be run by separate invocations (in parallel, say) with their own."""
         t = self.cc.train
         return {"epochs": t.epochs, "batch_size": t.batch_size,
-                "lr": t.lr_for(self.spec.name),
+                "lr": t.lr_for(self.spec),
                 "eval_every": self.cc.eval_every, "eval_episodes": self.cc.eval_episodes}
 
     def save_progress(self, prog: dict) -> None:
@@ -161,7 +157,7 @@ class MethodRun:
                               label=f"{self.spec.name}/{suites[eval_suite_stage]}")
         spec = PolicySpec(str(self.cc.base), str(self.kept_path(suites[kept_stage])), "model",
                           label=f"{self.spec.name}/{suites[kept_stage]}")
-        if self.spec.name == "packnet":
+        if self.spec.masks_per_suite:  # the owners of the stage's method state pick each suite's weights
             spec.packnet_state = str(self.dir / "state" / f"method_{kept_stage}.safetensors")
             spec.packnet_stage = eval_suite_stage
         return spec
@@ -190,16 +186,15 @@ class MethodRun:
         prog = self.load_progress()
         model, self.base_fp = load_base(self.cc.base)
         model.to(self.info.device)
-        ewc = OnlineEWC() if self.spec.name == "ewc" else None
-        packnet = PackNet(model) if self.spec.name == "packnet" else None
-        if self.cc.share_first_stage and self.spec.name in FIRST_STAGE_OF and not prog["history"] \
+        state = self.spec.new_state(model)
+        if self.cc.share_first_stage and self.spec.first_stage_of and not prog["history"] \
                 and prog["stage"] is None:
-            self._take_first_stage(prog, FIRST_STAGE_OF[self.spec.name])
+            self._take_first_stage(prog, self.spec.first_stage_of)
         for k, suite in enumerate(self.cc.suites):
             if k < len(prog["history"]):
                 continue
-            self._start_of_stage(k, model, ewc, packnet)
-            self._run_stage(k, suite, model, prog, ewc, packnet)
+            self._start_of_stage(k, model, state)
+            self._run_stage(k, suite, model, prog, state)
         return prog
 
     def _take_first_stage(self, prog: dict, donor_name: str) -> None:
@@ -234,7 +229,7 @@ class MethodRun:
         LOG.info(f"  {self.spec.name}: first stage ({suite}) taken from {donor_name}: "
                  f"{stage['best']} success, kept model {self.kept_path(suite)}")
 
-    def _start_of_stage(self, k: int, model, ewc, packnet) -> None:
+    def _start_of_stage(self, k: int, model, state) -> None:
         """Whole-model methods continue from the previous stage's kept model and method state."""
         if k == 0:
             return
@@ -242,10 +237,8 @@ class MethodRun:
             tensors, _ = art.load_tensors(self.kept_path(self.cc.suites[k - 1]))
             model.load_state_dict(tensors)
         state_file = self.dir / "state" / f"method_{k - 1}.safetensors"
-        if ewc is not None:
-            ewc.load_state_tensors(art.load_tensors(state_file)[0])
-        if packnet is not None:
-            packnet.load_state_tensors(art.load_tensors(state_file)[0])
+        if state is not None:
+            state.load_state_tensors(art.load_tensors(state_file)[0])
 
     def _prev_adapter(self, k: int, model) -> dict | None:
         """The previous stage's kept adapter, checked against this base as tail-serve checks it."""
@@ -260,11 +253,11 @@ class MethodRun:
                 "batch_size": t.batch_size, "lr": t.lr, "adapter_lr": t.adapter_lr, "weight_decay": t.weight_decay,
                 "warmup_steps": t.warmup_steps, "seed": t.seed, "curriculum": self.cc.suites}
 
-    def _run_stage(self, k: int, suite: str, model, prog: dict, ewc, packnet) -> None:
+    def _run_stage(self, k: int, suite: str, model, prog: dict, state) -> None:
         cc, sd = self.cc, self.data[suite]
         earlier = [t for s in cc.suites[:k] for t in self.data[s].tasks]  # ER's replay buffer
         stage = train_stage(self.spec, model, k, sd.tasks, sd.train, cc.train, self.info, data_cfg=cc.data_cfg,
-                            replay_tasks=earlier, prev_adapter=self._prev_adapter(k, model), ewc=ewc, packnet=packnet)
+                            replay_tasks=earlier, prev_adapter=self._prev_adapter(k, model), state=state)
         learner, loop = stage.learner, stage.loop
         st = prog["stage"]
         if st is not None and st["index"] == k and st.get("state_file"):
@@ -297,10 +290,10 @@ class MethodRun:
                 self._save_train_state(self.dir / "state" / st["state_file"], learner, loop, model)
                 self.save_progress(prog)
                 self._remove_old_states(st["state_file"])
-            st["phase"] = "finetune" if packnet is not None else "backward"
+            st["phase"] = "finetune" if self.spec.finetune_epochs(cc.train.epochs) else "backward"
             self.save_progress(prog)
         if st["phase"] == "finetune":
-            self._packnet_finetune(stage, suite, st, eval_file, meta)
+            self._finetune(stage, suite, st, eval_file, meta)
             self._end_of_stage(stage)  # owners, before the backward evals use them
             st["method_state_saved"] = True
             st["phase"] = "backward"
@@ -334,7 +327,7 @@ class MethodRun:
         st["curve"].append(success)
         st["eval_epochs"].append(epoch)
         score = self._score(success, st["val_loss"][-1])
-        if st["best_score"] is None or score > st["best_score"] or self.spec.name == "packnet":
+        if st["best_score"] is None or score > st["best_score"] or self.spec.keeps_last:
             st["best_score"], st["best"], st["best_epoch"] = score, success, epoch
             if self.info.is_main:
                 self._keep(eval_file, suite)
@@ -356,12 +349,13 @@ class MethodRun:
                 if f.name != keep:
                     f.unlink(missing_ok=True)
 
-    def _packnet_finetune(self, stage: Stage, suite: str, st, eval_file, meta) -> None:
-        """Prune the stage's free weights to 25%, fine-tune what was kept, keep that model."""
+    def _finetune(self, stage: Stage, suite: str, st, eval_file, meta) -> None:
+        """The method's second phase (PackNet: prune the stage's free weights to 25%, fine-tune
+        what was kept), from the end of the training phase; keep that model."""
         tensors, _ = art.load_tensors(self.dir / "state" / st["state_file"])  # the end of the training phase (also after a resume)
         stage.learner.load_trainable_state(stage.model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
-        epochs = self.cc.packnet_finetune_epochs or max(1, self.cc.train.epochs // 5)
-        ft = stage.packnet_finetune(epochs)
+        epochs = self.cc.packnet_finetune_epochs or self.spec.finetune_epochs(self.cc.train.epochs)
+        ft = stage.begin_finetune(epochs)
         for e in range(epochs):
             st["train_loss"].append(ft.train_epoch(self.cc.train.epochs + e))
             st["val_loss"].append(ft.validate(self.data[suite].val))
@@ -371,14 +365,12 @@ class MethodRun:
         """Method state after the stage (EWC: Fisher at the kept model; PackNet: owners)."""
         k = stage.index
         state_file = self.dir / "state" / f"method_{k}.safetensors"
-        if stage.ewc is not None:
+        if stage.state is not None:
             kept, _ = art.load_tensors(self.kept_path(self.cc.suites[k]))
-            stage.model.load_state_dict(kept)
-            stage.consolidate_ewc()
+            stage.model.load_state_dict(kept)  # a stage finishes at the model it keeps
+            stage.finish()
             if self.info.is_main:
-                art.save_tensors(state_file, stage.ewc.state_tensors(), {"stage": k})
-        if stage.packnet is not None and self.info.is_main:
-            art.save_tensors(state_file, stage.packnet.state_tensors(), {"stage": k})
+                art.save_tensors(state_file, stage.state.state_tensors(), {"stage": k})
         barrier(self.info)
 
 

@@ -21,7 +21,6 @@ from trainer.augment import AugmentConfig, augment
 from policy.gmm import gmm_mode_mean
 from trainer.data import WindowDataset, collate
 from trainer.distributed import DistInfo, all_reduce_grads, all_reduce_sum, broadcast_params
-from trainer.methods import Learner, frozen_base
 
 
 @dataclass
@@ -42,10 +41,10 @@ class TrainConfig:
     path: str = "windows"         # "windows" (every 8-step window) or "segments" (trainer/data.py)
     augment_geometry: str = "affine"  # "affine" (the paper's), "shift" (cheap random shifts), "crop" (small ones) or "none"
 
-    def lr_for(self, method: str) -> float:
-        """The peak learning rate a learner of `method` trains at: `adapter_lr` for the
-        frozen-base methods when it is set, else `lr`."""
-        return self.adapter_lr if self.adapter_lr is not None and frozen_base(method) else self.lr
+    def lr_for(self, method) -> float:
+        """The peak learning rate a learner of `method` (a trainer.methods.Method) trains at:
+        `adapter_lr` for the frozen-base methods when it is set, else `lr`."""
+        return self.adapter_lr if self.adapter_lr is not None and method.uses_adapter else self.lr
 
 
 def plan_epoch(n_new: int, batch_size: int, seed: int, epoch: int, n_replay: int = 0) -> list[list[int]]:
@@ -119,9 +118,10 @@ def linear_schedule(warmup: int, total: int):
 
 
 class TrainingLoop:
-    """Trains one learner on one dataset (optionally with an ER replay dataset)."""
+    """Trains one learner (a trainer.methods.Learner: its parameters, adapter and per-step
+    hooks) on one dataset (optionally with an ER replay dataset)."""
 
-    def __init__(self, model: nn.Module, learner: Learner, train: WindowDataset, cfg: TrainConfig,
+    def __init__(self, model: nn.Module, learner, train: WindowDataset, cfg: TrainConfig,
                  info: DistInfo, instructions: list[str], replay: WindowDataset | None = None,
                  epochs: int | None = None):
         self.model, self.learner, self.cfg, self.info = model, learner, cfg, info
@@ -328,23 +328,3 @@ class TrainingLoop:
         for group, lr in zip(self.optimizer.param_groups, self.scheduler.get_last_lr()):
             group["lr"] = lr  # the scheduler's state does not carry the groups' current lr
 
-
-def consolidate_ewc(ewc, model: nn.Module, train: WindowDataset, loop: TrainingLoop, cfg: TrainConfig,
-                    info: DistInfo, stage: int, n_batches: int = 20) -> int:
-    """Fold this stage's Fisher (squared BC-loss gradients of up to n_batches batches) into EWC."""
-    gen = torch.Generator().manual_seed(cfg.seed + 17 * stage)
-    batches = []
-    for b in plan_epoch(len(train), cfg.batch_size, cfg.seed + 1, stage)[:n_batches]:
-        if len(b) < info.world:
-            continue
-        mine, _ = rank_slice(b, info)
-        batches.append(to_model_batch(collate([train[i] for i in mine]), model, loop.tokens, info.device, None, gen))
-
-    def loss_fn(batch: dict) -> torch.Tensor:
-        dist = model(batch)
-        return model.loss(dist, batch["actions"], batch["mask"]) / info.world
-
-    model.eval()
-    used = ewc.consolidate(model, batches, loss_fn, lambda ps: all_reduce_grads(info, ps))
-    model.train()
-    return used

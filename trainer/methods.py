@@ -1,4 +1,4 @@
-"""What each method trains, and the extra logic some of them need (paper section 5.2, B.1).
+"""Every training method as one registered object (paper section 5.2, B.1).
 
 Adapter methods write one adapter file per suite:
   TAIL ("lora", "prefix", "bottleneck", "roboadapter", '+' combinations): the base is
@@ -10,10 +10,17 @@ Whole-model baselines write a base-format checkpoint per stage:
   er       fft on 50/50 batches of the new suite and a buffer of every earlier trajectory
   ewc      fft + the online-EWC penalty (trainer/baselines/ewc.py)
   packnet  fft under per-task weight ownership (trainer/baselines/packnet.py)
+
+A `Method` says which parameters train, what it replays, its penalty, its hooks around an
+optimizer step, how a stage finishes and what state it carries to the next stage. The
+registered objects hold no run's state: what lives across stages (EWC's Fisher and
+anchor, PackNet's owners) is made by `new_state` and handed to each hook, so one object
+serves every run, and callers never ask a method's name what to do.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn as nn
@@ -22,9 +29,10 @@ from adapters import AdapterConfig, AdapterSet
 from adapters.config import TAIL_KINDS, method_kinds, method_name
 from trainer.baselines.ewc import OnlineEWC
 from trainer.baselines.packnet import PackNet
+from trainer.data import collate, training_data
+from trainer.distributed import all_reduce_grads
+from trainer.loop import plan_epoch, rank_slice, to_model_batch
 
-WHOLE_MODEL = ("fft", "er", "ewc", "packnet")
-BASELINES = ("fft", "fpf", "er", "ewc", "packnet")
 CLIP_TOWERS = ("vision", "text")
 INIT_NOISE_STD = 1e-3  # paper B.2
 
@@ -34,21 +42,60 @@ class MethodError(ValueError):
 
 
 @dataclass(frozen=True)
-class MethodSpec:
+class Method:
+    """What a method does at each point of a stage; every hook's default is "nothing".
+    `state`, handed to the hooks, is the run's cross-stage state (`new_state`; None for most)."""
     name: str
+    uses_adapter: ClassVar[bool] = False   # base frozen, an adapter file per suite (and `adapter_lr`)
+    replays: ClassVar[bool] = False        # batches mix in earlier suites' demos (replay_data)
+    keeps_last: ClassVar[bool] = False     # the kept model is the stage's last evaluation, not its best
+    masks_per_suite: ClassVar[bool] = False  # suite i is evaluated with weights the method state picks
+    first_stage_of: ClassVar[str | None] = None  # the method whose first stage this one's repeats exactly
 
-    @property
-    def uses_adapter(self) -> bool:  # TAIL kinds and FPF: an adapter file per suite
-        return self.name not in WHOLE_MODEL
+    # -- which parameters train ----------------------------------------------------------
+    def learner(self, model: nn.Module, stage: int, prev_adapter: dict | None, generator: torch.Generator,
+                state=None) -> Learner:
+        """The learner for `stage` of a curriculum (the model already holds the previous
+        stage's weights, on its device)."""
+        raise NotImplementedError(f"{self.name} has no stage learner")
 
-    def adapter_config(self) -> AdapterConfig:
-        return AdapterConfig.from_method(self.name)
+    # -- replay data ---------------------------------------------------------------------
+    def replay_data(self, tasks, data_cfg, path: str, task_offset: int):
+        """The dataset mixed into every batch (ER), indexed after the new tasks; None: none."""
+        return None
+
+    # -- penalty and hooks around a step -------------------------------------------------
+    def penalty(self, state, model: nn.Module) -> torch.Tensor | None:
+        return None
+
+    def after_backward(self, state, model: nn.Module) -> None:
+        pass
+
+    def after_step(self, state, model: nn.Module) -> None:
+        pass
+
+    # -- how a stage finishes --------------------------------------------------------------
+    def finetune_epochs(self, epochs: int) -> int:
+        """Epochs of a second training phase after the stage's `epochs` (0: none)."""
+        return 0
+
+    def finetune_learner(self, state, model: nn.Module, stage: int) -> Learner:
+        raise NotImplementedError(f"{self.name} has no fine-tuning phase")
+
+    def finish(self, state, model: nn.Module, loop, stage: int, n_batches: int = 20) -> None:
+        """Fold the finished stage into the state, at the model's current weights."""
+
+    # -- the state it carries to the next stage (and saves) -------------------------------
+    def new_state(self, model: nn.Module):
+        """The state a run carries from stage to stage (with `state_tensors` and
+        `load_state_tensors`, what a finished stage saves); None: none."""
+        return None
 
 
-def parse_method(name: str) -> MethodSpec:
+def parse_method(name: str) -> Method:
     name = name.strip().lower()
-    if name in BASELINES:
-        return MethodSpec(name)
+    if name in REGISTRY:
+        return REGISTRY[name]
     kinds = method_kinds(name)
     bad = [k for k in kinds if k not in TAIL_KINDS]
     if not name or bad:
@@ -56,16 +103,10 @@ def parse_method(name: str) -> MethodSpec:
                           "or a '+' combination of adapter kinds (e.g. lora+prefix+bottleneck)")
     if len(set(kinds)) != len(kinds):
         raise MethodError(f"method {name!r} repeats an adapter kind")
-    return MethodSpec(method_name(kinds))
+    return AdapterMethod(method_name(kinds))
 
 
-def frozen_base(method: str) -> bool:
-    """Whether a learner's method keeps the base frozen (TAIL kinds and FPF; not pretraining
-    or the whole-model baselines): those train a few small tensors and take `adapter_lr`."""
-    return method != "pretrain" and method not in WHOLE_MODEL
-
-
-def parse_methods(text: str) -> list[MethodSpec]:
+def parse_methods(text: str) -> list[Method]:
     specs = [parse_method(m) for m in text.split(",") if m.strip()]
     if not specs:
         raise MethodError("no methods given")
@@ -106,32 +147,27 @@ def pretrain_adapter_config() -> AdapterConfig:
 
 @dataclass
 class Learner:
-    """One stage's trainable state for a method, and its per-step hooks."""
-    method: str
+    """One stage's trainable state for a method; the loop's per-step hooks go to the method."""
+    method: Method
     params: list[nn.Parameter]
     aset: AdapterSet | None = None
-    ewc: OnlineEWC | None = None
-    packnet: PackNet | None = None
+    state: object = None  # the method's cross-stage state (Method.new_state)
 
     def adapter(self):
         return self.aset.weights() if self.aset is not None else None
 
     def penalty(self, model: nn.Module) -> torch.Tensor | None:
-        if self.ewc is not None and self.ewc.active:
-            return self.ewc.penalty(model)
-        return None
+        return self.method.penalty(self.state, model)
 
     def after_backward(self, model: nn.Module) -> None:
-        if self.packnet is not None:
-            self.packnet.after_backward(model)
+        self.method.after_backward(self.state, model)
 
     def after_step(self, model: nn.Module) -> None:
-        if self.packnet is not None:
-            self.packnet.after_step(model)
+        self.method.after_step(self.state, model)
 
     def trainable_state(self, model: nn.Module) -> dict[str, torch.Tensor]:
         """What a resume needs to restore the trained weights."""
-        if self.aset is not None and self.method != "pretrain":
+        if self.method.uses_adapter:
             return {k: v.detach() for k, v in self.aset.named_tensors().items()}
         out = {f"model.{k}": v for k, v in model.state_dict().items()}
         if self.aset is not None:
@@ -139,7 +175,7 @@ class Learner:
         return out
 
     def load_trainable_state(self, model: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
-        if self.aset is not None and self.method != "pretrain":
+        if self.method.uses_adapter:
             self.aset.load_tensors(tensors)
             return
         model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
@@ -147,27 +183,114 @@ class Learner:
             self.aset.load_tensors({k[len("aset."):]: v for k, v in tensors.items() if k.startswith("aset.")})
 
 
+# pretraining is no stage method (no name to parse): its learner trains the model and the towers' LoRA
+PRETRAIN = Method("pretrain")
+
+
 def pretrain_learner(model: nn.Module, train_towers: bool = False) -> Learner:
     aset = AdapterSet(model, pretrain_adapter_config()).to(next(model.parameters()).device)
-    return Learner("pretrain", pretrain_parameters(model, aset, train_towers), aset=aset)
+    return Learner(PRETRAIN, pretrain_parameters(model, aset, train_towers), aset=aset)
 
 
-def stage_learner(spec: MethodSpec, model: nn.Module, stage: int, prev_adapter: dict | None,
-                  generator: torch.Generator, ewc: OnlineEWC | None = None,
-                  packnet: PackNet | None = None) -> Learner:
-    """The learner for `stage` of a curriculum (the model already holds the previous stage's
-    weights, on its device; an adapter set is created on the same device)."""
-    if spec.uses_adapter:
-        aset = AdapterSet(model, spec.adapter_config()).to(next(model.parameters()).device)
+# -- the methods -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AdapterMethod(Method):
+    """TAIL kinds and FPF: the base frozen, an adapter set trains."""
+    uses_adapter: ClassVar[bool] = True
+
+    def adapter_config(self) -> AdapterConfig:
+        return AdapterConfig.from_method(self.name)
+
+    def learner(self, model, stage, prev_adapter, generator, state=None) -> Learner:
+        aset = AdapterSet(model, self.adapter_config()).to(next(model.parameters()).device)
         if prev_adapter is not None:
             aset.load_tensors(prev_adapter)
             with torch.no_grad():  # seeded noise: a resumed run draws the same
                 for p in aset.trainable_parameters():
                     p.add_((torch.randn(p.shape, generator=generator) * INIT_NOISE_STD).to(p))
-        return Learner(spec.name, adapter_parameters(model, aset), aset=aset)
-    if spec.name == "packnet":
-        if packnet is None:
+        return Learner(self, adapter_parameters(model, aset), aset=aset)
+
+
+@dataclass(frozen=True)
+class FFTMethod(Method):
+    """Full fine-tuning, and the base of the whole-model baselines built on it."""
+
+    def learner(self, model, stage, prev_adapter, generator, state=None) -> Learner:
+        return Learner(self, fft_parameters(model), state=state)
+
+
+@dataclass(frozen=True)
+class ERMethod(FFTMethod):
+    """FFT on batches half new suite, half the replay buffer (trainer.loop.plan_epoch)."""
+    # its first stage has nothing to replay yet: it trains exactly as FFT's first stage (the
+    # same seed, batches, augmentation and recipe; their logged losses match to the last digit)
+    first_stage_of: ClassVar[str | None] = "fft"
+    replays: ClassVar[bool] = True
+
+    def replay_data(self, tasks, data_cfg, path, task_offset):
+        return training_data(list(tasks), "train", data_cfg, path, task_offset=task_offset) if tasks else None
+
+
+@dataclass(frozen=True)
+class EWCMethod(FFTMethod):
+    """FFT plus the online-EWC penalty; a finished stage folds its Fisher into the state."""
+
+    def new_state(self, model):
+        return OnlineEWC()
+
+    def penalty(self, state, model):
+        return state.penalty(model) if state is not None and state.active else None
+
+    def finish(self, state, model, loop, stage, n_batches=20):
+        """This stage's Fisher: squared BC-loss gradients of up to n_batches batches."""
+        cfg, info = loop.cfg, loop.info
+        gen = torch.Generator().manual_seed(cfg.seed + 17 * stage)
+        batches = []
+        for b in plan_epoch(len(loop.train), cfg.batch_size, cfg.seed + 1, stage)[:n_batches]:
+            if len(b) < info.world:
+                continue
+            mine, _ = rank_slice(b, info)
+            batches.append(to_model_batch(collate([loop.train[i] for i in mine]), model, loop.tokens,
+                                          info.device, None, gen))
+
+        def loss_fn(batch: dict) -> torch.Tensor:
+            dist = model(batch)
+            return model.loss(dist, batch["actions"], batch["mask"]) / info.world
+
+        model.eval()
+        state.consolidate(model, batches, loss_fn, lambda ps: all_reduce_grads(info, ps))
+        model.train()
+
+
+@dataclass(frozen=True)
+class PackNetMethod(FFTMethod):
+    """FFT under per-task ownership: the stage trains free weights, then prunes them and
+    fine-tunes what it kept for a fifth of its epochs (at least one)."""
+    keeps_last: ClassVar[bool] = True       # the pruned, fine-tuned model its owners describe
+    masks_per_suite: ClassVar[bool] = True  # suite i sees only the weights of stages <= i
+
+    def new_state(self, model):
+        return PackNet(model)
+
+    def learner(self, model, stage, prev_adapter, generator, state=None) -> Learner:
+        if state is None:
             raise ValueError("packnet learner needs its PackNet state")
-        return Learner(spec.name, packnet.begin(model, stage), packnet=packnet)
-    params = fft_parameters(model)
-    return Learner(spec.name, params, ewc=ewc if spec.name == "ewc" else None)
+        return Learner(self, state.begin(model, stage), state=state)
+
+    def after_backward(self, state, model):
+        state.after_backward(model)
+
+    def after_step(self, state, model):
+        state.after_step(model)
+
+    def finetune_epochs(self, epochs):
+        return max(1, epochs // 5)
+
+    def finetune_learner(self, state, model, stage):
+        state.prune(model)
+        return Learner(self, state.begin(model, stage, phase="finetune"), state=state)
+
+
+REGISTRY: dict[str, Method] = {m.name: m for m in (
+    FFTMethod("fft"), AdapterMethod("fpf"), ERMethod("er"), EWCMethod("ewc"), PackNetMethod("packnet"))}
+BASELINES = tuple(REGISTRY)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from trainer import artefacts as art
+from trainer.methods import parse_method
 from trainer.metrics import markdown_table, summary
 from trainer.report_plots import plot_losses, plot_success, plot_success_matrix
 
@@ -68,9 +69,10 @@ def method_results(prog: dict, n_suites: int) -> dict:
     Without simulation (success None) FWT/BWT are None.
     """
     hist = prog.get("history", [])
+    keeps_last = parse_method(prog["method"]).keeps_last if prog.get("method") else False
     rows, curves = [], []
     for h in hist:
-        kept = h["curve"][-1] if prog.get("method") == "packnet" else h["best"]
+        kept = h["curve"][-1] if keeps_last else h["best"]
         rows.append(list(h["backward"]) + [kept])
         curves.append(h["curve"])
     out = {"stages_done": len(hist),
@@ -81,7 +83,7 @@ def method_results(prog: dict, n_suites: int) -> dict:
     if prog.get("recipe"):            # what its stages were trained with (progress written since it was kept)
         out["recipe"] = prog["recipe"]
     if len(prog.get("suites", [])) >= len(hist):
-        curve_counts, matrix = evaluation_counts(hist, prog["suites"], prog.get("method") == "packnet")
+        curve_counts, matrix = evaluation_counts(hist, prog["suites"], keeps_last)
         out["curve_counts"] = curve_counts
         out["success_counts"] = [r + [None] * (n_suites - len(r)) for r in matrix]
     measured = all(v is not None for r in rows for v in r) and all(v is not None for c in curves for v in c)

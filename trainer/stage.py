@@ -13,12 +13,10 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from trainer.baselines.ewc import OnlineEWC
-from trainer.baselines.packnet import PackNet
-from trainer.data import DataConfig, TaskDemos, training_data
+from trainer.data import DataConfig, TaskDemos
 from trainer.distributed import DistInfo
-from trainer.loop import TrainingLoop, TrainConfig, consolidate_ewc
-from trainer.methods import Learner, MethodSpec, stage_learner
+from trainer.loop import TrainingLoop, TrainConfig
+from trainer.methods import Learner, Method
 
 
 def stage_seed(cfg: TrainConfig, index: int) -> int:
@@ -29,50 +27,43 @@ def stage_seed(cfg: TrainConfig, index: int) -> int:
 
 @dataclass
 class Stage:
-    spec: MethodSpec
+    method: Method
     index: int
     model: nn.Module
     learner: Learner
     loop: TrainingLoop
     instructions: list[str]        # the suite's own, per task index (without the replay's)
-    ewc: OnlineEWC | None = None
-    packnet: PackNet | None = None
+    state: object = None           # the method's cross-stage state (Method.new_state)
 
-    def packnet_finetune(self, epochs: int) -> TrainingLoop:
-        """PackNet's second phase: prune the stage's free weights, then train only what was
-        kept. The stage's learner and loop become the fine-tuning ones; returns the loop."""
-        self.packnet.prune(self.model)
-        params = self.packnet.begin(self.model, self.index, phase="finetune")
-        self.learner = Learner(self.spec.name, params, packnet=self.packnet)
+    def begin_finetune(self, epochs: int) -> TrainingLoop:
+        """The method's second phase (PackNet: prune the stage's free weights, then train only
+        what was kept). The stage's learner and loop become the fine-tuning ones; returns the loop."""
+        self.learner = self.method.finetune_learner(self.state, self.model, self.index)
         self.loop = TrainingLoop(self.model, self.learner, self.loop.train, self.loop.cfg, self.loop.info,
                                  self.instructions, epochs=epochs)
         return self.loop
 
-    def consolidate_ewc(self, n_batches: int = 20) -> int:
-        """Fold this stage's Fisher, at the model's current weights, into the EWC state."""
-        e = self.loop
-        return consolidate_ewc(self.ewc, self.model, e.train, e, e.cfg, e.info, self.index, n_batches=n_batches)
+    def finish(self, n_batches: int = 20) -> None:
+        """Fold the stage, at the model's current weights, into the method state (EWC's Fisher)."""
+        self.method.finish(self.state, self.model, self.loop, self.index, n_batches=n_batches)
 
 
-def train_stage(spec: MethodSpec, model: nn.Module, index: int, tasks: list[TaskDemos],
+def train_stage(method: Method, model: nn.Module, index: int, tasks: list[TaskDemos],
                 train: torch.utils.data.Dataset, cfg: TrainConfig, info: DistInfo, *,
                 data_cfg: DataConfig | None = None, replay_tasks: list[TaskDemos] = (),
-                prev_adapter: dict | None = None, ewc: OnlineEWC | None = None,
-                packnet: PackNet | None = None) -> Stage:
-    """Stage `index` of method `spec` on `tasks` (their training data `train`), ready to train.
+                prev_adapter: dict | None = None, state=None) -> Stage:
+    """Stage `index` of `method` on `tasks` (their training data `train`), ready to train.
 
     The model already holds the previous stage's weights, on its device. prev_adapter: the
     previous stage's adapter tensors (adapter methods start from them, plus seeded noise).
     replay_tasks: ER's buffer (every earlier suite's demos; other methods ignore it), read
-    with `data_cfg` and indexed after the new tasks."""
+    with `data_cfg` and indexed after the new tasks. state: the method's cross-stage state."""
     seed = stage_seed(cfg, index)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)  # adapter initialisation
-    learner = stage_learner(spec, model, index, prev_adapter, gen, ewc, packnet)
+    learner = method.learner(model, index, prev_adapter, gen, state)
     instructions = [t.instruction for t in tasks]
-    replay, replay_instructions = None, []
-    if spec.name == "er" and replay_tasks:
-        replay = training_data(list(replay_tasks), "train", data_cfg or DataConfig(), cfg.path, task_offset=len(tasks))
-        replay_instructions = [t.instruction for t in replay_tasks]
+    replay = method.replay_data(replay_tasks, data_cfg or DataConfig(), cfg.path, len(tasks))
+    replay_instructions = [t.instruction for t in replay_tasks] if replay is not None else []
     loop = TrainingLoop(model, learner, train, cfg, info, instructions + replay_instructions, replay)
-    return Stage(spec, index, model, learner, loop, instructions, ewc, packnet)
+    return Stage(method, index, model, learner, loop, instructions, state)
