@@ -8,24 +8,27 @@ the pool lacks takes a free slot, or the least recently used member's; one whose
 pool's layout lacks needs a new pool, built on a thread of its own (server.pool_build) while
 that version's rows run apart.
 
-Resident tensors live once: a version placed in the pool is handed to the store as views of
-its slot (`adopt`), and one whose slot is reused stops being resident (`unpool`).
+Resident tensors live once: a version placed in the pool is handed to the store's residency
+as views of its slot (server.residency `adopt`), and one whose slot is reused stops being
+resident (`unload`). Given that residency, the pool's caps are its caps, and the versions
+its LRU unloaded are in `unloaded`, for the engine to let go between batches.
 
 The engine (server.engine) holds one of these and asks it for each batch's forms; it reads
 nothing of it but what is public here.
 """
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 
 from server.entries import AdapterEntry
+from server.residency import Residency
 
 
 class AdapterForms:
     MAX_MERGED = 8      # merged forms kept (each a copy of every q/k/v weight it reaches)
 
     def __init__(self, model, stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
-                 merge_mb: float = 256.0, background_builds: bool = True):
+                 merge_mb: float = 256.0, background_builds: bool = True, residency: Residency | None = None):
         """See Engine: the same arguments. What tests and tail/health read is public: the pool
         (`pool`, None until the first mixed batch), its members and caps (`members`,
         `pool_capacity`, `pool_bytes`), the merged forms (`merged`), the build in flight
@@ -37,8 +40,9 @@ class AdapterForms:
         self._stack_cache_size = stack_cache_size
         self.pool = None
         self.members: OrderedDict[tuple, object] = OrderedDict()  # (id, version) -> weights, LRU
-        self.pool_capacity = pool_capacity
-        self.pool_bytes = int(pool_mb * 2**20)
+        # the pool holds at most what the store keeps resident (count and bytes): one set of caps
+        self.pool_capacity = residency.max_adapters if residency is not None else pool_capacity
+        self.pool_bytes = residency.max_bytes if residency is not None else int(pool_mb * 2**20)
         self.pool_builds = 0
         self.pool_assigns = 0
         self.background_builds = background_builds
@@ -47,14 +51,14 @@ class AdapterForms:
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
         # at most as many merged forms as resident adapters: they hold copies of q/k/v weights
-        self._merge_capacity = min(self.MAX_MERGED, pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
+        self._merge_capacity = min(self.MAX_MERGED, self.pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
         self.merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
-        # the store's side of the pool (AdapterStore.adopt / .unload): a version placed in the
-        # pool is held as views of its slot from then on, and one whose slot is reused stops
-        # being resident, so resident tensors live once, in the pool
-        self.adopt = lambda adapter_id, version, weights, weight_bytes: None
-        self.unpool = lambda adapter_id, version: None
+        # the store's side of the pool (server.residency): a version placed in the pool is held
+        # as views of its slot from then on, and one whose slot is reused stops being resident,
+        # so resident tensors live once, in the pool. Without one the store keeps its own copies.
+        self._residency = residency
+        self.unloaded: deque = residency.unloaded if residency is not None else deque()
 
     # ---------------------------------------------------------------- forms per batch
     def adapter_for(self, entries: list[AdapterEntry]):
@@ -160,7 +164,7 @@ class AdapterForms:
         members, free_slots, layout = self._plan(self.members, needed)
         for k in [k for k in self.members if k not in members]:
             self.merged.pop(k, None)     # (its views would keep the old pool alive)
-            self.unpool(*k)               # not in the new pool: no longer resident
+            self._unpool(k)               # not in the new pool: no longer resident
         self.pool = AdapterPool(self.model, dict(members), free_slots=free_slots, layout=layout)
         self.members = OrderedDict((k, None) for k in members)
         self._stacks.clear()              # views of the old pool would keep it alive
@@ -250,7 +254,7 @@ class AdapterForms:
                 self.pool_assigns += 1
             else:
                 self.merged.pop(k, None)
-                self.unpool(*k)           # (before the old pool, its only home, is let go)
+                self._unpool(k)           # (before the old pool, its only home, is let go)
         order = [k for k in old if k in kept] + [k for k in kept if k not in old]   # newcomers most recent
         self.pool = new
         self.members = OrderedDict((k, kept[k]) for k in order)
@@ -284,7 +288,12 @@ class AdapterForms:
                 self.merged[k] = view.merged_view()
                 self.merged[k]._merged = merged._merged      # the merged q/k/v weights themselves are kept
             nbytes = pool.slot_nbytes() if nbytes is None else nbytes
-            self.adopt(k[0], k[1], view, nbytes)
+            if self._residency is not None:
+                self._residency.adopt(k[0], k[1], view, nbytes)
+
+    def _unpool(self, key: tuple) -> None:
+        if self._residency is not None:
+            self._residency.unload(*key)
 
     def _member_bytes(self, pool) -> int:
         return sum(w.nbytes for k, w in self.members.items() if k in pool)
@@ -306,7 +315,7 @@ class AdapterForms:
                     return False
                 self.members.pop(victim)
                 self.merged.pop(victim, None)
-                self.unpool(*victim)      # before its slot is written over
+                self._unpool(victim)      # before its slot is written over
                 written.add(pool.slot[victim])
                 pool.release(victim)
             if not pool.assign(k, w):

@@ -188,11 +188,9 @@ class Server:
         self.sessions = SessionTable(context=model.cfg.context, ttl_s=cfg.session_ttl_s,
                                      max_sessions=cfg.max_sessions, max_bytes=int(cfg.max_session_mb * 2**20))
         engine_cls = NaiveEngine if cfg.naive else Engine
-        # the engine's stacked pool holds at most what the store keeps resident (count and bytes)
-        self.engine = engine_cls(model, self.dtype, pool_capacity=cfg.max_adapters, pool_mb=cfg.max_adapter_mb,
-                                 step_graphs=cfg.step_graphs)
+        # one residency: the engine's pool takes the store's caps and hands its slots back to it
+        self.engine = engine_cls(model, self.dtype, residency=self.store.residency, step_graphs=cfg.step_graphs)
         self.store.prepare = self.engine.prepare
-        self.engine.forms.adopt, self.engine.forms.unpool = self.store.adopt, self.store.unload   # one copy: server.residency
         from server.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
@@ -272,10 +270,10 @@ class Server:
                 "image_size": self.model.cfg.image_size, "context": self.model.cfg.context,
                 "uptime_s": round(time.time() - self.started_at, 1), "queue": len(self.batcher.queue),
                 "sessions": len(self.sessions), "session_mb": round(self.sessions.nbytes / 2**20, 2),
-                "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.resident_count(),
+                "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.residency.resident_count(),
                 "adapters": len(self.store.counts), "adapter_loads": self.store.loads,
                 "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
-                "adapter_mb": round(self.store.resident_bytes() / 2**20, 1),
+                "adapter_mb": round(self.store.residency.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.forms.cache_bytes().items()},
                 "pool_builds": self.engine.forms.pool_builds, "rows_apart": self.engine.rows_apart,
                 **self.engine.graph_stats(),
@@ -331,9 +329,9 @@ class Server:
             rate = (snap["served"] - last_served) / (time.monotonic() - last)
             last, last_served = time.monotonic(), snap["served"]
             log.info("summary %.1f req/s, p50 %s ms, p99 %s ms, mean batch %s, %d adapters resident, %d sessions",
-                     rate, snap["p50_ms"], snap["p99_ms"], snap["mean_batch"], self.store.resident_count(),
+                     rate, snap["p50_ms"], snap["p99_ms"], snap["mean_batch"], self.store.residency.resident_count(),
                      len(self.sessions), extra={"fields": {"requests_per_s": round(rate, 2), **snap,
-                                                           "adapters_resident": self.store.resident_count()}})
+                                                           "adapters_resident": self.store.residency.resident_count()}})
 
         self.batcher.serve(until=self._stopped, tick=summary)
 

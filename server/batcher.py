@@ -372,8 +372,6 @@ class Batcher:
         # rows grouped by adapter: the same mix then has the same row layout, so the
         # engine's stacked per-row weights are reused from batch to batch
         ready.sort(key=lambda r: (r.work.entry.adapter_id, r.work.entry.version))
-        while self.store.unloaded:   # what the store unloaded leaves the engine's caches too
-            self.engine.release(*self.store.unloaded.popleft())
         start = time.perf_counter()
         outcomes = run_isolated(self.engine, self.store, [r.work for r in ready])
         compute_ms = (time.perf_counter() - start) * 1000

@@ -65,11 +65,12 @@ class Result:
 class Engine:
     def __init__(self, model, dtype: torch.dtype = torch.float32, task_cache: TaskCache | None = None,
                  stack_cache_size: int = 16, pool_capacity: int = 64, pool_mb: float = 2048.0,
-                 merge_mb: float = 256.0, background_builds: bool = True, step_graphs: int = 4):
+                 merge_mb: float = 256.0, background_builds: bool = True, step_graphs: int = 4,
+                 residency=None):
         """pool_capacity, pool_mb: at most that many adapter versions, and about that many MiB
         of their tensors (padding to the widest rank aside), stacked in the mixed-batch pool;
-        the least recently used leave it first (the store's own --max-adapters and
-        --max-adapter-mb, so the pool never holds more than the store keeps resident).
+        the least recently used leave it first (an engine without a residency: given one,
+        its --max-adapters and --max-adapter-mb are the pool's caps).
         merge_mb: memory for adapters whose LoRA is merged into the base's q/k/v weights
         (single-adapter batches, e.g. one client: one matmul per projection instead of
         three); the most recently used versions that fit (at most MAX_MERGED) are kept merged, the rest run the
@@ -78,12 +79,17 @@ class Engine:
         runs on a thread of its own while such versions' rows run apart (server.pool_build);
         False: in line, the batch waiting for it.
         step_graphs: traced graphs of the steady single-session step kept, one per adapter
-        layout (server.step_graph), 0: none."""
+        layout (server.step_graph), 0: none.
+        residency: the store's (server.residency): the pool's caps are then its caps
+        (pool_capacity and pool_mb unused), pooled versions are held by the store as views of
+        their slots, and what its LRU unloads leaves every cached form before the next batch.
+        None: the store, if any, keeps its own copies."""
         from policy.blocks import Block
         from server.step_graph import StepGraphs
 
         self.model = model.eval()
-        self.forms = AdapterForms(model, stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds)
+        self.forms = AdapterForms(model, stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds,
+                                  residency)
         self.rows_apart = 0               # rows run apart while a pool build was due or in flight
         for module in model.modules():   # frozen base: blocks keep their weights in inference form
             if isinstance(module, Block):
@@ -126,6 +132,15 @@ class Engine:
         """The store unloaded this version: its cached forms go (server.adapter_forms.release)."""
         self.forms.release(adapter_id, version)
         self._layouts.pop((adapter_id, version), None)
+
+    def between_batches(self) -> None:
+        """Versions the store's LRU unloaded (on the loader thread) leave every cached form
+        here, on the serving loop's thread, which alone changes them; then a finished pool
+        build lands."""
+        unloaded = self.forms.unloaded
+        while unloaded:
+            self.release(*unloaded.popleft())
+        self.forms.land_build()
 
     def graph_stats(self) -> dict:
         """What tail/health reports of the step graphs."""
@@ -237,7 +252,7 @@ class Engine:
 
     def run(self, works: list[Work]) -> list[Result]:
         with torch.inference_mode():
-            self.forms.land_build()
+            self.between_batches()
             if len(works) == 1 and self.graphs is not None:
                 result = self._by_graph(works[0])
                 if result is not None:

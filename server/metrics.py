@@ -103,7 +103,7 @@ class AdapterMetrics:
                       "loads": r.get("loads", 0), "evictions": r.get("evictions", 0),
                       "resident": bool(r.get("resident")), "version": r.get("version")}
         totals = {"adapters": len(out), "resident": sum(1 for v in out.values() if v["resident"]),
-                  "resident_mb": round(self.store.resident_bytes() / 2**20, 2),
+                  "resident_mb": round(self.store.residency.resident_bytes() / 2**20, 2),
                   "loads": self.store.loads, "evictions": self.store.evictions, "rejections": self.store.rejections,
                   "requests": sum(v["requests"] for v in out.values()),
                   "errors": sum(v["errors"] for v in out.values())}

@@ -65,6 +65,7 @@ class NaiveEngine(Engine):
 
     def run(self, works: list[Work]) -> list[Result]:
         results = []
+        self.between_batches()
         with torch.inference_mode():
             for w in works:
                 slot = self._swap_in(w.entry)

@@ -1,8 +1,9 @@
 """The adapter store: a watched folder of `.safetensors` files, versioned and hot-swapped.
 
 - The folder is scanned by server.watcher (what counts as an adapter file, when a changed
-  file has settled, start-up indexing); residency (which versions keep their tensors, the
-  LRU under the budget) is server.residency. This module holds the versions.
+  file has settled, start-up indexing); residency (which versions keep their tensors and in
+  which form, the LRU under the budget, the hand-over to the engine's pool) is
+  server.residency, given this store's table at construction. This module holds the versions.
 - A new or changed file's header is read and checked first (a large junk file is refused
   without being read whole); then its bytes are read once, hashed and parsed from that one
   read, which must match the scan's stat. A file written by save_adapter carries a digest
@@ -65,7 +66,7 @@ class AdapterStore:
         self._previous: dict[str, AdapterEntry] = {}   # the version each current one replaced
         self.rejections = 0
         self.indexer = indexer
-        self.residency = Residency(max_adapters, max_bytes, pins)
+        self.residency = Residency(max_adapters, max_bytes, pins, self._entries, self._previous, self._lock, on_event)
         self.watcher = FolderWatcher(self, poll_s, 2 * poll_s if settle_s is None else settle_s,
                                      FolderWatcher.UNSIGNED_SETTLE_S if unsigned_settle_s is None else unsigned_settle_s)
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
@@ -78,7 +79,6 @@ class AdapterStore:
     max_bytes = property(lambda self: self.residency.max_bytes, lambda self, n: setattr(self.residency, "max_bytes", n))
     pins = property(lambda self: self.residency.pins)
     counts = property(lambda self: self.residency.counts)
-    unloaded = property(lambda self: self.residency.unloaded)
     loads = property(lambda self: self.residency.loads)
     evictions = property(lambda self: self.residency.evictions)
 
@@ -154,8 +154,7 @@ class AdapterStore:
             with self._lock:
                 old = self._entries.get(adapter_id)
                 self._broken.pop(adapter_id, None)
-                keep = (adapter_id in self.pins or (old is not None and old.weights is not None)
-                        or self.residency.fits(self._entries, loaded.weight_bytes))
+                keep = self.residency.keeps(adapter_id, loaded.weight_bytes)
                 weights = loaded.weights if keep else None
                 if old is not None and old.fingerprint == fingerprint:
                     entry = replace(old, weights=weights if weights is not None else old.weights, path=path, loaded_at=time.time(),
@@ -171,7 +170,7 @@ class AdapterStore:
                         self._previous[adapter_id] = old
                 self._entries[adapter_id] = entry
                 self.residency.loaded(adapter_id)   # tensors read from the file: counted like an on-demand load
-                self.residency.evict(self._entries, adapter_id, self.on_event)
+                self.residency.evict(adapter_id)
         if event:
             self.on_event({"event": event, "adapter_id": adapter_id, "version": entry.version,
                            "fingerprint": fingerprint, "kinds": entry.kinds, "load_ms": round(load_ms, 1),
@@ -217,7 +216,7 @@ class AdapterStore:
                     meta=loaded.meta, kinds=list(loaded.meta.get("kinds", [])), loaded_at=time.time(),
                     load_ms=load_ms, last_used=time.monotonic())
                 self.residency.loaded(adapter_id)
-                self.residency.evict(self._entries, adapter_id, self.on_event)
+                self.residency.evict(adapter_id)
         if first:
             self.on_event({"event": "loaded", "adapter_id": adapter_id, "version": current.version,
                            "fingerprint": fingerprint, "kinds": current.kinds, "load_ms": round(load_ms, 1),
@@ -293,33 +292,6 @@ class AdapterStore:
         if old is not None:
             self.on_event({"event": "removed", "adapter_id": adapter_id, "version": old.version})
 
-    # ---------------------------------------------------------------- one copy (server.residency)
-    def adopt(self, adapter_id: str, version: int, weights, weight_bytes: int) -> None:
-        """The engine placed this version in its pool: `weights` (views of its slot) replace
-        the tensors loaded from the file, which are then freed, and the version counts the
-        slot's bytes against the budget."""
-        with self._lock:
-            for table in (self._entries, self._previous):
-                entry = table.get(adapter_id)
-                if entry is not None and entry.version == version and entry.weights is not None:
-                    table[adapter_id] = replace(entry, weights=weights, weight_bytes=weight_bytes)
-            self.residency.evict(self._entries, adapter_id, self.on_event)
-
-    def unload(self, adapter_id: str, version: int) -> None:
-        """The engine's pool is about to reuse this version's slot: the version stops being
-        resident (it reloads from its file on demand). A pinned version keeps a copy of
-        its own instead, outside the pool."""
-        with self._lock:
-            previous = self._previous.get(adapter_id)
-            if previous is not None and previous.version == version:
-                self._previous[adapter_id] = replace(previous, weights=None)   # quarantine has no fallback then
-            entry = self._entries.get(adapter_id)
-            if adapter_id in self.pins and entry is not None and entry.version == version and entry.weights is not None:
-                own = type(entry.weights)({name: t.clone() for name, t in entry.weights.tensors.items()})
-                self._entries[adapter_id] = replace(entry, weights=own, weight_bytes=own.nbytes)
-                return
-            self.residency.unload(self._entries, adapter_id, version, self.on_event)
-
     # ---------------------------------------------------------------- serving
     def _lookup(self, adapter_id: str) -> AdapterEntry:
         with self._lock:
@@ -394,12 +366,3 @@ class AdapterStore:
                 row["pinned"] = a in self.pins
                 row.update(self.counts.get(a, {}))
         return page, total
-
-    def resident_count(self) -> int:
-        with self._lock:
-            return sum(1 for e in self._entries.values() if e.resident)
-
-    def resident_bytes(self) -> int:
-        with self._lock:
-            return sum(e.weight_bytes for e in self._entries.values() if e.weights is not None)
-

@@ -32,15 +32,12 @@ def _wired(setup, **kw) -> tuple[AdapterStore, Engine, list[dict]]:
     store = AdapterStore(setup["folder"], safetensors_loader(setup["fp"], torch.float32, setup["model"].cfg),
                          setup["fp"], on_event=events.append, **kw)
     store.initial_scan()
-    engine = Engine(setup["model"], pool_capacity=store.max_adapters, pool_mb=store.max_bytes / 2**20)
-    engine.forms.adopt, engine.forms.unpool = store.adopt, store.unload
+    engine = Engine(setup["model"], residency=store.residency)
     return store, engine, events
 
 
 def _batch(store: AdapterStore, engine: Engine, picks: list[str], frames: list[Frame]) -> np.ndarray:
-    entries = [store.resolve(a) for a in picks]
-    while store.unloaded:                       # what the batcher does before each compute
-        engine.release(*store.unloaded.popleft())
+    entries = [store.resolve(a) for a in picks]   # (what they unloaded leaves the engine at run)
     works = [Work(e, f"s{i}", 0, "pick up the bowl", f, [], []) for i, (e, f) in enumerate(zip(entries, frames))]
     order = sorted(range(len(works)), key=lambda i: (works[i].entry.adapter_id, works[i].entry.version))
     out = engine.run([works[i] for i in order])
@@ -58,8 +55,8 @@ def _pool_storages(engine: Engine) -> set[int]:
 
 def test_resident_tensors_live_once_in_the_pool(setup):
     store, engine, events = _wired(setup, max_adapters=4)
-    reference, ref_engine, _ = _wired(setup, max_adapters=16)
-    ref_engine.forms.adopt = ref_engine.forms.unpool = lambda *a: None   # keeps its own loaded copies
+    reference, _, _ = _wired(setup, max_adapters=16)
+    ref_engine = Engine(setup["model"], pool_capacity=16)   # no residency: the store keeps its own loaded copies
     rng, ids = np.random.default_rng(0), setup["ids"]
     for b in range(10):
         picks = [ids[int(i)] for i in rng.choice(len(ids), 6)] + [BASE_ID]
@@ -74,7 +71,7 @@ def test_resident_tensors_live_once_in_the_pool(setup):
             if (e.adapter_id, e.version) in engine.forms.pool:
                 assert e.weights.pool_slot[0] is engine.forms.pool and e.weight_bytes == slot
                 assert {t.untyped_storage().data_ptr() for t in e.weights.tensors.values()} <= pool_storages
-        assert store.resident_bytes() == sum(e.weight_bytes for e in resident) <= store.max_bytes
+        assert store.residency.resident_bytes() == sum(e.weight_bytes for e in resident) <= store.max_bytes
     assert store.evictions > 0 and store.loads > 4
     assert store.evictions == sum(1 for e in events if e["event"] == "evicted")
 
@@ -86,7 +83,7 @@ def test_a_pinned_version_keeps_its_tensors_when_the_pool_reuses_its_slot(setup)
     frames = [Frame(np.zeros((2, 128, 128, 3), np.uint8), np.zeros(9, np.float32)) for _ in range(2)]
     first = _batch(store, engine, [ids[0], ids[1]], frames)
     assert store.resolve(ids[0]).weights.pool_slot[0] is engine.forms.pool
-    store.unload(ids[0], store.resolve(ids[0]).version)      # as the pool does before reusing the slot
+    store.residency.unload(ids[0], store.resolve(ids[0]).version)   # as the pool does before reusing the slot
     kept = store.resolve(ids[0])
     assert kept.resident and not hasattr(kept.weights, "pool_slot")
     assert float(np.abs(_batch(store, engine, [ids[0], ids[1]], frames) - first).max()) <= 1e-5

@@ -95,12 +95,12 @@ def test_lru_caps_by_count_and_bytes(setup, tmp_path):
     for name in ("lora", "prefix", "bottleneck"):
         store.resolve(name)
     assert [e["adapter_id"] for e in events if e["event"] == "evicted"] == ["lora"]
-    assert store.resident_count() == 3                # two adapters + base
+    assert store.residency.resident_count() == 3                # two adapters + base
     assert store.resolve("lora").version == 1         # reloads on demand, same version
     one = store.resolve("lora").weight_bytes
     store.max_bytes = int(one * 1.5)
     store.resolve("prefix")
-    assert store.resident_count() == 2
+    assert store.residency.resident_count() == 2
 
 
 def _frames(rng, n):
