@@ -42,7 +42,7 @@ def _child(args) -> dict:
     from trainer.distributed import DistInfo
     from trainer.loop import TrainConfig, plan_epoch
     from trainer.methods import parse_method
-    from trainer.stage import train_stage
+    from trainer.stage import method_state, train_stage
     from trainer.synthetic import write_suite
 
     torch.set_num_threads(args.threads)
@@ -62,14 +62,13 @@ def _child(args) -> dict:
         train = training_data(tasks, "train", dcfg, args.path)
         cfg = TrainConfig(batch_size=args.batch_size, bf16={"auto": None, "bf16": True, "fp32": False}[args.precision],
                           progress=False, warmup_steps=1)
-        state = spec.new_state(model)
+        state, _ = method_state(spec, model)
         # measure the steady state: with a method state, a later stage, after an earlier one's
         # end (untrained) put its state in memory (EWC: a Fisher and anchor; PackNet: owners)
         index = 1 if state is not None else 0
         if state is not None:
             first = train_stage(spec, model, 0, tasks, train, cfg, info, state=state)
-            if spec.finetune_epochs(cfg.epochs):
-                first.begin_finetune(0)  # PackNet: the prune
+            first.finetune(epochs=0)  # PackNet: the prune
             first.finish(n_batches=1)
         stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=dcfg, replay_tasks=old,
                             state=state)

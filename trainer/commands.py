@@ -20,7 +20,7 @@ from trainer.data import DataConfig, SegmentDataset, load_suite, training_data
 from trainer.distributed import DistInfo, barrier
 from trainer.loop import TrainingLoop, TrainConfig
 from trainer.methods import parse_method, pretrain_learner
-from trainer.stage import train_stage
+from trainer.stage import method_state, train_stage
 
 
 LOG = tool_logger("tail-train")  # the progress lines of every tail-train command, on stderr
@@ -208,8 +208,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     model.to(info.device)
     data_cfg = data_cfg.for_model(model.cfg)
     tasks = load_suite(data, suite, data_cfg)
-    prev_adapter, index = None, 0
-    state = spec.new_state(model)  # EWC's Fisher and anchor, PackNet's owners; None for the others
+    prev_adapter, index, state_file = None, 0, None
     if init_from is not None:
         if spec.uses_adapter:
             prev_adapter, meta = load_adapter(init_from, base_fingerprint=fp, policy_cfg=model.cfg)
@@ -217,13 +216,13 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
         else:
             prev_model, _ = load_base(init_from)
             model.load_state_dict(prev_model.state_dict())  # copies onto the model's device
-            state_path = art.method_state_path(init_from)
-            if state is not None and state_path.exists():
-                tensors, meta = art.load_tensors(state_path)
-                state.load_state_tensors(tensors)
-                index = int(meta.get("stage", 0)) + 1
+            state_file = art.method_state_path(init_from)  # the stage that wrote it left its method state there
+            state_file = state_file if state_file.exists() else None
+    state, done = method_state(spec, model, state_file)  # EWC's Fisher and anchor, PackNet's owners
+    if done is not None:
+        index = done + 1
     if spec.replays and not replay_suites:
-        log(info, "adapt er: no --replay-suites given, so the replay buffer is empty (this is plain fft)")
+        log(info, f"adapt {spec.name}: no --replay-suites given, so the replay buffer is empty (this is plain fft)")
     old = [t for s in replay_suites for t in load_suite(data, s, data_cfg)] if spec.replays else []
     train = training_data(tasks, "train", data_cfg, cfg.path)
     stage = train_stage(spec, model, index, tasks, train, cfg, info, data_cfg=data_cfg, replay_tasks=old,
@@ -248,11 +247,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             log(info, f"wrote {target} (epoch {epoch + 1})")
         if cfg.max_steps is not None and loop.step >= cfg.max_steps:
             break
-    ft_epochs = spec.finetune_epochs(cfg.epochs)
-    if ft_epochs:
-        ft = stage.begin_finetune(ft_epochs)
-        for e in range(ft_epochs):
-            history["train_loss"].append(ft.train_epoch(cfg.epochs + e))
+    stage.finetune(after_epoch=lambda _, train_loss: history["train_loss"].append(train_loss))
     stage.finish()
     if info.is_main:
         model.cpu()
@@ -261,8 +256,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
         art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
                            {"epochs_done": len(history["val_loss"]),
                             **{k: (v[-1] if v else None) for k, v in history.items()}})
-        if state is not None:
-            art.save_tensors(art.method_state_path(target), state.state_tensors(), {"stage": index})
+        stage.save_state(art.method_state_path(target))
         log(info, f"wrote {target}" + (" (replaced the file that was there: --force)" if replacing else ""))
     barrier(info)
     return target

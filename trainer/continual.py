@@ -35,7 +35,7 @@ from trainer.distributed import DistInfo, barrier
 from trainer.evaluate import Evaluator, PolicySpec
 from trainer.loop import TrainConfig
 from trainer.methods import Method, parse_method
-from trainer.stage import Stage, train_stage
+from trainer.stage import Stage, method_state, train_stage
 
 LOG = tool_logger("tail-train")  # the same logger as trainer.commands'
 
@@ -149,6 +149,10 @@ class MethodRun:
     def kept_path(self, suite: str) -> Path:
         return self.kept_dir / f"{suite}{ADAPTER_SUFFIX}"
 
+    def method_state_file(self, stage: int) -> Path:
+        """The method state stage `stage` left (Stage.save_state)."""
+        return self.dir / "state" / f"method_{stage}.safetensors"
+
     def policy_for(self, kept_stage: int, eval_suite_stage: int) -> PolicySpec:
         """The policy that stage `kept_stage`'s model uses on suite `eval_suite_stage`."""
         suites = self.cc.suites
@@ -158,7 +162,7 @@ class MethodRun:
         spec = PolicySpec(str(self.cc.base), str(self.kept_path(suites[kept_stage])), "model",
                           label=f"{self.spec.name}/{suites[kept_stage]}")
         if self.spec.masks_per_suite:  # the owners of the stage's method state pick each suite's weights
-            spec.packnet_state = str(self.dir / "state" / f"method_{kept_stage}.safetensors")
+            spec.packnet_state = str(self.method_state_file(kept_stage))
             spec.packnet_stage = eval_suite_stage
         return spec
 
@@ -186,15 +190,13 @@ class MethodRun:
         prog = self.load_progress()
         model, self.base_fp = load_base(self.cc.base)
         model.to(self.info.device)
-        state = self.spec.new_state(model)
         if self.cc.share_first_stage and self.spec.first_stage_of and not prog["history"] \
                 and prog["stage"] is None:
             self._take_first_stage(prog, self.spec.first_stage_of)
         for k, suite in enumerate(self.cc.suites):
             if k < len(prog["history"]):
                 continue
-            self._start_of_stage(k, model, state)
-            self._run_stage(k, suite, model, prog, state)
+            self._run_stage(k, suite, model, prog, self._start_of_stage(k, model))
         return prog
 
     def _take_first_stage(self, prog: dict, donor_name: str) -> None:
@@ -229,16 +231,13 @@ class MethodRun:
         LOG.info(f"  {self.spec.name}: first stage ({suite}) taken from {donor_name}: "
                  f"{stage['best']} success, kept model {self.kept_path(suite)}")
 
-    def _start_of_stage(self, k: int, model, state) -> None:
-        """Whole-model methods continue from the previous stage's kept model and method state."""
-        if k == 0:
-            return
-        if not self.spec.uses_adapter:
+    def _start_of_stage(self, k: int, model):
+        """Whole-model methods continue from the previous stage's kept model; returns the
+        method state the previous stage left (fresh for the first)."""
+        if k > 0 and not self.spec.uses_adapter:
             tensors, _ = art.load_tensors(self.kept_path(self.cc.suites[k - 1]))
             model.load_state_dict(tensors)
-        state_file = self.dir / "state" / f"method_{k - 1}.safetensors"
-        if state is not None:
-            state.load_state_tensors(art.load_tensors(state_file)[0])
+        return method_state(self.spec, model, self.method_state_file(k - 1) if k > 0 else None)[0]
 
     def _prev_adapter(self, k: int, model) -> dict | None:
         """The previous stage's kept adapter, checked against this base as tail-serve checks it."""
@@ -354,23 +353,22 @@ class MethodRun:
         what was kept), from the end of the training phase; keep that model."""
         tensors, _ = art.load_tensors(self.dir / "state" / st["state_file"])  # the end of the training phase (also after a resume)
         stage.learner.load_trainable_state(stage.model, {k2[4:]: v for k2, v in tensors.items() if k2.startswith("trn.")})
-        epochs = self.cc.packnet_finetune_epochs or self.spec.finetune_epochs(self.cc.train.epochs)
-        ft = stage.begin_finetune(epochs)
-        for e in range(epochs):
-            st["train_loss"].append(ft.train_epoch(self.cc.train.epochs + e))
-            st["val_loss"].append(ft.validate(self.data[suite].val))
+
+        def record(loop, train_loss: float) -> None:
+            st["train_loss"].append(train_loss)
+            st["val_loss"].append(loop.validate(self.data[suite].val))
+
+        epochs = stage.finetune(self.cc.packnet_finetune_epochs or None, record)  # 0 on the command line: the default
         self._evaluate_and_keep(suite, stage.model, stage.learner, st, self.cc.train.epochs + epochs, eval_file, meta)
 
     def _end_of_stage(self, stage: Stage) -> None:
         """Method state after the stage (EWC: Fisher at the kept model; PackNet: owners)."""
-        k = stage.index
-        state_file = self.dir / "state" / f"method_{k}.safetensors"
         if stage.state is not None:
-            kept, _ = art.load_tensors(self.kept_path(self.cc.suites[k]))
+            kept, _ = art.load_tensors(self.kept_path(self.cc.suites[stage.index]))
             stage.model.load_state_dict(kept)  # a stage finishes at the model it keeps
             stage.finish()
             if self.info.is_main:
-                art.save_tensors(state_file, stage.state.state_tensors(), {"stage": k})
+                stage.save_state(self.method_state_file(stage.index))
         barrier(self.info)
 
 

@@ -1,18 +1,24 @@
 """One training stage: a method's learner and the loop that trains it on one suite.
 
 `tail-train adapt` (one stage), `tail-train continual` (a stage per suite of the
-curriculum) and `tail-bench train` (timed steps) all set a stage up through
-`train_stage`, so the seeding, the learner, the ER replay data and the loop are the
-same wherever a method trains. What each caller does with the loop, epochs with
-metrics, evaluations and resume state, or timed steps, stays with the caller.
+curriculum) and `tail-bench train` (timed steps) all run a stage through this module:
+`method_state` builds (or reads back) the method's cross-stage state, `train_stage` sets
+the stage up (the seeding, the learner, the ER replay data, the loop), and after the
+caller's epochs `Stage.finetune` runs the method's second phase (PackNet's prune and
+fine-tune), `Stage.finish` folds the stage into the state (EWC's Fisher) and
+`Stage.save_state` writes it. What each caller does with the training epochs, metrics,
+evaluations and resume state, or timed steps, stays with the caller.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
 
 import torch
 import torch.nn as nn
 
+from trainer import artefacts as art
 from trainer.data import DataConfig, TaskDemos
 from trainer.distributed import DistInfo
 from trainer.loop import TrainingLoop, TrainConfig
@@ -25,6 +31,18 @@ def stage_seed(cfg: TrainConfig, index: int) -> int:
     return cfg.seed * 1009 + index
 
 
+def method_state(method: Method, model: nn.Module, path: Path | None = None) -> tuple[object, int | None]:
+    """The method's cross-stage state (EWC's Fisher and anchor, PackNet's owners; None for
+    methods without one), fresh, or as the stage that wrote `path` (Stage.save_state) left
+    it; and that stage's index (None for a fresh state)."""
+    state = method.new_state(model)
+    if state is None or path is None:
+        return state, None
+    tensors, meta = art.load_tensors(path)
+    state.load_state_tensors(tensors)
+    return state, int(meta.get("stage", 0))
+
+
 @dataclass
 class Stage:
     method: Method
@@ -35,17 +53,35 @@ class Stage:
     instructions: list[str]        # the suite's own, per task index (without the replay's)
     state: object = None           # the method's cross-stage state (Method.new_state)
 
-    def begin_finetune(self, epochs: int) -> TrainingLoop:
-        """The method's second phase (PackNet: prune the stage's free weights, then train only
-        what was kept). The stage's learner and loop become the fine-tuning ones; returns the loop."""
+    def finetune(self, epochs: int | None = None,
+                 after_epoch: Callable[[TrainingLoop, float], None] | None = None) -> int:
+        """The method's second phase after the stage's training epochs, if it has one (PackNet:
+        prune the stage's free weights, then train only what was kept, for the method's number
+        of epochs or `epochs`; 0 prunes alone). The stage's learner and loop become the
+        fine-tuning ones; `after_epoch(loop, train_loss)` follows each epoch. Returns the
+        number of fine-tuning epochs (0 for the methods without the phase)."""
+        cfg = self.loop.cfg
+        default = self.method.finetune_epochs(cfg.epochs)
+        if not default:
+            return 0
+        epochs = default if epochs is None else epochs
         self.learner = self.method.finetune_learner(self.state, self.model, self.index)
-        self.loop = TrainingLoop(self.model, self.learner, self.loop.train, self.loop.cfg, self.loop.info,
+        self.loop = TrainingLoop(self.model, self.learner, self.loop.train, cfg, self.loop.info,
                                  self.instructions, epochs=epochs)
-        return self.loop
+        for e in range(epochs):  # numbered after the training epochs: their own seeds
+            loss = self.loop.train_epoch(cfg.epochs + e)
+            if after_epoch is not None:
+                after_epoch(self.loop, loss)
+        return epochs
 
     def finish(self, n_batches: int = 20) -> None:
         """Fold the stage, at the model's current weights, into the method state (EWC's Fisher)."""
         self.method.finish(self.state, self.model, self.loop, self.index, n_batches=n_batches)
+
+    def save_state(self, path: Path) -> None:
+        """The method state after this stage, for the next one (`method_state` reads it)."""
+        if self.state is not None:
+            art.save_tensors(path, self.state.state_tensors(), {"stage": self.index})
 
 
 def train_stage(method: Method, model: nn.Module, index: int, tasks: list[TaskDemos],
