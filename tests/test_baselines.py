@@ -1,5 +1,6 @@
 """EWC's penalty and Fisher on a hand-computed case; PackNet holds an earlier stage's weights
-bit-identical through a later stage's training, and shows each suite only its own."""
+bit-identical through a later stage's training, and shows each suite only its own; the method
+registry says what each method does, and a stage's saved method state reads back as it was."""
 from __future__ import annotations
 
 import torch
@@ -70,3 +71,42 @@ def test_packnet_keeps_an_earlier_stage_bit_identical():
         assert torch.equal(seen[n][owned0[n]], stage0[n][owned0[n]])
         assert (seen[n][~owned0[n]] == 0).all()
         assert ((packnet.owner[n] == FREE) | (packnet.owner[n] <= 1)).all()
+
+
+def test_each_method_is_one_registered_object_that_says_what_it_does():
+    from trainer.methods import BASELINES, REGISTRY, parse_method
+
+    assert BASELINES == ("fft", "fpf", "er", "ewc", "packnet")
+    assert all(parse_method(n) is REGISTRY[n] for n in BASELINES)
+    assert parse_method("LoRA+prefix") == parse_method("lora+prefix") and parse_method("lora").uses_adapter
+    model = nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 1))
+    states = {n: type(parse_method(n).new_state(model)) for n in BASELINES + ("lora",)}
+    assert states == {"fft": type(None), "fpf": type(None), "er": type(None), "ewc": OnlineEWC,
+                      "packnet": PackNet, "lora": type(None)}
+    # PackNet's prune + fine-tune phase: a fifth of the stage's epochs, at least one; no other method has one
+    assert [parse_method("packnet").finetune_epochs(e) for e in (1, 4, 5, 12, 50)] == [1, 1, 1, 2, 10]
+    assert all(parse_method(n).finetune_epochs(50) == 0 for n in ("fft", "fpf", "er", "ewc", "lora"))
+    assert [n for n in BASELINES if parse_method(n).replays] == ["er"]
+    assert [n for n in BASELINES if parse_method(n).keeps_last] == ["packnet"]
+    assert parse_method("er").first_stage_of == "fft"
+
+
+def test_a_saved_method_state_reads_back_as_the_stage_left_it(tmp_path):
+    from trainer.methods import parse_method
+    from trainer.stage import Stage, method_state
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 1))
+    method = parse_method("packnet")
+    state, done = method_state(method, model)
+    assert isinstance(state, PackNet) and done is None
+    _train(model, state, 0, "train")
+    state.prune(model)
+    Stage(method, 0, model, None, None, [], state).save_state(tmp_path / "s.method-state")
+    again, done = method_state(method, model, tmp_path / "s.method-state")
+    assert done == 0 and again is not state
+    assert all(torch.equal(again.owner[n], state.owner[n]) for n in state.names)
+    # a method without state saves nothing and reads back nothing
+    Stage(parse_method("fft"), 0, model, None, None, []).save_state(tmp_path / "none.method-state")
+    assert not (tmp_path / "none.method-state").exists()
+    assert method_state(parse_method("fft"), model, tmp_path / "none.method-state") == (None, None)
