@@ -271,8 +271,8 @@ class Server:
                 "uptime_s": round(time.time() - self.started_at, 1), "queue": len(self.batcher.queue),
                 "sessions": len(self.sessions), "session_mb": round(self.sessions.nbytes / 2**20, 2),
                 "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.residency.resident_count(),
-                "adapters": len(self.store.counts), "adapter_loads": self.store.loads,
-                "adapter_evictions": self.store.evictions, "waiting_for_load": len(self.batcher.waiting),
+                "adapters": len(self.store.residency.counts), "adapter_loads": self.store.residency.loads,
+                "adapter_evictions": self.store.residency.evictions, "waiting_for_load": len(self.batcher.waiting),
                 "adapter_mb": round(self.store.residency.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.forms.cache_bytes().items()},
                 "pool_builds": self.engine.forms.pool_builds, "rows_apart": self.engine.rows_apart,
@@ -322,7 +322,8 @@ class Server:
         def summary() -> None:
             nonlocal last, last_served
             self.metrics.prune()
-            self.heap.maybe(self.store.loads + self.store.evictions + self.sessions.evicted + self.sessions.expired)
+            residency = self.store.residency
+            self.heap.maybe(residency.loads + residency.evictions + self.sessions.evicted + self.sessions.expired)
             if time.monotonic() - last < self.cfg.summary_s:
                 return
             snap = self.batcher.stats.snapshot()

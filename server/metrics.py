@@ -67,7 +67,7 @@ class AdapterMetrics:
         not know are not counted per adapter."""
         row = self._rows.get(adapter_id)
         if row is None:
-            if adapter_id not in self.store.counts and adapter_id != "base":
+            if adapter_id not in self.store.residency.counts and adapter_id != "base":
                 return
             with self._lock:
                 row = self._rows.setdefault(adapter_id, _Row())
@@ -80,7 +80,7 @@ class AdapterMetrics:
     def prune(self) -> None:
         """Drop the rows of ids whose files are gone."""
         with self._lock:
-            for adapter_id in [a for a in self._rows if a != "base" and a not in self.store.counts]:
+            for adapter_id in [a for a in self._rows if a != "base" and a not in self.store.residency.counts]:
                 del self._rows[adapter_id]
 
     def histograms(self) -> dict[str, tuple[list[tuple[str, int]], float]]:
@@ -104,7 +104,8 @@ class AdapterMetrics:
                       "resident": bool(r.get("resident")), "version": r.get("version")}
         totals = {"adapters": len(out), "resident": sum(1 for v in out.values() if v["resident"]),
                   "resident_mb": round(self.store.residency.resident_bytes() / 2**20, 2),
-                  "loads": self.store.loads, "evictions": self.store.evictions, "rejections": self.store.rejections,
+                  "loads": self.store.residency.loads, "evictions": self.store.residency.evictions,
+                  "rejections": self.store.rejections,
                   "requests": sum(v["requests"] for v in out.values()),
                   "errors": sum(v["errors"] for v in out.values())}
         return {"adapters": out, "totals": totals}

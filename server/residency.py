@@ -65,11 +65,20 @@ class Residency:
         with self._lock:
             return sum(e.weight_bytes for e in self._resident())
 
+    def describe(self, adapter_id: str) -> dict:
+        """What a listing row shows of one id's residency: pinned, loads, evictions."""
+        return {"pinned": adapter_id in self.pins, **self.counts.get(adapter_id, {})}
+
+    def in_use(self, adapter_id: str) -> bool:
+        """Pinned, or its current version resident: a new file for it replaces one in use."""
+        with self._lock:
+            entry = self._entries.get(adapter_id)
+        return adapter_id in self.pins or (entry is not None and entry.weights is not None)
+
     def keeps(self, adapter_id: str, weight_bytes: int) -> bool:
         """A file just read stays resident: it replaces a resident version, is pinned, or one
         more version of its size fits the caps without unloading any (lock held)."""
-        old = self._entries.get(adapter_id)
-        if adapter_id in self.pins or (old is not None and old.weights is not None):
+        if self.in_use(adapter_id):
             return True
         resident = self._resident()
         return (len(resident) + 1 <= self.max_adapters

@@ -66,21 +66,14 @@ class AdapterStore:
         self._previous: dict[str, AdapterEntry] = {}   # the version each current one replaced
         self.rejections = 0
         self.indexer = indexer
-        self.residency = Residency(max_adapters, max_bytes, pins, self._entries, self._previous, self._lock, on_event)
+        # what is resident, in which form, and what is evicted: the residency decides, on this table
+        self.residency = Residency(max_adapters, max_bytes, pins, self._entries, self._previous, self._lock,
+                                   on_event)
         self.watcher = FolderWatcher(self, poll_s, 2 * poll_s if settle_s is None else settle_s,
                                      FolderWatcher.UNSIGNED_SETTLE_S if unsigned_settle_s is None else unsigned_settle_s)
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
         self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
         self._loader = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
-
-    # what callers read (and, for the caps, set) of the residency (server.residency)
-    max_adapters = property(lambda self: self.residency.max_adapters,
-                            lambda self, n: setattr(self.residency, "max_adapters", n))
-    max_bytes = property(lambda self: self.residency.max_bytes, lambda self, n: setattr(self.residency, "max_bytes", n))
-    pins = property(lambda self: self.residency.pins)
-    counts = property(lambda self: self.residency.counts)
-    loads = property(lambda self: self.residency.loads)
-    evictions = property(lambda self: self.residency.evictions)
 
     # ---------------------------------------------------------------- the folder (server.watcher)
     def initial_scan(self) -> list[str]:
@@ -144,9 +137,7 @@ class AdapterStore:
                         del self._entries[adapter_id]
                 raise self.reject(adapter_id, path, reason) from None
             fingerprint = file_fingerprint(data)
-            with self._lock:
-                serving = self._entries.get(adapter_id)
-            if adapter_id in self.pins or (serving is not None and serving.weights is not None):
+            if self.residency.in_use(adapter_id):
                 # a hot swap of a version in use: its first batches' work done here, not in them
                 self._prepare(AdapterEntry(adapter_id, self._last_version.get(adapter_id, 0) + 1, fingerprint, [],
                                            len(data), path, loaded.weights, meta=loaded.meta))
@@ -363,6 +354,5 @@ class AdapterStore:
                     {"id": a, "version": None, "resident": False, "rejected": rows[a]} for a in ids]
         for row, a in zip(page, ids):
             if row.get("rejected") is None:
-                row["pinned"] = a in self.pins
-                row.update(self.counts.get(a, {}))
+                row.update(self.residency.describe(a))
         return page, total

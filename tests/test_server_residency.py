@@ -71,9 +71,9 @@ def test_resident_tensors_live_once_in_the_pool(setup):
             if (e.adapter_id, e.version) in engine.forms.pool:
                 assert e.weights.pool_slot[0] is engine.forms.pool and e.weight_bytes == slot
                 assert {t.untyped_storage().data_ptr() for t in e.weights.tensors.values()} <= pool_storages
-        assert store.residency.resident_bytes() == sum(e.weight_bytes for e in resident) <= store.max_bytes
-    assert store.evictions > 0 and store.loads > 4
-    assert store.evictions == sum(1 for e in events if e["event"] == "evicted")
+        assert store.residency.resident_bytes() == sum(e.weight_bytes for e in resident) <= store.residency.max_bytes
+    assert store.residency.evictions > 0 and store.residency.loads > 4
+    assert store.residency.evictions == sum(1 for e in events if e["event"] == "evicted")
 
 
 def test_a_pinned_version_keeps_its_tensors_when_the_pool_reuses_its_slot(setup):

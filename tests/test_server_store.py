@@ -98,7 +98,7 @@ def test_lru_caps_by_count_and_bytes(setup, tmp_path):
     assert store.residency.resident_count() == 3                # two adapters + base
     assert store.resolve("lora").version == 1         # reloads on demand, same version
     one = store.resolve("lora").weight_bytes
-    store.max_bytes = int(one * 1.5)
+    store.residency.max_bytes = int(one * 1.5)
     store.resolve("prefix")
     assert store.residency.resident_count() == 2
 
@@ -174,7 +174,7 @@ def test_loads_at_drop_and_hot_swap_are_counted_and_latency_is_a_histogram(setup
     metrics = AdapterMetrics(store)
     for ms in (0.5, 3.0, 3.0, 40.0, 9000.0):
         metrics.record("a", ms)
-    assert metrics.snapshot()["adapters"]["a"]["loads"] == 2 and store.loads == 2
+    assert metrics.snapshot()["adapters"]["a"]["loads"] == 2 and store.residency.loads == 2
     port = free_port()
     server = serve_prometheus(metrics, port, "r0")
     try:
