@@ -22,6 +22,7 @@ from policy.config import PolicyConfig
 from policy.gmm import GMMParams, gmm_mode_l1, gmm_mode_mean, gmm_nll
 from policy.kinematics import FK_FEATURES, FK_POSITION_FEATURES, panda_fk_features
 from policy.tokenizer import CLIPTokenizer
+from policy.training_heads import FutureHead, WaypointHead, masked_l1
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -325,21 +326,6 @@ class GMMHead(nn.Module):
         return GMMParams(means, scales, o[..., 2 * K * A:])
 
 
-class FutureHead(nn.Module):
-    """Training only: the next `future_steps` actions from the decoder's output at a step,
-    h (..., n_embd) -> (..., future_steps, action_dim) in [-1, 1]. Base weights, never adapted
-    and never served: it exists to make the features say where the approach goes."""
-
-    def __init__(self, cfg: PolicyConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, cfg.head_hidden), nn.ReLU(),
-                                 nn.Linear(cfg.head_hidden, cfg.future_steps * cfg.action_dim))
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.mlp(h.float())).view(*h.shape[:-1], self.cfg.future_steps, self.cfg.action_dim)
-
-
 class Decoder(nn.Module):
     """GPT-2: input projection of the fused step features (in place of token embeddings), wpe, blocks, ln_f."""
 
@@ -359,21 +345,6 @@ class Decoder(nn.Module):
         for block in self.h:
             x = block(x, causal=True, adapter=adapter)
         return self.ln_f(x)
-
-
-class WaypointHead(nn.Module):
-    """Training only: from one frame's image features (every view, no state) and the task
-    embedding (which of two alike bowls is meant), where the hand will be at the next grasp and
-    the next release: img (..., n_views * embed_dim), task (..., embed_dim) -> (..., 6), two
-    flange positions in decimetres. Base weights, never adapted and never served."""
-
-    def __init__(self, cfg: PolicyConfig):
-        super().__init__()
-        self.mlp = nn.Sequential(nn.Linear((cfg.n_views + 1) * cfg.embed_dim, cfg.head_hidden), nn.ReLU(),
-                                 nn.Linear(cfg.head_hidden, 6))
-
-    def forward(self, img: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([img.float(), task.float().expand(*img.shape[:-1], -1)], dim=-1))
 
 
 class TAILPolicy(nn.Module):
@@ -492,10 +463,10 @@ class TAILPolicy(nn.Module):
         dist, fut, way = self(batch, adapter, future=future, waypoints=waypoints)
         loss = self.loss(dist, batch["actions"], batch["mask"])
         if future:
-            loss = loss + self.cfg.future_weight * _masked_l1(fut, batch["future"], batch["future_mask"])
+            loss = loss + self.cfg.future_weight * masked_l1(fut, batch["future"], batch["future_mask"])
         if waypoints:
             way = way.view(*way.shape[:-1], 2, 3)  # (B, F, event, xyz)
-            loss = loss + self.cfg.waypoint_weight * _masked_l1(way, batch["waypoints"], batch["waypoint_mask"])
+            loss = loss + self.cfg.waypoint_weight * masked_l1(way, batch["waypoints"], batch["waypoint_mask"])
         return loss, dist
 
     def loss(self, dist: GMMParams, actions: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -503,9 +474,3 @@ class TAILPolicy(nn.Module):
         nll = gmm_nll(dist, actions, mask)
         return nll + self.cfg.aux_l1 * gmm_mode_l1(dist, actions, mask) if self.cfg.aux_l1 else nll
 
-
-def _masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean |pred - target| over the last axis, averaged over the places `mask` (pred.shape[:-1]) marks."""
-    err = (pred.float() - target.float()).abs().mean(-1)
-    m = mask.to(err.dtype)
-    return (err * m).sum() / m.sum().clamp_min(1.0)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from policy.training_heads import masked_l1
 from trainer.augment import AugmentConfig, augment
 from trainer.data import DataConfig, _ImageReader, hand_waypoints, load_suite
 
@@ -73,12 +74,6 @@ def _predict(model, frames: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
     return model.waypoints(img, task).view(n, 2, 3)
 
 
-def _l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    err = (pred - target).abs().mean(-1)  # (N, 2)
-    m = mask.float()
-    return (err * m).sum() / m.sum().clamp_min(1.0)
-
-
 @torch.no_grad()
 def evaluate(model, reader, tasks, task_emb: torch.Tensor, data: FrameTargets, size: int,
              max_frames: int = 512) -> dict:
@@ -124,7 +119,7 @@ def run_vision_stage(model, data: str, suite: str, data_cfg: DataConfig, cfg: Vi
     for step in range(cfg.steps):
         pick = torch.randint(0, len(train), (cfg.batch_frames,), generator=g).numpy()
         frames = augment(_frames(reader, tasks, train.rows[pick], size), aug, g)
-        loss = _l1(_predict(model, frames, task_emb[train.rows[pick, 0]]), train.targets[pick], train.masks[pick])
+        loss = masked_l1(_predict(model, frames, task_emb[train.rows[pick, 0]]), train.targets[pick], train.masks[pick])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
