@@ -409,7 +409,7 @@ class TAILPolicy(nn.Module):
 
     def forward(self, batch: dict, adapter=None, future: bool = False, waypoints: bool = False):
         """The GMM for every target of the batch; with `future` / `waypoints` also the training-only
-        heads' outputs: (dist, future (B, L, k, A) or None, waypoints (B, F, 6) or None)."""
+        heads' outputs: (dist, future (B, L, k, A) or None, waypoints (B, F, 2, 3) or None)."""
         dist, fut, img, task = self._forward(batch, adapter, future)
         if not (future or waypoints):
             return dist
@@ -465,7 +465,6 @@ class TAILPolicy(nn.Module):
         if future:
             loss = loss + self.cfg.future_weight * masked_l1(fut, batch["future"], batch["future_mask"])
         if waypoints:
-            way = way.view(*way.shape[:-1], 2, 3)  # (B, F, event, xyz)
             loss = loss + self.cfg.waypoint_weight * masked_l1(way, batch["waypoints"], batch["waypoint_mask"])
         return loss, dist
 

@@ -31,8 +31,8 @@ class FutureHead(nn.Module):
 class WaypointHead(nn.Module):
     """Training only: from one frame's image features (every view, no state) and the task
     embedding (which of two alike bowls is meant), where the hand will be at the next grasp and
-    the next release: img (..., n_views * embed_dim), task (..., embed_dim) -> (..., 6), two
-    flange positions in decimetres. Base weights, never adapted and never served."""
+    the next release: img (..., n_views * embed_dim), task (..., embed_dim) -> (..., 2, 3), the
+    two flange positions in decimetres. Base weights, never adapted and never served."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -40,7 +40,8 @@ class WaypointHead(nn.Module):
                                  nn.Linear(cfg.head_hidden, 6))
 
     def forward(self, img: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([img.float(), task.float().expand(*img.shape[:-1], -1)], dim=-1))
+        out = self.mlp(torch.cat([img.float(), task.float().expand(*img.shape[:-1], -1)], dim=-1))
+        return out.view(*img.shape[:-1], 2, 3)  # (..., event, xyz)
 
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -177,7 +177,7 @@ def test_the_waypoint_term_reaches_the_image_pathway_without_the_state():
     dist, _, way = model(batch, waypoints=True)
     bc = model.loss(dist, batch["actions"], batch["mask"])
     m = batch["waypoint_mask"].float()
-    l1 = ((way.view(2, 3, 2, 3) - batch["waypoints"]).abs().mean(-1) * m).sum() / m.sum()
+    l1 = ((way - batch["waypoints"]).abs().mean(-1) * m).sum() / m.sum()
     assert torch.allclose(loss, bc + 3.0 * l1, atol=1e-5)
     model.zero_grad()
     l1.backward()

@@ -5,8 +5,8 @@ frames explain little of the next action (the layout probe of the shipped base r
 where the bowl is from its agentview features), and a sequence step costs seconds on two cores.
 This stage trains the vision tower and the WaypointHead alone, on single frames of both views:
 from a frame and the task's (frozen) instruction embedding, where the hand will be when the
-gripper next closes and next opens (the demo's own joint states, `trainer.data.hand_waypoints`). A step of 64 frames takes ~0.2 s, so thousands of
-steps fit in minutes. Nothing else of the base moves; a behaviour-cloning pass after it
+gripper next closes and next opens (the demo's own joint states, `trainer.data.hand_waypoints`).
+A step of 64 frames takes ~0.2 s, so thousands of steps fit in minutes. Nothing else of the base moves; a behaviour-cloning pass after it
 (`tail-train pretrain --init-base`) lets the fusion and the decoder read the new features.
 """
 from __future__ import annotations
@@ -71,7 +71,7 @@ def _predict(model, frames: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
     grasp and release positions."""
     n, _, v = frames.shape[:3]
     img = model.vision(frames.reshape(n * v, *frames.shape[3:])).view(n, -1)  # (N, V * E)
-    return model.waypoints(img, task).view(n, 2, 3)
+    return model.waypoints(img, task)
 
 
 @torch.no_grad()
