@@ -385,3 +385,17 @@ def test_the_quickstarts_refine_run_replaces_its_own_first_file_and_only_that_ru
     first, refine = runs
     assert "--force" not in first  # the first run writes into a fresh folder
     assert refine[refine.index("--init-from") + 1] == str(plan.adapters / "spatial.safetensors") and "--force" in refine
+
+
+def test_adapt_keeps_each_snapshot_out_of_the_served_folder(demos, base, tmp_path):
+    from adapters.file import load_adapter
+
+    cfg = TrainConfig(epochs=3, batch_size=16, bf16=False, progress=False, seed=0, max_steps=None)
+    out = commands.run_adapt(DistInfo(), base, "spatial", "lora", str(demos), tmp_path, cfg, DataConfig(),
+                             None, 1, [])
+    kept = sorted(p.name for p in (tmp_path / "snapshots").iterdir())
+    assert kept == ["spatial-e001.safetensors", "spatial-e002.safetensors"]  # the last epoch is the file itself
+    assert sorted(p.name for p in tmp_path.glob("*.safetensors")) == ["spatial.safetensors"]
+    first, meta = load_adapter(tmp_path / "snapshots" / kept[0])
+    assert meta["adapter_id"] == "spatial" and meta["metrics"]["epoch"] == 1
+    assert load_adapter(out)[1]["metrics"]["epochs_done"] == 3

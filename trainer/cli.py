@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace an existing OUT_DIR/NAME.safetensors (without it, an existing file is an error "
                         "before any training: a tail-serve watching the folder would swap to the new file)")
     p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
-    p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs")
+    p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs, and keep each such snapshot as OUT_DIR/snapshots/NAME-eEEE.safetensors")
     p.add_argument("--score-every", type=int, default=1,
                    help="score the epoch (validation loss, action error, input reliance) every K epochs and at the last")
     p.add_argument("--replay-suites", default="", help="ER: earlier suites whose demos fill the replay buffer")

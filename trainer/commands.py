@@ -242,9 +242,13 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
         scored = snapshot or (epoch + 1) % max(1, score_every) == 0 or epoch + 1 == cfg.epochs
         metrics.record(loop, epoch, train_loss, time.perf_counter() - t0, "adapt", scored)
         if snapshot and info.is_main:
-            art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
-                               {"epoch": epoch + 1, **metrics.last()})
-            log(info, f"wrote {target} (epoch {epoch + 1})")
+            # the file itself, and a copy kept per epoch (out of a served folder's top level) so that a
+            # snapshot can be chosen afterwards on validation demos or tuning episodes
+            kept = target.parent / "snapshots" / f"{target.name[:-len(ADAPTER_SUFFIX)]}-e{epoch + 1:03d}{ADAPTER_SUFFIX}"
+            for path in (target, kept):
+                art.write_artefact(path, model, stage.learner, fp, suite, tasks, training,
+                                   {"epoch": epoch + 1, **metrics.last()}, adapter_id=name or suite)
+            log(info, f"wrote {target} and {kept} (epoch {epoch + 1})")
         if cfg.max_steps is not None and loop.step >= cfg.max_steps:
             break
     stage.finetune(after_epoch=lambda _, train_loss: history["train_loss"].append(train_loss))
