@@ -27,8 +27,8 @@ from adapters.base import get_kind
 from adapters.config import AdapterConfig
 from adapters.weights import MODULE_PREFIXES, split_name
 from policy.config import PolicyConfig
-from policy.files import atomic_write_bytes
-from policy.safetensors_io import FileFormatError, check_format, non_finite, parse_header, read_tail_file
+from toolbox.files import atomic_write_bytes
+from toolbox.safetensors_io import FileFormatError, check_format, non_finite, parse_header, read_tail_file
 from safetensors.torch import save as st_save
 
 FORMAT = "tail-adapter"

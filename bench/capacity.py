@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.server_run import pct, process_cpu_s, start_server
-from policy.hardware import cpu_model
+from toolbox.hardware import cpu_model
 from tail_client.protocol import (MAGIC, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError, decode,
                                   encode)
 from server.testkit import make_adapter_files, make_base, observation

@@ -8,7 +8,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from policy.command_line import package_version
+from toolbox.command_line import package_version
 
 SUBCOMMANDS = {
     "params": "parameter counts and adapter file sizes (paper table 4)",

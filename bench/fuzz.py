@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy import command_line
+from toolbox import command_line
 from policy.config import PRESETS
 from server import fuzz
 from server.testkit import ServerProcess, make_adapter, make_base

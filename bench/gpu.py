@@ -27,8 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from policy import command_line
-from policy.hardware import cpu_model
+from toolbox import command_line
+from toolbox.hardware import cpu_model
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["image_size=32", "patch_size=16", "vision_width=32", "vision_layers=1", "vision_heads=2", "text_width=32",

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from policy import command_line
+from toolbox import command_line
 from trainer.quickstart import SHIPPED_BASE
 
 ROOT = Path(__file__).resolve().parent.parent

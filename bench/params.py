@@ -15,7 +15,7 @@ import torch
 
 from adapters import AdapterConfig, AdapterSet, adapter_tensor_shapes
 from adapters.file import save_adapter
-from policy import command_line
+from toolbox import command_line
 from policy.config import PRESETS, preset
 from policy.model import TAILPolicy
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.percentile import p50_p99, percentile
+from toolbox.percentile import p50_p99, percentile
 
 
 def latency_histogram(path: str | Path, latencies_ms: list[float], what: str) -> None:

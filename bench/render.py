@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy import command_line
+from toolbox import command_line
 
 STEPS_PER_START = 8   # recorded states per init state: the arm moves between them
 

@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from policy import command_line
+from toolbox import command_line
 from policy.config import PRESETS, parse_overrides, preset
-from policy.hardware import cpu_model, native_bf16
+from toolbox.hardware import cpu_model, native_bf16
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from bench.server_run import pct, process_cpu_s, start_server  # noqa: F401 (the benches import them from here too)

@@ -41,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.hardware import cpu_model
-from policy.percentile import percentile
+from toolbox.hardware import cpu_model
+from toolbox.percentile import percentile
 from server.testkit import ServerProcess, make_adapter_files, make_base, observation
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest

@@ -7,14 +7,14 @@ import argparse
 import os
 from pathlib import Path
 
-from policy.percentile import percentile
+from toolbox.percentile import percentile
 from server.testkit import ServerProcess
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 
 def pct(values: list[float], q: float) -> float:
-    """policy.percentile at the fraction q; NaN, which arithmetic carries, where there are no values."""
+    """toolbox.percentile at the fraction q; NaN, which arithmetic carries, where there are no values."""
     value = percentile(values, 100 * q)
     return float("nan") if value is None else value
 

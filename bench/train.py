@@ -26,9 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from policy.command_line import parser
+from toolbox.command_line import parser
 from policy.config import PRESETS
-from policy.hardware import cpu_model
+from toolbox.hardware import cpu_model
 
 DEFAULT_METHODS = "fft,lora,prefix,bottleneck,roboadapter,lora+prefix+bottleneck,fpf,er,ewc,packnet"
 

@@ -13,7 +13,7 @@ import torch
 
 from policy.config import PolicyConfig
 from policy.model import TAILPolicy
-from policy.safetensors_io import FileFormatError, non_finite, read_tail_file, save_file
+from toolbox.safetensors_io import FileFormatError, non_finite, read_tail_file, save_file
 from policy.tokenizer import CLIPTokenizer
 
 FORMAT = "tail-base"

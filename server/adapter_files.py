@@ -38,7 +38,7 @@ Indexer = Callable[[Path, int, tuple], tuple[dict, int]]   # (path, max bytes, s
 def safetensors_indexer(base_fingerprint: str, policy_cfg=None) -> Indexer:
     """Header-only checks (adapters.file.inspect_adapter) on the first 8 + N bytes of a file."""
     from adapters.file import MAX_HEADER_BYTES, AdapterFileError, inspect_adapter
-    from policy.safetensors_io import FileFormatError, header_length
+    from toolbox.safetensors_io import FileFormatError, header_length
 
     def index(path: Path, max_bytes: int, key: tuple) -> tuple[dict, int]:
         def length(first8: bytes, size: int) -> int:

@@ -123,7 +123,7 @@ class Server:
         import torch
 
         from policy.checkpoint import CheckpointError, load_base
-        from policy.hardware import native_bf16
+        from toolbox.hardware import native_bf16
         from server.engine import Engine
         from server.naive import NaiveEngine
         from server.sessions import SessionTable

@@ -16,7 +16,7 @@ import stat
 import sys
 from pathlib import Path
 
-from policy.command_line import JsonFormatter, add_log_json, parser, run
+from toolbox.command_line import JsonFormatter, add_log_json, parser, run
 from policy.config import PRESETS
 from server.app import ServeConfig, Server, StartupError, TextFormatter, log
 

@@ -19,7 +19,7 @@ from collections import deque
 
 import numpy as np
 
-from policy.percentile import p50_p99
+from toolbox.percentile import p50_p99
 
 WINDOW = 512
 BUCKETS_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000)   # upper bounds; +Inf past the last

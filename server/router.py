@@ -21,7 +21,7 @@ def router_json5(listen: list[str], connect: list[str]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from policy.command_line import parser
+    from toolbox.command_line import parser
 
     p = parser("tail-router", __doc__)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import zenoh
 
-    from policy.command_line import print_json
+    from toolbox.command_line import print_json
     from tail_client.zenoh_config import _one_line, check_sockets, local_endpoint
 
     listen = args.listen or [local_endpoint(7446)]

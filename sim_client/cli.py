@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
+from toolbox.command_line import add_log_json, log_json, parser, print_json, run, subparser, tool_logger
 from sim_client.run_pool import RunConfig
 from tail_client.client import RetryConfig
 from tail_client.zenoh_config import local_endpoint

@@ -23,7 +23,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from policy.percentile import p50_p99
+from toolbox.percentile import p50_p99
 from sim_client.events import EventTracker
 from sim_client.recording.mcap_log import EpisodeRecorder
 from tail_client.client import PolicyClient, PolicySession, RetryConfig, ServerGone, ServerRejected

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from policy.progress import Progress
+from toolbox.progress import Progress
 from sim_client.episode import EVALUATED, EpisodeReport
 from sim_client.placements import Start
 from sim_client.worker_pool import Worker, WorkerPool
@@ -261,7 +261,7 @@ class _Scheduler:
 
 
 class _EpisodeProgress:
-    """Finished episodes on a policy.progress bar (terminal), or a line each (logs, pipes)."""
+    """Finished episodes on a toolbox.progress bar (terminal), or a line each (logs, pipes)."""
 
     def __init__(self, total: int, label: str):
         self.progress = Progress()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from policy.percentile import p50_p99
+from toolbox.percentile import p50_p99
 from sim_client.episode import EVALUATED, EpisodeReport
 from sim_client.stats import format_rate, rate_record
 

@@ -8,7 +8,7 @@ from safetensors.torch import save_file as raw_save
 from adapters import AdapterConfig, AdapterSet, AdapterWeights
 from adapters.file import DIGEST_KEY, AdapterFileError, load_adapter, save_adapter
 from policy.checkpoint import fingerprint
-from policy.safetensors_io import save_file
+from toolbox.safetensors_io import save_file
 from tests.policy_fixtures import tiny_batch, tiny_model
 
 

@@ -3,7 +3,7 @@ file of an id), whichever back end reports them; the client reads the one listin
 tail-serve sends."""
 from __future__ import annotations
 
-from policy.files import atomic_copy
+from toolbox.files import atomic_copy
 from server.testkit import make_adapter, make_base
 from sim_client.episode import LocalPolicy
 from tail_client.client import find_adapter, listed_ids

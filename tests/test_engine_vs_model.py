@@ -23,7 +23,7 @@ from adapters import AdapterWeights
 from adapters.file import load_adapter
 from policy.blocks import Block
 from policy.checkpoint import load_base
-from policy.files import atomic_copy
+from toolbox.files import atomic_copy
 from server.batcher import Batcher
 from server.engine import Engine
 from server.sessions import SessionTable

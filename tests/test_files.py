@@ -1,9 +1,9 @@
-"""policy/files.py: the one atomic write."""
+"""toolbox/files.py: the one atomic write."""
 from __future__ import annotations
 
 import pytest
 
-from policy.files import atomic_copy, atomic_write_bytes, atomic_write_text
+from toolbox.files import atomic_copy, atomic_write_bytes, atomic_write_text
 
 
 def test_atomic_writes_replace_whole_files_and_leave_no_temporaries(tmp_path):

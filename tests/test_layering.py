@@ -1,5 +1,6 @@
 """The packages' layering (docs/INTERFACES.md, "Layering"), checked on every import statement:
-tail_client (the wire schema and the client, what a robot installs) <- policy <- adapters <-
+at the ground floor toolbox (general tooling) and tail_client (the wire schema and the client,
+what a robot installs), which import nothing of the project; then policy <- adapters <-
 {server, trainer, sim_client}; sim_client reaches the server only through tail_client;
 trainer uses sim_client for evaluation; bench sits on top. tail_client imports only the
 standard library, numpy and zenoh. And no two project modules import each other, directly or
@@ -11,17 +12,18 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("tail_client", "policy", "adapters", "server", "trainer", "sim_client", "bench")
+PACKAGES = ("toolbox", "tail_client", "policy", "adapters", "server", "trainer", "sim_client", "bench")
 # what each package may import from the others (a module prefix: "server.testkit" would allow
 # server.testkit and nothing else of server)
 ALLOWED = {
+    "toolbox": (),
     "tail_client": (),
-    "policy": ("tail_client",),
-    "adapters": ("tail_client", "policy"),
-    "server": ("tail_client", "policy", "adapters"),
-    "sim_client": ("tail_client", "policy", "adapters"),
-    "trainer": ("tail_client", "policy", "adapters", "sim_client"),
-    "bench": ("tail_client", "policy", "adapters", "server", "trainer", "sim_client"),
+    "policy": ("toolbox", "tail_client"),
+    "adapters": ("toolbox", "tail_client", "policy"),
+    "server": ("toolbox", "tail_client", "policy", "adapters"),
+    "sim_client": ("toolbox", "tail_client", "policy", "adapters"),
+    "trainer": ("toolbox", "tail_client", "policy", "adapters", "sim_client"),
+    "bench": ("toolbox", "tail_client", "policy", "adapters", "server", "trainer", "sim_client"),
 }
 # everything tail_client may import from outside the project: a robot installs it with these alone
 CLIENT_DEPENDENCIES = ("numpy", "zenoh")
@@ -58,6 +60,17 @@ def test_the_rule_is_checked_on_something():
     assert not _allowed("policy", "adapters.bottleneck") and not _allowed("sim_client", "server.engine")
     assert not _allowed("tail_client", "policy.config") and not _allowed("tail_client", "server.testkit")
     assert _allowed("sim_client", "tail_client.client") and _allowed("trainer", "sim_client.env")
+    assert not _allowed("toolbox", "policy.model") and not _allowed("toolbox", "tail_client.protocol")
+    assert not _allowed("tail_client", "toolbox.percentile")
+    assert all(_allowed(p, "toolbox.files") for p in PACKAGES if p != "tail_client")
+
+
+def test_toolbox_imports_nothing_of_the_project():
+    paths = sorted((ROOT / "toolbox").rglob("*.py"))
+    bad = [f"{path.relative_to(ROOT)} imports {module}" for path in paths for module in _imports(path)
+           if module.split(".")[0] in PACKAGES and module.split(".")[0] != "toolbox"]
+    assert not bad, "\n".join(bad)
+    assert {"command_line", "files", "hardware", "percentile", "progress", "safetensors_io"} <= {p.stem for p in paths}
 
 
 def test_tail_client_imports_only_the_standard_library_numpy_and_zenoh():

@@ -1,10 +1,10 @@
-"""--log-json: one helper (policy/command_line.py) for every tool that runs as a service or a
+"""--log-json: one helper (toolbox/command_line.py) for every tool that runs as a service or a
 long job; the lines are JSON objects, and the option is the same everywhere."""
 from __future__ import annotations
 
 import json
 
-from policy.command_line import log_json, tool_logger
+from toolbox.command_line import log_json, tool_logger
 
 
 def test_a_tool_logger_switches_between_json_lines_and_its_text(capsys):

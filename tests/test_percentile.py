@@ -1,9 +1,9 @@
-"""The one percentile definition (policy/percentile.py): nearest rank, and tail-serve's and
+"""The one percentile definition (toolbox/percentile.py): nearest rank, and tail-serve's and
 tail-sim's latency figures both come from it."""
 import numpy as np
 import pytest
 
-from policy.percentile import p50_p99, percentile
+from toolbox.percentile import p50_p99, percentile
 
 
 def test_nearest_rank_is_a_measured_value():

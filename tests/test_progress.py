@@ -1,5 +1,5 @@
-"""policy.progress: bars on a terminal, plain lines in a log (pytest's captured stderr is one)."""
-from policy.progress import Progress
+"""toolbox.progress: bars on a terminal, plain lines in a log (pytest's captured stderr is one)."""
+from toolbox.progress import Progress
 
 
 def test_off_a_terminal_lines_and_status_but_no_redrawn_bar(capsys):

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policy.files import atomic_copy
+from toolbox.files import atomic_copy
 from server.testkit import make_adapter, make_base
 from tail_client.client import PolicyError
 from tail_client.protocol import ActReply, ActRequest, ErrorReply, decode, encode
@@ -119,7 +119,7 @@ def test_hot_swap_mid_stream_then_rejections_keep_old_version(server, files):
 
 
 def _write_nan_copy(src: Path, dst: Path) -> None:
-    from policy.safetensors_io import read_file, save_file
+    from toolbox.safetensors_io import read_file, save_file
 
     tensors, meta = read_file(src)
     name = next(k for k, t in tensors.items() if t.is_floating_point() and t.numel() > 1)

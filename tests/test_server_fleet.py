@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy.safetensors_io import parse_file, save_file
+from toolbox.safetensors_io import parse_file, save_file
 from server.batcher import Batcher
 from server.engine import Engine
 from server.sessions import SessionTable

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policy.files import atomic_copy
+from toolbox.files import atomic_copy
 from server.store import file_fingerprint
 from server.testkit import make_adapter, make_base
 from tail_client.client import PolicyError

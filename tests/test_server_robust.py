@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy.files import atomic_copy
+from toolbox.files import atomic_copy
 from server import fuzz
 from server.arrivals import Arrivals
 from server.batcher import Batcher
@@ -150,7 +150,7 @@ def test_arrivals_forget_sessions_that_left():
 
 
 def _rewrite_meta(src: Path, dst: Path, edit) -> None:
-    from policy.safetensors_io import read_file, save_file
+    from toolbox.safetensors_io import read_file, save_file
 
     tensors, meta = read_file(src)
     edit(meta)
@@ -207,7 +207,7 @@ def test_absurd_adapter_hyperparameters_are_refused(files, tmp_path):
     from adapters.file import save_adapter
 
     from adapters.file import AdapterFileError, FORMAT, FORMAT_VERSION
-    from policy.safetensors_io import save_file
+    from toolbox.safetensors_io import save_file
 
     cfg = AdapterConfig.from_method("prefix")
     cfg = dataclasses.replace(cfg, prefix=dataclasses.replace(cfg.prefix, n_tokens=4096, rank=1))

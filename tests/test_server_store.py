@@ -11,7 +11,7 @@ from server.engine import Engine, Work
 from server.naive import NaiveEngine
 from server.sessions import Frame, SessionTable, StepError, TaskCache
 from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter, safetensors_loader
-from policy.files import atomic_copy
+from toolbox.files import atomic_copy
 from server.testkit import make_adapter, make_base
 
 

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from adapters.file import DIGEST_KEY, load_adapter
-from policy.safetensors_io import save_file
+from toolbox.safetensors_io import save_file
 from server import folder as folder_io
 from server.store import AdapterStore, file_fingerprint, safetensors_indexer, safetensors_loader
 from server.testkit import make_adapter, make_base

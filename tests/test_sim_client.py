@@ -329,7 +329,7 @@ def test_fallback_then_hot_swapped_versions_are_logged_and_recorded(served, env,
     from mcap.reader import make_reader
 
     from policy.checkpoint import load_base
-    from policy.files import atomic_copy
+    from toolbox.files import atomic_copy
     from server.testkit import make_adapter
     from sim_client.episode import RemotePolicy, run_episode
 

@@ -56,7 +56,7 @@ def test_a_new_version_of_a_traced_layout_is_served_by_its_graph_at_once_with_it
     """The graph takes the adapter's tensors as inputs: a hot-swapped version of the same
     layout is served by the graph traced on the old one from its first steady step, and its
     actions are the new version's (a graph that held the old tensors would answer with those)."""
-    from policy.files import atomic_copy
+    from toolbox.files import atomic_copy
 
     atomic_copy(files["spare"] / "lora.safetensors", tmp_path / "a.safetensors")
     server = _server(files, tmp_path, [])
@@ -114,7 +114,7 @@ def test_bfloat16_serving_of_the_small_preset_and_its_step_graph(files, tmp_path
     a bf16 grid against float32 softmax weights raised): the graph's actions are the bf16
     eager step's, and both are the float32 plain model's to bf16 precision."""
     from policy.checkpoint import load_base
-    from policy.files import atomic_copy
+    from toolbox.files import atomic_copy
     from server.engine import Engine, Work
     from server.sessions import Frame
     from server.store import AdapterStore, safetensors_loader

@@ -11,8 +11,8 @@ import torch.nn as nn
 
 from adapters.file import SUFFIX as ADAPTER_SUFFIX, save_adapter
 from policy.checkpoint import save_base
-from policy.files import atomic_write_text
-from policy.safetensors_io import FileFormatError, read_file, save_file
+from toolbox.files import atomic_write_text
+from toolbox.safetensors_io import FileFormatError, read_file, save_file
 from trainer.data import TaskDemos
 
 

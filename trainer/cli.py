@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from policy.command_line import add_log_json, log_json, parser, print_json, run, subparser
+from toolbox.command_line import add_log_json, log_json, parser, print_json, run, subparser
 from policy.config import PRESETS, parse_overrides
 
 EXIT_USAGE = 2

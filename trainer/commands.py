@@ -11,8 +11,8 @@ from adapters.file import SUFFIX as ADAPTER_SUFFIX, load_adapter
 from adapters.merge import merge_lora
 from policy.checkpoint import FORMAT as BASE_FORMAT, FORMAT_VERSION as BASE_FORMAT_VERSION
 from policy.checkpoint import CheckpointError, load_base, save_base
-from policy.command_line import tool_logger
-from policy.safetensors_io import read_tail_file
+from toolbox.command_line import tool_logger
+from toolbox.safetensors_io import read_tail_file
 from policy.config import preset
 from policy.model import TAILPolicy
 from trainer import artefacts as art

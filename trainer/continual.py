@@ -26,8 +26,8 @@ import torch
 
 from adapters.file import SUFFIX as ADAPTER_SUFFIX, adapter_id_of, load_adapter
 from policy.checkpoint import load_base
-from policy.command_line import tool_logger
-from policy.files import atomic_copy
+from toolbox.command_line import tool_logger
+from toolbox.files import atomic_copy
 from trainer import artefacts as art
 from sim_client.stats import format_rate, rate_record
 from trainer.data import DataConfig, DataError, TaskDemos, WindowDataset, load_suite, training_data

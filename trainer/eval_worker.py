@@ -45,7 +45,7 @@ def load_policy(spec: dict):
     elif spec["kind"] == "model":
         model, _ = load_base(spec["artefact"], verify=False)
         if spec.get("packnet_state"):
-            from policy.safetensors_io import read_file
+            from toolbox.safetensors_io import read_file
             from trainer.baselines.packnet import PackNet
             owners, _ = read_file(spec["packnet_state"])
             pn = PackNet(model)

@@ -15,8 +15,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policy.hardware import native_bf16
-from policy.progress import Progress
+from toolbox.hardware import native_bf16
+from toolbox.progress import Progress
 from trainer.augment import AugmentConfig, augment
 from policy.gmm import gmm_mode_mean
 from trainer.data import WindowDataset, collate
@@ -105,7 +105,7 @@ def to_model_batch(raw: dict, model, tokens: TokenTable, device: torch.device, a
 def bf16_helps(model_cfg, device: torch.device) -> bool:
     """bf16 autocast pays off for wide matmuls (AMX / tensor cores); on the 128-wide small
     preset the casts cost more than they save on CPU (measured: fp32 steps ~1.3x faster),
-    and on a CPU without native bf16 (policy.hardware) it is emulated, several times slower."""
+    and on a CPU without native bf16 (toolbox.hardware) it is emulated, several times slower."""
     return device.type == "cuda" or (min(model_cfg.vision_width, model_cfg.n_embd) >= 512 and native_bf16(device))
 
 

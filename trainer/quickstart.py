@@ -31,8 +31,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from policy.command_line import parser, print_json, run, subparser
-from policy.files import atomic_copy, atomic_write_text
+from toolbox.command_line import parser, print_json, run, subparser
+from toolbox.files import atomic_copy, atomic_write_text
 
 from trainer.quickstart_report import episode_timeline, format_report
 

@@ -24,7 +24,7 @@ import torch
 
 from policy.blocks import Block
 from policy.config import preset
-from policy.hardware import cpu_model, native_bf16
+from toolbox.hardware import cpu_model, native_bf16
 from policy.model import TAILPolicy
 
 threads = int(sys.argv[1]) if len(sys.argv) > 1 else 1

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.command_line import parser, run, subparser
+from toolbox.command_line import parser, run, subparser
 
 
 def _parser() -> argparse.ArgumentParser:

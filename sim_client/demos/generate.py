@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
-from policy.progress import Progress
+from toolbox.progress import Progress
 from sim_client.demos.task import (  # noqa: F401 (re-exported for callers and tests)
     TaskJob, TaskResult, attempt_plan, expert_report_file, render_episode, run_task, task_file,
 )
@@ -148,7 +148,7 @@ class TaskPool:
 
 
 class DemoProgress:
-    """Progress on stderr (policy.progress): two bars on a terminal (expert episodes kept, or
+    """Progress on stderr (toolbox.progress): two bars on a terminal (expert episodes kept, or
     attempted with --no-images; demos rendered), a status line every 30 s in a log file."""
 
     def __init__(self, jobs: list[TaskJob], images: bool, enabled: bool = True):

@@ -11,7 +11,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from policy.files import atomic_write_text
+from toolbox.files import atomic_write_text
 from sim_client.demos.generate import TaskResult
 from sim_client.suites import SUITES
 

@@ -33,7 +33,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from policy.files import atomic_write_text
+from toolbox.files import atomic_write_text
 from sim_client.demos.work import AttemptRecord, SavedEpisode, TaskWork
 from sim_client.hdf5_io import DemoData, DemoFileWriter, TaskFileInfo, is_finished_file
 from sim_client.placements import Start

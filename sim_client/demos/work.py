@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.files import atomic_write_bytes
+from toolbox.files import atomic_write_bytes
 
 LOW_DIM = ("joint_states", "gripper_states", "ee_states")
 

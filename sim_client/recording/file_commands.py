@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from policy.command_line import print_json
+from toolbox.command_line import print_json
 
 EXIT_USAGE = 2
 

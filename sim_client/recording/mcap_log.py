@@ -41,7 +41,7 @@ from foxglove.messages import CameraCalibration, CompressedImage, FrameTransform
 from mcap.writer import CompressionType, Writer
 from PIL import Image
 
-from policy.command_line import package_version
+from toolbox.command_line import package_version
 from sim_client.recording import mcap_scene
 
 CAMERA_TOPICS = ("/observation/images/agentview", "/observation/images/eye_in_hand")

@@ -25,7 +25,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from policy.files import atomic_write_bytes
+from toolbox.files import atomic_write_bytes
 
 try:
     import fast_simplification
