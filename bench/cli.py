@@ -1,6 +1,7 @@
 """tail-bench: measured speed, memory and size figures, one subcommand per part.
 
-Each subcommand lives in its own module (bench/<name>.py) exposing main(argv) -> int,
+Each subcommand lives in its own module (bench/<name>.py, a hyphen in the name an underscore
+in the module's) exposing main(argv) -> int,
 and prints one JSON object as its last stdout line with --json.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ SUBCOMMANDS = {
     "train": "training samples/s and peak memory per method",
     "fuzz": "hostile requests against tail-serve: answered, error codes, crashes, RSS",
     "overfit": "one task's adapter, closed loop from its own demonstrations' init states",
+    "step-graph": "one session's steps in process, eager against its step graph, per adapter kind",
     "gpu": "the CUDA figures in one JSON (scripts/gpu-check.sh); refuses without CUDA",
 }
 
@@ -30,13 +32,13 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: tail-bench [--version] {" + ",".join(SUBCOMMANDS) + "} [options]\n")
         print(__doc__)
         for name, what in SUBCOMMANDS.items():
-            print(f"  {name:<8} {what}")
+            print(f"  {name:<10} {what}")
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in SUBCOMMANDS:
         print(f"tail-bench: unknown benchmark {name!r}; choose one of {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         return 2
-    return int(importlib.import_module(f"bench.{name}").main(rest) or 0)
+    return int(importlib.import_module(f"bench.{name.replace('-', '_')}").main(rest) or 0)
 
 
 if __name__ == "__main__":

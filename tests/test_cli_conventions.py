@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _parsers() -> dict[str, argparse.ArgumentParser]:
-    from bench import fuzz, gpu, overfit, params, render, serve, train
+    from bench import fuzz, gpu, overfit, params, render, serve, step_graph, train
     from server import cli as serve_cli, router
     from sim_client import cli as sim_cli
     from sim_client.demos import cli as demos_cli
@@ -28,7 +28,8 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
             "tail-bench fuzz": fuzz.build_parser(), "tail-bench params": params.build_parser(),
             "tail-bench overfit": overfit.build_parser(),
             "tail-bench render": render.build_parser(), "tail-bench serve": serve.build_parser(),
-            "tail-bench train": train.build_parser(), "tail-bench gpu": gpu.build_parser()}
+            "tail-bench train": train.build_parser(), "tail-bench gpu": gpu.build_parser(),
+            "tail-bench step-graph": step_graph.build_parser()}
 
 
 def _commands(name: str, p: argparse.ArgumentParser):
@@ -77,7 +78,8 @@ def test_one_meaning_per_flag_and_presets_from_one_place():
 def test_result_printing_commands_have_json():
     want = {"tail quickstart", "tail-sim inspect", "tail-sim run", "tail-sim recover", "tail-sim video",
             "tail-demos generate", "tail-demos inspect",
-            "tail-bench fuzz", "tail-bench overfit", "tail-bench params", "tail-bench render", "tail-bench serve", "tail-bench train"}
+            "tail-bench fuzz", "tail-bench overfit", "tail-bench params", "tail-bench render", "tail-bench serve", "tail-bench train",
+            "tail-bench step-graph"}
     want |= {cmd for cmd, _ in ALL if cmd.startswith("tail-train ")}
     have = {cmd for cmd, p in ALL if any("--json" in a.option_strings for a in _options(p))}
     assert want <= have, sorted(want - have)
