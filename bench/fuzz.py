@@ -27,22 +27,13 @@ from toolbox import command_line
 from policy.config import PRESETS
 from server import fuzz
 from server.testkit import ServerProcess, make_adapter, make_base
+from bench.server_run import rss_mb, wait_serving
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
 
 def say(msg: str) -> None:
     print(f"[fuzz bench] {msg}", file=sys.stderr, flush=True)
-
-
-def rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return round(int(line.split()[1]) / 1024, 1)
-    except OSError:
-        pass
-    return None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -90,7 +81,7 @@ def run(args, root: Path) -> dict:
     target.start()
     client = PolicyClient("tail", client_settings([local_endpoint(target.port)]), timeout_s=args.timeout)
     try:
-        client.wait_for_replicas(timeout_s=120)
+        wait_serving(target.proc, client, timeout_s=120)
         size = model.cfg.image_size
         probe = [client.act(fuzz.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
         rss_before = rss_mb(target.proc.proc.pid)
@@ -105,7 +96,7 @@ def run(args, root: Path) -> dict:
                     tally.merge(t)
             tally.seconds += time.perf_counter() - start
             if not target.check():
-                client.wait_for_replicas(timeout_s=120)
+                wait_serving(target.proc, client, timeout_s=120)
             trace.append(rss_mb(target.proc.proc.pid))
             say(f"{tally.sent}/{args.cases} sent, {tally.answered} answered, {tally.unanswered} unanswered, "
                 f"server RSS {trace[-1]} MB")
@@ -140,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             with tempfile.TemporaryDirectory(prefix="tail-fuzz-") as tmp:
                 out = run(args, Path(tmp))
-    except PolicyError as exc:
+    except (PolicyError, RuntimeError) as exc:
         print(f"tail-bench fuzz: {exc}", file=sys.stderr)
         return 1
     if args.json:

@@ -44,6 +44,7 @@ import numpy as np
 from toolbox.hardware import cpu_model
 from toolbox.percentile import percentile
 from server.testkit import ServerProcess, make_adapter_files, make_base, observation
+from bench.server_run import rss_mb
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
@@ -59,13 +60,6 @@ def say(msg: str) -> None:
     import sys
 
     print(f"[serve scale] {msg}", file=sys.stderr, flush=True)
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 class Clients:
