@@ -6,7 +6,7 @@ server shows up as latency and late replies, not as fewer requests (no coordinat
 omission). Robots have their own phase, their own episodes (their own frame sequence and
 state, step numbers from 0, a new session per episode) and an adapter per episode drawn
 from `--adapters` files with Zipf popularity (s = --zipf), the fleet bench's mix of kinds
-(server.testkit.make_adapter_files: 80% LoRA, 10% bottleneck, 10% prefix).
+(bench.testkit.make_adapter_files: 80% LoRA, 10% bottleneck, 10% prefix).
 
 The load generator is one thread of this process: payloads are assembled from frames
 encoded once (tail_client/protocol.py's layout, checked byte for byte against `encode`), sent
@@ -41,7 +41,7 @@ from bench.server_run import pct, process_cpu_s, start_server
 from toolbox.hardware import cpu_model
 from tail_client.protocol import (MAGIC, PROTOCOL_VERSION, ActReply, ActRequest, ErrorReply, ProtocolError, decode,
                                   encode)
-from server.testkit import make_adapter_files, make_base, observation
+from bench.testkit import make_adapter_files, make_base, observation
 
 P99_MS, ON_TIME = 50.0, 0.99          # what a level must hold
 INSTRUCTION = "pick up the bowl"      # the task make_adapter_files writes into every file

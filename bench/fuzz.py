@@ -1,7 +1,7 @@
 """tail-bench fuzz: hostile requests against a real tail-serve; it must answer every one and stay up.
 
 Starts `tail-serve` on a fresh random `small` base with one LoRA adapter, sends --cases
-payloads from server.fuzz's seeded generator (every named case first, then random draws)
+payloads from bench.fuzz_cases's seeded generator (every named case first, then random draws)
 to its act key from --clients concurrent senders (so malformed requests share batches
 with valid ones), and reports: answered, act replies, error replies by code, undecodable
 replies, unanswered requests, NaN actions sent (must be 0), crashes (the process exited;
@@ -25,8 +25,8 @@ import numpy as np
 
 from toolbox import command_line
 from policy.config import PRESETS
-from server import fuzz
-from server.testkit import ServerProcess, make_adapter, make_base
+from bench import fuzz_cases
+from bench.testkit import ServerProcess, make_adapter, make_base
 from bench.server_run import rss_mb, wait_serving
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
@@ -83,15 +83,15 @@ def run(args, root: Path) -> dict:
     try:
         wait_serving(target.proc, client, timeout_s=120)
         size = model.cfg.image_size
-        probe = [client.act(fuzz.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
+        probe = [client.act(fuzz_cases.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
         rss_before = rss_mb(target.proc.proc.pid)
-        tally, chunk, trace = fuzz.Tally(), 500, []
-        payloads = list(fuzz.cases(args.seed, args.cases, size, ("base", "a")))
+        tally, chunk, trace = fuzz_cases.Tally(), 500, []
+        payloads = list(fuzz_cases.cases(args.seed, args.cases, size, ("base", "a")))
         for i in range(0, len(payloads), chunk):
             start = time.perf_counter()
             part = payloads[i:i + chunk]
             with ThreadPoolExecutor(args.clients) as pool:
-                for t in pool.map(lambda k: fuzz.run(client, "fuzz", part[k::args.clients], args.timeout),
+                for t in pool.map(lambda k: fuzz_cases.run(client, "fuzz", part[k::args.clients], args.timeout),
                                   range(args.clients)):
                     tally.merge(t)
             tally.seconds += time.perf_counter() - start
@@ -103,13 +103,13 @@ def run(args, root: Path) -> dict:
         rss_after = rss_mb(target.proc.proc.pid)
         alive = target.check()
         health = client.health("fuzz")
-        after = [client.act(fuzz.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
+        after = [client.act(fuzz_cases.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
         same = max(float(np.abs(x - y).max()) for x, y in zip(probe, after))
     finally:
         client.close()
         rc = target.proc.stop()
     tracebacks = sum(log.read_text().count("Traceback") for log in target.logs)
-    named = {k: dict(v) for k, v in tally.by_kind.items() if k in {n for n, _ in fuzz.Generator().named()}}
+    named = {k: dict(v) for k, v in tally.by_kind.items() if k in {n for n, _ in fuzz_cases.Generator().named()}}
     return {**tally.as_dict(), "crashes": target.crashes, "server_log_tracebacks": tracebacks,
             "alive_after": alive, "stop_rc": rc,
             "health_after": health.get("status"), "rss_mb_before": rss_before, "rss_mb_after": rss_after,

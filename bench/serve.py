@@ -44,7 +44,7 @@ from toolbox.hardware import cpu_model, native_bf16
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from bench.server_run import pct, process_cpu_s, start_server  # noqa: F401 (the benches import them from here too)
-from server.testkit import make_adapter, make_base, observation
+from bench.testkit import make_adapter, make_base, observation
 
 N_ADAPTERS = 8
 TARGETS = {"p50_ms": "<= 5", "hetero_over_homo": ">= 0.8", "speedup_vs_naive": ">= 3",

@@ -31,7 +31,7 @@ def engine_ceiling(base: Path, folder: Path, adapters: list[str], dtype: str = "
     from server.naive import NaiveEngine
     from server.sessions import Frame
     from server.store import AdapterStore, safetensors_loader
-    from server.testkit import observation
+    from bench.testkit import observation
 
     previous_threads = torch.get_num_threads()
     try:

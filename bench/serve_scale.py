@@ -1,7 +1,7 @@
 """tail-bench serve --scale: one tail-serve over a folder of 1,000 adapter files.
 
 One server process (the small preset by default), its folder filled with `--files` adapter
-files (80% LoRA, 10% bottleneck, 10% prefix: server.testkit.make_adapter_files), resident
+files (80% LoRA, 10% bottleneck, 10% prefix: bench.testkit.make_adapter_files), resident
 adapters capped by `--max-adapters` (32). Clients are threads in this process; every
 request carries the adapter's own task instruction (from its metadata, what a robot on
 that task sends). In order:
@@ -43,7 +43,7 @@ import numpy as np
 
 from toolbox.hardware import cpu_model
 from toolbox.percentile import percentile
-from server.testkit import ServerProcess, make_adapter_files, make_base, observation
+from bench.testkit import ServerProcess, make_adapter_files, make_base, observation
 from bench.server_run import rss_mb
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest

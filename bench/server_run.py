@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from toolbox.percentile import percentile
-from server.testkit import ServerProcess
+from bench.testkit import ServerProcess
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 

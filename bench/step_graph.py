@@ -27,7 +27,7 @@ from policy.config import PRESETS
 from server.engine import Engine, Work
 from server.sessions import Frame
 from server.store import AdapterStore, safetensors_loader
-from server.testkit import make_adapter, make_base, observation
+from bench.testkit import make_adapter, make_base, observation
 from toolbox import command_line
 
 KINDS = ("lora", "prefix", "bottleneck", "roboadapter", "lora+prefix+bottleneck")

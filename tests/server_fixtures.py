@@ -1,6 +1,6 @@
 """tail-serve for in-process and end-to-end server tests: a stand-in for zenoh.Query, a
 random request, a served folder with a client that has seen the replica come up, and a
-tail-router (the files and the process come from server.testkit, which the bench shares)."""
+tail-router (the files and the process come from bench.testkit, which the bench shares)."""
 from __future__ import annotations
 
 import os
@@ -14,7 +14,7 @@ from typing import Iterator
 
 import numpy as np
 
-from server.testkit import ServerProcess, observation
+from bench.testkit import ServerProcess, observation
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint

@@ -4,7 +4,7 @@ tail-serve sends."""
 from __future__ import annotations
 
 from toolbox.files import atomic_copy
-from server.testkit import make_adapter, make_base
+from bench.testkit import make_adapter, make_base
 from sim_client.episode import LocalPolicy
 from tail_client.client import find_adapter, listed_ids
 

@@ -102,7 +102,7 @@ def test_payloads_are_the_wire_schema_byte_for_byte():
     payloads = Payloads(32, seed=0)
     steps = schedule(2, 10.0, 1.0, IDS, seed=0)
     rng = np.random.default_rng(0)
-    from server.testkit import observation
+    from bench.testkit import observation
 
     frames = [observation(rng, 32) for _ in range(FRAMES)]
     for s in steps[:5]:

@@ -28,7 +28,7 @@ from server.batcher import Batcher
 from server.engine import Engine
 from server.sessions import SessionTable
 from server.store import BASE_ID, AdapterStore, safetensors_loader
-from server.testkit import make_adapter, make_base, observation
+from bench.testkit import make_adapter, make_base, observation
 from sim_client.episode import LocalPolicy
 from tail_client.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from tests.server_fixtures import FakeQuery

@@ -13,8 +13,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("toolbox", "tail_client", "policy", "adapters", "server", "trainer", "sim_client", "bench")
-# what each package may import from the others (a module prefix: "server.testkit" would allow
-# server.testkit and nothing else of server)
+# what each package may import from the others (a module prefix: "server.engine" would allow
+# server.engine and nothing else of server)
 ALLOWED = {
     "toolbox": (),
     "tail_client": (),
@@ -58,7 +58,8 @@ def test_no_import_runs_against_the_layering():
 def test_the_rule_is_checked_on_something():
     assert sum(1 for p in PACKAGES for _ in (ROOT / p).rglob("*.py")) > 60
     assert not _allowed("policy", "adapters.bottleneck") and not _allowed("sim_client", "server.engine")
-    assert not _allowed("tail_client", "policy.config") and not _allowed("tail_client", "server.testkit")
+    assert not _allowed("tail_client", "policy.config") and not _allowed("tail_client", "bench.testkit")
+    assert not _allowed("server", "bench.testkit") and not _allowed("trainer", "bench.fuzz_cases")
     assert _allowed("sim_client", "tail_client.client") and _allowed("trainer", "sim_client.env")
     assert not _allowed("toolbox", "policy.model") and not _allowed("toolbox", "tail_client.protocol")
     assert not _allowed("tail_client", "toolbox.percentile")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from toolbox.files import atomic_copy
-from server.testkit import make_adapter, make_base
+from bench.testkit import make_adapter, make_base
 from tail_client.client import PolicyError
 from tail_client.protocol import ActReply, ActRequest, ErrorReply, decode, encode
 from tests.server_fixtures import request, served_folder

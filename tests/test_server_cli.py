@@ -53,7 +53,7 @@ def test_the_command_exits_2_at_once(tmp_path):
 
 @pytest.mark.slow
 def test_a_taken_metrics_port_exits_1_and_leaves_no_socket(tmp_path):
-    from server.testkit import make_base
+    from bench.testkit import make_base
 
     make_base(tmp_path / "base.safetensors")
     (tmp_path / "ad").mkdir()

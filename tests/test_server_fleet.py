@@ -22,7 +22,7 @@ from server.batcher import Batcher
 from server.engine import Engine
 from server.sessions import SessionTable
 from server.store import AdapterStore, safetensors_indexer, safetensors_loader
-from server.testkit import make_adapter_files, make_base
+from bench.testkit import make_adapter_files, make_base
 from server.waiting import WaitRoom
 from tail_client.client import PolicyError
 from tail_client.protocol import ActReply, ErrorReply, decode, encode

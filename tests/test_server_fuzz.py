@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server import fuzz
-from server.testkit import ServerProcess, make_adapter, make_base
+from bench import fuzz_cases
+from bench.testkit import ServerProcess, make_adapter, make_base
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
 
@@ -34,8 +34,8 @@ def server(tmp_path_factory):
 
 
 def test_generator_is_seeded_and_holds_every_named_case():
-    a = list(fuzz.cases(7, 200, 32, ("base", "a")))
-    b = list(fuzz.cases(7, 200, 32, ("base", "a")))
+    a = list(fuzz_cases.cases(7, 200, 32, ("base", "a")))
+    b = list(fuzz_cases.cases(7, 200, 32, ("base", "a")))
     assert a == b and len(a) == 200
     kinds = {k for k, _ in a}
     for named in ("int_5000_digits", "json_depth_30000", "shape_0_1e30", "shape_0_2e62_2e62", "state_1e25"):
@@ -44,8 +44,8 @@ def test_generator_is_seeded_and_holds_every_named_case():
 
 def test_fuzzed_requests_are_all_answered_and_the_server_stays_right(server):
     client, proc, size = server["client"], server["proc"], server["size"]
-    before = [client.act(fuzz.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
-    tally = fuzz.run(client, "fz", fuzz.cases(13, CASES, size, ("base", "a")), timeout_s=20)
+    before = [client.act(fuzz_cases.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
+    tally = fuzz_cases.run(client, "fz", fuzz_cases.cases(13, CASES, size, ("base", "a")), timeout_s=20)
     print(f"\nfuzz: {tally.as_dict()}")
     assert tally.sent == CASES and tally.answered == CASES, tally.as_dict()
     assert tally.unanswered == tally.undecodable == tally.non_finite_actions == 0
@@ -60,7 +60,7 @@ def test_fuzzed_requests_are_all_answered_and_the_server_stays_right(server):
     assert proc.proc.poll() is None, proc.log()[-2000:]
     health = client.health("fz")
     assert health["status"] == "ok" and health["served"] >= tally.actions
-    after = [client.act(fuzz.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
+    after = [client.act(fuzz_cases.probe_request(size, a, f"probe-{a}")).action for a in ("base", "a")]
     for x, y in zip(before, after):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
     assert "Traceback" not in proc.log(), proc.log()[-3000:]
@@ -85,7 +85,7 @@ def test_rogue_peer_on_loopback_takes_no_session(server):
             victim.wait_for_replicas(timeout_s=30)
             time.sleep(2.0)
             assert victim.replicas() == ["fz"]
-            served = [victim.act(fuzz.probe_request(server["size"], "base", f"v{i}")).replica_id for i in range(30)]
+            served = [victim.act(fuzz_cases.probe_request(server["size"], "base", f"v{i}")).replica_id for i in range(30)]
             assert served == ["fz"] * 30
         token.undeclare()
         fake.undeclare()

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from server.testkit import ServerProcess, make_adapter, make_base
+from bench.testkit import ServerProcess, make_adapter, make_base
 from tail_client.client import PolicyClient
 from tail_client.zenoh_config import client_settings, local_endpoint
 from tests.server_fixtures import request, start_router

@@ -14,7 +14,7 @@ import torch
 from server.engine import Engine, Work
 from server.sessions import Frame
 from server.store import BASE_ID, AdapterStore, safetensors_loader
-from server.testkit import make_adapter_files, make_base
+from bench.testkit import make_adapter_files, make_base
 
 
 @pytest.fixture(scope="module")

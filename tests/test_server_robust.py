@@ -13,13 +13,13 @@ import pytest
 import torch
 
 from toolbox.files import atomic_copy
-from server import fuzz
+from bench import fuzz_cases
 from server.arrivals import Arrivals
 from server.batcher import Batcher
 from server.engine import Engine
 from server.sessions import Frame, SessionTable
 from server.store import AdapterRejected, AdapterStore, safetensors_loader
-from server.testkit import make_adapter, make_base
+from bench.testkit import make_adapter, make_base
 from tail_client.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from tests.server_fixtures import FakeQuery, request
 
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parent.parent
 def test_decode_raises_only_protocol_errors():
     """Every fuzz case decodes or raises ProtocolError (one line): nothing else escapes."""
     kinds = {}
-    for kind, payload in fuzz.cases(3, 3000, 32, ("base", "a")):
+    for kind, payload in fuzz_cases.cases(3, 3000, 32, ("base", "a")):
         try:
             decode(payload)
             kinds[kind] = "ok"

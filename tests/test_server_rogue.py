@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.testkit import ServerProcess, make_base
+from bench.testkit import ServerProcess, make_base
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActReply, encode
 from tail_client.zenoh_config import ZenohConfigError, check_sockets, client_settings, local_endpoint, run_dir, socket_path

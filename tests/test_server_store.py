@@ -12,7 +12,7 @@ from server.naive import NaiveEngine
 from server.sessions import Frame, SessionTable, StepError, TaskCache
 from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter, safetensors_loader
 from toolbox.files import atomic_copy
-from server.testkit import make_adapter, make_base
+from bench.testkit import make_adapter, make_base
 
 
 @pytest.fixture(scope="module")

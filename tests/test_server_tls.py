@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.testkit import ServerProcess, make_base
+from bench.testkit import ServerProcess, make_base
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.zenoh_config import client_settings, free_port
 from tests.server_fixtures import request

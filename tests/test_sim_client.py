@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.testkit import ServerProcess
+from bench.testkit import ServerProcess
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -121,7 +121,7 @@ class Served:
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory) -> Served:
-    from server.testkit import make_adapter, make_base
+    from bench.testkit import make_adapter, make_base
 
     root = tmp_path_factory.mktemp("served")
     model, fingerprint = make_base(root / "base.safetensors")
@@ -330,7 +330,7 @@ def test_fallback_then_hot_swapped_versions_are_logged_and_recorded(served, env,
 
     from policy.checkpoint import load_base
     from toolbox.files import atomic_copy
-    from server.testkit import make_adapter
+    from bench.testkit import make_adapter
     from sim_client.episode import RemotePolicy, run_episode
 
     folder = tmp_path / "adapters"

@@ -14,7 +14,7 @@ import torch
 
 from server.step_graph import StepGraphs
 from server.store import BASE_ID
-from server.testkit import observation
+from bench.testkit import observation
 from tests import test_engine_vs_model
 from tests.test_engine_vs_model import INSTRUCTION, KINDS, TOL, _diff, _name, _reference, _request, _server
 
@@ -188,7 +188,7 @@ def test_graphs_of_the_patch_stem_with_the_int8_patch_embedding(tmp_path, monkey
     from server.patch_embedding import PatchEmbedding
     from server.sessions import Frame
     from server.store import AdapterStore, safetensors_loader
-    from server.testkit import make_adapter, make_base
+    from bench.testkit import make_adapter, make_base
     from sim_client.episode import LocalPolicy
 
     monkeypatch.setattr(PatchEmbedding, "_int8_is_faster", lambda self: True)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from server.testkit import ServerProcess, make_adapter, make_base
+from bench.testkit import ServerProcess, make_adapter, make_base
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]

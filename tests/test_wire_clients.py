@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from server.testkit import make_adapter, make_base
+from bench.testkit import make_adapter, make_base
 from tail_client.zenoh_config import local_endpoint
 from tests.server_fixtures import served_folder
 
