@@ -104,10 +104,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace an existing OUT_DIR/NAME.safetensors (without it, an existing file is an error "
                         "before any training: a tail-serve watching the folder would swap to the new file)")
     p.add_argument("--init-from", default=None, help="previous stage's adapter (or checkpoint for baselines)")
-    p.add_argument("--save-every", type=int, default=None, help="also write the file every K epochs, and keep each such snapshot as OUT_DIR/snapshots/NAME-eEEE.safetensors")
+    p.add_argument("--save-every", type=int, default=None,
+                   help="also write the file every K epochs, and keep each such snapshot as OUT_DIR/snapshots/NAME-eEEE.safetensors")
     p.add_argument("--score-every", type=int, default=1,
                    help="score the epoch (validation loss, action error, input reliance) every K epochs and at the last")
     p.add_argument("--replay-suites", default="", help="ER: earlier suites whose demos fill the replay buffer")
+    p.add_argument("--vision-steps", type=int, default=0,
+                   help="first train the adapter's image-tower weights on single frames of its tasks, where the hand "
+                        "will grasp and release, for N steps (trainer/vision_stage.py; needs a base with a "
+                        "WaypointHead); default 0: none")
+    p.add_argument("--vision-lr", type=float, default=1e-3, help="peak learning rate of that stage (default 1e-3)")
     _train_args(p, epochs=100)
 
     p = command("plot-actions", "predicted vs demonstrated actions along one demo (PNGs + JSON)")
@@ -185,6 +191,17 @@ def _data_config(args):
         raise ValueError("--val-demos must be >= 0")
     return DataConfig(max_tasks=args.max_tasks, max_demos=args.max_demos, image_cache_bytes=args.cache_mb << 20,
                       stride=args.window_stride, val_demos=args.val_demos)
+
+
+def _vision_config(args):
+    """adapt --vision-steps: the single-frame stage's settings (crop augmentation, its own seed)."""
+    if not args.vision_steps:
+        return None
+    if args.vision_steps < 0:
+        raise ValueError("--vision-steps must be >= 0")
+    from trainer.vision_stage import VisionStageConfig
+    return VisionStageConfig(steps=args.vision_steps, lr=args.vision_lr, seed=args.seed,
+                             eval_every=max(1, min(250, args.vision_steps)))
 
 
 def _pretrain_vision(args) -> int:
@@ -278,7 +295,7 @@ def _run(args) -> int:
                                       _train_config(args), _data_config(args),
                                       Path(args.init_from) if args.init_from else None, args.save_every,
                                       [s for s in args.replay_suites.split(",") if s.strip()], args.name,
-                                      args.score_every, force=args.force)
+                                      args.score_every, force=args.force, vision=_vision_config(args))
             if info.is_main:
                 print(f"wrote {path}")
                 if args.json:

@@ -189,12 +189,29 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     return result
 
 
+def adapter_vision_stage(info: DistInfo, model: TAILPolicy, learner, data: str, suite: str,
+                         data_cfg: DataConfig, vision) -> dict:
+    """The single-frame stage on an adapter's image-tower weights (one process: its steps are
+    ~0.2 s on CPU); returns what the adapter file records of it."""
+    from trainer.vision_stage import run_vision_stage
+
+    if learner.aset is None or not any(n.startswith("vision.") for n in learner.aset.names):
+        raise ValueError("--vision-steps needs an adapter with weights in the image tower (towers include vision)")
+    if info.world > 1:
+        raise ValueError("--vision-steps runs in one process; leave out torchrun for it")
+    history = run_vision_stage(model, data, suite, data_cfg, vision, say=lambda m: log(info, m), learner=learner)
+    return {"steps": vision.steps, "lr": vision.lr, "batch_frames": vision.batch_frames,
+            "val_before": history.get("start"), "val_after": history["val"][-1] if history["val"] else None}
+
+
 def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, out: Path, cfg: TrainConfig,
               data_cfg: DataConfig, init_from: Path | None, save_every: int | None,
               replay_suites: list[str], name: str | None = None, score_every: int = 1,
-              force: bool = False) -> Path:
+              force: bool = False, vision=None) -> Path:
     """One stage: train `method` on `suite` and write its artefact into `out` atomically.
 
+    `vision` (a VisionStageConfig): first train the adapter's image-tower weights on single frames
+    of the suite's demos (trainer/vision_stage.py), then the behaviour-cloning epochs.
     Epochs are scored (EpochMetrics) every `score_every` epochs, at every snapshot and at the last.
     An existing artefact of that name is replaced only with `force` (a watching tail-serve would
     swap to whatever this run writes, a 1-epoch smoke run included), checked before any training."""
@@ -232,6 +249,8 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     training = {"method": spec.name, "suite": suite, "stage": index, "epochs": cfg.epochs,
                 "batch_size": cfg.batch_size, "lr": cfg.lr, "adapter_lr": cfg.adapter_lr, "weight_decay": cfg.weight_decay,
                 "init_from": str(init_from) if init_from else None}
+    if vision is not None and vision.steps:
+        training["vision_stage"] = adapter_vision_stage(info, model, stage.learner, data, suite, data_cfg, vision)
     log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} training {cfg.path}, "
               f"{sum(p.numel() for p in stage.learner.params) / 1e6:.3f}M trainable parameters -> {target}")
     history = metrics.history

@@ -8,6 +8,11 @@ from a frame and the task's (frozen) instruction embedding, where the hand will 
 gripper next closes and next opens (the demo's own joint states, `trainer.data.hand_waypoints`).
 A step of 64 frames takes ~0.2 s, so thousands of steps fit in minutes. Nothing else of the base moves; a behaviour-cloning pass after it
 (`tail-train pretrain --init-base`) lets the fusion and the decoder read the new features.
+
+The same stage runs inside an adapter's training (`tail-train adapt --vision-steps N`): there
+only the adapter's image-tower weights (its LoRA on the vision blocks) and the training-only
+WaypointHead learn, on the adapter's own tasks, before its behaviour-cloning epochs; the base's
+weights stay as they are.
 """
 from __future__ import annotations
 
@@ -66,23 +71,23 @@ def _frames(reader: _ImageReader, tasks, rows: np.ndarray, size: int) -> torch.T
     return x[:, None]
 
 
-def _predict(model, frames: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+def _predict(model, frames: torch.Tensor, task: torch.Tensor, adapter=None) -> torch.Tensor:
     """(N, 1, V, 3, H, W) frames, (N, E) task embeddings -> (N, 2, 3): each frame's predicted
     grasp and release positions."""
     n, _, v = frames.shape[:3]
-    img = model.vision(frames.reshape(n * v, *frames.shape[3:])).view(n, -1)  # (N, V * E)
+    img = model.vision(frames.reshape(n * v, *frames.shape[3:]), adapter).view(n, -1)  # (N, V * E)
     return model.waypoints(img, task)
 
 
 @torch.no_grad()
 def evaluate(model, reader, tasks, task_emb: torch.Tensor, data: FrameTargets, size: int,
-             max_frames: int = 512) -> dict:
+             max_frames: int = 512, adapter=None) -> dict:
     """Mean L1 (decimetres) of the grasp and of the release position over up to max_frames frames."""
     model.eval()
     pick = np.linspace(0, len(data) - 1, min(max_frames, len(data))).astype(int)
     errs = []
     for chunk in np.array_split(pick, max(1, len(pick) // 64)):
-        pred = _predict(model, _frames(reader, tasks, data.rows[chunk], size), task_emb[data.rows[chunk, 0]])
+        pred = _predict(model, _frames(reader, tasks, data.rows[chunk], size), task_emb[data.rows[chunk, 0]], adapter)
         errs.append(((pred - data.targets[chunk]).abs().mean(-1), data.masks[chunk]))
     err = torch.cat([e for e, _ in errs]), torch.cat([m for _, m in errs]).float()
     per_event = (err[0] * err[1]).sum(0) / err[1].sum(0).clamp_min(1.0)
@@ -91,8 +96,12 @@ def evaluate(model, reader, tasks, task_emb: torch.Tensor, data: FrameTargets, s
 
 
 def run_vision_stage(model, data: str, suite: str, data_cfg: DataConfig, cfg: VisionStageConfig,
-                     say=lambda _: None) -> dict:
-    """Train `model.vision` and `model.waypoints` in place; returns the validation history."""
+                     say=lambda _: None, learner=None) -> dict:
+    """Train `model.vision` and `model.waypoints` in place; returns the validation history.
+
+    With `learner` (an adapter method's, trainer.methods.Learner), its adapter's weights and
+    `model.waypoints` train instead of the image tower: the rest of the model is left frozen,
+    as the learner found it."""
     if model.waypoints is None:
         raise ValueError("the base has no WaypointHead: pass --set waypoint_weight=W (W > 0)")
     tasks = load_suite(data, suite, data_cfg)
@@ -101,9 +110,12 @@ def run_vision_stage(model, data: str, suite: str, data_cfg: DataConfig, cfg: Vi
         raise ValueError(f"no training frames with a grasp or release ahead in {data}")
     reader = _ImageReader(data_cfg.image_cache_bytes)
     size = model.cfg.image_size
+    weights = learner.adapter if learner is not None else (lambda: None)
     with torch.no_grad():  # the text tower stays as it is: one embedding per task
-        task_emb = model.encode_task(model.tokenize([t.instruction for t in tasks]))
-    params = list(model.vision.parameters()) + list(model.waypoints.parameters())
+        task_emb = model.encode_task(model.tokenize([t.instruction for t in tasks]), weights())
+    tower = list(learner.params) if learner is not None else list(model.vision.parameters())
+    params = tower + list(model.waypoints.parameters())  # only the vision LoRA of an adapter gets a gradient
+    was = {p: p.requires_grad for p in list(model.parameters()) + params}
     for p in model.parameters():
         p.requires_grad_(False)
     for p in params:
@@ -114,12 +126,16 @@ def run_vision_stage(model, data: str, suite: str, data_cfg: DataConfig, cfg: Vi
     aug = AugmentConfig(geometry=cfg.augment_geometry)
     g = torch.Generator().manual_seed(cfg.seed)
     history = {"step": [], "train_l1_dm": [], "val": []}
+    if len(val):
+        history["start"] = evaluate(model, reader, tasks, task_emb, val, size, adapter=weights())
+        say(f"vision stage: {len(train)} training frames, val before {history['start']}")
     model.train()
     start, running = time.time(), []
     for step in range(cfg.steps):
         pick = torch.randint(0, len(train), (cfg.batch_frames,), generator=g).numpy()
         frames = augment(_frames(reader, tasks, train.rows[pick], size), aug, g)
-        loss = masked_l1(_predict(model, frames, task_emb[train.rows[pick, 0]]), train.targets[pick], train.masks[pick])
+        loss = masked_l1(_predict(model, frames, task_emb[train.rows[pick, 0]], weights()),
+                         train.targets[pick], train.masks[pick])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -127,15 +143,15 @@ def run_vision_stage(model, data: str, suite: str, data_cfg: DataConfig, cfg: Vi
         sched.step()
         running.append(loss.item())
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
-            scores = evaluate(model, reader, tasks, task_emb, val, size) if len(val) else {}
+            scores = evaluate(model, reader, tasks, task_emb, val, size, adapter=weights()) if len(val) else {}
             history["step"].append(step + 1)
             history["train_l1_dm"].append(round(float(np.mean(running)), 4))
             history["val"].append(scores)
             say(f"vision step {step + 1}/{cfg.steps}: train L1 {np.mean(running):.3f} dm, val {scores} "
                 f"({time.time() - start:.0f} s)")
             running = []
-    for p in model.parameters():
-        p.requires_grad_(True)
+    for p, flag in was.items():
+        p.requires_grad_(flag)
     reader.close()
     model.eval()
     return history
