@@ -44,7 +44,7 @@ import numpy as np
 from toolbox.hardware import cpu_model
 from toolbox.percentile import percentile
 from bench.testkit import ServerProcess, make_adapter_files, make_base, observation
-from bench.server_run import rss_mb
+from bench.server_run import rss_mb, wait_serving
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
@@ -124,18 +124,12 @@ def start(files: dict, root: Path, args: argparse.Namespace, name: str = "scale"
     proc = ServerProcess(files["base"], files["folder"], port, root / f"{name}.log", extra=extra,
                          namespace="benchscale").start()
     client = PolicyClient("benchscale", client_settings([local_endpoint(port)]), timeout_s=30)
-    deadline = time.perf_counter() + 180
-    while True:
-        try:
-            if client.replicas() and client.health(timeout_s=2.0)["status"] == "ok":
-                break
-        except PolicyError:
-            pass
-        if time.perf_counter() > deadline or proc.proc.poll() is not None:
-            client.close()
-            proc.stop()
-            raise RuntimeError(f"the server did not become healthy: {proc.log()[-500:]}")
-        time.sleep(0.01)
+    try:
+        wait_serving(proc, client)
+    except RuntimeError:
+        client.close()
+        proc.stop()
+        raise
     return proc, client, time.perf_counter() - t0
 
 
