@@ -273,6 +273,7 @@ class Server:
                 "sessions_evicted": self.sessions.evicted, "adapters_resident": self.store.residency.resident_count(),
                 "adapters": len(self.store.residency.counts), "adapter_loads": self.store.residency.loads,
                 "adapter_evictions": self.store.residency.evictions, "waiting_for_load": len(self.batcher.waiting),
+                "load_queue": self.store.loads.queued(),
                 "adapter_mb": round(self.store.residency.resident_bytes() / 2**20, 1),
                 **{f"engine_{k}": v for k, v in self.engine.forms.cache_bytes().items()},
                 "pool_builds": self.engine.forms.pool_builds, "rows_apart": self.engine.rows_apart,
@@ -300,7 +301,19 @@ class Server:
                                  "next_offset": following if following < total else None})
 
     def _on_metrics(self, query) -> None:
-        self._reply_info(query, {"replica_id": self.cfg.replica_id, **self.metrics.snapshot()})
+        """Per-adapter metrics and the adapter loads' summary; `?loads=N`: also the last N loads
+        (asked for, started, ended: time.monotonic() ms), at most the loader's RECORDS."""
+        try:
+            last = min(self.store.loads.RECORDS, max(0, int(query.parameters.get("loads") or 0)))
+        except (ValueError, TypeError):
+            payload = encode(ErrorReply("bad_request", "metrics takes ?loads=N (an integer)"))
+            query.reply(query.key_expr, payload, encoding=encoding_of(payload))
+            query.drop()
+            return
+        data = {"replica_id": self.cfg.replica_id, **self.metrics.snapshot(), "loads": self.store.loads.summary()}
+        if last:
+            data["load_records"] = self.store.loads.records(last)
+        self._reply_info(query, data)
 
     def _on_event(self, event: dict) -> None:
         event = {"time": round(time.time(), 3), "replica_id": self.cfg.replica_id, **event}

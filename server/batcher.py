@@ -29,9 +29,10 @@ has a step in the current batch waits for the next batch (its previous step must
 committed first).
 
 A request for an adapter that is not resident does not hold up the batch: its load is
-queued on the loader thread (server.loader) as soon as the request is taken in, and the
-request waits in a bounded room (server.waiting) until the load ends (`adapter_loading`
-past --load-timeout-ms, `overloaded` past --max-load-waiters). The loop takes requests in
+queued on the loader (server.loader) as soon as the request is taken in, and the request
+waits in a bounded room (server.waiting) until the load ends (`overloaded` past
+--max-load-waiters; past --load-timeout-ms, `adapter_loading` with when to retry unless the
+load progresses, up to twice that). The loop takes requests in
 between batches and also between the stages of one (Engine.between_stages), so a load
 starts within a few milliseconds of its request's arrival, while the batch in flight runs
 on. Requests whose load has ended are older than anything queued: they are served next,
@@ -283,16 +284,17 @@ class Batcher:
         """When the oldest request is one waiting for the load in flight, give that load up to
         --max-wait-ms to end before a batch of younger requests starts (and makes it wait for
         that whole batch): the request that came first is served first."""
-        loading = self.store.loading_now() if self.store is not None else None
-        since = self.waiting.oldest(loading) if loading is not None and not (self._released or self._stop.is_set()) \
-            else None
-        if since is None:
+        if self.store is None or self._released or self._stop.is_set():
             return
+        waiting = [(since, a) for a in self.store.loads.in_flight() if (since := self.waiting.oldest(a)) is not None]
+        if not waiting:
+            return
+        since, loading = min(waiting)
         self.poll()
         if self.queue and self.queue[0].received < since:
             return
         deadline = time.perf_counter() + self.max_wait_s
-        while not self.waiting.woken.is_set() and self.store.loading_now() == loading \
+        while not self.waiting.woken.is_set() and loading in self.store.loads.in_flight() \
                 and time.perf_counter() < deadline:
             time.sleep(self.POLL_BUSY_S)
             self.poll()
@@ -355,12 +357,15 @@ class Batcher:
         return _Ready(pending, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
 
     def _expire_waiting(self) -> None:
-        for pending in self.waiting.expired(time.perf_counter()):
+        """Requests past --load-timeout-ms (server.waiting.WaitRoom.overdue): those whose load has
+        ended look their adapter up again; those not waiting on are answered adapter_loading."""
+        again, answer = self.waiting.overdue(time.perf_counter(), self.store.loads if self.store else None)
+        self._released.extend(again)
+        for pending, retry_ms, why in answer:
             req = pending.request
             self._reply_error(pending.query, ErrorReply(
-                "adapter_loading", f"adapter {req.adapter_id!r} did not load within "
-                                   f"{self.waiting.timeout_s * 1000:.0f} ms (--load-timeout-ms); retry",
-                req.session_id, req.step))
+                "adapter_loading", f"adapter {req.adapter_id!r} {why}; retry in {retry_ms} ms",
+                req.session_id, req.step, retry_after_ms=retry_ms))
             self.stats.record([], 1, 0)
             self._count(req.adapter_id, error=True)
 

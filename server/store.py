@@ -21,9 +21,11 @@
 - `base` is reserved: the base model with its own fusion and head, no adapter.
 - Files present at start-up are indexed, not loaded: their header and metadata are read
   and checked (server.index) and each is listed as version 1, not resident. Tensors load
-  on first request, on the loader thread (server.loader) when tail-serve asks through
-  `resolve_resident`, or on the calling thread through `resolve`. A file dropped in later
-  is validated whole at once (values too) and stays resident only if it replaces a
+  on first request, on the loader's threads (server.loader) when tail-serve asks through
+  `resolve_resident`, or on the calling thread through `resolve`. The watcher's loads run
+  there too, behind the loads requests wait for. A file's bytes are read outside the section
+  that parses and publishes one file at a time, so a slow read delays only its own load.
+  A file dropped in later is validated whole at once (values too) and stays resident only if it replaces a
   resident version, is pinned, or fits the budget without unloading another.
 """
 from __future__ import annotations
@@ -58,7 +60,7 @@ class AdapterStore:
         self.on_event = on_event
         self.max_file_bytes = max_file_bytes
         self._lock = threading.RLock()          # guards _entries, _broken, _previous, residency
-        self._load_lock = threading.Lock()      # one file load at a time (watcher vs lazy loads)
+        self._load_lock = threading.Lock()      # one file parsed and published at a time (reads are outside it)
         self._entries: dict[str, AdapterEntry] = {
             BASE_ID: AdapterEntry(BASE_ID, 1, base_fingerprint[:16], [], 0, loaded_at=time.time())}
         self._broken: dict[str, str] = {}       # id -> why its file (with no good version) was rejected
@@ -73,7 +75,8 @@ class AdapterStore:
                                      FolderWatcher.UNSIGNED_SETTLE_S if unsigned_settle_s is None else unsigned_settle_s)
         self.on_loaded: Callable[[str], None] = lambda adapter_id: None   # a load finished (or failed)
         self.prepare: Callable[[AdapterEntry], None] | None = None       # run on a loaded version before it serves
-        self._loader = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
+        # the loads, requests' first (what is queued and in flight, each load's timings: callers read store.loads)
+        self.loads = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
 
     # ---------------------------------------------------------------- the folder (server.watcher)
     def initial_scan(self) -> list[str]:
@@ -86,11 +89,11 @@ class AdapterStore:
 
     def start(self) -> None:
         self.watcher.start()
-        self._loader.start()
+        self.loads.start()
 
     def stop(self) -> None:
         self.watcher.stop()
-        self._loader.stop()
+        self.loads.stop()
 
     def index(self, adapter_id: str, path: Path, key: tuple) -> None:
         """List a file found at start-up as version 1, not resident, from its header alone
@@ -114,85 +117,106 @@ class AdapterStore:
         quiet: a failure raises without a rejection event; not unsigned_ok: a file without a
         content digest raises Unsigned. It stays resident if it replaces a resident version,
         is pinned, or fits the budget as it is (a new file does not unload one in use)."""
-        with self._load_lock:
-            start = time.perf_counter()
-            try:
-                now = folder_io.inspect(path, self.folder, self.max_file_bytes)   # what it is by now
-                if now.problem:
-                    raise folder_io.Unreadable(now.problem)
-                if self.indexer is not None:   # the header alone refuses junk before the whole file is read
-                    self.indexer(path, self.max_file_bytes, expect_key or now.key)
-                data, key = folder_io.read_regular(path, self.max_file_bytes, expect_key)
+        start = time.perf_counter()
+        try:
+            data, key = self._read(path, expect_key, header=True)   # (a slow read holds up no other load)
+            with self._load_lock:
                 loaded = self.loader(path, data)
                 if not (unsigned_ok or loaded.signed):
                     raise Unsigned(path.name)
-            except (FileNotFoundError, folder_io.Unreadable, AdapterRejected) as exc:
-                reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
-                if quiet:
-                    raise AdapterRejected(reason) from None
-                with self._lock:
-                    serving = self._entries.get(adapter_id)
-                    if serving is not None and serving.weights is None:
-                        # not in memory, and its file is gone: that version has nothing left to serve
-                        del self._entries[adapter_id]
-                raise self.reject(adapter_id, path, reason) from None
-            fingerprint = file_fingerprint(data)
-            if self.residency.in_use(adapter_id):
-                # a hot swap of a version in use: its first batches' work done here, not in them
-                self._prepare(AdapterEntry(adapter_id, self._last_version.get(adapter_id, 0) + 1, fingerprint, [],
-                                           len(data), path, loaded.weights, meta=loaded.meta))
-            load_ms = (time.perf_counter() - start) * 1000
+                entry, event, old = self._publish(adapter_id, path, data, key, loaded, start)
+        except (FileNotFoundError, folder_io.Unreadable, AdapterRejected) as exc:
+            reason = "file disappeared while loading" if isinstance(exc, FileNotFoundError) else str(exc)
+            if quiet:
+                raise AdapterRejected(reason) from None
             with self._lock:
-                old = self._entries.get(adapter_id)
-                self._broken.pop(adapter_id, None)
-                keep = self.residency.keeps(adapter_id, loaded.weight_bytes)
-                weights = loaded.weights if keep else None
-                if old is not None and old.fingerprint == fingerprint:
-                    entry = replace(old, weights=weights if weights is not None else old.weights, path=path, loaded_at=time.time(),
-                                    load_ms=load_ms, file_key=key)
-                    event = None  # same bytes, touched: same version
-                else:
-                    entry = AdapterEntry(adapter_id, self._next_version(adapter_id), fingerprint,
-                                         list(loaded.meta.get("kinds", [])), len(data), path, weights,
-                                         loaded.weight_bytes, loaded.meta, time.time(), load_ms,
-                                         old.requests if old else 0, time.monotonic(), key)
-                    event = "replaced" if old is not None else "loaded"
-                    if old is not None:
-                        self._previous[adapter_id] = old
-                self._entries[adapter_id] = entry
-                self.residency.loaded(adapter_id)   # tensors read from the file: counted like an on-demand load
-                self.residency.evict(adapter_id)
+                serving = self._entries.get(adapter_id)
+                if serving is not None and serving.weights is None:
+                    # not in memory, and its file is gone: that version has nothing left to serve
+                    del self._entries[adapter_id]
+            raise self.reject(adapter_id, path, reason) from None
         if event:
             self.on_event({"event": event, "adapter_id": adapter_id, "version": entry.version,
-                           "fingerprint": fingerprint, "kinds": entry.kinds, "load_ms": round(load_ms, 1),
+                           "fingerprint": entry.fingerprint, "kinds": entry.kinds, "load_ms": round(entry.load_ms, 1),
                            "previous_version": old.version if old else None, "resident": entry.resident})
         return entry
+
+    def publish_scanned(self, adapter_id: str, path: Path, **options) -> AdapterEntry:
+        """The watcher's load of a new or changed file (load_and_publish with `options`), run on
+        the loader behind every request load waiting (server.loader)."""
+        return self.loads.run_scan(adapter_id, lambda: self.load_and_publish(adapter_id, path, **options))
+
+    def _read(self, path: Path, expect_key: tuple | None, header: bool) -> tuple[bytes, tuple]:
+        """The file's bytes and stat key, read outside the one-load section; header: its header
+        checked first (a large junk file is refused unread)."""
+        now = folder_io.inspect(path, self.folder, self.max_file_bytes)   # what it is by now
+        if now.problem:
+            raise folder_io.Unreadable(now.problem)
+        if header and self.indexer is not None:
+            self.indexer(path, self.max_file_bytes, expect_key or now.key)
+        return folder_io.read_regular(path, self.max_file_bytes, expect_key)
+
+    def _publish(self, adapter_id: str, path: Path, data: bytes, key: tuple, loaded: LoadedFile,
+                 start: float) -> tuple[AdapterEntry, str | None, AdapterEntry | None]:
+        """A validated file becomes its id's next version (or touches it: same bytes); the one-load
+        section held. -> (entry, its event or None, the entry it replaced)."""
+        fingerprint = file_fingerprint(data)
+        if self.residency.in_use(adapter_id):
+            # a hot swap of a version in use: its first batches' work done here, not in them
+            self._prepare(AdapterEntry(adapter_id, self._last_version.get(adapter_id, 0) + 1, fingerprint, [],
+                                       len(data), path, loaded.weights, meta=loaded.meta))
+        load_ms = (time.perf_counter() - start) * 1000
+        with self._lock:
+            old = self._entries.get(adapter_id)
+            self._broken.pop(adapter_id, None)
+            keep = self.residency.keeps(adapter_id, loaded.weight_bytes)
+            weights = loaded.weights if keep else None
+            if old is not None and old.fingerprint == fingerprint:
+                entry = replace(old, weights=weights if weights is not None else old.weights, path=path,
+                                loaded_at=time.time(), load_ms=load_ms, file_key=key)
+                event = None  # same bytes, touched: same version
+            else:
+                entry = AdapterEntry(adapter_id, self._next_version(adapter_id), fingerprint,
+                                     list(loaded.meta.get("kinds", [])), len(data), path, weights,
+                                     loaded.weight_bytes, loaded.meta, time.time(), load_ms,
+                                     old.requests if old else 0, time.monotonic(), key)
+                event = "replaced" if old is not None else "loaded"
+                if old is not None:
+                    self._previous[adapter_id] = old
+            self._entries[adapter_id] = entry
+            self.residency.loaded(adapter_id)   # tensors read from the file: counted like an on-demand load
+            self.residency.evict(adapter_id)
+        return entry, event, old
 
     def load(self, adapter_id: str) -> AdapterEntry:
         """Make the current version of an indexed or unloaded adapter resident (the same
         version: its file must be the one it was indexed from). Raises UnknownAdapter,
         AdapterRejected (a bad file is rejected and its id stops serving)."""
+        with self._lock:
+            entry = self._entries.get(adapter_id)
+            broken = self._broken.get(adapter_id)
+        if entry is None:
+            if broken is not None:
+                raise AdapterRejected(f"adapter {adapter_id!r} has no valid file: {broken}")
+            raise UnknownAdapter(f"unknown adapter {adapter_id!r}")
+        if entry.resident:
+            return entry
+        start = time.perf_counter()
+        try:
+            data, _ = self._read(entry.path, entry.file_key, header=False)   # (a slow read holds up no other load)
+        except (folder_io.Changed, FileNotFoundError):
+            raise AdapterRejected(f"adapter {adapter_id!r}: its file changed while being read; "
+                                  f"it is served once the new file settles") from None
+        except folder_io.Unreadable as exc:
+            raise self._drop_version(adapter_id, entry.version, entry.path, str(exc)) from None
         with self._load_lock:
             with self._lock:
-                entry = self._entries.get(adapter_id)
-                broken = self._broken.get(adapter_id)
-            if entry is None:
-                if broken is not None:
-                    raise AdapterRejected(f"adapter {adapter_id!r} has no valid file: {broken}")
-                raise UnknownAdapter(f"unknown adapter {adapter_id!r}")
-            if entry.resident:
-                return entry
-            start = time.perf_counter()
+                current = self._entries.get(adapter_id)
+            if current is not None and current.version == entry.version and current.resident:
+                return current    # loaded meanwhile, by another thread
             try:
-                now = folder_io.inspect(entry.path, self.folder, self.max_file_bytes)   # what the name is by now
-                if now.problem:
-                    raise folder_io.Unreadable(now.problem)
-                data, _ = folder_io.read_regular(entry.path, self.max_file_bytes, entry.file_key)
                 loaded = self.loader(entry.path, data)
-            except (folder_io.Changed, FileNotFoundError):
-                raise AdapterRejected(f"adapter {adapter_id!r}: its file changed while being read; "
-                                      f"it is served once the new file settles") from None
-            except (folder_io.Unreadable, AdapterRejected) as exc:
+            except AdapterRejected as exc:
                 raise self._drop_version(adapter_id, entry.version, entry.path, str(exc)) from None
             fingerprint = file_fingerprint(data)
             self._prepare(replace(entry, weights=loaded.weights, meta=loaded.meta))
@@ -222,11 +246,11 @@ class AdapterStore:
                 self.on_event({"event": "prepare_failed", "adapter_id": entry.adapter_id,
                                "reason": one_line(f"{type(exc).__name__}: {exc}")})
 
-    def _background_load(self, adapter_id: str) -> None:
+    def _background_load(self, adapter_id: str) -> bool:
         try:
-            self.load(adapter_id)
+            return self.load(adapter_id).resident
         except (AdapterRejected, UnknownAdapter):
-            pass   # reported (rejected event); waiting requests learn it from resolve_resident
+            return False   # reported (rejected event); waiting requests learn it from resolve_resident
 
     def _drop_version(self, adapter_id: str, version: int, path: Path, reason: str) -> AdapterRejected:
         """The file of a version that was never validated whole turned out bad: the id
@@ -318,8 +342,8 @@ class AdapterStore:
         entry = self._lookup(adapter_id)
         if entry.resident:
             return self._used(adapter_id, entry)
-        if not self._loader.want(adapter_id):
-            raise LoadQueueFull(f"{self._loader.max_queue} adapters are queued for loading; retry later")
+        if not self.loads.want(adapter_id):
+            raise LoadQueueFull(f"{self.loads.max_queue} adapters are queued for loading; retry later")
         entry = self._lookup(adapter_id)   # loaded already (a loader not started loads on this thread)
         return self._used(adapter_id, entry) if entry.resident else None
 
@@ -329,15 +353,16 @@ class AdapterStore:
         broken, the load queue full): the request's validation answers those. Nothing counted."""
         with self._lock:
             entry = self._entries.get(adapter_id)
-        if entry is None or entry.resident or not self._loader.want(adapter_id):
+        if entry is None or entry.resident or not self.loads.want(adapter_id):
             return False
         with self._lock:   # (a loader not started loads on the calling thread, within want)
             entry = self._entries.get(adapter_id)
         return entry is not None and not entry.resident
 
     def loading_now(self) -> str | None:
-        """The adapter the loader thread is loading at this moment, if any."""
-        return self._loader.current()
+        """An adapter the loader is loading at this moment (the longest in flight), if any."""
+        return self.loads.current()
+
 
     def ids(self) -> list[str]:
         with self._lock:

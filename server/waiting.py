@@ -4,8 +4,11 @@ A request whose adapter is not resident is parked here while the loader thread l
 the batches of other adapters go on meanwhile. When a load ends (`wake(id)`, from the
 loader thread) the requests for that adapter go back to the serving loop, which looks
 the adapter up again: it serves them, or answers why not (a bad file, say). At most
-`max_waiting` requests wait at once (the next is answered `overloaded`), and none waits
-longer than `timeout_s` from its arrival (it is answered `adapter_loading`).
+`max_waiting` requests wait at once (the next is answered `overloaded`). Past `timeout_s`
+from its arrival a request comes out (`expired`) for the serving loop to look at its load:
+one whose load is in flight, or queued while the loads ahead move, is parked again, and
+none waits past `limit_s` (2 x timeout_s unless given); the rest are answered
+`adapter_loading` with when to retry (server.batcher).
 """
 from __future__ import annotations
 
@@ -14,9 +17,10 @@ from collections import OrderedDict
 
 
 class WaitRoom:
-    def __init__(self, max_waiting: int = 256, timeout_s: float = 2.0):
+    def __init__(self, max_waiting: int = 256, timeout_s: float = 2.0, limit_s: float | None = None):
         self.max_waiting = max_waiting
         self.timeout_s = timeout_s
+        self.limit_s = max(timeout_s, 2 * timeout_s if limit_s is None else limit_s)
         self._parked: OrderedDict[str, list] = OrderedDict()   # adapter id -> [(deadline, pending)]
         self._count = 0
         self._lock = threading.Lock()
@@ -69,6 +73,33 @@ class WaitRoom:
                 del self._parked[adapter_id]
         self._count -= len(out)
         return out
+
+    def overdue(self, now: float, loads) -> tuple[list, list]:
+        """The requests past their deadline, taken out and looked at. One whose load is in flight,
+        or queued while some load started or ended within timeout_s, is parked again (looked at
+        every timeout_s / 4, never past limit_s from its arrival). -> (those whose load is neither
+        queued nor in flight any more: to look their adapter up again, [(pending, retry_after_ms,
+        why), ...]: to answer adapter_loading). loads: server.loader.LoaderThread, or None."""
+        again, answer = [], []
+        for pending in self.expired(now):
+            adapter_id = pending.request.adapter_id
+            state = loads.progress(adapter_id, self.timeout_s) if loads is not None else None
+            limit = pending.received + self.limit_s
+            if now < limit and state in ("loading", "queued"):
+                pending.deadline = min(limit, now + self.timeout_s / 4)
+                if self.park(adapter_id, pending, pending.deadline):
+                    continue
+            elif now < limit and state is None:
+                again.append(pending)
+                continue
+            if state == "stalled":
+                retry_ms = round(self.timeout_s * 1000)
+                why = f"is queued behind loads that have not moved for {retry_ms} ms (--load-timeout-ms)"
+            else:
+                retry_ms = max(50, round(1000 * (loads.eta_s(adapter_id) if loads is not None else self.timeout_s)))
+                why = f"did not load within {self.limit_s * 1000:.0f} ms (twice --load-timeout-ms)"
+            answer.append((pending, retry_ms, why))
+        return again, answer
 
     def take_all(self) -> list:
         out = [p for rows in self._parked.values() for _, p in rows]

@@ -14,6 +14,8 @@
   A failure is reported only for a file that has settled (a copy in progress is not
   "broken"). A file that leaves the folder stops serving.
 - Files present at start-up are indexed, not loaded (`initial_scan`).
+- The loads a scan finds due run on the store's loader (server.loader), one at a time and
+  behind every load a request waits for: a scan never holds up a cold request.
 """
 from __future__ import annotations
 
@@ -130,10 +132,13 @@ class FolderWatcher:
         for adapter_id, seen, settled, unsigned_ok in due:
             # A renamed-in file is complete: it loads at once. A failure before the file
             # has settled may be a copy in progress, so it is only reported once settled.
+            # Each load runs on the loader, after the loads that requests wait for.
+            if self._stop.is_set():
+                return
             seen.tried = True
             try:
-                store.load_and_publish(adapter_id, seen.entry.path, quiet=not settled, expect_key=seen.entry.key,
-                                       unsigned_ok=unsigned_ok)
+                store.publish_scanned(adapter_id, seen.entry.path, quiet=not settled, expect_key=seen.entry.key,
+                                      unsigned_ok=unsigned_ok)
                 seen.handled = True
             except folder_io.Changed:
                 pass  # written to while read: a later scan sees the new stat
@@ -161,6 +166,8 @@ class FolderWatcher:
                 self.poll_once()
                 last_error = ""
             except Exception as exc:  # the watcher must outlive any one bad file system moment
+                if self._stop.is_set():
+                    return            # (a load the stopping loader did not run)
                 reason = one_line(f"{type(exc).__name__}: {exc}")
                 if reason != last_error:   # reported when it starts, not every scan
                     self.store.on_event({"event": "watcher_error", "reason": reason})

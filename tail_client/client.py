@@ -47,10 +47,11 @@ def listed_ids(page: dict) -> list[str]:
 class PolicyError(RuntimeError):
     """The server answered with an error, or nobody answered in time."""
 
-    def __init__(self, code: str, message: str):
+    def __init__(self, code: str, message: str, retry_after_s: float | None = None):
         super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+        self.retry_after_s = retry_after_s   # the server's word on when to ask again (adapter_loading)
 
 
 class PolicyClient:
@@ -130,7 +131,8 @@ class PolicyClient:
         except ProtocolError as exc:
             raise PolicyError("bad_reply", f"undecodable reply from replica {replica}: {exc}") from None
         if isinstance(msg, ErrorReply):
-            raise PolicyError(msg.code, msg.message)
+            raise PolicyError(msg.code, msg.message,
+                              None if msg.retry_after_ms is None else msg.retry_after_ms / 1000)
         return msg
 
     def act_raw(self, payload: bytes, replica: str, timeout_s: float | None = None) -> bytes:
@@ -166,9 +168,10 @@ class PolicyClient:
             offset = page.get("next_offset")
         return rows
 
-    def metrics(self, replica: str | None = None, timeout_s: float | None = None) -> dict:
-        """Per-adapter requests, errors, p50/p99, loads, evictions ("adapters", "totals")."""
-        return self._info("metrics", replica, timeout_s)
+    def metrics(self, replica: str | None = None, timeout_s: float | None = None, loads: int = 0) -> dict:
+        """Per-adapter requests, errors, p50/p99, loads, evictions ("adapters", "totals"), the
+        adapter loads' summary ("loads"); loads=N: also the last N loads' records ("load_records")."""
+        return self._info(f"metrics?loads={int(loads)}" if loads else "metrics", replica, timeout_s)
 
     def subscribe_events(self, callback) -> object:
         """callback(dict) for every adapter event; keep the returned subscriber alive."""
@@ -196,8 +199,9 @@ class PolicyClient:
 
 # ------------------------------------------------------------------ episodes
 
-# PolicyError codes worth retrying: nobody answered, or the replica is busy or draining.
-RETRYABLE_CODES = ("timeout", "no_replica", "overloaded", "shutting_down")
+# PolicyError codes worth retrying: nobody answered, the replica is busy or draining, or the
+# adapter's tensors are still loading (then after the reply's retry_after_ms).
+RETRYABLE_CODES = ("timeout", "no_replica", "overloaded", "shutting_down", "adapter_loading")
 DEFAULT_CONTEXT = 8  # steps of context tail-serve keeps per session until its health says (PolicyConfig.context)
 
 
@@ -242,7 +246,8 @@ class PolicySession:
     """One robot's episodes against tail-serve through `client`, one step at a time.
 
     - Retries: on silence, overload or a draining replica, each step is tried up to
-      `retry.attempts` times with doubling waits; then ServerGone.
+      `retry.attempts` times with doubling waits; then ServerGone. While its adapter is still
+      loading (adapter_loading), the wait is the reply's retry_after_ms instead.
     - Session replay: a server that came back (restarted, or the reply to a served step was
       lost) refuses the next step with bad_step; the session's window is then rebuilt on it
       by sending the kept frames again (as many as the server's context holds behind a step),
@@ -363,10 +368,12 @@ class PolicySession:
                 if e.code not in RETRYABLE_CODES:
                     raise ServerRejected(f"tail-serve refused step {request.step}: {e}") from None
                 if attempt + 1 < self.retry.attempts:
+                    pause = wait if e.retry_after_s is None else min(e.retry_after_s, self.retry.max_backoff_s)
                     self.log.warning("step %d: %s; retry %d/%d in %.2f s", request.step, e, attempt + 1,
-                                     self.retry.attempts - 1, wait)
-                    time.sleep(wait)
-                    wait = min(wait * 2, self.retry.max_backoff_s)
+                                     self.retry.attempts - 1, pause)
+                    time.sleep(pause)
+                    if e.retry_after_s is None:
+                        wait = min(wait * 2, self.retry.max_backoff_s)
         raise ServerGone(f"tail-serve stopped answering at step {request.step} after "
                          f"{self.retry.attempts} tries ({last})")
 

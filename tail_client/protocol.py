@@ -36,7 +36,8 @@ Message types:
             server_ms (receive -> reply), queue_ms, compute_ms, batch_size, replica_id
     arrays: action float32 (7,)
 - ``error``
-    fields: code (one of ERROR_CODES), message (one line), session_id, step (when known)
+    fields: code (one of ERROR_CODES), message (one line), session_id, step (when known),
+            retry_after_ms int >= 0 (adapter_loading only: when asking again should find it loaded)
 - ``info`` (replies of ``<ns>/adapters`` and ``<ns>/health``, and ``<ns>/events`` samples)
     fields: any JSON object; no arrays
 
@@ -81,7 +82,7 @@ ERROR_CODES = (
     "bad_step",         # out-of-order or repeated step for the session
     "non_finite_action",  # the policy produced NaN or inf for this observation (never sent as an action)
     "overloaded",       # queue full, or too many requests waiting for adapter loads
-    "adapter_loading",  # the adapter's tensors did not load within --load-timeout-ms; retry
+    "adapter_loading",  # its adapter's tensors are not loaded yet, the wait's bound passed; retry after retry_after_ms
     "shutting_down",    # server is draining
     "internal",         # a bug on the server side; message says what
 )
@@ -124,6 +125,7 @@ class ErrorReply:
     message: str
     session_id: str = ""
     step: int = -1
+    retry_after_ms: int | None = None  # adapter_loading: ask again after this long (absent: not said)
 
 
 @dataclass
@@ -379,8 +381,10 @@ def encode(msg: Message) -> bytes:
         if msg.code not in ERROR_CODES:
             raise ProtocolError(f"error code {msg.code!r} not one of {', '.join(ERROR_CODES)}")
         message = " ".join(str(msg.message).split())[:MAX_STRING_CHARS]  # one line
-        return _pack_json("error", {"code": msg.code, "message": message,
-                                    "session_id": msg.session_id, "step": msg.step})
+        fields = {"code": msg.code, "message": message, "session_id": msg.session_id, "step": msg.step}
+        if msg.retry_after_ms is not None:
+            fields["retry_after_ms"] = int(msg.retry_after_ms)
+        return _pack_json("error", fields)
     if isinstance(msg, Info):
         try:
             return _pack_json("info", msg.data)
@@ -456,8 +460,10 @@ def _build(msg_type: str, fields: dict, arrays: dict) -> Message:
         code = _str(fields, "code")
         if code not in ERROR_CODES:
             raise ProtocolError(f"error code {code!r} not one of {', '.join(ERROR_CODES)}")
+        retry = fields.get("retry_after_ms")
         return ErrorReply(code=code, message=_str(fields, "message", ""),
-                          session_id=_str(fields, "session_id", ""), step=_int(fields, "step", -1))
+                          session_id=_str(fields, "session_id", ""), step=_int(fields, "step", -1),
+                          retry_after_ms=None if retry is None else _int(fields, "retry_after_ms", minimum=0))
     if msg_type == "info":
         _need_arrays(msg_type, arrays, set())
         return Info(data=fields)

@@ -98,3 +98,16 @@ def test_retries_run_out_into_server_gone_and_other_errors_are_rejections(monkey
 
 def _no_replica(count, timeout_s):
     raise tc.PolicyError("timeout", "0 of 1 tail-serve replicas alive")
+
+
+def test_a_step_whose_adapter_is_still_loading_is_asked_again_after_the_servers_retry_after(monkeypatch):
+    server = FakeServer({"spatial": 1})
+    slept: list[float] = []
+    session = _session(server, monkeypatch)
+    monkeypatch.setattr(tc.time, "sleep", slept.append)
+    loading = tc.PolicyError("adapter_loading", "adapter 'spatial' did not load within 4000 ms", retry_after_s=0.12)
+    failures = [loading, tc.PolicyError("timeout", "no reply")]
+    act = server.act
+    server.act = lambda request: (_ for _ in ()).throw(failures.pop(0)) if failures else act(request)
+    assert _step(session, 0).retries == 2
+    assert slept == [0.12, 0.25]              # the server's word first, then the usual backoff

@@ -4,7 +4,8 @@ loopback, real safetensors files, a tiny LRU budget.
 Start-up indexes the files without loading them; cold first requests load on the loader
 thread while another adapter's client keeps stepping; a bad file dropped among them is
 rejected when dropped, before anyone asks for it. In process: requests waiting for loads
-are bounded (overloaded) and time out (adapter_loading); a cold request arriving mid-batch
+are bounded (overloaded) and in time (adapter_loading, at twice --load-timeout-ms while the
+load is in flight); a cold request arriving mid-batch
 has its load started then, and is served next, alone and before younger requests.
 """
 from __future__ import annotations
@@ -182,23 +183,30 @@ def _in_process(tmp_path, files: int, resident: str, **batcher_args) -> tuple[Ad
 
 
 def test_waiting_for_loads_is_bounded_in_number_and_time(tmp_path):
-    """The loader held up: the first request waits and times out (adapter_loading), the one
+    """The loader held up: the first request waits on past --load-timeout-ms while its load is
+    in flight, and is answered adapter_loading, with when to retry, at twice that; the one
     past the room's bound is refused at once (overloaded); a resident adapter is served."""
-    store, batcher = _in_process(tmp_path, 3, "ad2", waiting=WaitRoom(max_waiting=1, timeout_s=0.2))
+    store, batcher = _in_process(tmp_path, 3, "ad2", waiting=WaitRoom(max_waiting=1, timeout_s=1.0))
     rng = np.random.default_rng(0)
     queries = [FakeQuery(encode(request(a, f"s{a}", 0, rng))) for a in ("ad0", "ad1", "ad2")]
     with store._load_lock:                   # a load that takes long (a slow disk, say)
+        start = time.perf_counter()
         for q in queries:
             batcher.submit(q)
         # ad0 waits from its intake on (its load queued then); ad1 finds the room full
         assert len(batcher.waiting) == 1 and [p.request.adapter_id for p in batcher.queue] == ["ad1", "ad2"]
         batcher._process([batcher.queue.popleft() for _ in range(2)])
-        time.sleep(0.25)
+        time.sleep(max(0.0, start + 1.3 - time.perf_counter()))
+        assert store.loading_now() == "ad0"
+        batcher._expire_waiting()
+        assert queries[0].data is None and len(batcher.waiting) == 1     # in flight: it waits on
+        time.sleep(max(0.0, start + 2.1 - time.perf_counter()))
         batcher._expire_waiting()
     store.stop()
     replies = [decode(q.data, (ActReply, ErrorReply)) for q in queries]
     assert [getattr(r, "code", "ok") for r in replies] == ["adapter_loading", "overloaded", "ok"]
-    assert "ad0" in replies[0].message and "--max-load-waiters" in replies[1].message
+    assert "ad0" in replies[0].message and "2000 ms" in replies[0].message and replies[0].retry_after_ms >= 50
+    assert "--max-load-waiters" in replies[1].message
 
 
 class _Channel:
@@ -230,7 +238,7 @@ def test_a_cold_request_arriving_mid_batch_starts_its_load_then_and_is_served_ne
             channel.queries.append(cold)           # arrives once the batch has started
             batcher._process(batcher._collect(wait_s=0.0))
             assert stages and warm[0].data is not None and cold.data is None
-            assert len(batcher.waiting) == 1 and store._loader.queued() == 1   # parked, its load queued
+            assert len(batcher.waiting) == 1 and store.loads.queued() == 1   # parked, its load queued
         batcher.submit(warm[1])                    # a resident adapter's next step, queued first
         assert batcher.waiting.woken.wait(10)
         first = batcher._collect(wait_s=0.0)
