@@ -26,6 +26,10 @@ that task sends). In order:
   smaller). Everything else stays inside the figure: the engine's stacked pool (bounded
   by --max-adapter-mb too), merged q/k/v forms, session frames (the server's
   --max-session-mb, 64 here), the index of every file.
+- loads: per phase (`load_phases`: cold, zipf, rss, by when each load was asked for), the
+  server's own record of every adapter load (`tail/metrics?loads=N`): how many, the queue
+  wait (asked for to started) and the load (started to ended), p50/p99/max in ms;
+  `load_slowest`, the 5 loads asked for longest before they ended.
 
     tail-bench serve --scale --preset small --json
 """
@@ -45,6 +49,7 @@ from toolbox.hardware import cpu_model
 from toolbox.percentile import percentile
 from bench.testkit import ServerProcess, make_adapter_files, make_base, observation
 from bench.server_run import rss_mb, wait_serving
+from server.loader import REQUEST, summarize
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
@@ -238,6 +243,24 @@ def rss_phase(clients: Clients, ids: list[str], sessions: int, pid: int) -> dict
             "rss_read_after_s": RSS_SETTLE_S}
 
 
+def load_figures(records: list[dict], marks: list[tuple[str, float]]) -> dict:
+    """The server's load records (asked, started, ended: ms of time.monotonic()) summarised per
+    phase (`marks`: (phase, when it started), the last one its end), and the slowest five."""
+    phases = {}
+    for (name, since), (_, until) in zip(marks, marks[1:]):
+        rows = [r for r in records if since * 1000 <= r["asked_ms"] < until * 1000]
+        phases[name] = summarize(rows, REQUEST)
+    requests = [r for r in records if r["lane"] == REQUEST]
+    slowest = sorted(requests, key=lambda r: r["ended_ms"] - r["asked_ms"])[-5:][::-1]
+    every = summarize(requests, REQUEST)
+    say(f"adapter loads: {every['loads']}, queue wait p50 {every['queue_wait_p50_ms']} / max "
+        f"{every['queue_wait_max_ms']} ms, load p50 {every['load_p50_ms']} / max {every['load_max_ms']} ms")
+    return {"load_phases": phases, "load_queue_wait_max_ms": every["queue_wait_max_ms"],
+            "load_max_ms": every["load_max_ms"], "load_records_kept": len(records),
+            "load_slowest": [{"id": r["id"], "queue_wait_ms": round(r["started_ms"] - r["asked_ms"], 1),
+                              "load_ms": round(r["ended_ms"] - r["started_ms"], 1)} for r in slowest]}
+
+
 def run(args: argparse.Namespace, root: Path) -> dict:
     """Every figure, with its files under `root` (bench.serve.in_work_dir)."""
     folder = root / "adapters"
@@ -267,13 +290,18 @@ def run(args: argparse.Namespace, root: Path) -> dict:
         result["listed"] = sum(1 for r in rows if r["id"] != "base")
         say(f"healthy {healthy_s:.2f} s after start, {result['listed']} adapters listed")
         clients = Clients(client, client.health()["image_size"])
+        marks = [("cold", time.monotonic())]         # the server's load records use the same clock
         result.update(cold_phase(clients, ids[100:], ids[:4]))
         result["pool_builds_after_cold"] = client.health().get("pool_builds")
         zipf_ids = ids[200:200 + args.zipf_adapters]
+        marks.append(("zipf", time.monotonic()))
         result.update(zipf_phase(clients, zipf_ids, args.runs, args.seconds))
         say(f"zipf over single: {result['zipf_over_single']} ({result['zipf_loads']} loads, "
             f"{result['zipf_evictions']} evictions)")
+        marks.append(("rss", time.monotonic()))
         result.update(rss_phase(clients, ids, args.sessions, proc.proc.pid))
+        marks.append(("end", time.monotonic()))
+        result.update(load_figures(client.metrics(loads=4096).get("load_records", []), marks))
         widest = max(r.get("weight_bytes") or 0 for r in client.all_adapters())
         budget_mb = min(args.max_adapters * widest / 2**20, args.scale_adapter_mb)
         result["adapter_budget_mb"] = round(budget_mb, 1)
