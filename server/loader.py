@@ -150,7 +150,9 @@ class LoaderThread:
 
     def records(self, last: int | None = None) -> list[dict]:
         """The kept loads, oldest first (the last `last` of them): {"id", "lane", "asked_ms",
-        "started_ms", "ended_ms", "loaded"}, times from time.monotonic()."""
+        "started_ms" (a loader thread took it: its file read begins; from there to "ended_ms" is
+        the read, any wait for the one-load section, the parse and the preparation), "ended_ms",
+        "loaded"}, times from time.monotonic()."""
         with self._cond:
             rows = list(self._records)
         rows = rows if last is None else rows[max(0, len(rows) - last):]
