@@ -307,8 +307,10 @@ def _missing_report(job: EpisodeJob, suite: str, status: str, reason: str) -> Ep
 
 def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple[list[EpisodeReport], bool]:
     """Run every job; returns (reports in job order, interrupted)."""
-    # a shell starts background jobs with SIGINT ignored; Ctrl-C must still finish the files
+    # a shell starts background jobs with SIGINT ignored; Ctrl-C must still finish the files, and so must a
+    # SIGTERM (kill, a job scheduler): without this the workers would run on, unwatched, to their episode's end
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    previous_term = signal.signal(signal.SIGTERM, signal.default_int_handler)
     pool = WorkerPool()
     cmd = [sys.executable, "-m", "sim_client.cli", "_worker", "--config", run_config_json(config)]
     workers = [pool.start(cmd, prefix=RESULT_PREFIX) for _ in range(min(n_workers, len(jobs)))]
@@ -382,6 +384,7 @@ def run_pool(config: RunConfig, jobs: list[EpisodeJob], n_workers: int) -> tuple
             if w.alive:
                 w.proc.kill()
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, previous_term)
     bar.close()
     reason = ("interrupted before it started" if interrupted
               else f"no worker left to run it ({last_fatal or 'workers exited'})")

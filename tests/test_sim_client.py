@@ -206,8 +206,10 @@ def test_twenty_step_episode_through_tail_serve_writes_mcap(served, cli_server, 
 
 
 @pytest.mark.slow
-def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
-    """`tail-sim run` with the in-process back end (no server), interrupted mid-episode."""
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path, signum):
+    """`tail-sim run` with the in-process back end (no server), interrupted mid-episode by Ctrl-C or a
+    SIGTERM: either way its worker stops after the step and leaves no process behind."""
     from sim_client.recording.mcap_inspect import inspect_mcap
 
     args = TAIL_SIM + ["run", "--suite", "spatial", "--tasks", "0", "--episodes", "2", "--episode-steps", "200",
@@ -216,7 +218,7 @@ def test_ctrl_c_finishes_the_episode_file_local_back_end(served, tmp_path):
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_steps(tmp_path / "spatial_t0_init40_ep0.mcap", 3)
-        os.kill(proc.pid, signal.SIGINT)  # the parent forwards it to its worker
+        os.kill(proc.pid, signum)  # the parent forwards a SIGINT to its worker
         out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
