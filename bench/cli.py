@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "overfit": "one task's adapter, closed loop from its own demonstrations' init states",
     "step-graph": "one session's steps in process, eager against its step graph, per adapter kind",
     "gpu": "the CUDA figures in one JSON (scripts/gpu-check.sh); refuses without CUDA",
+    "cpu-profile": "where a reply's server CPU goes, at a fixed number of open-loop robots",
 }
 
 

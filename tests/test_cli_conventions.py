@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _parsers() -> dict[str, argparse.ArgumentParser]:
-    from bench import fuzz, gpu, overfit, params, render, serve, step_graph, train
+    from bench import cpu_profile, fuzz, gpu, overfit, params, render, serve, step_graph, train
     from server import cli as serve_cli, router
     from sim_client import cli as sim_cli
     from sim_client.demos import cli as demos_cli
@@ -29,7 +29,7 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
             "tail-bench overfit": overfit.build_parser(),
             "tail-bench render": render.build_parser(), "tail-bench serve": serve.build_parser(),
             "tail-bench train": train.build_parser(), "tail-bench gpu": gpu.build_parser(),
-            "tail-bench step-graph": step_graph.build_parser()}
+            "tail-bench step-graph": step_graph.build_parser(), "tail-bench cpu-profile": cpu_profile.build_parser()}
 
 
 def _commands(name: str, p: argparse.ArgumentParser):
@@ -79,7 +79,7 @@ def test_result_printing_commands_have_json():
     want = {"tail quickstart", "tail-sim inspect", "tail-sim run", "tail-sim recover", "tail-sim video",
             "tail-demos generate", "tail-demos inspect",
             "tail-bench fuzz", "tail-bench overfit", "tail-bench params", "tail-bench render", "tail-bench serve", "tail-bench train",
-            "tail-bench step-graph"}
+            "tail-bench step-graph", "tail-bench cpu-profile"}
     want |= {cmd for cmd, _ in ALL if cmd.startswith("tail-train ")}
     have = {cmd for cmd, p in ALL if any("--json" in a.option_strings for a in _options(p))}
     assert want <= have, sorted(want - have)
