@@ -130,26 +130,41 @@ def test_robot_count_search_finds_the_boundary_within_its_resolution():
     assert robot_counts(8, 10**6, lambda n: True, 3) == (32, False)         # bounded in levels
 
 
+def held_by_the_rule(result: dict, row: dict) -> bool:
+    """A level's `held` recomputed from its own fields and the result's rule."""
+    bound = float(result["rule"]["p99_ms"].split()[-1])
+    share = float(result["rule"]["on_time"].split()[-1])
+    return row["failed"] == 0 and row["replies"] > 0 and row["p99_ms"] <= bound and row["on_time"] >= share
+
+
 def test_a_short_real_capacity_run(capsys, tmp_path):
     from bench.serve import main
 
-    rc = main(["--capacity", "--preset", "small", "--json", "--robots", "3", "--rate", "10", "--adapters", "5",
+    rc = main(["--capacity", "--preset", "small", "--json", "--robots", "2,3", "--rate", "10", "--adapters", "5",
                "--level-seconds", "3", "--warmup-seconds", "1", "--threads", "1", "--work-dir", str(tmp_path),
                "--plot", str(tmp_path / "capacity.png")])
     assert rc == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("robots_at_rate", "levels", "rule", "rate_hz", "adapters", "capped_at_max_robots", "cpu_count"):
         assert key in result, key
-    level = result["levels"]["3"]
-    for key in ("asked_per_s", "achieved_per_s", "p50_ms", "p99_ms", "max_ms", "late", "failed", "on_time",
-                "server_cpu_ms_per_reply", "generator_cpu_ms_per_request", "send_lag_p99_ms", "held"):
-        assert key in level, key
-    assert level["failed"] == 0 and level["replies"] == level["steps"] > 0
-    assert level["asked_per_s"] == pytest.approx(30, rel=0.1)
-    assert level["achieved_per_s"] == pytest.approx(level["asked_per_s"], rel=0.15)
-    assert 0 < level["p50_ms"] <= level["p99_ms"] <= level["max_ms"]
-    assert level["server_cpu_ms_per_reply"] > 0 and math.isfinite(level["generator_cpu_ms_per_request"])
-    assert result["robots_at_rate"] in (0, 3) and (result["robots_at_rate"] == 3) == level["held"]
+    assert sorted(result["levels"]) == ["2", "3"]
+    for n, level in result["levels"].items():
+        for key in ("asked_per_s", "achieved_per_s", "p50_ms", "p99_ms", "max_ms", "late", "failed", "on_time",
+                    "server_cpu_ms_per_reply", "generator_cpu_ms_per_request", "send_lag_p99_ms", "held"):
+            assert key in level, key
+        assert level["failed"] == 0 and level["replies"] == level["steps"] > 0
+        assert level["asked_per_s"] == pytest.approx(10 * int(n), rel=0.1)
+        assert level["achieved_per_s"] == pytest.approx(level["asked_per_s"], rel=0.15)
+        assert 0 < level["p50_ms"] <= level["p99_ms"] <= level["max_ms"]
+        assert level["server_cpu_ms_per_reply"] > 0 and math.isfinite(level["generator_cpu_ms_per_request"])
+        assert level["held"] == held_by_the_rule(result, level)
+    # robots_at_rate: the largest count whose row held (0 when none did), and its per-reply costs
+    best = max([int(n) for n, level in result["levels"].items() if level["held"]], default=0)
+    assert result["robots_at_rate"] == best
+    if best:
+        at = result["levels"][str(best)]
+        assert result["server_cpu_ms_per_reply"] == at["server_cpu_ms_per_reply"]
+        assert result["robots_per_server_core"] == pytest.approx(1000 / (at["server_cpu_ms_per_reply"] * 10), abs=0.1)
     assert (tmp_path / "capacity.png").stat().st_size > 0
 
 
