@@ -399,3 +399,13 @@ def test_adapt_keeps_each_snapshot_out_of_the_served_folder(demos, base, tmp_pat
     first, meta = load_adapter(tmp_path / "snapshots" / kept[0])
     assert meta["adapter_id"] == "spatial" and meta["metrics"]["epoch"] == 1
     assert load_adapter(out)[1]["metrics"]["epochs_done"] == 3
+
+
+def test_the_adapt_log_names_the_training_settings_a_base_carries():
+    import dataclasses
+
+    from policy.config import PolicyConfig
+
+    assert commands.training_settings(PolicyConfig()) == ""
+    note = commands.training_settings(dataclasses.replace(PolicyConfig(), state_dropout=0.5, future_steps=16))
+    assert note == "; trains with the base's state_dropout=0.5, future_steps=16"

@@ -13,7 +13,7 @@ from policy.checkpoint import FORMAT as BASE_FORMAT, FORMAT_VERSION as BASE_FORM
 from policy.checkpoint import CheckpointError, load_base, save_base
 from toolbox.command_line import tool_logger
 from toolbox.safetensors_io import read_tail_file
-from policy.config import preset
+from policy.config import PolicyConfig, preset
 from policy.model import TAILPolicy
 from trainer import artefacts as art
 from trainer.data import DataConfig, SegmentDataset, load_suite, training_data
@@ -39,6 +39,14 @@ def build_model(preset_name: str, overrides: dict, seed: int) -> TAILPolicy:
 # what a base's weights do not fix: training-time settings, and the FutureHead (trained only)
 RETRAINABLE = ("state_noise", "state_dropout", "aux_l1", "dropout", "future_steps", "future_weight",
                "waypoint_weight")
+
+
+def training_settings(cfg) -> str:
+    """The base's training-only fields away from their defaults, which every stage on it trains with
+    (they live in the base file), as a note for the log; '' when all are at their defaults."""
+    defaults = PolicyConfig()
+    changed = [f"{k}={getattr(cfg, k)}" for k in RETRAINABLE if getattr(cfg, k) != getattr(defaults, k)]
+    return f"; trains with the base's {', '.join(changed)}" if changed else ""
 
 
 def with_overrides(model: TAILPolicy, overrides: dict) -> TAILPolicy:
@@ -252,7 +260,8 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
     if vision is not None and vision.steps:
         training["vision_stage"] = adapter_vision_stage(info, model, stage.learner, data, suite, data_cfg, vision)
     log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} training {cfg.path}, "
-              f"{sum(p.numel() for p in stage.learner.params) / 1e6:.3f}M trainable parameters -> {target}")
+              f"{sum(p.numel() for p in stage.learner.params) / 1e6:.3f}M trainable parameters -> {target}"
+              + training_settings(model.cfg))
     history = metrics.history
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
