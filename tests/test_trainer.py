@@ -407,5 +407,6 @@ def test_the_adapt_log_names_the_training_settings_a_base_carries():
     from policy.config import PolicyConfig
 
     assert commands.training_settings(PolicyConfig()) == ""
-    note = commands.training_settings(dataclasses.replace(PolicyConfig(), state_dropout=0.5, future_steps=16))
+    note = commands.training_settings(dataclasses.replace(PolicyConfig(), state_fk=True, state_dropout=0.5,
+                                                          future_steps=16))
     assert note == "; trains with the base's state_dropout=0.5, future_steps=16"
