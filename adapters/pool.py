@@ -1,6 +1,6 @@
 """AdapterPool: many adapter versions stacked once, and a batch's per-row view of them.
 
-What tail-serve's mixed batches read their adapter weights from (server/engine.py): the
+What tail-serve's mixed batches read their adapter weights from (server/engine/engine.py): the
 pool is built when a version it lacks arrives, and each batch takes its rows by slot index,
 the way multi-LoRA servers (S-LoRA, Punica) gather from a resident pool instead of stacking
 each batch's adapters anew. The per-row view is an `AdapterWeights`, so the model code is

@@ -3,7 +3,7 @@
 The robots are tail-bench serve --capacity's (bench/capacity.py: the same schedule, payloads
 and asynchronous load generator, the same adapter files of mixed kinds with Zipf
 popularity). tail-serve runs under a sampling launcher (`python -m bench.cpu_profile _serve
-... -- <tail-serve arguments>`) that runs server.cli unchanged and adds one thread: every
+... -- <tail-serve arguments>`) that runs server.process.cli unchanged and adds one thread: every
 --interval-ms it reads the main thread's CPU clock (the batcher loop: intake, decode,
 validation, batch formation, the forward, encode and replies all run there) and that
 thread's Python stack, and books the CPU used since the last sample to that stack. The
@@ -39,47 +39,47 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # (file, function or "*", category); the innermost frame that one names decides the sample
 RULES = [
-    ("server/batcher.py", "_next", "intake: polling the channels"),
-    ("server/batcher.py", "poll", "intake: polling the channels"),
-    ("server/batcher.py", "_take_in", "intake: polling the channels"),
-    ("server/batcher.py", "_await_load", "intake: polling the channels"),
-    ("server/batcher.py", "submit", "intake: per request (payload bytes, arrivals, prefetch)"),
-    ("server/arrivals.py", "*", "batch formation"),
-    ("server/batcher.py", "_collect", "batch formation"),
-    ("server/batcher.py", "_process", "batch formation"),
-    ("server/batcher.py", "serve", "batch formation"),
-    ("server/batcher.py", "_expire_waiting", "batch formation"),
-    ("server/waiting.py", "*", "batch formation"),
-    ("server/batcher.py", "_validate", "validation (session check, history, adapter lookup)"),
-    ("server/sessions.py", "check", "validation (session check, history, adapter lookup)"),
-    ("server/sessions.py", "history", "validation (session check, history, adapter lookup)"),
-    ("server/store.py", "*", "validation (session check, history, adapter lookup)"),
-    ("server/residency.py", "*", "validation (session check, history, adapter lookup)"),
-    ("server/batcher.py", "_encode_reply", "encode reply"),
-    ("server/batcher.py", "_reply", "send reply (Zenoh)"),
-    ("server/batcher.py", "_reply_error", "send reply (Zenoh)"),
-    ("server/batcher.py", "_compute", "after the forward (session commit, metrics, stats)"),
-    ("server/batcher.py", "_count", "after the forward (session commit, metrics, stats)"),
-    ("server/sessions.py", "commit", "after the forward (session commit, metrics, stats)"),
-    ("server/metrics.py", "*", "after the forward (session commit, metrics, stats)"),
-    ("server/patch_embedding.py", "*", "forward: patch embedding (uint8 frames in)"),
-    ("server/step_graph.py", "*", "forward: step graph"),
-    ("server/engine.py", "_by_graph", "forward: step graph"),
-    ("server/engine.py", "task_embeddings", "forward: task embedding (cached)"),
-    ("server/engine.py", "_step_tokens", "forward: model (vision, fusion, decoder, head)"),
-    ("server/engine.py", "_actions", "forward: model (vision, fusion, decoder, head)"),
-    ("server/engine.py", "steady_step", "forward: model (vision, fusion, decoder, head)"),
+    ("server/scheduling/batcher.py", "_next", "intake: polling the channels"),
+    ("server/scheduling/batcher.py", "poll", "intake: polling the channels"),
+    ("server/scheduling/batcher.py", "_take_in", "intake: polling the channels"),
+    ("server/scheduling/batcher.py", "_await_load", "intake: polling the channels"),
+    ("server/scheduling/batcher.py", "submit", "intake: per request (payload bytes, arrivals, prefetch)"),
+    ("server/scheduling/arrivals.py", "*", "batch formation"),
+    ("server/scheduling/batcher.py", "_collect", "batch formation"),
+    ("server/scheduling/batcher.py", "_process", "batch formation"),
+    ("server/scheduling/batcher.py", "serve", "batch formation"),
+    ("server/scheduling/batcher.py", "_expire_waiting", "batch formation"),
+    ("server/scheduling/waiting.py", "*", "batch formation"),
+    ("server/scheduling/batcher.py", "_validate", "validation (session check, history, adapter lookup)"),
+    ("server/wire/sessions.py", "check", "validation (session check, history, adapter lookup)"),
+    ("server/wire/sessions.py", "history", "validation (session check, history, adapter lookup)"),
+    ("server/store/store.py", "*", "validation (session check, history, adapter lookup)"),
+    ("server/store/residency.py", "*", "validation (session check, history, adapter lookup)"),
+    ("server/scheduling/batcher.py", "_encode_reply", "encode reply"),
+    ("server/scheduling/batcher.py", "_reply", "send reply (Zenoh)"),
+    ("server/scheduling/batcher.py", "_reply_error", "send reply (Zenoh)"),
+    ("server/scheduling/batcher.py", "_compute", "after the forward (session commit, metrics, stats)"),
+    ("server/scheduling/batcher.py", "_count", "after the forward (session commit, metrics, stats)"),
+    ("server/wire/sessions.py", "commit", "after the forward (session commit, metrics, stats)"),
+    ("server/wire/metrics.py", "*", "after the forward (session commit, metrics, stats)"),
+    ("server/engine/patch_embedding.py", "*", "forward: patch embedding (uint8 frames in)"),
+    ("server/engine/step_graph.py", "*", "forward: step graph"),
+    ("server/engine/engine.py", "_by_graph", "forward: step graph"),
+    ("server/engine/engine.py", "task_embeddings", "forward: task embedding (cached)"),
+    ("server/engine/engine.py", "_step_tokens", "forward: model (vision, fusion, decoder, head)"),
+    ("server/engine/engine.py", "_actions", "forward: model (vision, fusion, decoder, head)"),
+    ("server/engine/engine.py", "steady_step", "forward: model (vision, fusion, decoder, head)"),
     ("policy/", "*", "forward: model (vision, fusion, decoder, head)"),
     ("adapters/", "*", "forward: model (vision, fusion, decoder, head)"),
-    ("server/adapter_forms.py", "*", "forward: adapter weights per batch (pool, row views)"),
-    ("server/pool_build.py", "*", "forward: adapter weights per batch (pool, row views)"),
-    ("server/engine.py", "*", "forward: engine glue (rows, windows, tensors)"),
-    ("server/isolation.py", "*", "forward: engine glue (rows, windows, tensors)"),
-    ("server/app.py", "*", "housekeeping (health, metrics replies, summary)"),
-    ("server/sessions.py", "*", "housekeeping (health, metrics replies, summary)"),
+    ("server/engine/adapter_forms.py", "*", "forward: adapter weights per batch (pool, row views)"),
+    ("server/engine/pool_build.py", "*", "forward: adapter weights per batch (pool, row views)"),
+    ("server/engine/engine.py", "*", "forward: engine glue (rows, windows, tensors)"),
+    ("server/scheduling/isolation.py", "*", "forward: engine glue (rows, windows, tensors)"),
+    ("server/process/app.py", "*", "housekeeping (health, metrics replies, summary)"),
+    ("server/wire/sessions.py", "*", "housekeeping (health, metrics replies, summary)"),
 ]
 # a frame that names its whole subtree, whatever the frames inside it are
-WHOLE = [("server/engine.py", "<lambda>", "forward: patch embedding (uint8 frames in)")]   # Engine._patch_embed
+WHOLE = [("server/engine/engine.py", "<lambda>", "forward: patch embedding (uint8 frames in)")]   # Engine._patch_embed
 COPIES = "copies (request arrays, frames stacked into batch tensors)"
 COPY_MARKS = (".copy(", "np.stack(", "torch.from_numpy(")
 
@@ -140,14 +140,14 @@ class Sampler(threading.Thread):
 
 
 def serve_sampled(argv: list[str]) -> int:
-    """`_serve --stacks PATH --interval-ms MS -- <tail-serve arguments>`: server.cli.main with a Sampler."""
+    """`_serve --stacks PATH --interval-ms MS -- <tail-serve arguments>`: server.process.cli.main with a Sampler."""
     cut = argv.index("--")
     opts = dict(zip(argv[:cut:2], argv[1:cut:2]))
     sampler = Sampler(threading.main_thread().ident, float(opts["--interval-ms"]) / 1000, Path(opts["--stacks"]))
     sampler.start()
     signal.signal(signal.SIGUSR1, lambda *_: sampler.on.set())
     signal.signal(signal.SIGUSR2, lambda *_: (sampler.done.set(), sampler.on.set()))
-    from server.cli import main as serve_main
+    from server.process.cli import main as serve_main
 
     return serve_main(argv[cut + 1:])
 
@@ -246,7 +246,7 @@ def run(args, root: Path) -> dict:
         extra += ["--threads", str(args.threads)]
     proc = ServerProcess(root / "base.safetensors", folder, port, root / "server.log", extra=extra,
                          namespace="benchprofile")
-    at = proc.args.index("server.cli")
+    at = proc.args.index("server.process.cli")
     proc.args[at - 1:at + 1] = ["-m", "bench.cpu_profile", "_serve", "--stacks", str(stacks_path),
                                 "--interval-ms", str(args.interval_ms), "--"]
     proc.start()

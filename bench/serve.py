@@ -5,7 +5,7 @@ loopback: a batched server and a `--naive` one, both on the same base and the sa
 adapters. The naive server is the same program with the same model code, session token
 cache and instruction cache, minus cross-request batching and resident per-adapter
 weights: one request at a time, and before each one the request's adapter tensors are
-copied into the single adapter slot the model reads (server/naive.py, NaiveEngine).
+copied into the single adapter slot the model reads (server/engine/naive.py, NaiveEngine).
 Clients are threads in this process stepping their own episodes (the server keeps each
 session's last 8 step tokens, so a step encodes one new frame). Latency (1 client) and
 throughput figures are medians over --runs runs (of --latency-requests steps, or of
@@ -225,7 +225,7 @@ def latency(bench: Bench, requests: int, runs: int, samples: list[float] | None 
     med = {k: round(statistics.median(r[k] for r in per_run), 2) for k in per_run[0]}
     out = {"p50_ms": med["p50"], "p99_ms": med["p99"], "server_p50_ms": med["server"],
            "compute_p50_ms": med["compute"], "p50_runs_ms": [round(r["p50"], 2) for r in per_run]}
-    # of the measured steps, how many the adapter's step graph served (server/step_graph.py)
+    # of the measured steps, how many the adapter's step graph served (server/engine/step_graph.py)
     out["graph_steps"] = bench.client.health().get("graph_steps", 0) - graph_steps_before
     out["latency_steps"] = requests * runs
     say(f"1 client: p50 {out['p50_ms']} ms (runs: {out['p50_runs_ms']}), p99 {out['p99_ms']} ms "

@@ -2,7 +2,7 @@
 
 `tail-bench serve` loads the base and adapter files it served into its own process and
 times the batched engine on batches of 16 sessions over the 8 adapters against the naive
-engine on the same requests one at a time (server/engine.py's Engine, server/naive.py's
+engine on the same requests one at a time (server/engine/engine.py's Engine, server/engine/naive.py's
 NaiveEngine), with the servers' torch threads (one, for a small base). Every session is past its first `context`
 steps, so each step encodes one new frame, as when served. What it leaves out is what a
 served request adds on top (message coding, Zenoh, the session and reply bookkeeping, the
@@ -26,11 +26,11 @@ def engine_ceiling(base: Path, folder: Path, adapters: list[str], dtype: str = "
     import torch
 
     from policy.checkpoint import load_base
-    from server.app import default_threads
-    from server.engine import Engine, Work
-    from server.naive import NaiveEngine
-    from server.sessions import Frame
-    from server.store import AdapterStore, safetensors_loader
+    from server.process.app import default_threads
+    from server.engine.engine import Engine, Work
+    from server.engine.naive import NaiveEngine
+    from server.wire.sessions import Frame
+    from server.store.store import AdapterStore, safetensors_loader
     from bench.testkit import observation
 
     previous_threads = torch.get_num_threads()

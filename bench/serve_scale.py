@@ -20,7 +20,7 @@ that task sends). In order:
   loads and evictions the Zipf runs caused.
 - rss: 10,000 distinct sessions, one request each: the first 1,000 on every adapter in
   the folder (all touched), the rest over 16 adapters; then, 3.5 s on (its heap trimmed
-  once: server.heap), the server's RSS:
+  once: server.process.heap), the server's RSS:
   `rss_over_budget_mb` = RSS after - RSS when healthy (the base and the runtime) - the
   adapter budget (max-adapters x the largest adapter's weights, or --max-adapter-mb if
   smaller). Everything else stays inside the figure: the engine's stacked pool (bounded
@@ -49,7 +49,7 @@ from toolbox.hardware import cpu_model
 from toolbox.percentile import percentile
 from bench.testkit import ServerProcess, make_adapter_files, make_base, observation
 from bench.server_run import rss_mb, wait_serving
-from server.loader import REQUEST, summarize
+from server.store.loader import REQUEST, summarize
 from tail_client.client import PolicyClient, PolicyError
 from tail_client.protocol import ActRequest
 from tail_client.zenoh_config import client_settings, free_port, local_endpoint
@@ -236,7 +236,7 @@ def rss_phase(clients: Clients, ids: list[str], sessions: int, pid: int) -> dict
     for t in threads:
         t.join(timeout=1800)
     # the server hands freed heap back at most every 2 s, in its 1-s housekeeping tick
-    # (server.heap): read what it holds once that has had its turn, not what it has just freed
+    # (server.process.heap): read what it holds once that has had its turn, not what it has just freed
     time.sleep(RSS_SETTLE_S)
     return {"rss_sessions": sessions, "rss_adapters_touched": min(sessions, len(ids)),
             "rss_phase_s": round(time.perf_counter() - start, 1), "rss_after_mb": round(rss_mb(pid), 1),
@@ -314,7 +314,7 @@ def run(args: argparse.Namespace, root: Path) -> dict:
         result["heap_trims"], result["heap_trim_ms"] = health.get("heap_trims"), health.get("heap_trim_ms")
         # pool rebuilds (in line or on the build thread) and the rows run apart while one was due
         result["pool_builds"], result["rows_apart"] = health.get("pool_builds"), health.get("rows_apart")
-        # step graphs (server/step_graph.py): batches of one session; each trace is kept for the process's life
+        # step graphs (server/engine/step_graph.py): batches of one session; each trace is kept for the process's life
         result["graph_builds"], result["graph_traces"] = health.get("graph_builds"), health.get("graph_traces")
         result["sessions_kept"] = health["sessions"]
         result["session_mb"] = health["session_mb"]

@@ -1,5 +1,5 @@
 """tail-bench step-graph: one session's steady steps in process, eager against its step graph
-(server/step_graph.py), per adapter kind.
+(server/engine/step_graph.py), per adapter kind.
 
 A random base of the preset and one adapter file of each kind; one engine with step graphs
 off and one with them on run the same episode of --steps steps, step by step in turn (so both
@@ -24,9 +24,9 @@ import torch
 
 from policy.checkpoint import load_base
 from policy.config import PRESETS
-from server.engine import Engine, Work
-from server.sessions import Frame
-from server.store import AdapterStore, safetensors_loader
+from server.engine.engine import Engine, Work
+from server.wire.sessions import Frame
+from server.store.store import AdapterStore, safetensors_loader
 from bench.testkit import make_adapter, make_base, observation
 from toolbox import command_line
 

@@ -91,7 +91,7 @@ class ServerProcess:
 
     def __init__(self, base: Path, adapters: Path, port: int, log_path: Path, extra: list[str] | None = None,
                  namespace: str = "tail", replica_id: str = ""):
-        self.args = [sys.executable, "-m", "server.cli", "--base", str(base), "--adapters", str(adapters),
+        self.args = [sys.executable, "-m", "server.process.cli", "--base", str(base), "--adapters", str(adapters),
                      *(["--port", str(port)] if port else []), "--namespace", namespace, "--summary-s", "5",
                      *(extra or [])]
         if replica_id:

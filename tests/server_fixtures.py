@@ -105,7 +105,7 @@ def start_router(log_path, attempts: int = 3, timeout_s: float = 60.0):
     for _ in range(attempts):
         port = free_port()
         log = open(log_path, "w")
-        router = subprocess.Popen([sys.executable, "-m", "server.router", "--listen", local_endpoint(port)],
+        router = subprocess.Popen([sys.executable, "-m", "server.wire.router", "--listen", local_endpoint(port)],
                                   stdout=subprocess.DEVNULL, stderr=log, text=True)
         router.log = log
         deadline = time.monotonic() + timeout_s

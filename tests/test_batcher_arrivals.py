@@ -4,7 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from server.batcher import Arrivals, Batcher
+from server.scheduling.batcher import Arrivals, Batcher
 from tail_client.protocol import ActRequest, ErrorReply, decode, encode
 from tests.server_fixtures import FakeQuery
 

@@ -10,44 +10,44 @@ import pytest
 from bench.cpu_profile import COPIES, breakdown, categorize, per_thread, top_lines
 
 ROOT = Path(__file__).resolve().parent.parent
-LOOP = "server/cli.py:main;server/app.py:serve_forever;server/batcher.py:serve"
+LOOP = "server/process/cli.py:main;server/process/app.py:serve_forever;server/scheduling/batcher.py:serve"
 
 
 def test_the_innermost_named_frame_decides_and_protocol_frames_make_decode_or_encode():
-    assert categorize(f"{LOOP};server/batcher.py:_collect;server/batcher.py:_next:198") == \
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_collect;server/scheduling/batcher.py:_next:198") == \
         "intake: polling the channels"
-    assert categorize(f"{LOOP};server/batcher.py:_collect;server/batcher.py:poll;server/batcher.py:submit;"
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_collect;server/scheduling/batcher.py:poll;server/scheduling/batcher.py:submit;"
                       "tail_client/protocol.py:decode;tail_client/protocol.py:_unpack:230") == "decode request"
-    assert categorize(f"{LOOP};server/batcher.py:_process;server/batcher.py:_compute;server/batcher.py:_encode_reply;"
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_compute;server/scheduling/batcher.py:_encode_reply;"
                       "tail_client/protocol.py:encode;tail_client/protocol.py:_pack:180") == "encode reply"
-    assert categorize(f"{LOOP};server/batcher.py:_process;server/batcher.py:_compute;server/isolation.py:run_isolated;"
-                      "server/engine.py:run;server/engine.py:_run;server/engine.py:_step_tokens;"
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_compute;server/scheduling/isolation.py:run_isolated;"
+                      "server/engine/engine.py:run;server/engine/engine.py:_run;server/engine/engine.py:_step_tokens;"
                       "policy/model.py:forward_embedded;torch/nn/modules/module.py:_call_impl:1750") == \
         "forward: model (vision, fusion, decoder, head)"
-    assert categorize(f"{LOOP};server/batcher.py:_process;server/batcher.py:_compute;server/isolation.py:run_isolated;"
-                      "server/engine.py:run;server/engine.py:_by_graph:235") == "forward: step graph"
-    assert categorize(f"{LOOP};server/batcher.py:_process;server/batcher.py:_compute;server/engine.py:_run;"
-                      "server/engine.py:_step_tokens;server/engine.py:<lambda>;policy/model.py:embed;"
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_compute;server/scheduling/isolation.py:run_isolated;"
+                      "server/engine/engine.py:run;server/engine/engine.py:_by_graph:235") == "forward: step graph"
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_compute;server/engine/engine.py:_run;"
+                      "server/engine/engine.py:_step_tokens;server/engine/engine.py:<lambda>;policy/model.py:embed;"
                       "torch/nn/modules/conv.py:_conv_forward:560") == "forward: patch embedding (uint8 frames in)"
     assert categorize(f"{LOOP}:210") == "batch formation"
     assert categorize("threading.py:run;somewhere.py:f:3").startswith("other")
 
 
 def test_a_server_line_that_copies_arrays_is_copies():
-    lines = (ROOT / "server" / "batcher.py").read_text().splitlines()
+    lines = (ROOT / "server" / "scheduling" / "batcher.py").read_text().splitlines()
     at = next(i + 1 for i, line in enumerate(lines) if "req.images.copy()" in line)
-    assert categorize(f"{LOOP};server/batcher.py:_process;server/batcher.py:_validate:{at}") == COPIES
-    assert categorize(f"{LOOP};server/batcher.py:_process;server/batcher.py:_validate:{at - 2}") == \
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_validate:{at}") == COPIES
+    assert categorize(f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_validate:{at - 2}") == \
         "validation (session check, history, adapter lookup)"
 
 
 def test_breakdown_and_top_lines_are_ms_per_reply_and_sum_to_the_sampled_cpu():
-    stacks = {f"{LOOP};server/batcher.py:_next:198": 0.03, f"{LOOP};server/batcher.py:_collect;server/batcher.py:_next:198": 0.01,
-              f"{LOOP};server/batcher.py:_process;server/batcher.py:_compute;server/batcher.py:_reply:429": 0.02}
+    stacks = {f"{LOOP};server/scheduling/batcher.py:_next:198": 0.03, f"{LOOP};server/scheduling/batcher.py:_collect;server/scheduling/batcher.py:_next:198": 0.01,
+              f"{LOOP};server/scheduling/batcher.py:_process;server/scheduling/batcher.py:_compute;server/scheduling/batcher.py:_reply:429": 0.02}
     per = breakdown(stacks, replies=10)
     assert per == {"intake: polling the channels": 4.0, "send reply (Zenoh)": 2.0}
     assert list(per) == sorted(per, key=lambda k: -per[k])
-    assert top_lines(stacks, 10)[0] == {"where": "server/batcher.py:_next:198", "ms_per_reply": 4.0}
+    assert top_lines(stacks, 10)[0] == {"where": "server/scheduling/batcher.py:_next:198", "ms_per_reply": 4.0}
 
 
 def test_per_thread_names_the_main_thread_and_the_sampler():
@@ -75,7 +75,7 @@ def test_a_short_real_profile(capsys, tmp_path):
     assert main_t["samples"] > 100 and 0 < main_t["busy_share"] <= 1.05
     threads = result["threads_ms_per_reply"]
     assert "main (batcher loop)" in threads and "sampler (the profiler itself)" in threads
-    assert stacks.read_text().count("\n") >= 1 and "server/batcher.py" in stacks.read_text()
+    assert stacks.read_text().count("\n") >= 1 and "server/scheduling/batcher.py" in stacks.read_text()
 
 
 def test_bad_options_are_refused_in_one_line(capsys):

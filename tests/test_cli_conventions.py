@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _parsers() -> dict[str, argparse.ArgumentParser]:
     from bench import cpu_profile, fuzz, gpu, overfit, params, render, serve, step_graph, train
-    from server import cli as serve_cli, router
+    from server.process import cli as serve_cli
+    from server.wire import router
     from sim_client import cli as sim_cli
     from sim_client.demos import cli as demos_cli
     from trainer import cli as train_cli, quickstart
@@ -111,7 +112,7 @@ def test_no_mcap_help_says_the_summary_is_still_written():
 
 
 @pytest.mark.parametrize("module,argv,code", [("trainer.cli", ["init", "--out", "{tmp}/base.safetensors", "--json"], 141),
-                                              ("sim_client.cli", ["--help"], 0), ("server.cli", ["--help"], 0)])
+                                              ("sim_client.cli", ["--help"], 0), ("server.process.cli", ["--help"], 0)])
 def test_a_closed_pipe_ends_quietly(module, argv, code, tmp_path):
     """stdout's reader is gone (`| head` that exited): no traceback, 141 as a C tool would
     report (argparse's own --help already swallows the error and exits 0)."""

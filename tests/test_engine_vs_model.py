@@ -24,10 +24,10 @@ from adapters.file import load_adapter
 from policy.blocks import Block
 from policy.checkpoint import load_base
 from toolbox.files import atomic_copy
-from server.batcher import Batcher
-from server.engine import Engine
-from server.sessions import SessionTable
-from server.store import BASE_ID, AdapterStore, safetensors_loader
+from server.scheduling.batcher import Batcher
+from server.engine.engine import Engine
+from server.wire.sessions import SessionTable
+from server.store.store import BASE_ID, AdapterStore, safetensors_loader
 from bench.testkit import make_adapter, make_base, observation
 from sim_client.episode import LocalPolicy
 from tail_client.protocol import ActReply, ActRequest, ErrorReply, decode, encode
@@ -62,7 +62,7 @@ def files(tmp_path_factory):
 
 
 class InProcessServer:
-    """What `tail-serve` builds in server/app.py load(), minus Zenoh; float32."""
+    """What `tail-serve` builds in server/process/app.py load(), minus Zenoh; float32."""
 
     def __init__(self, base: Path, folder: Path, fp: str):
         model, fingerprint = load_base(base)
@@ -333,7 +333,7 @@ def test_a_background_build_keeps_only_members_untouched_while_it_ran(files, tmp
     let go meanwhile; every reply still equals the plain model."""
     import threading
 
-    from server.pool_build import PoolBuild
+    from server.engine.pool_build import PoolBuild
 
     lora, prefix, bottleneck, lora2, both = _name("lora"), _name("prefix"), _name("bottleneck"), "lora_v2", \
         _name("lora+prefix+bottleneck")

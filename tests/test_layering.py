@@ -3,8 +3,9 @@ at the ground floor toolbox (general tooling) and tail_client (the wire schema a
 what a robot installs), which import nothing of the project; then policy <- adapters <-
 {server, trainer, sim_client}; sim_client reaches the server only through tail_client;
 trainer uses sim_client for evaluation; bench sits on top. tail_client imports only the
-standard library, numpy and zenoh. And no two project modules import each other, directly or
-through others, even lazily."""
+standard library, numpy and zenoh. Inside server, every module lives in a subpackage, layered
+the same way: {store, wire} <- engine <- scheduling <- process. And no two project modules
+import each other, directly or through others, even lazily."""
 from __future__ import annotations
 
 import ast
@@ -14,7 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("toolbox", "tail_client", "policy", "adapters", "server", "trainer", "sim_client", "bench")
 # what each package may import from the others (a module prefix: "server.engine" would allow
-# server.engine and nothing else of server)
+# server.engine and its modules, nothing else of server)
 ALLOWED = {
     "toolbox": (),
     "tail_client": (),
@@ -24,6 +25,14 @@ ALLOWED = {
     "sim_client": ("toolbox", "tail_client", "policy", "adapters"),
     "trainer": ("toolbox", "tail_client", "policy", "adapters", "sim_client"),
     "bench": ("toolbox", "tail_client", "policy", "adapters", "server", "trainer", "sim_client"),
+}
+# server's subpackages: what each may import from the others (the same prefix rule)
+SERVER_ALLOWED = {
+    "server.store": (),                  # the adapter folder, files, loader, residency, the store
+    "server.wire": (),                   # per-client sessions, the metrics replies, the router
+    "server.engine": ("server.store", "server.wire"),
+    "server.scheduling": ("server.store", "server.wire", "server.engine"),
+    "server.process": ("server.store", "server.wire", "server.engine", "server.scheduling"),
 }
 # everything tail_client may import from outside the project: a robot installs it with these alone
 CLIENT_DEPENDENCIES = ("numpy", "zenoh")
@@ -48,6 +57,17 @@ def _allowed(package: str, module: str) -> bool:
     return any(module == a or module.startswith(a + ".") for a in ALLOWED[package])
 
 
+def _server_allowed(subpackage: str, module: str) -> bool:
+    """May a module of `subpackage` (server.store, ...) import `module`? Anything outside
+    server is the package rule's; server itself (its __init__) is open to every subpackage."""
+    if module.split(".")[0] != "server" or module == "server":
+        return True
+    own = ".".join(module.split(".")[:2])
+    if own == subpackage:
+        return True
+    return any(module == a or module.startswith(a + ".") for a in SERVER_ALLOWED[subpackage])
+
+
 def test_no_import_runs_against_the_layering():
     bad = [f"{path.relative_to(ROOT)} imports {module}"
            for package in PACKAGES for path in sorted((ROOT / package).rglob("*.py"))
@@ -57,13 +77,36 @@ def test_no_import_runs_against_the_layering():
 
 def test_the_rule_is_checked_on_something():
     assert sum(1 for p in PACKAGES for _ in (ROOT / p).rglob("*.py")) > 60
-    assert not _allowed("policy", "adapters.bottleneck") and not _allowed("sim_client", "server.engine")
+    assert not _allowed("policy", "adapters.bottleneck") and not _allowed("sim_client", "server.engine.engine")
     assert not _allowed("tail_client", "policy.config") and not _allowed("tail_client", "bench.testkit")
     assert not _allowed("server", "bench.testkit") and not _allowed("trainer", "bench.fuzz_cases")
     assert _allowed("sim_client", "tail_client.client") and _allowed("trainer", "sim_client.env")
     assert not _allowed("toolbox", "policy.model") and not _allowed("toolbox", "tail_client.protocol")
     assert not _allowed("tail_client", "toolbox.percentile")
     assert all(_allowed(p, "toolbox.files") for p in PACKAGES if p != "tail_client")
+
+
+def test_server_subpackages_import_only_below_themselves():
+    paths = sorted((ROOT / "server").rglob("*.py"))
+    loose = [str(p.relative_to(ROOT)) for p in paths if p.parent == ROOT / "server" and p.name != "__init__.py"]
+    assert not loose, "server modules outside a subpackage:\n" + "\n".join(loose)
+    unknown = sorted({f"server.{p.parent.name}" for p in paths if p.parent != ROOT / "server"} - set(SERVER_ALLOWED))
+    assert not unknown, "server subpackages without a layering rule: " + ", ".join(unknown)
+    bad = [f"{path.relative_to(ROOT)} imports {module}" for path in paths if path.parent != ROOT / "server"
+           for module in _imports(path) if not _server_allowed(f"server.{path.parent.name}", module)]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_server_rule_is_checked_on_something():
+    graph = _module_graph()
+    assert "server.store.entries" in graph["server.engine.engine"]             # engine reads the store's entries
+    assert "server.engine.engine" in graph["server.scheduling.batcher"]
+    assert not _server_allowed("server.store", "server.engine.engine")
+    assert not _server_allowed("server.engine", "server.scheduling.batcher")
+    assert not _server_allowed("server.wire", "server.store.store")
+    assert not _server_allowed("server.scheduling", "server.process.app")
+    assert _server_allowed("server.process", "server.scheduling.batcher") and _server_allowed("server.store", "server.store.folder")
+    assert _server_allowed("server.store", "adapters.file")                   # the package rule's, not this one's
 
 
 def test_toolbox_imports_nothing_of_the_project():

@@ -19,7 +19,7 @@ def test_a_tool_logger_switches_between_json_lines_and_its_text(capsys):
 
 
 def test_service_and_long_job_tools_take_log_json(tmp_path):
-    from server import cli as serve_cli
+    from server.process import cli as serve_cli
     from sim_client import cli as sim_cli
     from trainer import cli as train_cli
 

@@ -1,8 +1,8 @@
-"""server.patch_embedding: both forms of the patch embedding against a float64 reference."""
+"""server.engine.patch_embedding: both forms of the patch embedding against a float64 reference."""
 import pytest
 import torch
 
-from server.patch_embedding import LIMB, PatchEmbedding, int8_limbs
+from server.engine.patch_embedding import LIMB, PatchEmbedding, int8_limbs
 
 
 def _weights(width: int, patch: int, seed: int = 0):

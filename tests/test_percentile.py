@@ -21,7 +21,7 @@ def test_nearest_rank_is_a_measured_value():
 
 
 def test_the_server_and_the_client_report_the_same_figures():
-    from server.metrics import ServingStats, _Row
+    from server.wire.metrics import ServingStats, _Row
     from sim_client.episode import EpisodeReport
     from sim_client.run_summary import _aggregate
 

@@ -211,7 +211,7 @@ def test_reset_starts_a_new_episode(server):
 
 
 def test_a_session_alone_comes_to_be_served_by_its_step_graph(server, files):
-    """A robot alone on its adapter: once the version's step graph is built (server/step_graph.py,
+    """A robot alone on its adapter: once the version's step graph is built (server/engine/step_graph.py,
     on the build thread) its steps are served by it, with the plain model's actions."""
     from sim_client.episode import LocalPolicy
 
@@ -239,7 +239,7 @@ def test_refuses_to_start_on_missing_or_corrupt_base_and_taken_port(files, serve
     import sys
 
     def start(*args):
-        return subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=120)
+        return subprocess.run([sys.executable, "-m", "server.process.cli", *args], capture_output=True, text=True, timeout=120)
 
     out = start("--base", str(tmp_path / "nope.safetensors"), "--adapters", str(files["folder"]))
     assert out.returncode == 2 and "does not exist" in out.stderr and "Traceback" not in out.stderr

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import build_parser
+from server.process.cli import build_parser
 from tail_client.zenoh_config import free_port, local_endpoint, socket_path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,7 +46,7 @@ def test_the_command_exits_2_at_once(tmp_path):
     base = tmp_path / "base.safetensors"
     base.write_bytes(b"")
     for args in (["--metrics-port", "70000"], ["--threads", "-2"], ["--namespace", "a/*"]):
-        out = subprocess.run([sys.executable, "-m", "server.cli", "--base", str(base), "--adapters", str(tmp_path),
+        out = subprocess.run([sys.executable, "-m", "server.process.cli", "--base", str(base), "--adapters", str(tmp_path),
                               *args], capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert out.returncode == 2 and out.stderr.count("\n") == 1 and "Traceback" not in out.stderr, out.stderr
 
@@ -63,7 +63,7 @@ def test_a_taken_metrics_port_exits_1_and_leaves_no_socket(tmp_path):
     taken.listen()
     try:
         start = time.monotonic()
-        out = subprocess.run([sys.executable, "-m", "server.cli", "--base", str(tmp_path / "base.safetensors"),
+        out = subprocess.run([sys.executable, "-m", "server.process.cli", "--base", str(tmp_path / "base.safetensors"),
                               "--adapters", str(tmp_path / "ad"), "--port", str(port),
                               "--metrics-port", str(taken.getsockname()[1])],
                              capture_output=True, text=True, timeout=120, cwd=ROOT)

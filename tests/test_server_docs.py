@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _sent_events() -> set[str]:
     names = set()
-    for path in (ROOT / "server").glob("*.py"):
+    for path in (ROOT / "server").rglob("*.py"):
         src = path.read_text()
         names |= set(re.findall(r'"event": "([a-z_]+)"', src))
         for a, b in re.findall(r'event = "([a-z_]+)" if .* else "([a-z_]+)"', src):
@@ -35,11 +35,11 @@ def test_router_errors_and_json_name_the_command(tmp_path):
     taken.bind(("127.0.0.1", 0))
     taken.listen()
     try:
-        out = subprocess.run([sys.executable, "-m", "server.router", "--json", "--listen",
+        out = subprocess.run([sys.executable, "-m", "server.wire.router", "--json", "--listen",
                               f"tcp/127.0.0.1:{taken.getsockname()[1]}"],
                              capture_output=True, text=True, timeout=60, cwd=ROOT)
     finally:
         taken.close()
     assert out.returncode == 1 and out.stderr.startswith("tail-router: cannot start on"), out.stderr
-    assert "server.router" not in out.stderr and "Traceback" not in out.stderr
+    assert "server.wire.router" not in out.stderr and "Traceback" not in out.stderr
     assert json.loads(out.stdout.splitlines()[-1])["error"].startswith("cannot start on")

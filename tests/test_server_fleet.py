@@ -19,12 +19,12 @@ import pytest
 import torch
 
 from toolbox.safetensors_io import parse_file, save_file
-from server.batcher import Batcher
-from server.engine import Engine
-from server.sessions import SessionTable
-from server.store import AdapterStore, safetensors_indexer, safetensors_loader
+from server.scheduling.batcher import Batcher
+from server.engine.engine import Engine
+from server.wire.sessions import SessionTable
+from server.store.store import AdapterStore, safetensors_indexer, safetensors_loader
 from bench.testkit import make_adapter_files, make_base
-from server.waiting import WaitRoom
+from server.scheduling.waiting import WaitRoom
 from tail_client.client import PolicyError
 from tail_client.protocol import ActReply, ErrorReply, decode, encode
 from tail_client.zenoh_config import free_port

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from toolbox.files import atomic_copy
-from server.store import file_fingerprint
+from server.store.store import file_fingerprint
 from bench.testkit import make_adapter, make_base
 from tail_client.client import PolicyError
 from tests.server_fixtures import overwrite_in_place, request, served_folder

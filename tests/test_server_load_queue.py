@@ -15,13 +15,13 @@ import numpy as np
 import torch
 
 from bench.testkit import make_adapter_files, make_base
-from server import folder as folder_io
-from server.batcher import Batcher
-from server.engine import Engine
-from server.loader import LoaderThread, summarize
-from server.sessions import SessionTable
-from server.store import AdapterStore, safetensors_indexer, safetensors_loader
-from server.waiting import WaitRoom
+from server.store import folder as folder_io
+from server.scheduling.batcher import Batcher
+from server.engine.engine import Engine
+from server.store.loader import LoaderThread, summarize
+from server.wire.sessions import SessionTable
+from server.store.store import AdapterStore, safetensors_indexer, safetensors_loader
+from server.scheduling.waiting import WaitRoom
 from tail_client.protocol import ActReply, ErrorReply, decode, encode
 from tests.server_fixtures import FakeQuery, request
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from server.engine import Engine, Work
-from server.sessions import Frame
-from server.store import BASE_ID, AdapterStore, safetensors_loader
+from server.engine.engine import Engine, Work
+from server.wire.sessions import Frame
+from server.store.store import BASE_ID, AdapterStore, safetensors_loader
 from bench.testkit import make_adapter_files, make_base
 
 

@@ -14,11 +14,11 @@ import torch
 
 from toolbox.files import atomic_copy
 from bench import fuzz_cases
-from server.arrivals import Arrivals
-from server.batcher import Batcher
-from server.engine import Engine
-from server.sessions import Frame, SessionTable
-from server.store import AdapterRejected, AdapterStore, safetensors_loader
+from server.scheduling.arrivals import Arrivals
+from server.scheduling.batcher import Batcher
+from server.engine.engine import Engine
+from server.wire.sessions import Frame, SessionTable
+from server.store.store import AdapterRejected, AdapterStore, safetensors_loader
 from bench.testkit import make_adapter, make_base
 from tail_client.protocol import ActReply, ErrorReply, ProtocolError, decode, encode
 from tests.server_fixtures import FakeQuery, request

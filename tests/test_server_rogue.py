@@ -143,7 +143,7 @@ def test_a_folder_of_another_user_is_refused_before_the_model_loads(tmp_path):
     (runtime / "tail").mkdir(parents=True)
     os.chown(runtime / "tail", NOBODY, NOBODY)
     (tmp_path / "base.safetensors").write_bytes(b"never read")
-    out = subprocess.run([sys.executable, "-m", "server.cli", "--base", str(tmp_path / "base.safetensors"),
+    out = subprocess.run([sys.executable, "-m", "server.process.cli", "--base", str(tmp_path / "base.safetensors"),
                           "--adapters", str(tmp_path)], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).resolve().parent.parent, env=dict(os.environ, XDG_RUNTIME_DIR=str(runtime)))
     assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr

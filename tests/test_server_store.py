@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from server.engine import Engine, Work
-from server.naive import NaiveEngine
-from server.sessions import Frame, SessionTable, StepError, TaskCache
-from server.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter, safetensors_loader
+from server.engine.engine import Engine, Work
+from server.engine.naive import NaiveEngine
+from server.wire.sessions import Frame, SessionTable, StepError, TaskCache
+from server.store.store import BASE_ID, AdapterRejected, AdapterStore, UnknownAdapter, safetensors_loader
 from toolbox.files import atomic_copy
 from bench.testkit import make_adapter, make_base
 
@@ -162,7 +162,7 @@ def test_session_rules_and_version_change():
 def test_loads_at_drop_and_hot_swap_are_counted_and_latency_is_a_histogram(setup, tmp_path):
     import urllib.request
 
-    from server.metrics import AdapterMetrics, serve_prometheus
+    from server.wire.metrics import AdapterMetrics, serve_prometheus
     from tail_client.zenoh_config import free_port
 
     store, _ = _store(setup, tmp_path)

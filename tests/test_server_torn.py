@@ -18,8 +18,8 @@ import torch
 
 from adapters.file import DIGEST_KEY, load_adapter
 from toolbox.safetensors_io import save_file
-from server import folder as folder_io
-from server.store import AdapterStore, file_fingerprint, safetensors_indexer, safetensors_loader
+from server.store import folder as folder_io
+from server.store.store import AdapterStore, file_fingerprint, safetensors_indexer, safetensors_loader
 from bench.testkit import make_adapter, make_base
 from tests.server_fixtures import overwrite_in_place
 

@@ -1,4 +1,4 @@
-"""Step graphs (server/step_graph.py): a session alone on its adapter, past its first steps,
+"""Step graphs (server/engine/step_graph.py): a session alone on its adapter, past its first steps,
 is served by a traced graph of the engine's step; the graph's actions are the plain
 model's, it reads each version's tensors when called (a new version of a traced layout is
 served by it at once, with its own weights), and traces are bounded.
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from server.step_graph import StepGraphs
-from server.store import BASE_ID
+from server.engine.step_graph import StepGraphs
+from server.store.store import BASE_ID
 from bench.testkit import observation
 from tests import test_engine_vs_model
 from tests.test_engine_vs_model import INSTRUCTION, KINDS, TOL, _diff, _name, _reference, _request, _server
@@ -115,9 +115,9 @@ def test_bfloat16_serving_of_the_small_preset_and_its_step_graph(files, tmp_path
     eager step's, and both are the float32 plain model's to bf16 precision."""
     from policy.checkpoint import load_base
     from toolbox.files import atomic_copy
-    from server.engine import Engine, Work
-    from server.sessions import Frame
-    from server.store import AdapterStore, safetensors_loader
+    from server.engine.engine import Engine, Work
+    from server.wire.sessions import Frame
+    from server.store.store import AdapterStore, safetensors_loader
 
     atomic_copy(files["spare"] / "lora.safetensors", tmp_path / "lora.safetensors")
     model, fp = load_base(files["root"] / "base.safetensors")
@@ -181,13 +181,13 @@ def test_a_trace_that_raises_turns_graphs_off():
 
 
 def test_graphs_of_the_patch_stem_with_the_int8_patch_embedding(tmp_path, monkeypatch):
-    """The paper's patch stem, with the exact int8 patch embedding (server/patch_embedding.py)
+    """The paper's patch stem, with the exact int8 patch embedding (server/engine/patch_embedding.py)
     forced on (the engine picks it where int8 matmuls are faster): the traced step holds it."""
     from policy.checkpoint import load_base
-    from server.engine import Engine, Work
-    from server.patch_embedding import PatchEmbedding
-    from server.sessions import Frame
-    from server.store import AdapterStore, safetensors_loader
+    from server.engine.engine import Engine, Work
+    from server.engine.patch_embedding import PatchEmbedding
+    from server.wire.sessions import Frame
+    from server.store.store import AdapterStore, safetensors_loader
     from bench.testkit import make_adapter, make_base
     from sim_client.episode import LocalPolicy
 
@@ -217,7 +217,7 @@ def test_graphs_of_the_patch_stem_with_the_int8_patch_embedding(tmp_path, monkey
 
 
 def graphs_worker():
-    from server.pool_build import build_worker
+    from server.engine.pool_build import build_worker
 
     pool = build_worker()
     return lambda: pool

@@ -8,7 +8,7 @@ the adapter up again: it serves them, or answers why not (a bad file, say). At m
 from its arrival a request comes out (`expired`) for the serving loop to look at its load:
 one whose load is in flight, or queued while the loads ahead move, is parked again, and
 none waits past `limit_s` (2 x timeout_s unless given); the rest are answered
-`adapter_loading` with when to retry (server.batcher).
+`adapter_loading` with when to retry (server.scheduling.batcher).
 """
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ class WaitRoom:
         or queued while some load started or ended within timeout_s, is parked again (looked at
         every timeout_s / 4, never past limit_s from its arrival). -> (those whose load is neither
         queued nor in flight any more: to look their adapter up again, [(pending, retry_after_ms,
-        why), ...]: to answer adapter_loading). loads: server.loader.LoaderThread, or None."""
+        why), ...]: to answer adapter_loading). loads: server.store.loader.LoaderThread, or None."""
         again, answer = [], []
         for pending in self.expired(now):
             adapter_id = pending.request.adapter_id

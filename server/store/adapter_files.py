@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from server import folder as folder_io
+from server.store import folder as folder_io
 
 
 class AdapterRejected(ValueError):
@@ -20,7 +20,7 @@ class AdapterRejected(ValueError):
 
 class Unsigned(Exception):
     """A file without a content digest changed in place, not yet still for the interval such
-    files need (server.watcher): nothing proves it is not a write in progress."""
+    files need (server.store.watcher): nothing proves it is not a write in progress."""
 
 
 @dataclass

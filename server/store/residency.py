@@ -4,7 +4,7 @@ counters.
 
 A version is resident while its entry has weights. Those weights live once: loaded from
 the file (on the loader thread), they are what the version holds until the engine places
-it in its stacked pool (server.adapter_forms); from then on they are views of its pool
+it in its stacked pool (server.engine.adapter_forms); from then on they are views of its pool
 slot (`adopt`) and the loaded tensors are freed. `weight_bytes` follows what is held: the
 loaded tensors' bytes, then the slot's (padding to the pool's widest layout and the fused
 q/v factors included), so the byte cap counts what memory the version actually takes.
@@ -15,9 +15,9 @@ engine to let their slots go between batches (evictions happen on the loader thr
 the engine's forms belong to the serving loop); and the engine's pool, when it must reuse
 a slot (`unload`). Either way the version reloads from its file on demand.
 
-The store (server.store) keeps the table of versions; it hands this object that table, its
+The store (server.store.store) keeps the table of versions; it hands this object that table, its
 lock and its event sink at construction, and every change of what a version holds in
-memory is made here. The engine is given this object too (server.engine), so the caps are
+memory is made here. The engine is given this object too (server.engine.engine), so the caps are
 set once and its pool never holds more than what is resident.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ from collections import deque
 from dataclasses import replace
 from typing import Callable
 
-from server.entries import AdapterEntry
+from server.store.entries import AdapterEntry
 
 
 class Residency:

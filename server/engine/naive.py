@@ -8,8 +8,8 @@ from __future__ import annotations
 import torch
 
 from adapters.base import get_kind
-from server.engine import Engine, Result, Work, fused_qkv_sites
-from server.entries import AdapterEntry
+from server.engine.engine import Engine, Result, Work, fused_qkv_sites
+from server.store.entries import AdapterEntry
 
 
 class NaiveEngine(Engine):

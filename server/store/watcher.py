@@ -1,7 +1,7 @@
 """The adapter store's folder scans: what is in the folder, and which files are due a load.
 
 - A scan every `poll_s` (150 ms; past FULL_SCAN_FILES files, a look at the folder's mtime,
-  with a full scan once a second) looks at each `<id>.safetensors` entry (server.folder):
+  with a full scan once a second) looks at each `<id>.safetensors` entry (server.store.folder):
   only regular files (or symlinks to regular files inside the folder) under the size cap
   count; any other entry with such a name is rejected once, and never opened. Other
   suffixes (`.tmp`, `.partial`, ...) and hidden files are ignored, so writers drop
@@ -14,7 +14,7 @@
   A failure is reported only for a file that has settled (a copy in progress is not
   "broken"). A file that leaves the folder stops serving.
 - Files present at start-up are indexed, not loaded (`initial_scan`).
-- The loads a scan finds due run on the store's loader (server.loader), one at a time and
+- The loads a scan finds due run on the store's loader (server.store.loader), one at a time and
   behind every load a request waits for: a scan never holds up a cold request.
 """
 from __future__ import annotations
@@ -24,9 +24,9 @@ import threading
 import time
 from dataclasses import dataclass
 
-from server import folder as folder_io
-from server.adapter_files import AdapterRejected, Unsigned
-from server.entries import BASE_ID, one_line
+from server.store import folder as folder_io
+from server.store.adapter_files import AdapterRejected, Unsigned
+from server.store.entries import BASE_ID, one_line
 
 RESERVED = "the adapter id 'base' is reserved for the bare base model"
 

@@ -4,7 +4,7 @@ An adapter whose tensors the pool's layout lacks (a kind it has not held, a larg
 needs a new pool: every member stacked again, tens of milliseconds for a few dozen
 small-preset members, during which a rebuild in line would hold up every client's batch.
 Instead the engine starts one of these, and until it lands the rows of such adapters run
-apart, as single-adapter passes on their own weights (server.engine.Engine.run).
+apart, as single-adapter passes on their own weights (server.engine.engine.Engine.run).
 
 The thread only reads: each member's weights (views of the old pool's slots, or the loaded
 tensors of a newcomer) and the base's fusion and head parameters. The serving loop goes on

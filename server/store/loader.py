@@ -6,7 +6,7 @@ One queue, two lanes. A request whose adapter is not resident asks for its load 
 starts only when no request load is waiting, so a cold request never waits behind a folder
 scan, only behind the request loads asked before it and the loads already in flight.
 WORKERS threads take loads from the queue, one id never on two of them at once. The store
-reads a file's bytes outside its one-load-at-a-time section (server.store), so a slow read
+reads a file's bytes outside its one-load-at-a-time section (server.store.store), so a slow read
 (a slow disk, a network folder) holds up its own load and not the ones queued behind it.
 
 An id already queued or loading for a request is not queued twice; past `max_queue` ids,

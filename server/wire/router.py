@@ -1,4 +1,4 @@
-"""A minimal Zenoh router for machines without `zenohd`: `tail-router --listen ENDPOINT` (or `python -m server.router`).
+"""A minimal Zenoh router for machines without `zenohd`: `tail-router --listen ENDPOINT` (or `python -m server.wire.router`).
 
 Replicas and clients run in client mode and dial it (docs/SERVING.md, "Two machines, through a router"); the router
 forwards each query to the replica key it names, and any session that reaches it may declare a replica: by default it

@@ -113,7 +113,7 @@ class Server:
         self._stopped = threading.Event()
         self.started_at = time.time()
         self._prometheus = None
-        from server.heap import HeapTrimmer
+        from server.process.heap import HeapTrimmer
 
         self.heap = HeapTrimmer()
 
@@ -124,12 +124,12 @@ class Server:
 
         from policy.checkpoint import CheckpointError, load_base
         from toolbox.hardware import native_bf16
-        from server.engine import Engine
-        from server.naive import NaiveEngine
-        from server.sessions import SessionTable
-        from server.metrics import AdapterMetrics
-        from server.store import AdapterRejected, AdapterStore, UnknownAdapter, safetensors_indexer, safetensors_loader
-        from server.waiting import WaitRoom
+        from server.engine.engine import Engine
+        from server.engine.naive import NaiveEngine
+        from server.wire.sessions import SessionTable
+        from server.wire.metrics import AdapterMetrics
+        from server.store.store import AdapterRejected, AdapterStore, UnknownAdapter, safetensors_indexer, safetensors_loader
+        from server.scheduling.waiting import WaitRoom
 
         cfg = self.cfg
         from tail_client.zenoh_config import ZenohConfigError, check_sockets, make_config, server_settings
@@ -191,7 +191,7 @@ class Server:
         # one residency: the engine's pool takes the store's caps and hands its slots back to it
         self.engine = engine_cls(model, self.dtype, residency=self.store.residency, step_graphs=cfg.step_graphs)
         self.store.prepare = self.engine.prepare
-        from server.batcher import Batcher
+        from server.scheduling.batcher import Batcher
 
         self.batcher = Batcher(self.engine, self.store, self.sessions, cfg.replica_id,
                                max_batch=1 if cfg.naive else cfg.max_batch, max_wait_ms=cfg.max_wait_ms,
@@ -213,7 +213,7 @@ class Server:
             raise StartupError(f"socket {sock} is already in use (another tail-serve with --port {cfg.port}?); "
                                f"pass --port N or stop the other process")
         if cfg.metrics_port:   # bound first: if it cannot be, nothing else is open yet
-            from server.metrics import serve_prometheus
+            from server.wire.metrics import serve_prometheus
 
             try:
                 self._prometheus = serve_prometheus(self.metrics, cfg.metrics_port, cfg.replica_id)
@@ -227,7 +227,7 @@ class Server:
         rid, keys, s = cfg.replica_id, self.keys, self.session
         self._events_pub = s.declare_publisher(keys.events)
         # act queries wait in Zenoh's FIFO channels for the batcher (no Python callback per
-        # request: see server.batcher); when a channel is full Zenoh holds further arrivals back
+        # request: see server.scheduling.batcher); when a channel is full Zenoh holds further arrivals back
         channels = []
         for key, complete in ((keys.replica(rid, "act"), False), (keys.act, True)):
             channels.append(s.declare_queryable(key, zenoh.handlers.FifoChannel(self.ACT_CHANNEL_SIZE), complete=complete))
@@ -329,7 +329,7 @@ class Server:
 
     # ---------------------------------------------------------------- running and stopping
     def serve_forever(self) -> None:
-        """Serve on this thread (the main one: see server.batcher) until request_stop()."""
+        """Serve on this thread (the main one: see server.scheduling.batcher) until request_stop()."""
         last, last_served = time.monotonic(), 0
 
         def summary() -> None:

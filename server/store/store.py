@@ -1,14 +1,14 @@
 """The adapter store: a watched folder of `.safetensors` files, versioned and hot-swapped.
 
-- The folder is scanned by server.watcher (what counts as an adapter file, when a changed
+- The folder is scanned by server.store.watcher (what counts as an adapter file, when a changed
   file has settled, start-up indexing); residency (which versions keep their tensors and in
   which form, the LRU under the budget, the hand-over to the engine's pool) is
-  server.residency, given this store's table at construction. This module holds the versions.
+  server.store.residency, given this store's table at construction. This module holds the versions.
 - A new or changed file's header is read and checked first (a large junk file is refused
   without being read whole); then its bytes are read once, hashed and parsed from that one
   read, which must match the scan's stat. A file written by save_adapter carries a digest
   of its content, checked there: a torn file is never published. One without a digest that
-  changed in place waits longer (server.watcher) before it is read.
+  changed in place waits longer (server.store.watcher) before it is read.
 - A new or replaced file is validated against the served base (the adapter file loader's
   checks: format, fingerprint, the served config and shapes, finite values) and published
   as the next version of its id by swapping one dict entry under a lock. A request
@@ -21,7 +21,7 @@
 - `base` is reserved: the base model with its own fusion and head, no adapter.
 - Files present at start-up are indexed, not loaded: their header and metadata are read
   and checked (server.index) and each is listed as version 1, not resident. Tensors load
-  on first request, on the loader's threads (server.loader) when tail-serve asks through
+  on first request, on the loader's threads (server.store.loader) when tail-serve asks through
   `resolve_resident`, or on the calling thread through `resolve`. The watcher's loads run
   there too, behind the loads requests wait for. A file's bytes are read outside the section
   that parses and publishes one file at a time, so a slow read delays only its own load.
@@ -36,14 +36,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
-from server import folder as folder_io
-from server.adapter_files import (AdapterRejected, Indexer, LoadedFile, Loader,  # noqa: F401 (importers use store)
+from server.store import folder as folder_io
+from server.store.adapter_files import (AdapterRejected, Indexer, LoadedFile, Loader,  # noqa: F401 (importers use store)
                                   Unsigned, safetensors_indexer, safetensors_loader)
-from server.entries import (BASE_ID, AdapterEntry, LoadQueueFull, UnknownAdapter,  # noqa: F401 (importers use store)
+from server.store.entries import (BASE_ID, AdapterEntry, LoadQueueFull, UnknownAdapter,  # noqa: F401 (importers use store)
                             file_fingerprint, one_line)
-from server.loader import LoaderThread
-from server.residency import Residency
-from server.watcher import FolderWatcher
+from server.store.loader import LoaderThread
+from server.store.residency import Residency
+from server.store.watcher import FolderWatcher
 
 SUFFIX = folder_io.SUFFIX
 
@@ -78,7 +78,7 @@ class AdapterStore:
         # the loads, requests' first (what is queued and in flight, each load's timings: callers read store.loads)
         self.loads = LoaderThread(self._background_load, lambda a: self.on_loaded(a), max_queue=max_load_queue)
 
-    # ---------------------------------------------------------------- the folder (server.watcher)
+    # ---------------------------------------------------------------- the folder (server.store.watcher)
     def initial_scan(self) -> list[str]:
         """Index the files already there (header and metadata checked, no tensor read);
         -> the ids indexed. With no indexer, each is only registered."""
@@ -143,7 +143,7 @@ class AdapterStore:
 
     def publish_scanned(self, adapter_id: str, path: Path, **options) -> AdapterEntry:
         """The watcher's load of a new or changed file (load_and_publish with `options`), run on
-        the loader behind every request load waiting (server.loader)."""
+        the loader behind every request load waiting (server.store.loader)."""
         return self.loads.run_scan(adapter_id, lambda: self.load_and_publish(adapter_id, path, **options))
 
     def _read(self, path: Path, expect_key: tuple | None, header: bool) -> tuple[bytes, tuple]:

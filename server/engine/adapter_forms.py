@@ -5,23 +5,23 @@ into the base's q/k/v weights (`merged_view`) from its second such batch on, whi
 merged forms fit `merge_mb`. A batch that mixes versions reads per-row views of one
 `AdapterPool` of the recently used versions (adapters.pool), cached by row layout. A version
 the pool lacks takes a free slot, or the least recently used member's; one whose tensors the
-pool's layout lacks needs a new pool, built on a thread of its own (server.pool_build) while
+pool's layout lacks needs a new pool, built on a thread of its own (server.engine.pool_build) while
 that version's rows run apart.
 
 Resident tensors live once: a version placed in the pool is handed to the store's residency
-as views of its slot (server.residency `adopt`), and one whose slot is reused stops being
+as views of its slot (server.store.residency `adopt`), and one whose slot is reused stops being
 resident (`unload`). Given that residency, the pool's caps are its caps, and the versions
 its LRU unloaded are in `unloaded`, for the engine to let go between batches.
 
-The engine (server.engine) holds one of these and asks it for each batch's forms; it reads
+The engine (server.engine.engine) holds one of these and asks it for each batch's forms; it reads
 nothing of it but what is public here.
 """
 from __future__ import annotations
 
 from collections import OrderedDict, deque
 
-from server.entries import AdapterEntry
-from server.residency import Residency
+from server.store.entries import AdapterEntry
+from server.store.residency import Residency
 
 
 class AdapterForms:
@@ -46,7 +46,7 @@ class AdapterForms:
         self.pool_builds = 0
         self.pool_assigns = 0
         self.background_builds = background_builds
-        self.building = None              # server.pool_build.PoolBuild in flight, or None
+        self.building = None              # server.engine.pool_build.PoolBuild in flight, or None
         self._build_worker = None         # the thread builds run on, started with the first
         qkv_bytes = sum(3 * m.self_attn.q_proj.weight.numel() * m.self_attn.q_proj.weight.element_size()
                         for m in model.modules() if isinstance(m, Block))
@@ -54,7 +54,7 @@ class AdapterForms:
         self._merge_capacity = min(self.MAX_MERGED, self.pool_capacity, int(merge_mb * 2**20 // max(1, qkv_bytes)))
         self.merged: OrderedDict[tuple, object] = OrderedDict()   # (id, version) -> merged view, LRU
         self._seen_single: OrderedDict[tuple, None] = OrderedDict()  # versions run alone once
-        # the store's side of the pool (server.residency): a version placed in the pool is held
+        # the store's side of the pool (server.store.residency): a version placed in the pool is held
         # as views of its slot from then on, and one whose slot is reused stops being resident,
         # so resident tensors live once, in the pool. Without one the store keeps its own copies.
         self._residency = residency
@@ -211,7 +211,7 @@ class AdapterForms:
             return set()            # one adapter: no pool involved
         unfit = {k for k, wt in needed.items() if wt is not None and k not in pool and not pool.fits(wt)}
         if unfit and self.building is None:
-            from server.pool_build import PoolBuild
+            from server.engine.pool_build import PoolBuild
 
             candidates = OrderedDict(self.members)
             for k, wt in needed.items():
@@ -263,9 +263,9 @@ class AdapterForms:
         self._adopt(new, dict(self.members))
 
     def build_worker(self):
-        """The one thread this engine's builds run on (server.pool_build.build_worker), started with the first."""
+        """The one thread this engine's builds run on (server.engine.pool_build.build_worker), started with the first."""
         if self._build_worker is None:
-            from server.pool_build import build_worker
+            from server.engine.pool_build import build_worker
 
             self._build_worker = build_worker()
         return self._build_worker

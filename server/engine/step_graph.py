@@ -15,7 +15,7 @@ they are then, so nothing it holds can go stale (a pool slot written over, a hot
 A version of a layout already traced is served by its graph from its first steady step.
 
 A layout's graph is built once versions of it have served `after` steady steps, on the
-engine's build thread (server.pool_build.build_worker), so no batch waits for it. It is
+engine's build thread (server.engine.pool_build.build_worker), so no batch waits for it. It is
 checked against the eager step on the inputs it was traced with (else not used, logged);
 a trace that raises (an operator the tracer cannot record) turns graphs off, logged.
 TorchScript keeps every traced function for the life of the process (~10 MB each for the

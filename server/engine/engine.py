@@ -4,7 +4,7 @@ A batch may mix adapters (and kinds): the per-row adapter weights are views of o
 `AdapterPool` of the recently used versions (adapters.pool), so each of the three stages
 is one forward pass whatever the mix. A batch with a single adapter uses that adapter's
 weights directly, with its LoRA merged into the base's q/k/v while it fits `merge_mb`.
-Those forms, and the pool's upkeep, are server.adapter_forms (`Engine.forms`, one object the
+Those forms, and the pool's upkeep, are server.engine.adapter_forms (`Engine.forms`, one object the
 engine holds and asks through its public methods).
 
 Windows of different lengths (a session's first steps have fewer than 8 tokens) are
@@ -15,14 +15,14 @@ Between the stages of a batch (the patch embedding, the vision blocks, the decod
 engine calls `between_stages()` when set: tail-serve's loop takes in the requests that
 arrived meanwhile there, so a request for an adapter that is not resident has its load
 started within a stage (at most ~6 ms of a small-preset batch of 4 here), not a batch, of
-its arrival (server.batcher).
+its arrival (server.scheduling.batcher).
 
 A batch of one session past its first steps (a robot alone on its adapter) runs, once
 adapters of its layout have served a few such steps, as a traced graph of the same calls
-(server.step_graph): most of a small-preset step is Python between operator calls.
+(server.engine.step_graph): most of a small-preset step is Python between operator calls.
 
 The benchmark's baseline, one request at a time with its adapter's tensors copied into one
-slot first, is server.naive.
+slot first, is server.engine.naive.
 """
 from __future__ import annotations
 
@@ -34,9 +34,9 @@ import numpy as np
 import torch
 
 from adapters.base import kinds_of_style
-from server.adapter_forms import AdapterForms
-from server.sessions import Frame, TaskCache, TokenKey
-from server.entries import AdapterEntry
+from server.engine.adapter_forms import AdapterForms
+from server.wire.sessions import Frame, TaskCache, TokenKey
+from server.store.entries import AdapterEntry
 
 
 @dataclass
@@ -76,16 +76,16 @@ class Engine:
         three); the most recently used versions that fit (at most MAX_MERGED) are kept merged, the rest run the
         LoRA factors beside the base weights (same results within float rounding).
         background_builds: a pool rebuild (a version whose tensors the pool's layout lacks)
-        runs on a thread of its own while such versions' rows run apart (server.pool_build);
+        runs on a thread of its own while such versions' rows run apart (server.engine.pool_build);
         False: in line, the batch waiting for it.
         step_graphs: traced graphs of the steady single-session step kept, one per adapter
-        layout (server.step_graph), 0: none.
-        residency: the store's (server.residency): the pool's caps are then its caps
+        layout (server.engine.step_graph), 0: none.
+        residency: the store's (server.store.residency): the pool's caps are then its caps
         (pool_capacity and pool_mb unused), pooled versions are held by the store as views of
         their slots, and what its LRU unloads leaves every cached form before the next batch.
         None: the store, if any, keeps its own copies."""
         from policy.blocks import Block
-        from server.step_graph import StepGraphs
+        from server.engine.step_graph import StepGraphs
 
         self.model = model.eval()
         self.forms = AdapterForms(model, stack_cache_size, pool_capacity, pool_mb, merge_mb, background_builds,
@@ -129,7 +129,7 @@ class Engine:
         self._layouts.pop((adapter_id, version), None)
 
     def release(self, adapter_id: str, version: int) -> None:
-        """The store unloaded this version: its cached forms go (server.adapter_forms.release)."""
+        """The store unloaded this version: its cached forms go (server.engine.adapter_forms.release)."""
         self.forms.release(adapter_id, version)
         self._layouts.pop((adapter_id, version), None)
 
@@ -152,7 +152,7 @@ class Engine:
 
     # ---------------------------------------------------------------- stages
     def _fold_patch_embedding(self) -> None:
-        """The vision tower's first step for raw frames (server.patch_embedding): uint8 patches
+        """The vision tower's first step for raw frames (server.engine.patch_embedding): uint8 patches
         times one matrix into which the /255 and CLIP's per-channel normalisation are folded,
         so no elementwise pass over the pixels is left (those passes cost more than the rest
         of a small-preset step encoding); the same affine map as `VisionTower.forward` up to
@@ -160,7 +160,7 @@ class Engine:
         first convolution takes the fold instead (`ConvStem.for_raw_pixels`), on the frames as
         they arrive, channels last."""
         from policy.model import fold_pixel_normalisation
-        from server.patch_embedding import PatchEmbedding
+        from server.engine.patch_embedding import PatchEmbedding
 
         if self.cfg.vision_stem != "patch":
             vision, stem = self.model.vision, self.model.vision.stem.for_raw_pixels()
@@ -205,7 +205,7 @@ class Engine:
 
     def _by_graph(self, w: Work) -> Result | None:
         """A batch of one steady step, by the graph of its adapter's layout once built; None: run it eagerly."""
-        from server.step_graph import adapter_inputs, layout_of
+        from server.engine.step_graph import adapter_inputs, layout_of
 
         if w.kept_tokens is None or len(w.kept_tokens) != self.cfg.context - 1:
             return None

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from toolbox.command_line import JsonFormatter, add_log_json, parser, run
 from policy.config import PRESETS
-from server.app import ServeConfig, Server, StartupError, TextFormatter, log
+from server.process.app import ServeConfig, Server, StartupError, TextFormatter, log
 
 
 # Types of the options: each refuses a bad value with one line before anything starts (exit 2).

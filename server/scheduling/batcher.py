@@ -23,14 +23,14 @@ its channel.
 
 Every request gets exactly one reply: an ActReply, or an ErrorReply that says what was
 wrong. A failure decoding, validating or computing one request is that request's error
-reply and nothing else's (server.isolation re-runs a failed batch apart); an action with
+reply and nothing else's (server.scheduling.isolation re-runs a failed batch apart); an action with
 NaN or inf is answered `non_finite_action`, never sent. A request whose session already
 has a step in the current batch waits for the next batch (its previous step must be
 committed first).
 
 A request for an adapter that is not resident does not hold up the batch: its load is
-queued on the loader (server.loader) as soon as the request is taken in, and the request
-waits in a bounded room (server.waiting) until the load ends (`overloaded` past
+queued on the loader (server.store.loader) as soon as the request is taken in, and the request
+waits in a bounded room (server.scheduling.waiting) until the load ends (`overloaded` past
 --max-load-waiters; past --load-timeout-ms, `adapter_loading` with when to retry unless the
 load progresses, up to twice that). The loop takes requests in
 between batches and also between the stages of one (Engine.between_stages), so a load
@@ -52,13 +52,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.arrivals import Arrivals
-from server.engine import Engine, Work
-from server.isolation import run_isolated
-from server.metrics import ServingStats
-from server.sessions import Frame, SessionTable, StepError
-from server.store import AdapterRejected, AdapterStore, LoadQueueFull, UnknownAdapter
-from server.waiting import WaitRoom
+from server.scheduling.arrivals import Arrivals
+from server.engine.engine import Engine, Work
+from server.scheduling.isolation import run_isolated
+from server.wire.metrics import ServingStats
+from server.wire.sessions import Frame, SessionTable, StepError
+from server.store.store import AdapterRejected, AdapterStore, LoadQueueFull, UnknownAdapter
+from server.scheduling.waiting import WaitRoom
 from tail_client.protocol import ActReply, ActRequest, ErrorReply, ProtocolError, decode, encode, encoding_of
 
 log = logging.getLogger("tail-serve")
@@ -118,7 +118,7 @@ class Batcher:
         self._stop = threading.Event()
         self.turned = time.monotonic()            # when the serving loop last went round (health)
         self.waiting = waiting if waiting is not None else WaitRoom()
-        self.metrics = metrics                    # server.metrics.AdapterMetrics, or None
+        self.metrics = metrics                    # server.wire.metrics.AdapterMetrics, or None
         if store is not None:
             store.on_loaded = self.waiting.wake
         engine.between_stages = self._take_in
@@ -357,7 +357,7 @@ class Batcher:
         return _Ready(pending, Work(entry, req.session_id, req.step, req.instruction, frame, frames, tokens))
 
     def _expire_waiting(self) -> None:
-        """Requests past --load-timeout-ms (server.waiting.WaitRoom.overdue): those whose load has
+        """Requests past --load-timeout-ms (server.scheduling.waiting.WaitRoom.overdue): those whose load has
         ended look their adapter up again; those not waiting on are answered adapter_loading."""
         again, answer = self.waiting.overdue(time.perf_counter(), self.store.loads if self.store else None)
         self._released.extend(again)

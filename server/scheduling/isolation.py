@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import logging
 
-from server.engine import Engine, Result, Work
-from server.store import BASE_ID, AdapterStore
+from server.engine.engine import Engine, Result, Work
+from server.store.store import BASE_ID, AdapterStore
 from tail_client.protocol import ErrorReply
 
 log = logging.getLogger("tail-serve")

@@ -1,0 +1,1 @@
+"""tail-serve's process: the server, its command line, handing freed memory back."""
