@@ -223,7 +223,9 @@ def per_thread(before: dict, after: dict, pid: int, sampler_tid: int | None, rep
         label = ("main (batcher loop)" if tid == pid else "sampler (the profiler itself)" if tid == sampler_tid
                  else name)
         groups[label] = groups.get(label, 0.0) + cpu - before.get(tid, (name, 0.0))[1]
-    per = {k: round(1000 * v / max(1, replies), 3) for k, v in groups.items() if v > 0}
+    # /proc counts in clock ticks (10 ms): a short run's sampler may show none, and its row stays at 0
+    named = ("main (batcher loop)", "sampler (the profiler itself)")
+    per = {k: round(1000 * v / max(1, replies), 3) for k, v in groups.items() if v > 0 or k in named}
     return dict(sorted(per.items(), key=lambda kv: -kv[1]))
 
 
