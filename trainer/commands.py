@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from pathlib import Path
 
@@ -197,7 +198,7 @@ def run_pretrain(info: DistInfo, suite: str, data: str, preset_name: str, overri
     return result
 
 
-def adapter_vision_stage(info: DistInfo, model: TAILPolicy, learner, data: str, suite: str,
+def adapter_vision_stage(info: DistInfo, model: TAILPolicy, learner, tasks: list, data: str, suite: str,
                          data_cfg: DataConfig, vision) -> dict:
     """The single-frame stage on an adapter's image-tower weights (one process: its steps are
     ~0.2 s on CPU); returns what the adapter file records of it."""
@@ -207,7 +208,8 @@ def adapter_vision_stage(info: DistInfo, model: TAILPolicy, learner, data: str, 
         raise ValueError("--vision-steps needs an adapter with weights in the image tower (towers include vision)")
     if info.world > 1:
         raise ValueError("--vision-steps runs in one process; leave out torchrun for it")
-    history = run_vision_stage(model, data, suite, data_cfg, vision, say=lambda m: log(info, m), learner=learner)
+    history = run_vision_stage(model, data, suite, data_cfg, vision, say=lambda m: log(info, m), learner=learner,
+                               tasks=tasks)
     return {"steps": vision.steps, "lr": vision.lr, "batch_frames": vision.batch_frames,
             "val_before": history.get("start"), "val_after": history["val"][-1] if history["val"] else None}
 
@@ -258,7 +260,7 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
                 "batch_size": cfg.batch_size, "lr": cfg.lr, "adapter_lr": cfg.adapter_lr, "weight_decay": cfg.weight_decay,
                 "init_from": str(init_from) if init_from else None}
     if vision is not None and vision.steps:
-        training["vision_stage"] = adapter_vision_stage(info, model, stage.learner, data, suite, data_cfg, vision)
+        training["vision_stage"] = adapter_vision_stage(info, model, stage.learner, tasks, data, suite, data_cfg, vision)
     log(info, f"adapt {spec.name} on {suite}: {len(tasks)} tasks, {len(train)} training {cfg.path}, "
               f"{sum(p.numel() for p in stage.learner.params) / 1e6:.3f}M trainable parameters -> {target}"
               + training_settings(model.cfg))
@@ -273,9 +275,10 @@ def run_adapt(info: DistInfo, base: Path, suite: str, method: str, data: str, ou
             # the file itself, and a copy kept per epoch (out of a served folder's top level) so that a
             # snapshot can be chosen afterwards on validation demos or tuning episodes
             kept = target.parent / "snapshots" / f"{target.name[:-len(ADAPTER_SUFFIX)]}-e{epoch + 1:03d}{ADAPTER_SUFFIX}"
-            for path in (target, kept):
-                art.write_artefact(path, model, stage.learner, fp, suite, tasks, training,
-                                   {"epoch": epoch + 1, **metrics.last()}, adapter_id=name or suite)
+            art.write_artefact(target, model, stage.learner, fp, suite, tasks, training,
+                               {"epoch": epoch + 1, **metrics.last()})
+            kept.parent.mkdir(exist_ok=True)
+            shutil.copyfile(target, kept)  # the same bytes, not serialised twice
             log(info, f"wrote {target} and {kept} (epoch {epoch + 1})")
         if cfg.max_steps is not None and loop.step >= cfg.max_steps:
             break

@@ -96,15 +96,15 @@ def evaluate(model, reader, tasks, task_emb: torch.Tensor, data: FrameTargets, s
 
 
 def run_vision_stage(model, data: str, suite: str, data_cfg: DataConfig, cfg: VisionStageConfig,
-                     say=lambda _: None, learner=None) -> dict:
+                     say=lambda _: None, learner=None, tasks=None) -> dict:
     """Train `model.vision` and `model.waypoints` in place; returns the validation history.
 
     With `learner` (an adapter method's, trainer.methods.Learner), its adapter's weights and
     `model.waypoints` train instead of the image tower: the rest of the model is left frozen,
-    as the learner found it."""
+    as the learner found it. `tasks`: the suite already loaded with `data_cfg` (else read here)."""
     if model.waypoints is None:
         raise ValueError("the base has no WaypointHead: pass --set waypoint_weight=W (W > 0)")
-    tasks = load_suite(data, suite, data_cfg)
+    tasks = tasks if tasks is not None else load_suite(data, suite, data_cfg)
     train, val = FrameTargets(tasks, "train"), FrameTargets(tasks, "val")
     if not len(train):
         raise ValueError(f"no training frames with a grasp or release ahead in {data}")
